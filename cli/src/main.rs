@@ -1,0 +1,3 @@
+//! The `sylva` command-line tool.
+
+fn main() {}

@@ -1,0 +1,1 @@
+//! sylva-proto: the gRPC protocol (filled by the distribution work).

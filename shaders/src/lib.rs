@@ -1,0 +1,1 @@
+//! sylva-shaders: WGSL kernels (filled by the GPU backend work).

@@ -1,0 +1,509 @@
+//! The scene model: what a user writes in `scene.toml`, its defaults, and its validation.
+//!
+//! Owns the serde types for species, instances, sun, sky, ground, camera and render settings,
+//! the documented limits, and [`Scene::from_toml_str`] / [`Scene::load`], which return a
+//! [`SceneError`] naming the file, the field and (where the TOML parser or our span lookup can
+//! tell) the line of whatever is wrong. Coordinates are metres, **z is up**, azimuth is measured
+//! from +x towards +y.
+
+use std::fmt;
+use std::path::{Path, PathBuf};
+
+use glam::Vec3;
+use serde::{Deserialize, Serialize};
+
+/// Largest accepted image width or height, in pixels.
+pub const MAX_RESOLUTION_PX: u32 = 16_384;
+/// Largest accepted number of samples per pixel.
+pub const MAX_SAMPLES_PER_PIXEL: u32 = 4_096;
+/// Largest accepted tile edge, in pixels.
+pub const MAX_TILE_SIZE_PX: u32 = 4_096;
+/// Largest accepted number of instances in one scene.
+pub const MAX_INSTANCES: usize = 1_000_000;
+/// Largest accepted number of species in one scene.
+pub const MAX_SPECIES: usize = 1_024;
+
+/// A whole scene: the top level of `scene.toml`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Scene {
+    /// Tree species, referenced by name from `instances`. At least one.
+    pub species: Vec<SpeciesDef>,
+    /// Placed trees. May be empty (a bare ground plane).
+    #[serde(default)]
+    pub instances: Vec<InstanceDef>,
+    /// The sun. Default: see [`Sun`].
+    #[serde(default)]
+    pub sun: Sun,
+    /// The sky. Default: see [`Sky`].
+    #[serde(default)]
+    pub sky: Sky,
+    /// The ground plane at z = 0. Default: see [`Ground`].
+    #[serde(default)]
+    pub ground: Ground,
+    /// The camera (required).
+    pub camera: Camera,
+    /// Sampling, tiling and output settings. Default: see [`RenderSettings`].
+    #[serde(default)]
+    pub render: RenderSettings,
+}
+
+/// One species: a name and where its geometry comes from.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SpeciesDef {
+    /// Unique name, used by instances.
+    pub name: String,
+    /// Exactly one of `procedural` or `mesh`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub procedural: Option<ProceduralRecipe>,
+    /// A Wavefront OBJ file (path relative to the scene file). Faces with material name
+    /// containing `leaf` are leaves (alpha-tested with the procedural leaf texture), others bark.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub mesh: Option<PathBuf>,
+}
+
+/// A procedural tree: a built-in preset and a seed.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ProceduralRecipe {
+    /// The preset's name, e.g. `american_beech`; `sylva scene species` lists them.
+    pub preset: String,
+    /// Seed of the generator: the same seed gives the same tree, bit for bit. Default 1.
+    #[serde(default = "default_seed")]
+    pub seed: u64,
+}
+
+/// One placed tree.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct InstanceDef {
+    /// Name of a species in `species`.
+    pub species: String,
+    /// Position of the tree's base, metres.
+    pub position: [f32; 3],
+    /// Rotation about the up (z) axis, degrees. Default 0.
+    #[serde(default)]
+    pub rotation_deg: f32,
+    /// Uniform scale factor, > 0. Default 1.
+    #[serde(default = "one_f32")]
+    pub scale: f32,
+}
+
+/// The sun: a direction and a collimated irradiance.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Sun {
+    /// Angle above the horizon, degrees, in (0, 90]. Default 40.
+    #[serde(default = "default_sun_elevation")]
+    pub elevation_deg: f32,
+    /// Angle from +x towards +y of the direction *to* the sun, degrees. Default 135.
+    #[serde(default = "default_sun_azimuth")]
+    pub azimuth_deg: f32,
+    /// Irradiance on a plane normal to the beam, linear RGB, W/m² per channel (relative units).
+    /// Default [3.0, 2.85, 2.6].
+    #[serde(default = "default_sun_irradiance")]
+    pub irradiance: [f32; 3],
+}
+
+/// A uniform sky.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Sky {
+    /// Uniform radiance, linear RGB. Default [0.35, 0.45, 0.65].
+    #[serde(default = "default_sky_radiance")]
+    pub radiance: [f32; 3],
+}
+
+/// The ground plane at z = 0.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Ground {
+    /// Lambertian albedo, linear RGB, each in [0, 1]. Default [0.16, 0.13, 0.08].
+    #[serde(default = "default_ground_albedo")]
+    pub albedo: [f32; 3],
+}
+
+/// A pinhole camera.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Camera {
+    /// Eye position, metres.
+    pub position: [f32; 3],
+    /// The point the camera looks at, metres; must differ from `position`.
+    pub look_at: [f32; 3],
+    /// Vertical field of view, degrees, in (0, 180). Default 50.
+    #[serde(default = "default_fov")]
+    pub vertical_fov_deg: f32,
+    /// Image width, pixels, 1..=16384. Default 896.
+    #[serde(default = "default_width")]
+    pub width: u32,
+    /// Image height, pixels, 1..=16384. Default 448.
+    #[serde(default = "default_height")]
+    pub height: u32,
+}
+
+/// How linear radiance becomes display values.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ToneMapper {
+    /// The ACES filmic fit of Narkowicz (2015): `x(2.51x+0.03)/(x(2.43x+0.59)+0.14)`.
+    Aces,
+    /// Reinhard's global operator `x/(1+x)`, per channel.
+    Reinhard,
+    /// Clamp to [0, 1].
+    Clamp,
+}
+
+/// Sampling, tiling and output settings.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RenderSettings {
+    /// Samples per pixel, 1..=4096, stratified over the pixel and box-filtered. Default 1.
+    #[serde(default = "one_u32")]
+    pub samples_per_pixel: u32,
+    /// Tile edge in pixels, 1..=4096. Default 64. Does not change the image.
+    #[serde(default = "default_tile")]
+    pub tile_size: u32,
+    /// Seed of every sample's random numbers. Default 1.
+    #[serde(default = "default_seed")]
+    pub seed: u64,
+    /// Exposure in stops (the linear image is multiplied by 2^exposure before tone mapping). Default 0.
+    #[serde(default)]
+    pub exposure_ev: f32,
+    /// Tone mapper: `aces` (default), `reinhard` or `clamp`.
+    #[serde(default = "default_tone_mapper")]
+    pub tone_mapper: ToneMapper,
+}
+
+fn default_seed() -> u64 {
+    1
+}
+fn one_f32() -> f32 {
+    1.0
+}
+fn one_u32() -> u32 {
+    1
+}
+fn default_sun_elevation() -> f32 {
+    40.0
+}
+fn default_sun_azimuth() -> f32 {
+    135.0
+}
+fn default_sun_irradiance() -> [f32; 3] {
+    [3.0, 2.85, 2.6]
+}
+fn default_sky_radiance() -> [f32; 3] {
+    [0.35, 0.45, 0.65]
+}
+fn default_ground_albedo() -> [f32; 3] {
+    [0.16, 0.13, 0.08]
+}
+fn default_fov() -> f32 {
+    50.0
+}
+fn default_width() -> u32 {
+    896
+}
+fn default_height() -> u32 {
+    448
+}
+fn default_tile() -> u32 {
+    64
+}
+fn default_tone_mapper() -> ToneMapper {
+    ToneMapper::Aces
+}
+
+impl Default for Sun {
+    fn default() -> Self {
+        Self {
+            elevation_deg: default_sun_elevation(),
+            azimuth_deg: default_sun_azimuth(),
+            irradiance: default_sun_irradiance(),
+        }
+    }
+}
+impl Default for Sky {
+    fn default() -> Self {
+        Self { radiance: default_sky_radiance() }
+    }
+}
+impl Default for Ground {
+    fn default() -> Self {
+        Self { albedo: default_ground_albedo() }
+    }
+}
+impl Default for RenderSettings {
+    fn default() -> Self {
+        Self {
+            samples_per_pixel: 1,
+            tile_size: default_tile(),
+            seed: default_seed(),
+            exposure_ev: 0.0,
+            tone_mapper: default_tone_mapper(),
+        }
+    }
+}
+
+impl Sun {
+    /// Unit vector from the scene towards the sun.
+    pub fn direction_to_sun(&self) -> Vec3 {
+        let el = self.elevation_deg.to_radians();
+        let az = self.azimuth_deg.to_radians();
+        Vec3::new(el.cos() * az.cos(), el.cos() * az.sin(), el.sin()).normalize()
+    }
+}
+
+/// What is wrong with a scene, with enough context to fix it.
+#[derive(Debug)]
+pub struct SceneError {
+    /// The scene file, when the scene came from one.
+    pub file: Option<PathBuf>,
+    /// The 1-based line, when known.
+    pub line: Option<usize>,
+    /// The field path, e.g. `instances[3].scale`, when known.
+    pub field: Option<String>,
+    /// What is wrong.
+    pub message: String,
+}
+
+impl fmt::Display for SceneError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match (&self.file, self.line) {
+            (Some(file), Some(line)) => write!(f, "{}:{line}: ", file.display())?,
+            (Some(file), None) => write!(f, "{}: ", file.display())?,
+            (None, Some(line)) => write!(f, "line {line}: ")?,
+            (None, None) => {}
+        }
+        if let Some(field) = &self.field {
+            write!(f, "{field}: ")?;
+        }
+        f.write_str(&self.message)
+    }
+}
+
+impl std::error::Error for SceneError {}
+
+impl SceneError {
+    fn field(field: impl Into<String>, message: impl Into<String>) -> Self {
+        Self { file: None, line: None, field: Some(field.into()), message: message.into() }
+    }
+}
+
+impl Scene {
+    /// Reads and validates a scene file. Relative mesh paths are resolved against its folder.
+    pub fn load(path: &Path) -> Result<Scene, SceneError> {
+        let text = std::fs::read_to_string(path).map_err(|e| SceneError {
+            file: Some(path.to_path_buf()),
+            line: None,
+            field: None,
+            message: format!("cannot read scene file: {e}"),
+        })?;
+        let mut scene = Self::from_toml_str(&text).map_err(|mut e| {
+            e.file = Some(path.to_path_buf());
+            e
+        })?;
+        let base = path.parent().unwrap_or_else(|| Path::new("."));
+        for species in &mut scene.species {
+            if let Some(mesh) = &mut species.mesh {
+                if mesh.is_relative() {
+                    *mesh = base.join(&*mesh);
+                }
+            }
+        }
+        Ok(scene)
+    }
+
+    /// Parses and validates a scene from TOML text.
+    pub fn from_toml_str(text: &str) -> Result<Scene, SceneError> {
+        let scene: Scene = toml::from_str(text).map_err(|e| {
+            let line = e.span().map(|span| line_of_offset(text, span.start));
+            SceneError { file: None, line, field: None, message: e.message().to_string() }
+        })?;
+        scene.validate().map_err(|mut e| {
+            if let Some(field) = &e.field {
+                e.line = locate_field(text, field);
+            }
+            e
+        })?;
+        Ok(scene)
+    }
+
+    /// Serialises the scene as TOML.
+    pub fn to_toml_string(&self) -> String {
+        toml::to_string(self).expect("a validated scene has only TOML-representable values")
+    }
+
+    /// Checks every documented constraint; the error names the first offending field.
+    pub fn validate(&self) -> Result<(), SceneError> {
+        if self.species.is_empty() {
+            return Err(SceneError::field("species", "a scene needs at least one species"));
+        }
+        if self.species.len() > MAX_SPECIES {
+            return Err(SceneError::field(
+                "species",
+                format!("{} species is above the limit of {MAX_SPECIES}", self.species.len()),
+            ));
+        }
+        if self.instances.len() > MAX_INSTANCES {
+            return Err(SceneError::field(
+                "instances",
+                format!("{} instances is above the limit of {MAX_INSTANCES}", self.instances.len()),
+            ));
+        }
+        for (i, s) in self.species.iter().enumerate() {
+            let f = |name: &str| format!("species[{i}].{name}");
+            if s.name.trim().is_empty() {
+                return Err(SceneError::field(f("name"), "must not be empty"));
+            }
+            if self.species[..i].iter().any(|o| o.name == s.name) {
+                return Err(SceneError::field(f("name"), format!("duplicate species name {:?}", s.name)));
+            }
+            match (&s.procedural, &s.mesh) {
+                (Some(_), Some(_)) => {
+                    return Err(SceneError::field(f("mesh"), "give either `procedural` or `mesh`, not both"))
+                }
+                (None, None) => {
+                    return Err(SceneError::field(f("procedural"), "give either `procedural` or `mesh`"))
+                }
+                (Some(p), None) => {
+                    if !crate::species::preset_names().contains(&p.preset.as_str()) {
+                        return Err(SceneError::field(
+                            f("procedural.preset"),
+                            format!(
+                                "unknown preset {:?}; known presets: {}",
+                                p.preset,
+                                crate::species::preset_names().join(", ")
+                            ),
+                        ));
+                    }
+                }
+                (None, Some(_)) => {}
+            }
+        }
+        for (i, inst) in self.instances.iter().enumerate() {
+            let f = |name: &str| format!("instances[{i}].{name}");
+            if !self.species.iter().any(|s| s.name == inst.species) {
+                return Err(SceneError::field(
+                    f("species"),
+                    format!("species {:?} is not defined in [[species]]", inst.species),
+                ));
+            }
+            finite3(&f("position"), inst.position)?;
+            finite(&f("rotation_deg"), inst.rotation_deg)?;
+            positive(&f("scale"), inst.scale)?;
+        }
+        finite(&"sun.elevation_deg".to_string(), self.sun.elevation_deg)?;
+        if !(self.sun.elevation_deg > 0.0 && self.sun.elevation_deg <= 90.0) {
+            return Err(SceneError::field("sun.elevation_deg", "must be in (0, 90] degrees"));
+        }
+        finite("sun.azimuth_deg", self.sun.azimuth_deg)?;
+        non_negative3("sun.irradiance", self.sun.irradiance)?;
+        non_negative3("sky.radiance", self.sky.radiance)?;
+        non_negative3("ground.albedo", self.ground.albedo)?;
+        if self.ground.albedo.iter().any(|&a| a > 1.0) {
+            return Err(SceneError::field("ground.albedo", "each channel must be at most 1"));
+        }
+        let c = &self.camera;
+        finite3("camera.position", c.position)?;
+        finite3("camera.look_at", c.look_at)?;
+        if Vec3::from(c.position).distance(Vec3::from(c.look_at)) < 1e-6 {
+            return Err(SceneError::field("camera.look_at", "must differ from camera.position"));
+        }
+        let forward = (Vec3::from(c.look_at) - Vec3::from(c.position)).normalize();
+        if forward.cross(Vec3::Z).length() < 1e-6 {
+            return Err(SceneError::field("camera.look_at", "the camera must not look straight up or down"));
+        }
+        finite("camera.vertical_fov_deg", c.vertical_fov_deg)?;
+        if !(c.vertical_fov_deg > 0.0 && c.vertical_fov_deg < 180.0) {
+            return Err(SceneError::field("camera.vertical_fov_deg", "must be in (0, 180) degrees"));
+        }
+        in_range("camera.width", c.width, 1, MAX_RESOLUTION_PX)?;
+        in_range("camera.height", c.height, 1, MAX_RESOLUTION_PX)?;
+        let r = &self.render;
+        in_range("render.samples_per_pixel", r.samples_per_pixel, 1, MAX_SAMPLES_PER_PIXEL)?;
+        in_range("render.tile_size", r.tile_size, 1, MAX_TILE_SIZE_PX)?;
+        finite("render.exposure_ev", r.exposure_ev)?;
+        if r.exposure_ev.abs() > 32.0 {
+            return Err(SceneError::field("render.exposure_ev", "must be within ±32 stops"));
+        }
+        Ok(())
+    }
+
+    /// Looks a species up by name.
+    pub fn species_index(&self, name: &str) -> Option<usize> {
+        self.species.iter().position(|s| s.name == name)
+    }
+}
+
+fn finite(field: &str, v: f32) -> Result<(), SceneError> {
+    if v.is_finite() {
+        Ok(())
+    } else {
+        Err(SceneError::field(field, format!("must be a finite number, got {v}")))
+    }
+}
+
+fn finite3(field: &str, v: [f32; 3]) -> Result<(), SceneError> {
+    v.iter().try_for_each(|&x| finite(field, x))
+}
+
+fn positive(field: &str, v: f32) -> Result<(), SceneError> {
+    finite(field, v)?;
+    if v > 0.0 {
+        Ok(())
+    } else {
+        Err(SceneError::field(field, format!("must be greater than 0, got {v}")))
+    }
+}
+
+fn non_negative3(field: &str, v: [f32; 3]) -> Result<(), SceneError> {
+    finite3(field, v)?;
+    if v.iter().all(|&x| x >= 0.0) {
+        Ok(())
+    } else {
+        Err(SceneError::field(field, format!("every channel must be at least 0, got {v:?}")))
+    }
+}
+
+fn in_range(field: &str, v: u32, lo: u32, hi: u32) -> Result<(), SceneError> {
+    if (lo..=hi).contains(&v) {
+        Ok(())
+    } else {
+        Err(SceneError::field(field, format!("{v} is outside the allowed range {lo}..={hi}")))
+    }
+}
+
+fn line_of_offset(text: &str, offset: usize) -> usize {
+    text[..offset.min(text.len())].bytes().filter(|&b| b == b'\n').count() + 1
+}
+
+/// Finds the line of a field path such as `instances[3].scale` or `camera.width` in TOML text,
+/// using the parser's spans. Returns `None` when the field is absent (it took its default).
+fn locate_field(text: &str, field: &str) -> Option<usize> {
+    use toml::de::{DeTable, DeValue};
+    let root = DeTable::parse(text).ok()?;
+    let mut table: &DeTable<'_> = root.get_ref();
+    let mut span = root.span();
+    for part in field.split('.') {
+        let (key, index) = match part.split_once('[') {
+            Some((k, rest)) => (k, rest.trim_end_matches(']').parse::<usize>().ok()),
+            None => (part, None),
+        };
+        let (_, entry) = table.iter().find(|(k, _)| k.get_ref().as_ref() == key)?;
+        span = entry.span();
+        let mut value = entry.get_ref();
+        if let (Some(i), DeValue::Array(items)) = (index, value) {
+            let item = items.get(i)?;
+            span = item.span();
+            value = item.get_ref();
+        }
+        match value {
+            DeValue::Table(t) => table = t,
+            _ => break,
+        }
+    }
+    Some(line_of_offset(text, span.start))
+}

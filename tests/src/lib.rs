@@ -1,0 +1,1 @@
+//! sylva-tests: end-to-end test harness.
