@@ -1,3 +1,42 @@
-//! The `sylva` command-line tool.
+//! The `sylva` command-line tool: renders scenes, runs the coordinator and workers, submits jobs,
+//! solves lattice-Boltzmann lighting, writes demo scenes and runs benchmarks. Each subcommand lives
+//! in its own module under `cmd/`.
 
-fn main() {}
+mod cmd;
+
+use clap::{Parser, Subcommand};
+
+/// sylva: a render farm for forest ecosystems.
+#[derive(Parser)]
+#[command(name = "sylva", version, about, long_about = None)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Write, inspect or export scenes.
+    #[command(subcommand)]
+    Scene(cmd::scene::SceneCommand),
+}
+
+fn main() -> std::process::ExitCode {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Scene(c) => cmd::scene::run(c),
+    };
+    match result {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}

@@ -10,3 +10,4 @@ pub mod scene;
 pub mod species;
 pub mod texture;
 pub mod tile;
+pub mod tonemap;

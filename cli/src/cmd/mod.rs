@@ -1,0 +1,3 @@
+//! One module per `sylva` subcommand.
+
+pub mod scene;
