@@ -36,7 +36,8 @@ impl Mesh {
 
     /// Appends a vertex and returns its index.
     pub fn push_vertex(&mut self, position: Vec3, normal: Vec3, uv: Vec2) -> u32 {
-        let index = u32::try_from(self.positions.len()).expect("a species mesh has fewer than 2^32 vertices");
+        let index = u32::try_from(self.positions.len())
+            .expect("a species mesh has fewer than 2^32 vertices");
         self.positions.push(position);
         self.normals.push(normal);
         self.uvs.push(uv);
@@ -52,24 +53,38 @@ impl Mesh {
 
     /// Appends all of `other`, re-indexing its triangles.
     pub fn append(&mut self, other: &Mesh) {
-        let base = u32::try_from(self.positions.len()).expect("a species mesh has fewer than 2^32 vertices");
+        let base = u32::try_from(self.positions.len())
+            .expect("a species mesh has fewer than 2^32 vertices");
         self.positions.extend_from_slice(&other.positions);
         self.normals.extend_from_slice(&other.normals);
         self.uvs.extend_from_slice(&other.uvs);
-        self.triangles.extend(other.triangles.iter().map(|t| [t[0] + base, t[1] + base, t[2] + base]));
+        self.triangles.extend(
+            other
+                .triangles
+                .iter()
+                .map(|t| [t[0] + base, t[1] + base, t[2] + base]),
+        );
         self.surfaces.extend_from_slice(&other.surfaces);
     }
 
     /// The three corner positions of triangle `t`.
     pub fn triangle_positions(&self, t: usize) -> [Vec3; 3] {
         let [a, b, c] = self.triangles[t];
-        [self.positions[a as usize], self.positions[b as usize], self.positions[c as usize]]
+        [
+            self.positions[a as usize],
+            self.positions[b as usize],
+            self.positions[c as usize],
+        ]
     }
 
     /// Axis-aligned bounds `(min, max)`; `None` for an empty mesh.
     pub fn bounds(&self) -> Option<(Vec3, Vec3)> {
         let first = *self.positions.first()?;
-        Some(self.positions.iter().fold((first, first), |(lo, hi), &p| (lo.min(p), hi.max(p))))
+        Some(
+            self.positions
+                .iter()
+                .fold((first, first), |(lo, hi), &p| (lo.min(p), hi.max(p))),
+        )
     }
 
     /// Checks the invariants a renderer relies on: matching array lengths, indices in range,
@@ -85,10 +100,21 @@ impl Mesh {
             ));
         }
         if self.surfaces.len() != self.triangles.len() {
-            return Err(format!("{} triangles but {} surface labels", self.triangles.len(), self.surfaces.len()));
+            return Err(format!(
+                "{} triangles but {} surface labels",
+                self.triangles.len(),
+                self.surfaces.len()
+            ));
         }
-        if let Some((t, tri)) = self.triangles.iter().enumerate().find(|(_, t)| t.iter().any(|&i| i as usize >= n)) {
-            return Err(format!("triangle {t} has index {tri:?} out of range for {n} vertices"));
+        if let Some((t, tri)) = self
+            .triangles
+            .iter()
+            .enumerate()
+            .find(|(_, t)| t.iter().any(|&i| i as usize >= n))
+        {
+            return Err(format!(
+                "triangle {t} has index {tri:?} out of range for {n} vertices"
+            ));
         }
         if let Some(i) = self.positions.iter().position(|p| !p.is_finite()) {
             return Err(format!("vertex {i} has a non-finite position"));

@@ -227,12 +227,16 @@ impl Default for Sun {
 }
 impl Default for Sky {
     fn default() -> Self {
-        Self { radiance: default_sky_radiance() }
+        Self {
+            radiance: default_sky_radiance(),
+        }
     }
 }
 impl Default for Ground {
     fn default() -> Self {
-        Self { albedo: default_ground_albedo() }
+        Self {
+            albedo: default_ground_albedo(),
+        }
     }
 }
 impl Default for RenderSettings {
@@ -288,7 +292,12 @@ impl std::error::Error for SceneError {}
 
 impl SceneError {
     fn field(field: impl Into<String>, message: impl Into<String>) -> Self {
-        Self { file: None, line: None, field: Some(field.into()), message: message.into() }
+        Self {
+            file: None,
+            line: None,
+            field: Some(field.into()),
+            message: message.into(),
+        }
     }
 }
 
@@ -320,7 +329,12 @@ impl Scene {
     pub fn from_toml_str(text: &str) -> Result<Scene, SceneError> {
         let scene: Scene = toml::from_str(text).map_err(|e| {
             let line = e.span().map(|span| line_of_offset(text, span.start));
-            SceneError { file: None, line, field: None, message: e.message().to_string() }
+            SceneError {
+                file: None,
+                line,
+                field: None,
+                message: e.message().to_string(),
+            }
         })?;
         scene.validate().map_err(|mut e| {
             if let Some(field) = &e.field {
@@ -339,18 +353,27 @@ impl Scene {
     /// Checks every documented constraint; the error names the first offending field.
     pub fn validate(&self) -> Result<(), SceneError> {
         if self.species.is_empty() {
-            return Err(SceneError::field("species", "a scene needs at least one species"));
+            return Err(SceneError::field(
+                "species",
+                "a scene needs at least one species",
+            ));
         }
         if self.species.len() > MAX_SPECIES {
             return Err(SceneError::field(
                 "species",
-                format!("{} species is above the limit of {MAX_SPECIES}", self.species.len()),
+                format!(
+                    "{} species is above the limit of {MAX_SPECIES}",
+                    self.species.len()
+                ),
             ));
         }
         if self.instances.len() > MAX_INSTANCES {
             return Err(SceneError::field(
                 "instances",
-                format!("{} instances is above the limit of {MAX_INSTANCES}", self.instances.len()),
+                format!(
+                    "{} instances is above the limit of {MAX_INSTANCES}",
+                    self.instances.len()
+                ),
             ));
         }
         for (i, s) in self.species.iter().enumerate() {
@@ -359,14 +382,23 @@ impl Scene {
                 return Err(SceneError::field(f("name"), "must not be empty"));
             }
             if self.species[..i].iter().any(|o| o.name == s.name) {
-                return Err(SceneError::field(f("name"), format!("duplicate species name {:?}", s.name)));
+                return Err(SceneError::field(
+                    f("name"),
+                    format!("duplicate species name {:?}", s.name),
+                ));
             }
             match (&s.procedural, &s.mesh) {
                 (Some(_), Some(_)) => {
-                    return Err(SceneError::field(f("mesh"), "give either `procedural` or `mesh`, not both"))
+                    return Err(SceneError::field(
+                        f("mesh"),
+                        "give either `procedural` or `mesh`, not both",
+                    ))
                 }
                 (None, None) => {
-                    return Err(SceneError::field(f("procedural"), "give either `procedural` or `mesh`"))
+                    return Err(SceneError::field(
+                        f("procedural"),
+                        "give either `procedural` or `mesh`",
+                    ))
                 }
                 (Some(p), None) => {
                     if !crate::species::preset_names().contains(&p.preset.as_str()) {
@@ -395,39 +427,62 @@ impl Scene {
             finite(&f("rotation_deg"), inst.rotation_deg)?;
             positive(&f("scale"), inst.scale)?;
         }
-        finite(&"sun.elevation_deg".to_string(), self.sun.elevation_deg)?;
+        finite("sun.elevation_deg", self.sun.elevation_deg)?;
         if !(self.sun.elevation_deg > 0.0 && self.sun.elevation_deg <= 90.0) {
-            return Err(SceneError::field("sun.elevation_deg", "must be in (0, 90] degrees"));
+            return Err(SceneError::field(
+                "sun.elevation_deg",
+                "must be in (0, 90] degrees",
+            ));
         }
         finite("sun.azimuth_deg", self.sun.azimuth_deg)?;
         non_negative3("sun.irradiance", self.sun.irradiance)?;
         non_negative3("sky.radiance", self.sky.radiance)?;
         non_negative3("ground.albedo", self.ground.albedo)?;
         if self.ground.albedo.iter().any(|&a| a > 1.0) {
-            return Err(SceneError::field("ground.albedo", "each channel must be at most 1"));
+            return Err(SceneError::field(
+                "ground.albedo",
+                "each channel must be at most 1",
+            ));
         }
         let c = &self.camera;
         finite3("camera.position", c.position)?;
         finite3("camera.look_at", c.look_at)?;
         if Vec3::from(c.position).distance(Vec3::from(c.look_at)) < 1e-6 {
-            return Err(SceneError::field("camera.look_at", "must differ from camera.position"));
+            return Err(SceneError::field(
+                "camera.look_at",
+                "must differ from camera.position",
+            ));
         }
         let forward = (Vec3::from(c.look_at) - Vec3::from(c.position)).normalize();
         if forward.cross(Vec3::Z).length() < 1e-6 {
-            return Err(SceneError::field("camera.look_at", "the camera must not look straight up or down"));
+            return Err(SceneError::field(
+                "camera.look_at",
+                "the camera must not look straight up or down",
+            ));
         }
         finite("camera.vertical_fov_deg", c.vertical_fov_deg)?;
         if !(c.vertical_fov_deg > 0.0 && c.vertical_fov_deg < 180.0) {
-            return Err(SceneError::field("camera.vertical_fov_deg", "must be in (0, 180) degrees"));
+            return Err(SceneError::field(
+                "camera.vertical_fov_deg",
+                "must be in (0, 180) degrees",
+            ));
         }
         in_range("camera.width", c.width, 1, MAX_RESOLUTION_PX)?;
         in_range("camera.height", c.height, 1, MAX_RESOLUTION_PX)?;
         let r = &self.render;
-        in_range("render.samples_per_pixel", r.samples_per_pixel, 1, MAX_SAMPLES_PER_PIXEL)?;
+        in_range(
+            "render.samples_per_pixel",
+            r.samples_per_pixel,
+            1,
+            MAX_SAMPLES_PER_PIXEL,
+        )?;
         in_range("render.tile_size", r.tile_size, 1, MAX_TILE_SIZE_PX)?;
         finite("render.exposure_ev", r.exposure_ev)?;
         if r.exposure_ev.abs() > 32.0 {
-            return Err(SceneError::field("render.exposure_ev", "must be within ±32 stops"));
+            return Err(SceneError::field(
+                "render.exposure_ev",
+                "must be within ±32 stops",
+            ));
         }
         Ok(())
     }
@@ -442,7 +497,10 @@ fn finite(field: &str, v: f32) -> Result<(), SceneError> {
     if v.is_finite() {
         Ok(())
     } else {
-        Err(SceneError::field(field, format!("must be a finite number, got {v}")))
+        Err(SceneError::field(
+            field,
+            format!("must be a finite number, got {v}"),
+        ))
     }
 }
 
@@ -455,7 +513,10 @@ fn positive(field: &str, v: f32) -> Result<(), SceneError> {
     if v > 0.0 {
         Ok(())
     } else {
-        Err(SceneError::field(field, format!("must be greater than 0, got {v}")))
+        Err(SceneError::field(
+            field,
+            format!("must be greater than 0, got {v}"),
+        ))
     }
 }
 
@@ -464,7 +525,10 @@ fn non_negative3(field: &str, v: [f32; 3]) -> Result<(), SceneError> {
     if v.iter().all(|&x| x >= 0.0) {
         Ok(())
     } else {
-        Err(SceneError::field(field, format!("every channel must be at least 0, got {v:?}")))
+        Err(SceneError::field(
+            field,
+            format!("every channel must be at least 0, got {v:?}"),
+        ))
     }
 }
 
@@ -472,12 +536,19 @@ fn in_range(field: &str, v: u32, lo: u32, hi: u32) -> Result<(), SceneError> {
     if (lo..=hi).contains(&v) {
         Ok(())
     } else {
-        Err(SceneError::field(field, format!("{v} is outside the allowed range {lo}..={hi}")))
+        Err(SceneError::field(
+            field,
+            format!("{v} is outside the allowed range {lo}..={hi}"),
+        ))
     }
 }
 
 fn line_of_offset(text: &str, offset: usize) -> usize {
-    text[..offset.min(text.len())].bytes().filter(|&b| b == b'\n').count() + 1
+    text[..offset.min(text.len())]
+        .bytes()
+        .filter(|&b| b == b'\n')
+        .count()
+        + 1
 }
 
 /// Finds the line of a field path such as `instances[3].scale` or `camera.width` in TOML text,

@@ -20,7 +20,11 @@ pub struct Texture {
 impl Texture {
     /// A texture of one colour.
     pub fn solid(rgba: [u8; 4]) -> Self {
-        Self { width: 1, height: 1, texels: vec![rgba] }
+        Self {
+            width: 1,
+            height: 1,
+            texels: vec![rgba],
+        }
     }
 
     /// The texel under `uv`, nearest, repeating in both directions.
@@ -43,7 +47,11 @@ impl Texture {
     #[inline]
     pub fn rgb_linear(&self, uv: Vec2) -> Vec3 {
         let t = self.texel(uv);
-        Vec3::new(srgb_to_linear(t[0]), srgb_to_linear(t[1]), srgb_to_linear(t[2]))
+        Vec3::new(
+            srgb_to_linear(t[0]),
+            srgb_to_linear(t[1]),
+            srgb_to_linear(t[2]),
+        )
     }
 }
 
@@ -62,7 +70,11 @@ pub fn srgb_to_linear(v: u8) -> f32 {
 #[inline]
 pub fn linear_to_srgb8(c: f32) -> u8 {
     let c = c.clamp(0.0, 1.0);
-    let s = if c <= 0.003_130_8 { c * 12.92 } else { 1.055 * c.powf(1.0 / 2.4) - 0.055 };
+    let s = if c <= 0.003_130_8 {
+        c * 12.92
+    } else {
+        1.055 * c.powf(1.0 / 2.4) - 0.055
+    };
     (s * 255.0 + 0.5) as u8
 }
 
@@ -79,7 +91,11 @@ mod tests {
 
     #[test]
     fn texel_lookup_repeats_and_cuts_out_by_alpha() {
-        let t = Texture { width: 2, height: 1, texels: vec![[0, 0, 0, 0], [255, 255, 255, 255]] };
+        let t = Texture {
+            width: 2,
+            height: 1,
+            texels: vec![[0, 0, 0, 0], [255, 255, 255, 255]],
+        };
         assert!(!t.is_opaque(Vec2::new(0.25, 0.5)));
         assert!(t.is_opaque(Vec2::new(0.75, 0.5)));
         assert!(t.is_opaque(Vec2::new(1.75, -3.5)));

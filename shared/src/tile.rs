@@ -30,7 +30,12 @@ pub fn split_frame(width: u32, height: u32, tile_size: u32) -> Vec<Tile> {
     let mut tiles = Vec::new();
     for y0 in (0..height).step_by(tile_size as usize) {
         for x0 in (0..width).step_by(tile_size as usize) {
-            tiles.push(Tile { x0, y0, width: tile_size.min(width - x0), height: tile_size.min(height - y0) });
+            tiles.push(Tile {
+                x0,
+                y0,
+                width: tile_size.min(width - x0),
+                height: tile_size.min(height - y0),
+            });
         }
     }
     tiles

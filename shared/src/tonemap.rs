@@ -10,7 +10,9 @@ pub fn tone_map_channel(x: f32, mapper: ToneMapper) -> f32 {
     let x = if x.is_finite() { x.max(0.0) } else { 0.0 };
     match mapper {
         // Narkowicz 2015, "ACES Filmic Tone Mapping Curve".
-        ToneMapper::Aces => (x * (2.51 * x + 0.03) / (x * (2.43 * x + 0.59) + 0.14)).clamp(0.0, 1.0),
+        ToneMapper::Aces => {
+            (x * (2.51 * x + 0.03) / (x * (2.43 * x + 0.59) + 0.14)).clamp(0.0, 1.0)
+        }
         ToneMapper::Reinhard => x / (1.0 + x),
         ToneMapper::Clamp => x.min(1.0),
     }
@@ -45,6 +47,9 @@ mod tests {
         for v in [f32::NAN, f32::NEG_INFINITY, -3.0] {
             assert_eq!(to_display_srgb8([v; 3], 0.0, ToneMapper::Aces), [0, 0, 0]);
         }
-        assert_eq!(to_display_srgb8([1.0; 3], 0.0, ToneMapper::Reinhard), [188, 188, 188]);
+        assert_eq!(
+            to_display_srgb8([1.0; 3], 0.0, ToneMapper::Reinhard),
+            [188, 188, 188]
+        );
     }
 }

@@ -19,5 +19,12 @@ pub struct SpeciesModel {
 
 /// Names of the built-in procedural presets.
 pub fn preset_names() -> &'static [&'static str] {
-    &["red_maple", "ohio_buckeye", "paper_birch", "southern_catalpa", "american_beech", "eastern_white_pine"]
+    &[
+        "red_maple",
+        "ohio_buckeye",
+        "paper_birch",
+        "southern_catalpa",
+        "american_beech",
+        "eastern_white_pine",
+    ]
 }

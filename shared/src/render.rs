@@ -1,0 +1,291 @@
+//! Rendering a tile on the CPU: the prepared scene (species, BVHs, camera, lights) and
+//! [`render_tile`], the unit of work that workers run. Shading lives here too:
+//!
+//! - **Sun (local illumination):** Lambert with a shadow ray. Leaves are two-sided: the normal is
+//!   flipped towards the viewer; when the sun is on the far side of a leaf, the leaf transmits
+//!   ([`LEAF_TRANSMITTANCE_OVER_REFLECTANCE`] times the texture colour), so back-lit leaves glow.
+//! - **Ambient:** the uniform sky seen by an unoccluded surface, `albedo · L_sky`; the
+//!   lattice-Boltzmann lighting replaces this term.
+//! - **Ground:** the plane z = 0 with its albedo, shadowed by the trees.
+//! - **Sky:** rays that miss everything see the uniform sky radiance (counted as `indirect`).
+//!
+//! Every sample's sub-pixel position comes from [`crate::trace::stratified_offset`], a pure
+//! function of (seed, pixel, sample), and samples are box-filtered, so a pixel's value does not
+//! depend on which tile or worker computed it.
+
+use std::fmt;
+
+use glam::{Affine3A, Quat, Vec3};
+use rayon::prelude::*;
+
+use crate::accel::{cols_to_affine, Placement, SceneAccel};
+use crate::scene::Scene;
+use crate::species::SpeciesModel;
+use crate::tile::{Tile, TileImage};
+use crate::trace::{self, CameraFrame, Ray, RAY_EPSILON_M};
+
+/// Leaf transmittance divided by leaf reflectance per RGB channel, from the PROSPECT stand-in
+/// leaf of LB-SPEC §7 (T/R = 0.038/0.055, 0.107/0.114, 0.004/0.042): light through a back-lit
+/// leaf is its texture colour times this.
+pub const LEAF_TRANSMITTANCE_OVER_REFLECTANCE: [f32; 3] = [0.691, 0.939, 0.095];
+
+/// Why a scene could not be prepared.
+#[derive(Debug)]
+pub struct PrepareError(pub String);
+
+impl fmt::Display for PrepareError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(&self.0)
+    }
+}
+impl std::error::Error for PrepareError {}
+
+/// A scene ready to trace: species geometry, both BVH levels and the camera frame. Built once per
+/// scene and shared by every tile.
+pub struct PreparedScene {
+    /// The validated scene.
+    pub scene: Scene,
+    /// Species models, in the order of `scene.species`.
+    pub species: Vec<SpeciesModel>,
+    /// Acceleration structures and GPU-ready arrays.
+    pub accel: SceneAccel,
+    /// The camera.
+    pub camera: CameraFrame,
+    /// Unit vector towards the sun.
+    pub sun_dir: Vec3,
+}
+
+impl PreparedScene {
+    /// Prepares `scene` with already generated species models (one per `scene.species`, same
+    /// order).
+    pub fn from_models(
+        scene: &Scene,
+        species: Vec<SpeciesModel>,
+    ) -> Result<PreparedScene, PrepareError> {
+        scene
+            .validate()
+            .map_err(|e| PrepareError(format!("invalid scene: {e}")))?;
+        if species.len() != scene.species.len() {
+            return Err(PrepareError(format!(
+                "{} species models for {} species in the scene",
+                species.len(),
+                scene.species.len()
+            )));
+        }
+        for (m, def) in species.iter().zip(&scene.species) {
+            m.mesh
+                .check()
+                .map_err(|e| PrepareError(format!("species {:?}: {e}", def.name)))?;
+        }
+        let placements: Vec<Placement> = scene
+            .instances
+            .iter()
+            .enumerate()
+            .map(|(i, inst)| {
+                let species = scene
+                    .species_index(&inst.species)
+                    .expect("validated: every instance names a species");
+                let rotation_rad = inst.rotation_deg.to_radians();
+                Placement {
+                    species: species as u32,
+                    world_from_object: Affine3A::from_scale_rotation_translation(
+                        Vec3::splat(inst.scale),
+                        Quat::from_rotation_z(rotation_rad),
+                        Vec3::from(inst.position),
+                    ),
+                    rotation_rad,
+                    scene_index: i as u32,
+                }
+            })
+            .collect();
+        let accel = SceneAccel::build(&species, &placements);
+        Ok(PreparedScene {
+            scene: scene.clone(),
+            species,
+            accel,
+            camera: CameraFrame::new(&scene.camera),
+            sun_dir: scene.sun.direction_to_sun(),
+        })
+    }
+
+    /// Triangles summed over instances (what a non-instanced renderer would hold).
+    pub fn instanced_triangles(&self) -> u64 {
+        self.scene
+            .instances
+            .iter()
+            .map(|i| {
+                let s = self.scene.species_index(&i.species).expect("validated");
+                self.species[s].mesh.triangle_count() as u64
+            })
+            .sum()
+    }
+}
+
+/// The radiance a primary ray brings back, split as the AOVs want it.
+#[derive(Clone, Copy, Debug, Default)]
+struct Sample {
+    direct: Vec3,
+    indirect: Vec3,
+    depth: Option<f32>,
+    normal: Vec3,
+    rays: u64,
+}
+
+/// Shades one primary ray.
+fn trace_primary(ps: &PreparedScene, ray: Ray) -> Sample {
+    let accel = &ps.accel;
+    let scene = &ps.scene;
+    let sun_e = Vec3::from(scene.sun.irradiance);
+    let sky_l = Vec3::from(scene.sky.radiance);
+    let mut out = Sample {
+        rays: 1,
+        ..Sample::default()
+    };
+    let ground_t = trace::ground_hit(ray).unwrap_or(f32::INFINITY);
+    let hit = trace::closest_hit(accel, ray, RAY_EPSILON_M, ground_t);
+    let sun = ps.sun_dir;
+    match hit {
+        Some(h) => {
+            let g = &accel.triangles[h.triangle as usize];
+            let inst = &accel.instances[h.instance as usize];
+            let world_from_object = cols_to_affine(&inst.world_from_object);
+            let s = &accel.shading[h.triangle as usize];
+            let (u, v) = (h.u, h.v);
+            let n_obj = Vec3::from(s.normals[0]) * (1.0 - u - v)
+                + Vec3::from(s.normals[1]) * u
+                + Vec3::from(s.normals[2]) * v;
+            // Uniform scale and rotation only: the normal transforms like a vector.
+            let mut n = world_from_object
+                .transform_vector3(n_obj)
+                .normalize_or_zero();
+            let geo_n = world_from_object
+                .transform_vector3(Vec3::from(g.e1).cross(Vec3::from(g.e2)))
+                .normalize_or_zero();
+            if n == Vec3::ZERO {
+                n = geo_n;
+            }
+            if n.dot(ray.dir) > 0.0 {
+                n = -n;
+            }
+            let p = ray.origin + ray.dir * h.t;
+            let uv = trace::interpolate_uv(accel, h.triangle, u, v);
+            let albedo = texel_linear(accel.texel(g.texture, uv.into()));
+            let cos_sun = n.dot(sun);
+            let (side_factor, cos) = if cos_sun >= 0.0 {
+                (Vec3::ONE, cos_sun)
+            } else if g.is_leaf != 0 {
+                (Vec3::from(LEAF_TRANSMITTANCE_OVER_REFLECTANCE), -cos_sun)
+            } else {
+                (Vec3::ZERO, 0.0)
+            };
+            if cos > 0.0 {
+                // Offset towards the side the sun is on.
+                let offset_n = if cos_sun >= 0.0 { n } else { -n };
+                let shadow = Ray {
+                    origin: p + offset_n * (RAY_EPSILON_M * (1.0 + h.t)),
+                    dir: sun,
+                };
+                out.rays += 1;
+                if !trace::occluded(accel, shadow, 0.0, f32::INFINITY) {
+                    out.direct = albedo * side_factor * sun_e * (cos / std::f32::consts::PI);
+                }
+            }
+            out.indirect = albedo * sky_l;
+            out.depth = Some(h.t);
+            out.normal = n;
+        }
+        None if ground_t.is_finite() => {
+            let albedo = Vec3::from(scene.ground.albedo);
+            let p = ray.origin + ray.dir * ground_t;
+            let cos = sun.z;
+            if cos > 0.0 {
+                let shadow = Ray {
+                    origin: p + Vec3::Z * RAY_EPSILON_M * (1.0 + ground_t),
+                    dir: sun,
+                };
+                out.rays += 1;
+                if !trace::occluded(accel, shadow, 0.0, f32::INFINITY) {
+                    out.direct = albedo * sun_e * (cos / std::f32::consts::PI);
+                }
+            }
+            out.indirect = albedo * sky_l;
+            out.depth = Some(ground_t);
+            out.normal = Vec3::Z;
+        }
+        None => {
+            out.indirect = sky_l;
+        }
+    }
+    out
+}
+
+#[inline]
+fn texel_linear(t: [u8; 4]) -> Vec3 {
+    Vec3::new(
+        crate::texture::srgb_to_linear(t[0]),
+        crate::texture::srgb_to_linear(t[1]),
+        crate::texture::srgb_to_linear(t[2]),
+    )
+}
+
+/// Renders every pixel of `tile` with all its samples. Deterministic: the result depends only
+/// on the prepared scene and the pixel coordinates, never on the tile's size or neighbours.
+pub fn render_tile(ps: &PreparedScene, tile: Tile) -> TileImage {
+    let mut img = TileImage::zeroed(tile);
+    let spp = ps.scene.render.samples_per_pixel;
+    let seed = ps.scene.render.seed;
+    let width = ps.camera.width;
+    // Rows render in parallel, each into its own one-row image, then are copied in order.
+    let rows: Vec<TileImage> = (0..tile.height)
+        .into_par_iter()
+        .map(|row| {
+            let y = tile.y0 + row;
+            let mut out = TileImage::zeroed(Tile {
+                x0: tile.x0,
+                y0: y,
+                width: tile.width,
+                height: 1,
+            });
+            for col in 0..tile.width {
+                let x = tile.x0 + col;
+                let pixel = y * width + x;
+                let (mut d_sum, mut i_sum, mut n_sum) = (Vec3::ZERO, Vec3::ZERO, Vec3::ZERO);
+                let (mut depth_sum, mut depth_hits) = (0.0f32, 0u32);
+                for s in 0..spp {
+                    let off = trace::stratified_offset(seed, pixel, s, spp);
+                    let sample =
+                        trace_primary(ps, ps.camera.ray(x as f32 + off.x, y as f32 + off.y));
+                    d_sum += sample.direct;
+                    i_sum += sample.indirect;
+                    n_sum += sample.normal;
+                    if let Some(t) = sample.depth {
+                        depth_sum += t;
+                        depth_hits += 1;
+                    }
+                    out.rays_cast += sample.rays;
+                }
+                let inv = 1.0 / spp as f32;
+                let c = col as usize;
+                out.direct[c] = (d_sum * inv).into();
+                out.indirect[c] = (i_sum * inv).into();
+                out.combined[c] = ((d_sum + i_sum) * inv).into();
+                out.normal[c] = n_sum.normalize_or_zero().into();
+                if depth_hits > 0 {
+                    out.depth[c] = depth_sum / depth_hits as f32;
+                }
+            }
+            out
+        })
+        .collect();
+    let w = tile.width as usize;
+    for (row, r) in rows.into_iter().enumerate() {
+        let range = row * w..(row + 1) * w;
+        img.combined[range.clone()].copy_from_slice(&r.combined);
+        img.direct[range.clone()].copy_from_slice(&r.direct);
+        img.indirect[range.clone()].copy_from_slice(&r.indirect);
+        img.depth[range.clone()].copy_from_slice(&r.depth);
+        img.normal[range].copy_from_slice(&r.normal);
+        img.rays_cast += r.rays_cast;
+    }
+    img
+}
