@@ -329,11 +329,20 @@ impl Scene {
     pub fn from_toml_str(text: &str) -> Result<Scene, SceneError> {
         let scene: Scene = toml::from_str(text).map_err(|e| {
             let line = e.span().map(|span| line_of_offset(text, span.start));
+            let source = line
+                .and_then(|l| text.lines().nth(l - 1))
+                .map(str::trim)
+                .unwrap_or("");
+            let message = if source.is_empty() {
+                e.message().trim().to_string()
+            } else {
+                format!("{} (in `{source}`)", e.message().trim())
+            };
             SceneError {
                 file: None,
                 line,
                 field: None,
-                message: e.message().to_string(),
+                message,
             }
         })?;
         scene.validate().map_err(|mut e| {
