@@ -108,6 +108,23 @@ impl PreparedScene {
         })
     }
 
+    /// Loads or generates every species (in parallel), then builds the BVHs. The expensive step
+    /// that a worker does once per scene digest.
+    pub fn prepare(scene: &Scene) -> Result<PreparedScene, PrepareError> {
+        scene
+            .validate()
+            .map_err(|e| PrepareError(format!("invalid scene: {e}")))?;
+        let species = scene
+            .species
+            .par_iter()
+            .map(|def| {
+                crate::species::load(def)
+                    .map_err(|e| PrepareError(format!("species {:?}: {e}", def.name)))
+            })
+            .collect::<Result<Vec<_>, _>>()?;
+        Self::from_models(scene, species)
+    }
+
     /// Triangles summed over instances (what a non-instanced renderer would hold).
     pub fn instanced_triangles(&self) -> u64 {
         self.scene
@@ -288,4 +305,31 @@ pub fn render_tile(ps: &PreparedScene, tile: Tile) -> TileImage {
         img.rays_cast += r.rays_cast;
     }
     img
+}
+
+/// Renders the whole frame on this machine, tiles in parallel, calling `on_tile` after each tile
+/// (from worker threads) with the number of tiles finished so far. The distributed farm assembles
+/// the same tiles from workers; this is the single-process path used by benchmarks and tests.
+pub fn render_frame(
+    ps: &PreparedScene,
+    tile_size: u32,
+    on_tile: impl Fn(usize) + Sync,
+) -> crate::output::Framebuffer {
+    let (w, h) = (ps.camera.width, ps.camera.height);
+    let tiles = crate::tile::split_frame(w, h, tile_size);
+    let done = std::sync::atomic::AtomicUsize::new(0);
+    let images: Vec<TileImage> = tiles
+        .par_iter()
+        .map(|&t| {
+            let img = render_tile(ps, t);
+            on_tile(done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1);
+            img
+        })
+        .collect();
+    let mut fb = crate::output::Framebuffer::new(w, h);
+    for img in &images {
+        fb.insert(img)
+            .expect("tiles from split_frame lie inside the frame");
+    }
+    fb
 }
