@@ -1,11 +1,13 @@
 //! sylva-core: the domain of the sylva render farm.
 //!
 //! Owns the scene model and its validation ([`scene`]), meshes and textures ([`mesh`],
-//! [`texture`]), procedural species ([`species`]), tiles ([`tile`]) and, in later modules, the
+//! [`texture`]), procedural species ([`species`]), the demo scenes ([`demo`]), glTF export
+//! ([`gltf`]), tiles ([`tile`]) and, in later modules, the
 //! acceleration structures, the CPU ray tracer, shading, the lattice-Boltzmann solver and image
 //! output. Everything here is pure computation with no network or process concerns.
 
 pub mod demo;
+pub mod gltf;
 pub mod mesh;
 pub mod scene;
 pub mod species;
