@@ -177,7 +177,7 @@ mod tests {
         std::fs::create_dir_all(&dir).expect("temp dir");
         let scene_path = dir.join("tiny.toml");
         std::fs::write(
-            &dir.join("stick.obj"),
+            dir.join("stick.obj"),
             "v 0 0 0\nv 1 0 0\nv 0 0 1\nf 1 2 3\n",
         )
         .expect("write obj");
