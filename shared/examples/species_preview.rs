@@ -9,6 +9,7 @@ use glam::{Vec2, Vec3};
 use sylva_core::mesh::Surface;
 use sylva_core::scene::ProceduralRecipe;
 use sylva_core::species::{self, SpeciesModel};
+use sylva_core::texture::Texture;
 
 const PANEL_PX: u32 = 400;
 /// Metres shown across one panel, unless the fourth argument says otherwise.
@@ -39,6 +40,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         .unwrap_or(PANEL_M);
     let width = PANEL_PX * names.len() as u32;
     let mut image = image::RgbImage::from_pixel(width, PANEL_PX, image::Rgb([200, 215, 235]));
+    let mut textures = Vec::new();
     let mut depth = vec![f32::INFINITY; (width * PANEL_PX) as usize];
     for (panel, name) in names.iter().enumerate() {
         let start = Instant::now();
@@ -69,10 +71,15 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             leaves,
             leaf_area_m2
         );
+        textures.push((model.leaf_texture.clone(), model.bark_texture.clone()));
         draw(&model, panel as u32, &mut image, &mut depth, width, panel_m);
     }
     image.save(&out)?;
     println!("wrote {out}");
+    let sheet = texture_sheet(&textures);
+    let sheet_path = format!("{}.textures.png", out.trim_end_matches(".png"));
+    sheet.save(&sheet_path)?;
+    println!("wrote {sheet_path} (leaf textures above, bark below, over a grey checkerboard)");
     Ok(())
 }
 
@@ -157,4 +164,33 @@ fn draw(
             }
         }
     }
+}
+
+/// Leaf textures in the top row (over a checkerboard, so holes show), bark textures below.
+fn texture_sheet(textures: &[(Texture, Texture)]) -> image::RgbImage {
+    let px = textures.first().map_or(1, |t| t.0.width.max(t.1.width));
+    let mut sheet = image::RgbImage::new(px * textures.len() as u32, 2 * px);
+    for (i, (leaf, bark)) in textures.iter().enumerate() {
+        for (row, texture) in [leaf, bark].into_iter().enumerate() {
+            for y in 0..px {
+                for x in 0..px {
+                    let uv = Vec2::new((x as f32 + 0.5) / px as f32, (y as f32 + 0.5) / px as f32);
+                    let t = texture.texel(uv);
+                    let check = if (x / 8 + y / 8) % 2 == 0 {
+                        170.0
+                    } else {
+                        120.0
+                    };
+                    let a = t[3] as f32 / 255.0;
+                    let mix = |c: u8| (c as f32 * a + check * (1.0 - a)) as u8;
+                    sheet.put_pixel(
+                        i as u32 * px + x,
+                        row as u32 * px + y,
+                        image::Rgb([mix(t[0]), mix(t[1]), mix(t[2])]),
+                    );
+                }
+            }
+        }
+    }
+    sheet
 }

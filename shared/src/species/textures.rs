@@ -126,7 +126,7 @@ pub fn bark_texture(style: BarkStyle, seed: u64) -> Texture {
                 BarkStyle::Birch => {
                     let mottle = fbm(seed, u, v, 4, 4, 3);
                     let t = 0.93 + 0.10 * mottle + 0.03 * fine;
-                    let scar = periodic_noise(seed ^ 0xB1, u, v, 3, 5) > 0.80;
+                    let scar = periodic_noise(seed ^ 0xB1, u, v, 3, 5) > 0.86;
                     if scar || on_lenticel(&lenticels, u, v) {
                         [
                             52.0 + 20.0 * mottle,
@@ -182,22 +182,22 @@ fn silhouette(shape: LeafShape, p: Vec2, needles: &[(Vec2, Vec2)]) -> Option<f32
             let origin = Vec2::new(0.0, -0.72);
             // (angle from the leaf axis in radians, lobe length)
             let lobes = [
-                (0.0, 1.58),
-                (0.95, 1.12),
-                (-0.95, 1.12),
-                (1.95, 0.66),
-                (-1.95, 0.66),
+                (0.0, 1.60),
+                (0.92, 1.18),
+                (-0.92, 1.18),
+                (1.85, 0.70),
+                (-1.85, 0.70),
             ];
-            radial_lobes(p, origin, &lobes, 0.42, 1.7, 24.0, 0.06)
+            radial_lobes(p, origin, &lobes, 0.30, 2.6, 26.0, 0.07)
         }
         LeafShape::BuckeyePalmate => {
             let origin = Vec2::new(0.0, -0.80);
             let leaflets: [(f32, f32); 5] = [
-                (0.0, 1.66),
-                (0.66, 1.42),
-                (-0.66, 1.42),
-                (1.30, 1.00),
-                (-1.30, 1.00),
+                (0.0, 1.68),
+                (0.62, 1.45),
+                (-0.62, 1.45),
+                (1.25, 1.02),
+                (-1.25, 1.02),
             ];
             let petiole = (p.x.abs() < 0.035 && p.y < origin.y + 0.05).then_some(0.8);
             leaflets
@@ -207,13 +207,13 @@ fn silhouette(shape: LeafShape, p: Vec2, needles: &[(Vec2, Vec2)]) -> Option<f32
                     let d = p - origin;
                     let along = d.dot(axis);
                     let across = axis.perp_dot(d).abs();
-                    let start = 0.10;
+                    let start = 0.16;
                     if along < start || along > length {
                         return None;
                     }
                     let t = (along - start) / (length - start);
                     let half_width =
-                        0.21 * length * (std::f32::consts::PI * t.powf(0.65)).sin().powf(0.8);
+                        0.14 * length * (std::f32::consts::PI * t.powf(0.7)).sin().powf(0.9);
                     (across < half_width).then(|| vein_strength(across, half_width, along * 9.0))
                 })
                 .fold(petiole, |best, v| Some(best.map_or(v, |b: f32| b.max(v))))
@@ -241,9 +241,13 @@ fn silhouette(shape: LeafShape, p: Vec2, needles: &[(Vec2, Vec2)]) -> Option<f32
             let tip = 0.46 * theta.cos().max(0.0).powi(8);
             let edge = body + tip;
             let petiole = (p.x.abs() < 0.03 && p.y < origin.y).then_some(0.8);
+            // Palmate veins from the base: a midrib and two pairs of side veins.
             let leaf = (r < edge).then(|| {
-                let across = (d.x.abs() * 4.0).min(1.0);
-                vein_strength(across * edge, edge, r * 5.0)
+                let nearest = [0.0f32, 0.75, 1.5]
+                    .iter()
+                    .map(|a| (theta - a).abs() * r)
+                    .fold(f32::MAX, f32::min);
+                vein_strength(nearest, 0.5, 0.0)
             });
             leaf.or(petiole)
         }
@@ -336,11 +340,11 @@ fn pine_needles(seed: u64) -> Vec<(Vec2, Vec2)> {
     let mut needles = Vec::new();
     let bundles = 22;
     for i in 0..bundles {
-        let y = -0.95 + 1.75 * (i as f32 + rng.range(0.2, 0.8)) / bundles as f32;
+        let y = -0.95 + 1.15 * (i as f32 + rng.range(0.2, 0.8)) / bundles as f32;
         for side in [-1.0f32, 1.0] {
             for _ in 0..2 {
                 let angle = rng.range(25.0, 55.0).to_radians();
-                let length = rng.range(0.55, 0.92);
+                let length = rng.range(0.55, 0.80);
                 let start = Vec2::new(0.0, y);
                 let end = start + length * Vec2::new(side * angle.sin(), angle.cos());
                 needles.push((start, end.clamp(Vec2::splat(-0.98), Vec2::splat(0.98))));
