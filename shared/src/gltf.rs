@@ -388,8 +388,21 @@ mod tests {
                 + view["byteLength"].as_u64().expect("length");
             assert!(end as usize <= bin.len());
         }
-        // Accessor counts match the species' vertex and index counts, surface by surface.
+        // Every accessor fills its (tightly packed) buffer view exactly.
         let accessors = json["accessors"].as_array().expect("accessors");
+        for accessor in accessors {
+            let view =
+                &json["bufferViews"][accessor["bufferView"].as_u64().expect("view") as usize];
+            let components = match accessor["type"].as_str().expect("type") {
+                "SCALAR" => 1,
+                "VEC2" => 2,
+                "VEC3" => 3,
+                other => panic!("unexpected accessor type {other}"),
+            };
+            let count = accessor["count"].as_u64().expect("count");
+            assert_eq!(view["byteLength"].as_u64(), Some(count * components * 4));
+        }
+        // Accessor counts match the species' vertex and index counts, surface by surface.
         for (mesh_json, def) in meshes.iter().zip(&scene.species) {
             let model = models.iter().find(|m| m.name == def.name).expect("model");
             let primitives = mesh_json["primitives"].as_array().expect("primitives");

@@ -303,6 +303,52 @@ f -4/1 -3/2 -2/3
     }
 
     #[test]
+    fn obj_reader_never_panics_on_scrambled_input() {
+        // Deterministic garbage: lines assembled from OBJ keywords and hostile tokens.
+        let words = [
+            "v",
+            "vt",
+            "vn",
+            "f",
+            "usemtl",
+            "g",
+            "1",
+            "-1",
+            "0",
+            "2/3",
+            "1//1",
+            "//",
+            "/",
+            "1/2/3/4",
+            "nan",
+            "inf",
+            "-0",
+            "1e40",
+            "99999999999999999999",
+            "leaf",
+            "#",
+            "0.5",
+            "-2/-1/-1",
+            "\t",
+        ];
+        let mut rng = crate::species::rng::SplitMix64::new(11);
+        for _ in 0..2_000 {
+            let mut text = String::from("v 0 0 0\nv 1 0 0\nv 0 1 0\nvt 0 0\nvn 0 0 1\n");
+            for _ in 0..rng.below(6) + 1 {
+                for _ in 0..rng.below(6) + 1 {
+                    text.push_str(words[rng.below(words.len())]);
+                    text.push(' ');
+                }
+                text.push('\n');
+            }
+            if let Ok(mesh) = parse(&text) {
+                mesh.check()
+                    .expect("a mesh the reader accepts is consistent");
+            }
+        }
+    }
+
+    #[test]
     fn missing_obj_file_is_an_io_error_naming_the_file() {
         let e = read_obj_file(Path::new("no/such/tree.obj")).expect_err("the file does not exist");
         assert!(matches!(e, SpeciesError::Io { .. }));

@@ -25,10 +25,10 @@ const EXPECTED_TRIANGLES: [(&str, usize); 6] = [
 ];
 
 #[test]
-fn every_preset_hits_its_triangle_count_within_one_percent_for_seeds_1_to_5() {
+fn every_preset_hits_its_triangle_count_within_one_percent_for_seeds_1_to_5_and_extremes() {
     for (name, expected) in EXPECTED_TRIANGLES {
         assert_eq!(preset_triangle_target(name), Some(expected));
-        for seed in 1..=5 {
+        for seed in (1..=5).chain([0, u64::MAX]) {
             let count = model(name, seed).mesh.triangle_count();
             let error = (count as f64 - expected as f64).abs() / expected as f64;
             assert!(
