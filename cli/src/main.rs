@@ -3,6 +3,7 @@
 //! in its own module under `cmd/`.
 
 mod cmd;
+mod progress;
 
 use clap::{Parser, Subcommand};
 
@@ -16,6 +17,11 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
+    /// Render a scene (default: the built-in beech forest) to PNG and/or EXR.
+    Render(cmd::render::RenderArgs),
+    /// Benchmarks that print figures for BENCHMARKS.md.
+    #[command(subcommand)]
+    Bench(cmd::bench::BenchCommand),
     /// Write, inspect or export scenes.
     #[command(subcommand)]
     Scene(cmd::scene::SceneCommand),
@@ -30,6 +36,8 @@ fn main() -> std::process::ExitCode {
         .init();
     let cli = Cli::parse();
     let result = match cli.command {
+        Command::Render(a) => cmd::render::run(a),
+        Command::Bench(c) => cmd::bench::run(c),
         Command::Scene(c) => cmd::scene::run(c),
     };
     match result {
