@@ -93,35 +93,33 @@ fn trace_bench(args: TraceBenchArgs) -> anyhow::Result<()> {
         rays.par_iter()
             .map(|&r| {
                 let ground = trace::ground_hit(r).unwrap_or(f32::INFINITY);
-                let t =
-                    trace::closest_hit(&ps.accel, r, RAY_EPSILON_M, ground).map_or(ground, |h| h.t);
+                let t = trace::closest_hit(&ps.accel, r, RAY_EPSILON_M, ground).map_or(ground, |h| h.t);
                 t.is_finite().then(|| r.origin + r.dir * t)
             })
             .collect::<Vec<_>>()
     });
     let points: Vec<_> = hits.into_iter().flatten().collect();
+    { use std::sync::atomic::Ordering::Relaxed; let n = rays.len() as f64 * args.repeats as f64;
+      println!("COUNTS per primary ray: nodes {:.1} leaves {:.1} insts {:.1} tris {:.1}", trace::NODES.load(Relaxed) as f64/n, trace::LEAVES.load(Relaxed) as f64/n, trace::INSTS.load(Relaxed) as f64/n, trace::TRIS.load(Relaxed) as f64/n); }
     let (shadow_s, blocked) = best_of(args.repeats, || {
         points
             .par_iter()
             .filter(|&&p| {
-                trace::occluded(
-                    &ps.accel,
-                    Ray {
-                        origin: p + ps.sun_dir * 1e-3,
-                        dir: ps.sun_dir,
-                    },
-                    0.0,
-                    f32::INFINITY,
-                )
+                let r = Ray { origin: p + ps.sun_dir * 1e-3, dir: ps.sun_dir };
+                trace::occluded(&ps.accel, r, 0.0, f32::INFINITY)
             })
             .count()
     });
+    let mrays = |n: usize, s: f64| n as f64 / s / 1e6;
     println!(
-        "primary rays: {} in {primary_s:.3} s = {:.2} Mrays/s; shadow rays: {} in {shadow_s:.3} s = {:.2} Mrays/s ({:.0}% in shadow)",
+        "primary rays: {} in {primary_s:.3} s = {:.2} Mrays/s",
         rays.len(),
-        rays.len() as f64 / primary_s / 1e6,
+        mrays(rays.len(), primary_s),
+    );
+    println!(
+        "shadow rays: {} in {shadow_s:.3} s = {:.2} Mrays/s ({:.0}% in shadow)",
         points.len(),
-        points.len() as f64 / shadow_s / 1e6,
+        mrays(points.len(), shadow_s),
         100.0 * blocked as f64 / points.len().max(1) as f64
     );
     for spp in [1u32, 4] {
