@@ -69,9 +69,7 @@ pub struct TriangleShading {
 }
 const _: () = assert!(std::mem::size_of::<TriangleShading>() == 64);
 
-/// One entry of the top level in GPU-ready form: a placed tree, entered at one subtree of its
-/// species' BVH (a placement appears once per node of its species' cut, see
-/// [`SUBTREES_PER_INSTANCE`]).
+/// One placed tree in GPU-ready form.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Pod, Zeroable)]
 #[repr(C)]
 pub struct InstanceData {
@@ -79,7 +77,7 @@ pub struct InstanceData {
     pub world_from_object: [[f32; 3]; 4],
     /// World → species frame.
     pub object_from_world: [[f32; 3]; 4],
-    /// The bottom-level node this entry enters the species' BVH at, in [`SceneAccel::blas_nodes`].
+    /// Root node of the species' bottom-level BVH in [`SceneAccel::blas_nodes`].
     pub root_node: u32,
     /// Index of the species.
     pub species: u32,
@@ -131,7 +129,7 @@ pub struct SpeciesInfo {
 pub struct SceneAccel {
     /// Top-level nodes over instance bounds; leaves index `instances`.
     pub tlas_nodes: Vec<BvhNode>,
-    /// Top-level entries (placement × subtree) in top-level leaf order.
+    /// Instances in top-level leaf order.
     pub instances: Vec<InstanceData>,
     /// All species' bottom-level nodes, absolute indices.
     pub blas_nodes: Vec<BvhNode>,
@@ -279,23 +277,17 @@ impl SceneAccel {
         accel.blas_build_time = start.elapsed();
 
         let start = Instant::now();
-        // Partial re-braiding: each placement enters the top level once per node of its species'
-        // cut (up to SUBTREES_PER_INSTANCE bottom-level subtrees), so the top level separates
-        // trunks from crowns and crowns into parts instead of offering one loose box per tree.
-        let cuts: Vec<Vec<u32>> = accel
-            .species
+        let boxes: Vec<Aabb> = placements
             .iter()
-            .map(|info| blas_cut(&accel.blas_nodes, info.root_node, std::env::var("SUBK").ok().and_then(|v| v.parse().ok()).unwrap_or(SUBTREES_PER_INSTANCE)))
+            .map(|p| {
+                let info = &accel.species[p.species as usize];
+                world_bounds(
+                    &p.world_from_object,
+                    info.bounds_min.into(),
+                    info.bounds_max.into(),
+                )
+            })
             .collect();
-        let mut entries: Vec<(usize, u32)> = Vec::new();
-        let mut boxes: Vec<Aabb> = Vec::new();
-        for (pi, p) in placements.iter().enumerate() {
-            for &node in &cuts[p.species as usize] {
-                let n = &accel.blas_nodes[node as usize];
-                entries.push((pi, node));
-                boxes.push(world_bounds(&p.world_from_object, n.min.into(), n.max.into()));
-            }
-        }
         // An empty scene keeps an empty top level; the tracer checks for it.
         if !boxes.is_empty() {
             let bvh = build_bvh2(&boxes, build_params(), &mut Duration::default());
@@ -304,12 +296,11 @@ impl SceneAccel {
             accel.instances = order
                 .iter()
                 .map(|&i| {
-                    let (pi, root_node) = entries[i as usize];
-                    let p = &placements[pi];
+                    let p = &placements[i as usize];
                     InstanceData {
                         world_from_object: affine_to_cols(&p.world_from_object),
                         object_from_world: affine_to_cols(&p.world_from_object.inverse()),
-                        root_node,
+                        root_node: accel.species[p.species as usize].root_node,
                         species: p.species,
                         rotation_rad: p.rotation_rad,
                         scene_index: p.scene_index,
@@ -373,36 +364,6 @@ impl SceneAccel {
         let y = ((fy * info.height as f32) as u32).min(info.height - 1);
         self.texels[(info.offset + y * info.width + x) as usize].to_le_bytes()
     }
-}
-
-/// How many bottom-level subtrees each placement contributes to the top level.
-pub const SUBTREES_PER_INSTANCE: usize = 8;
-
-/// A cut of at most `max_nodes` nodes through the BVH below `root` that covers every primitive:
-/// starting from the root, the inner node with the largest surface area is replaced by its two
-/// children until the cut is full. Deterministic (ties broken by node index).
-fn blas_cut(nodes: &[BvhNode], root: u32, max_nodes: usize) -> Vec<u32> {
-    let area = |i: u32| {
-        let n = &nodes[i as usize];
-        let d = (Vec3::from(n.max) - Vec3::from(n.min)).max(Vec3::ZERO);
-        d.x * d.y + d.y * d.z + d.z * d.x
-    };
-    let mut cut = vec![root];
-    while cut.len() < max_nodes {
-        let Some((pos, _)) = cut
-            .iter()
-            .enumerate()
-            .filter(|(_, &i)| nodes[i as usize].prim_count == 0)
-            .max_by(|(_, &a), (_, &b)| area(a).total_cmp(&area(b)).then(b.cmp(&a)))
-        else {
-            break;
-        };
-        let first = nodes[cut[pos] as usize].first_index;
-        cut[pos] = first;
-        cut.push(first + 1);
-    }
-    cut.sort_unstable();
-    cut
 }
 
 /// World-space bounds of an object-space box under an affine transform.

@@ -200,10 +200,6 @@ pub fn interpolate_uv(accel: &SceneAccel, tri: u32, u: f32, v: f32) -> Vec2 {
 
 /// Walks one BVH from `root` with a fixed stack, calling `leaf(first, count, t_max)` for each
 /// leaf the ray reaches; `leaf` returns the new `t_max` (or a negative value to stop).
-pub static NODES: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
-pub static LEAVES: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
-pub static TRIS: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
-pub static INSTS: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
 #[inline]
 fn walk(
     nodes: &[BvhNode],
@@ -219,9 +215,7 @@ fn walk(
     let mut node_id = root;
     loop {
         let node = &nodes[node_id as usize];
-        NODES.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
         if node.prim_count > 0 {
-            LEAVES.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
             t_max = leaf(node.first_index, node.prim_count, t_max);
             if t_max < 0.0 {
                 return t_max;
@@ -269,7 +263,7 @@ pub fn closest_hit(accel: &SceneAccel, ray: Ray, t_min: f32, t_max: f32) -> Opti
         t_max,
         |first, count, mut t_max| {
             for inst_id in first..first + count {
-                let inst = &accel.instances[inst_id as usize]; INSTS.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                let inst = &accel.instances[inst_id as usize];
                 let object_from_world = cols_to_affine(&inst.object_from_world);
                 let o = object_from_world.transform_point3(ray.origin);
                 let d = object_from_world.transform_vector3(ray.dir);
@@ -280,7 +274,7 @@ pub fn closest_hit(accel: &SceneAccel, ray: Ray, t_min: f32, t_max: f32) -> Opti
                     d,
                     t_max,
                     |tf, tc, mut t_max| {
-                        for tri in tf..tf + tc { TRIS.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                        for tri in tf..tf + tc {
                             let g = &accel.triangles[tri as usize];
                             if let Some((t, u, v)) = ray_triangle(
                                 o,

@@ -93,19 +93,21 @@ fn trace_bench(args: TraceBenchArgs) -> anyhow::Result<()> {
         rays.par_iter()
             .map(|&r| {
                 let ground = trace::ground_hit(r).unwrap_or(f32::INFINITY);
-                let t = trace::closest_hit(&ps.accel, r, RAY_EPSILON_M, ground).map_or(ground, |h| h.t);
+                let t =
+                    trace::closest_hit(&ps.accel, r, RAY_EPSILON_M, ground).map_or(ground, |h| h.t);
                 t.is_finite().then(|| r.origin + r.dir * t)
             })
             .collect::<Vec<_>>()
     });
     let points: Vec<_> = hits.into_iter().flatten().collect();
-    { use std::sync::atomic::Ordering::Relaxed; let n = rays.len() as f64 * args.repeats as f64;
-      println!("COUNTS per primary ray: nodes {:.1} leaves {:.1} insts {:.1} tris {:.1}", trace::NODES.load(Relaxed) as f64/n, trace::LEAVES.load(Relaxed) as f64/n, trace::INSTS.load(Relaxed) as f64/n, trace::TRIS.load(Relaxed) as f64/n); }
     let (shadow_s, blocked) = best_of(args.repeats, || {
         points
             .par_iter()
             .filter(|&&p| {
-                let r = Ray { origin: p + ps.sun_dir * 1e-3, dir: ps.sun_dir };
+                let r = Ray {
+                    origin: p + ps.sun_dir * 1e-3,
+                    dir: ps.sun_dir,
+                };
                 trace::occluded(&ps.accel, r, 0.0, f32::INFINITY)
             })
             .count()
