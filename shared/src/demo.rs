@@ -4,7 +4,7 @@
 //! - `beech`: the seed's beech forest (Geist and Steele 2008): 962 trees of five species
 //!   (red maple 12, Ohio buckeye 285, paper birch 291, southern catalpa 206, American beech 168),
 //!   273,376,528 instanced triangles, seen from inside the stand at 896×448 px.
-//! - `pine`: a stand of 320 eastern white pines.
+//! - `pine`: a stand of 300 eastern white pines, seen from a clearing 20 m outside its edge.
 //!
 //! Trees are placed by dart throwing (a Poisson-disc pattern: no two trunks closer than a
 //! minimum distance) on the ground plane, with a clearing around the camera, a random rotation
@@ -65,23 +65,23 @@ pub fn beech() -> Scene {
     )
 }
 
-/// A white pine stand: 320 trees on a 150 m × 150 m stand.
+/// A white pine stand: 300 trees on a 180 m × 180 m stand.
 pub fn pine() -> Scene {
     let camera = Camera {
-        position: [0.0, -68.0, 1.8],
-        look_at: [0.0, -20.0, 8.0],
+        position: [0.0, -110.0, 1.8],
+        look_at: [0.0, -50.0, 12.0],
         vertical_fov_deg: 50.0,
         width: 896,
         height: 448,
     };
     let stand = Stand {
-        half_extent_m: 75.0,
+        half_extent_m: 90.0,
         min_spacing_m: 4.0,
         clearing_radius_m: 7.0,
         seed: 0x9133,
     };
     forest(
-        &[("eastern_white_pine", 320)],
+        &[("eastern_white_pine", 300)],
         &stand,
         camera,
         Sun {
@@ -248,7 +248,7 @@ mod tests {
 
     #[test]
     fn demo_layouts_keep_trunks_apart_inside_the_stand_with_varied_pose() {
-        for (scene, spacing_m, half_m) in [(beech(), 3.0, 100.0), (pine(), 4.0, 75.0)] {
+        for (scene, spacing_m, half_m) in [(beech(), 3.0, 100.0), (pine(), 4.0, 90.0)] {
             scene.validate().expect("valid");
             let eye = Vec2::new(scene.camera.position[0], scene.camera.position[1]);
             let points: Vec<Vec2> = scene

@@ -126,7 +126,7 @@ pub fn bark_texture(style: BarkStyle, seed: u64) -> Texture {
                 BarkStyle::Birch => {
                     let mottle = fbm(seed, u, v, 4, 4, 3);
                     let t = 0.93 + 0.10 * mottle + 0.03 * fine;
-                    let scar = periodic_noise(seed ^ 0xB1, u, v, 3, 5) > 0.86;
+                    let scar = periodic_noise(seed ^ 0xB1, u, v, 3, 5) > 0.9;
                     if scar || on_lenticel(&lenticels, u, v) {
                         [
                             52.0 + 20.0 * mottle,
@@ -358,13 +358,13 @@ fn pine_needles(seed: u64) -> Vec<(Vec2, Vec2)> {
 /// (u centre, v centre, half length, half thickness) in texture units.
 fn birch_lenticels(seed: u64) -> Vec<[f32; 4]> {
     let mut rng = SplitMix64::stream(seed, 0x1E47);
-    (0..70)
+    (0..110)
         .map(|_| {
             [
                 rng.unit(),
                 rng.unit(),
                 rng.range(0.03, 0.11),
-                rng.range(0.004, 0.011),
+                rng.range(0.003, 0.007),
             ]
         })
         .collect()
