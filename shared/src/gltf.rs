@@ -5,8 +5,8 @@
 //! one-sided) and leaves (`alphaMode: MASK`, `alphaCutoff: 0.5`, `doubleSided: true`), each
 //! with positions, normals, texture coordinates and `u32` indices, and its texture embedded as
 //! PNG in a buffer view. Each instance is a node that references its species' mesh, with
-//! translation, a rotation quaternion about z and a uniform scale. Samplers are nearest and
-//! repeating, as in sylva's texel lookup.
+//! translation, a rotation quaternion about z and a uniform scale. The scene's camera is a
+//! perspective camera node. Samplers are nearest and repeating, as in sylva's texel lookup.
 //!
 //! **Up axis.** sylva is z-up, glTF is y-up. Coordinates are written unchanged (z-up) and all
 //! instance nodes hang under one root node, `sylva_z_up_to_y_up`, that rotates by -90° about x
@@ -207,7 +207,7 @@ fn build(scene: &Scene, species: &[SpeciesModel]) -> io::Result<(Value, Vec<u8>)
     let mut nodes = vec![json!({
         "name": "sylva_z_up_to_y_up",
         "rotation": [-std::f32::consts::FRAC_1_SQRT_2, 0.0, 0.0, std::f32::consts::FRAC_1_SQRT_2],
-        "children": (1..=scene.instances.len()).collect::<Vec<_>>(),
+        "children": (1..=scene.instances.len() + 1).collect::<Vec<_>>(),
     })];
     for (i, inst) in scene.instances.iter().enumerate() {
         let mesh = scene.species_index(&inst.species).ok_or_else(|| {
@@ -225,6 +225,7 @@ fn build(scene: &Scene, species: &[SpeciesModel]) -> io::Result<(Value, Vec<u8>)
             "scale": [inst.scale, inst.scale, inst.scale],
         }));
     }
+    nodes.push(camera_node(scene));
     let Buffers {
         bin,
         views,
@@ -235,6 +236,7 @@ fn build(scene: &Scene, species: &[SpeciesModel]) -> io::Result<(Value, Vec<u8>)
         "scene": 0,
         "scenes": [{ "nodes": [0] }],
         "nodes": nodes,
+        "cameras": [camera_json(scene)],
         "meshes": meshes,
         "materials": materials,
         "textures": textures,
@@ -251,6 +253,36 @@ fn build(scene: &Scene, species: &[SpeciesModel]) -> io::Result<(Value, Vec<u8>)
         bin.push(0);
     }
     Ok((json, bin))
+}
+
+/// The scene's pinhole camera as a glTF perspective camera.
+fn camera_json(scene: &Scene) -> Value {
+    let c = &scene.camera;
+    json!({
+        "name": "sylva_camera",
+        "type": "perspective",
+        "perspective": {
+            "yfov": c.vertical_fov_deg.to_radians(),
+            "aspectRatio": c.width as f32 / c.height as f32,
+            "znear": 0.05,
+        },
+    })
+}
+
+/// The node that places the camera (in sylva's z-up frame, under the root): glTF cameras look
+/// down their local -z with +y up, so the local axes map to (right, up, -forward).
+fn camera_node(scene: &Scene) -> Value {
+    let eye = Vec3::from(scene.camera.position);
+    let forward = (Vec3::from(scene.camera.look_at) - eye).normalize_or(Vec3::Y);
+    let right = forward.cross(Vec3::Z).normalize_or(Vec3::X);
+    let up = right.cross(forward);
+    let rotation = glam::Quat::from_mat3(&glam::Mat3::from_cols(right, up, -forward)).normalize();
+    json!({
+        "name": "sylva_camera",
+        "camera": 0,
+        "translation": eye.to_array(),
+        "rotation": rotation.to_array(),
+    })
 }
 
 /// The triangles of one surface kind with only the vertices they use, re-indexed.
@@ -368,12 +400,31 @@ mod tests {
         let nodes = json["nodes"].as_array().expect("nodes");
         assert_eq!(
             nodes.len(),
-            scene.instances.len() + 1,
-            "a root plus one node per instance"
+            scene.instances.len() + 2,
+            "a root, one node per instance and the camera"
         );
         assert_eq!(
             nodes[0]["children"].as_array().map(Vec::len),
-            Some(scene.instances.len())
+            Some(scene.instances.len() + 1)
+        );
+        let instance_nodes = nodes.iter().filter(|n| n.get("mesh").is_some()).count();
+        assert_eq!(instance_nodes, scene.instances.len());
+        // The camera node looks from the eye towards look_at: its local -z, rotated.
+        let camera = nodes.last().expect("camera node");
+        assert_eq!(camera["camera"], 0);
+        let q: Vec<f32> = camera["rotation"]
+            .as_array()
+            .expect("rotation")
+            .iter()
+            .filter_map(Value::as_f64)
+            .map(|x| x as f32)
+            .collect();
+        let view = glam::Quat::from_xyzw(q[0], q[1], q[2], q[3]) * Vec3::NEG_Z;
+        let expected =
+            (Vec3::from(scene.camera.look_at) - Vec3::from(scene.camera.position)).normalize();
+        assert!(
+            view.distance(expected) < 1e-4,
+            "camera looks along {view}, expected {expected}"
         );
         let meshes = json["meshes"].as_array().expect("meshes");
         assert_eq!(meshes.len(), scene.species.len());
