@@ -228,7 +228,7 @@ mod tests {
     }
 
     #[test]
-    fn beech_scene_instances_273_million_triangles_within_five_percent() {
+    fn beech_scene_instances_the_seeds_273_376_528_triangles() {
         let s = beech();
         let total: usize = s
             .species
@@ -244,6 +244,8 @@ mod tests {
         let seed_total = 273_376_528.0;
         let error = (total as f64 - seed_total).abs() / seed_total;
         assert!(error < 0.05, "{total} instanced triangles");
+        // The presets meet the seed's per-species counts exactly, so the total is exact too.
+        assert_eq!(total, 273_376_528);
     }
 
     #[test]

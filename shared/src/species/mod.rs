@@ -138,7 +138,7 @@ impl std::error::Error for SpeciesError {
 }
 
 /// Generates the tree of a built-in preset. The same recipe gives the same mesh and textures,
-/// bit for bit; the triangle count is the preset's target (within one triangle) for every seed.
+/// bit for bit; the triangle count is the preset's target for every seed.
 pub fn generate(recipe: &ProceduralRecipe) -> Result<SpeciesModel, SpeciesError> {
     let preset = presets::preset(&recipe.preset).ok_or_else(|| SpeciesError::UnknownPreset {
         preset: recipe.preset.clone(),

@@ -25,16 +25,13 @@ const EXPECTED_TRIANGLES: [(&str, usize); 6] = [
 ];
 
 #[test]
-fn every_preset_hits_its_triangle_count_within_one_percent_for_seeds_1_to_5_and_extremes() {
+fn every_preset_hits_its_triangle_count_exactly_for_seeds_1_to_5_and_extremes() {
     for (name, expected) in EXPECTED_TRIANGLES {
         assert_eq!(preset_triangle_target(name), Some(expected));
         for seed in (1..=5).chain([0, u64::MAX]) {
             let count = model(name, seed).mesh.triangle_count();
-            let error = (count as f64 - expected as f64).abs() / expected as f64;
-            assert!(
-                error < 0.01,
-                "{name} seed {seed}: {count} triangles, expected {expected}"
-            );
+            // The brief allows 5%; the generator meets the seed's counts exactly.
+            assert_eq!(count, expected, "{name} seed {seed}");
         }
     }
 }
@@ -207,7 +204,7 @@ fn load_uses_the_recipe_or_the_obj_file_and_the_scene_name() {
     };
     let m = load(&def).expect("procedural species loads");
     assert_eq!(m.name, "beech-1");
-    assert_eq!(m.mesh.triangle_count(), 496_718);
+    assert_eq!(m.mesh.triangle_count(), 496_719);
 
     let dir = std::env::temp_dir().join(format!("sylva-species-{}", std::process::id()));
     std::fs::create_dir_all(&dir).expect("temp dir");

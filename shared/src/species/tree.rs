@@ -179,10 +179,21 @@ struct Leaf {
 pub(crate) fn grow(params: &TreeParams, seed: u64) -> Result<Mesh, String> {
     let mut rng = SplitMix64::stream(seed, 0x7EE);
     let stems = grow_skeleton(params, &mut rng);
-    let bark_triangles: usize = stems
+    let sides_of = |s: &Stem| params.levels[s.level].sides.max(3) as usize;
+    let tube_triangles: usize = stems
         .iter()
-        .map(|s| (s.points.len() - 1) * params.levels[s.level].sides as usize * 2)
+        .map(|s| (s.points.len() - 1) * sides_of(s) * 2)
         .sum();
+    // Tubes have an even number of triangles and leaves two each. When that leaves the target
+    // odd, the tip of one stem with an odd number of sides (a twig, preferably) is closed by a
+    // fan of `sides - 2` triangles, an odd number, so the count comes out exact.
+    let odd = params.target_triangles.saturating_sub(tube_triangles) % 2 == 1;
+    let capped = if odd {
+        stems.iter().rposition(|s| sides_of(s) % 2 == 1)
+    } else {
+        None
+    };
+    let bark_triangles = tube_triangles + capped.map_or(0, |i| sides_of(&stems[i]) - 2);
     if bark_triangles + 2 > params.target_triangles {
         return Err(format!(
             "the branches alone need {bark_triangles} triangles, more than the target of {}",
@@ -193,8 +204,8 @@ pub(crate) fn grow(params: &TreeParams, seed: u64) -> Result<Mesh, String> {
     let leaves = place_leaves(params, &stems, leaf_count, &mut rng);
     let mut mesh = Mesh::default();
     mesh.positions.reserve(leaf_count * 4 + bark_triangles);
-    for stem in &stems {
-        mesh_stem(&mut mesh, stem, params);
+    for (i, stem) in stems.iter().enumerate() {
+        mesh_stem(&mut mesh, stem, params, capped == Some(i));
     }
     for leaf in &leaves {
         mesh_leaf(&mut mesh, leaf);
@@ -496,8 +507,8 @@ fn make_leaf(
 
 /// Appends a stem as a tapered tube: rings of `sides + 1` vertices (the seam duplicated so `u`
 /// runs continuously from 0 to a whole number of texture repeats), `v` growing with the
-/// distance along the stem.
-fn mesh_stem(mesh: &mut Mesh, stem: &Stem, params: &TreeParams) {
+/// distance along the stem. With `cap_tip`, the last ring is closed by a triangle fan.
+fn mesh_stem(mesh: &mut Mesh, stem: &Stem, params: &TreeParams, cap_tip: bool) {
     let sides = params.levels[stem.level].sides.max(3);
     let circumference_m = std::f32::consts::TAU * stem.radii[0];
     let repeats_around = (circumference_m / params.bark_tile_m).round().max(1.0);
@@ -531,6 +542,13 @@ fn mesh_stem(mesh: &mut Mesh, stem: &Stem, params: &TreeParams) {
             // Counter-clockwise seen from outside.
             mesh.push_triangle([a, b, d], Surface::Bark);
             mesh.push_triangle([a, d, c], Surface::Bark);
+        }
+    }
+    if cap_tip {
+        // A fan over the last ring, counter-clockwise seen from beyond the tip.
+        let last = first + (stem.points.len() as u32 - 1) * ring;
+        for k in 1..sides - 1 {
+            mesh.push_triangle([last, last + k, last + k + 1], Surface::Bark);
         }
     }
 }
