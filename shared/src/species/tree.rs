@@ -99,6 +99,9 @@ pub(crate) struct LeafParams {
     pub twist_v_deg: f32,
     /// How far the blades turn to face the sky, 0 (not at all) to 1 (horizontal).
     pub face_up: f32,
+    /// Leaves per metre on the stems one level above the deepest, relative to the deepest
+    /// (0: leaves only on the deepest stems, as in Weber and Penn).
+    pub upper_level_density: f32,
 }
 
 /// A whole preset: the recursion levels, the trunk and crown, and the leaves.
@@ -424,20 +427,25 @@ fn place_leaves(
     rng: &mut SplitMix64,
 ) -> Vec<Leaf> {
     let deepest = params.levels.len() - 1;
-    let twigs: Vec<&Stem> = stems.iter().filter(|s| s.level == deepest).collect();
-    let bearers: Vec<&Stem> = if twigs.is_empty() {
-        stems.iter().collect()
-    } else {
-        twigs
+    // Leaves per metre of stem: 1 on the deepest level, `upper_level_density` one level up.
+    let density = |s: &Stem| {
+        if s.level == deepest || deepest == 0 {
+            1.0
+        } else if s.level + 1 == deepest {
+            params.leaves.upper_level_density
+        } else {
+            0.0
+        }
     };
-    let total_length: f32 = bearers.iter().map(|s| s.length_m).sum();
+    let bearers: Vec<&Stem> = stems.iter().filter(|s| density(s) > 0.0).collect();
+    let total_length: f32 = bearers.iter().map(|s| s.length_m * density(s)).sum();
     let lp = &params.leaves;
     let mut leaves = Vec::with_capacity(leaf_count);
     let mut cumulative = 0.0f64;
     let mut placed = 0usize;
     for (k, stem) in bearers.iter().enumerate() {
-        cumulative +=
-            f64::from(stem.length_m) / f64::from(total_length.max(1e-6)) * leaf_count as f64;
+        cumulative += f64::from(stem.length_m * density(stem)) / f64::from(total_length.max(1e-6))
+            * leaf_count as f64;
         let upto = if k + 1 == bearers.len() {
             leaf_count
         } else {
