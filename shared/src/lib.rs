@@ -5,6 +5,7 @@
 //! acceleration structures, the CPU ray tracer, shading, the lattice-Boltzmann solver and image
 //! output. Everything here is pure computation with no network or process concerns.
 
+pub mod lb;
 pub mod mesh;
 pub mod scene;
 pub mod species;

@@ -1,0 +1,22 @@
+//! Lattice-Boltzmann lighting (LB-SPEC.md): the CPU reference solver of the radiative transfer
+//! model of Geist & Steele, per species and per colour channel, and everything around it.
+//!
+//! - [`lattice`]: the D3Q19 directions, weights and symmetries (§1).
+//! - [`optics`]: scattering parameters from leaf optics, the HG kernel and Ω (§2).
+//! - [`sun`]: the sun on the lattice, nearest-direction and split forms (§4.3).
+//! - [`solver`]: the stepping solver, boundaries, sources, steady state and energy balance (§2, §4).
+
+pub mod lattice;
+pub mod optics;
+pub mod solver;
+pub mod sun;
+
+#[cfg(test)]
+mod tests;
+
+pub use optics::{AbsorptionMode, ScatterParams};
+pub use solver::{
+    ChannelOptics, Dims, EnergyBalance, Extinction, Medium, SolveReport, Solver, SolverConfig,
+    Sources,
+};
+pub use sun::SunForm;
