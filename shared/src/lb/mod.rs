@@ -4,8 +4,10 @@
 //! - [`lattice`]: the D3Q19 directions, weights and symmetries (§1).
 //! - [`optics`]: scattering parameters from leaf optics, the HG kernel and Ω (§2).
 //! - [`sun`]: the sun on the lattice, nearest-direction and split forms (§4.3).
+//! - [`boundary`]: sky and sun inflow populations and their units (§4.2–4.3).
 //! - [`solver`]: the stepping solver, boundaries, sources, steady state and energy balance (§2, §4).
 
+pub mod boundary;
 pub mod lattice;
 pub mod optics;
 pub mod solver;
