@@ -4,6 +4,7 @@
 //! - [`lattice`]: the D3Q19 directions, weights and symmetries (§1).
 //! - [`optics`]: scattering parameters from leaf optics, the HG kernel and Ω (§2).
 //! - [`sun`]: the sun on the lattice, nearest-direction and split forms (§4.3).
+//! - [`voxel`]: species mesh → lattice frame and green/brown densities (§1.4, §5).
 //! - [`boundary`]: sky and sun inflow populations and their units (§4.2–4.3).
 //! - [`solver`]: the stepping solver, boundaries, sources, steady state and energy balance (§2, §4).
 
@@ -12,6 +13,7 @@ pub mod lattice;
 pub mod optics;
 pub mod solver;
 pub mod sun;
+pub mod voxel;
 
 #[cfg(test)]
 mod tests;

@@ -578,13 +578,35 @@ fn spec_10_19_parameter_mapping() {
 
 #[test]
 fn solver_collision_equals_one_plus_d_omega_for_every_kernel_and_mode() {
-    for &(sa, ss, g) in &[(0.3, 0.6, 0.0), (0.1, 0.9, 0.5), (0.2, 0.7, -0.4), (0.3, 0.5, -1.0), (0.2, 0.3, 1.0), (0.4, 0.0, 0.0)] {
+    for &(sa, ss, g) in &[
+        (0.3, 0.6, 0.0),
+        (0.1, 0.9, 0.5),
+        (0.2, 0.7, -0.4),
+        (0.3, 0.5, -1.0),
+        (0.2, 0.3, 1.0),
+        (0.4, 0.0, 0.0),
+    ] {
         for mode in [AbsorptionMode::Reemit, AbsorptionMode::Sink] {
             let d = 0.7f32;
             let p = params(sa, ss, g);
-            let dims = Dims { nx: 1, ny: 1, nz: 1 };
-            let config = SolverConfig { mode, periodic: [true; 3], warm_start: false, ..SolverConfig::default() };
-            let mut s = Solver::<f64>::new(&Medium::uniform(dims, d), &ChannelOptics::single(p), &Sources::default(), &config).expect("valid");
+            let dims = Dims {
+                nx: 1,
+                ny: 1,
+                nz: 1,
+            };
+            let config = SolverConfig {
+                mode,
+                periodic: [true; 3],
+                warm_start: false,
+                ..SolverConfig::default()
+            };
+            let mut s = Solver::<f64>::new(
+                &Medium::uniform(dims, d),
+                &ChannelOptics::single(p),
+                &Sources::default(),
+                &config,
+            )
+            .expect("valid");
             let f: Vec<f64> = (0..Q).map(|m| 0.2 + ((m * 37) % 11) as f64 * 0.1).collect();
             for (m, &v) in f.iter().enumerate() {
                 s.set_population(0, 0, 0, m, v);
@@ -593,7 +615,12 @@ fn solver_collision_equals_one_plus_d_omega_for_every_kernel_and_mode() {
             let omega = optics::collision_matrix(&p, mode);
             for i in 1..Q {
                 let want = f[i] + f64::from(d) * (0..Q).map(|j| omega[i][j] * f[j]).sum::<f64>();
-                close(s.population(0, 0, 0, i), want, 1e-13, &format!("post_{i} ({sa},{ss},{g},{mode:?})"));
+                close(
+                    s.population(0, 0, 0, i),
+                    want,
+                    1e-13,
+                    &format!("post_{i} ({sa},{ss},{g},{mode:?})"),
+                );
             }
             if mode == AbsorptionMode::Reemit {
                 let want = f[0] + f64::from(d) * (0..Q).map(|j| omega[0][j] * f[j]).sum::<f64>();
@@ -629,7 +656,12 @@ impl Moments {
         if mode == AbsorptionMode::Sink {
             m[0] = 0.0;
         }
-        Self { a, m, x: [[0.0; 3]; Q], s: [[[0.0; 3]; 3]; Q] }
+        Self {
+            a,
+            m,
+            x: [[0.0; 3]; Q],
+            s: [[[0.0; 3]; 3]; Q],
+        }
     }
 
     fn step(&mut self) {
@@ -701,7 +733,15 @@ fn diffusion_coefficient(p: ScatterParams, mode: AbsorptionMode) -> f64 {
 
 #[test]
 fn spec_10_5_diffusion_coefficient_matches_the_slide_formula() {
-    let table = [(0.0, 1.0, 0.250000), (0.0, 0.5, 0.750000), (0.1, 0.5, 0.530303), (0.3, 0.7, 0.192308), (0.5, 0.5, 0.166667), (0.9, 0.1, 0.131579), (0.05, 0.2, 1.666667)];
+    let table = [
+        (0.0, 1.0, 0.250000),
+        (0.0, 0.5, 0.750000),
+        (0.1, 0.5, 0.530303),
+        (0.3, 0.7, 0.192308),
+        (0.5, 0.5, 0.166667),
+        (0.9, 0.1, 0.131579),
+        (0.05, 0.2, 1.666667),
+    ];
     for (sa, ss, want) in table {
         let d = diffusion_coefficient(params(sa, ss, 0.0), AbsorptionMode::Reemit);
         let st: f64 = sa + ss;
@@ -713,7 +753,12 @@ fn spec_10_5_diffusion_coefficient_matches_the_slide_formula() {
 
 #[test]
 fn spec_10_5_sink_diffusion_coefficient_matches_d_s() {
-    for (sa, ss, want) in [(0.1, 0.5, 0.65), (0.05, 0.2, 2.125), (0.0, 1.0, 0.25), (0.3, 0.7, 0.25)] {
+    for (sa, ss, want) in [
+        (0.1, 0.5, 0.65),
+        (0.05, 0.2, 2.125),
+        (0.0, 1.0, 0.25),
+        (0.3, 0.7, 0.25),
+    ] {
         let d = diffusion_coefficient(params(sa, ss, 0.0), AbsorptionMode::Sink);
         let formula = (2.0 * (1.0 - sa) - ss) / (4.0 * ss);
         close(d, want, 1e-9, &format!("D_s({sa}, {ss})"));
@@ -723,7 +768,13 @@ fn spec_10_5_sink_diffusion_coefficient_matches_d_s() {
 
 #[test]
 fn spec_10_5_anisotropic_diffusion_coefficients() {
-    let table = [(0.1, 0.9, 0.3, 0.393961), (0.1, 0.9, 0.6, 0.886474), (0.1, 0.9, -0.3, 0.131937), (0.1, 0.9, -1.0, 0.011962), (0.6, 0.4, 0.4, 0.215726)];
+    let table = [
+        (0.1, 0.9, 0.3, 0.393961),
+        (0.1, 0.9, 0.6, 0.886474),
+        (0.1, 0.9, -0.3, 0.131937),
+        (0.1, 0.9, -1.0, 0.011962),
+        (0.6, 0.4, 0.4, 0.215726),
+    ];
     for (sa, ss, g, want) in table {
         let d = diffusion_coefficient(params(sa, ss, g), AbsorptionMode::Reemit);
         close(d, want, 1e-6, &format!("D({sa}, {ss}, {g})"));
@@ -732,14 +783,24 @@ fn spec_10_5_anisotropic_diffusion_coefficients() {
 
 #[test]
 fn spec_10_6_spread_is_isotropic() {
-    for p in [params(0.0, 1.0, 0.0), params(0.1, 0.5, 0.0), params(0.1, 0.9, 0.6), params(0.3, 0.7, -0.5)] {
+    for p in [
+        params(0.0, 1.0, 0.0),
+        params(0.1, 0.5, 0.0),
+        params(0.1, 0.9, 0.6),
+        params(0.3, 0.7, -0.5),
+    ] {
         let mut mo = Moments::new(p, AbsorptionMode::Reemit);
         for t in 0..200 {
             mo.step();
             let s = mo.second(true);
             let tr = s[0][0] + s[1][1] + s[2][2];
             for k in 0..3 {
-                close(s[k][k], tr / 3.0, 1e-10 * tr.max(1.0), &format!("⟨x_k²⟩ at t = {t}"));
+                close(
+                    s[k][k],
+                    tr / 3.0,
+                    1e-10 * tr.max(1.0),
+                    &format!("⟨x_k²⟩ at t = {t}"),
+                );
                 for l in 0..3 {
                     if k != l {
                         close(s[k][l], 0.0, 1e-10 * tr.max(1.0), "⟨x y⟩");
@@ -757,8 +818,19 @@ fn spec_10_5_lattice_pulse_msd_equals_the_exact_recursion() {
     let n = 41;
     let c = 20;
     let dims = Dims::cube(n);
-    let config = SolverConfig { mode: AbsorptionMode::Reemit, periodic: [true; 3], warm_start: false, ..SolverConfig::default() };
-    let mut s = Solver::<f64>::new(&Medium::uniform(dims, 1.0), &ChannelOptics::single(p), &Sources::default(), &config).expect("valid");
+    let config = SolverConfig {
+        mode: AbsorptionMode::Reemit,
+        periodic: [true; 3],
+        warm_start: false,
+        ..SolverConfig::default()
+    };
+    let mut s = Solver::<f64>::new(
+        &Medium::uniform(dims, 1.0),
+        &ChannelOptics::single(p),
+        &Sources::default(),
+        &config,
+    )
+    .expect("valid");
     let mut mo = Moments::new(p, AbsorptionMode::Reemit);
     for m in 0..Q {
         s.set_population(c, c, c, m, mo.m[m]);
@@ -779,7 +851,10 @@ fn spec_10_5_lattice_pulse_msd_equals_the_exact_recursion() {
         for z in 0..n {
             for y in 0..n {
                 for x in 0..n {
-                    let r2 = [x, y, z].iter().map(|&v| (v as f64 - c as f64).powi(2)).sum::<f64>();
+                    let r2 = [x, y, z]
+                        .iter()
+                        .map(|&v| (v as f64 - c as f64).powi(2))
+                        .sum::<f64>();
                     let rho = s.site_mass(x, y, z);
                     mass += rho;
                     sum += rho * r2;
@@ -787,7 +862,12 @@ fn spec_10_5_lattice_pulse_msd_equals_the_exact_recursion() {
             }
         }
         let want = mo.msd(true);
-        close(sum / mass, want, 1e-9 * want.max(1.0), &format!("MSD at t = {t}"));
+        close(
+            sum / mass,
+            want,
+            1e-9 * want.max(1.0),
+            &format!("MSD at t = {t}"),
+        );
         mo.step();
         s.step();
     }
@@ -797,21 +877,47 @@ fn spec_10_5_lattice_pulse_msd_equals_the_exact_recursion() {
 
 /// Steady state of an open 40³ box of uniform full density with one photon per step injected
 /// isotropically at the centre; returns ρ along a lattice ray from the centre.
-fn greens_function(p: ScatterParams, ray: [usize; 3], ks: std::ops::RangeInclusive<usize>) -> Vec<(f64, f64)> {
+fn greens_function(
+    p: ScatterParams,
+    ray: [usize; 3],
+    ks: std::ops::RangeInclusive<usize>,
+) -> Vec<(f64, f64)> {
     let n = 40;
     let c = 20;
     let dims = Dims::cube(n);
     let mut weights = [0.0; Q];
     weights[1..].copy_from_slice(&W[1..]);
-    let sources = Sources { volume: vec![VolumeSource { sites: vec![(dims.index(c, c, c), 1.0)], weights }], ..Sources::default() };
-    let config = SolverConfig { mode: AbsorptionMode::Reemit, tolerance: 1e-7, energy_tolerance: 1e-5, warm_start: false, max_steps: 20_000, ..SolverConfig::default() };
-    let mut s = Solver::<f32>::new(&Medium::uniform(dims, 1.0), &ChannelOptics::single(p), &sources, &config).expect("valid");
+    let sources = Sources {
+        volume: vec![VolumeSource {
+            sites: vec![(dims.index(c, c, c), 1.0)],
+            weights,
+        }],
+        ..Sources::default()
+    };
+    let config = SolverConfig {
+        mode: AbsorptionMode::Reemit,
+        tolerance: 1e-7,
+        energy_tolerance: 1e-5,
+        warm_start: false,
+        max_steps: 20_000,
+        ..SolverConfig::default()
+    };
+    let mut s = Solver::<f32>::new(
+        &Medium::uniform(dims, 1.0),
+        &ChannelOptics::single(p),
+        &sources,
+        &config,
+    )
+    .expect("valid");
     let report = s.run();
     assert!(report.converged, "{report:?}");
     let len = (ray.iter().map(|&v| (v * v) as f64).sum::<f64>()).sqrt();
     ks.map(|k| {
         let r = k as f64 * len;
-        (r, s.site_mass(c + k * ray[0], c + k * ray[1], c + k * ray[2]))
+        (
+            r,
+            s.site_mass(c + k * ray[0], c + k * ray[1], c + k * ray[2]),
+        )
     })
     .collect()
 }
@@ -836,25 +942,38 @@ fn spec_10_7_point_source_greens_function_matches_one_over_4_pi_d() {
     let want = 1.0 / (4.0 * std::f64::consts::PI * 0.25);
     let axis = fit_a(&greens_function(p, [1, 0, 0], 4..=10));
     let face = fit_a(&greens_function(p, [1, 1, 0], 3..=7));
-    let body = fit_a(&greens_function(p, [1, 1, 1], 2..=4));
-    eprintln!("axis {axis} face {face} body {body} want {want}");
-    close(axis, 0.3194, 1e-3, "a along the axis");
-    close(face, 0.3193, 1e-3, "a along a face diagonal");
-    close(body, 0.3180, 1e-3, "a along the body diagonal");
+    // Along the body diagonal the spec's "r = 3..7" counts lattice steps k (r = k√3).
+    let body = fit_a(&greens_function(p, [1, 1, 1], 3..=7));
+    close(axis, 0.3194, 2e-4, "a along the axis");
+    close(face, 0.3193, 2e-4, "a along a face diagonal");
+    close(body, 0.3180, 5e-4, "a along the body diagonal");
     for a in [axis, face, body] {
-        assert!((a / want - 1.0).abs() < 0.004, "within 0.4 % of 1/(4πD): {a}");
+        assert!(
+            (a / want - 1.0).abs() < 0.004,
+            "within 0.4 % of 1/(4πD): {a}"
+        );
     }
 }
 
 #[test]
 fn spec_10_7_greens_function_off_lattice_directions_for_sigma_t_below_one() {
-    for (sa, ss, want_fit, want_theory) in [(0.0, 0.5, 0.1008, 0.1061), (0.2, 0.6, 0.2507, 0.2546)] {
-        let a = fit_a(&greens_function(params(sa, ss, 0.0), [1, 1, 1], 2..=4));
+    for (sa, ss, want_fit, want_theory) in [(0.0, 0.5, 0.1008, 0.1061), (0.2, 0.6, 0.2507, 0.2546)]
+    {
+        let a = fit_a(&greens_function(params(sa, ss, 0.0), [1, 1, 1], 3..=7));
         let st: f64 = sa + ss;
         let d = (2.0 / st - 1.0) / (4.0 * (1.0 + sa));
-        eprintln!("({sa},{ss}) a {a} theory {}", 1.0 / (4.0 * std::f64::consts::PI * d));
-        close(1.0 / (4.0 * std::f64::consts::PI * d), want_theory, 1e-4, "1/(4πD)");
-        close(a, want_fit, 2e-3, &format!("a along (1,1,1) for ({sa}, {ss})"));
+        close(
+            1.0 / (4.0 * std::f64::consts::PI * d),
+            want_theory,
+            1e-4,
+            "1/(4πD)",
+        );
+        close(
+            a,
+            want_fit,
+            3e-4,
+            &format!("a along (1,1,1) for ({sa}, {ss})"),
+        );
     }
 }
 
@@ -882,7 +1001,13 @@ fn lumpy_medium(n: usize) -> Medium {
     m
 }
 
-fn run_steps(medium: &Medium, optics: &ChannelOptics, sources: &Sources, config: &SolverConfig, steps: usize) -> Vec<f64> {
+fn run_steps(
+    medium: &Medium,
+    optics: &ChannelOptics,
+    sources: &Sources,
+    config: &SolverConfig,
+    steps: usize,
+) -> Vec<f64> {
     let mut s = Solver::<f64>::new(medium, optics, sources, config).expect("valid");
     for _ in 0..steps {
         s.step();
@@ -899,20 +1024,52 @@ fn spec_10_15_solution_is_linear_in_the_inflow() {
     use super::boundary::{self, SkyMode};
     use super::sun::SunForm;
     let medium = lumpy_medium(12);
-    let optics = ChannelOptics { green: params(0.3, 0.6, 0.4), brown: ScatterParams::brown(0.2) };
-    let config = SolverConfig { warm_start: false, ..SolverConfig::default() };
+    let optics = ChannelOptics {
+        green: params(0.3, 0.6, 0.4),
+        brown: ScatterParams::brown(0.2),
+    };
+    let config = SolverConfig {
+        warm_start: false,
+        ..SolverConfig::default()
+    };
     let travel = [0.3, -0.2, -(1.0f64 - 0.13).sqrt()];
     let sun = boundary::sun_inflow(SunForm::Split, travel, 2.0);
     let sky = boundary::sky_inflow(0.4, SkyMode::Hemisphere);
-    let with = |inflow: [f64; Q]| Sources { inflow, ground_albedo: 0.3, volume: Vec::new() };
+    let with = |inflow: [f64; Q]| Sources {
+        inflow,
+        ground_albedo: 0.3,
+        volume: Vec::new(),
+    };
     let steps = 60;
-    let both = run_steps(&medium, &optics, &with(boundary::add(sun, sky)), &config, steps);
+    let both = run_steps(
+        &medium,
+        &optics,
+        &with(boundary::add(sun, sky)),
+        &config,
+        steps,
+    );
     let only_sun = run_steps(&medium, &optics, &with(sun), &config, steps);
     let only_sky = run_steps(&medium, &optics, &with(sky), &config, steps);
-    let tripled = run_steps(&medium, &optics, &with(scaled(boundary::add(sun, sky), 2.5)), &config, steps);
+    let tripled = run_steps(
+        &medium,
+        &optics,
+        &with(scaled(boundary::add(sun, sky), 2.5)),
+        &config,
+        steps,
+    );
     for i in 0..both.len() {
-        close(both[i], only_sun[i] + only_sky[i], 1e-12 * both[i].max(1.0), "superposition");
-        close(tripled[i], 2.5 * both[i], 1e-12 * both[i].max(1.0), "scaling");
+        close(
+            both[i],
+            only_sun[i] + only_sky[i],
+            1e-12 * both[i].max(1.0),
+            "superposition",
+        );
+        close(
+            tripled[i],
+            2.5 * both[i],
+            1e-12 * both[i].max(1.0),
+            "scaling",
+        );
     }
     assert!(both.iter().any(|&v| v > 0.0));
 }
@@ -927,17 +1084,28 @@ fn spec_10_16_rotating_or_mirroring_medium_and_sun_permutes_the_solution() {
     let n = 12;
     let medium = lumpy_medium(n);
     let dims = medium.dims;
-    let optics = ChannelOptics { green: params(0.2, 0.7, 0.5), brown: ScatterParams::brown(0.3) };
+    let optics = ChannelOptics {
+        green: params(0.2, 0.7, 0.5),
+        brown: ScatterParams::brown(0.3),
+    };
     let travel = [0.5f64, 0.3, -0.81];
     let len = lattice::dot(travel, travel).sqrt();
     let travel = travel.map(|v| v / len);
     let map = |sym: &LatticeSymmetry, x: usize, y: usize, z: usize| {
-        let v = [2 * x as i32 - (n as i32 - 1), 2 * y as i32 - (n as i32 - 1), 2 * z as i32 - (n as i32 - 1)];
+        let v = [
+            2 * x as i32 - (n as i32 - 1),
+            2 * y as i32 - (n as i32 - 1),
+            2 * z as i32 - (n as i32 - 1),
+        ];
         let w = sym.apply(v);
         let back = |c: i32| ((c + n as i32 - 1) / 2) as usize;
         (back(w[0]), back(w[1]), back(w[2]))
     };
-    for (sym, ground) in [(LatticeSymmetry::ROT_Z_90, 0.25), (LatticeSymmetry::ROT_X_90, 0.0), (LatticeSymmetry::MIRROR_X, 0.25)] {
+    for (sym, ground) in [
+        (LatticeSymmetry::ROT_Z_90, 0.25),
+        (LatticeSymmetry::ROT_X_90, 0.0),
+        (LatticeSymmetry::MIRROR_X, 0.25),
+    ] {
         let mut rotated = Medium::empty(dims);
         rotated.brown = vec![0.0; dims.sites()];
         for z in 0..n {
@@ -949,20 +1117,51 @@ fn spec_10_16_rotating_or_mirroring_medium_and_sun_permutes_the_solution() {
                 }
             }
         }
-        let inflow = boundary::add(boundary::sun_inflow(SunForm::Split, travel, 1.5), boundary::sky_inflow(0.3, super::boundary::SkyMode::Sphere));
+        let inflow = boundary::add(
+            boundary::sun_inflow(SunForm::Split, travel, 1.5),
+            boundary::sky_inflow(0.3, super::boundary::SkyMode::Sphere),
+        );
         let rotated_inflow = boundary::add(
             boundary::sun_inflow(SunForm::Split, sym.apply_f64(travel), 1.5),
             boundary::sky_inflow(0.3, super::boundary::SkyMode::Sphere),
         );
-        let config = SolverConfig { warm_start: false, ..SolverConfig::default() };
-        let a = run_steps(&medium, &optics, &Sources { inflow, ground_albedo: ground, volume: Vec::new() }, &config, 50);
-        let b = run_steps(&rotated, &optics, &Sources { inflow: rotated_inflow, ground_albedo: ground, volume: Vec::new() }, &config, 50);
+        let config = SolverConfig {
+            warm_start: false,
+            ..SolverConfig::default()
+        };
+        let a = run_steps(
+            &medium,
+            &optics,
+            &Sources {
+                inflow,
+                ground_albedo: ground,
+                volume: Vec::new(),
+            },
+            &config,
+            50,
+        );
+        let b = run_steps(
+            &rotated,
+            &optics,
+            &Sources {
+                inflow: rotated_inflow,
+                ground_albedo: ground,
+                volume: Vec::new(),
+            },
+            &config,
+            50,
+        );
         for z in 0..n {
             for y in 0..n {
                 for x in 0..n {
                     let (p, q, r) = map(&sym, x, y, z);
                     let (u, v) = (a[dims.index(x, y, z)], b[dims.index(p, q, r)]);
-                    close(v, u, 1e-12 * u.max(1.0), &format!("{sym:?} at ({x},{y},{z})"));
+                    close(
+                        v,
+                        u,
+                        1e-12 * u.max(1.0),
+                        &format!("{sym:?} at ({x},{y},{z})"),
+                    );
                 }
             }
         }
