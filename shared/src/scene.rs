@@ -46,6 +46,10 @@ pub struct Scene {
     /// Sampling, tiling and output settings. Default: see [`RenderSettings`].
     #[serde(default)]
     pub render: RenderSettings,
+    /// Indirect lighting (lattice-Boltzmann) settings. Default: see
+    /// [`crate::lb::settings::LightingSettings`].
+    #[serde(default)]
+    pub lighting: crate::lb::settings::LightingSettings,
 }
 
 /// One species: a name and where its geometry comes from.
@@ -429,6 +433,7 @@ impl Scene {
         if r.exposure_ev.abs() > 32.0 {
             return Err(SceneError::field("render.exposure_ev", "must be within ±32 stops"));
         }
+        self.lighting.validate().map_err(|e| SceneError::field(format!("lighting.{}", e.field), e.message))?;
         Ok(())
     }
 

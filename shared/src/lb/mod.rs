@@ -5,13 +5,19 @@
 //! - [`optics`]: scattering parameters from leaf optics, the HG kernel and Ω (§2).
 //! - [`sun`]: the sun on the lattice, nearest-direction and split forms (§4.3).
 //! - [`voxel`]: species mesh → lattice frame and green/brown densities (§1.4, §5).
+//! - [`field`]: a solved φ field per channel and its trilinear lookup (§6).
+//! - [`settings`]: the `[lighting]` scene table.
+//! - [`species`]: per-species solve, sun basis for instance rotation, key digest, blob.
 //! - [`boundary`]: sky and sun inflow populations and their units (§4.2–4.3).
 //! - [`solver`]: the stepping solver, boundaries, sources, steady state and energy balance (§2, §4).
 
 pub mod boundary;
+pub mod field;
 pub mod lattice;
 pub mod optics;
+pub mod settings;
 pub mod solver;
+pub mod species;
 pub mod sun;
 pub mod voxel;
 

@@ -611,22 +611,36 @@ impl<T: Real> Solver<T> {
         }
         let d = self.dims;
         for m in 1..Q {
-            let inflow = self.inflow[m];
-            if inflow == T::default() {
+            if self.inflow[m] == T::default() {
                 continue;
             }
-            let e = lattice::E[m];
-            let axis = lattice::class(m) == lattice::DirectionClass::Axis;
-            let order = |n: usize, step: i32| -> Vec<usize> {
-                if step < 0 {
-                    (0..n).rev().collect()
-                } else {
-                    (0..n).collect()
+            let marched = self.march(m);
+            for z in 0..d.nz {
+                for y in 0..d.ny {
+                    let dst = self.slot(0, y, z, m);
+                    let src = d.index(0, y, z);
+                    self.post[dst..dst + d.nx].copy_from_slice(&marched[src..src + d.nx]);
                 }
-            };
-            for z in order(d.nz, e[2]) {
-                for y in order(d.ny, e[1]) {
-                    for x in order(d.nx, e[0]) {
+            }
+        }
+    }
+
+    /// The uncollided fluence of the boundary inflow: φ_u(r) = Σ_m |e_m| f_m^u(r), where f^u is the
+    /// inflow attenuated along its lattice line without any scattering into it (a σ_s = 0 solve,
+    /// LB-SPEC §6 improvement 1). Open faces only; with periodic axes the lines are not marched.
+    pub fn uncollided_fluence(&self) -> Vec<f64> {
+        let d = self.dims;
+        let mut phi = vec![0.0; d.sites()];
+        for m in 1..Q {
+            if self.inflow[m] == T::default() {
+                continue;
+            }
+            let marched = self.march(m);
+            let e = lattice::E[m];
+            let l = lattice::length(m);
+            for z in 0..d.nz {
+                for y in 0..d.ny {
+                    for x in 0..d.nx {
                         let src = [
                             x as i64 - i64::from(e[0]),
                             y as i64 - i64::from(e[1]),
@@ -635,33 +649,68 @@ impl<T: Real> Solver<T> {
                         let inside =
                             (0..3).all(|a| src[a] >= 0 && (src[a] as usize) < d.axis_len(a));
                         let arrival = if inside {
-                            self.post
-                                [self.slot(src[0] as usize, src[1] as usize, src[2] as usize, m)]
+                            marched[d.index(src[0] as usize, src[1] as usize, src[2] as usize)]
                         } else {
-                            inflow
+                            self.inflow[m]
                         };
-                        let i = d.index(x, y, z);
-                        let mut loss = T::default();
-                        let gs = if axis {
-                            self.green_axis[i]
-                        } else {
-                            self.green_diag[i]
-                        };
-                        loss += gs * self.materials[0].sigma_t;
-                        if self.has_brown {
-                            let bs = if axis {
-                                self.brown_axis[i]
-                            } else {
-                                self.brown_diag[i]
-                            };
-                            loss += bs * self.materials[1].sigma_t;
-                        }
-                        let s = self.slot(x, y, z, m);
-                        self.post[s] = arrival - arrival * loss;
+                        phi[d.index(x, y, z)] += l * arrival.to_f64();
                     }
                 }
             }
         }
+        phi
+    }
+
+    /// Post-collision populations of direction m after marching its inflow without scattering.
+    fn march(&self, m: usize) -> Vec<T> {
+        let d = self.dims;
+        let inflow = self.inflow[m];
+        let mut out = vec![T::default(); d.sites()];
+        let e = lattice::E[m];
+        let axis = lattice::class(m) == lattice::DirectionClass::Axis;
+        let order = |n: usize, step: i32| -> Vec<usize> {
+            if step < 0 {
+                (0..n).rev().collect()
+            } else {
+                (0..n).collect()
+            }
+        };
+        let (xs, ys, zs) = (order(d.nx, e[0]), order(d.ny, e[1]), order(d.nz, e[2]));
+        for &z in &zs {
+            for &y in &ys {
+                for &x in &xs {
+                    let src = [
+                        x as i64 - i64::from(e[0]),
+                        y as i64 - i64::from(e[1]),
+                        z as i64 - i64::from(e[2]),
+                    ];
+                    let inside = (0..3).all(|a| src[a] >= 0 && (src[a] as usize) < d.axis_len(a));
+                    let arrival = if inside {
+                        out[d.index(src[0] as usize, src[1] as usize, src[2] as usize)]
+                    } else {
+                        inflow
+                    };
+                    let i = d.index(x, y, z);
+                    let mut loss = T::default();
+                    let gs = if axis {
+                        self.green_axis[i]
+                    } else {
+                        self.green_diag[i]
+                    };
+                    loss += gs * self.materials[0].sigma_t;
+                    if self.has_brown {
+                        let bs = if axis {
+                            self.brown_axis[i]
+                        } else {
+                            self.brown_diag[i]
+                        };
+                        loss += bs * self.materials[1].sigma_t;
+                    }
+                    out[i] = arrival - arrival * loss;
+                }
+            }
+        }
+        out
     }
 
     /// Steps until steady state or the cap; reports iterations, the relative change and the

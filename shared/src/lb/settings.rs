@@ -1,0 +1,325 @@
+//! The `[lighting]` table of `scene.toml`: which lighting model the renderer uses and every
+//! setting of the lattice-Boltzmann solve, with documented defaults (LB-SPEC §7 for the leaf
+//! optics) and validation that names the offending field.
+
+use serde::{Deserialize, Serialize};
+
+use super::field::Precision;
+use super::optics::{AbsorptionMode, ScatterParams};
+use super::solver::{ChannelOptics, Extinction};
+use super::sun::SunForm;
+use super::voxel::{BarkModel, DensityModel, VoxelSettings};
+
+/// Which model supplies the indirect light.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum LightingModel {
+    /// The lattice-Boltzmann solution per species (LB-SPEC).
+    #[default]
+    Lb,
+    /// A constant ambient term (the seed's "local plus ambient" comparison).
+    Ambient,
+}
+
+/// Lighting settings. Every field has a default, so `[lighting]` may be omitted.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LightingSettings {
+    /// `lb` (default) or `ambient`.
+    #[serde(default)]
+    pub model: LightingModel,
+    /// Lattice nodes per axis, N (the lattice is N³), 8..=512. Default 128 (LB-SPEC §1.4).
+    #[serde(default = "default_lattice_size")]
+    pub lattice_size: u32,
+    /// `sink` (default, physical) or `reemit` (the faithful, mass-conserving form), LB-SPEC §2.6.
+    #[serde(default)]
+    pub absorption: AbsorptionMode,
+    /// Leaf reflectance R per channel (R, G, B), each in [0, 1]. Default [0.055, 0.114, 0.042],
+    /// the PROSPECT-D stand-in of LB-SPEC §7.
+    #[serde(default = "default_leaf_reflectance")]
+    pub leaf_reflectance: [f32; 3],
+    /// Leaf transmittance T per channel, R + T ≤ 1. Default [0.038, 0.107, 0.004] (LB-SPEC §7).
+    #[serde(default = "default_leaf_transmittance")]
+    pub leaf_transmittance: [f32; 3],
+    /// Scale k of absorptance: σ_a = k(1 − R − T), at most 1 (LB-SPEC §9 #6). Default 1.
+    #[serde(default = "one")]
+    pub absorptance_scale: f32,
+    /// Scattering albedo of bark (brown sites, g = −1) per channel. Default: absent, meaning
+    /// bark absorbs like leaves, σ_a^bark = σ_a^leaf (LB-SPEC §9 #8).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub bark_albedo: Option<[f32; 3]>,
+    /// How the sun enters the lattice: `nearest` (default, faithful; the fewest basis solves),
+    /// or `split` over the lattice directions spanning it (LB-SPEC §4.3). Species lattices use a
+    /// linear basis of sun directions either way; `first-collision` is for density volumes only.
+    #[serde(default = "default_sun_form")]
+    pub sun_form: SunForm,
+    /// `per-step` (default, faithful) or `per-direction` extinction (LB-SPEC §2.6).
+    #[serde(default)]
+    pub extinction: Extinction,
+    /// `leaf-area` (default, d = 1 − exp(−G a/λ²)) or `normalised-area` (LB-SPEC §5).
+    #[serde(default)]
+    pub density: DensityModel,
+    /// `mixture` (default) or `label` for bark and leaves sharing a site (LB-SPEC §5).
+    #[serde(default)]
+    pub bark_model: BarkModel,
+    /// Step cap per solve, ≥ 1. Default 2000.
+    #[serde(default = "default_max_steps")]
+    pub max_steps: u32,
+    /// Steady state: relative change of φ per step below this, in (0, 1). Default 1e-6
+    /// (LB-SPEC §4.6).
+    #[serde(default = "default_tolerance")]
+    pub tolerance: f64,
+    /// Steady state: energy residual |In − Out − Absorbed|/In below this, in (0, 1). Default 1e-4.
+    #[serde(default = "default_energy_tolerance")]
+    pub energy_tolerance: f64,
+    /// Storage of the solved fields: `f16` (default) or `f32`.
+    #[serde(default = "default_precision")]
+    pub precision: Precision,
+}
+
+fn default_lattice_size() -> u32 {
+    128
+}
+fn default_leaf_reflectance() -> [f32; 3] {
+    [0.055, 0.114, 0.042]
+}
+fn default_leaf_transmittance() -> [f32; 3] {
+    [0.038, 0.107, 0.004]
+}
+fn one() -> f32 {
+    1.0
+}
+fn default_sun_form() -> SunForm {
+    SunForm::Nearest
+}
+fn default_max_steps() -> u32 {
+    2000
+}
+fn default_tolerance() -> f64 {
+    1e-6
+}
+fn default_energy_tolerance() -> f64 {
+    1e-4
+}
+fn default_precision() -> Precision {
+    Precision::F16
+}
+
+impl Default for LightingSettings {
+    fn default() -> Self {
+        Self {
+            model: LightingModel::Lb,
+            lattice_size: default_lattice_size(),
+            absorption: AbsorptionMode::Sink,
+            leaf_reflectance: default_leaf_reflectance(),
+            leaf_transmittance: default_leaf_transmittance(),
+            absorptance_scale: 1.0,
+            bark_albedo: None,
+            sun_form: default_sun_form(),
+            extinction: Extinction::PerStep,
+            density: DensityModel::LeafArea,
+            bark_model: BarkModel::Mixture,
+            max_steps: default_max_steps(),
+            tolerance: default_tolerance(),
+            energy_tolerance: default_energy_tolerance(),
+            precision: default_precision(),
+        }
+    }
+}
+
+/// A settings problem: the field (relative to `lighting.`) and what is wrong.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SettingsError {
+    /// Field name, e.g. `leaf_transmittance`.
+    pub field: &'static str,
+    /// What is wrong.
+    pub message: String,
+}
+
+impl LightingSettings {
+    /// Checks every documented constraint.
+    pub fn validate(&self) -> Result<(), SettingsError> {
+        let err = |field: &'static str, message: String| Err(SettingsError { field, message });
+        if !(8..=512).contains(&self.lattice_size) {
+            return err(
+                "lattice_size",
+                format!("{} is outside 8..=512", self.lattice_size),
+            );
+        }
+        for c in 0..3 {
+            let (r, t) = (self.leaf_reflectance[c], self.leaf_transmittance[c]);
+            if !(r.is_finite() && (0.0..=1.0).contains(&r)) {
+                return err(
+                    "leaf_reflectance",
+                    format!("channel {c}: {r} must be in [0, 1]"),
+                );
+            }
+            if !(t.is_finite() && (0.0..=1.0).contains(&t)) {
+                return err(
+                    "leaf_transmittance",
+                    format!("channel {c}: {t} must be in [0, 1]"),
+                );
+            }
+            if r + t > 1.0 {
+                return err(
+                    "leaf_transmittance",
+                    format!("channel {c}: R + T = {} exceeds 1", r + t),
+                );
+            }
+        }
+        if !(self.absorptance_scale.is_finite() && self.absorptance_scale >= 0.0) {
+            return err(
+                "absorptance_scale",
+                format!("{} must be a finite number ≥ 0", self.absorptance_scale),
+            );
+        }
+        if let Some(b) = self.bark_albedo {
+            if b.iter()
+                .any(|v| !(v.is_finite() && (0.0..=1.0).contains(v)))
+            {
+                return err(
+                    "bark_albedo",
+                    format!("{b:?}: every channel must be in [0, 1]"),
+                );
+            }
+        }
+        if self.sun_form == SunForm::FirstCollision {
+            return err("sun_form", "first-collision is only available for density volumes (`sylva lb --density`); use nearest or split".into());
+        }
+        if self.max_steps == 0 {
+            return err("max_steps", "must be at least 1".into());
+        }
+        if !(self.tolerance.is_finite() && self.tolerance > 0.0 && self.tolerance < 1.0) {
+            return err("tolerance", format!("{} must be in (0, 1)", self.tolerance));
+        }
+        if !(self.energy_tolerance.is_finite()
+            && self.energy_tolerance > 0.0
+            && self.energy_tolerance < 1.0)
+        {
+            return err(
+                "energy_tolerance",
+                format!("{} must be in (0, 1)", self.energy_tolerance),
+            );
+        }
+        Ok(())
+    }
+
+    /// Green and brown parameters per channel (LB-SPEC §2.5).
+    pub fn channel_optics(&self) -> Result<[ChannelOptics; 3], super::optics::ParamsError> {
+        let mut out = [ChannelOptics::single(ScatterParams {
+            sigma_a: 1.0,
+            sigma_s: 0.0,
+            g: 0.0,
+        }); 3];
+        for (c, o) in out.iter_mut().enumerate() {
+            let green = ScatterParams::from_leaf(
+                f64::from(self.leaf_reflectance[c]),
+                f64::from(self.leaf_transmittance[c]),
+                f64::from(self.absorptance_scale),
+            )?;
+            let brown = match self.bark_albedo {
+                Some(b) => ScatterParams::brown(f64::from(b[c])),
+                None => ScatterParams::brown(green.sigma_s),
+            };
+            *o = ChannelOptics { green, brown };
+        }
+        Ok(out)
+    }
+
+    /// Voxelisation settings implied by these settings.
+    pub fn voxel_settings(&self) -> VoxelSettings {
+        VoxelSettings {
+            n: self.lattice_size,
+            density: self.density,
+            bark: self.bark_model,
+            ..VoxelSettings::default()
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_are_the_prospect_stand_in_and_validate() {
+        let s = LightingSettings::default();
+        s.validate().expect("defaults are valid");
+        let optics = s.channel_optics().expect("valid optics");
+        assert!((optics[0].green.g - (-0.183)).abs() < 1e-3);
+        assert!((optics[1].green.sigma_a - 0.779).abs() < 1e-6);
+        assert_eq!(optics[2].brown.g, -1.0);
+        assert!((optics[2].brown.sigma_a - optics[2].green.sigma_a).abs() < 1e-12);
+    }
+
+    #[test]
+    fn invalid_settings_name_their_field() {
+        let cases: Vec<(LightingSettings, &str)> = vec![
+            (
+                LightingSettings {
+                    lattice_size: 4,
+                    ..Default::default()
+                },
+                "lattice_size",
+            ),
+            (
+                LightingSettings {
+                    leaf_reflectance: [0.6, 0.1, 0.1],
+                    leaf_transmittance: [0.5, 0.1, 0.1],
+                    ..Default::default()
+                },
+                "leaf_transmittance",
+            ),
+            (
+                LightingSettings {
+                    leaf_reflectance: [f32::NAN, 0.1, 0.1],
+                    ..Default::default()
+                },
+                "leaf_reflectance",
+            ),
+            (
+                LightingSettings {
+                    bark_albedo: Some([0.2, 1.5, 0.1]),
+                    ..Default::default()
+                },
+                "bark_albedo",
+            ),
+            (
+                LightingSettings {
+                    tolerance: 0.0,
+                    ..Default::default()
+                },
+                "tolerance",
+            ),
+            (
+                LightingSettings {
+                    max_steps: 0,
+                    ..Default::default()
+                },
+                "max_steps",
+            ),
+            (
+                LightingSettings {
+                    sun_form: SunForm::FirstCollision,
+                    ..Default::default()
+                },
+                "sun_form",
+            ),
+        ];
+        for (s, field) in cases {
+            assert_eq!(s.validate().expect_err("invalid").field, field);
+        }
+    }
+
+    #[test]
+    fn unknown_lighting_fields_are_rejected() {
+        let r: Result<LightingSettings, _> = toml::from_str("lattice_size = 64\nbogus = 1\n");
+        assert!(r.is_err());
+        let s: LightingSettings =
+            toml::from_str("lattice_size = 64\nabsorption = \"reemit\"\nsun_form = \"split\"\n")
+                .expect("valid");
+        assert_eq!(s.lattice_size, 64);
+        assert_eq!(s.absorption, AbsorptionMode::Reemit);
+        assert_eq!(s.sun_form, SunForm::Split);
+    }
+}
