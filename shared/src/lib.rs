@@ -7,6 +7,7 @@
 
 pub mod lb;
 pub mod mesh;
+pub mod npy;
 pub mod scene;
 pub mod species;
 pub mod texture;

@@ -8,6 +8,7 @@
 //! - [`field`]: a solved φ field per channel and its trilinear lookup (§6).
 //! - [`settings`]: the `[lighting]` scene table.
 //! - [`species`]: per-species solve, sun basis for instance rotation, key digest, blob.
+//! - [`volume`]: the standalone solve on a density volume and the physical mapping.
 //! - [`boundary`]: sky and sun inflow populations and their units (§4.2–4.3).
 //! - [`solver`]: the stepping solver, boundaries, sources, steady state and energy balance (§2, §4).
 
@@ -19,6 +20,7 @@ pub mod settings;
 pub mod solver;
 pub mod species;
 pub mod sun;
+pub mod volume;
 pub mod voxel;
 
 #[cfg(test)]

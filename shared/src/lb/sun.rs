@@ -87,8 +87,11 @@ fn det3(a: [f64; 3], b: [f64; 3], c: [f64; 3]) -> f64 {
 }
 
 /// Beam fluxes per lattice direction for a sun of irradiance `irradiance` (on a plane normal to
-/// the beam) travelling along the unit vector `travel`. For [`SunForm::Split`] the fluxes are
-/// scaled so that the flux through a plane normal to `travel` is exactly `irradiance`.
+/// the beam) travelling along the unit vector `travel`. For [`SunForm::Split`] the barycentric
+/// weights make Σ F_i n̂_i parallel to `travel`, and they are scaled so that this flux vector is
+/// exactly `irradiance`·`travel`: the energy through every plane is exact, while the fluence
+/// Σ F_i exceeds `irradiance` by the factor Σ a_i / Σ a_i (n̂_i·d) (at most ≈ 1.15, between
+/// directions).
 /// [`SunForm::FirstCollision`] has no boundary beam and returns an empty list.
 pub fn beam_fluxes(form: SunForm, travel: [f64; 3], irradiance: f64) -> Vec<(usize, f64)> {
     match form {

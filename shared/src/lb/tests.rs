@@ -1167,3 +1167,28 @@ fn spec_10_16_rotating_or_mirroring_medium_and_sun_permutes_the_solution() {
         }
     }
 }
+
+#[test]
+fn split_sun_carries_the_exact_flux_vector() {
+    use super::sun::{beam_fluxes, SunForm};
+    for d in [
+        [0.3f64, -0.5, -0.8],
+        [0.0, 0.0, -1.0],
+        [0.7, 0.7, -0.1],
+        [-0.2, 0.9, -0.4],
+    ] {
+        let l = lattice::dot(d, d).sqrt();
+        let d = d.map(|v| v / l);
+        let mut j = [0.0; 3];
+        for (m, f) in beam_fluxes(SunForm::Split, d, 1.7) {
+            let u = lattice::unit(m);
+            for k in 0..3 {
+                j[k] += f * u[k];
+            }
+            assert!(f > 0.0);
+        }
+        for k in 0..3 {
+            close(j[k], 1.7 * d[k], 1e-12, "flux vector");
+        }
+    }
+}
