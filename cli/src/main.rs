@@ -3,6 +3,7 @@
 //! in its own module under `cmd/`.
 
 mod cmd;
+mod progress;
 
 use clap::{Parser, Subcommand};
 
@@ -16,9 +17,16 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
+    /// Render a scene (default: the built-in beech forest) to PNG and/or EXR.
+    Render(cmd::render::RenderArgs),
+    /// Benchmarks that print figures for BENCHMARKS.md.
+    #[command(subcommand)]
+    Bench(cmd::bench::BenchCommand),
     /// Write, inspect or export scenes.
     #[command(subcommand)]
     Scene(cmd::scene::SceneCommand),
+    /// Solve lattice-Boltzmann lighting on a density volume or a species; picture the field.
+    Lb(cmd::lb::LbArgs),
 }
 
 fn main() -> std::process::ExitCode {
@@ -30,7 +38,10 @@ fn main() -> std::process::ExitCode {
         .init();
     let cli = Cli::parse();
     let result = match cli.command {
+        Command::Render(a) => cmd::render::run(a),
+        Command::Bench(c) => cmd::bench::run(c),
         Command::Scene(c) => cmd::scene::run(c),
+        Command::Lb(a) => cmd::lb::run(a),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

@@ -18,6 +18,9 @@
 //! ground albedo change the key. Direct sun is not counted twice: each basis field has its
 //! uncollided beam (a σ_s = 0 march along k) subtracted, so φ holds sky, ground and scattered sun
 //! light, and the renderer adds the direct sun with shadow rays (LB-SPEC §6).
+//!
+//! Each solve runs on the [`ActiveBox`], the sites holding density plus one empty layer: the
+//! rest of the cube only streams light and has no surfaces to light.
 
 use std::time::Instant;
 
@@ -28,7 +31,7 @@ use super::boundary::{self, SkyMode};
 use super::field::{LbField, Precision};
 use super::lattice::{self, Q};
 use super::settings::LightingSettings;
-use super::solver::{SolveReport, Solver, SolverConfig, SolverError, Sources};
+use super::solver::{Dims, Medium, SolveReport, Solver, SolverConfig, SolverError, Sources};
 use super::sun::{self, SunForm};
 use super::voxel::{self, LatticeFrame, VoxelError};
 use crate::mesh::Mesh;
@@ -252,10 +255,19 @@ impl LbSpeciesLight {
         let mut done = 0;
         progress(Progress { done, total });
         let n = vox.medium.dims.sites();
+        let active = ActiveBox::of(&vox.medium);
+        let sub_medium = active.crop(&vox.medium);
         let mut solve_set = |inflow: [f64; Q],
                              label: String,
                              subtract_uncollided: bool|
          -> Result<LbField, LbError> {
+            // Outside the active box nothing scatters: sky light there is the free-space field,
+            // scattered sun light is not needed (no surfaces) and left at zero.
+            let outside = if subtract_uncollided {
+                0.0
+            } else {
+                (1..Q).map(|m| lattice::length(m) * inflow[m]).sum::<f64>()
+            };
             let mut channels: [Vec<f64>; 3] = [Vec::new(), Vec::new(), Vec::new()];
             for (c, ch) in channels.iter_mut().enumerate() {
                 let t0 = Instant::now();
@@ -264,7 +276,7 @@ impl LbSpeciesLight {
                     ground_albedo: f64::from(lights.ground_albedo[c]),
                     volume: Vec::new(),
                 };
-                let mut solver = Solver::<f32>::new(&vox.medium, &optics[c], &sources, &config)?;
+                let mut solver = Solver::<f32>::new(&sub_medium, &optics[c], &sources, &config)?;
                 let report = solver.run();
                 let mut phi = solver.phi().to_vec();
                 if subtract_uncollided {
@@ -272,6 +284,7 @@ impl LbSpeciesLight {
                         *p = (*p - u).max(0.0);
                     }
                 }
+                let phi = active.embed(&phi, vox.medium.dims, outside);
                 debug_assert_eq!(phi.len(), n);
                 *ch = phi;
                 stats.solves.push(ChannelSolve {
@@ -524,6 +537,94 @@ impl LbSpeciesLight {
     }
 }
 
+/// The box of lattice sites that holds all density, grown by one empty site on every side
+/// (clamped to the lattice). The solve runs on this box only: outside it light only streams, so
+/// its boundary inflow is the uniform sky and sun inflow of the whole lattice, and the ground
+/// sits under the box's bottom face, which is the base of the trunk.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct ActiveBox {
+    /// First site per axis.
+    pub lo: [usize; 3],
+    /// Sites per axis.
+    pub dims: Dims,
+}
+
+impl ActiveBox {
+    /// The active box of a medium (the whole lattice if it is empty).
+    pub fn of(medium: &Medium) -> Self {
+        let d = medium.dims;
+        let (mut lo, mut hi) = ([usize::MAX; 3], [0usize; 3]);
+        for z in 0..d.nz {
+            for y in 0..d.ny {
+                for x in 0..d.nx {
+                    let i = d.index(x, y, z);
+                    if medium.green[i] > 0.0 || medium.brown.get(i).is_some_and(|&b| b > 0.0) {
+                        for (a, v) in [x, y, z].into_iter().enumerate() {
+                            lo[a] = lo[a].min(v);
+                            hi[a] = hi[a].max(v);
+                        }
+                    }
+                }
+            }
+        }
+        if lo[0] == usize::MAX {
+            return Self {
+                lo: [0; 3],
+                dims: d,
+            };
+        }
+        let n = [d.nx, d.ny, d.nz];
+        let lo = [0, 1, 2].map(|a| lo[a].saturating_sub(1));
+        let hi = [0, 1, 2].map(|a| (hi[a] + 1).min(n[a] - 1));
+        Self {
+            lo,
+            dims: Dims {
+                nx: hi[0] - lo[0] + 1,
+                ny: hi[1] - lo[1] + 1,
+                nz: hi[2] - lo[2] + 1,
+            },
+        }
+    }
+
+    /// The medium restricted to the box.
+    pub fn crop(&self, medium: &Medium) -> Medium {
+        let d = medium.dims;
+        let b = self.dims;
+        let mut out = Medium::empty(b);
+        let has_brown = !medium.brown.is_empty();
+        if has_brown {
+            out.brown = vec![0.0; b.sites()];
+        }
+        for z in 0..b.nz {
+            for y in 0..b.ny {
+                for x in 0..b.nx {
+                    let src = d.index(x + self.lo[0], y + self.lo[1], z + self.lo[2]);
+                    let dst = b.index(x, y, z);
+                    out.green[dst] = medium.green[src];
+                    if has_brown {
+                        out.brown[dst] = medium.brown[src];
+                    }
+                }
+            }
+        }
+        out
+    }
+
+    /// A box field placed into the full lattice, `outside` elsewhere.
+    pub fn embed(&self, values: &[f64], full: Dims, outside: f64) -> Vec<f64> {
+        let mut out = vec![outside; full.sites()];
+        let b = self.dims;
+        for z in 0..b.nz {
+            for y in 0..b.ny {
+                let src = b.index(0, y, z);
+                let dst = full.index(self.lo[0], y + self.lo[1], z + self.lo[2]);
+                out[dst..dst + b.nx].copy_from_slice(&values[src..src + b.nx]);
+            }
+        }
+        out
+    }
+}
+
 const BLOB_MAGIC: &[u8; 8] = b"SYLVA-LB";
 const BLOB_FORMAT_VERSION: u32 = 1;
 
@@ -716,6 +817,31 @@ mod tests {
             LbSpeciesLight::from_bytes(&version),
             Err(BlobError::Version { found: 99, .. })
         ));
+    }
+
+    #[test]
+    fn active_box_crops_and_embeds_around_the_density() {
+        let dims = Dims::cube(10);
+        let mut m = Medium::empty(dims);
+        m.green[dims.index(3, 4, 5)] = 0.5;
+        m.green[dims.index(6, 4, 2)] = 0.5;
+        let b = ActiveBox::of(&m);
+        assert_eq!(b.lo, [2, 3, 1]);
+        assert_eq!(
+            b.dims,
+            Dims {
+                nx: 6,
+                ny: 3,
+                nz: 6
+            }
+        );
+        let c = b.crop(&m);
+        assert_eq!(c.green[b.dims.index(1, 1, 4)], 0.5);
+        let values: Vec<f64> = (0..b.dims.sites()).map(|i| i as f64).collect();
+        let full = b.embed(&values, dims, -1.0);
+        assert_eq!(full[dims.index(3, 4, 5)], values[b.dims.index(1, 1, 4)]);
+        assert_eq!(full[dims.index(0, 0, 0)], -1.0);
+        assert_eq!(ActiveBox::of(&Medium::empty(dims)).dims, dims);
     }
 
     #[test]
