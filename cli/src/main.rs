@@ -25,6 +25,8 @@ enum Command {
     /// Write, inspect or export scenes.
     #[command(subcommand)]
     Scene(cmd::scene::SceneCommand),
+    /// Solve lattice-Boltzmann lighting on a density volume or a species; picture the field.
+    Lb(cmd::lb::LbArgs),
 }
 
 fn main() -> std::process::ExitCode {
@@ -39,6 +41,7 @@ fn main() -> std::process::ExitCode {
         Command::Render(a) => cmd::render::run(a),
         Command::Bench(c) => cmd::bench::run(c),
         Command::Scene(c) => cmd::scene::run(c),
+        Command::Lb(a) => cmd::lb::run(a),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

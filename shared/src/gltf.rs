@@ -379,6 +379,7 @@ mod tests {
             sun: Default::default(),
             sky: Default::default(),
             ground: Default::default(),
+            lighting: Default::default(),
             camera: Camera {
                 position: [0.0, -10.0, 2.0],
                 look_at: [0.0, 0.0, 5.0],

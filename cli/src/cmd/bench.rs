@@ -15,6 +15,9 @@ pub enum BenchCommand {
     /// CPU ray tracer: BVH build time, primary and shadow Mrays/s, frame times at 1 and 4 spp,
     /// peak memory.
     Trace(TraceBenchArgs),
+    /// Lattice-Boltzmann solver: MLUPS at 64³ and 128³, steps and wall time to steady state per
+    /// species, peak memory.
+    Lb(super::bench_lb::LbBenchArgs),
 }
 
 /// Arguments of `sylva bench trace`.
@@ -31,6 +34,7 @@ pub struct TraceBenchArgs {
 pub fn run(command: BenchCommand) -> anyhow::Result<()> {
     match command {
         BenchCommand::Trace(args) => trace_bench(args),
+        BenchCommand::Lb(args) => super::bench_lb::run_lb_bench(args),
     }
 }
 
