@@ -3,10 +3,19 @@
 //!
 //! - **Sun (local illumination):** Lambert with a shadow ray. Leaves are two-sided: the normal is
 //!   flipped towards the viewer; when the sun is on the far side of a leaf, the leaf transmits
-//!   ([`LEAF_TRANSMITTANCE_OVER_REFLECTANCE`] times the texture colour), so back-lit leaves glow.
-//! - **Ambient:** the uniform sky seen by an unoccluded surface, `albedo · L_sky`; the
-//!   lattice-Boltzmann lighting replaces this term.
-//! - **Ground:** the plane z = 0 with its albedo, shadowed by the trees.
+//!   (the texture colour times T/R of the scene's leaf optics, `lighting.leaf_transmittance` over
+//!   `lighting.leaf_reflectance`), so back-lit leaves glow.
+//! - **Indirect, lattice-Boltzmann** (`lighting.model = "lb"`, LB-SPEC §6): at a tree hit the
+//!   point goes to the instance's species frame, the species' solved fluence φ (sky, ground and
+//!   scattered sun; the direct beam is excluded, so the sun is not counted twice) is interpolated
+//!   trilinearly for the instance's rotation, and modulated by the texture. An isotropic field of
+//!   fluence φ gives each side of a surface the irradiance φ/4, so a leaf sends
+//!   `tex ⊙ (1 + T/R) ⊙ φ / 4π` to the viewer (reflection from its near side plus transmission
+//!   from its far side) and bark `tex ⊙ φ / 4π`.
+//! - **Indirect, ambient** (`lighting.model = "ambient"`, the seed's "local plus ambient"): the
+//!   uniform sky seen by an unoccluded surface, `albedo · L_sky`.
+//! - **Ground:** the plane z = 0 with its albedo, shadowed by the trees; its indirect term is
+//!   the ambient sky in both models (the ground lies outside the species lattices).
 //! - **Sky:** rays that miss everything see the uniform sky radiance (counted as `indirect`).
 //!
 //! Every sample's sub-pixel position comes from [`crate::trace::stratified_offset`], a pure
@@ -19,15 +28,12 @@ use glam::{Affine3A, Quat, Vec3};
 use rayon::prelude::*;
 
 use crate::accel::{cols_to_affine, Placement, SceneAccel};
+use crate::lb::settings::LightingModel;
+use crate::lb::species::{InstanceLight, LbKey, LbSpeciesLight};
 use crate::scene::Scene;
 use crate::species::SpeciesModel;
 use crate::tile::{Tile, TileImage};
 use crate::trace::{self, CameraFrame, Ray, RAY_EPSILON_M};
-
-/// Leaf transmittance divided by leaf reflectance per RGB channel, from the PROSPECT stand-in
-/// leaf of LB-SPEC §7 (T/R = 0.038/0.055, 0.107/0.114, 0.004/0.042): light through a back-lit
-/// leaf is its texture colour times this.
-pub const LEAF_TRANSMITTANCE_OVER_REFLECTANCE: [f32; 3] = [0.691, 0.939, 0.095];
 
 /// Why a scene could not be prepared.
 #[derive(Debug)]
@@ -53,6 +59,28 @@ pub struct PreparedScene {
     pub camera: CameraFrame,
     /// Unit vector towards the sun.
     pub sun_dir: Vec3,
+    /// Where the indirect term comes from.
+    pub indirect: IndirectLight,
+    /// Leaf transmittance over reflectance per channel, from the scene's leaf optics.
+    pub leaf_t_over_r: Vec3,
+}
+
+/// The source of the indirect term.
+pub enum IndirectLight {
+    /// `albedo · L_sky` everywhere (also used before the LB results are attached).
+    Ambient,
+    /// Solved lattice-Boltzmann lighting, one per species in `scene.species` order.
+    Lb(Vec<LbSpeciesLight>),
+}
+
+impl IndirectLight {
+    /// The EXR layer name of the indirect term: `lb` or `ambient`.
+    pub fn layer_name(&self) -> &'static str {
+        match self {
+            IndirectLight::Ambient => "ambient",
+            IndirectLight::Lb(_) => "lb",
+        }
+    }
 }
 
 impl PreparedScene {
@@ -105,11 +133,68 @@ impl PreparedScene {
             accel,
             camera: CameraFrame::new(&scene.camera),
             sun_dir: scene.sun.direction_to_sun(),
+            indirect: IndirectLight::Ambient,
+            leaf_t_over_r: {
+                let (r, t) = (
+                    scene.lighting.leaf_reflectance,
+                    scene.lighting.leaf_transmittance,
+                );
+                Vec3::from_array(std::array::from_fn(|c| {
+                    if r[c] > 0.0 {
+                        t[c] / r[c]
+                    } else {
+                        0.0
+                    }
+                }))
+            },
         })
     }
 
-    /// Loads or generates every species (in parallel), then builds the BVHs. The expensive step
-    /// that a worker does once per scene digest.
+    /// Whether the scene asks for lattice-Boltzmann lighting (then [`Self::attach_lb`] must be
+    /// given one solved light per species before rendering).
+    pub fn wants_lb(&self) -> bool {
+        self.scene.lighting.model == LightingModel::Lb
+    }
+
+    /// The key digest of every species' LB solve, in species order (what a render farm caches).
+    pub fn lb_keys(&self) -> Vec<LbKey> {
+        let lights = crate::lb::species::SceneLights::from_scene(&self.scene);
+        self.species
+            .iter()
+            .map(|m| crate::lb::species::species_key(&m.mesh, &self.scene.lighting, &lights))
+            .collect()
+    }
+
+    /// Attaches solved LB lighting, one per species in order; checks that each was solved for
+    /// this species and these settings (its key), and sets the scene's current lights on it.
+    pub fn attach_lb(&mut self, mut lights: Vec<LbSpeciesLight>) -> Result<(), PrepareError> {
+        let keys = self.lb_keys();
+        if lights.len() != keys.len() {
+            return Err(PrepareError(format!(
+                "{} LB results for {} species",
+                lights.len(),
+                keys.len()
+            )));
+        }
+        let scene_lights = crate::lb::species::SceneLights::from_scene(&self.scene);
+        for ((light, key), def) in lights.iter_mut().zip(&keys).zip(&self.scene.species) {
+            if light.key() != *key {
+                return Err(PrepareError(format!(
+                    "species {:?}: LB result {} was solved for another species or settings (expected {key})",
+                    def.name,
+                    light.key()
+                )));
+            }
+            light.set_lights(scene_lights);
+        }
+        self.indirect = IndirectLight::Lb(lights);
+        Ok(())
+    }
+
+    /// Loads or generates every species (in parallel), builds the BVHs and, when the scene asks
+    /// for it, solves every species' lattice-Boltzmann lighting (no cache; callers that cache use
+    /// [`Self::from_models`] and [`Self::attach_lb`]). The expensive step that a worker does once
+    /// per scene digest.
     pub fn prepare(scene: &Scene) -> Result<PreparedScene, PrepareError> {
         scene
             .validate()
@@ -122,7 +207,32 @@ impl PreparedScene {
                     .map_err(|e| PrepareError(format!("species {:?}: {e}", def.name)))
             })
             .collect::<Result<Vec<_>, _>>()?;
-        Self::from_models(scene, species)
+        let mut ps = Self::from_models(scene, species)?;
+        if ps.wants_lb() {
+            let lights = crate::lb::species::SceneLights::from_scene(scene);
+            let solved = ps
+                .species
+                .par_iter()
+                .zip(&scene.species)
+                .map(|(m, def)| {
+                    crate::lb::species::LbSpeciesLight::solve(
+                        &m.mesh,
+                        &scene.lighting,
+                        &lights,
+                        &mut |_| {},
+                    )
+                    .map(|(light, _stats)| light)
+                    .map_err(|e| {
+                        PrepareError(format!(
+                            "species {:?}: lattice-Boltzmann solve: {e}",
+                            def.name
+                        ))
+                    })
+                })
+                .collect::<Result<Vec<_>, _>>()?;
+            ps.attach_lb(solved)?;
+        }
+        Ok(ps)
     }
 
     /// Triangles summed over instances (what a non-instanced renderer would hold).
@@ -149,7 +259,7 @@ struct Sample {
 }
 
 /// Shades one primary ray.
-fn trace_primary(ps: &PreparedScene, ray: Ray) -> Sample {
+fn trace_primary(ps: &PreparedScene, lb: Option<&[InstanceLight<'_>]>, ray: Ray) -> Sample {
     let accel = &ps.accel;
     let scene = &ps.scene;
     let sun_e = Vec3::from(scene.sun.irradiance);
@@ -191,7 +301,7 @@ fn trace_primary(ps: &PreparedScene, ray: Ray) -> Sample {
             let (side_factor, cos) = if cos_sun >= 0.0 {
                 (Vec3::ONE, cos_sun)
             } else if g.is_leaf != 0 {
-                (Vec3::from(LEAF_TRANSMITTANCE_OVER_REFLECTANCE), -cos_sun)
+                (ps.leaf_t_over_r, -cos_sun)
             } else {
                 (Vec3::ZERO, 0.0)
             };
@@ -207,7 +317,22 @@ fn trace_primary(ps: &PreparedScene, ray: Ray) -> Sample {
                     out.direct = albedo * side_factor * sun_e * (cos / std::f32::consts::PI);
                 }
             }
-            out.indirect = albedo * sky_l;
+            out.indirect = match lb {
+                Some(lights) => {
+                    let object_from_world = cols_to_affine(&inst.object_from_world);
+                    let phi = Vec3::from(
+                        lights[inst.scene_index as usize]
+                            .sample(object_from_world.transform_point3(p)),
+                    );
+                    let sides = if g.is_leaf != 0 {
+                        Vec3::ONE + ps.leaf_t_over_r
+                    } else {
+                        Vec3::ONE
+                    };
+                    albedo * sides * phi * (0.25 / std::f32::consts::PI)
+                }
+                None => albedo * sky_l,
+            };
             out.depth = Some(h.t);
             out.normal = n;
         }
@@ -249,6 +374,24 @@ fn texel_linear(t: [u8; 4]) -> Vec3 {
 /// on the prepared scene and the pixel coordinates, never on the tile's size or neighbours.
 pub fn render_tile(ps: &PreparedScene, tile: Tile) -> TileImage {
     let mut img = TileImage::zeroed(tile);
+    // Per scene instance, the LB basis weights for its rotation (cheap; once per tile).
+    let instance_lights: Option<Vec<InstanceLight<'_>>> = match &ps.indirect {
+        IndirectLight::Lb(lights) => Some(
+            ps.scene
+                .instances
+                .iter()
+                .map(|inst| {
+                    let s = ps
+                        .scene
+                        .species_index(&inst.species)
+                        .expect("validated: instances name species");
+                    lights[s].instance(inst.rotation_deg.to_radians())
+                })
+                .collect(),
+        ),
+        IndirectLight::Ambient => None,
+    };
+    let lb = instance_lights.as_deref();
     let spp = ps.scene.render.samples_per_pixel;
     let seed = ps.scene.render.seed;
     let width = ps.camera.width;
@@ -271,7 +414,7 @@ pub fn render_tile(ps: &PreparedScene, tile: Tile) -> TileImage {
                 for s in 0..spp {
                     let off = trace::stratified_offset(seed, pixel, s, spp);
                     let sample =
-                        trace_primary(ps, ps.camera.ray(x as f32 + off.x, y as f32 + off.y));
+                        trace_primary(ps, lb, ps.camera.ray(x as f32 + off.x, y as f32 + off.y));
                     d_sum += sample.direct;
                     i_sum += sample.indirect;
                     n_sum += sample.normal;

@@ -497,7 +497,9 @@ impl Scene {
                 "must be within ±32 stops",
             ));
         }
-        self.lighting.validate().map_err(|e| SceneError::field(format!("lighting.{}", e.field), e.message))?;
+        self.lighting
+            .validate()
+            .map_err(|e| SceneError::field(format!("lighting.{}", e.field), e.message))?;
         Ok(())
     }
 

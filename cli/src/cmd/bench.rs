@@ -128,19 +128,11 @@ fn trace_bench(args: TraceBenchArgs) -> anyhow::Result<()> {
         mrays(points.len(), shadow_s),
         100.0 * blocked as f64 / points.len().max(1) as f64
     );
+    let mut ps = ps;
     for spp in [1u32, 4] {
-        let mut s = ps.scene.clone();
-        s.render.samples_per_pixel = spp;
-        let species = ps.species.clone();
-        let frame_ps = PreparedScene {
-            scene: s,
-            species,
-            accel: ps.accel.clone(),
-            camera: ps.camera,
-            sun_dir: ps.sun_dir,
-        };
+        ps.scene.render.samples_per_pixel = spp;
         let (frame_s, fb) = best_of(args.repeats, || {
-            render_frame(&frame_ps, frame_ps.scene.render.tile_size, |_| {})
+            render_frame(&ps, ps.scene.render.tile_size, |_| {})
         });
         println!(
             "frame {w}x{h} at {spp} spp with shadows: {frame_s:.3} s ({} rays, {:.2} Mrays/s)",

@@ -27,6 +27,82 @@ pub struct RenderArgs {
     /// Override the image height (pixels).
     #[arg(long)]
     pub height: Option<u32>,
+    /// Use the constant ambient term instead of lattice-Boltzmann lighting (the seed's "local
+    /// plus ambient" image), whatever the scene says.
+    #[arg(long)]
+    pub ambient: bool,
+    /// Override the LB lattice size N (the lattice is N³; default from the scene, 128).
+    #[arg(long)]
+    pub lattice_size: Option<u32>,
+    /// Folder of cached species lighting, named by solve key. Default: `$XDG_CACHE_HOME/sylva/lb`
+    /// or `~/.cache/sylva/lb`.
+    #[arg(long)]
+    pub lb_cache: Option<PathBuf>,
+    /// Solve every species even if a cached solution exists (and do not write the cache).
+    #[arg(long)]
+    pub no_lb_cache: bool,
+}
+
+/// The default folder of cached species lighting.
+pub fn default_lb_cache_dir() -> Option<PathBuf> {
+    let base = std::env::var_os("XDG_CACHE_HOME")
+        .map(PathBuf::from)
+        .or_else(|| std::env::var_os("HOME").map(|h| PathBuf::from(h).join(".cache")))?;
+    Some(base.join("sylva").join("lb"))
+}
+
+/// Loads or generates the species, builds the BVHs and (when the scene asks for it) attaches
+/// every species' lattice-Boltzmann lighting from the cache or a fresh solve, with progress.
+pub fn prepare_scene(
+    scene: &Scene,
+    lb_cache: Option<&std::path::Path>,
+) -> anyhow::Result<PreparedScene> {
+    use rayon::prelude::*;
+    let species = scene
+        .species
+        .par_iter()
+        .map(|def| {
+            sylva_core::species::load(def).with_context(|| format!("species {:?}", def.name))
+        })
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    let mut ps = PreparedScene::from_models(scene, species).map_err(anyhow::Error::msg)?;
+    if !ps.wants_lb() {
+        return Ok(ps);
+    }
+    let lights = sylva_core::lb::species::SceneLights::from_scene(scene);
+    let progress = crate::progress::Progress::new(ps.species.len() as u64, "species lit (LB)");
+    let done = std::sync::atomic::AtomicU64::new(0);
+    let start = Instant::now();
+    let solved = ps
+        .species
+        .par_iter()
+        .zip(&scene.species)
+        .map(|(m, def)| {
+            let (light, outcome) = sylva_core::lb::cache::load_or_solve(
+                lb_cache,
+                &m.mesh,
+                &scene.lighting,
+                &lights,
+                &mut |_| {},
+            )
+            .with_context(|| format!("lattice-Boltzmann lighting of species {:?}", def.name))?;
+            tracing::info!(
+                "species {:?}: LB lighting {:?} (key {})",
+                def.name,
+                outcome,
+                light.key()
+            );
+            progress.set(done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1);
+            Ok(light)
+        })
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    progress.finish();
+    tracing::info!(
+        "LB lighting ready in {:.2} s",
+        start.elapsed().as_secs_f64()
+    );
+    ps.attach_lb(solved).map_err(anyhow::Error::msg)?;
+    Ok(ps)
 }
 
 /// Loads the scene named by `path`, or the built-in beech demo.
@@ -73,10 +149,22 @@ pub fn run(args: RenderArgs) -> anyhow::Result<()> {
     }
     let mut scene = load_scene(args.scene.as_ref())?;
     apply_overrides(&mut scene, args.spp, args.width, args.height)?;
+    if args.ambient {
+        scene.lighting.model = sylva_core::lb::settings::LightingModel::Ambient;
+    }
+    if let Some(n) = args.lattice_size {
+        scene.lighting.lattice_size = n;
+        scene
+            .validate()
+            .map_err(|e| anyhow::anyhow!("invalid override: {e}"))?;
+    }
+    let cache = if args.no_lb_cache {
+        None
+    } else {
+        args.lb_cache.clone().or_else(default_lb_cache_dir)
+    };
     let start = Instant::now();
-    let ps = PreparedScene::prepare(&scene)
-        .map_err(anyhow::Error::msg)
-        .context("preparing the scene")?;
+    let ps = prepare_scene(&scene, cache.as_deref()).context("preparing the scene")?;
     let prep_s = start.elapsed().as_secs_f64();
     tracing::info!(
         "prepared {} species, {} instances, {} instanced triangles in {prep_s:.2} s",
@@ -102,7 +190,7 @@ pub fn run(args: RenderArgs) -> anyhow::Result<()> {
             out,
             scene.render.exposure_ev,
             scene.render.tone_mapper,
-            "ambient",
+            ps.indirect.layer_name(),
         )
         .map_err(anyhow::Error::msg)?;
         println!("wrote {}", out.display());

@@ -14,6 +14,7 @@
 //! - [`solver`]: the stepping solver, boundaries, sources, steady state and energy balance (§2, §4).
 
 pub mod boundary;
+pub mod cache;
 pub mod field;
 pub mod lattice;
 pub mod optics;

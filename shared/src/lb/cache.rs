@@ -1,0 +1,72 @@
+//! An on-disk cache of species lighting, named by the solve's key digest: `sylva render` looks a
+//! species up here before solving it, so an unchanged species is never solved twice on one
+//! machine. (The render farm keeps the same blobs in its content-addressed blob store.)
+
+use std::path::{Path, PathBuf};
+
+use super::settings::LightingSettings;
+use super::species::{species_key, LbError, LbSpeciesLight, Progress, SceneLights};
+use crate::mesh::Mesh;
+
+/// Where a species' lighting is cached: `<dir>/<key hex>.sylva-lb`.
+pub fn cache_path(
+    dir: &Path,
+    mesh: &Mesh,
+    settings: &LightingSettings,
+    lights: &SceneLights,
+) -> PathBuf {
+    dir.join(format!("{}.sylva-lb", species_key(mesh, settings, lights)))
+}
+
+/// Whether the lighting came from the cache or was solved now.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum CacheOutcome {
+    /// Read from the cache; no solve.
+    Hit,
+    /// Solved (and written to the cache when there is one).
+    Solved,
+}
+
+/// Reads the species' lighting from `dir`, or solves and stores it. A corrupt or unreadable
+/// cache entry is solved again and replaced (with a warning); a cache that cannot be written only
+/// costs a warning. Entries are written to a temporary file and renamed, so a reader never sees
+/// half a blob.
+pub fn load_or_solve(
+    dir: Option<&Path>,
+    mesh: &Mesh,
+    settings: &LightingSettings,
+    lights: &SceneLights,
+    progress: &mut dyn FnMut(Progress),
+) -> Result<(LbSpeciesLight, CacheOutcome), LbError> {
+    let path = dir.map(|d| cache_path(d, mesh, settings, lights));
+    if let Some(path) = &path {
+        match std::fs::read(path) {
+            Ok(bytes) => match LbSpeciesLight::from_bytes(&bytes) {
+                Ok(mut light) => {
+                    // The key leaves out what relighting can change without a new solve.
+                    light.set_lights(*lights);
+                    return Ok((light, CacheOutcome::Hit));
+                }
+                Err(e) => tracing::warn!("ignoring corrupt LB cache entry {}: {e}", path.display()),
+            },
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+            Err(e) => tracing::warn!("cannot read LB cache entry {}: {e}", path.display()),
+        }
+    }
+    let (light, _stats) = LbSpeciesLight::solve(mesh, settings, lights, progress)?;
+    if let Some(path) = &path {
+        if let Err(e) = write_atomically(path, &light.to_bytes()) {
+            tracing::warn!("cannot write LB cache entry {}: {e}", path.display());
+        }
+    }
+    Ok((light, CacheOutcome::Solved))
+}
+
+fn write_atomically(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
+    if let Some(parent) = path.parent() {
+        std::fs::create_dir_all(parent)?;
+    }
+    let tmp = path.with_extension(format!("tmp{}", std::process::id()));
+    std::fs::write(&tmp, bytes)?;
+    std::fs::rename(&tmp, path)
+}
