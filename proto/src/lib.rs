@@ -1,1 +1,21 @@
-//! sylva-proto: the gRPC protocol (filled by the distribution work).
+//! sylva-proto: the gRPC protocol of sylva, generated from `proto/sylva/v1/*.proto`.
+//!
+//! Owns only generated code and the protocol constants. The generated types stop at the edges:
+//! the coordinator and worker crates convert them to domain types in their service and client
+//! modules.
+
+/// Version 1 of the protocol: messages, clients (`*_client`) and servers (`*_server`).
+pub mod v1 {
+    #![allow(missing_docs, clippy::all, clippy::pedantic, rust_2018_idioms)]
+    tonic::include_proto!("sylva.v1");
+}
+
+/// The protocol revision of `proto/sylva/v1`, sent in a worker's hello.
+pub const PROTOCOL_VERSION: u32 = 1;
+
+/// The largest payload of any chunked message (blob chunks, result chunks, output chunks): 1 MiB,
+/// well under gRPC's 4 MiB default message limit.
+pub const MAX_CHUNK_BYTES: usize = 1 << 20;
+
+/// The largest message the services accept, bytes: a chunk plus generous framing.
+pub const MAX_MESSAGE_BYTES: usize = 4 << 20;
