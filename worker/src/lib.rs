@@ -1,1 +1,7 @@
-//! sylva-worker: task execution on CPU and GPU backends (filled by the distribution work).
+//! sylva-worker: runs render tasks for a coordinator.
+//!
+//! Owns the [`backend::Backend`] trait and its CPU implementation (the wgpu one lives in
+//! `backend/wgpu*`), the bounded on-disk blob cache, the per-digest prepared-scene cache and the
+//! worker loop that dials the coordinator, grants credits, runs assignments and streams results.
+
+pub mod backend;

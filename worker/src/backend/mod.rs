@@ -1,0 +1,113 @@
+//! The `Backend` trait: what a worker needs from one compute adapter, and the types that cross it.
+//!
+//! A worker runs one task loop per adapter; each loop owns one `Box<dyn Backend>`. The CPU backend
+//! ([`cpu::CpuBackend`]) is the reference and is always available; the wgpu backend (in
+//! `backend/wgpu*`) runs the same algorithms on a GPU. Both receive a scene that the worker has
+//! already prepared once per scene digest ([`WorkerScene`]) and render whole tiles, so a backend may
+//! cache device-side uploads keyed by [`WorkerScene::digest_hex`].
+//!
+//! Lattice-Boltzmann solves get their own entry point here when `sylva_core::lb` provides the
+//! solver's input and result types; until then the worker only schedules tile tasks.
+
+pub mod cpu;
+
+use std::sync::Arc;
+
+use sylva_core::render::PreparedScene;
+use sylva_core::tile::{Tile, TileImage};
+
+/// Which implementation a backend is; reported to the coordinator in the worker's hello.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum BackendKind {
+    /// The multi-threaded CPU reference (rayon over all cores).
+    Cpu,
+    /// WGSL kernels through wgpu.
+    Wgpu,
+}
+
+impl BackendKind {
+    /// The protocol spelling: `cpu` or `wgpu`.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            BackendKind::Cpu => "cpu",
+            BackendKind::Wgpu => "wgpu",
+        }
+    }
+}
+
+/// The kind of device behind a backend.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum AdapterType {
+    /// The host CPU (the CPU backend, or a software GPU driver such as lavapipe).
+    Cpu,
+    /// A GPU with its own memory.
+    DiscreteGpu,
+    /// A GPU sharing host memory.
+    IntegratedGpu,
+    /// A virtualised GPU.
+    VirtualGpu,
+    /// Anything else.
+    Other,
+}
+
+impl AdapterType {
+    /// The protocol spelling, e.g. `discrete_gpu`.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            AdapterType::Cpu => "cpu",
+            AdapterType::DiscreteGpu => "discrete_gpu",
+            AdapterType::IntegratedGpu => "integrated_gpu",
+            AdapterType::VirtualGpu => "virtual_gpu",
+            AdapterType::Other => "other",
+        }
+    }
+}
+
+/// What an adapter is and can do; becomes the worker's `Capabilities`.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct AdapterInfo {
+    /// Which backend drives the adapter.
+    pub backend: BackendKind,
+    /// Human-readable adapter name (CPU model or GPU name).
+    pub adapter_name: String,
+    /// The kind of device.
+    pub adapter_type: AdapterType,
+    /// Memory available for scenes, bytes; 0 when unknown.
+    pub memory_bytes: u64,
+    /// Threads the backend uses (CPU) or compute units (GPU) when known; 0 when unknown.
+    pub cores: u32,
+}
+
+/// A scene prepared once on this worker (species generated or loaded, BVHs built) and shared by
+/// every task of that scene digest.
+#[derive(Clone)]
+pub struct WorkerScene {
+    /// Lowercase hexadecimal sha256 of the scene blob the preparation came from; stable across
+    /// jobs, so a backend can key device uploads by it.
+    pub digest_hex: String,
+    /// The prepared scene.
+    pub prepared: Arc<PreparedScene>,
+}
+
+/// Why a backend could not do a task. The worker reports it to the coordinator, which retries the
+/// task elsewhere.
+#[derive(Debug, thiserror::Error)]
+pub enum BackendError {
+    /// The device failed (lost, out of memory, a kernel error).
+    #[error("device error: {0}")]
+    Device(String),
+    /// The task asks for something this backend does not implement.
+    #[error("not supported by this backend: {0}")]
+    Unsupported(String),
+}
+
+/// One compute adapter. Implementations are used from one worker task loop at a time but must be
+/// `Send + Sync` so the loop can run them on a blocking thread.
+pub trait Backend: Send + Sync + 'static {
+    /// What the adapter is, for the worker's hello.
+    fn describe(&self) -> AdapterInfo;
+
+    /// Renders `tiles` of `scene`, returning one image per tile in the same order. The CPU backend's
+    /// result for a tile is bit-identical whatever the other tiles in the call (Decision 4).
+    fn render_tiles(&self, scene: &WorkerScene, tiles: &[Tile]) -> Result<Vec<TileImage>, BackendError>;
+}
