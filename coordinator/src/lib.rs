@@ -1,1 +1,8 @@
-//! sylva-coordinator: scheduler, job store and gRPC services (filled by the distribution work).
+//! sylva-coordinator: splits render jobs into tasks, leases them to workers and assembles results.
+//!
+//! Owns the scheduler state machine ([`scheduler`]), the content-addressed blob store
+//! ([`blob_store`]), the job store with framebuffer assembly ([`jobs`]), the three gRPC services
+//! ([`service`]) and the clients of those services used by `sylva submit`, `sylva status` and the
+//! embedded `sylva render` ([`client`]).
+
+pub mod scheduler;
