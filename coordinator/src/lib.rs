@@ -6,3 +6,10 @@
 //! embedded `sylva render` ([`client`]).
 
 pub mod scheduler;
+pub mod blob_store;
+pub mod error;
+pub mod service;
+pub mod state;
+
+pub use service::Coordinator;
+pub use state::CoordinatorConfig;

@@ -1,0 +1,73 @@
+//! The coordinator's errors, with context, and their one conversion to `tonic::Status` at the edge.
+
+use sylva_proto::digest::{BlobDigest, DigestError};
+
+/// Everything a coordinator call can fail with.
+#[derive(Debug, thiserror::Error)]
+pub enum CoordinatorError {
+    /// A digest on the wire is malformed.
+    #[error("{context}: {source}")]
+    BadDigest {
+        /// Which field held it.
+        context: String,
+        /// What is wrong with it.
+        source: DigestError,
+    },
+    /// A referenced blob is not in the store.
+    #[error("{what} {digest} is not in the blob store; upload it with BlobService.Write first")]
+    MissingBlob {
+        /// What the blob was meant to be.
+        what: String,
+        /// Its name.
+        digest: BlobDigest,
+    },
+    /// Uploaded bytes do not match their declared digest.
+    #[error("uploaded bytes do not match the declared digest: declared {declared}, received {actual}")]
+    WrongDigest {
+        /// What the client said.
+        declared: BlobDigest,
+        /// What arrived.
+        actual: BlobDigest,
+    },
+    /// Stored bytes no longer hash to their name (memory or disk corruption).
+    #[error("blob {0} is corrupt in the store")]
+    CorruptBlob(BlobDigest),
+    /// A request field is invalid.
+    #[error("{0}")]
+    InvalidArgument(String),
+    /// The scene does not parse or validate.
+    #[error("invalid scene: {0}")]
+    InvalidScene(String),
+    /// A size limit was exceeded.
+    #[error("{0}")]
+    TooLarge(String),
+    /// No job has this id.
+    #[error("no job with id {0:?}")]
+    UnknownJob(String),
+    /// The request is valid but not now (e.g. fetching the result of a running job).
+    #[error("{0}")]
+    NotReady(String),
+    /// A worker broke the protocol.
+    #[error("protocol violation: {0}")]
+    Protocol(String),
+    /// An output could not be produced.
+    #[error("{0}")]
+    Internal(String),
+}
+
+impl From<CoordinatorError> for tonic::Status {
+    fn from(e: CoordinatorError) -> Self {
+        use CoordinatorError as E;
+        let message = e.to_string();
+        match e {
+            E::BadDigest { .. } | E::WrongDigest { .. } | E::InvalidArgument(_) | E::InvalidScene(_) => {
+                tonic::Status::invalid_argument(message)
+            }
+            E::MissingBlob { .. } | E::NotReady(_) | E::Protocol(_) => tonic::Status::failed_precondition(message),
+            E::CorruptBlob(_) => tonic::Status::data_loss(message),
+            E::TooLarge(_) => tonic::Status::resource_exhausted(message),
+            E::UnknownJob(_) => tonic::Status::not_found(message),
+            E::Internal(_) => tonic::Status::internal(message),
+        }
+    }
+}

@@ -1,0 +1,120 @@
+//! Conversions between the wire's tile types and `sylva_core`'s: [`Tile`] and [`TileImage`] to and
+//! from `v1::Tile` and `v1::TilePixels` (packed little-endian f32), with length checks on the way in.
+
+use sylva_core::tile::{Tile, TileImage};
+
+use crate::v1;
+
+/// Why wire pixels are not a valid tile image.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum PixelsError {
+    /// The tile field was absent or empty.
+    #[error("tile is missing or has zero size")]
+    BadTile,
+    /// An AOV has the wrong number of bytes for the tile.
+    #[error("AOV {aov} has {got} bytes, expected {expected} for a {width}x{height} tile")]
+    BadLength {
+        /// Which AOV.
+        aov: &'static str,
+        /// Bytes received.
+        got: usize,
+        /// Bytes expected.
+        expected: usize,
+        /// Tile width.
+        width: u32,
+        /// Tile height.
+        height: u32,
+    },
+}
+
+/// A domain tile as the wire spells it.
+pub fn tile_to_proto(t: Tile) -> v1::Tile {
+    v1::Tile { x0: t.x0, y0: t.y0, width: t.width, height: t.height }
+}
+
+/// A wire tile, checked to be non-empty.
+pub fn tile_from_proto(t: Option<&v1::Tile>) -> Result<Tile, PixelsError> {
+    let t = t.ok_or(PixelsError::BadTile)?;
+    if t.width == 0 || t.height == 0 {
+        return Err(PixelsError::BadTile);
+    }
+    Ok(Tile { x0: t.x0, y0: t.y0, width: t.width, height: t.height })
+}
+
+fn pack3(v: &[[f32; 3]]) -> Vec<u8> {
+    v.iter().flatten().flat_map(|x| x.to_le_bytes()).collect()
+}
+
+fn pack1(v: &[f32]) -> Vec<u8> {
+    v.iter().flat_map(|x| x.to_le_bytes()).collect()
+}
+
+fn floats(bytes: &[u8]) -> impl Iterator<Item = f32> + '_ {
+    bytes.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+}
+
+fn unpack3(aov: &'static str, bytes: &[u8], tile: Tile) -> Result<Vec<[f32; 3]>, PixelsError> {
+    check(aov, bytes, tile, 12)?;
+    let f: Vec<f32> = floats(bytes).collect();
+    Ok(f.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect())
+}
+
+fn check(aov: &'static str, bytes: &[u8], tile: Tile, per_pixel: usize) -> Result<(), PixelsError> {
+    let expected = tile.pixel_count() * per_pixel;
+    if bytes.len() == expected {
+        Ok(())
+    } else {
+        Err(PixelsError::BadLength { aov, got: bytes.len(), expected, width: tile.width, height: tile.height })
+    }
+}
+
+/// A tile image as wire pixels.
+pub fn pixels_to_proto(image: &TileImage) -> v1::TilePixels {
+    v1::TilePixels {
+        tile: Some(tile_to_proto(image.tile)),
+        combined: pack3(&image.combined),
+        direct: pack3(&image.direct),
+        indirect: pack3(&image.indirect),
+        depth: pack1(&image.depth),
+        normal: pack3(&image.normal),
+        rays_cast: image.rays_cast,
+    }
+}
+
+/// Wire pixels as a tile image, every AOV checked against the tile's size.
+pub fn pixels_from_proto(p: &v1::TilePixels) -> Result<TileImage, PixelsError> {
+    let tile = tile_from_proto(p.tile.as_ref())?;
+    check("depth", &p.depth, tile, 4)?;
+    Ok(TileImage {
+        tile,
+        combined: unpack3("combined", &p.combined, tile)?,
+        direct: unpack3("direct", &p.direct, tile)?,
+        indirect: unpack3("indirect", &p.indirect, tile)?,
+        depth: floats(&p.depth).collect(),
+        normal: unpack3("normal", &p.normal, tile)?,
+        rays_cast: p.rays_cast,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn tile_image_round_trips_bit_for_bit() {
+        let tile = Tile { x0: 3, y0: 5, width: 2, height: 3 };
+        let mut image = TileImage::zeroed(tile);
+        image.combined[4] = [1.5, -0.0, f32::MIN_POSITIVE];
+        image.depth[1] = 7.25;
+        image.rays_cast = 42;
+        assert_eq!(pixels_from_proto(&pixels_to_proto(&image)), Ok(image));
+    }
+
+    #[test]
+    fn pixels_of_the_wrong_length_are_rejected() {
+        let tile = Tile { x0: 0, y0: 0, width: 2, height: 2 };
+        let mut p = pixels_to_proto(&TileImage::zeroed(tile));
+        p.normal.pop();
+        assert!(matches!(pixels_from_proto(&p), Err(PixelsError::BadLength { aov: "normal", .. })));
+    }
+}
