@@ -13,3 +13,4 @@ pub mod state;
 
 pub use service::Coordinator;
 pub use state::CoordinatorConfig;
+pub mod client;

@@ -275,7 +275,11 @@ impl Shared {
         let Inner { sched, jobs, workers } = &mut *inner;
         let job = jobs.get_mut(&at.job).expect("a leased task's job is in the store");
         if let Some(fb) = job.framebuffer.as_mut() {
-            fb.insert(&image);
+            if let Err(e) = fb.insert(&image) {
+                // Cannot happen for a tile that matches its assignment and passed the length checks
+                // of `pixels_from_proto`; logged rather than trusted.
+                tracing::error!(job = at.job, "tile rejected by the framebuffer: {e}");
+            }
         }
         job.tiles_done += 1;
         job.rays_cast += image.rays_cast;
@@ -313,7 +317,8 @@ impl Shared {
             }
         };
         let encoded = fb
-            .encode_exr()
+            // No lattice-Boltzmann lighting yet: the indirect layer is the uniform-sky ambient term.
+            .encode_exr("ambient")
             .map_err(|e| format!("cannot encode the EXR output: {e}"))
             .and_then(|exr| {
                 fb.encode_png(settings.exposure_ev, settings.tone_mapper)

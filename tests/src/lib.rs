@@ -1,1 +1,254 @@
-//! sylva-tests: end-to-end test harness.
+//! sylva-tests: the end-to-end harness. [`Farm`] starts a coordinator on `127.0.0.1:0` and any
+//! number of in-process workers (each with its own blob cache and scene cache, as separate
+//! processes would have), talks to them through the real gRPC clients, and can kill a worker by
+//! aborting its task. [`reference_render`] renders a scene directly, without the farm, for
+//! comparisons; [`tiny_tree_scene`] is a small scene that keeps the suite fast on two cores.
+
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use anyhow::Context as _;
+use sylva_coordinator::client::{self, GrpcClient};
+use sylva_coordinator::{Coordinator, CoordinatorConfig};
+use sylva_core::output::Framebuffer;
+use sylva_core::render::{render_tile, PreparedScene};
+use sylva_core::scene::Scene;
+use sylva_core::tile::split_frame;
+use sylva_proto::v1;
+use sylva_worker::backend::cpu::CpuBackend;
+use sylva_worker::backend::Backend;
+use sylva_worker::blob_cache::BlobCache;
+use sylva_worker::client::GrpcCoordinator;
+use sylva_worker::runner::{run_worker, WorkerConfig, WorkerError};
+use sylva_worker::scenes::SceneCache;
+use tokio::sync::{oneshot, watch};
+use tokio::task::JoinHandle;
+
+/// One in-process worker loop.
+pub struct WorkerHandle {
+    shutdown: watch::Sender<bool>,
+    task: Option<JoinHandle<Result<(), WorkerError>>>,
+    /// Its prepared scenes (to check reuse).
+    pub scenes: Arc<SceneCache>,
+}
+
+impl WorkerHandle {
+    /// Kills the worker abruptly, as if its process died: the stream drops mid-task.
+    pub fn kill(&mut self) {
+        if let Some(t) = self.task.take() {
+            t.abort();
+        }
+    }
+
+    /// Asks the worker to drain (as SIGTERM does) and waits for it to exit.
+    pub async fn drain(&mut self) -> anyhow::Result<()> {
+        let _ = self.shutdown.send(true);
+        if let Some(t) = self.task.take() {
+            t.await.context("worker task panicked")??;
+        }
+        Ok(())
+    }
+}
+
+/// A coordinator and its workers on loopback.
+pub struct Farm {
+    /// `http://127.0.0.1:PORT`.
+    pub url: String,
+    /// The coordinator's address.
+    pub addr: SocketAddr,
+    /// The workers started so far, by index.
+    pub workers: Vec<WorkerHandle>,
+    stop: Option<oneshot::Sender<()>>,
+    server: Option<JoinHandle<Result<(), tonic::transport::Error>>>,
+    dir: tempfile::TempDir,
+}
+
+impl Farm {
+    /// Starts a coordinator with `config` on an ephemeral port.
+    pub async fn start(config: CoordinatorConfig) -> anyhow::Result<Farm> {
+        let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
+        let addr = listener.local_addr()?;
+        let (stop, stopped) = oneshot::channel::<()>();
+        let server = tokio::spawn(Coordinator::new(config).serve(listener, async {
+            let _ = stopped.await;
+        }));
+        Ok(Farm {
+            url: format!("http://{addr}"),
+            addr,
+            workers: Vec::new(),
+            stop: Some(stop),
+            server: Some(server),
+            dir: tempfile::tempdir()?,
+        })
+    }
+
+    /// Adds a CPU worker with `threads` render threads; returns its index.
+    pub async fn add_cpu_worker(&mut self, threads: usize) -> anyhow::Result<usize> {
+        let backend: Arc<dyn Backend> = Arc::new(CpuBackend::new(Some(threads))?);
+        self.add_worker_with(backend).await
+    }
+
+    /// Adds a worker over any backend; returns its index.
+    pub async fn add_worker_with(&mut self, backend: Arc<dyn Backend>) -> anyhow::Result<usize> {
+        let index = self.workers.len();
+        let cache_dir = self.dir.path().join(format!("worker-{index}"));
+        let blobs = Arc::new(BlobCache::open(&cache_dir, 1 << 30)?);
+        let scenes = Arc::new(SceneCache::new(4, blobs));
+        let channel = tonic::transport::Endpoint::from_shared(self.url.clone())?.connect_lazy();
+        let link = Arc::new(GrpcCoordinator::new(channel));
+        let (shutdown, shutdown_rx) = watch::channel(false);
+        let config = WorkerConfig { name: format!("test-worker-{index}"), ..WorkerConfig::default() };
+        let task = tokio::spawn(run_worker(config, link, backend, Arc::clone(&scenes), shutdown_rx));
+        self.workers.push(WorkerHandle { shutdown, task: Some(task), scenes });
+        Ok(index)
+    }
+
+    /// A client of the coordinator.
+    pub async fn client(&self) -> anyhow::Result<GrpcClient> {
+        Ok(GrpcClient::connect(&self.url).await?)
+    }
+
+    /// Uploads and submits the scene file at `path`; returns the job id.
+    pub async fn submit(&self, path: &Path) -> anyhow::Result<String> {
+        let mut c = self.client().await?;
+        let blobs = client::read_scene_blobs(path)?;
+        client::upload_missing(&mut c, &blobs).await?;
+        let resp = sylva_coordinator::client::RenderApi::submit_job(&mut c, client::submit_request(&blobs, "test"))
+            .await
+            .context("SubmitJob")?;
+        Ok(resp.job_id)
+    }
+
+    /// Submits, waits, and fetches both outputs: `(final status, exr bytes, png bytes)`.
+    pub async fn render(&self, path: &Path) -> anyhow::Result<(v1::JobStatus, Vec<u8>, Vec<u8>)> {
+        let job = self.submit(path).await?;
+        let mut c = self.client().await?;
+        let status = client::watch_until_done(&mut c, &job, false, |_| {}).await?;
+        anyhow::ensure!(
+            status.state == v1::JobState::Succeeded as i32,
+            "job ended in state {} with error {:?}",
+            status.state,
+            status.error
+        );
+        let exr = client::fetch_output(&mut c, &job, "exr").await?;
+        let png = client::fetch_output(&mut c, &job, "png").await?;
+        Ok((status, exr, png))
+    }
+
+    /// Stops the coordinator and waits for it.
+    pub async fn shutdown(mut self) -> anyhow::Result<()> {
+        for w in &mut self.workers {
+            w.kill();
+        }
+        if let Some(s) = self.stop.take() {
+            let _ = s.send(());
+        }
+        if let Some(server) = self.server.take() {
+            server.await.context("coordinator task panicked")??;
+        }
+        Ok(())
+    }
+
+    /// A scratch folder that lives as long as the farm.
+    pub fn scratch(&self) -> PathBuf {
+        self.dir.path().to_path_buf()
+    }
+}
+
+impl Drop for Farm {
+    fn drop(&mut self) {
+        for w in &mut self.workers {
+            w.kill();
+        }
+        if let Some(s) = self.stop.take() {
+            let _ = s.send(());
+        }
+    }
+}
+
+/// Renders a scene file directly (no farm): prepare, every tile, then the same encoders the
+/// coordinator uses. Returns `(exr bytes, png bytes)`.
+pub fn reference_render(path: &Path) -> anyhow::Result<(Vec<u8>, Vec<u8>)> {
+    let scene = Scene::load(path)?;
+    let models = scene.species.iter().map(sylva_core::species::load).collect::<Result<Vec<_>, _>>()?;
+    let prepared = PreparedScene::from_models(&scene, models)?;
+    let mut fb = Framebuffer::new(scene.camera.width, scene.camera.height);
+    for tile in split_frame(scene.camera.width, scene.camera.height, scene.render.tile_size) {
+        fb.insert(&render_tile(&prepared, tile))?;
+    }
+    let exr = fb.encode_exr("ambient")?;
+    let png = fb.encode_png(scene.render.exposure_ev, scene.render.tone_mapper)?;
+    Ok((exr, png))
+}
+
+/// A tiny tree as OBJ text: a square trunk and a crown of leaf quads.
+pub const TINY_TREE_OBJ: &str = "\
+# a tiny test tree: trunk prism and four leaf quads
+v -0.2 -0.2 0
+v 0.2 -0.2 0
+v 0.2 0.2 0
+v -0.2 0.2 0
+v -0.2 -0.2 3
+v 0.2 -0.2 3
+v 0.2 0.2 3
+v -0.2 0.2 3
+v -1.5 0 2.5
+v 1.5 0 2.5
+v 1.5 0 5
+v -1.5 0 5
+v 0 -1.5 2.5
+v 0 1.5 2.5
+v 0 1.5 5
+v 0 -1.5 5
+usemtl bark
+f 1 2 6 5
+f 2 3 7 6
+f 3 4 8 7
+f 4 1 5 8
+usemtl leaf
+f 9 10 11 12
+f 13 14 15 16
+";
+
+/// Writes a small scene (three instances of [`TINY_TREE_OBJ`], `width × height` pixels, tiles of
+/// `tile_size`) and its mesh into `dir`; returns the scene file's path.
+pub fn tiny_tree_scene(dir: &Path, width: u32, height: u32, tile_size: u32, samples: u32) -> anyhow::Result<PathBuf> {
+    std::fs::create_dir_all(dir)?;
+    std::fs::write(dir.join("tiny_tree.obj"), TINY_TREE_OBJ)?;
+    let scene = format!(
+        r#"
+[[species]]
+name = "tiny"
+mesh = "tiny_tree.obj"
+
+[[instances]]
+species = "tiny"
+position = [0.0, 0.0, 0.0]
+
+[[instances]]
+species = "tiny"
+position = [3.0, 2.0, 0.0]
+rotation_deg = 40.0
+scale = 1.3
+
+[[instances]]
+species = "tiny"
+position = [-3.0, 4.0, 0.0]
+rotation_deg = 110.0
+
+[camera]
+position = [0.0, -14.0, 3.0]
+look_at = [0.0, 0.0, 2.5]
+width = {width}
+height = {height}
+
+[render]
+tile_size = {tile_size}
+samples_per_pixel = {samples}
+"#
+    );
+    let path = dir.join("scene.toml");
+    std::fs::write(&path, scene)?;
+    Ok(path)
+}

@@ -5,3 +5,7 @@
 //! worker loop that dials the coordinator, grants credits, runs assignments and streams results.
 
 pub mod backend;
+pub mod blob_cache;
+pub mod client;
+pub mod runner;
+pub mod scenes;

@@ -1,0 +1,301 @@
+//! The worker loop for one adapter: dial the coordinator, say hello, grant credits, run
+//! assignments one after another on the backend, stream results back in chunks, heartbeat, and
+//! reconnect with exponential backoff when the stream breaks. On shutdown it drains: it tells the
+//! coordinator, takes no new tasks, finishes those it holds, then closes the stream.
+
+use std::collections::{HashSet, VecDeque};
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use sylva_proto::convert::{pixels_to_proto, tile_from_proto};
+use sylva_proto::digest::chunks;
+use sylva_proto::v1::{self, coordinator_message, worker_message};
+use sylva_proto::PROTOCOL_VERSION;
+use tokio::sync::{mpsc, watch, Notify};
+
+use crate::backend::Backend;
+use crate::client::{BlobSource, CoordinatorLink};
+use crate::scenes::SceneCache;
+
+/// How a worker loop behaves.
+#[derive(Clone, Debug)]
+pub struct WorkerConfig {
+    /// The name shown in listings. Default: host name and backend.
+    pub name: String,
+    /// Tasks kept in flight (credits granted). Default 2: one running, one queued behind it.
+    pub credits: u32,
+    /// First reconnect delay; doubles on each failure up to `max_backoff`. Default 200 ms.
+    pub initial_backoff: Duration,
+    /// Longest reconnect delay. Default 10 s.
+    pub max_backoff: Duration,
+    /// Stop retrying after this many consecutive failed connections (`None`: never). Default none.
+    pub max_connect_attempts: Option<u32>,
+}
+
+impl Default for WorkerConfig {
+    fn default() -> Self {
+        Self {
+            name: "worker".into(),
+            credits: 2,
+            initial_backoff: Duration::from_millis(200),
+            max_backoff: Duration::from_secs(10),
+            max_connect_attempts: None,
+        }
+    }
+}
+
+/// Why a worker loop ended.
+#[derive(Debug, thiserror::Error)]
+pub enum WorkerError {
+    /// The coordinator could not be reached within the allowed attempts.
+    #[error("cannot reach the coordinator after {attempts} attempts: {last}")]
+    Unreachable {
+        /// Attempts made.
+        attempts: u32,
+        /// The last error.
+        last: String,
+    },
+}
+
+/// How one session ended.
+enum SessionEnd {
+    /// Shutdown was requested and the worker drained.
+    Drained,
+    /// The stream broke after a welcome (reconnect at once, backoff reset).
+    Lost(String),
+    /// The stream never got going.
+    Failed(String),
+}
+
+/// Runs one worker loop until `shutdown` flips to true (then drains) or the coordinator stays
+/// unreachable for `config.max_connect_attempts`.
+pub async fn run_worker<L: CoordinatorLink + BlobSource>(
+    config: WorkerConfig,
+    link: Arc<L>,
+    backend: Arc<dyn Backend>,
+    scenes: Arc<SceneCache>,
+    mut shutdown: watch::Receiver<bool>,
+) -> Result<(), WorkerError> {
+    let mut backoff = config.initial_backoff;
+    let mut failures = 0u32;
+    loop {
+        if *shutdown.borrow() {
+            return Ok(());
+        }
+        match session(&config, &link, &backend, &scenes, &mut shutdown).await {
+            SessionEnd::Drained => return Ok(()),
+            SessionEnd::Lost(e) => {
+                tracing::warn!("lost the coordinator: {e}; reconnecting");
+                backoff = config.initial_backoff;
+                failures = 0;
+            }
+            SessionEnd::Failed(e) => {
+                failures += 1;
+                if config.max_connect_attempts.is_some_and(|m| failures >= m) {
+                    return Err(WorkerError::Unreachable { attempts: failures, last: e });
+                }
+                tracing::info!("cannot connect to the coordinator ({e}); retrying in {backoff:?}");
+            }
+        }
+        tokio::select! {
+            _ = tokio::time::sleep(backoff) => {}
+            _ = shutdown.changed() => return Ok(()),
+        }
+        backoff = (backoff * 2).min(config.max_backoff);
+    }
+}
+
+/// What the session's main loop and its executor share.
+struct Queue {
+    tasks: Mutex<VecDeque<v1::Assignment>>,
+    cancelled: Mutex<HashSet<u64>>,
+    /// Wakes the executor when a task arrives or the queue closes.
+    wake: Notify,
+    /// Set when draining: the executor stops after the queue is empty and grants no more credits.
+    closing: std::sync::atomic::AtomicBool,
+}
+
+impl Queue {
+    fn lock_tasks(&self) -> std::sync::MutexGuard<'_, VecDeque<v1::Assignment>> {
+        self.tasks.lock().unwrap_or_else(std::sync::PoisonError::into_inner)
+    }
+    fn lock_cancelled(&self) -> std::sync::MutexGuard<'_, HashSet<u64>> {
+        self.cancelled.lock().unwrap_or_else(std::sync::PoisonError::into_inner)
+    }
+    fn is_closing(&self) -> bool {
+        self.closing.load(std::sync::atomic::Ordering::SeqCst)
+    }
+}
+
+fn msg(kind: worker_message::Kind) -> v1::WorkerMessage {
+    v1::WorkerMessage { kind: Some(kind) }
+}
+
+async fn session<L: CoordinatorLink + BlobSource>(
+    config: &WorkerConfig,
+    link: &Arc<L>,
+    backend: &Arc<dyn Backend>,
+    scenes: &Arc<SceneCache>,
+    shutdown: &mut watch::Receiver<bool>,
+) -> SessionEnd {
+    let (up, up_rx) = mpsc::channel::<v1::WorkerMessage>(64);
+    let info = backend.describe();
+    let hello = v1::Hello {
+        name: config.name.clone(),
+        capabilities: Some(v1::Capabilities {
+            backend: info.backend.as_str().into(),
+            adapter_name: info.adapter_name,
+            adapter_type: info.adapter_type.as_str().into(),
+            memory_bytes: info.memory_bytes,
+            cores: info.cores,
+            version: env!("CARGO_PKG_VERSION").into(),
+        }),
+        protocol_version: PROTOCOL_VERSION,
+    };
+    // The channel has room: these cannot block.
+    let _ = up.send(msg(worker_message::Kind::Hello(hello))).await;
+    let mut down = match link.connect(up_rx).await {
+        Ok(d) => d,
+        Err(status) => return SessionEnd::Failed(status.to_string()),
+    };
+    let welcome = match tokio_stream::StreamExt::next(&mut down).await {
+        Some(Ok(v1::CoordinatorMessage { kind: Some(coordinator_message::Kind::Welcome(w)) })) => w,
+        Some(Ok(_)) => return SessionEnd::Failed("the coordinator's first message was not a welcome".into()),
+        Some(Err(status)) => return SessionEnd::Failed(status.to_string()),
+        None => return SessionEnd::Failed("the coordinator closed the stream before its welcome".into()),
+    };
+    tracing::info!(worker_id = %welcome.worker_id, "connected to the coordinator");
+    let _ = up.send(msg(worker_message::Kind::Credit(v1::Credit { tasks: config.credits }))).await;
+    let queue = Arc::new(Queue {
+        tasks: Mutex::new(VecDeque::new()),
+        cancelled: Mutex::new(HashSet::new()),
+        wake: Notify::new(),
+        closing: std::sync::atomic::AtomicBool::new(false),
+    });
+    let mut executor = tokio::spawn(execute(Arc::clone(&queue), up.clone(), Arc::clone(link), Arc::clone(backend), Arc::clone(scenes)));
+    let beat = Duration::from_millis(u64::from(welcome.heartbeat_interval_ms.max(50)));
+    let mut heartbeat = tokio::time::interval(beat);
+    let mut draining = *shutdown.borrow();
+    if draining {
+        begin_drain(&queue, &up).await;
+    }
+    let end = loop {
+        tokio::select! {
+            m = tokio_stream::StreamExt::next(&mut down) => match m {
+                Some(Ok(v1::CoordinatorMessage { kind: Some(coordinator_message::Kind::Assignment(a)) })) => {
+                    queue.lock_tasks().push_back(a);
+                    queue.wake.notify_one();
+                }
+                Some(Ok(v1::CoordinatorMessage { kind: Some(coordinator_message::Kind::Cancel(c)) })) => {
+                    queue.lock_cancelled().extend(c.task_ids);
+                    queue.wake.notify_one();
+                }
+                Some(Ok(_)) => {}
+                Some(Err(status)) => break SessionEnd::Lost(status.to_string()),
+                None => break SessionEnd::Lost("the coordinator closed the stream".into()),
+            },
+            _ = heartbeat.tick() => {
+                if up.send(msg(worker_message::Kind::Heartbeat(v1::Heartbeat {}))).await.is_err() {
+                    break SessionEnd::Lost("the uplink closed".into());
+                }
+            }
+            _ = shutdown.changed(), if !draining => {
+                draining = true;
+                begin_drain(&queue, &up).await;
+            }
+            r = &mut executor, if draining => {
+                if let Err(e) = r {
+                    tracing::error!("task executor ended abnormally: {e}");
+                }
+                tracing::info!("drained: every task in flight is done");
+                return SessionEnd::Drained;
+            }
+        }
+    };
+    executor.abort();
+    end
+}
+
+async fn begin_drain(queue: &Queue, up: &mpsc::Sender<v1::WorkerMessage>) {
+    tracing::info!("draining: finishing the tasks in flight, taking no new ones");
+    queue.closing.store(true, std::sync::atomic::Ordering::SeqCst);
+    queue.wake.notify_one();
+    let _ = up.send(msg(worker_message::Kind::Drain(v1::Drain {}))).await;
+}
+
+/// Runs queued assignments one at a time, returning a credit after each.
+async fn execute<L: BlobSource>(
+    queue: Arc<Queue>,
+    up: mpsc::Sender<v1::WorkerMessage>,
+    link: Arc<L>,
+    backend: Arc<dyn Backend>,
+    scenes: Arc<SceneCache>,
+) {
+    loop {
+        let next = queue.lock_tasks().pop_front();
+        let Some(task) = next else {
+            if queue.is_closing() {
+                return;
+            }
+            queue.wake.notified().await;
+            continue;
+        };
+        let id = task.task_id;
+        if !queue.lock_cancelled().remove(&id) {
+            let outcome = run_task(&task, &*link, &backend, &scenes).await;
+            // A task cancelled while it ran is not reported.
+            if !queue.lock_cancelled().remove(&id) {
+                let sent = match outcome {
+                    Ok(bytes) => send_result(&up, id, &bytes).await,
+                    Err(error) => {
+                        tracing::warn!(task = id, "task failed: {error}");
+                        up.send(msg(worker_message::Kind::Failed(v1::TaskFailed { task_id: id, error }))).await.is_ok()
+                    }
+                };
+                if !sent {
+                    return;
+                }
+            }
+        }
+        if !queue.is_closing() && up.send(msg(worker_message::Kind::Credit(v1::Credit { tasks: 1 }))).await.is_err() {
+            return;
+        }
+    }
+}
+
+async fn send_result(up: &mpsc::Sender<v1::WorkerMessage>, task_id: u64, bytes: &[u8]) -> bool {
+    let total_size_bytes = bytes.len() as u64;
+    let mut offset_bytes = 0u64;
+    for c in chunks(bytes) {
+        let chunk = v1::ResultChunk { task_id, offset_bytes, data: c.to_vec(), total_size_bytes };
+        offset_bytes += c.len() as u64;
+        if up.send(msg(worker_message::Kind::Result(chunk))).await.is_err() {
+            return false;
+        }
+    }
+    true
+}
+
+/// Prepares the assignment's scene (cached per digest) and renders its tile; returns the encoded
+/// `TilePixels`.
+async fn run_task<L: BlobSource>(
+    task: &v1::Assignment,
+    link: &L,
+    backend: &Arc<dyn Backend>,
+    scenes: &SceneCache,
+) -> Result<Vec<u8>, String> {
+    let tile = match &task.task {
+        Some(v1::assignment::Task::Tile(t)) => {
+            tile_from_proto(t.tile.as_ref()).map_err(|e| format!("assignment {}: {e}", task.task_id))?
+        }
+        None => return Err(format!("assignment {} carries no task this worker knows", task.task_id)),
+    };
+    let scene = scenes.get_or_prepare(link, task.scene.as_ref(), &task.assets).await.map_err(|e| e.to_string())?;
+    let backend = Arc::clone(backend);
+    let images = tokio::task::spawn_blocking(move || backend.render_tiles(&scene, &[tile]))
+        .await
+        .map_err(|e| format!("render task panicked: {e}"))?
+        .map_err(|e| format!("rendering tile {tile:?}: {e}"))?;
+    let image = images.into_iter().next().ok_or_else(|| "the backend returned no image".to_string())?;
+    Ok(prost::Message::encode_to_vec(&pixels_to_proto(&image)))
+}
