@@ -22,6 +22,14 @@ enum Command {
     /// Benchmarks that print figures for BENCHMARKS.md.
     #[command(subcommand)]
     Bench(cmd::bench::BenchCommand),
+    /// Run a coordinator: the gRPC services that workers and clients talk to.
+    Coordinator(cmd::coordinator::CoordinatorArgs),
+    /// Run a worker (one loop per adapter) for a coordinator.
+    Worker(cmd::worker::WorkerArgs),
+    /// Submit a scene to a coordinator, follow it and write the outputs.
+    Submit(cmd::submit::SubmitArgs),
+    /// Show a coordinator's jobs, workers and throughput.
+    Status(cmd::status::StatusArgs),
     /// Write, inspect or export scenes.
     #[command(subcommand)]
     Scene(cmd::scene::SceneCommand),
@@ -39,6 +47,10 @@ fn main() -> std::process::ExitCode {
         Command::Render(a) => cmd::render::run(a),
         Command::Bench(c) => cmd::bench::run(c),
         Command::Scene(c) => cmd::scene::run(c),
+        Command::Coordinator(a) => cmd::coordinator::run(a),
+        Command::Worker(a) => cmd::worker::run(a),
+        Command::Submit(a) => cmd::submit::run(a),
+        Command::Status(a) => cmd::status::run(a),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

@@ -184,6 +184,27 @@ pub fn read_scene_blobs(path: &Path) -> Result<SceneBlobs, ClientError> {
     Ok(SceneBlobs { scene: scene_digest, assets, blobs })
 }
 
+/// A scene already in memory (mesh paths resolved, as [`Scene::load`] leaves them) as blobs: its
+/// TOML serialisation and the mesh files it names.
+pub fn scene_blobs_from_scene(scene: &Scene) -> Result<SceneBlobs, ClientError> {
+    let text = scene.to_toml_string().into_bytes();
+    let scene_digest = BlobDigest::of(&text);
+    let mut blobs = vec![(scene_digest, text)];
+    let mut assets = Vec::new();
+    for s in &scene.species {
+        if let Some(mesh) = &s.mesh {
+            let data = std::fs::read(mesh).map_err(|e| ClientError::Local {
+                path: mesh.display().to_string(),
+                message: format!("mesh of species {:?}: {e}", s.name),
+            })?;
+            let d = BlobDigest::of(&data);
+            assets.push((mesh.to_string_lossy().into_owned(), d));
+            blobs.push((d, data));
+        }
+    }
+    Ok(SceneBlobs { scene: scene_digest, assets, blobs })
+}
+
 /// Uploads the blobs the coordinator lacks; returns how many bytes were sent.
 pub async fn upload_missing<B: BlobApi>(client: &mut B, blobs: &SceneBlobs) -> Result<u64, ClientError> {
     let digests: Vec<v1::Digest> = blobs.blobs.iter().map(|(d, _)| d.to_proto()).collect();

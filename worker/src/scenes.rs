@@ -32,12 +32,14 @@ pub struct SceneCache {
     /// Held while preparing, so concurrent tasks of one new scene prepare it once.
     preparing: AsyncMutex<()>,
     blobs: Arc<BlobCache>,
+    /// Seconds the most recent preparation took (for `sylva render`'s summary).
+    last_prepare_s: Mutex<Option<f64>>,
 }
 
 impl SceneCache {
     /// A cache of at most `capacity` prepared scenes over the blob cache `blobs`.
     pub fn new(capacity: usize, blobs: Arc<BlobCache>) -> Self {
-        Self { entries: Mutex::new(VecDeque::new()), capacity: capacity.max(1), preparing: AsyncMutex::new(()), blobs }
+        Self { entries: Mutex::new(VecDeque::new()), capacity: capacity.max(1), preparing: AsyncMutex::new(()), blobs, last_prepare_s: Mutex::new(None) }
     }
 
     fn lookup(&self, digest_hex: &str) -> Option<WorkerScene> {
@@ -46,6 +48,16 @@ impl SceneCache {
         let entry = entries.remove(pos).expect("position is in range");
         entries.push_front(entry.clone());
         Some(entry)
+    }
+
+    /// The prepared scene of a digest, if held.
+    pub fn get(&self, digest_hex: &str) -> Option<WorkerScene> {
+        self.lookup(digest_hex)
+    }
+
+    /// Seconds the most recent preparation took, if any happened.
+    pub fn last_prepare_s(&self) -> Option<f64> {
+        *self.last_prepare_s.lock().unwrap_or_else(std::sync::PoisonError::into_inner)
     }
 
     /// Number of prepared scenes held.
@@ -93,10 +105,13 @@ impl SceneCache {
                 *mesh = self.blobs.path_of(&d);
             }
         }
-        let prepared = tokio::task::spawn_blocking(move || prepare(&scene))
+        let started = std::time::Instant::now();
+        let prepared = tokio::task::spawn_blocking(move || PreparedScene::prepare(&scene))
             .await
             .map_err(|e| fail(format!("preparation task failed: {e}")))?
-            .map_err(&fail)?;
+            .map_err(|e| fail(e.to_string()))?;
+        *self.last_prepare_s.lock().unwrap_or_else(std::sync::PoisonError::into_inner) =
+            Some(started.elapsed().as_secs_f64());
         let entry = WorkerScene { digest_hex: hex.clone(), prepared: Arc::new(prepared) };
         let mut entries = self.entries.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
         entries.push_front(entry.clone());
@@ -114,15 +129,4 @@ impl SceneCache {
         self.blobs.put(&digest, &data).map_err(|e| e.to_string())?;
         Ok(data)
     }
-}
-
-/// Generates or loads every species and builds the acceleration structures.
-fn prepare(scene: &Scene) -> Result<PreparedScene, String> {
-    use rayon::prelude::*;
-    let models = scene
-        .species
-        .par_iter()
-        .map(|def| sylva_core::species::load(def).map_err(|e| format!("species {:?}: {e}", def.name)))
-        .collect::<Result<Vec<_>, _>>()?;
-    PreparedScene::from_models(scene, models).map_err(|e| e.to_string())
 }

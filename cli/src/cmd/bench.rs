@@ -15,6 +15,8 @@ pub enum BenchCommand {
     /// CPU ray tracer: BVH build time, primary and shadow Mrays/s, frame times at 1 and 4 spp,
     /// peak memory.
     Trace(TraceBenchArgs),
+    /// Coordinator dispatch capacity with 64 simulated workers, and 1 → 2 CPU worker scaling.
+    Dispatch(crate::cmd::bench_dispatch::DispatchBenchArgs),
 }
 
 /// Arguments of `sylva bench trace`.
@@ -31,6 +33,7 @@ pub struct TraceBenchArgs {
 pub fn run(command: BenchCommand) -> anyhow::Result<()> {
     match command {
         BenchCommand::Trace(args) => trace_bench(args),
+        BenchCommand::Dispatch(args) => crate::cmd::bench_dispatch::run(args),
     }
 }
 

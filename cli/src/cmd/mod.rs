@@ -1,5 +1,10 @@
 //! One module per `sylva` subcommand.
 
 pub mod bench;
+pub mod bench_dispatch;
+pub mod coordinator;
 pub mod render;
 pub mod scene;
+pub mod status;
+pub mod submit;
+pub mod worker;

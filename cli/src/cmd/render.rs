@@ -1,13 +1,23 @@
 //! `sylva render`: renders a scene (the built-in beech forest by default) to PNG and/or EXR on
 //! this machine, with a progress bar and a closing summary.
+//!
+//! This is the embedded mode of DESIGN.md Decision 7: it starts a coordinator on a loopback port
+//! and local CPU workers in this process, then submits the scene through the same gRPC client
+//! as `sylva submit`. There is one code path for local and distributed rendering.
 
 use std::path::PathBuf;
+use std::sync::Arc;
 use std::time::Instant;
 
 use anyhow::Context;
 use clap::Args;
-use sylva_core::render::{render_frame, PreparedScene};
+use sylva_coordinator::{client, Coordinator, CoordinatorConfig};
 use sylva_core::scene::Scene;
+use sylva_worker::backend::cpu::CpuBackend;
+use sylva_worker::blob_cache::BlobCache;
+use sylva_worker::client::GrpcCoordinator;
+use sylva_worker::runner::{run_worker, WorkerConfig};
+use sylva_worker::scenes::SceneCache;
 
 /// Arguments of `sylva render`.
 #[derive(Args)]
@@ -27,6 +37,9 @@ pub struct RenderArgs {
     /// Override the image height (pixels).
     #[arg(long)]
     pub height: Option<u32>,
+    /// Local workers to start (their threads split the cores evenly).
+    #[arg(long, default_value_t = 1)]
+    pub workers: usize,
 }
 
 /// Loads the scene named by `path`, or the built-in beech demo.
@@ -73,49 +86,59 @@ pub fn run(args: RenderArgs) -> anyhow::Result<()> {
     }
     let mut scene = load_scene(args.scene.as_ref())?;
     apply_overrides(&mut scene, args.spp, args.width, args.height)?;
+    let blobs = client::scene_blobs_from_scene(&scene)?;
+    let runtime = tokio::runtime::Runtime::new().context("starting the async runtime")?;
+    runtime.block_on(embedded(&scene, &blobs, &args))
+}
+
+/// A coordinator and `args.workers` CPU workers in this process, one job through gRPC.
+async fn embedded(scene: &Scene, blobs: &client::SceneBlobs, args: &RenderArgs) -> anyhow::Result<()> {
     let start = Instant::now();
-    let ps = PreparedScene::prepare(&scene)
-        .map_err(anyhow::Error::msg)
-        .context("preparing the scene")?;
-    let prep_s = start.elapsed().as_secs_f64();
-    tracing::info!(
-        "prepared {} species, {} instances, {} instanced triangles in {prep_s:.2} s",
-        scene.species.len(),
-        scene.instances.len(),
-        ps.instanced_triangles()
-    );
-    let tiles = sylva_core::tile::split_frame(
-        scene.camera.width,
-        scene.camera.height,
-        scene.render.tile_size,
-    )
-    .len();
-    let progress = crate::progress::Progress::new(tiles as u64, "tiles");
-    let trace_start = Instant::now();
-    let fb = render_frame(&ps, scene.render.tile_size, |done| {
-        progress.set(done as u64)
-    });
-    progress.finish();
-    let trace_s = trace_start.elapsed().as_secs_f64();
-    for out in &args.outputs {
-        fb.write(
-            out,
-            scene.render.exposure_ev,
-            scene.render.tone_mapper,
-            "ambient",
-        )
-        .map_err(anyhow::Error::msg)?;
-        println!("wrote {}", out.display());
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.context("binding a loopback port")?;
+    let url = format!("http://{}", listener.local_addr()?);
+    let (stop_coordinator, stopped) = tokio::sync::oneshot::channel::<()>();
+    let server = tokio::spawn(Coordinator::new(CoordinatorConfig::default()).serve(listener, async {
+        let _ = stopped.await;
+    }));
+    let cache_dir = tempfile::tempdir().context("creating the blob cache folder")?;
+    let blob_cache = Arc::new(BlobCache::open(cache_dir.path(), u64::MAX)?);
+    let channel = tonic::transport::Endpoint::from_shared(url.clone())?.connect_lazy();
+    let link = Arc::new(GrpcCoordinator::new(channel));
+    let (stop_workers, stop_rx) = tokio::sync::watch::channel(false);
+    let n = args.workers.max(1);
+    let cores = std::thread::available_parallelism().map_or(1, |c| c.get());
+    let mut workers = Vec::new();
+    let mut caches = Vec::new();
+    for i in 0..n {
+        let threads = (cores / n).max(1);
+        let backend = Arc::new(CpuBackend::new(Some(threads))?);
+        let scenes = Arc::new(SceneCache::new(1, Arc::clone(&blob_cache)));
+        caches.push(Arc::clone(&scenes));
+        let config = WorkerConfig { name: format!("local/cpu{i}"), ..WorkerConfig::default() };
+        workers.push(tokio::spawn(run_worker(config, Arc::clone(&link), backend, scenes, stop_rx.clone())));
     }
+    let result = crate::cmd::submit::submit_and_fetch(&url, blobs, "sylva render", &args.outputs).await;
+    let _ = stop_workers.send(true);
+    for w in workers {
+        w.await.context("local worker panicked")??;
+    }
+    let _ = stop_coordinator.send(());
+    server.await.context("coordinator panicked")??;
+    let status = result?;
+    let p = status.progress.unwrap_or_default();
+    let digest = blobs.scene.hex();
+    let instanced = caches.iter().find_map(|c| c.get(&digest)).map_or(0, |s| s.prepared.instanced_triangles());
+    let prep_s = caches.iter().filter_map(|c| c.last_prepare_s()).fold(0.0, f64::max);
+    let trace_s = (p.elapsed_s - prep_s).max(1e-9);
     println!(
-        "rendered {}x{} at {} spp in {:.2} s (prepare {prep_s:.2} s, trace {trace_s:.2} s): {} rays, {:.2} Mrays/s, {} instanced triangles",
+        "rendered {}x{} at {} spp in {:.2} s (prepare {prep_s:.2} s, trace {trace_s:.2} s) on {n} local worker(s): {} rays, {:.2} Mrays/s, {} instanced triangles",
         scene.camera.width,
         scene.camera.height,
         scene.render.samples_per_pixel,
         start.elapsed().as_secs_f64(),
-        fb.rays_cast,
-        fb.rays_cast as f64 / trace_s / 1e6,
-        ps.instanced_triangles()
+        p.rays_cast,
+        p.rays_cast as f64 / trace_s / 1e6,
+        instanced
     );
     Ok(())
 }

@@ -1,0 +1,216 @@
+//! `sylva bench dispatch`: the coordinator's dispatch capacity and the farm's scaling.
+//!
+//! - **Dispatch**: a coordinator on loopback and 64 simulated workers that answer every
+//!   assignment at once with a black tile; reports tiles dispatched, collected and assembled per
+//!   second. Nothing is rendered, so this measures the scheduler, the protocol and the framebuffer.
+//! - **Scaling** (`--scaling`): the same scene rendered by 1 and then 2 one-thread CPU workers
+//!   through the embedded farm (after a warm-up job, so scene preparation is excluded); reports
+//!   the efficiency `t1 / (2 · t2)`.
+
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+use clap::Args;
+use sylva_coordinator::client::{self, GrpcClient, RenderApi};
+use sylva_coordinator::{Coordinator, CoordinatorConfig};
+use sylva_core::tile::{Tile, TileImage};
+use sylva_proto::convert::{pixels_to_proto, tile_from_proto};
+use sylva_proto::v1::{self, coordinator_message, worker_message, worker_service_client::WorkerServiceClient};
+use sylva_worker::backend::cpu::CpuBackend;
+use sylva_worker::blob_cache::BlobCache;
+use sylva_worker::client::GrpcCoordinator;
+use sylva_worker::runner::{run_worker, WorkerConfig};
+use sylva_worker::scenes::SceneCache;
+use tokio_stream::wrappers::ReceiverStream;
+
+/// Arguments of `sylva bench dispatch`.
+#[derive(Args)]
+pub struct DispatchBenchArgs {
+    /// Simulated workers.
+    #[arg(long, default_value_t = 64)]
+    pub workers: usize,
+    /// Frame edge in pixels of the dispatch job (square).
+    #[arg(long, default_value_t = 1024)]
+    pub size_px: u32,
+    /// Tile edge in pixels of the dispatch job.
+    #[arg(long, default_value_t = 4)]
+    pub tile_px: u32,
+    /// Also measure 1 → 2 CPU worker scaling on this demo scene (e.g. `beech`).
+    #[arg(long)]
+    pub scaling: Option<String>,
+    /// Width of the scaling scene (its height keeps the aspect).
+    #[arg(long, default_value_t = 448)]
+    pub scaling_width: u32,
+}
+
+fn dispatch_scene(size_px: u32, tile_px: u32) -> String {
+    format!(
+        r#"
+[[species]]
+name = "beech"
+procedural = {{ preset = "american_beech", seed = 1 }}
+
+[[instances]]
+species = "beech"
+position = [0.0, 0.0, 0.0]
+
+[camera]
+position = [0.0, -20.0, 5.0]
+look_at = [0.0, 0.0, 5.0]
+width = {size_px}
+height = {size_px}
+
+[render]
+tile_size = {tile_px}
+"#
+    )
+}
+
+/// One simulated worker: answers each assignment at once with a black tile of the right size.
+async fn simulated_worker(channel: tonic::transport::Channel, index: usize) -> anyhow::Result<()> {
+    let mut client = WorkerServiceClient::new(channel);
+    let (up, rx) = tokio::sync::mpsc::channel(256);
+    let send = |kind| v1::WorkerMessage { kind: Some(kind) };
+    up.send(send(worker_message::Kind::Hello(v1::Hello {
+        name: format!("simulated-{index}"),
+        capabilities: None,
+        protocol_version: sylva_proto::PROTOCOL_VERSION,
+    })))
+    .await?;
+    up.send(send(worker_message::Kind::Credit(v1::Credit { tasks: 2 }))).await?;
+    let mut down = client.connect(ReceiverStream::new(rx)).await?.into_inner();
+    while let Ok(Some(m)) = down.message().await {
+        if let Some(coordinator_message::Kind::Assignment(a)) = m.kind {
+            let tile: Tile = match &a.task {
+                Some(v1::assignment::Task::Tile(t)) => tile_from_proto(t.tile.as_ref())?,
+                None => continue,
+            };
+            let data = prost::Message::encode_to_vec(&pixels_to_proto(&TileImage::zeroed(tile)));
+            let chunk = v1::ResultChunk {
+                task_id: a.task_id,
+                offset_bytes: 0,
+                total_size_bytes: data.len() as u64,
+                data,
+            };
+            if up.send(send(worker_message::Kind::Result(chunk))).await.is_err()
+                || up.send(send(worker_message::Kind::Credit(v1::Credit { tasks: 1 }))).await.is_err()
+            {
+                break;
+            }
+        }
+    }
+    Ok(())
+}
+
+async fn dispatch(args: &DispatchBenchArgs) -> anyhow::Result<()> {
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
+    let url = format!("http://{}", listener.local_addr()?);
+    let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
+    let server = tokio::spawn(Coordinator::new(CoordinatorConfig::default()).serve(listener, async {
+        let _ = stopped.await;
+    }));
+    let channel = tonic::transport::Endpoint::from_shared(url.clone())?.connect().await?;
+    let sims: Vec<_> =
+        (0..args.workers).map(|i| tokio::spawn(simulated_worker(channel.clone(), i))).collect();
+    let mut c = GrpcClient::connect(&url).await?;
+    // Let every simulated worker say hello before the clock starts.
+    while c.list_jobs().await?.workers.len() < args.workers {
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    let text = dispatch_scene(args.size_px, args.tile_px).into_bytes();
+    let blobs = client::SceneBlobs {
+        scene: sylva_proto::digest::BlobDigest::of(&text),
+        assets: Vec::new(),
+        blobs: vec![(sylva_proto::digest::BlobDigest::of(&text), text)],
+    };
+    client::upload_missing(&mut c, &blobs).await?;
+    let t0 = Instant::now();
+    let job = c.submit_job(client::submit_request(&blobs, "dispatch bench")).await?;
+    let status = client::watch_until_done(&mut c, &job.job_id, false, |_| {}).await?;
+    let wall_s = t0.elapsed().as_secs_f64();
+    let p = status.progress.unwrap_or_default();
+    let busiest = p.tasks_per_worker.iter().map(|w| w.tasks_done).max().unwrap_or(0);
+    let idlest = p.tasks_per_worker.iter().map(|w| w.tasks_done).min().unwrap_or(0);
+    println!(
+        "dispatch: {} simulated workers, {} tiles of {}x{} px: last tile in after {:.3} s = {:.0} tiles/s (job with outputs encoded: {:.3} s); tiles per worker {idlest}..{busiest}",
+        args.workers,
+        p.tiles_total,
+        args.tile_px,
+        args.tile_px,
+        p.elapsed_s,
+        f64::from(p.tiles_total) / p.elapsed_s,
+        wall_s
+    );
+    let _ = stop.send(());
+    server.await??;
+    for s in sims {
+        s.abort();
+    }
+    Ok(())
+}
+
+/// Seconds for `workers` one-thread CPU workers to render `scene` (a second, warm job).
+async fn timed_farm(scene: &sylva_core::scene::Scene, workers: usize) -> anyhow::Result<f64> {
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
+    let url = format!("http://{}", listener.local_addr()?);
+    let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
+    let server = tokio::spawn(Coordinator::new(CoordinatorConfig::default()).serve(listener, async {
+        let _ = stopped.await;
+    }));
+    let dir = tempfile::tempdir()?;
+    let blobs_cache = Arc::new(BlobCache::open(dir.path(), u64::MAX)?);
+    let channel = tonic::transport::Endpoint::from_shared(url.clone())?.connect_lazy();
+    let link = Arc::new(GrpcCoordinator::new(channel));
+    let (stop_w, stop_rx) = tokio::sync::watch::channel(false);
+    let mut loops = Vec::new();
+    for i in 0..workers {
+        let backend = Arc::new(CpuBackend::new(Some(1))?);
+        let scenes = Arc::new(SceneCache::new(1, Arc::clone(&blobs_cache)));
+        let config = WorkerConfig { name: format!("bench/cpu{i}"), ..WorkerConfig::default() };
+        loops.push(tokio::spawn(run_worker(config, Arc::clone(&link), backend, scenes, stop_rx.clone())));
+    }
+    let blobs = client::scene_blobs_from_scene(scene)?;
+    let mut c = GrpcClient::connect(&url).await?;
+    client::upload_missing(&mut c, &blobs).await?;
+    let mut elapsed_s = 0.0;
+    for round in 0..2 {
+        let job = c.submit_job(client::submit_request(&blobs, "scaling bench")).await?;
+        let status = client::watch_until_done(&mut c, &job.job_id, false, |_| {}).await?;
+        anyhow::ensure!(status.state == v1::JobState::Succeeded as i32, "job failed: {}", status.error);
+        elapsed_s = status.progress.unwrap_or_default().elapsed_s;
+        if round == 0 {
+            tracing::info!("{workers} worker(s): warm-up (with scene preparation) took {elapsed_s:.2} s");
+        }
+    }
+    let _ = stop_w.send(true);
+    for l in loops {
+        l.await??;
+    }
+    let _ = stop.send(());
+    server.await??;
+    Ok(elapsed_s)
+}
+
+/// Runs `sylva bench dispatch`.
+pub fn run(args: DispatchBenchArgs) -> anyhow::Result<()> {
+    let runtime = tokio::runtime::Runtime::new().context("starting the async runtime")?;
+    runtime.block_on(async {
+        dispatch(&args).await?;
+        if let Some(name) = &args.scaling {
+            let mut scene = sylva_core::demo::by_name(name)
+                .ok_or_else(|| anyhow::anyhow!("unknown demo scene {name:?}"))?;
+            crate::cmd::render::apply_overrides(&mut scene, None, Some(args.scaling_width), None)?;
+            let t1 = timed_farm(&scene, 1).await?;
+            let t2 = timed_farm(&scene, 2).await?;
+            println!(
+                "scaling: {name} at {}x{}: 1 worker {t1:.2} s, 2 workers {t2:.2} s: speed-up {:.2}, efficiency {:.0}%",
+                scene.camera.width,
+                scene.camera.height,
+                t1 / t2,
+                100.0 * t1 / (2.0 * t2)
+            );
+        }
+        Ok(())
+    })
+}

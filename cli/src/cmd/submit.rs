@@ -1,0 +1,90 @@
+//! `sylva submit`: uploads a scene's missing blobs to a coordinator, submits it, shows a progress
+//! bar while it renders, and writes the outputs. The embedded `sylva render` uses the same
+//! [`submit_and_fetch`].
+
+use std::path::{Path, PathBuf};
+
+use anyhow::Context;
+use clap::Args;
+use sylva_coordinator::client::{self, GrpcClient, RenderApi, SceneBlobs};
+use sylva_core::output::ImageFormat;
+use sylva_proto::v1;
+
+/// Arguments of `sylva submit`.
+#[derive(Args)]
+pub struct SubmitArgs {
+    /// Scene file (TOML); mesh files it names are uploaded with it.
+    pub scene: PathBuf,
+    /// The coordinator's URL, e.g. `http://render-head:7400`.
+    #[arg(long)]
+    pub coordinator: String,
+    /// Output image(s); the format follows the extension (.exr linear with AOV layers, .png
+    /// tone-mapped). Repeat to write several.
+    #[arg(short, long = "output", default_value = "out.exr")]
+    pub outputs: Vec<PathBuf>,
+    /// A label for `sylva status`.
+    #[arg(long)]
+    pub name: Option<String>,
+}
+
+/// Submits `blobs` to the coordinator at `url`, follows it with a progress bar, and writes each of
+/// `outputs`. Returns the final status.
+pub async fn submit_and_fetch(
+    url: &str,
+    blobs: &SceneBlobs,
+    name: &str,
+    outputs: &[PathBuf],
+) -> anyhow::Result<v1::JobStatus> {
+    let formats = outputs
+        .iter()
+        .map(|p| ImageFormat::from_path(p).map_err(anyhow::Error::msg))
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    let mut c = GrpcClient::connect(url).await?;
+    let sent = client::upload_missing(&mut c, blobs).await?;
+    tracing::debug!("uploaded {sent} bytes of blobs");
+    let job = c.submit_job(client::submit_request(blobs, name)).await.map_err(|s| {
+        anyhow::anyhow!("the coordinator refused the job: {} ({:?})", s.message(), s.code())
+    })?;
+    let progress = crate::progress::Progress::new(u64::from(job.tiles_total), "tiles");
+    let status = client::watch_until_done(&mut c, &job.job_id, false, |e| {
+        if let Some(v1::job_event::Event::Progress(s) | v1::job_event::Event::Finished(s)) = &e.event {
+            if let Some(p) = &s.progress {
+                progress.set(u64::from(p.tiles_done));
+            }
+        }
+    })
+    .await?;
+    progress.finish();
+    if status.state != v1::JobState::Succeeded as i32 {
+        let state = v1::JobState::try_from(status.state).map_or("unknown", |s| s.as_str_name());
+        anyhow::bail!("job {} ended as {state}: {}", job.job_id, status.error);
+    }
+    for (path, format) in outputs.iter().zip(formats) {
+        let ext = match format {
+            ImageFormat::Png => "png",
+            ImageFormat::Exr => "exr",
+        };
+        let data = client::fetch_output(&mut c, &job.job_id, ext).await?;
+        write_file(path, &data)?;
+        println!("wrote {}", path.display());
+    }
+    Ok(status)
+}
+
+fn write_file(path: &Path, data: &[u8]) -> anyhow::Result<()> {
+    std::fs::write(path, data).with_context(|| format!("cannot write {}", path.display()))
+}
+
+/// Runs `sylva submit`.
+pub fn run(args: SubmitArgs) -> anyhow::Result<()> {
+    let blobs = client::read_scene_blobs(&args.scene)?;
+    let name = args.name.clone().unwrap_or_else(|| args.scene.display().to_string());
+    let runtime = tokio::runtime::Runtime::new().context("starting the async runtime")?;
+    let status = runtime.block_on(submit_and_fetch(&args.coordinator, &blobs, &name, &args.outputs))?;
+    let p = status.progress.unwrap_or_default();
+    println!(
+        "{}: {} tiles in {:.2} s ({:.1} tiles/s), {} rays, {} failed attempts",
+        status.job_id, p.tiles_total, p.elapsed_s, p.tiles_per_s, p.rays_cast, p.failed_attempts
+    );
+    Ok(())
+}

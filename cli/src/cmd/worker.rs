@@ -1,0 +1,111 @@
+//! `sylva worker`: one worker loop per adapter, dialling the coordinator. On Ctrl-C or SIGTERM
+//! it drains: takes no new tasks, finishes those in flight, then exits.
+
+use std::path::PathBuf;
+use std::sync::Arc;
+
+use anyhow::Context;
+use clap::{Args, ValueEnum};
+use sylva_worker::backend::cpu::CpuBackend;
+use sylva_worker::backend::Backend;
+use sylva_worker::blob_cache::BlobCache;
+use sylva_worker::client::GrpcCoordinator;
+use sylva_worker::runner::{run_worker, WorkerConfig};
+use sylva_worker::scenes::SceneCache;
+
+/// Which backend a worker runs.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum BackendChoice {
+    /// A GPU adapter when this build has one, else the CPU.
+    Auto,
+    /// The CPU reference on all cores.
+    Cpu,
+    /// The wgpu backend (fails when this build or machine has none).
+    Wgpu,
+}
+
+/// Arguments of `sylva worker`.
+#[derive(Args)]
+pub struct WorkerArgs {
+    /// The coordinator's URL, e.g. `http://render-head:7400`.
+    #[arg(long)]
+    pub coordinator: String,
+    /// Backend to run.
+    #[arg(long, value_enum, default_value_t = BackendChoice::Auto)]
+    pub backend: BackendChoice,
+    /// CPU backend threads (default: every core).
+    #[arg(long)]
+    pub threads: Option<usize>,
+    /// Folder of the blob cache (default: the system temporary folder's `sylva-blobs`).
+    #[arg(long)]
+    pub cache_dir: Option<PathBuf>,
+    /// Most bytes the blob cache keeps on disk.
+    #[arg(long, default_value_t = 4 << 30)]
+    pub cache_max_bytes: u64,
+    /// Prepared scenes kept in memory.
+    #[arg(long, default_value_t = 2)]
+    pub scene_cache: usize,
+    /// Tasks kept in flight.
+    #[arg(long, default_value_t = 2)]
+    pub credits: u32,
+    /// Name shown by `sylva status` (default: host name and backend).
+    #[arg(long)]
+    pub name: Option<String>,
+}
+
+/// The backends (one per adapter) for a choice.
+pub fn backends(choice: BackendChoice, threads: Option<usize>) -> anyhow::Result<Vec<Arc<dyn Backend>>> {
+    match choice {
+        BackendChoice::Cpu | BackendChoice::Auto => {
+            if choice == BackendChoice::Auto {
+                tracing::info!("no GPU backend in this build; using the CPU backend");
+            }
+            Ok(vec![Arc::new(CpuBackend::new(threads)?)])
+        }
+        BackendChoice::Wgpu => anyhow::bail!("this build of sylva has no wgpu backend yet; use --backend cpu"),
+    }
+}
+
+fn host_name() -> String {
+    std::fs::read_to_string("/proc/sys/kernel/hostname")
+        .map(|s| s.trim().to_string())
+        .ok()
+        .filter(|s| !s.is_empty())
+        .unwrap_or_else(|| "localhost".into())
+}
+
+/// Runs `sylva worker`.
+pub fn run(args: WorkerArgs) -> anyhow::Result<()> {
+    let backends = backends(args.backend, args.threads)?;
+    let cache_dir = args.cache_dir.clone().unwrap_or_else(|| std::env::temp_dir().join("sylva-blobs"));
+    let blobs = Arc::new(BlobCache::open(&cache_dir, args.cache_max_bytes)?);
+    let runtime = tokio::runtime::Runtime::new().context("starting the async runtime")?;
+    runtime.block_on(async {
+        let channel = tonic::transport::Endpoint::from_shared(args.coordinator.clone())
+            .with_context(|| format!("bad coordinator URL {:?}", args.coordinator))?
+            .connect_lazy();
+        let link = Arc::new(GrpcCoordinator::new(channel));
+        let (stop, stop_rx) = tokio::sync::watch::channel(false);
+        let mut loops = Vec::new();
+        for (i, backend) in backends.into_iter().enumerate() {
+            let info = backend.describe();
+            let name = args
+                .name
+                .clone()
+                .unwrap_or_else(|| format!("{}/{}{i}", host_name(), info.backend.as_str()));
+            tracing::info!("worker {name}: {} ({}, {} cores)", info.adapter_name, info.adapter_type.as_str(), info.cores);
+            let config = WorkerConfig { name, credits: args.credits.max(1), ..WorkerConfig::default() };
+            let scenes = Arc::new(SceneCache::new(args.scene_cache, Arc::clone(&blobs)));
+            loops.push(tokio::spawn(run_worker(config, Arc::clone(&link), backend, scenes, stop_rx.clone())));
+        }
+        tokio::spawn(async move {
+            super::coordinator::shutdown_signal().await;
+            tracing::info!("signal received: draining");
+            let _ = stop.send(true);
+        });
+        for l in loops {
+            l.await.context("worker loop panicked")??;
+        }
+        Ok(())
+    })
+}
