@@ -29,11 +29,17 @@ struct StoreInner {
 impl BlobStore {
     /// An empty store with the given limits.
     pub fn new(max_total_bytes: u64, max_blob_bytes: u64) -> Self {
-        Self { inner: Mutex::new(StoreInner::default()), max_total_bytes, max_blob_bytes }
+        Self {
+            inner: Mutex::new(StoreInner::default()),
+            max_total_bytes,
+            max_blob_bytes,
+        }
     }
 
     fn lock(&self) -> std::sync::MutexGuard<'_, StoreInner> {
-        self.inner.lock().unwrap_or_else(std::sync::PoisonError::into_inner)
+        self.inner
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner)
     }
 
     /// Whether the store holds `digest`.
@@ -76,12 +82,12 @@ impl BlobStore {
 
     /// The bytes of `digest`, verified against it.
     pub fn get(&self, digest: &BlobDigest) -> Result<Arc<Vec<u8>>, CoordinatorError> {
-        let data = self
-            .lock()
-            .blobs
-            .get(digest)
-            .cloned()
-            .ok_or_else(|| CoordinatorError::MissingBlob { what: "blob".into(), digest: *digest })?;
+        let data = self.lock().blobs.get(digest).cloned().ok_or_else(|| {
+            CoordinatorError::MissingBlob {
+                what: "blob".into(),
+                digest: *digest,
+            }
+        })?;
         if BlobDigest::of(&data) != *digest {
             return Err(CoordinatorError::CorruptBlob(*digest));
         }
@@ -97,7 +103,10 @@ mod tests {
     fn blob_with_wrong_digest_is_refused() {
         let store = BlobStore::new(1 << 20, 1 << 20);
         let declared = BlobDigest::of(b"one");
-        assert!(matches!(store.put(declared, b"two".to_vec()), Err(CoordinatorError::WrongDigest { .. })));
+        assert!(matches!(
+            store.put(declared, b"two".to_vec()),
+            Err(CoordinatorError::WrongDigest { .. })
+        ));
         assert!(!store.contains(&declared));
     }
 
@@ -107,14 +116,25 @@ mod tests {
         let d = BlobDigest::of(b"forest");
         store.put(d, b"forest".to_vec()).unwrap();
         assert_eq!(store.get(&d).unwrap().as_slice(), b"forest");
-        assert!(matches!(store.get(&BlobDigest::of(b"x")), Err(CoordinatorError::MissingBlob { .. })));
+        assert!(matches!(
+            store.get(&BlobDigest::of(b"x")),
+            Err(CoordinatorError::MissingBlob { .. })
+        ));
     }
 
     #[test]
     fn store_refuses_blobs_beyond_its_limits() {
         let store = BlobStore::new(8, 6);
-        assert!(matches!(store.check_size(7), Err(CoordinatorError::TooLarge(_))));
-        store.put(BlobDigest::of(b"12345"), b"12345".to_vec()).unwrap();
-        assert!(matches!(store.put(BlobDigest::of(b"6789"), b"6789".to_vec()), Err(CoordinatorError::TooLarge(_))));
+        assert!(matches!(
+            store.check_size(7),
+            Err(CoordinatorError::TooLarge(_))
+        ));
+        store
+            .put(BlobDigest::of(b"12345"), b"12345".to_vec())
+            .unwrap();
+        assert!(matches!(
+            store.put(BlobDigest::of(b"6789"), b"6789".to_vec()),
+            Err(CoordinatorError::TooLarge(_))
+        ));
     }
 }

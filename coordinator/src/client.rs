@@ -8,7 +8,9 @@ use std::path::Path;
 
 use sylva_core::scene::Scene;
 use sylva_proto::digest::{chunks, BlobDigest};
-use sylva_proto::v1::{self, blob_service_client::BlobServiceClient, render_service_client::RenderServiceClient};
+use sylva_proto::v1::{
+    self, blob_service_client::BlobServiceClient, render_service_client::RenderServiceClient,
+};
 use sylva_proto::MAX_MESSAGE_BYTES;
 use tonic::transport::Channel;
 
@@ -51,11 +53,19 @@ pub trait RenderApi: Send {
         req: v1::SubmitJobRequest,
     ) -> impl Future<Output = Result<v1::SubmitJobResponse, tonic::Status>> + Send;
     /// `GetJob`.
-    fn get_job(&mut self, job_id: &str) -> impl Future<Output = Result<v1::JobStatus, tonic::Status>> + Send;
+    fn get_job(
+        &mut self,
+        job_id: &str,
+    ) -> impl Future<Output = Result<v1::JobStatus, tonic::Status>> + Send;
     /// `ListJobs`.
-    fn list_jobs(&mut self) -> impl Future<Output = Result<v1::ListJobsResponse, tonic::Status>> + Send;
+    fn list_jobs(
+        &mut self,
+    ) -> impl Future<Output = Result<v1::ListJobsResponse, tonic::Status>> + Send;
     /// `CancelJob`.
-    fn cancel_job(&mut self, job_id: &str) -> impl Future<Output = Result<v1::JobStatus, tonic::Status>> + Send;
+    fn cancel_job(
+        &mut self,
+        job_id: &str,
+    ) -> impl Future<Output = Result<v1::JobStatus, tonic::Status>> + Send;
     /// `WatchJob`.
     fn watch_job(
         &mut self,
@@ -78,7 +88,11 @@ pub trait BlobApi: Send {
         digests: Vec<v1::Digest>,
     ) -> impl Future<Output = Result<Vec<v1::Digest>, tonic::Status>> + Send;
     /// `Write` of one whole blob.
-    fn write(&mut self, digest: BlobDigest, data: Vec<u8>) -> impl Future<Output = Result<(), tonic::Status>> + Send;
+    fn write(
+        &mut self,
+        digest: BlobDigest,
+        data: Vec<u8>,
+    ) -> impl Future<Output = Result<(), tonic::Status>> + Send;
 }
 
 /// Both services over one channel.
@@ -105,47 +119,94 @@ impl GrpcClient {
     pub async fn connect(url: &str) -> Result<Self, ClientError> {
         let endpoint = tonic::transport::Endpoint::from_shared(url.to_string())
             .map_err(|e| ClientError::Protocol(format!("bad coordinator URL {url:?}: {e}")))?;
-        let channel = endpoint
-            .connect()
-            .await
-            .map_err(|e| ClientError::Protocol(format!("cannot connect to the coordinator at {url}: {e}")))?;
+        let channel = endpoint.connect().await.map_err(|e| {
+            ClientError::Protocol(format!("cannot connect to the coordinator at {url}: {e}"))
+        })?;
         Ok(Self::new(channel))
     }
 }
 
 impl RenderApi for GrpcClient {
-    async fn submit_job(&mut self, req: v1::SubmitJobRequest) -> Result<v1::SubmitJobResponse, tonic::Status> {
+    async fn submit_job(
+        &mut self,
+        req: v1::SubmitJobRequest,
+    ) -> Result<v1::SubmitJobResponse, tonic::Status> {
         Ok(self.render.submit_job(req).await?.into_inner())
     }
     async fn get_job(&mut self, job_id: &str) -> Result<v1::JobStatus, tonic::Status> {
-        Ok(self.render.get_job(v1::GetJobRequest { job_id: job_id.into() }).await?.into_inner())
+        Ok(self
+            .render
+            .get_job(v1::GetJobRequest {
+                job_id: job_id.into(),
+            })
+            .await?
+            .into_inner())
     }
     async fn list_jobs(&mut self) -> Result<v1::ListJobsResponse, tonic::Status> {
-        Ok(self.render.list_jobs(v1::ListJobsRequest {}).await?.into_inner())
+        Ok(self
+            .render
+            .list_jobs(v1::ListJobsRequest {})
+            .await?
+            .into_inner())
     }
     async fn cancel_job(&mut self, job_id: &str) -> Result<v1::JobStatus, tonic::Status> {
-        Ok(self.render.cancel_job(v1::CancelJobRequest { job_id: job_id.into() }).await?.into_inner())
+        Ok(self
+            .render
+            .cancel_job(v1::CancelJobRequest {
+                job_id: job_id.into(),
+            })
+            .await?
+            .into_inner())
     }
-    async fn watch_job(&mut self, job_id: &str, include_tiles: bool) -> Result<ServerStream<v1::JobEvent>, tonic::Status> {
-        Ok(self.render.watch_job(v1::WatchJobRequest { job_id: job_id.into(), include_tiles }).await?.into_inner())
+    async fn watch_job(
+        &mut self,
+        job_id: &str,
+        include_tiles: bool,
+    ) -> Result<ServerStream<v1::JobEvent>, tonic::Status> {
+        Ok(self
+            .render
+            .watch_job(v1::WatchJobRequest {
+                job_id: job_id.into(),
+                include_tiles,
+            })
+            .await?
+            .into_inner())
     }
     async fn fetch_result(
         &mut self,
         job_id: &str,
         format: &str,
     ) -> Result<ServerStream<v1::FetchResultResponse>, tonic::Status> {
-        Ok(self.render.fetch_result(v1::FetchResultRequest { job_id: job_id.into(), format: format.into() }).await?.into_inner())
+        Ok(self
+            .render
+            .fetch_result(v1::FetchResultRequest {
+                job_id: job_id.into(),
+                format: format.into(),
+            })
+            .await?
+            .into_inner())
     }
 }
 
 impl BlobApi for GrpcClient {
-    async fn find_missing(&mut self, digests: Vec<v1::Digest>) -> Result<Vec<v1::Digest>, tonic::Status> {
-        Ok(self.blobs.find_missing(v1::FindMissingRequest { digests }).await?.into_inner().missing)
+    async fn find_missing(
+        &mut self,
+        digests: Vec<v1::Digest>,
+    ) -> Result<Vec<v1::Digest>, tonic::Status> {
+        Ok(self
+            .blobs
+            .find_missing(v1::FindMissingRequest { digests })
+            .await?
+            .into_inner()
+            .missing)
     }
     async fn write(&mut self, digest: BlobDigest, data: Vec<u8>) -> Result<(), tonic::Status> {
         let mut messages = Vec::new();
         for (i, c) in chunks(&data).enumerate() {
-            messages.push(v1::WriteRequest { digest: (i == 0).then(|| digest.to_proto()), data: c.to_vec() });
+            messages.push(v1::WriteRequest {
+                digest: (i == 0).then(|| digest.to_proto()),
+                data: c.to_vec(),
+            });
         }
         self.blobs.write(tokio_stream::iter(messages)).await?;
         Ok(())
@@ -164,7 +225,10 @@ pub struct SceneBlobs {
 
 /// Reads a scene file and the mesh files it refers to, validating the scene first.
 pub fn read_scene_blobs(path: &Path) -> Result<SceneBlobs, ClientError> {
-    let local = |p: &Path, message: String| ClientError::Local { path: p.display().to_string(), message };
+    let local = |p: &Path, message: String| ClientError::Local {
+        path: p.display().to_string(),
+        message,
+    };
     let text = std::fs::read(path).map_err(|e| local(path, format!("cannot read: {e}")))?;
     let as_str = std::str::from_utf8(&text).map_err(|e| local(path, format!("not UTF-8: {e}")))?;
     let scene = Scene::from_toml_str(as_str).map_err(|e| local(path, e.to_string()))?;
@@ -175,13 +239,18 @@ pub fn read_scene_blobs(path: &Path) -> Result<SceneBlobs, ClientError> {
     for s in &scene.species {
         if let Some(mesh) = &s.mesh {
             let file = base.join(mesh);
-            let data = std::fs::read(&file).map_err(|e| local(&file, format!("mesh of species {:?}: {e}", s.name)))?;
+            let data = std::fs::read(&file)
+                .map_err(|e| local(&file, format!("mesh of species {:?}: {e}", s.name)))?;
             let d = BlobDigest::of(&data);
             assets.push((mesh.to_string_lossy().into_owned(), d));
             blobs.push((d, data));
         }
     }
-    Ok(SceneBlobs { scene: scene_digest, assets, blobs })
+    Ok(SceneBlobs {
+        scene: scene_digest,
+        assets,
+        blobs,
+    })
 }
 
 /// A scene already in memory (mesh paths resolved, as [`Scene::load`] leaves them) as blobs: its
@@ -202,18 +271,32 @@ pub fn scene_blobs_from_scene(scene: &Scene) -> Result<SceneBlobs, ClientError> 
             blobs.push((d, data));
         }
     }
-    Ok(SceneBlobs { scene: scene_digest, assets, blobs })
+    Ok(SceneBlobs {
+        scene: scene_digest,
+        assets,
+        blobs,
+    })
 }
 
 /// Uploads the blobs the coordinator lacks; returns how many bytes were sent.
-pub async fn upload_missing<B: BlobApi>(client: &mut B, blobs: &SceneBlobs) -> Result<u64, ClientError> {
+pub async fn upload_missing<B: BlobApi>(
+    client: &mut B,
+    blobs: &SceneBlobs,
+) -> Result<u64, ClientError> {
     let digests: Vec<v1::Digest> = blobs.blobs.iter().map(|(d, _)| d.to_proto()).collect();
-    let missing = client.find_missing(digests).await.map_err(rpc("BlobService.FindMissing"))?;
+    let missing = client
+        .find_missing(digests)
+        .await
+        .map_err(rpc("BlobService.FindMissing"))?;
     let mut sent = 0;
     for m in missing {
-        let d = BlobDigest::from_proto(&m).map_err(|e| ClientError::Protocol(format!("FindMissing returned {e}")))?;
+        let d = BlobDigest::from_proto(&m)
+            .map_err(|e| ClientError::Protocol(format!("FindMissing returned {e}")))?;
         if let Some((_, data)) = blobs.blobs.iter().find(|(x, _)| *x == d) {
-            client.write(d, data.clone()).await.map_err(rpc("BlobService.Write"))?;
+            client
+                .write(d, data.clone())
+                .await
+                .map_err(rpc("BlobService.Write"))?;
             sent += d.size_bytes;
         }
     }
@@ -227,7 +310,10 @@ pub fn submit_request(blobs: &SceneBlobs, name: &str) -> v1::SubmitJobRequest {
         assets: blobs
             .assets
             .iter()
-            .map(|(path, d)| v1::Asset { path: path.clone(), digest: Some(d.to_proto()) })
+            .map(|(path, d)| v1::Asset {
+                path: path.clone(),
+                digest: Some(d.to_proto()),
+            })
             .collect(),
         name: name.to_string(),
     }
@@ -240,29 +326,50 @@ pub async fn watch_until_done<R: RenderApi>(
     include_tiles: bool,
     mut on_event: impl FnMut(&v1::JobEvent) + Send,
 ) -> Result<v1::JobStatus, ClientError> {
-    let mut stream = client.watch_job(job_id, include_tiles).await.map_err(rpc("RenderService.WatchJob"))?;
-    while let Some(event) = stream.message().await.map_err(rpc("RenderService.WatchJob"))? {
+    let mut stream = client
+        .watch_job(job_id, include_tiles)
+        .await
+        .map_err(rpc("RenderService.WatchJob"))?;
+    while let Some(event) = stream
+        .message()
+        .await
+        .map_err(rpc("RenderService.WatchJob"))?
+    {
         on_event(&event);
         if let Some(v1::job_event::Event::Finished(status)) = event.event {
             return Ok(status);
         }
     }
-    Err(ClientError::Protocol(format!("the watch stream of {job_id} ended before the job did")))
+    Err(ClientError::Protocol(format!(
+        "the watch stream of {job_id} ended before the job did"
+    )))
 }
 
 /// Downloads one output of a finished job (`format` is `exr` or `png`), verifying its sha256.
-pub async fn fetch_output<R: RenderApi>(client: &mut R, job_id: &str, format: &str) -> Result<Vec<u8>, ClientError> {
-    let mut stream = client.fetch_result(job_id, format).await.map_err(rpc("RenderService.FetchResult"))?;
+pub async fn fetch_output<R: RenderApi>(
+    client: &mut R,
+    job_id: &str,
+    format: &str,
+) -> Result<Vec<u8>, ClientError> {
+    let mut stream = client
+        .fetch_result(job_id, format)
+        .await
+        .map_err(rpc("RenderService.FetchResult"))?;
     let mut header = None;
     let mut data = Vec::new();
-    while let Some(m) = stream.message().await.map_err(rpc("RenderService.FetchResult"))? {
+    while let Some(m) = stream
+        .message()
+        .await
+        .map_err(rpc("RenderService.FetchResult"))?
+    {
         match m.part {
             Some(v1::fetch_result_response::Part::Header(h)) => header = Some(h),
             Some(v1::fetch_result_response::Part::Data(d)) => data.extend_from_slice(&d),
             None => {}
         }
     }
-    let header = header.ok_or_else(|| ClientError::Protocol("FetchResult sent no header".into()))?;
+    let header =
+        header.ok_or_else(|| ClientError::Protocol("FetchResult sent no header".into()))?;
     let actual = BlobDigest::of(&data);
     if actual.hex() != header.sha256_hex || actual.size_bytes != header.size_bytes {
         return Err(ClientError::Protocol(format!(

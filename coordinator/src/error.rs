@@ -22,7 +22,9 @@ pub enum CoordinatorError {
         digest: BlobDigest,
     },
     /// Uploaded bytes do not match their declared digest.
-    #[error("uploaded bytes do not match the declared digest: declared {declared}, received {actual}")]
+    #[error(
+        "uploaded bytes do not match the declared digest: declared {declared}, received {actual}"
+    )]
     WrongDigest {
         /// What the client said.
         declared: BlobDigest,
@@ -60,10 +62,13 @@ impl From<CoordinatorError> for tonic::Status {
         use CoordinatorError as E;
         let message = e.to_string();
         match e {
-            E::BadDigest { .. } | E::WrongDigest { .. } | E::InvalidArgument(_) | E::InvalidScene(_) => {
-                tonic::Status::invalid_argument(message)
+            E::BadDigest { .. }
+            | E::WrongDigest { .. }
+            | E::InvalidArgument(_)
+            | E::InvalidScene(_) => tonic::Status::invalid_argument(message),
+            E::MissingBlob { .. } | E::NotReady(_) | E::Protocol(_) => {
+                tonic::Status::failed_precondition(message)
             }
-            E::MissingBlob { .. } | E::NotReady(_) | E::Protocol(_) => tonic::Status::failed_precondition(message),
             E::CorruptBlob(_) => tonic::Status::data_loss(message),
             E::TooLarge(_) => tonic::Status::resource_exhausted(message),
             E::UnknownJob(_) => tonic::Status::not_found(message),

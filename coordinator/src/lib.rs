@@ -5,9 +5,9 @@
 //! ([`service`]) and the clients of those services used by `sylva submit`, `sylva status` and the
 //! embedded `sylva render` ([`client`]).
 
-pub mod scheduler;
 pub mod blob_store;
 pub mod error;
+pub mod scheduler;
 pub mod service;
 pub mod state;
 

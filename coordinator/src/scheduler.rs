@@ -206,11 +206,18 @@ impl Scheduler {
         let n = deps.len();
         let mut tasks: Vec<TaskSched> = deps
             .iter()
-            .map(|d| TaskSched { state: TaskState::Waiting(d.len()), failed_on: BTreeSet::new(), dependents: Vec::new() })
+            .map(|d| TaskSched {
+                state: TaskState::Waiting(d.len()),
+                failed_on: BTreeSet::new(),
+                dependents: Vec::new(),
+            })
             .collect();
         for (i, d) in deps.iter().enumerate() {
             for &dep in d {
-                debug_assert!(dep < n && dep != i, "dependency {dep} of task {i} is out of range");
+                debug_assert!(
+                    dep < n && dep != i,
+                    "dependency {dep} of task {i} is out of range"
+                );
                 tasks[dep].dependents.push(i);
             }
         }
@@ -221,7 +228,11 @@ impl Scheduler {
                 ready.push_back(i);
             }
         }
-        let phase = if n == 0 { JobPhase::AllTasksDone } else { JobPhase::Running };
+        let phase = if n == 0 {
+            JobPhase::AllTasksDone
+        } else {
+            JobPhase::Running
+        };
         self.jobs.insert(
             id,
             JobSched {
@@ -260,14 +271,24 @@ impl Scheduler {
 
     /// Whether `worker` is blocklisted for `job`.
     pub fn is_blocklisted(&self, job: JobId, worker: WorkerId) -> bool {
-        self.jobs.get(&job).is_some_and(|j| j.blocklist.contains(&worker))
+        self.jobs
+            .get(&job)
+            .is_some_and(|j| j.blocklist.contains(&worker))
     }
 
     /// Registers a new worker stream with no credits.
     pub fn add_worker(&mut self, now: Instant) -> WorkerId {
         let id = self.next_worker;
         self.next_worker += 1;
-        self.workers.insert(id, WorkerSched { credits: 0, leases: BTreeSet::new(), last_seen: now, draining: false });
+        self.workers.insert(
+            id,
+            WorkerSched {
+                credits: 0,
+                leases: BTreeSet::new(),
+                last_seen: now,
+                draining: false,
+            },
+        );
         id
     }
 
@@ -306,7 +327,9 @@ impl Scheduler {
 
     /// Removes a worker whose stream ended; its leased tasks go back to the front of their queues.
     pub fn remove_worker(&mut self, worker: WorkerId) -> Vec<AttemptRef> {
-        let Some(w) = self.workers.remove(&worker) else { return Vec::new() };
+        let Some(w) = self.workers.remove(&worker) else {
+            return Vec::new();
+        };
         let mut requeued = Vec::new();
         // Newest lease first, so that after `push_front` the oldest is first in line again.
         for attempt in w.leases.into_iter().rev() {
@@ -316,7 +339,10 @@ impl Scheduler {
                     if t.state == TaskState::Leased(attempt) {
                         t.state = TaskState::Ready;
                         job.ready.push_front(lease.task);
-                        requeued.push(AttemptRef { job: lease.job, task: lease.task });
+                        requeued.push(AttemptRef {
+                            job: lease.job,
+                            task: lease.task,
+                        });
                     }
                 }
             }
@@ -334,34 +360,67 @@ impl Scheduler {
             .filter(|(_, w)| now.saturating_duration_since(w.last_seen) > timeout)
             .map(|(&id, _)| id)
             .collect();
-        lost.into_iter().map(|worker| LostWorker { worker, requeued: self.remove_worker(worker) }).collect()
+        lost.into_iter()
+            .map(|worker| LostWorker {
+                worker,
+                requeued: self.remove_worker(worker),
+            })
+            .collect()
     }
 
     /// Hands ready tasks to workers with credits, oldest job first, spreading them over workers in
     /// turn. Each dispatch consumes one credit and creates a lease.
     pub fn dispatch(&mut self, _now: Instant) -> Vec<Dispatch> {
         let mut out = Vec::new();
-        if !self.jobs.values().any(|j| j.phase == JobPhase::Running && !j.ready.is_empty()) {
+        if !self
+            .jobs
+            .values()
+            .any(|j| j.phase == JobPhase::Running && !j.ready.is_empty())
+        {
             return out;
         }
         loop {
             let mut progressed = false;
-            let hungry: Vec<WorkerId> =
-                self.workers.iter().filter(|(_, w)| w.credits > 0 && !w.draining).map(|(&id, _)| id).collect();
+            let hungry: Vec<WorkerId> = self
+                .workers
+                .iter()
+                .filter(|(_, w)| w.credits > 0 && !w.draining)
+                .map(|(&id, _)| id)
+                .collect();
             if hungry.is_empty() {
                 break;
             }
             for worker in hungry {
-                let Some((job_id, task)) = self.take_ready_for(worker) else { continue };
+                let Some((job_id, task)) = self.take_ready_for(worker) else {
+                    continue;
+                };
                 let attempt = self.next_attempt;
                 self.next_attempt += 1;
-                let job = self.jobs.get_mut(&job_id).expect("take_ready_for returned a known job");
+                let job = self
+                    .jobs
+                    .get_mut(&job_id)
+                    .expect("take_ready_for returned a known job");
                 job.tasks[task].state = TaskState::Leased(attempt);
-                let w = self.workers.get_mut(&worker).expect("hungry workers are registered");
+                let w = self
+                    .workers
+                    .get_mut(&worker)
+                    .expect("hungry workers are registered");
                 w.credits -= 1;
                 w.leases.insert(attempt);
-                self.leases.insert(attempt, Lease { worker, job: job_id, task });
-                out.push(Dispatch { worker, attempt, job: job_id, task });
+                self.leases.insert(
+                    attempt,
+                    Lease {
+                        worker,
+                        job: job_id,
+                        task,
+                    },
+                );
+                out.push(Dispatch {
+                    worker,
+                    attempt,
+                    job: job_id,
+                    task,
+                });
                 progressed = true;
             }
             if !progressed {
@@ -377,7 +436,10 @@ impl Scheduler {
             if job.phase != JobPhase::Running || job.blocklist.contains(&worker) {
                 continue;
             }
-            let pos = job.ready.iter().position(|&t| !job.tasks[t].failed_on.contains(&worker));
+            let pos = job
+                .ready
+                .iter()
+                .position(|&t| !job.tasks[t].failed_on.contains(&worker));
             if let Some(pos) = pos {
                 let task = job.ready.remove(pos).expect("position is in range");
                 return Some((job_id, task));
@@ -404,9 +466,16 @@ impl Scheduler {
     }
 
     /// Whether `attempt` is leased to `worker` right now (checked before accepting result bytes).
-    pub fn check_lease(&self, worker: WorkerId, attempt: AttemptId) -> Result<AttemptRef, AttemptError> {
+    pub fn check_lease(
+        &self,
+        worker: WorkerId,
+        attempt: AttemptId,
+    ) -> Result<AttemptRef, AttemptError> {
         match self.leases.get(&attempt) {
-            Some(lease) if lease.worker == worker => Ok(AttemptRef { job: lease.job, task: lease.task }),
+            Some(lease) if lease.worker == worker => Ok(AttemptRef {
+                job: lease.job,
+                task: lease.task,
+            }),
             Some(_) => Err(AttemptError::NotLeasedToWorker { attempt, worker }),
             None if attempt > 0 && attempt < self.next_attempt => Err(AttemptError::Stale(attempt)),
             None => Err(AttemptError::NotLeasedToWorker { attempt, worker }),
@@ -415,10 +484,18 @@ impl Scheduler {
 
     /// Records a finished attempt. Dependents whose last dependency this was become ready, and the
     /// job becomes [`JobPhase::AllTasksDone`] with its last task.
-    pub fn complete(&mut self, worker: WorkerId, attempt: AttemptId, now: Instant) -> Result<AttemptRef, AttemptError> {
+    pub fn complete(
+        &mut self,
+        worker: WorkerId,
+        attempt: AttemptId,
+        now: Instant,
+    ) -> Result<AttemptRef, AttemptError> {
         let lease = self.take_lease(worker, attempt)?;
         self.heartbeat(worker, now);
-        let job = self.jobs.get_mut(&lease.job).expect("a lease's job exists while the lease does");
+        let job = self
+            .jobs
+            .get_mut(&lease.job)
+            .expect("a lease's job exists while the lease does");
         job.tasks[lease.task].state = TaskState::Done;
         job.done += 1;
         let dependents = std::mem::take(&mut job.tasks[lease.task].dependents);
@@ -434,7 +511,10 @@ impl Scheduler {
         if job.done == job.tasks.len() {
             job.phase = JobPhase::AllTasksDone;
         }
-        Ok(AttemptRef { job: lease.job, task: lease.task })
+        Ok(AttemptRef {
+            job: lease.job,
+            task: lease.task,
+        })
     }
 
     /// Records a failed attempt: the task goes back to the queue (never again to this worker), or
@@ -448,21 +528,36 @@ impl Scheduler {
     ) -> Result<FailureOutcome, AttemptError> {
         let lease = self.take_lease(worker, attempt)?;
         self.heartbeat(worker, now);
-        let job = self.jobs.get_mut(&lease.job).expect("a lease's job exists while the lease does");
+        let job = self
+            .jobs
+            .get_mut(&lease.job)
+            .expect("a lease's job exists while the lease does");
         let task = &mut job.tasks[lease.task];
         task.failed_on.insert(worker);
         let failures = job.failures_by_worker.entry(worker).or_insert(0);
         *failures += 1;
-        let worker_blocklisted = *failures >= self.config.blocklist_after_failures && job.blocklist.insert(worker);
-        let attempt_ref = AttemptRef { job: lease.job, task: lease.task };
+        let worker_blocklisted =
+            *failures >= self.config.blocklist_after_failures && job.blocklist.insert(worker);
+        let attempt_ref = AttemptRef {
+            job: lease.job,
+            task: lease.task,
+        };
         if task.failed_on.len() >= self.config.max_task_failures {
             task.state = TaskState::Ready;
             let revoked = self.end_job(lease.job, JobPhase::Failed(error.to_string()));
-            return Ok(FailureOutcome { attempt: attempt_ref, worker_blocklisted, job_failed: Some(revoked) });
+            return Ok(FailureOutcome {
+                attempt: attempt_ref,
+                worker_blocklisted,
+                job_failed: Some(revoked),
+            });
         }
         task.state = TaskState::Ready;
         job.ready.push_front(lease.task);
-        Ok(FailureOutcome { attempt: attempt_ref, worker_blocklisted, job_failed: None })
+        Ok(FailureOutcome {
+            attempt: attempt_ref,
+            worker_blocklisted,
+            job_failed: None,
+        })
     }
 
     /// Cancels a running job; returns the leases revoked, to be cancelled on their workers. A job
@@ -476,7 +571,9 @@ impl Scheduler {
 
     /// Ends a job with `phase`, dropping its queue and revoking its leases.
     fn end_job(&mut self, job_id: JobId, phase: JobPhase) -> Vec<(WorkerId, AttemptId)> {
-        let Some(job) = self.jobs.get_mut(&job_id) else { return Vec::new() };
+        let Some(job) = self.jobs.get_mut(&job_id) else {
+            return Vec::new();
+        };
         job.phase = phase;
         job.ready.clear();
         let revoked: Vec<(WorkerId, AttemptId)> = job
@@ -521,7 +618,10 @@ mod tests {
         assert_eq!(s.in_flight(w), 2);
         assert!(s.dispatch(t0).is_empty());
         s.complete(w, d[0].attempt, t0).unwrap();
-        assert!(s.dispatch(t0).is_empty(), "completing does not grant credit by itself");
+        assert!(
+            s.dispatch(t0).is_empty(),
+            "completing does not grant credit by itself"
+        );
         s.grant_credits(w, 1, t0);
         assert_eq!(s.dispatch(t0).len(), 1);
     }
@@ -562,7 +662,11 @@ mod tests {
         }
         assert_eq!(s.job_phase(job), Some(&JobPhase::AllTasksDone));
         assert_eq!(s.job_counts(job), Some((3, 3)));
-        assert_eq!(s.complete(w, d[0].attempt, t0), Err(AttemptError::Stale(d[0].attempt)), "no double count");
+        assert_eq!(
+            s.complete(w, d[0].attempt, t0),
+            Err(AttemptError::Stale(d[0].attempt)),
+            "no double count"
+        );
         assert_eq!(s.job_counts(job), Some((3, 3)));
     }
 
@@ -602,9 +706,16 @@ mod tests {
         s.grant_credits(b, 3, t0);
         let d2 = s.dispatch(t0);
         let tasks: Vec<_> = d2.iter().map(|d| d.task).collect();
-        assert_eq!(tasks, vec![0, 1, 2], "requeued tasks go first, in their original order");
+        assert_eq!(
+            tasks,
+            vec![0, 1, 2],
+            "requeued tasks go first, in their original order"
+        );
         // The lost worker's late result is stale and changes nothing.
-        assert!(matches!(s.complete(a, d[0].attempt, t0), Err(AttemptError::Stale(_))));
+        assert!(matches!(
+            s.complete(a, d[0].attempt, t0),
+            Err(AttemptError::Stale(_))
+        ));
         for x in d2 {
             s.complete(b, x.attempt, t0).unwrap();
         }
@@ -624,7 +735,13 @@ mod tests {
         assert!(s.expire(t1).is_empty(), "within the timeout nobody is lost");
         let t2 = t0 + Duration::from_secs(11);
         let lost = s.expire(t2);
-        assert_eq!(lost, vec![LostWorker { worker: quiet, requeued: vec![AttemptRef { job: 1, task: 0 }] }]);
+        assert_eq!(
+            lost,
+            vec![LostWorker {
+                worker: quiet,
+                requeued: vec![AttemptRef { job: 1, task: 0 }]
+            }]
+        );
         s.grant_credits(chatty, 2, t2);
         assert_eq!(s.dispatch(t2).len(), 2);
     }
@@ -640,7 +757,10 @@ mod tests {
         let out = s.fail(a, d[0].attempt, "boom", t0).unwrap();
         assert_eq!(out.job_failed, None);
         s.grant_credits(a, 1, t0);
-        assert!(s.dispatch(t0).is_empty(), "a does not get the task it failed");
+        assert!(
+            s.dispatch(t0).is_empty(),
+            "a does not get the task it failed"
+        );
         s.grant_credits(b, 1, t0);
         let d = s.dispatch(t0);
         assert_eq!(d.len(), 1);
@@ -669,7 +789,10 @@ mod tests {
             }
         }
         assert_eq!(s.job_phase(job), Some(&JobPhase::Failed("error 2".into())));
-        assert!(matches!(s.complete(ws[3], held[0].attempt, t0), Err(AttemptError::Stale(_))));
+        assert!(matches!(
+            s.complete(ws[3], held[0].attempt, t0),
+            Err(AttemptError::Stale(_))
+        ));
         s.grant_credits(ws[3], 4, t0);
         assert!(s.dispatch(t0).is_empty(), "a failed job dispatches nothing");
     }
@@ -687,7 +810,10 @@ mod tests {
         }
         assert!(s.is_blocklisted(job1, bad));
         s.grant_credits(bad, 1, t0);
-        assert!(s.dispatch(t0).is_empty(), "blocklisted: job 1 has tasks but bad gets none");
+        assert!(
+            s.dispatch(t0).is_empty(),
+            "blocklisted: job 1 has tasks but bad gets none"
+        );
         let job2 = s.add_job(independent(1));
         let d = s.dispatch(t0);
         assert_eq!(d.len(), 1);
@@ -713,7 +839,10 @@ mod tests {
         assert_eq!(revoked.len(), 2);
         assert_eq!(s.in_flight(w), 0);
         assert_eq!(s.job_phase(job), Some(&JobPhase::Cancelled));
-        assert!(matches!(s.complete(w, d[0].attempt, t0), Err(AttemptError::Stale(_))));
+        assert!(matches!(
+            s.complete(w, d[0].attempt, t0),
+            Err(AttemptError::Stale(_))
+        ));
         s.grant_credits(w, 2, t0);
         assert!(s.dispatch(t0).is_empty());
         assert!(s.cancel_job(job).is_empty(), "cancelling twice is a no-op");
@@ -730,10 +859,22 @@ mod tests {
         let d = s.dispatch(t0);
         assert_eq!(
             s.complete(b, d[0].attempt, t0),
-            Err(AttemptError::NotLeasedToWorker { attempt: d[0].attempt, worker: b })
+            Err(AttemptError::NotLeasedToWorker {
+                attempt: d[0].attempt,
+                worker: b
+            })
         );
-        assert_eq!(s.complete(a, 999, t0), Err(AttemptError::NotLeasedToWorker { attempt: 999, worker: a }));
-        assert!(s.complete(a, d[0].attempt, t0).is_ok(), "the rightful holder is unaffected");
+        assert_eq!(
+            s.complete(a, 999, t0),
+            Err(AttemptError::NotLeasedToWorker {
+                attempt: 999,
+                worker: a
+            })
+        );
+        assert!(
+            s.complete(a, d[0].attempt, t0).is_ok(),
+            "the rightful holder is unaffected"
+        );
     }
 
     #[test]

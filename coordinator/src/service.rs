@@ -20,7 +20,9 @@ use tonic::{Request, Response, Status, Streaming};
 
 use crate::error::CoordinatorError;
 use crate::scheduler::{AttemptError, WorkerId};
-use crate::state::{parse_job_id, worker_id_string, CoordinatorConfig, JobState, Shared, WorkerConn};
+use crate::state::{
+    parse_job_id, worker_id_string, CoordinatorConfig, JobState, Shared, WorkerConn,
+};
 
 type BoxStream<T> = Pin<Box<dyn Stream<Item = Result<T, Status>> + Send + 'static>>;
 
@@ -33,7 +35,9 @@ pub struct Coordinator {
 impl Coordinator {
     /// A coordinator with no jobs and no workers.
     pub fn new(config: CoordinatorConfig) -> Self {
-        Self { shared: Shared::new(config) }
+        Self {
+            shared: Shared::new(config),
+        }
     }
 
     /// Serves the three services on `listener` until `shutdown` resolves, then closes every worker
@@ -56,9 +60,17 @@ impl Coordinator {
                 }
             })
         };
-        let render = RenderApi { shared: Arc::clone(&shared), stop: stop_rx.clone() };
-        let workers = WorkerApi { shared: Arc::clone(&shared), stop: stop_rx.clone() };
-        let blobs = BlobApi { shared: Arc::clone(&shared) };
+        let render = RenderApi {
+            shared: Arc::clone(&shared),
+            stop: stop_rx.clone(),
+        };
+        let workers = WorkerApi {
+            shared: Arc::clone(&shared),
+            stop: stop_rx.clone(),
+        };
+        let blobs = BlobApi {
+            shared: Arc::clone(&shared),
+        };
         let closing = {
             let shared = Arc::clone(&shared);
             async move {
@@ -101,7 +113,10 @@ struct RenderApi {
 
 #[tonic::async_trait]
 impl render_service_server::RenderService for RenderApi {
-    async fn submit_job(&self, req: Request<v1::SubmitJobRequest>) -> Result<Response<v1::SubmitJobResponse>, Status> {
+    async fn submit_job(
+        &self,
+        req: Request<v1::SubmitJobRequest>,
+    ) -> Result<Response<v1::SubmitJobResponse>, Status> {
         let shared = Arc::clone(&self.shared);
         let req = req.into_inner();
         // Parsing and validating a large scene is CPU work; keep it off the reactor.
@@ -111,46 +126,79 @@ impl render_service_server::RenderService for RenderApi {
         Ok(Response::new(resp))
     }
 
-    async fn get_job(&self, req: Request<v1::GetJobRequest>) -> Result<Response<v1::JobStatus>, Status> {
+    async fn get_job(
+        &self,
+        req: Request<v1::GetJobRequest>,
+    ) -> Result<Response<v1::JobStatus>, Status> {
         let id = parse_job_id(&req.get_ref().job_id)?;
         let inner = self.shared.lock();
-        let job = inner.jobs.get(&id).ok_or_else(|| CoordinatorError::UnknownJob(req.get_ref().job_id.clone()))?;
+        let job = inner
+            .jobs
+            .get(&id)
+            .ok_or_else(|| CoordinatorError::UnknownJob(req.get_ref().job_id.clone()))?;
         Ok(Response::new(job.status(id)))
     }
 
-    async fn list_jobs(&self, _req: Request<v1::ListJobsRequest>) -> Result<Response<v1::ListJobsResponse>, Status> {
+    async fn list_jobs(
+        &self,
+        _req: Request<v1::ListJobsRequest>,
+    ) -> Result<Response<v1::ListJobsResponse>, Status> {
         let inner = self.shared.lock();
-        let jobs = inner.jobs.iter().rev().map(|(&id, j)| j.status(id)).collect();
-        Ok(Response::new(v1::ListJobsResponse { jobs, workers: inner.worker_statuses() }))
+        let jobs = inner
+            .jobs
+            .iter()
+            .rev()
+            .map(|(&id, j)| j.status(id))
+            .collect();
+        Ok(Response::new(v1::ListJobsResponse {
+            jobs,
+            workers: inner.worker_statuses(),
+        }))
     }
 
-    async fn cancel_job(&self, req: Request<v1::CancelJobRequest>) -> Result<Response<v1::JobStatus>, Status> {
+    async fn cancel_job(
+        &self,
+        req: Request<v1::CancelJobRequest>,
+    ) -> Result<Response<v1::JobStatus>, Status> {
         let id = parse_job_id(&req.get_ref().job_id)?;
         Ok(Response::new(self.shared.cancel(id)?))
     }
 
     type WatchJobStream = BoxStream<v1::JobEvent>;
 
-    async fn watch_job(&self, req: Request<v1::WatchJobRequest>) -> Result<Response<Self::WatchJobStream>, Status> {
+    async fn watch_job(
+        &self,
+        req: Request<v1::WatchJobRequest>,
+    ) -> Result<Response<Self::WatchJobStream>, Status> {
         let req = req.into_inner();
         let id = parse_job_id(&req.job_id)?;
         let (tx, rx) = mpsc::channel::<Result<v1::JobEvent, Status>>(256);
         let (first, events) = {
             let inner = self.shared.lock();
-            let job = inner.jobs.get(&id).ok_or_else(|| CoordinatorError::UnknownJob(req.job_id.clone()))?;
+            let job = inner
+                .jobs
+                .get(&id)
+                .ok_or_else(|| CoordinatorError::UnknownJob(req.job_id.clone()))?;
             let status = job.status(id);
             if job.ended() {
                 (v1::job_event::Event::Finished(status), None)
             } else {
                 // Subscribing under the lock: no event between the snapshot and the subscription
                 // is lost.
-                (v1::job_event::Event::Progress(status), Some(job.events.subscribe()))
+                (
+                    v1::job_event::Event::Progress(status),
+                    Some(job.events.subscribe()),
+                )
             }
         };
         let include_tiles = req.include_tiles;
         let mut stop = self.stop.clone();
         tokio::spawn(async move {
-            if tx.send(Ok(v1::JobEvent { event: Some(first) })).await.is_err() {
+            if tx
+                .send(Ok(v1::JobEvent { event: Some(first) }))
+                .await
+                .is_err()
+            {
                 return;
             }
             let Some(mut events) = events else { return };
@@ -192,16 +240,33 @@ impl render_service_server::RenderService for RenderApi {
         let id = parse_job_id(&req.job_id)?;
         let (name, data) = {
             let inner = self.shared.lock();
-            let job = inner.jobs.get(&id).ok_or_else(|| CoordinatorError::UnknownJob(req.job_id.clone()))?;
+            let job = inner
+                .jobs
+                .get(&id)
+                .ok_or_else(|| CoordinatorError::UnknownJob(req.job_id.clone()))?;
             let outputs = match (&job.state, &job.outputs) {
                 (JobState::Succeeded, Some(o)) => o.clone(),
                 (JobState::Failed(e), _) => {
-                    return Err(CoordinatorError::NotReady(format!("job {} failed: {e}", req.job_id)).into())
+                    return Err(CoordinatorError::NotReady(format!(
+                        "job {} failed: {e}",
+                        req.job_id
+                    ))
+                    .into())
                 }
                 (JobState::Cancelled, _) => {
-                    return Err(CoordinatorError::NotReady(format!("job {} was cancelled", req.job_id)).into())
+                    return Err(CoordinatorError::NotReady(format!(
+                        "job {} was cancelled",
+                        req.job_id
+                    ))
+                    .into())
                 }
-                _ => return Err(CoordinatorError::NotReady(format!("job {} is still running", req.job_id)).into()),
+                _ => {
+                    return Err(CoordinatorError::NotReady(format!(
+                        "job {} is still running",
+                        req.job_id
+                    ))
+                    .into())
+                }
             };
             match req.format.as_str() {
                 "exr" => ("image.exr", outputs.exr),
@@ -222,9 +287,11 @@ impl render_service_server::RenderService for RenderApi {
                 sha256_hex: digest.hex(),
             })),
         })];
-        messages.extend(
-            chunks(&data).map(|c| Ok(v1::FetchResultResponse { part: Some(v1::fetch_result_response::Part::Data(c.to_vec())) })),
-        );
+        messages.extend(chunks(&data).map(|c| {
+            Ok(v1::FetchResultResponse {
+                part: Some(v1::fetch_result_response::Part::Data(c.to_vec())),
+            })
+        }));
         Ok(Response::new(Box::pin(tokio_stream::iter(messages))))
     }
 }
@@ -242,13 +309,19 @@ impl blob_service_server::BlobService for BlobApi {
     ) -> Result<Response<v1::FindMissingResponse>, Status> {
         let req = req.into_inner();
         if req.digests.len() > 10_000 {
-            return Err(CoordinatorError::TooLarge(format!("{} digests in one request; at most 10000", req.digests.len()))
-                .into());
+            return Err(CoordinatorError::TooLarge(format!(
+                "{} digests in one request; at most 10000",
+                req.digests.len()
+            ))
+            .into());
         }
         let mut missing = Vec::new();
         for (i, d) in req.digests.iter().enumerate() {
-            let digest = BlobDigest::from_proto(d)
-                .map_err(|source| CoordinatorError::BadDigest { context: format!("digests[{i}]"), source })?;
+            let digest =
+                BlobDigest::from_proto(d).map_err(|source| CoordinatorError::BadDigest {
+                    context: format!("digests[{i}]"),
+                    source,
+                })?;
             if !self.shared.blobs.contains(&digest) {
                 missing.push(d.clone());
             }
@@ -256,16 +329,24 @@ impl blob_service_server::BlobService for BlobApi {
         Ok(Response::new(v1::FindMissingResponse { missing }))
     }
 
-    async fn write(&self, req: Request<Streaming<v1::WriteRequest>>) -> Result<Response<v1::WriteResponse>, Status> {
+    async fn write(
+        &self,
+        req: Request<Streaming<v1::WriteRequest>>,
+    ) -> Result<Response<v1::WriteResponse>, Status> {
         let mut stream = req.into_inner();
-        let first = stream
-            .message()
-            .await?
-            .ok_or_else(|| CoordinatorError::InvalidArgument("an empty Write stream names no blob".into()))?;
-        let declared = BlobDigest::from_proto_opt(first.digest.as_ref())
-            .map_err(|source| CoordinatorError::BadDigest { context: "the first WriteRequest's digest".into(), source })?;
+        let first = stream.message().await?.ok_or_else(|| {
+            CoordinatorError::InvalidArgument("an empty Write stream names no blob".into())
+        })?;
+        let declared = BlobDigest::from_proto_opt(first.digest.as_ref()).map_err(|source| {
+            CoordinatorError::BadDigest {
+                context: "the first WriteRequest's digest".into(),
+                source,
+            }
+        })?;
         self.shared.blobs.check_size(declared.size_bytes)?;
-        let capacity = usize::try_from(declared.size_bytes).unwrap_or(usize::MAX).min(64 << 20);
+        let capacity = usize::try_from(declared.size_bytes)
+            .unwrap_or(usize::MAX)
+            .min(64 << 20);
         let mut data = Vec::with_capacity(capacity);
         let mut next = Some(first);
         while let Some(msg) = next {
@@ -288,16 +369,29 @@ impl blob_service_server::BlobService for BlobApi {
         }
         let committed_size_bytes = data.len() as u64;
         self.shared.blobs.put(declared, data)?;
-        Ok(Response::new(v1::WriteResponse { digest: Some(declared.to_proto()), committed_size_bytes }))
+        Ok(Response::new(v1::WriteResponse {
+            digest: Some(declared.to_proto()),
+            committed_size_bytes,
+        }))
     }
 
     type ReadStream = BoxStream<v1::ReadResponse>;
 
-    async fn read(&self, req: Request<v1::ReadRequest>) -> Result<Response<Self::ReadStream>, Status> {
-        let digest = BlobDigest::from_proto_opt(req.get_ref().digest.as_ref())
-            .map_err(|source| CoordinatorError::BadDigest { context: "digest".into(), source })?;
+    async fn read(
+        &self,
+        req: Request<v1::ReadRequest>,
+    ) -> Result<Response<Self::ReadStream>, Status> {
+        let digest =
+            BlobDigest::from_proto_opt(req.get_ref().digest.as_ref()).map_err(|source| {
+                CoordinatorError::BadDigest {
+                    context: "digest".into(),
+                    source,
+                }
+            })?;
         let data = self.shared.blobs.get(&digest)?;
-        let messages: Vec<_> = chunks(&data).map(|c| Ok(v1::ReadResponse { data: c.to_vec() })).collect();
+        let messages: Vec<_> = chunks(&data)
+            .map(|c| Ok(v1::ReadResponse { data: c.to_vec() }))
+            .collect();
         Ok(Response::new(Box::pin(tokio_stream::iter(messages))))
     }
 }
@@ -313,12 +407,20 @@ struct WorkerApi {
 impl worker_service_server::WorkerService for WorkerApi {
     type ConnectStream = BoxStream<v1::CoordinatorMessage>;
 
-    async fn connect(&self, req: Request<Streaming<v1::WorkerMessage>>) -> Result<Response<Self::ConnectStream>, Status> {
+    async fn connect(
+        &self,
+        req: Request<Streaming<v1::WorkerMessage>>,
+    ) -> Result<Response<Self::ConnectStream>, Status> {
         let mut uplink = req.into_inner();
         let hello = match uplink.message().await? {
-            Some(v1::WorkerMessage { kind: Some(v1::worker_message::Kind::Hello(h)) }) => h,
+            Some(v1::WorkerMessage {
+                kind: Some(v1::worker_message::Kind::Hello(h)),
+            }) => h,
             _ => {
-                return Err(CoordinatorError::Protocol("the first message on a Connect stream must be `hello`".into()).into())
+                return Err(CoordinatorError::Protocol(
+                    "the first message on a Connect stream must be `hello`".into(),
+                )
+                .into())
             }
         };
         if hello.protocol_version != PROTOCOL_VERSION {
@@ -349,14 +451,22 @@ impl worker_service_server::WorkerService for WorkerApi {
         let config = &self.shared.config;
         let welcome = v1::Welcome {
             worker_id: worker_id_string(worker),
-            heartbeat_interval_ms: u32::try_from(config.heartbeat_interval.as_millis()).unwrap_or(u32::MAX),
-            lease_timeout_ms: u32::try_from(config.scheduler.lease_timeout.as_millis()).unwrap_or(u32::MAX),
+            heartbeat_interval_ms: u32::try_from(config.heartbeat_interval.as_millis())
+                .unwrap_or(u32::MAX),
+            lease_timeout_ms: u32::try_from(config.scheduler.lease_timeout.as_millis())
+                .unwrap_or(u32::MAX),
         };
-        let _ = tx.send(Ok(v1::CoordinatorMessage { kind: Some(v1::coordinator_message::Kind::Welcome(welcome)) }));
+        let _ = tx.send(Ok(v1::CoordinatorMessage {
+            kind: Some(v1::coordinator_message::Kind::Welcome(welcome)),
+        }));
         let shared = Arc::clone(&self.shared);
         let mut stop = self.stop.clone();
         tokio::spawn(async move {
-            let mut conn = Connection { shared: Arc::clone(&shared), worker, partial: HashMap::new() };
+            let mut conn = Connection {
+                shared: Arc::clone(&shared),
+                worker,
+                partial: HashMap::new(),
+            };
             loop {
                 let msg = tokio::select! {
                     m = uplink.message() => m,
@@ -406,7 +516,9 @@ impl Connection {
         let now = Instant::now();
         match msg.kind {
             None => Err(CoordinatorError::Protocol("an empty WorkerMessage".into())),
-            Some(Kind::Hello(_)) => Err(CoordinatorError::Protocol("a second `hello` on the same stream".into())),
+            Some(Kind::Hello(_)) => Err(CoordinatorError::Protocol(
+                "a second `hello` on the same stream".into(),
+            )),
             Some(Kind::Heartbeat(_)) => {
                 self.shared.lock().sched.heartbeat(self.worker, now);
                 Ok(())
@@ -491,7 +603,8 @@ impl Connection {
                 Err(e) => Err(CoordinatorError::Protocol(e.to_string())),
             },
             Err(e) => {
-                self.shared.fail_task(self.worker, attempt, &format!("malformed tile result: {e}"));
+                self.shared
+                    .fail_task(self.worker, attempt, &format!("malformed tile result: {e}"));
                 Ok(())
             }
         }

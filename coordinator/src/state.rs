@@ -20,7 +20,9 @@ use tokio::sync::{broadcast, mpsc};
 
 use crate::blob_store::BlobStore;
 use crate::error::CoordinatorError;
-use crate::scheduler::{AttemptError, AttemptId, JobId, JobPhase, Scheduler, SchedulerConfig, WorkerId};
+use crate::scheduler::{
+    AttemptError, AttemptId, JobId, JobPhase, Scheduler, SchedulerConfig, WorkerId,
+};
 
 /// How the coordinator runs.
 #[derive(Clone, Debug)]
@@ -69,7 +71,10 @@ pub enum JobState {
 
 impl JobState {
     fn ended(&self) -> bool {
-        matches!(self, JobState::Succeeded | JobState::Failed(_) | JobState::Cancelled)
+        matches!(
+            self,
+            JobState::Succeeded | JobState::Failed(_) | JobState::Cancelled
+        )
     }
 }
 
@@ -160,7 +165,9 @@ pub fn job_id_string(id: JobId) -> String {
 
 /// Parses a wire job id.
 pub fn parse_job_id(s: &str) -> Result<JobId, CoordinatorError> {
-    s.strip_prefix("job-").and_then(|n| n.parse().ok()).ok_or_else(|| CoordinatorError::UnknownJob(s.to_string()))
+    s.strip_prefix("job-")
+        .and_then(|n| n.parse().ok())
+        .ok_or_else(|| CoordinatorError::UnknownJob(s.to_string()))
 }
 
 /// The worker id as the wire spells it.
@@ -189,24 +196,45 @@ impl Shared {
     }
 
     /// Validates and accepts a job.
-    pub fn submit(&self, req: v1::SubmitJobRequest) -> Result<v1::SubmitJobResponse, CoordinatorError> {
-        let scene_digest = BlobDigest::from_proto_opt(req.scene.as_ref())
-            .map_err(|source| CoordinatorError::BadDigest { context: "scene".into(), source })?;
+    pub fn submit(
+        &self,
+        req: v1::SubmitJobRequest,
+    ) -> Result<v1::SubmitJobResponse, CoordinatorError> {
+        let scene_digest = BlobDigest::from_proto_opt(req.scene.as_ref()).map_err(|source| {
+            CoordinatorError::BadDigest {
+                context: "scene".into(),
+                source,
+            }
+        })?;
         let scene_bytes = self.blobs.get(&scene_digest).map_err(|e| match e {
-            CoordinatorError::MissingBlob { digest, .. } => CoordinatorError::MissingBlob { what: "scene".into(), digest },
+            CoordinatorError::MissingBlob { digest, .. } => CoordinatorError::MissingBlob {
+                what: "scene".into(),
+                digest,
+            },
             other => other,
         })?;
         let text = std::str::from_utf8(&scene_bytes)
             .map_err(|e| CoordinatorError::InvalidScene(format!("scene is not UTF-8 text: {e}")))?;
-        let scene = Scene::from_toml_str(text).map_err(|e| CoordinatorError::InvalidScene(e.to_string()))?;
+        let scene = Scene::from_toml_str(text)
+            .map_err(|e| CoordinatorError::InvalidScene(e.to_string()))?;
         let mut assets = Vec::new();
         for a in &req.assets {
-            let digest = BlobDigest::from_proto_opt(a.digest.as_ref())
-                .map_err(|source| CoordinatorError::BadDigest { context: format!("asset {:?}", a.path), source })?;
+            let digest = BlobDigest::from_proto_opt(a.digest.as_ref()).map_err(|source| {
+                CoordinatorError::BadDigest {
+                    context: format!("asset {:?}", a.path),
+                    source,
+                }
+            })?;
             if !self.blobs.contains(&digest) {
-                return Err(CoordinatorError::MissingBlob { what: format!("asset {:?}", a.path), digest });
+                return Err(CoordinatorError::MissingBlob {
+                    what: format!("asset {:?}", a.path),
+                    digest,
+                });
             }
-            assets.push(v1::WorkerAsset { path: a.path.clone(), digest: Some(digest.to_proto()) });
+            assets.push(v1::WorkerAsset {
+                path: a.path.clone(),
+                digest: Some(digest.to_proto()),
+            });
         }
         for s in &scene.species {
             if let Some(mesh) = &s.mesh {
@@ -221,8 +249,9 @@ impl Shared {
         }
         let (width, height) = (scene.camera.width, scene.camera.height);
         let tiles = split_frame(width, height, scene.render.tile_size);
-        let tiles_total = u32::try_from(tiles.len())
-            .map_err(|_| CoordinatorError::TooLarge(format!("{} tiles is too many", tiles.len())))?;
+        let tiles_total = u32::try_from(tiles.len()).map_err(|_| {
+            CoordinatorError::TooLarge(format!("{} tiles is too many", tiles.len()))
+        })?;
         let (events, _) = broadcast::channel(1024);
         let mut inner = self.lock();
         let id = inner.sched.add_job(vec![Vec::new(); tiles.len()]);
@@ -250,7 +279,10 @@ impl Shared {
         inner.forget_old_jobs(self.config.keep_finished_jobs);
         inner.pump(Instant::now());
         tracing::info!(job = id, tiles = tiles_total, "job submitted");
-        Ok(v1::SubmitJobResponse { job_id: job_id_string(id), tiles_total })
+        Ok(v1::SubmitJobResponse {
+            job_id: job_id_string(id),
+            tiles_total,
+        })
     }
 
     /// Accepts a finished tile from `worker`. Returns whether the job's last tile just arrived (the
@@ -264,16 +296,30 @@ impl Shared {
         let now = Instant::now();
         let mut inner = self.lock();
         let at = inner.sched.check_lease(worker, attempt)?;
-        let expected = inner.jobs.get(&at.job).expect("a leased task's job is in the store").tiles[at.task];
+        let expected = inner
+            .jobs
+            .get(&at.job)
+            .expect("a leased task's job is in the store")
+            .tiles[at.task];
         if image.tile != expected {
             drop(inner);
             // A wrong tile is a failed attempt, not a result.
-            self.fail_task(worker, attempt, "the worker returned pixels for a different tile than assigned");
+            self.fail_task(
+                worker,
+                attempt,
+                "the worker returned pixels for a different tile than assigned",
+            );
             return Ok(());
         }
         inner.sched.complete(worker, attempt, now)?;
-        let Inner { sched, jobs, workers } = &mut *inner;
-        let job = jobs.get_mut(&at.job).expect("a leased task's job is in the store");
+        let Inner {
+            sched,
+            jobs,
+            workers,
+        } = &mut *inner;
+        let job = jobs
+            .get_mut(&at.job)
+            .expect("a leased task's job is in the store");
         if let Some(fb) = job.framebuffer.as_mut() {
             if let Err(e) = fb.insert(&image) {
                 // Cannot happen for a tile that matches its assignment and passed the length checks
@@ -288,7 +334,9 @@ impl Shared {
             w.tasks_done += 1;
         }
         if job.events.receiver_count() > 0 {
-            let _ = job.events.send(v1::JobEvent { event: Some(v1::job_event::Event::Tile(preview(job, &image))) });
+            let _ = job.events.send(v1::JobEvent {
+                event: Some(v1::job_event::Event::Tile(preview(job, &image))),
+            });
         }
         let all_done = sched.job_phase(at.job) == Some(&JobPhase::AllTasksDone);
         if all_done {
@@ -296,7 +344,11 @@ impl Shared {
             job.ended_at = Some(now);
         }
         job.maybe_send_progress(at.job, now, all_done);
-        let framebuffer = if all_done { job.framebuffer.take() } else { None };
+        let framebuffer = if all_done {
+            job.framebuffer.take()
+        } else {
+            None
+        };
         inner.pump(now);
         drop(inner);
         if let Some(fb) = framebuffer {
@@ -326,17 +378,24 @@ impl Shared {
                     .map_err(|e| format!("cannot encode the PNG output: {e}"))
             });
         let mut inner = self.lock();
-        let Some(job) = inner.jobs.get_mut(&job_id) else { return };
+        let Some(job) = inner.jobs.get_mut(&job_id) else {
+            return;
+        };
         match encoded {
             Ok((exr, png)) => {
-                job.outputs = Some(Outputs { exr: Arc::new(exr), png: Arc::new(png) });
+                job.outputs = Some(Outputs {
+                    exr: Arc::new(exr),
+                    png: Arc::new(png),
+                });
                 job.state = JobState::Succeeded;
             }
             Err(e) => job.state = JobState::Failed(e),
         }
         let status = job.status(job_id);
         tracing::info!(job = job_id, state = ?job.state, "job ended");
-        let _ = job.events.send(v1::JobEvent { event: Some(v1::job_event::Event::Finished(status)) });
+        let _ = job.events.send(v1::JobEvent {
+            event: Some(v1::job_event::Event::Finished(status)),
+        });
         inner.sched.remove_job(job_id);
     }
 
@@ -356,9 +415,18 @@ impl Shared {
             w.tasks_failed += 1;
         }
         if outcome.worker_blocklisted {
-            tracing::warn!(job = job_id, worker, "worker blocklisted for the job after repeated failures");
+            tracing::warn!(
+                job = job_id,
+                worker,
+                "worker blocklisted for the job after repeated failures"
+            );
         }
-        tracing::warn!(job = job_id, worker, task = outcome.attempt.task, "task failed: {error}");
+        tracing::warn!(
+            job = job_id,
+            worker,
+            task = outcome.attempt.task,
+            "task failed: {error}"
+        );
         if let Some(job) = inner.jobs.get_mut(&job_id) {
             job.failed_attempts += 1;
         }
@@ -377,7 +445,11 @@ impl Shared {
     pub fn cancel(&self, job_id: JobId) -> Result<v1::JobStatus, CoordinatorError> {
         let now = Instant::now();
         let mut inner = self.lock();
-        let state = inner.jobs.get(&job_id).map(|j| j.state.clone()).ok_or_else(|| unknown(job_id))?;
+        let state = inner
+            .jobs
+            .get(&job_id)
+            .map(|j| j.state.clone())
+            .ok_or_else(|| unknown(job_id))?;
         if state == JobState::Running {
             let revoked = inner.sched.cancel_job(job_id);
             inner.end_job(job_id, JobState::Cancelled, &revoked, now);
@@ -385,7 +457,11 @@ impl Shared {
             inner.pump(now);
             tracing::info!(job = job_id, "job cancelled");
         }
-        Ok(inner.jobs.get(&job_id).ok_or_else(|| unknown(job_id))?.status(job_id))
+        Ok(inner
+            .jobs
+            .get(&job_id)
+            .ok_or_else(|| unknown(job_id))?
+            .status(job_id))
     }
 
     /// Drops a worker whose stream ended and requeues its tasks.
@@ -394,7 +470,11 @@ impl Shared {
         inner.workers.remove(&worker);
         let requeued = inner.sched.remove_worker(worker);
         if !requeued.is_empty() {
-            tracing::info!(worker, tasks = requeued.len(), "worker gone; its tasks are back in the queue");
+            tracing::info!(
+                worker,
+                tasks = requeued.len(),
+                "worker gone; its tasks are back in the queue"
+            );
         }
         inner.pump(Instant::now());
     }
@@ -407,9 +487,15 @@ impl Shared {
             return;
         }
         for l in lost {
-            tracing::warn!(worker = l.worker, tasks = l.requeued.len(), "worker missed its heartbeats; lease expired");
+            tracing::warn!(
+                worker = l.worker,
+                tasks = l.requeued.len(),
+                "worker missed its heartbeats; lease expired"
+            );
             if let Some(w) = inner.workers.remove(&l.worker) {
-                let _ = w.tx.send(Err(tonic::Status::unavailable("no heartbeat within the lease timeout")));
+                let _ = w.tx.send(Err(tonic::Status::unavailable(
+                    "no heartbeat within the lease timeout",
+                )));
             }
         }
         inner.pump(now);
@@ -419,7 +505,9 @@ impl Shared {
     pub fn close_all_workers(&self) {
         let mut inner = self.lock();
         for (_, w) in std::mem::take(&mut inner.workers) {
-            let _ = w.tx.send(Err(tonic::Status::unavailable("the coordinator is shutting down")));
+            let _ = w.tx.send(Err(tonic::Status::unavailable(
+                "the coordinator is shutting down",
+            )));
         }
     }
 }
@@ -432,7 +520,9 @@ impl Inner {
     /// One dispatch pass: sends every possible assignment.
     pub fn pump(&mut self, now: Instant) {
         for d in self.sched.dispatch(now) {
-            let Some(job) = self.jobs.get(&d.job) else { continue };
+            let Some(job) = self.jobs.get(&d.job) else {
+                continue;
+            };
             let tile = job.tiles[d.task];
             let msg = v1::CoordinatorMessage {
                 kind: Some(v1::coordinator_message::Kind::Assignment(v1::Assignment {
@@ -440,7 +530,9 @@ impl Inner {
                     job_id: job_id_string(d.job),
                     scene: Some(job.scene_digest.to_proto()),
                     assets: job.assets.clone(),
-                    task: Some(v1::assignment::Task::Tile(v1::TileTask { tile: Some(tile_to_proto(tile)) })),
+                    task: Some(v1::assignment::Task::Tile(v1::TileTask {
+                        tile: Some(tile_to_proto(tile)),
+                    })),
                 })),
             };
             if let Some(w) = self.workers.get(&d.worker) {
@@ -452,7 +544,13 @@ impl Inner {
     }
 
     /// Ends a job with `state`, cancelling `revoked` leases on their workers and telling watchers.
-    fn end_job(&mut self, job_id: JobId, state: JobState, revoked: &[(WorkerId, AttemptId)], now: Instant) {
+    fn end_job(
+        &mut self,
+        job_id: JobId,
+        state: JobState,
+        revoked: &[(WorkerId, AttemptId)],
+        now: Instant,
+    ) {
         let mut by_worker: BTreeMap<WorkerId, Vec<AttemptId>> = BTreeMap::new();
         for &(w, a) in revoked {
             by_worker.entry(w).or_default().push(a);
@@ -460,7 +558,9 @@ impl Inner {
         for (w, task_ids) in by_worker {
             if let Some(conn) = self.workers.get(&w) {
                 let cancel = v1::Cancel { task_ids };
-                let _ = conn.tx.send(Ok(v1::CoordinatorMessage { kind: Some(v1::coordinator_message::Kind::Cancel(cancel)) }));
+                let _ = conn.tx.send(Ok(v1::CoordinatorMessage {
+                    kind: Some(v1::coordinator_message::Kind::Cancel(cancel)),
+                }));
             }
         }
         if let Some(job) = self.jobs.get_mut(&job_id) {
@@ -468,13 +568,20 @@ impl Inner {
             job.ended_at = Some(now);
             job.framebuffer = None;
             let status = job.status(job_id);
-            let _ = job.events.send(v1::JobEvent { event: Some(v1::job_event::Event::Finished(status)) });
+            let _ = job.events.send(v1::JobEvent {
+                event: Some(v1::job_event::Event::Finished(status)),
+            });
         }
     }
 
     /// Forgets the oldest ended jobs beyond `keep`.
     fn forget_old_jobs(&mut self, keep: usize) {
-        let ended: Vec<JobId> = self.jobs.iter().filter(|(_, j)| j.state.ended()).map(|(&id, _)| id).collect();
+        let ended: Vec<JobId> = self
+            .jobs
+            .iter()
+            .filter(|(_, j)| j.state.ended())
+            .map(|(&id, _)| id)
+            .collect();
         if ended.len() > keep {
             for id in &ended[..ended.len() - keep] {
                 self.jobs.remove(id);
@@ -506,7 +613,11 @@ impl JobRecord {
         let end = self.ended_at.unwrap_or_else(Instant::now);
         let elapsed_s = end.duration_since(self.submitted_at).as_secs_f64();
         let tiles_total = u32::try_from(self.tiles.len()).unwrap_or(u32::MAX);
-        let tiles_per_s = if elapsed_s > 0.0 { f64::from(self.tiles_done) / elapsed_s } else { 0.0 };
+        let tiles_per_s = if elapsed_s > 0.0 {
+            f64::from(self.tiles_done) / elapsed_s
+        } else {
+            0.0
+        };
         let remaining = f64::from(tiles_total - self.tiles_done.min(tiles_total));
         let eta_s = if remaining == 0.0 {
             0.0
@@ -534,7 +645,10 @@ impl JobRecord {
                 tasks_per_worker: self
                     .tasks_per_worker
                     .iter()
-                    .map(|(&w, &n)| v1::WorkerTasks { worker_id: worker_id_string(w), tasks_done: n })
+                    .map(|(&w, &n)| v1::WorkerTasks {
+                        worker_id: worker_id_string(w),
+                        tasks_done: n,
+                    })
                     .collect(),
                 rays_cast: self.rays_cast,
                 failed_attempts: self.failed_attempts,
@@ -555,11 +669,15 @@ impl JobRecord {
         if self.events.receiver_count() == 0 {
             return;
         }
-        let due = self.last_progress_at.is_none_or(|t| now.duration_since(t) >= Duration::from_millis(100));
+        let due = self
+            .last_progress_at
+            .is_none_or(|t| now.duration_since(t) >= Duration::from_millis(100));
         if due || force {
             self.last_progress_at = Some(now);
             let status = self.status(id);
-            let _ = self.events.send(v1::JobEvent { event: Some(v1::job_event::Event::Progress(status)) });
+            let _ = self.events.send(v1::JobEvent {
+                event: Some(v1::job_event::Event::Progress(status)),
+            });
         }
     }
 }
@@ -567,7 +685,13 @@ impl JobRecord {
 /// An 8-bit preview of a finished tile, with the job's exposure and tone mapper.
 fn preview(job: &JobRecord, image: &TileImage) -> v1::TilePreview {
     let r = &job.scene.render;
-    let rgb8 =
-        image.combined.iter().flat_map(|&c| sylva_core::tonemap::to_display_srgb8(c, r.exposure_ev, r.tone_mapper)).collect();
-    v1::TilePreview { tile: Some(tile_to_proto(image.tile)), rgb8 }
+    let rgb8 = image
+        .combined
+        .iter()
+        .flat_map(|&c| sylva_core::tonemap::to_display_srgb8(c, r.exposure_ev, r.tone_mapper))
+        .collect();
+    v1::TilePreview {
+        tile: Some(tile_to_proto(image.tile)),
+        rgb8,
+    }
 }

@@ -29,7 +29,12 @@ pub enum PixelsError {
 
 /// A domain tile as the wire spells it.
 pub fn tile_to_proto(t: Tile) -> v1::Tile {
-    v1::Tile { x0: t.x0, y0: t.y0, width: t.width, height: t.height }
+    v1::Tile {
+        x0: t.x0,
+        y0: t.y0,
+        width: t.width,
+        height: t.height,
+    }
 }
 
 /// A wire tile, checked to be non-empty.
@@ -38,7 +43,12 @@ pub fn tile_from_proto(t: Option<&v1::Tile>) -> Result<Tile, PixelsError> {
     if t.width == 0 || t.height == 0 {
         return Err(PixelsError::BadTile);
     }
-    Ok(Tile { x0: t.x0, y0: t.y0, width: t.width, height: t.height })
+    Ok(Tile {
+        x0: t.x0,
+        y0: t.y0,
+        width: t.width,
+        height: t.height,
+    })
 }
 
 fn pack3(v: &[[f32; 3]]) -> Vec<u8> {
@@ -50,7 +60,9 @@ fn pack1(v: &[f32]) -> Vec<u8> {
 }
 
 fn floats(bytes: &[u8]) -> impl Iterator<Item = f32> + '_ {
-    bytes.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+    bytes
+        .chunks_exact(4)
+        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
 }
 
 fn unpack3(aov: &'static str, bytes: &[u8], tile: Tile) -> Result<Vec<[f32; 3]>, PixelsError> {
@@ -64,7 +76,13 @@ fn check(aov: &'static str, bytes: &[u8], tile: Tile, per_pixel: usize) -> Resul
     if bytes.len() == expected {
         Ok(())
     } else {
-        Err(PixelsError::BadLength { aov, got: bytes.len(), expected, width: tile.width, height: tile.height })
+        Err(PixelsError::BadLength {
+            aov,
+            got: bytes.len(),
+            expected,
+            width: tile.width,
+            height: tile.height,
+        })
     }
 }
 
@@ -102,7 +120,12 @@ mod tests {
 
     #[test]
     fn tile_image_round_trips_bit_for_bit() {
-        let tile = Tile { x0: 3, y0: 5, width: 2, height: 3 };
+        let tile = Tile {
+            x0: 3,
+            y0: 5,
+            width: 2,
+            height: 3,
+        };
         let mut image = TileImage::zeroed(tile);
         image.combined[4] = [1.5, -0.0, f32::MIN_POSITIVE];
         image.depth[1] = 7.25;
@@ -112,9 +135,17 @@ mod tests {
 
     #[test]
     fn pixels_of_the_wrong_length_are_rejected() {
-        let tile = Tile { x0: 0, y0: 0, width: 2, height: 2 };
+        let tile = Tile {
+            x0: 0,
+            y0: 0,
+            width: 2,
+            height: 2,
+        };
         let mut p = pixels_to_proto(&TileImage::zeroed(tile));
         p.normal.pop();
-        assert!(matches!(pixels_from_proto(&p), Err(PixelsError::BadLength { aov: "normal", .. })));
+        assert!(matches!(
+            pixels_from_proto(&p),
+            Err(PixelsError::BadLength { aov: "normal", .. })
+        ));
     }
 }

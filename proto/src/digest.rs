@@ -28,7 +28,10 @@ pub enum DigestError {
 impl BlobDigest {
     /// The digest of `data`.
     pub fn of(data: &[u8]) -> Self {
-        Self { sha256: Sha256::digest(data).into(), size_bytes: data.len() as u64 }
+        Self {
+            sha256: Sha256::digest(data).into(),
+            size_bytes: data.len() as u64,
+        }
     }
 
     /// Lowercase hexadecimal sha256.
@@ -38,9 +41,15 @@ impl BlobDigest {
 
     /// Parses a wire digest.
     pub fn from_proto(d: &v1::Digest) -> Result<Self, DigestError> {
-        let bytes = hex::decode(&d.sha256_hex).map_err(|_| DigestError::BadHex(d.sha256_hex.clone()))?;
-        let sha256: [u8; 32] = bytes.try_into().map_err(|_| DigestError::BadHex(d.sha256_hex.clone()))?;
-        Ok(Self { sha256, size_bytes: d.size_bytes })
+        let bytes =
+            hex::decode(&d.sha256_hex).map_err(|_| DigestError::BadHex(d.sha256_hex.clone()))?;
+        let sha256: [u8; 32] = bytes
+            .try_into()
+            .map_err(|_| DigestError::BadHex(d.sha256_hex.clone()))?;
+        Ok(Self {
+            sha256,
+            size_bytes: d.size_bytes,
+        })
     }
 
     /// Parses an optional wire digest, as prost represents message fields.
@@ -50,7 +59,10 @@ impl BlobDigest {
 
     /// The wire form.
     pub fn to_proto(&self) -> v1::Digest {
-        v1::Digest { sha256_hex: self.hex(), size_bytes: self.size_bytes }
+        v1::Digest {
+            sha256_hex: self.hex(),
+            size_bytes: self.size_bytes,
+        }
     }
 }
 
@@ -87,8 +99,14 @@ mod tests {
 
     #[test]
     fn malformed_hex_is_rejected() {
-        let bad = v1::Digest { sha256_hex: "abc".into(), size_bytes: 1 };
-        assert!(matches!(BlobDigest::from_proto(&bad), Err(DigestError::BadHex(_))));
+        let bad = v1::Digest {
+            sha256_hex: "abc".into(),
+            size_bytes: 1,
+        };
+        assert!(matches!(
+            BlobDigest::from_proto(&bad),
+            Err(DigestError::BadHex(_))
+        ));
         assert_eq!(BlobDigest::from_proto_opt(None), Err(DigestError::Missing));
     }
 
@@ -96,7 +114,10 @@ mod tests {
     fn chunks_never_exceed_one_mebibyte() {
         let data = vec![7u8; crate::MAX_CHUNK_BYTES * 2 + 3];
         let sizes: Vec<_> = chunks(&data).map(<[u8]>::len).collect();
-        assert_eq!(sizes, vec![crate::MAX_CHUNK_BYTES, crate::MAX_CHUNK_BYTES, 3]);
+        assert_eq!(
+            sizes,
+            vec![crate::MAX_CHUNK_BYTES, crate::MAX_CHUNK_BYTES, 3]
+        );
         assert_eq!(chunks(&[]).count(), 1);
     }
 }

@@ -20,5 +20,5 @@ pub const MAX_CHUNK_BYTES: usize = 1 << 20;
 /// The largest message the services accept, bytes: a chunk plus generous framing.
 pub const MAX_MESSAGE_BYTES: usize = 4 << 20;
 
-pub mod digest;
 pub mod convert;
+pub mod digest;

@@ -98,9 +98,22 @@ impl Farm {
         let channel = tonic::transport::Endpoint::from_shared(self.url.clone())?.connect_lazy();
         let link = Arc::new(GrpcCoordinator::new(channel));
         let (shutdown, shutdown_rx) = watch::channel(false);
-        let config = WorkerConfig { name: format!("test-worker-{index}"), ..WorkerConfig::default() };
-        let task = tokio::spawn(run_worker(config, link, backend, Arc::clone(&scenes), shutdown_rx));
-        self.workers.push(WorkerHandle { shutdown, task: Some(task), scenes });
+        let config = WorkerConfig {
+            name: format!("test-worker-{index}"),
+            ..WorkerConfig::default()
+        };
+        let task = tokio::spawn(run_worker(
+            config,
+            link,
+            backend,
+            Arc::clone(&scenes),
+            shutdown_rx,
+        ));
+        self.workers.push(WorkerHandle {
+            shutdown,
+            task: Some(task),
+            scenes,
+        });
         Ok(index)
     }
 
@@ -114,9 +127,12 @@ impl Farm {
         let mut c = self.client().await?;
         let blobs = client::read_scene_blobs(path)?;
         client::upload_missing(&mut c, &blobs).await?;
-        let resp = sylva_coordinator::client::RenderApi::submit_job(&mut c, client::submit_request(&blobs, "test"))
-            .await
-            .context("SubmitJob")?;
+        let resp = sylva_coordinator::client::RenderApi::submit_job(
+            &mut c,
+            client::submit_request(&blobs, "test"),
+        )
+        .await
+        .context("SubmitJob")?;
         Ok(resp.job_id)
     }
 
@@ -171,10 +187,18 @@ impl Drop for Farm {
 /// coordinator uses. Returns `(exr bytes, png bytes)`.
 pub fn reference_render(path: &Path) -> anyhow::Result<(Vec<u8>, Vec<u8>)> {
     let scene = Scene::load(path)?;
-    let models = scene.species.iter().map(sylva_core::species::load).collect::<Result<Vec<_>, _>>()?;
+    let models = scene
+        .species
+        .iter()
+        .map(sylva_core::species::load)
+        .collect::<Result<Vec<_>, _>>()?;
     let prepared = PreparedScene::from_models(&scene, models)?;
     let mut fb = Framebuffer::new(scene.camera.width, scene.camera.height);
-    for tile in split_frame(scene.camera.width, scene.camera.height, scene.render.tile_size) {
+    for tile in split_frame(
+        scene.camera.width,
+        scene.camera.height,
+        scene.render.tile_size,
+    ) {
         fb.insert(&render_tile(&prepared, tile))?;
     }
     let exr = fb.encode_exr("ambient")?;
@@ -213,7 +237,13 @@ f 13 14 15 16
 
 /// Writes a small scene (three instances of [`TINY_TREE_OBJ`], `width × height` pixels, tiles of
 /// `tile_size`) and its mesh into `dir`; returns the scene file's path.
-pub fn tiny_tree_scene(dir: &Path, width: u32, height: u32, tile_size: u32, samples: u32) -> anyhow::Result<PathBuf> {
+pub fn tiny_tree_scene(
+    dir: &Path,
+    width: u32,
+    height: u32,
+    tile_size: u32,
+    samples: u32,
+) -> anyhow::Result<PathBuf> {
     std::fs::create_dir_all(dir)?;
     std::fs::write(dir.join("tiny_tree.obj"), TINY_TREE_OBJ)?;
     let scene = format!(

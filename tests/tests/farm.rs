@@ -28,7 +28,11 @@ impl Backend for SlowBackend {
     fn describe(&self) -> AdapterInfo {
         self.inner.describe()
     }
-    fn render_tiles(&self, scene: &WorkerScene, tiles: &[Tile]) -> Result<Vec<TileImage>, BackendError> {
+    fn render_tiles(
+        &self,
+        scene: &WorkerScene,
+        tiles: &[Tile],
+    ) -> Result<Vec<TileImage>, BackendError> {
         self.started.fetch_add(1, Ordering::SeqCst);
         std::thread::sleep(self.delay);
         self.inner.render_tiles(scene, tiles)
@@ -60,11 +64,20 @@ impl Backend for BrokenBackend {
 }
 
 async fn within<T>(f: impl std::future::Future<Output = T>) -> T {
-    tokio::time::timeout(TIMEOUT, f).await.expect("test step timed out")
+    tokio::time::timeout(TIMEOUT, f)
+        .await
+        .expect("test step timed out")
 }
 
 fn sum_tasks(status: &v1::JobStatus) -> u32 {
-    status.progress.as_ref().unwrap().tasks_per_worker.iter().map(|w| w.tasks_done).sum()
+    status
+        .progress
+        .as_ref()
+        .unwrap()
+        .tasks_per_worker
+        .iter()
+        .map(|w| w.tasks_done)
+        .sum()
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
@@ -80,9 +93,19 @@ async fn one_two_and_four_workers_render_the_direct_image_byte_for_byte() {
         let (status, exr, png) = within(farm.render(&scene)).await.unwrap();
         let p = status.progress.as_ref().unwrap();
         assert_eq!((p.tiles_done, p.tiles_total), (24, 24), "{n} workers");
-        assert_eq!(sum_tasks(&status), 24, "{n} workers: every tile counted once");
-        assert!(exr == ref_exr, "{n} workers: EXR differs from the direct render");
-        assert!(png == ref_png, "{n} workers: PNG differs from the direct render");
+        assert_eq!(
+            sum_tasks(&status),
+            24,
+            "{n} workers: every tile counted once"
+        );
+        assert!(
+            exr == ref_exr,
+            "{n} workers: EXR differs from the direct render"
+        );
+        assert!(
+            png == ref_png,
+            "{n} workers: PNG differs from the direct render"
+        );
         farm.shutdown().await.unwrap();
     }
 }
@@ -107,8 +130,15 @@ async fn worker_killed_mid_job_leaves_the_image_identical_and_no_tile_counted_tw
     .await;
     farm.workers[0].kill();
     let mut c = farm.client().await.unwrap();
-    let status = within(client::watch_until_done(&mut c, &job, false, |_| {})).await.unwrap();
-    assert_eq!(status.state, v1::JobState::Succeeded as i32, "{}", status.error);
+    let status = within(client::watch_until_done(&mut c, &job, false, |_| {}))
+        .await
+        .unwrap();
+    assert_eq!(
+        status.state,
+        v1::JobState::Succeeded as i32,
+        "{}",
+        status.error
+    );
     let p = status.progress.as_ref().unwrap();
     assert_eq!((p.tiles_done, p.tiles_total), (24, 24));
     assert_eq!(sum_tasks(&status), 24, "no tile missing or counted twice");
@@ -122,13 +152,21 @@ async fn worker_whose_tasks_fail_is_blocklisted_and_the_job_completes_on_the_oth
     let scene = tiny_tree_scene(dir.path(), 96, 64, 16, 1).unwrap();
     let (ref_exr, _) = reference_render(&scene).unwrap();
     let mut farm = Farm::start(CoordinatorConfig::default()).await.unwrap();
-    farm.add_worker_with(Arc::new(BrokenBackend { inner: CpuBackend::new(Some(1)).unwrap() })).await.unwrap();
+    farm.add_worker_with(Arc::new(BrokenBackend {
+        inner: CpuBackend::new(Some(1)).unwrap(),
+    }))
+    .await
+    .unwrap();
     let (good, _) = slow(10);
     farm.add_worker_with(good).await.unwrap();
     let (status, exr, _) = within(farm.render(&scene)).await.unwrap();
     let p = status.progress.as_ref().unwrap();
     // Blocklisted at the third failure; one more task may already have been leased to it.
-    assert!((3..=4).contains(&p.failed_attempts), "failed attempts: {}", p.failed_attempts);
+    assert!(
+        (3..=4).contains(&p.failed_attempts),
+        "failed attempts: {}",
+        p.failed_attempts
+    );
     assert_eq!(sum_tasks(&status), 24);
     assert!(exr == ref_exr);
     let mut c = farm.client().await.unwrap();
@@ -144,13 +182,23 @@ async fn task_failing_on_three_workers_fails_the_job_with_its_error() {
     let scene = tiny_tree_scene(dir.path(), 32, 32, 32, 1).unwrap();
     let mut farm = Farm::start(CoordinatorConfig::default()).await.unwrap();
     for _ in 0..3 {
-        farm.add_worker_with(Arc::new(BrokenBackend { inner: CpuBackend::new(Some(1)).unwrap() })).await.unwrap();
+        farm.add_worker_with(Arc::new(BrokenBackend {
+            inner: CpuBackend::new(Some(1)).unwrap(),
+        }))
+        .await
+        .unwrap();
     }
     let job = farm.submit(&scene).await.unwrap();
     let mut c = farm.client().await.unwrap();
-    let status = within(client::watch_until_done(&mut c, &job, false, |_| {})).await.unwrap();
+    let status = within(client::watch_until_done(&mut c, &job, false, |_| {}))
+        .await
+        .unwrap();
     assert_eq!(status.state, v1::JobState::Failed as i32);
-    assert!(status.error.contains("simulated device loss"), "{}", status.error);
+    assert!(
+        status.error.contains("simulated device loss"),
+        "{}",
+        status.error
+    );
     assert!(status.error.contains("3 workers"), "{}", status.error);
     let err = c.fetch_result(&job, "png").await.unwrap_err();
     assert_eq!(err.code(), tonic::Code::FailedPrecondition);
@@ -181,7 +229,10 @@ async fn cancel_stops_the_job_and_frees_the_workers() {
     assert_eq!(next.state, v1::JobState::Succeeded as i32);
     let after = c.get_job(&job).await.unwrap();
     assert_eq!(after.state, v1::JobState::Cancelled as i32);
-    assert!(after.progress.unwrap().tiles_done <= done_at_cancel + 2, "at most the tiles in flight were accepted");
+    assert!(
+        after.progress.unwrap().tiles_done <= done_at_cancel + 2,
+        "at most the tiles in flight were accepted"
+    );
     let w = &c.list_jobs().await.unwrap().workers[0];
     assert_eq!(w.tasks_in_flight, 0);
 }
@@ -215,7 +266,9 @@ async fn watchers_see_every_tile_preview_and_a_final_event() {
     assert!(p.len() == previews.lock().unwrap().len());
     assert!(!p.is_empty() && p.len() <= 12);
     // Watching a finished job yields its final event at once.
-    let again = within(client::watch_until_done(&mut c, &job, false, |_| {})).await.unwrap();
+    let again = within(client::watch_until_done(&mut c, &job, false, |_| {}))
+        .await
+        .unwrap();
     assert_eq!(again.state, v1::JobState::Succeeded as i32);
 }
 
@@ -250,11 +303,22 @@ async fn draining_worker_finishes_its_tasks_then_exits() {
     .await;
     within(farm.workers[0].drain()).await.unwrap();
     let mut c = farm.client().await.unwrap();
-    let status = within(client::watch_until_done(&mut c, &job, false, |_| {})).await.unwrap();
+    let status = within(client::watch_until_done(&mut c, &job, false, |_| {}))
+        .await
+        .unwrap();
     assert_eq!(status.state, v1::JobState::Succeeded as i32);
     assert_eq!(sum_tasks(&status), 24);
-    let drained = status.progress.unwrap().tasks_per_worker.iter().find(|w| w.worker_id == "worker-1").map(|w| w.tasks_done);
-    assert!(drained.unwrap_or(0) >= 1, "the draining worker delivered the tile it was rendering");
+    let drained = status
+        .progress
+        .unwrap()
+        .tasks_per_worker
+        .iter()
+        .find(|w| w.worker_id == "worker-1")
+        .map(|w| w.tasks_done);
+    assert!(
+        drained.unwrap_or(0) >= 1,
+        "the draining worker delivered the tile it was rendering"
+    );
     assert!(client::fetch_output(&mut c, &job, "exr").await.unwrap() == ref_exr);
 }
 
@@ -266,22 +330,41 @@ async fn bad_requests_get_clear_status_codes_and_the_coordinator_keeps_serving()
     let mut farm = Farm::start(CoordinatorConfig::default()).await.unwrap();
     farm.add_cpu_worker(1).await.unwrap();
     let mut c = farm.client().await.unwrap();
-    let channel = tonic::transport::Endpoint::from_shared(farm.url.clone()).unwrap().connect().await.unwrap();
+    let channel = tonic::transport::Endpoint::from_shared(farm.url.clone())
+        .unwrap()
+        .connect()
+        .await
+        .unwrap();
     let mut blobs = BlobServiceClient::new(channel.clone()).max_encoding_message_size(64 << 20);
 
     // Unknown job.
     let e = c.get_job("job-999").await.unwrap_err();
     assert_eq!(e.code(), tonic::Code::NotFound);
     assert!(e.message().contains("job-999"));
-    assert_eq!(c.cancel_job("nonsense").await.unwrap_err().code(), tonic::Code::NotFound);
-    assert_eq!(c.watch_job("job-7", false).await.unwrap_err().code(), tonic::Code::NotFound);
+    assert_eq!(
+        c.cancel_job("nonsense").await.unwrap_err().code(),
+        tonic::Code::NotFound
+    );
+    assert_eq!(
+        c.watch_job("job-7", false).await.unwrap_err().code(),
+        tonic::Code::NotFound
+    );
 
-    async fn submit_text(c: &mut sylva_coordinator::client::GrpcClient, text: &str) -> tonic::Status {
+    async fn submit_text(
+        c: &mut sylva_coordinator::client::GrpcClient,
+        text: &str,
+    ) -> tonic::Status {
         let d = BlobDigest::of(text.as_bytes());
-        sylva_coordinator::client::BlobApi::write(c, d, text.as_bytes().to_vec()).await.unwrap();
-        c.submit_job(v1::SubmitJobRequest { scene: Some(d.to_proto()), assets: vec![], name: String::new() })
+        sylva_coordinator::client::BlobApi::write(c, d, text.as_bytes().to_vec())
             .await
-            .unwrap_err()
+            .unwrap();
+        c.submit_job(v1::SubmitJobRequest {
+            scene: Some(d.to_proto()),
+            assets: vec![],
+            name: String::new(),
+        })
+        .await
+        .unwrap_err()
     }
     // Resolution above the limit.
     let path = tiny_tree_scene(dir.path(), 32, 32, 16, 1).unwrap();
@@ -301,15 +384,26 @@ async fn bad_requests_get_clear_status_codes_and_the_coordinator_keeps_serving()
     // Missing blob.
     let absent = BlobDigest::of(b"never uploaded");
     let e = c
-        .submit_job(v1::SubmitJobRequest { scene: Some(absent.to_proto()), assets: vec![], name: String::new() })
+        .submit_job(v1::SubmitJobRequest {
+            scene: Some(absent.to_proto()),
+            assets: vec![],
+            name: String::new(),
+        })
         .await
         .unwrap_err();
     assert_eq!(e.code(), tonic::Code::FailedPrecondition);
-    assert!(e.message().contains("not in the blob store"), "{}", e.message());
+    assert!(
+        e.message().contains("not in the blob store"),
+        "{}",
+        e.message()
+    );
     // Malformed digest.
     let e = c
         .submit_job(v1::SubmitJobRequest {
-            scene: Some(v1::Digest { sha256_hex: "xyz".into(), size_bytes: 3 }),
+            scene: Some(v1::Digest {
+                sha256_hex: "xyz".into(),
+                size_bytes: 3,
+            }),
             assets: vec![],
             name: String::new(),
         })
@@ -319,7 +413,10 @@ async fn bad_requests_get_clear_status_codes_and_the_coordinator_keeps_serving()
     // Wrong digest on write.
     let claimed = BlobDigest::of(b"abc");
     let e = blobs
-        .write(tokio_stream::iter(vec![v1::WriteRequest { digest: Some(claimed.to_proto()), data: b"abd".to_vec() }]))
+        .write(tokio_stream::iter(vec![v1::WriteRequest {
+            digest: Some(claimed.to_proto()),
+            data: b"abd".to_vec(),
+        }]))
         .await
         .unwrap_err();
     assert_eq!(e.code(), tonic::Code::InvalidArgument);
@@ -327,19 +424,30 @@ async fn bad_requests_get_clear_status_codes_and_the_coordinator_keeps_serving()
     // Oversized message: one 5 MiB chunk, above the 4 MiB message limit.
     let big = vec![0u8; 5 << 20];
     let e = blobs
-        .write(tokio_stream::iter(vec![v1::WriteRequest { digest: Some(BlobDigest::of(&big).to_proto()), data: big }]))
+        .write(tokio_stream::iter(vec![v1::WriteRequest {
+            digest: Some(BlobDigest::of(&big).to_proto()),
+            data: big,
+        }]))
         .await
         .unwrap_err();
     assert!(
-        matches!(e.code(), tonic::Code::ResourceExhausted | tonic::Code::OutOfRange),
+        matches!(
+            e.code(),
+            tonic::Code::ResourceExhausted | tonic::Code::OutOfRange
+        ),
         "oversized message got {:?}: {}",
         e.code(),
         e.message()
     );
     // A worker that speaks before saying hello.
     let mut workers = WorkerServiceClient::new(channel.clone());
-    let heartbeat = v1::WorkerMessage { kind: Some(v1::worker_message::Kind::Heartbeat(v1::Heartbeat {})) };
-    let e = workers.connect(tokio_stream::iter(vec![heartbeat])).await.unwrap_err();
+    let heartbeat = v1::WorkerMessage {
+        kind: Some(v1::worker_message::Kind::Heartbeat(v1::Heartbeat {})),
+    };
+    let e = workers
+        .connect(tokio_stream::iter(vec![heartbeat]))
+        .await
+        .unwrap_err();
     assert_eq!(e.code(), tonic::Code::FailedPrecondition);
     assert!(e.message().contains("hello"), "{}", e.message());
     // A worker that reports a result for a task it was never given.
@@ -352,11 +460,27 @@ async fn bad_requests_get_clear_status_codes_and_the_coordinator_keeps_serving()
     };
     let (tx, rx) = tokio::sync::mpsc::channel(4);
     tx.send(hello).await.unwrap();
-    let mut down = workers.connect(tokio_stream::wrappers::ReceiverStream::new(rx)).await.unwrap().into_inner();
+    let mut down = workers
+        .connect(tokio_stream::wrappers::ReceiverStream::new(rx))
+        .await
+        .unwrap()
+        .into_inner();
     let welcome = down.message().await.unwrap().unwrap();
-    assert!(matches!(welcome.kind, Some(v1::coordinator_message::Kind::Welcome(_))));
-    let bogus = v1::ResultChunk { task_id: 1 << 40, offset_bytes: 0, data: vec![1, 2, 3], total_size_bytes: 3 };
-    tx.send(v1::WorkerMessage { kind: Some(v1::worker_message::Kind::Result(bogus)) }).await.unwrap();
+    assert!(matches!(
+        welcome.kind,
+        Some(v1::coordinator_message::Kind::Welcome(_))
+    ));
+    let bogus = v1::ResultChunk {
+        task_id: 1 << 40,
+        offset_bytes: 0,
+        data: vec![1, 2, 3],
+        total_size_bytes: 3,
+    };
+    tx.send(v1::WorkerMessage {
+        kind: Some(v1::worker_message::Kind::Result(bogus)),
+    })
+    .await
+    .unwrap();
     let e = within(async {
         loop {
             match down.message().await {
@@ -370,7 +494,13 @@ async fn bad_requests_get_clear_status_codes_and_the_coordinator_keeps_serving()
     assert_eq!(e.code(), tonic::Code::FailedPrecondition);
     assert!(e.message().contains("never leased"), "{}", e.message());
     // Unknown output format and a running/unknown job's result.
-    assert_eq!(c.fetch_result("job-424242", "png").await.unwrap_err().code(), tonic::Code::NotFound);
+    assert_eq!(
+        c.fetch_result("job-424242", "png")
+            .await
+            .unwrap_err()
+            .code(),
+        tonic::Code::NotFound
+    );
 
     // After all that, the coordinator still renders.
     let (status, _, png) = within(farm.render(&path)).await.unwrap();
@@ -390,7 +520,11 @@ impl Backend for TimedBackend {
     fn describe(&self) -> AdapterInfo {
         self.inner.describe()
     }
-    fn render_tiles(&self, scene: &WorkerScene, tiles: &[Tile]) -> Result<Vec<TileImage>, BackendError> {
+    fn render_tiles(
+        &self,
+        scene: &WorkerScene,
+        tiles: &[Tile],
+    ) -> Result<Vec<TileImage>, BackendError> {
         let t0 = Instant::now();
         let r = self.inner.render_tiles(scene, tiles);
         self.latencies.lock().unwrap().push(t0.elapsed());
@@ -412,7 +546,10 @@ async fn tile_throughput_is_measured_for_one_two_and_four_workers() {
         let mut farm = Farm::start(CoordinatorConfig::default()).await.unwrap();
         let latencies = Arc::new(Mutex::new(Vec::new()));
         for _ in 0..n {
-            let b = TimedBackend { inner: CpuBackend::new(Some(1)).unwrap(), latencies: Arc::clone(&latencies) };
+            let b = TimedBackend {
+                inner: CpuBackend::new(Some(1)).unwrap(),
+                latencies: Arc::clone(&latencies),
+            };
             farm.add_worker_with(Arc::new(b)).await.unwrap();
         }
         let t0 = Instant::now();
@@ -438,13 +575,20 @@ async fn silent_worker_loses_its_lease_and_its_tiles_go_elsewhere() {
     let dir = tempfile::tempdir().unwrap();
     let scene = tiny_tree_scene(dir.path(), 32, 32, 16, 1).unwrap();
     let config = CoordinatorConfig {
-        scheduler: SchedulerConfig { lease_timeout: Duration::from_millis(400), ..SchedulerConfig::default() },
+        scheduler: SchedulerConfig {
+            lease_timeout: Duration::from_millis(400),
+            ..SchedulerConfig::default()
+        },
         heartbeat_interval: Duration::from_millis(100),
         ..CoordinatorConfig::default()
     };
     let mut farm = Farm::start(config).await.unwrap();
     // A hand-driven worker that takes two tasks and then says nothing more.
-    let channel = tonic::transport::Endpoint::from_shared(farm.url.clone()).unwrap().connect().await.unwrap();
+    let channel = tonic::transport::Endpoint::from_shared(farm.url.clone())
+        .unwrap()
+        .connect()
+        .await
+        .unwrap();
     let mut ws = WorkerServiceClient::new(channel);
     let (tx, rx) = tokio::sync::mpsc::channel(4);
     tx.send(v1::WorkerMessage {
@@ -456,18 +600,30 @@ async fn silent_worker_loses_its_lease_and_its_tiles_go_elsewhere() {
     })
     .await
     .unwrap();
-    tx.send(v1::WorkerMessage { kind: Some(v1::worker_message::Kind::Credit(v1::Credit { tasks: 2 })) }).await.unwrap();
-    let mut down = ws.connect(tokio_stream::wrappers::ReceiverStream::new(rx)).await.unwrap().into_inner();
+    tx.send(v1::WorkerMessage {
+        kind: Some(v1::worker_message::Kind::Credit(v1::Credit { tasks: 2 })),
+    })
+    .await
+    .unwrap();
+    let mut down = ws
+        .connect(tokio_stream::wrappers::ReceiverStream::new(rx))
+        .await
+        .unwrap()
+        .into_inner();
     let job = farm.submit(&scene).await.unwrap();
     let mut assigned = 0;
     while assigned < 2 {
-        if let Some(v1::coordinator_message::Kind::Assignment(_)) = down.message().await.unwrap().unwrap().kind {
+        if let Some(v1::coordinator_message::Kind::Assignment(_)) =
+            down.message().await.unwrap().unwrap().kind
+        {
             assigned += 1;
         }
     }
     farm.add_cpu_worker(1).await.unwrap();
     let mut c = farm.client().await.unwrap();
-    let status = within(client::watch_until_done(&mut c, &job, false, |_| {})).await.unwrap();
+    let status = within(client::watch_until_done(&mut c, &job, false, |_| {}))
+        .await
+        .unwrap();
     assert_eq!(status.state, v1::JobState::Succeeded as i32);
     assert_eq!(sum_tasks(&status), 4);
     let e = within(async {
@@ -480,6 +636,10 @@ async fn silent_worker_loses_its_lease_and_its_tiles_go_elsewhere() {
         }
     })
     .await;
-    assert_eq!(e.map(|e| e.code()), Some(tonic::Code::Unavailable), "the mute worker's stream was ended");
+    assert_eq!(
+        e.map(|e| e.code()),
+        Some(tonic::Code::Unavailable),
+        "the mute worker's stream was ended"
+    );
     drop(tx);
 }

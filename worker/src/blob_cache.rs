@@ -30,9 +30,15 @@ pub struct BlobCache {
 impl BlobCache {
     /// Opens (creating) a cache folder bounded to `max_bytes`.
     pub fn open(dir: &Path, max_bytes: u64) -> Result<Self, CacheError> {
-        std::fs::create_dir_all(dir)
-            .map_err(|e| CacheError { dir: dir.to_path_buf(), message: format!("cannot create the folder: {e}") })?;
-        Ok(Self { dir: dir.to_path_buf(), max_bytes, write_lock: Mutex::new(()) })
+        std::fs::create_dir_all(dir).map_err(|e| CacheError {
+            dir: dir.to_path_buf(),
+            message: format!("cannot create the folder: {e}"),
+        })?;
+        Ok(Self {
+            dir: dir.to_path_buf(),
+            max_bytes,
+            write_lock: Mutex::new(()),
+        })
     }
 
     /// Where a blob's file lives (whether or not it is present).
@@ -59,25 +65,41 @@ impl BlobCache {
     /// Stores a verified blob, then evicts the least recently used others beyond the bound.
     pub fn put(&self, digest: &BlobDigest, data: &[u8]) -> Result<(), CacheError> {
         debug_assert_eq!(BlobDigest::of(data), *digest);
-        let err = |message: String| CacheError { dir: self.dir.clone(), message };
-        let _guard = self.write_lock.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+        let err = |message: String| CacheError {
+            dir: self.dir.clone(),
+            message,
+        };
+        let _guard = self
+            .write_lock
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner);
         let path = self.path_of(digest);
-        let tmp = self.dir.join(format!("{}.tmp-{}", digest.hex(), std::process::id()));
-        std::fs::write(&tmp, data).map_err(|e| err(format!("cannot write {}: {e}", tmp.display())))?;
-        std::fs::rename(&tmp, &path).map_err(|e| err(format!("cannot rename into {}: {e}", path.display())))?;
+        let tmp = self
+            .dir
+            .join(format!("{}.tmp-{}", digest.hex(), std::process::id()));
+        std::fs::write(&tmp, data)
+            .map_err(|e| err(format!("cannot write {}: {e}", tmp.display())))?;
+        std::fs::rename(&tmp, &path)
+            .map_err(|e| err(format!("cannot rename into {}: {e}", path.display())))?;
         self.evict(&path);
         Ok(())
     }
 
     /// Removes the least recently used blobs until the total is within the bound, never `keep`.
     fn evict(&self, keep: &Path) {
-        let Ok(entries) = std::fs::read_dir(&self.dir) else { return };
+        let Ok(entries) = std::fs::read_dir(&self.dir) else {
+            return;
+        };
         let mut files: Vec<(SystemTime, u64, PathBuf)> = entries
             .filter_map(Result::ok)
             .filter(|e| e.path().extension().is_some_and(|x| x == "blob"))
             .filter_map(|e| {
                 let m = e.metadata().ok()?;
-                Some((m.modified().unwrap_or(SystemTime::UNIX_EPOCH), m.len(), e.path()))
+                Some((
+                    m.modified().unwrap_or(SystemTime::UNIX_EPOCH),
+                    m.len(),
+                    e.path(),
+                ))
             })
             .collect();
         let mut total: u64 = files.iter().map(|f| f.1).sum();
@@ -119,12 +141,25 @@ mod tests {
             cache.put(&BlobDigest::of(b), b).unwrap();
             // Distinct modification times even on coarse file systems.
             let t = SystemTime::UNIX_EPOCH + std::time::Duration::from_secs(1_000 + i as u64);
-            std::fs::File::options().append(true).open(cache.path_of(&BlobDigest::of(b))).unwrap().set_modified(t).unwrap();
+            std::fs::File::options()
+                .append(true)
+                .open(cache.path_of(&BlobDigest::of(b)))
+                .unwrap()
+                .set_modified(t)
+                .unwrap();
         }
         let d3 = BlobDigest::of(b"zzzz");
         cache.put(&d3, b"zzzz").unwrap();
-        assert_eq!(cache.get(&BlobDigest::of(&blobs[0])), None, "oldest evicted");
-        assert_eq!(cache.get(&BlobDigest::of(&blobs[1])), None, "second oldest evicted to fit 10 bytes");
+        assert_eq!(
+            cache.get(&BlobDigest::of(&blobs[0])),
+            None,
+            "oldest evicted"
+        );
+        assert_eq!(
+            cache.get(&BlobDigest::of(&blobs[1])),
+            None,
+            "second oldest evicted to fit 10 bytes"
+        );
         assert!(cache.get(&BlobDigest::of(&blobs[2])).is_some());
         assert!(cache.get(&d3).is_some());
     }

@@ -6,7 +6,9 @@ use std::future::Future;
 use std::pin::Pin;
 
 use sylva_proto::digest::BlobDigest;
-use sylva_proto::v1::{self, blob_service_client::BlobServiceClient, worker_service_client::WorkerServiceClient};
+use sylva_proto::v1::{
+    self, blob_service_client::BlobServiceClient, worker_service_client::WorkerServiceClient,
+};
 use sylva_proto::MAX_MESSAGE_BYTES;
 use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
@@ -14,7 +16,8 @@ use tokio_stream::Stream;
 use tonic::transport::Channel;
 
 /// The coordinator's messages as a stream.
-pub type Downlink = Pin<Box<dyn Stream<Item = Result<v1::CoordinatorMessage, tonic::Status>> + Send>>;
+pub type Downlink =
+    Pin<Box<dyn Stream<Item = Result<v1::CoordinatorMessage, tonic::Status>> + Send>>;
 
 /// Why a blob could not be fetched.
 #[derive(Debug, thiserror::Error)]
@@ -68,10 +71,20 @@ impl GrpcCoordinator {
 impl BlobSource for GrpcCoordinator {
     async fn read(&self, digest: BlobDigest) -> Result<Vec<u8>, FetchError> {
         let rpc = |status| FetchError::Rpc { digest, status };
-        let mut client = BlobServiceClient::new(self.channel.clone()).max_decoding_message_size(MAX_MESSAGE_BYTES);
-        let mut stream =
-            client.read(v1::ReadRequest { digest: Some(digest.to_proto()) }).await.map_err(rpc)?.into_inner();
-        let mut data = Vec::with_capacity(usize::try_from(digest.size_bytes).unwrap_or(0).min(64 << 20));
+        let mut client = BlobServiceClient::new(self.channel.clone())
+            .max_decoding_message_size(MAX_MESSAGE_BYTES);
+        let mut stream = client
+            .read(v1::ReadRequest {
+                digest: Some(digest.to_proto()),
+            })
+            .await
+            .map_err(rpc)?
+            .into_inner();
+        let mut data = Vec::with_capacity(
+            usize::try_from(digest.size_bytes)
+                .unwrap_or(0)
+                .min(64 << 20),
+        );
         while let Some(chunk) = stream.message().await.map_err(rpc)? {
             data.extend_from_slice(&chunk.data);
             if data.len() as u64 > digest.size_bytes {
@@ -87,11 +100,17 @@ impl BlobSource for GrpcCoordinator {
 }
 
 impl CoordinatorLink for GrpcCoordinator {
-    async fn connect(&self, uplink: mpsc::Receiver<v1::WorkerMessage>) -> Result<Downlink, tonic::Status> {
+    async fn connect(
+        &self,
+        uplink: mpsc::Receiver<v1::WorkerMessage>,
+    ) -> Result<Downlink, tonic::Status> {
         let mut client = WorkerServiceClient::new(self.channel.clone())
             .max_decoding_message_size(MAX_MESSAGE_BYTES)
             .max_encoding_message_size(MAX_MESSAGE_BYTES);
-        let down = client.connect(ReceiverStream::new(uplink)).await?.into_inner();
+        let down = client
+            .connect(ReceiverStream::new(uplink))
+            .await?
+            .into_inner();
         Ok(Box::pin(down))
     }
 }

@@ -92,7 +92,10 @@ pub async fn run_worker<L: CoordinatorLink + BlobSource>(
             SessionEnd::Failed(e) => {
                 failures += 1;
                 if config.max_connect_attempts.is_some_and(|m| failures >= m) {
-                    return Err(WorkerError::Unreachable { attempts: failures, last: e });
+                    return Err(WorkerError::Unreachable {
+                        attempts: failures,
+                        last: e,
+                    });
                 }
                 tracing::info!("cannot connect to the coordinator ({e}); retrying in {backoff:?}");
             }
@@ -117,10 +120,14 @@ struct Queue {
 
 impl Queue {
     fn lock_tasks(&self) -> std::sync::MutexGuard<'_, VecDeque<v1::Assignment>> {
-        self.tasks.lock().unwrap_or_else(std::sync::PoisonError::into_inner)
+        self.tasks
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner)
     }
     fn lock_cancelled(&self) -> std::sync::MutexGuard<'_, HashSet<u64>> {
-        self.cancelled.lock().unwrap_or_else(std::sync::PoisonError::into_inner)
+        self.cancelled
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner)
     }
     fn is_closing(&self) -> bool {
         self.closing.load(std::sync::atomic::Ordering::SeqCst)
@@ -159,20 +166,38 @@ async fn session<L: CoordinatorLink + BlobSource>(
         Err(status) => return SessionEnd::Failed(status.to_string()),
     };
     let welcome = match tokio_stream::StreamExt::next(&mut down).await {
-        Some(Ok(v1::CoordinatorMessage { kind: Some(coordinator_message::Kind::Welcome(w)) })) => w,
-        Some(Ok(_)) => return SessionEnd::Failed("the coordinator's first message was not a welcome".into()),
+        Some(Ok(v1::CoordinatorMessage {
+            kind: Some(coordinator_message::Kind::Welcome(w)),
+        })) => w,
+        Some(Ok(_)) => {
+            return SessionEnd::Failed("the coordinator's first message was not a welcome".into())
+        }
         Some(Err(status)) => return SessionEnd::Failed(status.to_string()),
-        None => return SessionEnd::Failed("the coordinator closed the stream before its welcome".into()),
+        None => {
+            return SessionEnd::Failed(
+                "the coordinator closed the stream before its welcome".into(),
+            )
+        }
     };
     tracing::info!(worker_id = %welcome.worker_id, "connected to the coordinator");
-    let _ = up.send(msg(worker_message::Kind::Credit(v1::Credit { tasks: config.credits }))).await;
+    let _ = up
+        .send(msg(worker_message::Kind::Credit(v1::Credit {
+            tasks: config.credits,
+        })))
+        .await;
     let queue = Arc::new(Queue {
         tasks: Mutex::new(VecDeque::new()),
         cancelled: Mutex::new(HashSet::new()),
         wake: Notify::new(),
         closing: std::sync::atomic::AtomicBool::new(false),
     });
-    let mut executor = tokio::spawn(execute(Arc::clone(&queue), up.clone(), Arc::clone(link), Arc::clone(backend), Arc::clone(scenes)));
+    let mut executor = tokio::spawn(execute(
+        Arc::clone(&queue),
+        up.clone(),
+        Arc::clone(link),
+        Arc::clone(backend),
+        Arc::clone(scenes),
+    ));
     let beat = Duration::from_millis(u64::from(welcome.heartbeat_interval_ms.max(50)));
     let mut heartbeat = tokio::time::interval(beat);
     let mut draining = *shutdown.borrow();
@@ -218,9 +243,13 @@ async fn session<L: CoordinatorLink + BlobSource>(
 
 async fn begin_drain(queue: &Queue, up: &mpsc::Sender<v1::WorkerMessage>) {
     tracing::info!("draining: finishing the tasks in flight, taking no new ones");
-    queue.closing.store(true, std::sync::atomic::Ordering::SeqCst);
+    queue
+        .closing
+        .store(true, std::sync::atomic::Ordering::SeqCst);
     queue.wake.notify_one();
-    let _ = up.send(msg(worker_message::Kind::Drain(v1::Drain {}))).await;
+    let _ = up
+        .send(msg(worker_message::Kind::Drain(v1::Drain {})))
+        .await;
 }
 
 /// Runs queued assignments one at a time, returning a credit after each.
@@ -249,7 +278,12 @@ async fn execute<L: BlobSource>(
                     Ok(bytes) => send_result(&up, id, &bytes).await,
                     Err(error) => {
                         tracing::warn!(task = id, "task failed: {error}");
-                        up.send(msg(worker_message::Kind::Failed(v1::TaskFailed { task_id: id, error }))).await.is_ok()
+                        up.send(msg(worker_message::Kind::Failed(v1::TaskFailed {
+                            task_id: id,
+                            error,
+                        })))
+                        .await
+                        .is_ok()
                     }
                 };
                 if !sent {
@@ -257,7 +291,12 @@ async fn execute<L: BlobSource>(
                 }
             }
         }
-        if !queue.is_closing() && up.send(msg(worker_message::Kind::Credit(v1::Credit { tasks: 1 }))).await.is_err() {
+        if !queue.is_closing()
+            && up
+                .send(msg(worker_message::Kind::Credit(v1::Credit { tasks: 1 })))
+                .await
+                .is_err()
+        {
             return;
         }
     }
@@ -267,9 +306,18 @@ async fn send_result(up: &mpsc::Sender<v1::WorkerMessage>, task_id: u64, bytes: 
     let total_size_bytes = bytes.len() as u64;
     let mut offset_bytes = 0u64;
     for c in chunks(bytes) {
-        let chunk = v1::ResultChunk { task_id, offset_bytes, data: c.to_vec(), total_size_bytes };
+        let chunk = v1::ResultChunk {
+            task_id,
+            offset_bytes,
+            data: c.to_vec(),
+            total_size_bytes,
+        };
         offset_bytes += c.len() as u64;
-        if up.send(msg(worker_message::Kind::Result(chunk))).await.is_err() {
+        if up
+            .send(msg(worker_message::Kind::Result(chunk)))
+            .await
+            .is_err()
+        {
             return false;
         }
     }
@@ -285,17 +333,27 @@ async fn run_task<L: BlobSource>(
     scenes: &SceneCache,
 ) -> Result<Vec<u8>, String> {
     let tile = match &task.task {
-        Some(v1::assignment::Task::Tile(t)) => {
-            tile_from_proto(t.tile.as_ref()).map_err(|e| format!("assignment {}: {e}", task.task_id))?
+        Some(v1::assignment::Task::Tile(t)) => tile_from_proto(t.tile.as_ref())
+            .map_err(|e| format!("assignment {}: {e}", task.task_id))?,
+        None => {
+            return Err(format!(
+                "assignment {} carries no task this worker knows",
+                task.task_id
+            ))
         }
-        None => return Err(format!("assignment {} carries no task this worker knows", task.task_id)),
     };
-    let scene = scenes.get_or_prepare(link, task.scene.as_ref(), &task.assets).await.map_err(|e| e.to_string())?;
+    let scene = scenes
+        .get_or_prepare(link, task.scene.as_ref(), &task.assets)
+        .await
+        .map_err(|e| e.to_string())?;
     let backend = Arc::clone(backend);
     let images = tokio::task::spawn_blocking(move || backend.render_tiles(&scene, &[tile]))
         .await
         .map_err(|e| format!("render task panicked: {e}"))?
         .map_err(|e| format!("rendering tile {tile:?}: {e}"))?;
-    let image = images.into_iter().next().ok_or_else(|| "the backend returned no image".to_string())?;
+    let image = images
+        .into_iter()
+        .next()
+        .ok_or_else(|| "the backend returned no image".to_string())?;
     Ok(prost::Message::encode_to_vec(&pixels_to_proto(&image)))
 }

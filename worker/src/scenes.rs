@@ -39,11 +39,20 @@ pub struct SceneCache {
 impl SceneCache {
     /// A cache of at most `capacity` prepared scenes over the blob cache `blobs`.
     pub fn new(capacity: usize, blobs: Arc<BlobCache>) -> Self {
-        Self { entries: Mutex::new(VecDeque::new()), capacity: capacity.max(1), preparing: AsyncMutex::new(()), blobs, last_prepare_s: Mutex::new(None) }
+        Self {
+            entries: Mutex::new(VecDeque::new()),
+            capacity: capacity.max(1),
+            preparing: AsyncMutex::new(()),
+            blobs,
+            last_prepare_s: Mutex::new(None),
+        }
     }
 
     fn lookup(&self, digest_hex: &str) -> Option<WorkerScene> {
-        let mut entries = self.entries.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+        let mut entries = self
+            .entries
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner);
         let pos = entries.iter().position(|e| e.digest_hex == digest_hex)?;
         let entry = entries.remove(pos).expect("position is in range");
         entries.push_front(entry.clone());
@@ -57,12 +66,18 @@ impl SceneCache {
 
     /// Seconds the most recent preparation took, if any happened.
     pub fn last_prepare_s(&self) -> Option<f64> {
-        *self.last_prepare_s.lock().unwrap_or_else(std::sync::PoisonError::into_inner)
+        *self
+            .last_prepare_s
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner)
     }
 
     /// Number of prepared scenes held.
     pub fn len(&self) -> usize {
-        self.entries.lock().unwrap_or_else(std::sync::PoisonError::into_inner).len()
+        self.entries
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner)
+            .len()
     }
 
     /// Whether no scene is held.
@@ -77,8 +92,10 @@ impl SceneCache {
         scene: Option<&v1::Digest>,
         assets: &[v1::WorkerAsset],
     ) -> Result<WorkerScene, PrepareFailure> {
-        let digest = BlobDigest::from_proto_opt(scene)
-            .map_err(|e| PrepareFailure { digest: "?".into(), message: format!("assignment's scene digest: {e}") })?;
+        let digest = BlobDigest::from_proto_opt(scene).map_err(|e| PrepareFailure {
+            digest: "?".into(),
+            message: format!("assignment's scene digest: {e}"),
+        })?;
         let hex = digest.hex();
         if let Some(hit) = self.lookup(&hex) {
             return Ok(hit);
@@ -87,18 +104,24 @@ impl SceneCache {
         if let Some(hit) = self.lookup(&hex) {
             return Ok(hit);
         }
-        let fail = |message: String| PrepareFailure { digest: hex.clone(), message };
+        let fail = |message: String| PrepareFailure {
+            digest: hex.clone(),
+            message,
+        };
         let text = self.fetch(source, digest).await.map_err(&fail)?;
         let text = String::from_utf8(text).map_err(|e| fail(format!("scene is not UTF-8: {e}")))?;
-        let mut scene = Scene::from_toml_str(&text).map_err(|e| fail(format!("invalid scene: {e}")))?;
+        let mut scene =
+            Scene::from_toml_str(&text).map_err(|e| fail(format!("invalid scene: {e}")))?;
         // Mesh species point at the cached blob files of their assets.
         for s in &mut scene.species {
             if let Some(mesh) = &mut s.mesh {
                 let written = mesh.to_string_lossy().into_owned();
-                let asset = assets
-                    .iter()
-                    .find(|a| a.path == written)
-                    .ok_or_else(|| fail(format!("species {:?}: mesh {written:?} is not among the assets", s.name)))?;
+                let asset = assets.iter().find(|a| a.path == written).ok_or_else(|| {
+                    fail(format!(
+                        "species {:?}: mesh {written:?} is not among the assets",
+                        s.name
+                    ))
+                })?;
                 let d = BlobDigest::from_proto_opt(asset.digest.as_ref())
                     .map_err(|e| fail(format!("asset {written:?}: {e}")))?;
                 self.fetch(source, d).await.map_err(&fail)?;
@@ -110,10 +133,19 @@ impl SceneCache {
             .await
             .map_err(|e| fail(format!("preparation task failed: {e}")))?
             .map_err(|e| fail(e.to_string()))?;
-        *self.last_prepare_s.lock().unwrap_or_else(std::sync::PoisonError::into_inner) =
+        *self
+            .last_prepare_s
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner) =
             Some(started.elapsed().as_secs_f64());
-        let entry = WorkerScene { digest_hex: hex.clone(), prepared: Arc::new(prepared) };
-        let mut entries = self.entries.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+        let entry = WorkerScene {
+            digest_hex: hex.clone(),
+            prepared: Arc::new(prepared),
+        };
+        let mut entries = self
+            .entries
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner);
         entries.push_front(entry.clone());
         entries.truncate(self.capacity);
         tracing::info!(scene = %hex, "scene prepared");
@@ -121,7 +153,11 @@ impl SceneCache {
     }
 
     /// A blob's bytes from the cache, or from the coordinator into the cache.
-    async fn fetch<S: BlobSource>(&self, source: &S, digest: BlobDigest) -> Result<Vec<u8>, String> {
+    async fn fetch<S: BlobSource>(
+        &self,
+        source: &S,
+        digest: BlobDigest,
+    ) -> Result<Vec<u8>, String> {
         if let Some(data) = self.blobs.get(&digest) {
             return Ok(data);
         }

@@ -16,7 +16,9 @@ use sylva_coordinator::client::{self, GrpcClient, RenderApi};
 use sylva_coordinator::{Coordinator, CoordinatorConfig};
 use sylva_core::tile::{Tile, TileImage};
 use sylva_proto::convert::{pixels_to_proto, tile_from_proto};
-use sylva_proto::v1::{self, coordinator_message, worker_message, worker_service_client::WorkerServiceClient};
+use sylva_proto::v1::{
+    self, coordinator_message, worker_message, worker_service_client::WorkerServiceClient,
+};
 use sylva_worker::backend::cpu::CpuBackend;
 use sylva_worker::blob_cache::BlobCache;
 use sylva_worker::client::GrpcCoordinator;
@@ -78,7 +80,8 @@ async fn simulated_worker(channel: tonic::transport::Channel, index: usize) -> a
         protocol_version: sylva_proto::PROTOCOL_VERSION,
     })))
     .await?;
-    up.send(send(worker_message::Kind::Credit(v1::Credit { tasks: 2 }))).await?;
+    up.send(send(worker_message::Kind::Credit(v1::Credit { tasks: 2 })))
+        .await?;
     let mut down = client.connect(ReceiverStream::new(rx)).await?.into_inner();
     while let Ok(Some(m)) = down.message().await {
         if let Some(coordinator_message::Kind::Assignment(a)) = m.kind {
@@ -93,8 +96,14 @@ async fn simulated_worker(channel: tonic::transport::Channel, index: usize) -> a
                 total_size_bytes: data.len() as u64,
                 data,
             };
-            if up.send(send(worker_message::Kind::Result(chunk))).await.is_err()
-                || up.send(send(worker_message::Kind::Credit(v1::Credit { tasks: 1 }))).await.is_err()
+            if up
+                .send(send(worker_message::Kind::Result(chunk)))
+                .await
+                .is_err()
+                || up
+                    .send(send(worker_message::Kind::Credit(v1::Credit { tasks: 1 })))
+                    .await
+                    .is_err()
             {
                 break;
             }
@@ -107,12 +116,18 @@ async fn dispatch(args: &DispatchBenchArgs) -> anyhow::Result<()> {
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
     let url = format!("http://{}", listener.local_addr()?);
     let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
-    let server = tokio::spawn(Coordinator::new(CoordinatorConfig::default()).serve(listener, async {
-        let _ = stopped.await;
-    }));
-    let channel = tonic::transport::Endpoint::from_shared(url.clone())?.connect().await?;
-    let sims: Vec<_> =
-        (0..args.workers).map(|i| tokio::spawn(simulated_worker(channel.clone(), i))).collect();
+    let server = tokio::spawn(Coordinator::new(CoordinatorConfig::default()).serve(
+        listener,
+        async {
+            let _ = stopped.await;
+        },
+    ));
+    let channel = tonic::transport::Endpoint::from_shared(url.clone())?
+        .connect()
+        .await?;
+    let sims: Vec<_> = (0..args.workers)
+        .map(|i| tokio::spawn(simulated_worker(channel.clone(), i)))
+        .collect();
     let mut c = GrpcClient::connect(&url).await?;
     // Let every simulated worker say hello before the clock starts.
     while c.list_jobs().await?.workers.len() < args.workers {
@@ -126,12 +141,24 @@ async fn dispatch(args: &DispatchBenchArgs) -> anyhow::Result<()> {
     };
     client::upload_missing(&mut c, &blobs).await?;
     let t0 = Instant::now();
-    let job = c.submit_job(client::submit_request(&blobs, "dispatch bench")).await?;
+    let job = c
+        .submit_job(client::submit_request(&blobs, "dispatch bench"))
+        .await?;
     let status = client::watch_until_done(&mut c, &job.job_id, false, |_| {}).await?;
     let wall_s = t0.elapsed().as_secs_f64();
     let p = status.progress.unwrap_or_default();
-    let busiest = p.tasks_per_worker.iter().map(|w| w.tasks_done).max().unwrap_or(0);
-    let idlest = p.tasks_per_worker.iter().map(|w| w.tasks_done).min().unwrap_or(0);
+    let busiest = p
+        .tasks_per_worker
+        .iter()
+        .map(|w| w.tasks_done)
+        .max()
+        .unwrap_or(0);
+    let idlest = p
+        .tasks_per_worker
+        .iter()
+        .map(|w| w.tasks_done)
+        .min()
+        .unwrap_or(0);
     println!(
         "dispatch: {} simulated workers, {} tiles of {}x{} px: last tile in after {:.3} s = {:.0} tiles/s (job with outputs encoded: {:.3} s); tiles per worker {idlest}..{busiest}",
         args.workers,
@@ -155,9 +182,12 @@ async fn timed_farm(scene: &sylva_core::scene::Scene, workers: usize) -> anyhow:
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
     let url = format!("http://{}", listener.local_addr()?);
     let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
-    let server = tokio::spawn(Coordinator::new(CoordinatorConfig::default()).serve(listener, async {
-        let _ = stopped.await;
-    }));
+    let server = tokio::spawn(Coordinator::new(CoordinatorConfig::default()).serve(
+        listener,
+        async {
+            let _ = stopped.await;
+        },
+    ));
     let dir = tempfile::tempdir()?;
     let blobs_cache = Arc::new(BlobCache::open(dir.path(), u64::MAX)?);
     let channel = tonic::transport::Endpoint::from_shared(url.clone())?.connect_lazy();
@@ -167,20 +197,37 @@ async fn timed_farm(scene: &sylva_core::scene::Scene, workers: usize) -> anyhow:
     for i in 0..workers {
         let backend = Arc::new(CpuBackend::new(Some(1))?);
         let scenes = Arc::new(SceneCache::new(1, Arc::clone(&blobs_cache)));
-        let config = WorkerConfig { name: format!("bench/cpu{i}"), ..WorkerConfig::default() };
-        loops.push(tokio::spawn(run_worker(config, Arc::clone(&link), backend, scenes, stop_rx.clone())));
+        let config = WorkerConfig {
+            name: format!("bench/cpu{i}"),
+            ..WorkerConfig::default()
+        };
+        loops.push(tokio::spawn(run_worker(
+            config,
+            Arc::clone(&link),
+            backend,
+            scenes,
+            stop_rx.clone(),
+        )));
     }
     let blobs = client::scene_blobs_from_scene(scene)?;
     let mut c = GrpcClient::connect(&url).await?;
     client::upload_missing(&mut c, &blobs).await?;
     let mut elapsed_s = 0.0;
     for round in 0..2 {
-        let job = c.submit_job(client::submit_request(&blobs, "scaling bench")).await?;
+        let job = c
+            .submit_job(client::submit_request(&blobs, "scaling bench"))
+            .await?;
         let status = client::watch_until_done(&mut c, &job.job_id, false, |_| {}).await?;
-        anyhow::ensure!(status.state == v1::JobState::Succeeded as i32, "job failed: {}", status.error);
+        anyhow::ensure!(
+            status.state == v1::JobState::Succeeded as i32,
+            "job failed: {}",
+            status.error
+        );
         elapsed_s = status.progress.unwrap_or_default().elapsed_s;
         if round == 0 {
-            tracing::info!("{workers} worker(s): warm-up (with scene preparation) took {elapsed_s:.2} s");
+            tracing::info!(
+                "{workers} worker(s): warm-up (with scene preparation) took {elapsed_s:.2} s"
+            );
         }
     }
     let _ = stop_w.send(true);

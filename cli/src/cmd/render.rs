@@ -92,14 +92,23 @@ pub fn run(args: RenderArgs) -> anyhow::Result<()> {
 }
 
 /// A coordinator and `args.workers` CPU workers in this process, one job through gRPC.
-async fn embedded(scene: &Scene, blobs: &client::SceneBlobs, args: &RenderArgs) -> anyhow::Result<()> {
+async fn embedded(
+    scene: &Scene,
+    blobs: &client::SceneBlobs,
+    args: &RenderArgs,
+) -> anyhow::Result<()> {
     let start = Instant::now();
-    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.context("binding a loopback port")?;
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
+        .await
+        .context("binding a loopback port")?;
     let url = format!("http://{}", listener.local_addr()?);
     let (stop_coordinator, stopped) = tokio::sync::oneshot::channel::<()>();
-    let server = tokio::spawn(Coordinator::new(CoordinatorConfig::default()).serve(listener, async {
-        let _ = stopped.await;
-    }));
+    let server = tokio::spawn(Coordinator::new(CoordinatorConfig::default()).serve(
+        listener,
+        async {
+            let _ = stopped.await;
+        },
+    ));
     let cache_dir = tempfile::tempdir().context("creating the blob cache folder")?;
     let blob_cache = Arc::new(BlobCache::open(cache_dir.path(), u64::MAX)?);
     let channel = tonic::transport::Endpoint::from_shared(url.clone())?.connect_lazy();
@@ -114,10 +123,20 @@ async fn embedded(scene: &Scene, blobs: &client::SceneBlobs, args: &RenderArgs) 
         let backend = Arc::new(CpuBackend::new(Some(threads))?);
         let scenes = Arc::new(SceneCache::new(1, Arc::clone(&blob_cache)));
         caches.push(Arc::clone(&scenes));
-        let config = WorkerConfig { name: format!("local/cpu{i}"), ..WorkerConfig::default() };
-        workers.push(tokio::spawn(run_worker(config, Arc::clone(&link), backend, scenes, stop_rx.clone())));
+        let config = WorkerConfig {
+            name: format!("local/cpu{i}"),
+            ..WorkerConfig::default()
+        };
+        workers.push(tokio::spawn(run_worker(
+            config,
+            Arc::clone(&link),
+            backend,
+            scenes,
+            stop_rx.clone(),
+        )));
     }
-    let result = crate::cmd::submit::submit_and_fetch(&url, blobs, "sylva render", &args.outputs).await;
+    let result =
+        crate::cmd::submit::submit_and_fetch(&url, blobs, "sylva render", &args.outputs).await;
     let _ = stop_workers.send(true);
     for w in workers {
         w.await.context("local worker panicked")??;
@@ -127,8 +146,14 @@ async fn embedded(scene: &Scene, blobs: &client::SceneBlobs, args: &RenderArgs) 
     let status = result?;
     let p = status.progress.unwrap_or_default();
     let digest = blobs.scene.hex();
-    let instanced = caches.iter().find_map(|c| c.get(&digest)).map_or(0, |s| s.prepared.instanced_triangles());
-    let prep_s = caches.iter().filter_map(|c| c.last_prepare_s()).fold(0.0, f64::max);
+    let instanced = caches
+        .iter()
+        .find_map(|c| c.get(&digest))
+        .map_or(0, |s| s.prepared.instanced_triangles());
+    let prep_s = caches
+        .iter()
+        .filter_map(|c| c.last_prepare_s())
+        .fold(0.0, f64::max);
     let trace_s = (p.elapsed_s - prep_s).max(1e-9);
     println!(
         "rendered {}x{} at {} spp in {:.2} s (prepare {prep_s:.2} s, trace {trace_s:.2} s) on {n} local worker(s): {} rays, {:.2} Mrays/s, {} instanced triangles",

@@ -28,7 +28,9 @@ pub fn run(args: StatusArgs) -> anyhow::Result<()> {
     let runtime = tokio::runtime::Runtime::new().context("starting the async runtime")?;
     let list = runtime.block_on(async {
         let mut c = GrpcClient::connect(&args.coordinator).await?;
-        c.list_jobs().await.map_err(|s| anyhow::anyhow!("ListJobs: {} ({:?})", s.message(), s.code()))
+        c.list_jobs()
+            .await
+            .map_err(|s| anyhow::anyhow!("ListJobs: {} ({:?})", s.message(), s.code()))
     })?;
     println!("workers: {}", list.workers.len());
     for w in &list.workers {
@@ -49,7 +51,11 @@ pub fn run(args: StatusArgs) -> anyhow::Result<()> {
     println!("jobs: {}", list.jobs.len());
     for j in &list.jobs {
         let p = j.progress.clone().unwrap_or_default();
-        let eta = if p.eta_s >= 0.0 { format!("{:.1} s", p.eta_s) } else { "?".into() };
+        let eta = if p.eta_s >= 0.0 {
+            format!("{:.1} s", p.eta_s)
+        } else {
+            "?".into()
+        };
         println!(
             "  {:<8} {:<10} {:>5}/{:<5} tiles  {:>8.1} tiles/s  eta {:<8} {}x{}  {}{}",
             j.job_id,
@@ -61,7 +67,11 @@ pub fn run(args: StatusArgs) -> anyhow::Result<()> {
             j.width,
             j.height,
             j.name,
-            if j.error.is_empty() { String::new() } else { format!("  error: {}", j.error) }
+            if j.error.is_empty() {
+                String::new()
+            } else {
+                format!("  error: {}", j.error)
+            }
         );
     }
     Ok(())

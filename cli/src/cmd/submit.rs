@@ -42,12 +42,21 @@ pub async fn submit_and_fetch(
     let mut c = GrpcClient::connect(url).await?;
     let sent = client::upload_missing(&mut c, blobs).await?;
     tracing::debug!("uploaded {sent} bytes of blobs");
-    let job = c.submit_job(client::submit_request(blobs, name)).await.map_err(|s| {
-        anyhow::anyhow!("the coordinator refused the job: {} ({:?})", s.message(), s.code())
-    })?;
+    let job = c
+        .submit_job(client::submit_request(blobs, name))
+        .await
+        .map_err(|s| {
+            anyhow::anyhow!(
+                "the coordinator refused the job: {} ({:?})",
+                s.message(),
+                s.code()
+            )
+        })?;
     let progress = crate::progress::Progress::new(u64::from(job.tiles_total), "tiles");
     let status = client::watch_until_done(&mut c, &job.job_id, false, |e| {
-        if let Some(v1::job_event::Event::Progress(s) | v1::job_event::Event::Finished(s)) = &e.event {
+        if let Some(v1::job_event::Event::Progress(s) | v1::job_event::Event::Finished(s)) =
+            &e.event
+        {
             if let Some(p) = &s.progress {
                 progress.set(u64::from(p.tiles_done));
             }
@@ -78,9 +87,17 @@ fn write_file(path: &Path, data: &[u8]) -> anyhow::Result<()> {
 /// Runs `sylva submit`.
 pub fn run(args: SubmitArgs) -> anyhow::Result<()> {
     let blobs = client::read_scene_blobs(&args.scene)?;
-    let name = args.name.clone().unwrap_or_else(|| args.scene.display().to_string());
+    let name = args
+        .name
+        .clone()
+        .unwrap_or_else(|| args.scene.display().to_string());
     let runtime = tokio::runtime::Runtime::new().context("starting the async runtime")?;
-    let status = runtime.block_on(submit_and_fetch(&args.coordinator, &blobs, &name, &args.outputs))?;
+    let status = runtime.block_on(submit_and_fetch(
+        &args.coordinator,
+        &blobs,
+        &name,
+        &args.outputs,
+    ))?;
     let p = status.progress.unwrap_or_default();
     println!(
         "{}: {} tiles in {:.2} s ({:.1} tiles/s), {} rays, {} failed attempts",

@@ -54,7 +54,10 @@ pub struct WorkerArgs {
 }
 
 /// The backends (one per adapter) for a choice.
-pub fn backends(choice: BackendChoice, threads: Option<usize>) -> anyhow::Result<Vec<Arc<dyn Backend>>> {
+pub fn backends(
+    choice: BackendChoice,
+    threads: Option<usize>,
+) -> anyhow::Result<Vec<Arc<dyn Backend>>> {
     match choice {
         BackendChoice::Cpu | BackendChoice::Auto => {
             if choice == BackendChoice::Auto {
@@ -62,7 +65,9 @@ pub fn backends(choice: BackendChoice, threads: Option<usize>) -> anyhow::Result
             }
             Ok(vec![Arc::new(CpuBackend::new(threads)?)])
         }
-        BackendChoice::Wgpu => anyhow::bail!("this build of sylva has no wgpu backend yet; use --backend cpu"),
+        BackendChoice::Wgpu => {
+            anyhow::bail!("this build of sylva has no wgpu backend yet; use --backend cpu")
+        }
     }
 }
 
@@ -77,7 +82,10 @@ fn host_name() -> String {
 /// Runs `sylva worker`.
 pub fn run(args: WorkerArgs) -> anyhow::Result<()> {
     let backends = backends(args.backend, args.threads)?;
-    let cache_dir = args.cache_dir.clone().unwrap_or_else(|| std::env::temp_dir().join("sylva-blobs"));
+    let cache_dir = args
+        .cache_dir
+        .clone()
+        .unwrap_or_else(|| std::env::temp_dir().join("sylva-blobs"));
     let blobs = Arc::new(BlobCache::open(&cache_dir, args.cache_max_bytes)?);
     let runtime = tokio::runtime::Runtime::new().context("starting the async runtime")?;
     runtime.block_on(async {
@@ -93,10 +101,25 @@ pub fn run(args: WorkerArgs) -> anyhow::Result<()> {
                 .name
                 .clone()
                 .unwrap_or_else(|| format!("{}/{}{i}", host_name(), info.backend.as_str()));
-            tracing::info!("worker {name}: {} ({}, {} cores)", info.adapter_name, info.adapter_type.as_str(), info.cores);
-            let config = WorkerConfig { name, credits: args.credits.max(1), ..WorkerConfig::default() };
+            tracing::info!(
+                "worker {name}: {} ({}, {} cores)",
+                info.adapter_name,
+                info.adapter_type.as_str(),
+                info.cores
+            );
+            let config = WorkerConfig {
+                name,
+                credits: args.credits.max(1),
+                ..WorkerConfig::default()
+            };
             let scenes = Arc::new(SceneCache::new(args.scene_cache, Arc::clone(&blobs)));
-            loops.push(tokio::spawn(run_worker(config, Arc::clone(&link), backend, scenes, stop_rx.clone())));
+            loops.push(tokio::spawn(run_worker(
+                config,
+                Arc::clone(&link),
+                backend,
+                scenes,
+                stop_rx.clone(),
+            )));
         }
         tokio::spawn(async move {
             super::coordinator::shutdown_signal().await;
