@@ -115,6 +115,7 @@ pub fn pixels_from_proto(p: &v1::TilePixels) -> Result<TileImage, PixelsError> {
 }
 
 #[cfg(test)]
+#[allow(clippy::unwrap_used)]
 mod tests {
     use super::*;
 

@@ -1,6 +1,8 @@
 //! End-to-end tests of the farm: a coordinator and workers on 127.0.0.1 with ephemeral ports,
 //! driven through the real gRPC clients.
 
+#![allow(clippy::unwrap_used)]
+
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
