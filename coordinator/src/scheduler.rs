@@ -111,6 +111,9 @@ pub struct FailureOutcome {
     pub worker_blocklisted: bool,
     /// The job failed; these leases of it were revoked and should be cancelled on their workers.
     pub job_failed: Option<Vec<(WorkerId, AttemptId)>>,
+    /// The job failed because no connected worker may retry the task (all failed it, are
+    /// blocklisted or are draining), before `max_task_failures` was reached.
+    pub no_eligible_worker: bool,
 }
 
 /// Something that needs a downstream message after lease expiry.
@@ -549,14 +552,32 @@ impl Scheduler {
                 attempt: attempt_ref,
                 worker_blocklisted,
                 job_failed: Some(revoked),
+                no_eligible_worker: false,
             });
         }
         task.state = TaskState::Ready;
         job.ready.push_front(lease.task);
+        // With fewer workers than `max_task_failures`, a task that failed on every one of them
+        // would wait forever: fail the job now instead.
+        let (failed_on, blocklist) = (&job.tasks[lease.task].failed_on, &job.blocklist);
+        let eligible = self
+            .workers
+            .iter()
+            .any(|(id, w)| !w.draining && !blocklist.contains(id) && !failed_on.contains(id));
+        if !eligible {
+            let revoked = self.end_job(lease.job, JobPhase::Failed(error.to_string()));
+            return Ok(FailureOutcome {
+                attempt: attempt_ref,
+                worker_blocklisted,
+                job_failed: Some(revoked),
+                no_eligible_worker: true,
+            });
+        }
         Ok(FailureOutcome {
             attempt: attempt_ref,
             worker_blocklisted,
             job_failed: None,
+            no_eligible_worker: false,
         })
     }
 
@@ -769,6 +790,22 @@ mod tests {
     }
 
     #[test]
+    fn task_that_failed_on_every_connected_worker_fails_the_job_at_once() {
+        let (mut s, t0) = sched();
+        let job = s.add_job(independent(2));
+        let only = s.add_worker(t0);
+        s.grant_credits(only, 1, t0);
+        let d = s.dispatch(t0);
+        let out = s.fail(only, d[0].attempt, "cannot load mesh", t0).unwrap();
+        assert!(out.no_eligible_worker);
+        assert_eq!(out.job_failed, Some(vec![]));
+        assert_eq!(
+            s.job_phase(job),
+            Some(&JobPhase::Failed("cannot load mesh".into()))
+        );
+    }
+
+    #[test]
     fn task_failing_on_three_workers_fails_the_job_and_revokes_its_leases() {
         let (mut s, t0) = sched();
         let job = s.add_job(independent(2));
@@ -803,6 +840,8 @@ mod tests {
         let (mut s, t0) = sched();
         let job1 = s.add_job(independent(5));
         let bad = s.add_worker(t0);
+        // Connected but without credits: keeps the failed tasks eligible for a retry.
+        let _spare = s.add_worker(t0);
         for _ in 0..3 {
             s.grant_credits(bad, 1, t0);
             let d = s.dispatch(t0);

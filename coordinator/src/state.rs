@@ -431,11 +431,13 @@ impl Shared {
             job.failed_attempts += 1;
         }
         if let Some(revoked) = outcome.job_failed {
-            let message = format!(
-                "tile {} failed on {} workers; last error: {error}",
-                outcome.attempt.task,
-                inner.sched.config().max_task_failures
-            );
+            let task = outcome.attempt.task;
+            let message = if outcome.no_eligible_worker {
+                format!("tile {task} failed on every connected worker that may run it; last error: {error}")
+            } else {
+                let n = inner.sched.config().max_task_failures;
+                format!("tile {task} failed on {n} workers; last error: {error}")
+            };
             inner.end_job(job_id, JobState::Failed(message), &revoked, now);
         }
         inner.pump(now);

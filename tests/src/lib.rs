@@ -114,7 +114,31 @@ impl Farm {
             task: Some(task),
             scenes,
         });
+        let live = self.workers.iter().filter(|w| w.task.is_some()).count();
+        self.wait_for_connected(live).await?;
         Ok(index)
+    }
+
+    /// Number of workers connected to the coordinator now.
+    pub async fn connected(&self) -> anyhow::Result<usize> {
+        let mut c = self.client().await?;
+        Ok(sylva_coordinator::client::RenderApi::list_jobs(&mut c)
+            .await?
+            .workers
+            .len())
+    }
+
+    /// Waits (up to 30 s) until at least `n` workers are connected.
+    pub async fn wait_for_connected(&self, n: usize) -> anyhow::Result<()> {
+        let deadline = std::time::Instant::now() + std::time::Duration::from_secs(30);
+        while self.connected().await? < n {
+            anyhow::ensure!(
+                std::time::Instant::now() < deadline,
+                "fewer than {n} workers connected after 30 s"
+            );
+            tokio::time::sleep(std::time::Duration::from_millis(5)).await;
+        }
+        Ok(())
     }
 
     /// A client of the coordinator.

@@ -645,3 +645,33 @@ async fn silent_worker_loses_its_lease_and_its_tiles_go_elsewhere() {
     );
     drop(tx);
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn scene_that_cannot_be_prepared_fails_the_job_instead_of_hanging() {
+    let dir = tempfile::tempdir().unwrap();
+    let scene = tiny_tree_scene(dir.path(), 32, 32, 16, 1).unwrap();
+    // Same scene, but the mesh names a vertex that does not exist.
+    std::fs::write(
+        dir.path().join("tiny_tree.obj"),
+        "v 0 0 0\nv 1 0 0\nf 1 2 99\n",
+    )
+    .unwrap();
+    let mut farm = Farm::start(CoordinatorConfig::default()).await.unwrap();
+    farm.add_cpu_worker(1).await.unwrap();
+    let job = farm.submit(&scene).await.unwrap();
+    let mut c = farm.client().await.unwrap();
+    let status = within(client::watch_until_done(&mut c, &job, false, |_| {}))
+        .await
+        .unwrap();
+    assert_eq!(status.state, v1::JobState::Failed as i32);
+    assert!(
+        status.error.contains("every connected worker"),
+        "{}",
+        status.error
+    );
+    assert!(
+        status.error.contains("tiny"),
+        "the error names the species: {}",
+        status.error
+    );
+}
