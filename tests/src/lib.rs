@@ -300,6 +300,10 @@ height = {height}
 [render]
 tile_size = {tile_size}
 samples_per_pixel = {samples}
+
+# A small lattice keeps the lattice-Boltzmann solve of every test farm quick.
+[lighting]
+lattice_size = 16
 "#
     );
     let path = dir.join("scene.toml");
