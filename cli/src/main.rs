@@ -33,6 +33,8 @@ enum Command {
     /// Write, inspect or export scenes.
     #[command(subcommand)]
     Scene(cmd::scene::SceneCommand),
+    /// Solve lattice-Boltzmann lighting on a density volume or a species; picture the field.
+    Lb(cmd::lb::LbArgs),
 }
 
 fn main() -> std::process::ExitCode {
@@ -51,6 +53,7 @@ fn main() -> std::process::ExitCode {
         Command::Worker(a) => cmd::worker::run(a),
         Command::Submit(a) => cmd::submit::run(a),
         Command::Status(a) => cmd::status::run(a),
+        Command::Lb(a) => cmd::lb::run(a),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

@@ -301,6 +301,7 @@ fn small_scene(spp: u32) -> (Scene, Vec<SpeciesModel>) {
         sun: Default::default(),
         sky: Default::default(),
         ground: Default::default(),
+        lighting: Default::default(),
         camera: Camera {
             position: [0.0, -12.0, 3.0],
             look_at: [0.0, 4.0, 2.0],

@@ -17,6 +17,9 @@ pub enum BenchCommand {
     Trace(TraceBenchArgs),
     /// Coordinator dispatch capacity with 64 simulated workers, and 1 → 2 CPU worker scaling.
     Dispatch(crate::cmd::bench_dispatch::DispatchBenchArgs),
+    /// Lattice-Boltzmann solver: MLUPS at 64³ and 128³, steps and wall time to steady state per
+    /// species, peak memory.
+    Lb(super::bench_lb::LbBenchArgs),
 }
 
 /// Arguments of `sylva bench trace`.
@@ -34,6 +37,7 @@ pub fn run(command: BenchCommand) -> anyhow::Result<()> {
     match command {
         BenchCommand::Trace(args) => trace_bench(args),
         BenchCommand::Dispatch(args) => crate::cmd::bench_dispatch::run(args),
+        BenchCommand::Lb(args) => super::bench_lb::run_lb_bench(args),
     }
 }
 
@@ -107,24 +111,24 @@ fn trace_bench(args: TraceBenchArgs) -> anyhow::Result<()> {
         points
             .par_iter()
             .filter(|&&p| {
-                trace::occluded(
-                    &ps.accel,
-                    Ray {
-                        origin: p + ps.sun_dir * 1e-3,
-                        dir: ps.sun_dir,
-                    },
-                    0.0,
-                    f32::INFINITY,
-                )
+                let r = Ray {
+                    origin: p + ps.sun_dir * 1e-3,
+                    dir: ps.sun_dir,
+                };
+                trace::occluded(&ps.accel, r, 0.0, f32::INFINITY)
             })
             .count()
     });
+    let mrays = |n: usize, s: f64| n as f64 / s / 1e6;
     println!(
-        "primary rays: {} in {primary_s:.3} s = {:.2} Mrays/s; shadow rays: {} in {shadow_s:.3} s = {:.2} Mrays/s ({:.0}% in shadow)",
+        "primary rays: {} in {primary_s:.3} s = {:.2} Mrays/s",
         rays.len(),
-        rays.len() as f64 / primary_s / 1e6,
+        mrays(rays.len(), primary_s),
+    );
+    println!(
+        "shadow rays: {} in {shadow_s:.3} s = {:.2} Mrays/s ({:.0}% in shadow)",
         points.len(),
-        points.len() as f64 / shadow_s / 1e6,
+        mrays(points.len(), shadow_s),
         100.0 * blocked as f64 / points.len().max(1) as f64
     );
     for spp in [1u32, 4] {

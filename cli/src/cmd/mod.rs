@@ -2,7 +2,9 @@
 
 pub mod bench;
 pub mod bench_dispatch;
+pub mod bench_lb;
 pub mod coordinator;
+pub mod lb;
 pub mod render;
 pub mod scene;
 pub mod status;
