@@ -176,6 +176,27 @@ impl Farm {
         Ok((status, exr, png))
     }
 
+    /// Stops the coordinator (workers keep running and start reconnecting), then starts a fresh
+    /// one with `config` on the same port.
+    pub async fn restart_coordinator(&mut self, config: CoordinatorConfig) -> anyhow::Result<()> {
+        if let Some(s) = self.stop.take() {
+            let _ = s.send(());
+        }
+        if let Some(server) = self.server.take() {
+            server.await.context("coordinator task panicked")??;
+        }
+        let listener = tokio::net::TcpListener::bind(self.addr).await?;
+        let (stop, stopped) = oneshot::channel::<()>();
+        self.server = Some(tokio::spawn(Coordinator::new(config).serve(
+            listener,
+            async {
+                let _ = stopped.await;
+            },
+        )));
+        self.stop = Some(stop);
+        Ok(())
+    }
+
     /// Stops the coordinator and waits for it.
     pub async fn shutdown(mut self) -> anyhow::Result<()> {
         for w in &mut self.workers {

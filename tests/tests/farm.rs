@@ -675,3 +675,20 @@ async fn scene_that_cannot_be_prepared_fails_the_job_instead_of_hanging() {
         status.error
     );
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn worker_reconnects_after_the_coordinator_restarts() {
+    let dir = tempfile::tempdir().unwrap();
+    let scene = tiny_tree_scene(dir.path(), 32, 32, 16, 1).unwrap();
+    let mut farm = Farm::start(CoordinatorConfig::default()).await.unwrap();
+    farm.add_cpu_worker(1).await.unwrap();
+    within(farm.render(&scene)).await.unwrap();
+    farm.restart_coordinator(CoordinatorConfig::default())
+        .await
+        .unwrap();
+    // The new coordinator has never seen this worker nor the scene's blobs.
+    within(farm.wait_for_connected(1)).await.unwrap();
+    let (status, _, _) = within(farm.render(&scene)).await.unwrap();
+    assert_eq!(status.state, v1::JobState::Succeeded as i32);
+    assert_eq!(sum_tasks(&status), 4);
+}
