@@ -5,7 +5,8 @@
 //!   second. Nothing is rendered, so this measures the scheduler, the protocol and the framebuffer.
 //! - **Scaling** (`--scaling`): the same scene rendered by 1 and then 2 one-thread CPU workers
 //!   through the embedded farm (after a warm-up job, so scene preparation is excluded); reports
-//!   the efficiency `t1 / (2 · t2)`.
+//!   the wall-clock efficiency `t1 / (2 · t2)` and the CPU-time efficiency `cpu1 / cpu2` (how much
+//!   extra work distribution costs, which stays meaningful on a loaded machine).
 
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -177,8 +178,24 @@ async fn dispatch(args: &DispatchBenchArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// Seconds for `workers` one-thread CPU workers to render `scene` (a second, warm job).
-async fn timed_farm(scene: &sylva_core::scene::Scene, workers: usize) -> anyhow::Result<f64> {
+/// CPU seconds (user + system) this process has used so far, from `/proc/self/stat` (Linux; the
+/// kernel reports them in clock ticks of 1/100 s).
+fn process_cpu_s() -> Option<f64> {
+    let stat = std::fs::read_to_string("/proc/self/stat").ok()?;
+    // Fields after the parenthesised command name; utime and stime are fields 14 and 15.
+    let rest = stat.rsplit_once(')')?.1;
+    let fields: Vec<&str> = rest.split_whitespace().collect();
+    let utime: f64 = fields.get(11)?.parse().ok()?;
+    let stime: f64 = fields.get(12)?.parse().ok()?;
+    Some((utime + stime) / 100.0)
+}
+
+/// `(wall seconds, CPU seconds)` for `workers` one-thread CPU workers to render `scene` (a second,
+/// warm job, so scene preparation is excluded).
+async fn timed_farm(
+    scene: &sylva_core::scene::Scene,
+    workers: usize,
+) -> anyhow::Result<(f64, f64)> {
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
     let url = format!("http://{}", listener.local_addr()?);
     let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
@@ -212,8 +229,13 @@ async fn timed_farm(scene: &sylva_core::scene::Scene, workers: usize) -> anyhow:
     let blobs = client::scene_blobs_from_scene(scene)?;
     let mut c = GrpcClient::connect(&url).await?;
     client::upload_missing(&mut c, &blobs).await?;
+    while c.list_jobs().await?.workers.len() < workers {
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
     let mut elapsed_s = 0.0;
+    let mut cpu_s = 0.0;
     for round in 0..2 {
+        let cpu_before = process_cpu_s().unwrap_or(0.0);
         let job = c
             .submit_job(client::submit_request(&blobs, "scaling bench"))
             .await?;
@@ -224,6 +246,7 @@ async fn timed_farm(scene: &sylva_core::scene::Scene, workers: usize) -> anyhow:
             status.error
         );
         elapsed_s = status.progress.unwrap_or_default().elapsed_s;
+        cpu_s = process_cpu_s().unwrap_or(0.0) - cpu_before;
         if round == 0 {
             tracing::info!(
                 "{workers} worker(s): warm-up (with scene preparation) took {elapsed_s:.2} s"
@@ -236,7 +259,7 @@ async fn timed_farm(scene: &sylva_core::scene::Scene, workers: usize) -> anyhow:
     }
     let _ = stop.send(());
     server.await??;
-    Ok(elapsed_s)
+    Ok((elapsed_s, cpu_s))
 }
 
 /// Runs `sylva bench dispatch`.
@@ -248,14 +271,15 @@ pub fn run(args: DispatchBenchArgs) -> anyhow::Result<()> {
             let mut scene = sylva_core::demo::by_name(name)
                 .ok_or_else(|| anyhow::anyhow!("unknown demo scene {name:?}"))?;
             crate::cmd::render::apply_overrides(&mut scene, None, Some(args.scaling_width), None)?;
-            let t1 = timed_farm(&scene, 1).await?;
-            let t2 = timed_farm(&scene, 2).await?;
+            let (t1, cpu1) = timed_farm(&scene, 1).await?;
+            let (t2, cpu2) = timed_farm(&scene, 2).await?;
             println!(
-                "scaling: {name} at {}x{}: 1 worker {t1:.2} s, 2 workers {t2:.2} s: speed-up {:.2}, efficiency {:.0}%",
+                "scaling: {name} at {}x{}: 1 worker {t1:.2} s wall ({cpu1:.2} CPU s), 2 workers {t2:.2} s wall ({cpu2:.2} CPU s): wall speed-up {:.2}, wall efficiency {:.0}%, CPU-time efficiency {:.0}%",
                 scene.camera.width,
                 scene.camera.height,
                 t1 / t2,
-                100.0 * t1 / (2.0 * t2)
+                100.0 * t1 / (2.0 * t2),
+                100.0 * cpu1 / cpu2.max(1e-9)
             );
         }
         Ok(())
