@@ -432,15 +432,9 @@ async fn bad_requests_get_clear_status_codes_and_the_coordinator_keeps_serving()
         }]))
         .await
         .unwrap_err();
-    assert!(
-        matches!(
-            e.code(),
-            tonic::Code::ResourceExhausted | tonic::Code::OutOfRange
-        ),
-        "oversized message got {:?}: {}",
-        e.code(),
-        e.message()
-    );
+    // The server refuses to decode it: OUT_OF_RANGE, naming the limit.
+    assert_eq!(e.code(), tonic::Code::OutOfRange, "{}", e.message());
+    assert!(e.message().contains("too large"), "{}", e.message());
     // A worker that speaks before saying hello.
     let mut workers = WorkerServiceClient::new(channel.clone());
     let heartbeat = v1::WorkerMessage {
