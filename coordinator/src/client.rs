@@ -1,7 +1,7 @@
 //! Clients of the coordinator's `RenderService` and `BlobService`, used by `sylva submit`,
 //! `sylva status`, the embedded `sylva render` and the tests. Each RPC client sits behind a trait
-//! ([`RenderApi`], [`BlobApi`]) so a test can intercept it; the helpers ([`upload_scene`],
-//! [`watch_until_done`], [`fetch_output`]) are written against the traits.
+//! ([`RenderApi`], [`BlobApi`]) so a test can intercept it; the helpers ([`read_scene_blobs`],
+//! [`upload_missing`], [`watch_until_done`], [`fetch_output`]) are written against the traits.
 
 use std::future::Future;
 use std::path::Path;
