@@ -162,7 +162,103 @@ impl SceneCache {
             return Ok(data);
         }
         let data = source.read(digest).await.map_err(|e| e.to_string())?;
+        // Verified here too, whatever the source: a corrupt blob must never enter the cache.
+        let actual = BlobDigest::of(&data);
+        if actual != digest {
+            return Err(format!(
+                "blob {digest} arrived as {actual}: corrupt in transit"
+            ));
+        }
         self.blobs.put(&digest, &data).map_err(|e| e.to_string())?;
         Ok(data)
+    }
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used)]
+mod tests {
+    use super::*;
+    use crate::client::FetchError;
+
+    /// Serves one fixed payload for every digest, counting reads.
+    struct FixedSource {
+        payload: Vec<u8>,
+        reads: std::sync::atomic::AtomicUsize,
+    }
+
+    impl BlobSource for FixedSource {
+        async fn read(&self, _digest: BlobDigest) -> Result<Vec<u8>, FetchError> {
+            self.reads.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+            Ok(self.payload.clone())
+        }
+    }
+
+    const SCENE: &str = r#"
+[[species]]
+name = "t"
+mesh = "t.obj"
+
+[camera]
+position = [0.0, -10.0, 2.0]
+look_at = [0.0, 0.0, 2.0]
+width = 8
+height = 8
+"#;
+
+    #[tokio::test]
+    async fn corrupt_blob_from_the_source_fails_preparation_and_is_not_cached() {
+        let dir = tempfile::tempdir().unwrap();
+        let blobs = Arc::new(BlobCache::open(dir.path(), 1 << 20).unwrap());
+        let cache = SceneCache::new(2, Arc::clone(&blobs));
+        let source = FixedSource {
+            payload: b"not the scene".to_vec(),
+            reads: Default::default(),
+        };
+        let digest = BlobDigest::of(SCENE.as_bytes());
+        let err = cache
+            .get_or_prepare(&source, Some(&digest.to_proto()), &[])
+            .await
+            .err()
+            .unwrap();
+        assert!(err.message.contains("corrupt in transit"), "{err}");
+        assert_eq!(blobs.get(&digest), None);
+        assert!(cache.is_empty());
+    }
+
+    #[tokio::test]
+    async fn scene_is_prepared_once_and_served_from_memory_afterwards() {
+        let dir = tempfile::tempdir().unwrap();
+        let blobs = Arc::new(BlobCache::open(dir.path(), 1 << 20).unwrap());
+        let obj = b"v 0 0 0\nv 1 0 0\nv 0 0 1\nusemtl bark\nf 1 2 3\n".to_vec();
+        let obj_digest = BlobDigest::of(&obj);
+        blobs.put(&obj_digest, &obj).unwrap();
+        let cache = SceneCache::new(2, Arc::clone(&blobs));
+        let source = FixedSource {
+            payload: SCENE.as_bytes().to_vec(),
+            reads: Default::default(),
+        };
+        let digest = BlobDigest::of(SCENE.as_bytes());
+        let assets = [v1::WorkerAsset {
+            path: "t.obj".into(),
+            digest: Some(obj_digest.to_proto()),
+        }];
+        let a = cache
+            .get_or_prepare(&source, Some(&digest.to_proto()), &assets)
+            .await
+            .unwrap();
+        let b = cache
+            .get_or_prepare(&source, Some(&digest.to_proto()), &assets)
+            .await
+            .unwrap();
+        assert!(
+            Arc::ptr_eq(&a.prepared, &b.prepared),
+            "the second task reuses the prepared scene"
+        );
+        assert_eq!(
+            source.reads.load(std::sync::atomic::Ordering::SeqCst),
+            1,
+            "the scene blob was fetched once"
+        );
+        assert_eq!(cache.len(), 1);
     }
 }
