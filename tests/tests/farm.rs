@@ -686,3 +686,16 @@ async fn worker_reconnects_after_the_coordinator_restarts() {
     assert_eq!(status.state, v1::JobState::Succeeded as i32);
     assert_eq!(sum_tasks(&status), 4);
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn tile_results_larger_than_a_chunk_arrive_in_pieces_and_assemble_identically() {
+    let dir = tempfile::tempdir().unwrap();
+    // A 256x200 tile encodes to about 2.6 MB: three result chunks of at most 1 MiB.
+    let scene = tiny_tree_scene(dir.path(), 300, 200, 256, 1).unwrap();
+    let (ref_exr, ref_png) = reference_render(&scene).unwrap();
+    let mut farm = Farm::start(CoordinatorConfig::default()).await.unwrap();
+    farm.add_cpu_worker(2).await.unwrap();
+    let (status, exr, png) = within(farm.render(&scene)).await.unwrap();
+    assert_eq!(status.progress.as_ref().unwrap().tiles_total, 2);
+    assert!(exr == ref_exr && png == ref_png);
+}
