@@ -72,6 +72,9 @@ height = 48
 
 [render]
 tile_size = 16
+
+[lighting]
+lattice_size = 16
 """
 
 

@@ -361,16 +361,21 @@ impl Shared {
 
     /// Encodes the outputs of a job whose tiles are all in, then marks it succeeded (or failed).
     fn finalize(&self, job_id: JobId, fb: Framebuffer) {
-        let settings = {
+        let (settings, indirect_layer) = {
             let inner = self.lock();
             match inner.jobs.get(&job_id) {
-                Some(j) => j.scene.render.clone(),
+                Some(j) => {
+                    let layer = match j.scene.lighting.model {
+                        sylva_core::lb::settings::LightingModel::Lb => "lb",
+                        sylva_core::lb::settings::LightingModel::Ambient => "ambient",
+                    };
+                    (j.scene.render.clone(), layer)
+                }
                 None => return,
             }
         };
         let encoded = fb
-            // No lattice-Boltzmann lighting yet: the indirect layer is the uniform-sky ambient term.
-            .encode_exr("ambient")
+            .encode_exr(indirect_layer)
             .map_err(|e| format!("cannot encode the EXR output: {e}"))
             .and_then(|exr| {
                 fb.encode_png(settings.exposure_ev, settings.tone_mapper)

@@ -94,7 +94,11 @@ impl Farm {
         let index = self.workers.len();
         let cache_dir = self.dir.path().join(format!("worker-{index}"));
         let blobs = Arc::new(BlobCache::open(&cache_dir, 1 << 30)?);
-        let scenes = Arc::new(SceneCache::new(4, blobs));
+        let scenes = Arc::new(SceneCache::with_lb_cache(
+            4,
+            blobs,
+            Some(cache_dir.join("lb")),
+        ));
         let channel = tonic::transport::Endpoint::from_shared(self.url.clone())?.connect_lazy();
         let link = Arc::new(GrpcCoordinator::new(channel));
         let (shutdown, shutdown_rx) = watch::channel(false);
@@ -237,7 +241,25 @@ pub fn reference_render(path: &Path) -> anyhow::Result<(Vec<u8>, Vec<u8>)> {
         .iter()
         .map(sylva_core::species::load)
         .collect::<Result<Vec<_>, _>>()?;
-    let prepared = PreparedScene::from_models(&scene, models)?;
+    let mut prepared = PreparedScene::from_models(&scene, models)?;
+    if prepared.wants_lb() {
+        let lights = sylva_core::lb::species::SceneLights::from_scene(&scene);
+        let solved = prepared
+            .species
+            .iter()
+            .map(|m| {
+                sylva_core::lb::cache::load_or_solve(
+                    None,
+                    &m.mesh,
+                    &scene.lighting,
+                    &lights,
+                    &mut |_| {},
+                )
+                .map(|(light, _)| light)
+            })
+            .collect::<Result<Vec<_>, _>>()?;
+        prepared.attach_lb(solved)?;
+    }
     let mut fb = Framebuffer::new(scene.camera.width, scene.camera.height);
     for tile in split_frame(
         scene.camera.width,
@@ -246,7 +268,7 @@ pub fn reference_render(path: &Path) -> anyhow::Result<(Vec<u8>, Vec<u8>)> {
     ) {
         fb.insert(&render_tile(&prepared, tile))?;
     }
-    let exr = fb.encode_exr("ambient")?;
+    let exr = fb.encode_exr(prepared.indirect.layer_name())?;
     let png = fb.encode_png(scene.render.exposure_ev, scene.render.tone_mapper)?;
     Ok((exr, png))
 }
@@ -281,13 +303,50 @@ f 13 14 15 16
 ";
 
 /// Writes a small scene (three instances of [`TINY_TREE_OBJ`], `width × height` pixels, tiles of
-/// `tile_size`) and its mesh into `dir`; returns the scene file's path.
+/// `tile_size`, ambient lighting so that no lattice-Boltzmann solve slows the suite) and its mesh
+/// into `dir`; returns the scene file's path.
 pub fn tiny_tree_scene(
     dir: &Path,
     width: u32,
     height: u32,
     tile_size: u32,
     samples: u32,
+) -> anyhow::Result<PathBuf> {
+    tiny_tree_scene_lit(
+        dir,
+        width,
+        height,
+        tile_size,
+        samples,
+        "model = \"ambient\"",
+    )
+}
+
+/// [`tiny_tree_scene`] lit by lattice-Boltzmann on an `n³` lattice.
+pub fn tiny_tree_scene_lb(
+    dir: &Path,
+    width: u32,
+    height: u32,
+    tile_size: u32,
+    n: u32,
+) -> anyhow::Result<PathBuf> {
+    tiny_tree_scene_lit(
+        dir,
+        width,
+        height,
+        tile_size,
+        1,
+        &format!("model = \"lb\"\nlattice_size = {n}"),
+    )
+}
+
+fn tiny_tree_scene_lit(
+    dir: &Path,
+    width: u32,
+    height: u32,
+    tile_size: u32,
+    samples: u32,
+    lighting: &str,
 ) -> anyhow::Result<PathBuf> {
     std::fs::create_dir_all(dir)?;
     std::fs::write(dir.join("tiny_tree.obj"), TINY_TREE_OBJ)?;
@@ -321,6 +380,9 @@ height = {height}
 [render]
 tile_size = {tile_size}
 samples_per_pixel = {samples}
+
+[lighting]
+{lighting}
 "#
     );
     let path = dir.join("scene.toml");

@@ -699,3 +699,20 @@ async fn tile_results_larger_than_a_chunk_arrive_in_pieces_and_assemble_identica
     assert_eq!(status.progress.as_ref().unwrap().tiles_total, 2);
     assert!(exr == ref_exr && png == ref_png);
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn lattice_boltzmann_lit_scene_renders_identically_on_two_workers() {
+    let dir = tempfile::tempdir().unwrap();
+    let scene = sylva_tests::tiny_tree_scene_lb(dir.path(), 64, 48, 16, 16).unwrap();
+    let (ref_exr, ref_png) = reference_render(&scene).unwrap();
+    let mut farm = Farm::start(CoordinatorConfig::default()).await.unwrap();
+    farm.add_cpu_worker(1).await.unwrap();
+    farm.add_cpu_worker(1).await.unwrap();
+    let (status, exr, png) = within(farm.render(&scene)).await.unwrap();
+    assert_eq!(sum_tasks(&status), 12);
+    assert!(
+        exr == ref_exr,
+        "EXR (with its `lb` layer) differs from the direct render"
+    );
+    assert!(png == ref_png);
+}

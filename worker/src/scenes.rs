@@ -32,6 +32,9 @@ pub struct SceneCache {
     /// Held while preparing, so concurrent tasks of one new scene prepare it once.
     preparing: AsyncMutex<()>,
     blobs: Arc<BlobCache>,
+    /// Where lattice-Boltzmann solutions are cached on disk, by solve key (`None`: solve every
+    /// time). An unchanged species is never solved twice on this worker.
+    lb_cache_dir: Option<std::path::PathBuf>,
     /// Seconds the most recent preparation took (for `sylva render`'s summary).
     last_prepare_s: Mutex<Option<f64>>,
 }
@@ -39,12 +42,22 @@ pub struct SceneCache {
 impl SceneCache {
     /// A cache of at most `capacity` prepared scenes over the blob cache `blobs`.
     pub fn new(capacity: usize, blobs: Arc<BlobCache>) -> Self {
+        Self::with_lb_cache(capacity, blobs, None)
+    }
+
+    /// Like [`SceneCache::new`], caching lattice-Boltzmann solutions under `lb_cache_dir`.
+    pub fn with_lb_cache(
+        capacity: usize,
+        blobs: Arc<BlobCache>,
+        lb_cache_dir: Option<std::path::PathBuf>,
+    ) -> Self {
         Self {
             entries: Mutex::new(VecDeque::new()),
             capacity: capacity.max(1),
             preparing: AsyncMutex::new(()),
             blobs,
             last_prepare_s: Mutex::new(None),
+            lb_cache_dir,
         }
     }
 
@@ -129,10 +142,12 @@ impl SceneCache {
             }
         }
         let started = std::time::Instant::now();
-        let prepared = tokio::task::spawn_blocking(move || PreparedScene::prepare(&scene))
-            .await
-            .map_err(|e| fail(format!("preparation task failed: {e}")))?
-            .map_err(|e| fail(e.to_string()))?;
+        let lb_cache = self.lb_cache_dir.clone();
+        let prepared =
+            tokio::task::spawn_blocking(move || prepare_lit(&scene, lb_cache.as_deref()))
+                .await
+                .map_err(|e| fail(format!("preparation task failed: {e}")))?
+                .map_err(&fail)?;
         *self
             .last_prepare_s
             .lock()
@@ -174,6 +189,45 @@ impl SceneCache {
     }
 }
 
+/// Loads or generates every species, builds the BVHs and, when the scene asks for
+/// lattice-Boltzmann lighting, loads each species' solution from `lb_cache` or solves it.
+fn prepare_lit(scene: &Scene, lb_cache: Option<&std::path::Path>) -> Result<PreparedScene, String> {
+    use rayon::prelude::*;
+    let species = scene
+        .species
+        .par_iter()
+        .map(|def| {
+            sylva_core::species::load(def).map_err(|e| format!("species {:?}: {e}", def.name))
+        })
+        .collect::<Result<Vec<_>, _>>()?;
+    let mut ps = PreparedScene::from_models(scene, species).map_err(|e| e.to_string())?;
+    if !ps.wants_lb() {
+        return Ok(ps);
+    }
+    let lights = sylva_core::lb::species::SceneLights::from_scene(scene);
+    let solved = ps
+        .species
+        .par_iter()
+        .zip(&scene.species)
+        .map(|(m, def)| {
+            sylva_core::lb::cache::load_or_solve(
+                lb_cache,
+                &m.mesh,
+                &scene.lighting,
+                &lights,
+                &mut |_| {},
+            )
+            .map(|(light, outcome)| {
+                tracing::info!("species {:?}: LB lighting {outcome:?}", def.name);
+                light
+            })
+            .map_err(|e| format!("lattice-Boltzmann lighting of species {:?}: {e}", def.name))
+        })
+        .collect::<Result<Vec<_>, _>>()?;
+    ps.attach_lb(solved).map_err(|e| e.to_string())?;
+    Ok(ps)
+}
+
 #[cfg(test)]
 #[allow(clippy::unwrap_used)]
 mod tests {
@@ -203,6 +257,9 @@ position = [0.0, -10.0, 2.0]
 look_at = [0.0, 0.0, 2.0]
 width = 8
 height = 8
+
+[lighting]
+model = "ambient"
 "#;
 
     #[tokio::test]

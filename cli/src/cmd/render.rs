@@ -37,9 +37,31 @@ pub struct RenderArgs {
     /// Override the image height (pixels).
     #[arg(long)]
     pub height: Option<u32>,
+    /// Use the constant ambient term instead of lattice-Boltzmann lighting (the seed's "local
+    /// plus ambient" image), whatever the scene says.
+    #[arg(long)]
+    pub ambient: bool,
+    /// Override the LB lattice size N (the lattice is N³; default from the scene, 128).
+    #[arg(long)]
+    pub lattice_size: Option<u32>,
+    /// Folder of cached species lighting, named by solve key. Default: `$XDG_CACHE_HOME/sylva/lb`
+    /// or `~/.cache/sylva/lb`.
+    #[arg(long)]
+    pub lb_cache: Option<PathBuf>,
+    /// Solve every species even if a cached solution exists (and do not write the cache).
+    #[arg(long)]
+    pub no_lb_cache: bool,
     /// Local workers to start (their threads split the cores evenly).
     #[arg(long, default_value_t = 1)]
     pub workers: usize,
+}
+
+/// The default folder of cached species lighting.
+pub fn default_lb_cache_dir() -> Option<PathBuf> {
+    let base = std::env::var_os("XDG_CACHE_HOME")
+        .map(PathBuf::from)
+        .or_else(|| std::env::var_os("HOME").map(|h| PathBuf::from(h).join(".cache")))?;
+    Some(base.join("sylva").join("lb"))
 }
 
 /// Loads the scene named by `path`, or the built-in beech demo.
@@ -86,6 +108,15 @@ pub fn run(args: RenderArgs) -> anyhow::Result<()> {
     }
     let mut scene = load_scene(args.scene.as_ref())?;
     apply_overrides(&mut scene, args.spp, args.width, args.height)?;
+    if args.ambient {
+        scene.lighting.model = sylva_core::lb::settings::LightingModel::Ambient;
+    }
+    if let Some(n) = args.lattice_size {
+        scene.lighting.lattice_size = n;
+        scene
+            .validate()
+            .map_err(|e| anyhow::anyhow!("invalid override: {e}"))?;
+    }
     let blobs = client::scene_blobs_from_scene(&scene)?;
     let runtime = tokio::runtime::Runtime::new().context("starting the async runtime")?;
     runtime.block_on(embedded(&scene, &blobs, &args))
@@ -114,6 +145,12 @@ async fn embedded(
     let channel = tonic::transport::Endpoint::from_shared(url.clone())?.connect_lazy();
     let link = Arc::new(GrpcCoordinator::new(channel));
     let (stop_workers, stop_rx) = tokio::sync::watch::channel(false);
+    // Species lighting is solved (or loaded from this cache) by the workers as they prepare.
+    let lb_cache = if args.no_lb_cache {
+        None
+    } else {
+        args.lb_cache.clone().or_else(default_lb_cache_dir)
+    };
     let n = args.workers.max(1);
     let cores = std::thread::available_parallelism().map_or(1, |c| c.get());
     let mut workers = Vec::new();
@@ -121,7 +158,11 @@ async fn embedded(
     for i in 0..n {
         let threads = (cores / n).max(1);
         let backend = Arc::new(CpuBackend::new(Some(threads))?);
-        let scenes = Arc::new(SceneCache::new(1, Arc::clone(&blob_cache)));
+        let scenes = Arc::new(SceneCache::with_lb_cache(
+            1,
+            Arc::clone(&blob_cache),
+            lb_cache.clone(),
+        ));
         caches.push(Arc::clone(&scenes));
         let config = WorkerConfig {
             name: format!("local/cpu{i}"),

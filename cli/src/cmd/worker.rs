@@ -36,7 +36,8 @@ pub struct WorkerArgs {
     /// CPU backend threads (default: every core).
     #[arg(long)]
     pub threads: Option<usize>,
-    /// Folder of the blob cache (default: the system temporary folder's `sylva-blobs`).
+    /// Folder of the blob cache, with solved species lighting under `lb/` (default: the system
+    /// temporary folder's `sylva-blobs`).
     #[arg(long)]
     pub cache_dir: Option<PathBuf>,
     /// Most bytes the blob cache keeps on disk.
@@ -112,7 +113,11 @@ pub fn run(args: WorkerArgs) -> anyhow::Result<()> {
                 credits: args.credits.max(1),
                 ..WorkerConfig::default()
             };
-            let scenes = Arc::new(SceneCache::new(args.scene_cache, Arc::clone(&blobs)));
+            let scenes = Arc::new(SceneCache::with_lb_cache(
+                args.scene_cache,
+                Arc::clone(&blobs),
+                Some(cache_dir.join("lb")),
+            ));
             loops.push(tokio::spawn(run_worker(
                 config,
                 Arc::clone(&link),
