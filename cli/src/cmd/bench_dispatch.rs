@@ -45,6 +45,12 @@ pub struct DispatchBenchArgs {
     /// Width of the scaling scene (its height keeps the aspect).
     #[arg(long, default_value_t = 448)]
     pub scaling_width: u32,
+    /// Light the scaling scene with the constant ambient term instead of lattice-Boltzmann.
+    #[arg(long)]
+    pub scaling_ambient: bool,
+    /// Lattice size of the scaling scene's LB solves (default: the scene's).
+    #[arg(long)]
+    pub scaling_lattice_size: Option<u32>,
 }
 
 fn dispatch_scene(size_px: u32, tile_px: u32) -> String {
@@ -195,6 +201,7 @@ fn process_cpu_s() -> Option<f64> {
 async fn timed_farm(
     scene: &sylva_core::scene::Scene,
     workers: usize,
+    lb_cache: &std::path::Path,
 ) -> anyhow::Result<(f64, f64)> {
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
     let url = format!("http://{}", listener.local_addr()?);
@@ -213,7 +220,11 @@ async fn timed_farm(
     let mut loops = Vec::new();
     for i in 0..workers {
         let backend = Arc::new(CpuBackend::new(Some(1))?);
-        let scenes = Arc::new(SceneCache::new(1, Arc::clone(&blobs_cache)));
+        let scenes = Arc::new(SceneCache::with_lb_cache(
+            1,
+            Arc::clone(&blobs_cache),
+            Some(lb_cache.to_path_buf()),
+        ));
         let config = WorkerConfig {
             name: format!("bench/cpu{i}"),
             ..WorkerConfig::default()
@@ -271,8 +282,17 @@ pub fn run(args: DispatchBenchArgs) -> anyhow::Result<()> {
             let mut scene = sylva_core::demo::by_name(name)
                 .ok_or_else(|| anyhow::anyhow!("unknown demo scene {name:?}"))?;
             crate::cmd::render::apply_overrides(&mut scene, None, Some(args.scaling_width), None)?;
-            let (t1, cpu1) = timed_farm(&scene, 1).await?;
-            let (t2, cpu2) = timed_farm(&scene, 2).await?;
+            if args.scaling_ambient {
+                scene.lighting.model = sylva_core::lb::settings::LightingModel::Ambient;
+            }
+            if let Some(n) = args.scaling_lattice_size {
+                scene.lighting.lattice_size = n;
+                scene.validate().map_err(|e| anyhow::anyhow!("invalid lattice size: {e}"))?;
+            }
+            // Both farms share one LB cache: species are solved once, in the first warm-up.
+            let lb_cache = tempfile::tempdir()?;
+            let (t1, cpu1) = timed_farm(&scene, 1, lb_cache.path()).await?;
+            let (t2, cpu2) = timed_farm(&scene, 2, lb_cache.path()).await?;
             println!(
                 "scaling: {name} at {}x{}: 1 worker {t1:.2} s wall ({cpu1:.2} CPU s), 2 workers {t2:.2} s wall ({cpu2:.2} CPU s): wall speed-up {:.2}, wall efficiency {:.0}%, CPU-time efficiency {:.0}%",
                 scene.camera.width,
