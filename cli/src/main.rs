@@ -49,11 +49,11 @@ fn main() -> std::process::ExitCode {
         Command::Render(a) => cmd::render::run(a),
         Command::Bench(c) => cmd::bench::run(c),
         Command::Scene(c) => cmd::scene::run(c),
+        Command::Lb(a) => cmd::lb::run(a),
         Command::Coordinator(a) => cmd::coordinator::run(a),
         Command::Worker(a) => cmd::worker::run(a),
         Command::Submit(a) => cmd::submit::run(a),
         Command::Status(a) => cmd::status::run(a),
-        Command::Lb(a) => cmd::lb::run(a),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

@@ -364,13 +364,10 @@ impl Shared {
         let (settings, indirect_layer) = {
             let inner = self.lock();
             match inner.jobs.get(&job_id) {
-                Some(j) => {
-                    let layer = match j.scene.lighting.model {
-                        sylva_core::lb::settings::LightingModel::Lb => "lb",
-                        sylva_core::lb::settings::LightingModel::Ambient => "ambient",
-                    };
-                    (j.scene.render.clone(), layer)
-                }
+                Some(j) => (
+                    j.scene.render.clone(),
+                    sylva_core::render::indirect_layer_name(&j.scene),
+                ),
                 None => return,
             }
         };

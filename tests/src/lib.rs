@@ -94,11 +94,7 @@ impl Farm {
         let index = self.workers.len();
         let cache_dir = self.dir.path().join(format!("worker-{index}"));
         let blobs = Arc::new(BlobCache::open(&cache_dir, 1 << 30)?);
-        let scenes = Arc::new(SceneCache::with_lb_cache(
-            4,
-            blobs,
-            Some(cache_dir.join("lb")),
-        ));
+        let scenes = Arc::new(SceneCache::new(4, blobs).with_lb_cache(Some(cache_dir.join("lb"))));
         let channel = tonic::transport::Endpoint::from_shared(self.url.clone())?.connect_lazy();
         let link = Arc::new(GrpcCoordinator::new(channel));
         let (shutdown, shutdown_rx) = watch::channel(false);

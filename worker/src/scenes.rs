@@ -32,33 +32,30 @@ pub struct SceneCache {
     /// Held while preparing, so concurrent tasks of one new scene prepare it once.
     preparing: AsyncMutex<()>,
     blobs: Arc<BlobCache>,
-    /// Where lattice-Boltzmann solutions are cached on disk, by solve key (`None`: solve every
-    /// time). An unchanged species is never solved twice on this worker.
-    lb_cache_dir: Option<std::path::PathBuf>,
     /// Seconds the most recent preparation took (for `sylva render`'s summary).
     last_prepare_s: Mutex<Option<f64>>,
+    /// Folder of cached species lighting (`sylva_core::lb::cache`), if any: an unchanged species
+    /// is never solved twice on this machine.
+    lb_cache: Option<std::path::PathBuf>,
 }
 
 impl SceneCache {
     /// A cache of at most `capacity` prepared scenes over the blob cache `blobs`.
     pub fn new(capacity: usize, blobs: Arc<BlobCache>) -> Self {
-        Self::with_lb_cache(capacity, blobs, None)
-    }
-
-    /// Like [`SceneCache::new`], caching lattice-Boltzmann solutions under `lb_cache_dir`.
-    pub fn with_lb_cache(
-        capacity: usize,
-        blobs: Arc<BlobCache>,
-        lb_cache_dir: Option<std::path::PathBuf>,
-    ) -> Self {
         Self {
             entries: Mutex::new(VecDeque::new()),
             capacity: capacity.max(1),
             preparing: AsyncMutex::new(()),
             blobs,
             last_prepare_s: Mutex::new(None),
-            lb_cache_dir,
+            lb_cache: None,
         }
+    }
+
+    /// Keeps solved species lighting in `dir` (or nowhere for `None`).
+    pub fn with_lb_cache(mut self, dir: Option<std::path::PathBuf>) -> Self {
+        self.lb_cache = dir;
+        self
     }
 
     fn lookup(&self, digest_hex: &str) -> Option<WorkerScene> {
@@ -142,12 +139,13 @@ impl SceneCache {
             }
         }
         let started = std::time::Instant::now();
-        let lb_cache = self.lb_cache_dir.clone();
-        let prepared =
-            tokio::task::spawn_blocking(move || prepare_lit(&scene, lb_cache.as_deref()))
-                .await
-                .map_err(|e| fail(format!("preparation task failed: {e}")))?
-                .map_err(&fail)?;
+        let lb_cache = self.lb_cache.clone();
+        let prepared = tokio::task::spawn_blocking(move || {
+            PreparedScene::prepare_with_lb_cache(&scene, lb_cache.as_deref(), &|_, _| {})
+        })
+        .await
+        .map_err(|e| fail(format!("preparation task failed: {e}")))?
+        .map_err(|e| fail(e.to_string()))?;
         *self
             .last_prepare_s
             .lock()
@@ -187,45 +185,6 @@ impl SceneCache {
         self.blobs.put(&digest, &data).map_err(|e| e.to_string())?;
         Ok(data)
     }
-}
-
-/// Loads or generates every species, builds the BVHs and, when the scene asks for
-/// lattice-Boltzmann lighting, loads each species' solution from `lb_cache` or solves it.
-fn prepare_lit(scene: &Scene, lb_cache: Option<&std::path::Path>) -> Result<PreparedScene, String> {
-    use rayon::prelude::*;
-    let species = scene
-        .species
-        .par_iter()
-        .map(|def| {
-            sylva_core::species::load(def).map_err(|e| format!("species {:?}: {e}", def.name))
-        })
-        .collect::<Result<Vec<_>, _>>()?;
-    let mut ps = PreparedScene::from_models(scene, species).map_err(|e| e.to_string())?;
-    if !ps.wants_lb() {
-        return Ok(ps);
-    }
-    let lights = sylva_core::lb::species::SceneLights::from_scene(scene);
-    let solved = ps
-        .species
-        .par_iter()
-        .zip(&scene.species)
-        .map(|(m, def)| {
-            sylva_core::lb::cache::load_or_solve(
-                lb_cache,
-                &m.mesh,
-                &scene.lighting,
-                &lights,
-                &mut |_| {},
-            )
-            .map(|(light, outcome)| {
-                tracing::info!("species {:?}: LB lighting {outcome:?}", def.name);
-                light
-            })
-            .map_err(|e| format!("lattice-Boltzmann lighting of species {:?}: {e}", def.name))
-        })
-        .collect::<Result<Vec<_>, _>>()?;
-    ps.attach_lb(solved).map_err(|e| e.to_string())?;
-    Ok(ps)
 }
 
 #[cfg(test)]

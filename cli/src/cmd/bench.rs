@@ -15,11 +15,11 @@ pub enum BenchCommand {
     /// CPU ray tracer: BVH build time, primary and shadow Mrays/s, frame times at 1 and 4 spp,
     /// peak memory.
     Trace(TraceBenchArgs),
-    /// Coordinator dispatch capacity with 64 simulated workers, and 1 → 2 CPU worker scaling.
-    Dispatch(crate::cmd::bench_dispatch::DispatchBenchArgs),
     /// Lattice-Boltzmann solver: MLUPS at 64³ and 128³, steps and wall time to steady state per
     /// species, peak memory.
     Lb(super::bench_lb::LbBenchArgs),
+    /// Coordinator dispatch capacity with 64 simulated workers, and 1 → 2 CPU worker scaling.
+    Dispatch(crate::cmd::bench_dispatch::DispatchBenchArgs),
 }
 
 /// Arguments of `sylva bench trace`.
@@ -36,8 +36,8 @@ pub struct TraceBenchArgs {
 pub fn run(command: BenchCommand) -> anyhow::Result<()> {
     match command {
         BenchCommand::Trace(args) => trace_bench(args),
-        BenchCommand::Dispatch(args) => crate::cmd::bench_dispatch::run(args),
         BenchCommand::Lb(args) => super::bench_lb::run_lb_bench(args),
+        BenchCommand::Dispatch(args) => crate::cmd::bench_dispatch::run(args),
     }
 }
 

@@ -220,11 +220,10 @@ async fn timed_farm(
     let mut loops = Vec::new();
     for i in 0..workers {
         let backend = Arc::new(CpuBackend::new(Some(1))?);
-        let scenes = Arc::new(SceneCache::with_lb_cache(
-            1,
-            Arc::clone(&blobs_cache),
-            Some(lb_cache.to_path_buf()),
-        ));
+        let scenes = Arc::new(
+            SceneCache::new(1, Arc::clone(&blobs_cache))
+                .with_lb_cache(Some(lb_cache.to_path_buf())),
+        );
         let config = WorkerConfig {
             name: format!("bench/cpu{i}"),
             ..WorkerConfig::default()

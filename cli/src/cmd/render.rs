@@ -37,6 +37,9 @@ pub struct RenderArgs {
     /// Override the image height (pixels).
     #[arg(long)]
     pub height: Option<u32>,
+    /// Local workers to start (their threads split the cores evenly).
+    #[arg(long, default_value_t = 1)]
+    pub workers: usize,
     /// Use the constant ambient term instead of lattice-Boltzmann lighting (the seed's "local
     /// plus ambient" image), whatever the scene says.
     #[arg(long)]
@@ -48,12 +51,9 @@ pub struct RenderArgs {
     /// or `~/.cache/sylva/lb`.
     #[arg(long)]
     pub lb_cache: Option<PathBuf>,
-    /// Solve every species even if a cached solution exists (and do not write the cache).
+    /// Solve every species' lighting even if a cached solution exists (and write no cache).
     #[arg(long)]
     pub no_lb_cache: bool,
-    /// Local workers to start (their threads split the cores evenly).
-    #[arg(long, default_value_t = 1)]
-    pub workers: usize,
 }
 
 /// The default folder of cached species lighting.
@@ -115,7 +115,7 @@ pub fn run(args: RenderArgs) -> anyhow::Result<()> {
         scene.lighting.lattice_size = n;
         scene
             .validate()
-            .map_err(|e| anyhow::anyhow!("invalid override: {e}"))?;
+            .map_err(|e| anyhow::anyhow!("invalid --lattice-size: {e}"))?;
     }
     let blobs = client::scene_blobs_from_scene(&scene)?;
     let runtime = tokio::runtime::Runtime::new().context("starting the async runtime")?;
@@ -145,12 +145,6 @@ async fn embedded(
     let channel = tonic::transport::Endpoint::from_shared(url.clone())?.connect_lazy();
     let link = Arc::new(GrpcCoordinator::new(channel));
     let (stop_workers, stop_rx) = tokio::sync::watch::channel(false);
-    // Species lighting is solved (or loaded from this cache) by the workers as they prepare.
-    let lb_cache = if args.no_lb_cache {
-        None
-    } else {
-        args.lb_cache.clone().or_else(default_lb_cache_dir)
-    };
     let n = args.workers.max(1);
     let cores = std::thread::available_parallelism().map_or(1, |c| c.get());
     let mut workers = Vec::new();
@@ -158,11 +152,12 @@ async fn embedded(
     for i in 0..n {
         let threads = (cores / n).max(1);
         let backend = Arc::new(CpuBackend::new(Some(threads))?);
-        let scenes = Arc::new(SceneCache::with_lb_cache(
-            1,
-            Arc::clone(&blob_cache),
-            lb_cache.clone(),
-        ));
+        let lb_cache = if args.no_lb_cache {
+            None
+        } else {
+            args.lb_cache.clone().or_else(default_lb_cache_dir)
+        };
+        let scenes = Arc::new(SceneCache::new(1, Arc::clone(&blob_cache)).with_lb_cache(lb_cache));
         caches.push(Arc::clone(&scenes));
         let config = WorkerConfig {
             name: format!("local/cpu{i}"),

@@ -36,8 +36,7 @@ pub struct WorkerArgs {
     /// CPU backend threads (default: every core).
     #[arg(long)]
     pub threads: Option<usize>,
-    /// Folder of the blob cache, with solved species lighting under `lb/` (default: the system
-    /// temporary folder's `sylva-blobs`).
+    /// Folder of the blob cache (default: the system temporary folder's `sylva-blobs`).
     #[arg(long)]
     pub cache_dir: Option<PathBuf>,
     /// Most bytes the blob cache keeps on disk.
@@ -113,11 +112,11 @@ pub fn run(args: WorkerArgs) -> anyhow::Result<()> {
                 credits: args.credits.max(1),
                 ..WorkerConfig::default()
             };
-            let scenes = Arc::new(SceneCache::with_lb_cache(
-                args.scene_cache,
-                Arc::clone(&blobs),
-                Some(cache_dir.join("lb")),
-            ));
+            // Solved species lighting lives beside the blobs, named by its solve key.
+            let scenes = Arc::new(
+                SceneCache::new(args.scene_cache, Arc::clone(&blobs))
+                    .with_lb_cache(Some(cache_dir.join("lb"))),
+            );
             loops.push(tokio::spawn(run_worker(
                 config,
                 Arc::clone(&link),
