@@ -432,15 +432,9 @@ async fn bad_requests_get_clear_status_codes_and_the_coordinator_keeps_serving()
         }]))
         .await
         .unwrap_err();
-    assert!(
-        matches!(
-            e.code(),
-            tonic::Code::ResourceExhausted | tonic::Code::OutOfRange
-        ),
-        "oversized message got {:?}: {}",
-        e.code(),
-        e.message()
-    );
+    // The server refuses to decode it: OUT_OF_RANGE, naming the limit.
+    assert_eq!(e.code(), tonic::Code::OutOfRange, "{}", e.message());
+    assert!(e.message().contains("too large"), "{}", e.message());
     // A worker that speaks before saying hello.
     let mut workers = WorkerServiceClient::new(channel.clone());
     let heartbeat = v1::WorkerMessage {
@@ -674,4 +668,51 @@ async fn scene_that_cannot_be_prepared_fails_the_job_instead_of_hanging() {
         "the error names the species: {}",
         status.error
     );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn worker_reconnects_after_the_coordinator_restarts() {
+    let dir = tempfile::tempdir().unwrap();
+    let scene = tiny_tree_scene(dir.path(), 32, 32, 16, 1).unwrap();
+    let mut farm = Farm::start(CoordinatorConfig::default()).await.unwrap();
+    farm.add_cpu_worker(1).await.unwrap();
+    within(farm.render(&scene)).await.unwrap();
+    farm.restart_coordinator(CoordinatorConfig::default())
+        .await
+        .unwrap();
+    // The new coordinator has never seen this worker nor the scene's blobs.
+    within(farm.wait_for_connected(1)).await.unwrap();
+    let (status, _, _) = within(farm.render(&scene)).await.unwrap();
+    assert_eq!(status.state, v1::JobState::Succeeded as i32);
+    assert_eq!(sum_tasks(&status), 4);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn tile_results_larger_than_a_chunk_arrive_in_pieces_and_assemble_identically() {
+    let dir = tempfile::tempdir().unwrap();
+    // A 256x200 tile encodes to about 2.6 MB: three result chunks of at most 1 MiB.
+    let scene = tiny_tree_scene(dir.path(), 300, 200, 256, 1).unwrap();
+    let (ref_exr, ref_png) = reference_render(&scene).unwrap();
+    let mut farm = Farm::start(CoordinatorConfig::default()).await.unwrap();
+    farm.add_cpu_worker(2).await.unwrap();
+    let (status, exr, png) = within(farm.render(&scene)).await.unwrap();
+    assert_eq!(status.progress.as_ref().unwrap().tiles_total, 2);
+    assert!(exr == ref_exr && png == ref_png);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn lattice_boltzmann_lit_scene_renders_identically_on_two_workers() {
+    let dir = tempfile::tempdir().unwrap();
+    let scene = sylva_tests::tiny_tree_scene_lb(dir.path(), 64, 48, 16, 16).unwrap();
+    let (ref_exr, ref_png) = reference_render(&scene).unwrap();
+    let mut farm = Farm::start(CoordinatorConfig::default()).await.unwrap();
+    farm.add_cpu_worker(1).await.unwrap();
+    farm.add_cpu_worker(1).await.unwrap();
+    let (status, exr, png) = within(farm.render(&scene)).await.unwrap();
+    assert_eq!(sum_tasks(&status), 12);
+    assert!(
+        exr == ref_exr,
+        "EXR (with its `lb` layer) differs from the direct render"
+    );
+    assert!(png == ref_png);
 }
