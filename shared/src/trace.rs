@@ -4,7 +4,7 @@
 //! rays). It walks the same flattened arrays as the GPU kernels ([`crate::accel`]), with the same
 //! arithmetic, so the two backends agree hit for hit.
 
-use glam::{Vec2, Vec3};
+use glam::{BVec4A, Vec2, Vec3, Vec4};
 
 use crate::accel::{cols_to_affine, BvhNode, SceneAccel};
 use crate::scene::Camera;
@@ -133,14 +133,47 @@ pub fn stratified_offset(seed: u64, pixel: u32, i: u32, n: u32) -> Vec2 {
     Vec2::new((cx as f32 + jx) / kx as f32, (cy as f32 + jy) / ky as f32)
 }
 
+/// Lanes x, y, z of a [`Vec4`] (the slab test's mask).
+const XYZ: BVec4A = BVec4A::new(true, true, true, false);
+
+/// A ray's slab-test constants in SIMD lanes: x, y, z hold the origin and the inverse direction,
+/// lane w of the origin is 0 (lane w of the inverse direction takes `t_max` at each test).
+#[derive(Clone, Copy, Debug)]
+struct RaySlabs {
+    origin: Vec4,
+    inv_dir: Vec4,
+}
+
+impl RaySlabs {
+    #[inline]
+    fn new(origin: Vec3, dir: Vec3) -> Self {
+        Self {
+            origin: origin.extend(0.0),
+            inv_dir: dir.recip().extend(0.0),
+        }
+    }
+}
+
 /// Slab test: entry distance of the ray into the box, or `f32::INFINITY` on a miss or when the
 /// box lies beyond `t_max`.
+///
+/// The box is read as two 4-lane vectors straight from the node (`min, prim_count` and
+/// `max, first_index`). Lane w is replaced so that it carries the `t_max` clamp: `min.w = −1`,
+/// `max.w = 1`, `origin.w = 0` and `inv_dir.w = t_max` give `t1.w = −t_max ≤ 0` and
+/// `t2.w = t_max` (no `0 · ∞` even when `t_max` is infinite), so the horizontal min of the far
+/// distances is `min(t_far_xyz, t_max)` and the horizontal max of the near ones, clamped at 0, is
+/// `max(t_near_xyz, 0)`: per lane the same IEEE operations, in the same order, as the scalar
+/// `(bound − origin) · inv_dir` slab test, hence the same result.
 #[inline]
-fn ray_box(node: &BvhNode, origin: Vec3, inv_dir: Vec3, t_max: f32) -> f32 {
-    let t1 = (Vec3::from(node.min) - origin) * inv_dir;
-    let t2 = (Vec3::from(node.max) - origin) * inv_dir;
+fn ray_box(node: &BvhNode, ray: &RaySlabs, t_max: f32) -> f32 {
+    let words: &[f32; 8] = bytemuck::cast_ref(node);
+    let lo = Vec4::select(XYZ, Vec4::from_slice(&words[0..4]), Vec4::NEG_W);
+    let hi = Vec4::select(XYZ, Vec4::from_slice(&words[4..8]), Vec4::W);
+    let inv_dir = Vec4::select(XYZ, ray.inv_dir, Vec4::splat(t_max));
+    let t1 = (lo - ray.origin) * inv_dir;
+    let t2 = (hi - ray.origin) * inv_dir;
     let t_near = t1.min(t2).max_element().max(0.0);
-    let t_far = t1.max(t2).min_element().min(t_max);
+    let t_far = t1.max(t2).min_element();
     if t_near <= t_far {
         t_near
     } else {
@@ -200,6 +233,11 @@ pub fn interpolate_uv(accel: &SceneAccel, tri: u32, u: f32, v: f32) -> Vec2 {
 
 /// Walks one BVH from `root` with a fixed stack, calling `leaf(first, count, t_max)` for each
 /// leaf the ray reaches; `leaf` returns the new `t_max` (or a negative value to stop).
+///
+/// The far child goes on the stack with its entry distance; when it is popped after `t_max` has
+/// shrunk below that distance it is dropped without a visit. That is the same decision a fresh
+/// box test at the current `t_max` would take (the entry distance does not depend on `t_max`), so
+/// the hits found are unchanged; only wasted visits go.
 #[inline]
 fn walk(
     nodes: &[BvhNode],
@@ -209,8 +247,8 @@ fn walk(
     mut t_max: f32,
     mut leaf: impl FnMut(u32, u32, f32) -> f32,
 ) -> f32 {
-    let inv_dir = dir.recip();
-    let mut stack = [0u32; STACK_DEPTH];
+    let slabs = RaySlabs::new(origin, dir);
+    let mut stack = [(0u32, 0.0f32); STACK_DEPTH];
     let mut sp = 0usize;
     let mut node_id = root;
     loop {
@@ -222,8 +260,8 @@ fn walk(
             }
         } else {
             let (a, b) = (node.first_index, node.first_index + 1);
-            let ta = ray_box(&nodes[a as usize], origin, inv_dir, t_max);
-            let tb = ray_box(&nodes[b as usize], origin, inv_dir, t_max);
+            let ta = ray_box(&nodes[a as usize], &slabs, t_max);
+            let tb = ray_box(&nodes[b as usize], &slabs, t_max);
             let (near, far, t_near, t_far) = if ta <= tb {
                 (a, b, ta, tb)
             } else {
@@ -233,7 +271,7 @@ fn walk(
                 if t_far.is_finite() {
                     debug_assert!(sp < STACK_DEPTH, "BVH deeper than the traversal stack");
                     if sp < STACK_DEPTH {
-                        stack[sp] = far;
+                        stack[sp] = (far, t_far);
                         sp += 1;
                     }
                 }
@@ -241,11 +279,17 @@ fn walk(
                 continue;
             }
         }
-        if sp == 0 {
-            return t_max;
+        loop {
+            if sp == 0 {
+                return t_max;
+            }
+            sp -= 1;
+            let (id, t_entry) = stack[sp];
+            if t_entry <= t_max {
+                node_id = id;
+                break;
+            }
         }
-        sp -= 1;
-        node_id = stack[sp];
     }
 }
 
