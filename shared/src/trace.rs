@@ -231,8 +231,15 @@ pub fn interpolate_uv(accel: &SceneAccel, tri: u32, u: f32, v: f32) -> Vec2 {
     Vec2::from(s.uvs[0]) * (1.0 - u - v) + Vec2::from(s.uvs[1]) * u + Vec2::from(s.uvs[2]) * v
 }
 
-/// Walks one BVH from `root` with a fixed stack, calling `leaf(first, count, t_max)` for each
-/// leaf the ray reaches; `leaf` returns the new `t_max` (or a negative value to stop).
+/// A traversal stack: node index and entry distance of each deferred far child.
+type TraversalStack = [(u32, f32); STACK_DEPTH];
+
+/// An empty [`TraversalStack`].
+const EMPTY_STACK: TraversalStack = [(0, 0.0); STACK_DEPTH];
+
+/// Walks one BVH from `root` with the fixed `stack` (its contents on entry do not matter),
+/// calling `leaf(first, count, t_max)` for each leaf the ray reaches; `leaf` returns the new
+/// `t_max` (or a negative value to stop).
 ///
 /// The far child goes on the stack with its entry distance; when it is popped after `t_max` has
 /// shrunk below that distance it is dropped without a visit. That is the same decision a fresh
@@ -245,10 +252,10 @@ fn walk(
     origin: Vec3,
     dir: Vec3,
     mut t_max: f32,
+    stack: &mut TraversalStack,
     mut leaf: impl FnMut(u32, u32, f32) -> f32,
 ) -> f32 {
     let slabs = RaySlabs::new(origin, dir);
-    let mut stack = [(0u32, 0.0f32); STACK_DEPTH];
     let mut sp = 0usize;
     let mut node_id = root;
     loop {
@@ -293,30 +300,43 @@ fn walk(
     }
 }
 
-/// Closest hit on any tree along `ray` with `t` in (`RAY_EPSILON_M`·0, `t_max`), alpha-tested.
+/// Object-space origin and direction of `ray` in instance `inst_id`.
+#[inline]
+fn ray_in_instance(accel: &SceneAccel, inst_id: u32, ray: Ray) -> (Vec3, Vec3) {
+    let inst = &accel.instances[inst_id as usize];
+    let object_from_world = cols_to_affine(&inst.object_from_world);
+    (
+        object_from_world.transform_point3(ray.origin),
+        object_from_world.transform_vector3(ray.dir),
+    )
+}
+
+/// Closest hit on any tree along `ray` with `t` in (`t_min`, `t_max`), alpha-tested.
 pub fn closest_hit(accel: &SceneAccel, ray: Ray, t_min: f32, t_max: f32) -> Option<Hit> {
     if accel.instances.is_empty() {
         return None;
     }
     let mut best: Option<Hit> = None;
+    // Bottom-level walks never nest, so they share one stack.
+    let mut tlas_stack = EMPTY_STACK;
+    let mut blas_stack = EMPTY_STACK;
     walk(
         &accel.tlas_nodes,
         0,
         ray.origin,
         ray.dir,
         t_max,
+        &mut tlas_stack,
         |first, count, mut t_max| {
             for inst_id in first..first + count {
-                let inst = &accel.instances[inst_id as usize];
-                let object_from_world = cols_to_affine(&inst.object_from_world);
-                let o = object_from_world.transform_point3(ray.origin);
-                let d = object_from_world.transform_vector3(ray.dir);
+                let (o, d) = ray_in_instance(accel, inst_id, ray);
                 t_max = walk(
                     &accel.blas_nodes,
-                    inst.root_node,
+                    accel.instances[inst_id as usize].root_node,
                     o,
                     d,
                     t_max,
+                    &mut blas_stack,
                     |tf, tc, mut t_max| {
                         for tri in tf..tf + tc {
                             let g = &accel.triangles[tri as usize];
@@ -351,59 +371,91 @@ pub fn closest_hit(accel: &SceneAccel, ray: Ray, t_min: f32, t_max: f32) -> Opti
     best
 }
 
-/// Whether anything solid lies along `ray` with `t` in (`t_min`, `t_max`) (a shadow ray).
-pub fn occluded(accel: &SceneAccel, ray: Ray, t_min: f32, t_max: f32) -> bool {
-    if accel.instances.is_empty() {
-        return false;
-    }
+/// Whether instance `inst_id` has anything solid along `ray` with `t` in (`t_min`, `t_max`).
+fn instance_occludes(
+    accel: &SceneAccel,
+    inst_id: u32,
+    ray: Ray,
+    t_min: f32,
+    t_max: f32,
+    stack: &mut TraversalStack,
+) -> bool {
+    let (o, d) = ray_in_instance(accel, inst_id, ray);
     let mut hit = false;
     walk(
-        &accel.tlas_nodes,
-        0,
-        ray.origin,
-        ray.dir,
+        &accel.blas_nodes,
+        accel.instances[inst_id as usize].root_node,
+        o,
+        d,
         t_max,
-        |first, count, t_max| {
-            for inst_id in first..first + count {
-                let inst = &accel.instances[inst_id as usize];
-                let object_from_world = cols_to_affine(&inst.object_from_world);
-                let o = object_from_world.transform_point3(ray.origin);
-                let d = object_from_world.transform_vector3(ray.dir);
-                walk(
-                    &accel.blas_nodes,
-                    inst.root_node,
-                    o,
-                    d,
-                    t_max,
-                    |tf, tc, t_max| {
-                        for tri in tf..tf + tc {
-                            let g = &accel.triangles[tri as usize];
-                            if let Some((_, u, v)) = ray_triangle(
-                                o,
-                                d,
-                                g.v0.into(),
-                                g.e1.into(),
-                                g.e2.into(),
-                                t_min,
-                                t_max,
-                            ) {
-                                if surface_is_solid(accel, tri, u, v) {
-                                    hit = true;
-                                    return -1.0;
-                                }
-                            }
-                        }
-                        t_max
-                    },
-                );
-                if hit {
-                    return -1.0;
+        stack,
+        |tf, tc, t_max| {
+            for tri in tf..tf + tc {
+                let g = &accel.triangles[tri as usize];
+                if let Some((_, u, v)) =
+                    ray_triangle(o, d, g.v0.into(), g.e1.into(), g.e2.into(), t_min, t_max)
+                {
+                    if surface_is_solid(accel, tri, u, v) {
+                        hit = true;
+                        return -1.0;
+                    }
                 }
             }
             t_max
         },
     );
     hit
+}
+
+thread_local! {
+    /// The instance that blocked this thread's last occluded shadow ray (`u32::MAX`: none).
+    /// Neighbouring pixels' shadow rays, traced one after the other on the same thread, are
+    /// mostly blocked by the same tree, so [`occluded`] tries it before walking the top level.
+    /// Only the order of the tests depends on it, never the answer: an any-hit query is true
+    /// exactly when some instance blocks the ray, whichever is found first.
+    static LAST_OCCLUDER: std::cell::Cell<u32> = const { std::cell::Cell::new(u32::MAX) };
+}
+
+/// Whether anything solid lies along `ray` with `t` in (`t_min`, `t_max`) (a shadow ray).
+pub fn occluded(accel: &SceneAccel, ray: Ray, t_min: f32, t_max: f32) -> bool {
+    if accel.instances.is_empty() {
+        return false;
+    }
+    let mut blas_stack = EMPTY_STACK;
+    let last = LAST_OCCLUDER.with(std::cell::Cell::get);
+    if (last as usize) < accel.instances.len()
+        && instance_occludes(accel, last, ray, t_min, t_max, &mut blas_stack)
+    {
+        return true;
+    }
+    let mut tlas_stack = EMPTY_STACK;
+    let mut blocker = None;
+    walk(
+        &accel.tlas_nodes,
+        0,
+        ray.origin,
+        ray.dir,
+        t_max,
+        &mut tlas_stack,
+        |first, count, t_max| {
+            for inst_id in first..first + count {
+                if inst_id != last
+                    && instance_occludes(accel, inst_id, ray, t_min, t_max, &mut blas_stack)
+                {
+                    blocker = Some(inst_id);
+                    return -1.0;
+                }
+            }
+            t_max
+        },
+    );
+    match blocker {
+        Some(inst_id) => {
+            LAST_OCCLUDER.with(|c| c.set(inst_id));
+            true
+        }
+        None => false,
+    }
 }
 
 /// Distance to the ground plane z = 0 along `ray`, if it goes down towards it from above.
