@@ -4,7 +4,7 @@
 //! rays). It walks the same flattened arrays as the GPU kernels ([`crate::accel`]), with the same
 //! arithmetic, so the two backends agree hit for hit.
 
-use glam::{BVec4A, Vec2, Vec3, Vec4};
+use glam::{BVec4A, Mat4, Vec2, Vec3, Vec4};
 
 use crate::accel::{cols_to_affine, BvhNode, SceneAccel};
 use crate::scene::Camera;
@@ -154,31 +154,50 @@ impl RaySlabs {
     }
 }
 
-/// Slab test: entry distance of the ray into the box, or `f32::INFINITY` on a miss or when the
-/// box lies beyond `t_max`.
+/// Slab distances of the ray to the planes of one box: `(t1, t2)` for the min and max corners.
 ///
 /// The box is read as two 4-lane vectors straight from the node (`min, prim_count` and
 /// `max, first_index`). Lane w is replaced so that it carries the `t_max` clamp: `min.w = −1`,
 /// `max.w = 1`, `origin.w = 0` and `inv_dir.w = t_max` give `t1.w = −t_max ≤ 0` and
-/// `t2.w = t_max` (no `0 · ∞` even when `t_max` is infinite), so the horizontal min of the far
-/// distances is `min(t_far_xyz, t_max)` and the horizontal max of the near ones, clamped at 0, is
-/// `max(t_near_xyz, 0)`: per lane the same IEEE operations, in the same order, as the scalar
-/// `(bound − origin) · inv_dir` slab test, hence the same result.
+/// `t2.w = t_max` (no `0 · ∞` even when `t_max` is infinite, and no denormal index bits in the
+/// arithmetic).
 #[inline]
-fn ray_box(node: &BvhNode, ray: &RaySlabs, t_max: f32) -> f32 {
+fn slab_distances(node: &BvhNode, ray: &RaySlabs, inv_dir: Vec4) -> (Vec4, Vec4) {
     let words: &[f32; 8] = bytemuck::cast_ref(node);
     let lo = Vec4::select(XYZ, Vec4::from_slice(&words[0..4]), Vec4::NEG_W);
     let hi = Vec4::select(XYZ, Vec4::from_slice(&words[4..8]), Vec4::W);
+    ((lo - ray.origin) * inv_dir, (hi - ray.origin) * inv_dir)
+}
+
+/// Slab test of both children of an inner node (`a`, `b`): the entry distance of the
+/// ray into each, or `f32::INFINITY` on a miss or when the box lies beyond `t_max`.
+///
+/// The four horizontal reductions (max of the near distances, min of the far ones, per child)
+/// are done at once: a 4×4 transpose and three lane-wise maxima, the far distances negated so
+/// that their min is a max. Per child this is `max(t_near_xyz, 0)` and `min(t_far_xyz, t_max)`
+/// from the same IEEE operations as the scalar `(bound − origin) · inv_dir` slab test, hence the
+/// same decisions.
+#[inline]
+fn ray_box_pair(a: &BvhNode, b: &BvhNode, ray: &RaySlabs, t_max: f32) -> (f32, f32) {
     let inv_dir = Vec4::select(XYZ, ray.inv_dir, Vec4::splat(t_max));
-    let t1 = (lo - ray.origin) * inv_dir;
-    let t2 = (hi - ray.origin) * inv_dir;
-    let t_near = t1.min(t2).max_element().max(0.0);
-    let t_far = t1.max(t2).min_element();
-    if t_near <= t_far {
-        t_near
-    } else {
-        f32::INFINITY
-    }
+    let (t1a, t2a) = slab_distances(a, ray, inv_dir);
+    let (t1b, t2b) = slab_distances(b, ray, inv_dir);
+    let m = Mat4::from_cols(t1a.min(t2a), t1b.min(t2b), -t1a.max(t2a), -t1b.max(t2b)).transpose();
+    let r = m.x_axis.max(m.y_axis).max(m.z_axis.max(m.w_axis));
+    let (near_a, near_b) = (r.x.max(0.0), r.y.max(0.0));
+    let (far_a, far_b) = (-r.z, -r.w);
+    (
+        if near_a <= far_a {
+            near_a
+        } else {
+            f32::INFINITY
+        },
+        if near_b <= far_b {
+            near_b
+        } else {
+            f32::INFINITY
+        },
+    )
 }
 
 /// Möller–Trumbore, two-sided. Returns `(t, u, v)` for `t_min < t < t_max`.
@@ -267,8 +286,7 @@ fn walk(
             }
         } else {
             let (a, b) = (node.first_index, node.first_index + 1);
-            let ta = ray_box(&nodes[a as usize], &slabs, t_max);
-            let tb = ray_box(&nodes[b as usize], &slabs, t_max);
+            let (ta, tb) = ray_box_pair(&nodes[a as usize], &nodes[b as usize], &slabs, t_max);
             let (near, far, t_near, t_far) = if ta <= tb {
                 (a, b, ta, tb)
             } else {
