@@ -481,3 +481,72 @@ pub fn occluded(accel: &SceneAccel, ray: Ray, t_min: f32, t_max: f32) -> bool {
 pub fn ground_hit(ray: Ray) -> Option<f32> {
     (ray.dir.z < 0.0 && ray.origin.z > 0.0).then(|| -ray.origin.z / ray.dir.z)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The plain scalar slab test that [`ray_box_pair`] must agree with.
+    fn scalar_ray_box(node: &BvhNode, origin: Vec3, dir: Vec3, t_max: f32) -> f32 {
+        let inv_dir = dir.recip();
+        let t1 = (Vec3::from(node.min) - origin) * inv_dir;
+        let t2 = (Vec3::from(node.max) - origin) * inv_dir;
+        let t_near = t1.min(t2).max_element().max(0.0);
+        let t_far = t1.max(t2).min_element().min(t_max);
+        if t_near <= t_far {
+            t_near
+        } else {
+            f32::INFINITY
+        }
+    }
+
+    #[test]
+    fn paired_simd_slab_test_agrees_with_the_scalar_one() {
+        let mut state = 0x9E37_79B9_u32;
+        let mut next = move || {
+            state = hash_u32(state);
+            (state >> 8) as f32 / 16_777_216.0
+        };
+        let mut v3 = |lo: f32, hi: f32| {
+            Vec3::new(
+                lo + (hi - lo) * next(),
+                lo + (hi - lo) * next(),
+                lo + (hi - lo) * next(),
+            )
+        };
+        for i in 0..20_000u32 {
+            let node = |c: Vec3, h: Vec3, prim_count: u32, first_index: u32| BvhNode {
+                min: (c - h).into(),
+                max: (c + h).into(),
+                prim_count,
+                first_index,
+            };
+            // Leaves and inner nodes, so lane w holds index bits of every kind.
+            let a = node(v3(-4.0, 4.0), v3(0.0, 2.0), i % 5, i * 7919);
+            let b = node(
+                v3(-4.0, 4.0),
+                v3(0.0, 2.0),
+                (i + 2) % 5,
+                u32::MAX >> (i % 9),
+            );
+            let origin = v3(-6.0, 6.0);
+            let mut dir = v3(-1.0, 1.0);
+            // Some axis-parallel rays (an infinite inverse direction).
+            if i % 7 == 0 {
+                dir.x = 0.0;
+            }
+            if i % 11 == 0 {
+                dir.z = -0.0;
+            }
+            let t_max = match i % 3 {
+                0 => f32::INFINITY,
+                1 => 10.0 * v3(0.0, 1.0).x,
+                _ => 0.0,
+            };
+            let slabs = RaySlabs::new(origin, dir);
+            let (ta, tb) = ray_box_pair(&a, &b, &slabs, t_max);
+            assert_eq!(ta, scalar_ray_box(&a, origin, dir, t_max), "ray {i}, box a");
+            assert_eq!(tb, scalar_ray_box(&b, origin, dir, t_max), "ray {i}, box b");
+        }
+    }
+}
