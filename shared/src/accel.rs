@@ -10,7 +10,11 @@
 //! - [`TriangleGeom`]: a vertex and two edges for Möller–Trumbore, reordered so that leaves index
 //!   them directly, plus the texture id; [`TriangleShading`] has normals and UVs in the same order.
 //! - [`InstanceData`]: both affine transforms (`world_from_object`, `object_from_world`) and the
-//!   species' root node. The top-level leaves index `instances` directly.
+//!   species' root node. The top-level leaves index `instances` directly; the top level is built
+//!   with one instance per leaf (`prim_count == 1`), but traversal must not rely on it.
+//!
+//! No layout changed when the top level went to one instance per leaf: only the shape of the
+//! tree did, so kernels that loop over `prim_count` keep working unchanged.
 
 use std::time::{Duration, Instant};
 
