@@ -4,7 +4,7 @@
 //! rays). It walks the same flattened arrays as the GPU kernels ([`crate::accel`]), with the same
 //! arithmetic, so the two backends agree hit for hit.
 
-use glam::{Vec2, Vec3};
+use glam::{BVec4A, Mat4, Vec2, Vec3, Vec4};
 
 use crate::accel::{cols_to_affine, BvhNode, SceneAccel};
 use crate::scene::Camera;
@@ -133,19 +133,71 @@ pub fn stratified_offset(seed: u64, pixel: u32, i: u32, n: u32) -> Vec2 {
     Vec2::new((cx as f32 + jx) / kx as f32, (cy as f32 + jy) / ky as f32)
 }
 
-/// Slab test: entry distance of the ray into the box, or `f32::INFINITY` on a miss or when the
-/// box lies beyond `t_max`.
-#[inline]
-fn ray_box(node: &BvhNode, origin: Vec3, inv_dir: Vec3, t_max: f32) -> f32 {
-    let t1 = (Vec3::from(node.min) - origin) * inv_dir;
-    let t2 = (Vec3::from(node.max) - origin) * inv_dir;
-    let t_near = t1.min(t2).max_element().max(0.0);
-    let t_far = t1.max(t2).min_element().min(t_max);
-    if t_near <= t_far {
-        t_near
-    } else {
-        f32::INFINITY
+/// Lanes x, y, z of a [`Vec4`] (the slab test's mask).
+const XYZ: BVec4A = BVec4A::new(true, true, true, false);
+
+/// A ray's slab-test constants in SIMD lanes: x, y, z hold the origin and the inverse direction,
+/// lane w of the origin is 0 (lane w of the inverse direction takes `t_max` at each test).
+#[derive(Clone, Copy, Debug)]
+struct RaySlabs {
+    origin: Vec4,
+    inv_dir: Vec4,
+}
+
+impl RaySlabs {
+    #[inline]
+    fn new(origin: Vec3, dir: Vec3) -> Self {
+        Self {
+            origin: origin.extend(0.0),
+            inv_dir: dir.recip().extend(0.0),
+        }
     }
+}
+
+/// Slab distances of the ray to the planes of one box: `(t1, t2)` for the min and max corners.
+///
+/// The box is read as two 4-lane vectors straight from the node (`min, prim_count` and
+/// `max, first_index`). Lane w is replaced so that it carries the `t_max` clamp: `min.w = −1`,
+/// `max.w = 1`, `origin.w = 0` and `inv_dir.w = t_max` give `t1.w = −t_max ≤ 0` and
+/// `t2.w = t_max` (no `0 · ∞` even when `t_max` is infinite, and no denormal index bits in the
+/// arithmetic).
+#[inline]
+fn slab_distances(node: &BvhNode, ray: &RaySlabs, inv_dir: Vec4) -> (Vec4, Vec4) {
+    let words: &[f32; 8] = bytemuck::cast_ref(node);
+    let lo = Vec4::select(XYZ, Vec4::from_slice(&words[0..4]), Vec4::NEG_W);
+    let hi = Vec4::select(XYZ, Vec4::from_slice(&words[4..8]), Vec4::W);
+    ((lo - ray.origin) * inv_dir, (hi - ray.origin) * inv_dir)
+}
+
+/// Slab test of both children of an inner node (`a`, `b`): the entry distance of the
+/// ray into each, or `f32::INFINITY` on a miss or when the box lies beyond `t_max`.
+///
+/// The four horizontal reductions (max of the near distances, min of the far ones, per child)
+/// are done at once: a 4×4 transpose and three lane-wise maxima, the far distances negated so
+/// that their min is a max. Per child this is `max(t_near_xyz, 0)` and `min(t_far_xyz, t_max)`
+/// from the same IEEE operations as the scalar `(bound − origin) · inv_dir` slab test, hence the
+/// same decisions.
+#[inline]
+fn ray_box_pair(a: &BvhNode, b: &BvhNode, ray: &RaySlabs, t_max: f32) -> (f32, f32) {
+    let inv_dir = Vec4::select(XYZ, ray.inv_dir, Vec4::splat(t_max));
+    let (t1a, t2a) = slab_distances(a, ray, inv_dir);
+    let (t1b, t2b) = slab_distances(b, ray, inv_dir);
+    let m = Mat4::from_cols(t1a.min(t2a), t1b.min(t2b), -t1a.max(t2a), -t1b.max(t2b)).transpose();
+    let r = m.x_axis.max(m.y_axis).max(m.z_axis.max(m.w_axis));
+    let (near_a, near_b) = (r.x.max(0.0), r.y.max(0.0));
+    let (far_a, far_b) = (-r.z, -r.w);
+    (
+        if near_a <= far_a {
+            near_a
+        } else {
+            f32::INFINITY
+        },
+        if near_b <= far_b {
+            near_b
+        } else {
+            f32::INFINITY
+        },
+    )
 }
 
 /// Möller–Trumbore, two-sided. Returns `(t, u, v)` for `t_min < t < t_max`.
@@ -198,8 +250,20 @@ pub fn interpolate_uv(accel: &SceneAccel, tri: u32, u: f32, v: f32) -> Vec2 {
     Vec2::from(s.uvs[0]) * (1.0 - u - v) + Vec2::from(s.uvs[1]) * u + Vec2::from(s.uvs[2]) * v
 }
 
-/// Walks one BVH from `root` with a fixed stack, calling `leaf(first, count, t_max)` for each
-/// leaf the ray reaches; `leaf` returns the new `t_max` (or a negative value to stop).
+/// A traversal stack: node index and entry distance of each deferred far child.
+type TraversalStack = [(u32, f32); STACK_DEPTH];
+
+/// An empty [`TraversalStack`].
+const EMPTY_STACK: TraversalStack = [(0, 0.0); STACK_DEPTH];
+
+/// Walks one BVH from `root` with the fixed `stack` (its contents on entry do not matter),
+/// calling `leaf(first, count, t_max)` for each leaf the ray reaches; `leaf` returns the new
+/// `t_max` (or a negative value to stop).
+///
+/// The far child goes on the stack with its entry distance; when it is popped after `t_max` has
+/// shrunk below that distance it is dropped without a visit. That is the same decision a fresh
+/// box test at the current `t_max` would take (the entry distance does not depend on `t_max`), so
+/// the hits found are unchanged; only wasted visits go.
 #[inline]
 fn walk(
     nodes: &[BvhNode],
@@ -207,10 +271,10 @@ fn walk(
     origin: Vec3,
     dir: Vec3,
     mut t_max: f32,
+    stack: &mut TraversalStack,
     mut leaf: impl FnMut(u32, u32, f32) -> f32,
 ) -> f32 {
-    let inv_dir = dir.recip();
-    let mut stack = [0u32; STACK_DEPTH];
+    let slabs = RaySlabs::new(origin, dir);
     let mut sp = 0usize;
     let mut node_id = root;
     loop {
@@ -222,8 +286,7 @@ fn walk(
             }
         } else {
             let (a, b) = (node.first_index, node.first_index + 1);
-            let ta = ray_box(&nodes[a as usize], origin, inv_dir, t_max);
-            let tb = ray_box(&nodes[b as usize], origin, inv_dir, t_max);
+            let (ta, tb) = ray_box_pair(&nodes[a as usize], &nodes[b as usize], &slabs, t_max);
             let (near, far, t_near, t_far) = if ta <= tb {
                 (a, b, ta, tb)
             } else {
@@ -233,7 +296,7 @@ fn walk(
                 if t_far.is_finite() {
                     debug_assert!(sp < STACK_DEPTH, "BVH deeper than the traversal stack");
                     if sp < STACK_DEPTH {
-                        stack[sp] = far;
+                        stack[sp] = (far, t_far);
                         sp += 1;
                     }
                 }
@@ -241,38 +304,57 @@ fn walk(
                 continue;
             }
         }
-        if sp == 0 {
-            return t_max;
+        loop {
+            if sp == 0 {
+                return t_max;
+            }
+            sp -= 1;
+            let (id, t_entry) = stack[sp];
+            if t_entry <= t_max {
+                node_id = id;
+                break;
+            }
         }
-        sp -= 1;
-        node_id = stack[sp];
     }
 }
 
-/// Closest hit on any tree along `ray` with `t` in (`RAY_EPSILON_M`·0, `t_max`), alpha-tested.
+/// Object-space origin and direction of `ray` in instance `inst_id`.
+#[inline]
+fn ray_in_instance(accel: &SceneAccel, inst_id: u32, ray: Ray) -> (Vec3, Vec3) {
+    let inst = &accel.instances[inst_id as usize];
+    let object_from_world = cols_to_affine(&inst.object_from_world);
+    (
+        object_from_world.transform_point3(ray.origin),
+        object_from_world.transform_vector3(ray.dir),
+    )
+}
+
+/// Closest hit on any tree along `ray` with `t` in (`t_min`, `t_max`), alpha-tested.
 pub fn closest_hit(accel: &SceneAccel, ray: Ray, t_min: f32, t_max: f32) -> Option<Hit> {
     if accel.instances.is_empty() {
         return None;
     }
     let mut best: Option<Hit> = None;
+    // Bottom-level walks never nest, so they share one stack.
+    let mut tlas_stack = EMPTY_STACK;
+    let mut blas_stack = EMPTY_STACK;
     walk(
         &accel.tlas_nodes,
         0,
         ray.origin,
         ray.dir,
         t_max,
+        &mut tlas_stack,
         |first, count, mut t_max| {
             for inst_id in first..first + count {
-                let inst = &accel.instances[inst_id as usize];
-                let object_from_world = cols_to_affine(&inst.object_from_world);
-                let o = object_from_world.transform_point3(ray.origin);
-                let d = object_from_world.transform_vector3(ray.dir);
+                let (o, d) = ray_in_instance(accel, inst_id, ray);
                 t_max = walk(
                     &accel.blas_nodes,
-                    inst.root_node,
+                    accel.instances[inst_id as usize].root_node,
                     o,
                     d,
                     t_max,
+                    &mut blas_stack,
                     |tf, tc, mut t_max| {
                         for tri in tf..tf + tc {
                             let g = &accel.triangles[tri as usize];
@@ -307,53 +389,34 @@ pub fn closest_hit(accel: &SceneAccel, ray: Ray, t_min: f32, t_max: f32) -> Opti
     best
 }
 
-/// Whether anything solid lies along `ray` with `t` in (`t_min`, `t_max`) (a shadow ray).
-pub fn occluded(accel: &SceneAccel, ray: Ray, t_min: f32, t_max: f32) -> bool {
-    if accel.instances.is_empty() {
-        return false;
-    }
+/// Whether instance `inst_id` has anything solid along `ray` with `t` in (`t_min`, `t_max`).
+fn instance_occludes(
+    accel: &SceneAccel,
+    inst_id: u32,
+    ray: Ray,
+    t_min: f32,
+    t_max: f32,
+    stack: &mut TraversalStack,
+) -> bool {
+    let (o, d) = ray_in_instance(accel, inst_id, ray);
     let mut hit = false;
     walk(
-        &accel.tlas_nodes,
-        0,
-        ray.origin,
-        ray.dir,
+        &accel.blas_nodes,
+        accel.instances[inst_id as usize].root_node,
+        o,
+        d,
         t_max,
-        |first, count, t_max| {
-            for inst_id in first..first + count {
-                let inst = &accel.instances[inst_id as usize];
-                let object_from_world = cols_to_affine(&inst.object_from_world);
-                let o = object_from_world.transform_point3(ray.origin);
-                let d = object_from_world.transform_vector3(ray.dir);
-                walk(
-                    &accel.blas_nodes,
-                    inst.root_node,
-                    o,
-                    d,
-                    t_max,
-                    |tf, tc, t_max| {
-                        for tri in tf..tf + tc {
-                            let g = &accel.triangles[tri as usize];
-                            if let Some((_, u, v)) = ray_triangle(
-                                o,
-                                d,
-                                g.v0.into(),
-                                g.e1.into(),
-                                g.e2.into(),
-                                t_min,
-                                t_max,
-                            ) {
-                                if surface_is_solid(accel, tri, u, v) {
-                                    hit = true;
-                                    return -1.0;
-                                }
-                            }
-                        }
-                        t_max
-                    },
-                );
-                if hit {
-                    return -1.0;
+        stack,
+        |tf, tc, t_max| {
+            for tri in tf..tf + tc {
+                let g = &accel.triangles[tri as usize];
+                if let Some((_, u, v)) =
+                    ray_triangle(o, d, g.v0.into(), g.e1.into(), g.e2.into(), t_min, t_max)
+                {
+                    if surface_is_solid(accel, tri, u, v) {
+                        hit = true;
+                        return -1.0;
+                    }
                 }
             }
             t_max
@@ -362,8 +425,128 @@ pub fn occluded(accel: &SceneAccel, ray: Ray, t_min: f32, t_max: f32) -> bool {
     hit
 }
 
+thread_local! {
+    /// The instance that blocked this thread's last occluded shadow ray (`u32::MAX`: none).
+    /// Neighbouring pixels' shadow rays, traced one after the other on the same thread, are
+    /// mostly blocked by the same tree, so [`occluded`] tries it before walking the top level.
+    /// Only the order of the tests depends on it, never the answer: an any-hit query is true
+    /// exactly when some instance blocks the ray, whichever is found first.
+    static LAST_OCCLUDER: std::cell::Cell<u32> = const { std::cell::Cell::new(u32::MAX) };
+}
+
+/// Whether anything solid lies along `ray` with `t` in (`t_min`, `t_max`) (a shadow ray).
+pub fn occluded(accel: &SceneAccel, ray: Ray, t_min: f32, t_max: f32) -> bool {
+    if accel.instances.is_empty() {
+        return false;
+    }
+    let mut blas_stack = EMPTY_STACK;
+    let last = LAST_OCCLUDER.with(std::cell::Cell::get);
+    if (last as usize) < accel.instances.len()
+        && instance_occludes(accel, last, ray, t_min, t_max, &mut blas_stack)
+    {
+        return true;
+    }
+    let mut tlas_stack = EMPTY_STACK;
+    let mut blocker = None;
+    walk(
+        &accel.tlas_nodes,
+        0,
+        ray.origin,
+        ray.dir,
+        t_max,
+        &mut tlas_stack,
+        |first, count, t_max| {
+            for inst_id in first..first + count {
+                if inst_id != last
+                    && instance_occludes(accel, inst_id, ray, t_min, t_max, &mut blas_stack)
+                {
+                    blocker = Some(inst_id);
+                    return -1.0;
+                }
+            }
+            t_max
+        },
+    );
+    match blocker {
+        Some(inst_id) => {
+            LAST_OCCLUDER.with(|c| c.set(inst_id));
+            true
+        }
+        None => false,
+    }
+}
+
 /// Distance to the ground plane z = 0 along `ray`, if it goes down towards it from above.
 #[inline]
 pub fn ground_hit(ray: Ray) -> Option<f32> {
     (ray.dir.z < 0.0 && ray.origin.z > 0.0).then(|| -ray.origin.z / ray.dir.z)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The plain scalar slab test that [`ray_box_pair`] must agree with.
+    fn scalar_ray_box(node: &BvhNode, origin: Vec3, dir: Vec3, t_max: f32) -> f32 {
+        let inv_dir = dir.recip();
+        let t1 = (Vec3::from(node.min) - origin) * inv_dir;
+        let t2 = (Vec3::from(node.max) - origin) * inv_dir;
+        let t_near = t1.min(t2).max_element().max(0.0);
+        let t_far = t1.max(t2).min_element().min(t_max);
+        if t_near <= t_far {
+            t_near
+        } else {
+            f32::INFINITY
+        }
+    }
+
+    #[test]
+    fn paired_simd_slab_test_agrees_with_the_scalar_one() {
+        let mut state = 0x9E37_79B9_u32;
+        let mut next = move || {
+            state = hash_u32(state);
+            (state >> 8) as f32 / 16_777_216.0
+        };
+        let mut v3 = |lo: f32, hi: f32| {
+            Vec3::new(
+                lo + (hi - lo) * next(),
+                lo + (hi - lo) * next(),
+                lo + (hi - lo) * next(),
+            )
+        };
+        for i in 0..20_000u32 {
+            let node = |c: Vec3, h: Vec3, prim_count: u32, first_index: u32| BvhNode {
+                min: (c - h).into(),
+                max: (c + h).into(),
+                prim_count,
+                first_index,
+            };
+            // Leaves and inner nodes, so lane w holds index bits of every kind.
+            let a = node(v3(-4.0, 4.0), v3(0.0, 2.0), i % 5, i * 7919);
+            let b = node(
+                v3(-4.0, 4.0),
+                v3(0.0, 2.0),
+                (i + 2) % 5,
+                u32::MAX >> (i % 9),
+            );
+            let origin = v3(-6.0, 6.0);
+            let mut dir = v3(-1.0, 1.0);
+            // Some axis-parallel rays (an infinite inverse direction).
+            if i % 7 == 0 {
+                dir.x = 0.0;
+            }
+            if i % 11 == 0 {
+                dir.z = -0.0;
+            }
+            let t_max = match i % 3 {
+                0 => f32::INFINITY,
+                1 => 10.0 * v3(0.0, 1.0).x,
+                _ => 0.0,
+            };
+            let slabs = RaySlabs::new(origin, dir);
+            let (ta, tb) = ray_box_pair(&a, &b, &slabs, t_max);
+            assert_eq!(ta, scalar_ray_box(&a, origin, dir, t_max), "ray {i}, box a");
+            assert_eq!(tb, scalar_ray_box(&b, origin, dir, t_max), "ray {i}, box b");
+        }
+    }
 }
