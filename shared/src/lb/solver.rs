@@ -371,8 +371,9 @@ pub struct Solver<T: Real> {
     brown_axis: Vec<T>,
     brown_diag: Vec<T>,
     has_brown: bool,
-    /// Per (y, z) row: whether any site has density.
+    /// Per (y, z) row: whether any site has density, and the span x0..x1 that holds it.
     row_active: Vec<bool>,
+    row_span: Vec<(u32, u32)>,
     materials: [Material<T>; 2],
     kernels: [Kernel<T>; 2],
     inflow: [T; Q],
@@ -495,11 +496,18 @@ impl<T: Real> Solver<T> {
             (Vec::new(), Vec::new())
         };
         let mut row_active = vec![false; dims.ny * dims.nz];
+        let mut row_span = vec![(0u32, 0u32); dims.ny * dims.nz];
         for z in 0..dims.nz {
             for y in 0..dims.ny {
                 let base = dims.index(0, y, z);
-                row_active[y + dims.ny * z] = (base..base + dims.nx)
-                    .any(|i| medium.green[i] > 0.0 || medium.brown_at(i) > 0.0);
+                let filled =
+                    |x: &usize| medium.green[base + x] > 0.0 || medium.brown_at(base + x) > 0.0;
+                let first = (0..dims.nx).find(filled);
+                let last = (0..dims.nx).rev().find(filled);
+                if let (Some(x0), Some(x1)) = (first, last) {
+                    row_active[y + dims.ny * z] = true;
+                    row_span[y + dims.ny * z] = (x0 as u32, x1 as u32 + 1);
+                }
             }
         }
         let material = |p: &ScatterParams| Material {
@@ -541,6 +549,7 @@ impl<T: Real> Solver<T> {
             brown_diag,
             has_brown,
             row_active,
+            row_span,
             materials: [material(&optics.green), material(&optics.brown)],
             kernels: [Kernel::new(&optics.green), Kernel::new(&optics.brown)],
             inflow: sources.inflow.map(T::from_f64),
@@ -956,10 +965,18 @@ impl<T: Real> Solver<T> {
             // Collide.
             let mut abs_row = 0.0;
             if active {
-                self.collide_row(site0, a, b, absorbed, sum_b, s0, out, y);
-                if self.config.mode == AbsorptionMode::Sink {
-                    abs_row = absorbed.iter().map(|v| v.to_f64()).sum();
-                }
+                let span = self.row_span[row_index];
+                abs_row = self.collide_row(
+                    site0,
+                    (span.0 as usize, span.1 as usize),
+                    a,
+                    b,
+                    absorbed,
+                    sum_b,
+                    s0,
+                    out,
+                    y,
+                );
             } else if self.config.mode == AbsorptionMode::Sink {
                 out[y * nx..y * nx + nx].fill(T::default());
             }
@@ -1013,10 +1030,13 @@ impl<T: Real> Solver<T> {
     }
 
     /// Collision of one row of arrivals `a` into the output plane.
+    /// Collision of one row of arrivals `a` into the output plane; only the span `x0..x1` holds
+    /// density, the rest of the row streams unchanged. Returns the density absorbed (sink mode).
     #[allow(clippy::too_many_arguments)]
     fn collide_row(
         &self,
         site0: usize,
+        (x0, x1): (usize, usize),
         a: &[T],
         b: &mut [T],
         absorbed: &mut [T],
@@ -1024,31 +1044,37 @@ impl<T: Real> Solver<T> {
         s0: &mut [T],
         out: &mut [T],
         y: usize,
-    ) {
+    ) -> f64 {
         let d = self.dims;
         let nx = d.nx;
+        let w = x1 - x0;
         let zero = T::default();
-        // post = arrivals, then add the collision terms.
-        for m in 1..Q {
+        // post = arrivals, then add the collision terms over the span.
+        for m in 0..Q {
             let dst = (m * d.ny + y) * nx;
             out[dst..dst + nx].copy_from_slice(&a[m * nx..(m + 1) * nx]);
         }
+        let absorbed = &mut absorbed[..w];
+        let sum_b = &mut sum_b[..w];
+        let s0 = &mut s0[..w];
         absorbed.fill(zero);
-        let a0 = &a[0..nx];
+        let span = site0 + x0..site0 + x1;
         let classes: [(&[T], &[T]); 2] = [
             (
-                &self.green_axis[site0..site0 + nx],
-                &self.green_diag[site0..site0 + nx],
+                &self.green_axis[span.clone()],
+                &self.green_diag[span.clone()],
             ),
             if self.has_brown {
                 (
-                    &self.brown_axis[site0..site0 + nx],
-                    &self.brown_diag[site0..site0 + nx],
+                    &self.brown_axis[span.clone()],
+                    &self.brown_diag[span.clone()],
                 )
             } else {
                 (&[], &[])
             },
         ];
+        let arow = |m: usize| &a[m * nx + x0..m * nx + x1];
+        let orow = |m: usize| (m * d.ny + y) * nx + x0;
         for (c, (s_axis, s_diag)) in classes.iter().enumerate() {
             if s_axis.is_empty() || s_axis.iter().all(|&v| v == zero) {
                 continue;
@@ -1060,24 +1086,23 @@ impl<T: Real> Solver<T> {
             // b_j = s_j a_j
             for m in 1..Q {
                 let s = if m <= 6 { s_axis } else { s_diag };
-                let (src, dstb) = (&a[m * nx..(m + 1) * nx], &mut b[m * nx..(m + 1) * nx]);
-                for x in 0..nx {
-                    dstb[x] = s[x] * src[x];
+                for ((dst, &sv), &av) in b[m * nx..m * nx + w].iter_mut().zip(s.iter()).zip(arow(m))
+                {
+                    *dst = sv * av;
                 }
             }
             // Out-scatter and absorption: post_i -= σ_t b_i; absorbed += σ_a Σ b.
             sum_b.fill(zero);
             for m in 1..Q {
-                let dst = (m * d.ny + y) * nx;
-                let bm = &b[m * nx..(m + 1) * nx];
-                let o = &mut out[dst..dst + nx];
-                for x in 0..nx {
-                    o[x] -= mat.sigma_t * bm[x];
-                    sum_b[x] += bm[x];
+                let o0 = orow(m);
+                let bm = &b[m * nx..m * nx + w];
+                for ((o, &bv), sb) in out[o0..o0 + w].iter_mut().zip(bm).zip(sum_b.iter_mut()) {
+                    *o -= mat.sigma_t * bv;
+                    *sb += bv;
                 }
             }
-            for x in 0..nx {
-                absorbed[x] += mat.sigma_a * sum_b[x];
+            for (ab, &sb) in absorbed.iter_mut().zip(sum_b.iter()) {
+                *ab += mat.sigma_a * sb;
             }
             // In-scatter.
             match &self.kernels[c] {
@@ -1085,10 +1110,9 @@ impl<T: Real> Solver<T> {
                 Kernel::Isotropic => {
                     for m in 1..Q {
                         let f = mat.sigma_s * T::from_f64(W[m]);
-                        let dst = (m * d.ny + y) * nx;
-                        let o = &mut out[dst..dst + nx];
-                        for x in 0..nx {
-                            o[x] += f * sum_b[x];
+                        let o0 = orow(m);
+                        for (o, &sb) in out[o0..o0 + w].iter_mut().zip(sum_b.iter()) {
+                            *o += f * sb;
                         }
                     }
                 }
@@ -1096,24 +1120,21 @@ impl<T: Real> Solver<T> {
                     let bounce = matches!(self.kernels[c], Kernel::BounceBack);
                     for m in 1..Q {
                         let src = if bounce { lattice::OPPOSITE[m] } else { m };
-                        let dst = (m * d.ny + y) * nx;
-                        let bm = &b[src * nx..(src + 1) * nx];
-                        let o = &mut out[dst..dst + nx];
-                        for x in 0..nx {
-                            o[x] += mat.sigma_s * bm[x];
+                        let o0 = orow(m);
+                        for (o, &bv) in out[o0..o0 + w].iter_mut().zip(&b[src * nx..src * nx + w]) {
+                            *o += mat.sigma_s * bv;
                         }
                     }
                 }
                 Kernel::Dense(k) => {
                     for i in 1..Q {
-                        let dst = (i * d.ny + y) * nx;
-                        let o = &mut out[dst..dst + nx];
+                        let o0 = orow(i);
+                        let o = &mut out[o0..o0 + w];
                         let krow = &k.k[(i - 1) * (Q - 1)..i * (Q - 1)];
                         for j in 1..Q {
                             let kij = krow[j - 1];
-                            let bj = &b[j * nx..(j + 1) * nx];
-                            for x in 0..nx {
-                                o[x] += kij * bj[x];
+                            for (ov, &bv) in o.iter_mut().zip(&b[j * nx..j * nx + w]) {
+                                *ov += kij * bv;
                             }
                         }
                     }
@@ -1124,29 +1145,32 @@ impl<T: Real> Solver<T> {
         let dst0 = y * nx;
         match self.config.mode {
             AbsorptionMode::Sink => {
-                out[dst0..dst0 + nx].copy_from_slice(absorbed);
+                out[dst0..dst0 + nx].fill(zero);
+                out[dst0 + x0..dst0 + x1].copy_from_slice(absorbed);
+                absorbed.iter().map(|v| v.to_f64()).sum()
             }
             AbsorptionMode::Reemit => {
                 // s0 = d_green + d_brown drains f_0 and re-emits it with weights w_i.
-                let g = &self.green_axis[site0..site0 + nx];
-                for x in 0..nx {
-                    s0[x] = if self.has_brown {
-                        g[x] + self.brown_axis[site0 + x]
+                let g = &self.green_axis[span.clone()];
+                for (k, sv) in s0.iter_mut().enumerate() {
+                    *sv = if self.has_brown {
+                        g[k] + self.brown_axis[site0 + x0 + k]
                     } else {
-                        g[x]
+                        g[k]
                     };
                 }
+                let a0 = arow(0);
                 for m in 1..Q {
-                    let w = T::from_f64(W[m]);
-                    let dst = (m * d.ny + y) * nx;
-                    let o = &mut out[dst..dst + nx];
-                    for x in 0..nx {
-                        o[x] += w * s0[x] * a0[x];
+                    let wm = T::from_f64(W[m]);
+                    let o0 = orow(m);
+                    for ((o, &sv), &av) in out[o0..o0 + w].iter_mut().zip(s0.iter()).zip(a0) {
+                        *o += wm * sv * av;
                     }
                 }
-                for x in 0..nx {
-                    out[dst0 + x] = a0[x] - s0[x] * a0[x] + absorbed[x];
+                for k in 0..w {
+                    out[dst0 + x0 + k] = a0[k] - s0[k] * a0[k] + absorbed[k];
                 }
+                0.0
             }
         }
     }
