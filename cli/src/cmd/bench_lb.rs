@@ -35,6 +35,9 @@ pub struct LbBenchArgs {
     /// Skip the species solves.
     #[arg(long)]
     pub no_species: bool,
+    /// Solve only one RGB lattice per species (the sky), not the whole sun basis.
+    #[arg(long)]
+    pub sky_only: bool,
 }
 
 /// Runs the LB benchmarks and prints their figures.
@@ -91,8 +94,12 @@ pub fn run_lb_bench(args: LbBenchArgs) -> anyhow::Result<()> {
         let model = sylva_core::species::load(def)
             .map_err(|e| anyhow::anyhow!("species {}: {e}", def.name))?;
         let start = Instant::now();
-        let (_, stats) = LbSpeciesLight::solve(&model.mesh, &settings, &lights, &mut |_| {})
-            .map_err(|e| anyhow::anyhow!("species {}: {e}", def.name))?;
+        let (_, stats) = if args.sky_only {
+            LbSpeciesLight::solve_sky_only(&model.mesh, &settings, &lights)
+        } else {
+            LbSpeciesLight::solve(&model.mesh, &settings, &lights, &mut |_| {})
+        }
+        .map_err(|e| anyhow::anyhow!("species {}: {e}", def.name))?;
         let wall = start.elapsed().as_secs_f64();
         all_s += wall;
         let sky: Vec<_> = stats.solves.iter().filter(|s| s.source == "sky").collect();
@@ -148,8 +155,6 @@ fn mlups(n: usize, g: f64, fill: f32, steps: u32) -> anyhow::Result<f64> {
         Solver::<f32>::new(&medium, &ChannelOptics::single(params), &sources, &config)?;
     solver.step();
     let start = Instant::now();
-    for _ in 0..steps {
-        solver.step();
-    }
+    solver.advance(steps);
     Ok(dims.sites() as f64 * f64::from(steps) / start.elapsed().as_secs_f64() / 1e6)
 }

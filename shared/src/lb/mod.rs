@@ -13,6 +13,10 @@
 //! - [`boundary`]: sky and sun inflow populations and their units (§4.2–4.3).
 //! - [`solver`]: the stepping solver, boundaries, sources, steady state and energy balance (§2, §4).
 
+// Lattice kernels index several parallel arrays by direction number m (e_m, w_m, f_m, Ω_im);
+// an index loop states that better than zipped iterators.
+#![allow(clippy::needless_range_loop)]
+
 pub mod boundary;
 pub mod field;
 pub mod lattice;

@@ -761,6 +761,14 @@ impl<T: Real> Solver<T> {
         }
     }
 
+    /// `steps` steps without refreshing φ (what [`Self::run`] does between convergence checks).
+    pub fn advance(&mut self, steps: u32) -> EnergyBalance {
+        for _ in 0..steps {
+            self.step_inner(false);
+        }
+        self.last
+    }
+
     /// One step; φ is refreshed.
     pub fn step(&mut self) -> EnergyBalance {
         self.step_inner(true);

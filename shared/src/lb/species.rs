@@ -228,19 +228,48 @@ impl LbSpeciesLight {
         lights: &SceneLights,
         progress: &mut dyn FnMut(Progress),
     ) -> Result<(Self, SpeciesSolveStats), LbError> {
+        Self::solve_with(mesh, settings, lights, progress, true)
+    }
+
+    /// Like [`Self::solve`] but without the sun basis (one RGB lattice): for benchmarks and for
+    /// sky-only lighting.
+    pub fn solve_sky_only(
+        mesh: &Mesh,
+        settings: &LightingSettings,
+        lights: &SceneLights,
+    ) -> Result<(Self, SpeciesSolveStats), LbError> {
+        Self::solve_with(mesh, settings, lights, &mut |_| {}, false)
+    }
+
+    fn solve_with(
+        mesh: &Mesh,
+        settings: &LightingSettings,
+        lights: &SceneLights,
+        progress: &mut dyn FnMut(Progress),
+        with_sun: bool,
+    ) -> Result<(Self, SpeciesSolveStats), LbError> {
         settings.validate().map_err(|e| LbError::Settings {
             field: e.field,
             message: e.message,
         })?;
         let start = Instant::now();
-        let key = species_key(mesh, settings, lights);
+        let key = if with_sun {
+            species_key(mesh, settings, lights)
+        } else {
+            let full = species_key(mesh, settings, lights);
+            LbKey(Sha256::digest([&full.0[..], b"sky-only"].concat()).into())
+        };
         let vox = voxel::voxelize(mesh, &settings.voxel_settings())?;
         let mut stats = SpeciesSolveStats {
             voxelize_s: start.elapsed().as_secs_f64(),
             ..Default::default()
         };
         let optics = settings.channel_optics().map_err(SolverError::from)?;
-        let basis = basis_directions(settings.sun_form, lights.travel()[2]);
+        let basis = if with_sun {
+            basis_directions(settings.sun_form, lights.travel()[2])
+        } else {
+            Vec::new()
+        };
         let config = SolverConfig {
             mode: settings.absorption,
             extinction: settings.extinction,
@@ -467,9 +496,8 @@ impl LbSpeciesLight {
             )));
         }
         let n = header.frame.n as usize;
-        if !(2..=1024).contains(&n)
-            || !(header.frame.spacing_m.is_finite() && header.frame.spacing_m > 0.0)
-        {
+        let spacing_ok = header.frame.spacing_m.is_finite() && header.frame.spacing_m > 0.0;
+        if !(2..=1024).contains(&n) || !spacing_ok {
             return Err(BlobError::Header(format!(
                 "implausible lattice: n = {n}, spacing {} m",
                 header.frame.spacing_m

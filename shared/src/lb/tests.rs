@@ -937,6 +937,7 @@ fn fit_a(samples: &[(f64, f64)]) -> f64 {
 }
 
 #[test]
+#[allow(clippy::approx_constant)] // 0.3180 is the spec's fitted value, not 1/π
 fn spec_10_7_point_source_greens_function_matches_one_over_4_pi_d() {
     let p = params(0.0, 1.0, 0.0);
     let want = 1.0 / (4.0 * std::f64::consts::PI * 0.25);

@@ -168,7 +168,7 @@ pub fn voxelize(mesh: &Mesh, settings: &VoxelSettings) -> Result<Voxelized, Voxe
                 let [a, b, cc] = mesh.triangle_positions(t);
                 let bark = mesh.surfaces[t] == Surface::Bark;
                 let area = 0.5 * (b - a).cross(cc - a).length();
-                if !(area > 0.0) {
+                if area.is_nan() || area <= 0.0 {
                     continue;
                 }
                 let longest = (b - a)
@@ -284,7 +284,7 @@ mod tests {
         for z in 0..32 {
             for y in 0..32 {
                 for x in 0..32 {
-                    let edge = [x, y, z].iter().any(|&c| c < 2 || c > 29);
+                    let edge = [x, y, z].iter().any(|c| !(2..=29).contains(c));
                     let i = d.index(x, y, z);
                     if edge {
                         assert_eq!(
