@@ -108,39 +108,31 @@ fn trace_bench(args: TraceBenchArgs) -> anyhow::Result<()> {
         points
             .par_iter()
             .filter(|&&p| {
-                trace::occluded(
-                    &ps.accel,
-                    Ray {
-                        origin: p + ps.sun_dir * 1e-3,
-                        dir: ps.sun_dir,
-                    },
-                    0.0,
-                    f32::INFINITY,
-                )
+                let r = Ray {
+                    origin: p + ps.sun_dir * 1e-3,
+                    dir: ps.sun_dir,
+                };
+                trace::occluded(&ps.accel, r, 0.0, f32::INFINITY)
             })
             .count()
     });
+    let mrays = |n: usize, s: f64| n as f64 / s / 1e6;
     println!(
-        "primary rays: {} in {primary_s:.3} s = {:.2} Mrays/s; shadow rays: {} in {shadow_s:.3} s = {:.2} Mrays/s ({:.0}% in shadow)",
+        "primary rays: {} in {primary_s:.3} s = {:.2} Mrays/s",
         rays.len(),
-        rays.len() as f64 / primary_s / 1e6,
+        mrays(rays.len(), primary_s),
+    );
+    println!(
+        "shadow rays: {} in {shadow_s:.3} s = {:.2} Mrays/s ({:.0}% in shadow)",
         points.len(),
-        points.len() as f64 / shadow_s / 1e6,
+        mrays(points.len(), shadow_s),
         100.0 * blocked as f64 / points.len().max(1) as f64
     );
+    let mut ps = ps;
     for spp in [1u32, 4] {
-        let mut s = ps.scene.clone();
-        s.render.samples_per_pixel = spp;
-        let species = ps.species.clone();
-        let frame_ps = PreparedScene {
-            scene: s,
-            species,
-            accel: ps.accel.clone(),
-            camera: ps.camera,
-            sun_dir: ps.sun_dir,
-        };
+        ps.scene.render.samples_per_pixel = spp;
         let (frame_s, fb) = best_of(args.repeats, || {
-            render_frame(&frame_ps, frame_ps.scene.render.tile_size, |_| {})
+            render_frame(&ps, ps.scene.render.tile_size, |_| {})
         });
         println!(
             "frame {w}x{h} at {spp} spp with shadows: {frame_s:.3} s ({} rays, {:.2} Mrays/s)",

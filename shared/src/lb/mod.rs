@@ -18,6 +18,7 @@
 #![allow(clippy::needless_range_loop)]
 
 pub mod boundary;
+pub mod cache;
 pub mod field;
 pub mod lattice;
 pub mod optics;

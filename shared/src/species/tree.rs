@@ -99,6 +99,9 @@ pub(crate) struct LeafParams {
     pub twist_v_deg: f32,
     /// How far the blades turn to face the sky, 0 (not at all) to 1 (horizontal).
     pub face_up: f32,
+    /// Leaves per metre on the stems one level above the deepest, relative to the deepest
+    /// (0: leaves only on the deepest stems, as in Weber and Penn).
+    pub upper_level_density: f32,
 }
 
 /// A whole preset: the recursion levels, the trunk and crown, and the leaves.
@@ -179,10 +182,21 @@ struct Leaf {
 pub(crate) fn grow(params: &TreeParams, seed: u64) -> Result<Mesh, String> {
     let mut rng = SplitMix64::stream(seed, 0x7EE);
     let stems = grow_skeleton(params, &mut rng);
-    let bark_triangles: usize = stems
+    let sides_of = |s: &Stem| params.levels[s.level].sides.max(3) as usize;
+    let tube_triangles: usize = stems
         .iter()
-        .map(|s| (s.points.len() - 1) * params.levels[s.level].sides as usize * 2)
+        .map(|s| (s.points.len() - 1) * sides_of(s) * 2)
         .sum();
+    // Tubes have an even number of triangles and leaves two each. When that leaves the target
+    // odd, the tip of one stem with an odd number of sides (a twig, preferably) is closed by a
+    // fan of `sides - 2` triangles, an odd number, so the count comes out exact.
+    let odd = params.target_triangles.saturating_sub(tube_triangles) % 2 == 1;
+    let capped = if odd {
+        stems.iter().rposition(|s| sides_of(s) % 2 == 1)
+    } else {
+        None
+    };
+    let bark_triangles = tube_triangles + capped.map_or(0, |i| sides_of(&stems[i]) - 2);
     if bark_triangles + 2 > params.target_triangles {
         return Err(format!(
             "the branches alone need {bark_triangles} triangles, more than the target of {}",
@@ -193,8 +207,8 @@ pub(crate) fn grow(params: &TreeParams, seed: u64) -> Result<Mesh, String> {
     let leaves = place_leaves(params, &stems, leaf_count, &mut rng);
     let mut mesh = Mesh::default();
     mesh.positions.reserve(leaf_count * 4 + bark_triangles);
-    for stem in &stems {
-        mesh_stem(&mut mesh, stem, params);
+    for (i, stem) in stems.iter().enumerate() {
+        mesh_stem(&mut mesh, stem, params, capped == Some(i));
     }
     for leaf in &leaves {
         mesh_leaf(&mut mesh, leaf);
@@ -413,20 +427,25 @@ fn place_leaves(
     rng: &mut SplitMix64,
 ) -> Vec<Leaf> {
     let deepest = params.levels.len() - 1;
-    let twigs: Vec<&Stem> = stems.iter().filter(|s| s.level == deepest).collect();
-    let bearers: Vec<&Stem> = if twigs.is_empty() {
-        stems.iter().collect()
-    } else {
-        twigs
+    // Leaves per metre of stem: 1 on the deepest level, `upper_level_density` one level up.
+    let density = |s: &Stem| {
+        if s.level == deepest || deepest == 0 {
+            1.0
+        } else if s.level + 1 == deepest {
+            params.leaves.upper_level_density
+        } else {
+            0.0
+        }
     };
-    let total_length: f32 = bearers.iter().map(|s| s.length_m).sum();
+    let bearers: Vec<&Stem> = stems.iter().filter(|s| density(s) > 0.0).collect();
+    let total_length: f32 = bearers.iter().map(|s| s.length_m * density(s)).sum();
     let lp = &params.leaves;
     let mut leaves = Vec::with_capacity(leaf_count);
     let mut cumulative = 0.0f64;
     let mut placed = 0usize;
     for (k, stem) in bearers.iter().enumerate() {
-        cumulative +=
-            f64::from(stem.length_m) / f64::from(total_length.max(1e-6)) * leaf_count as f64;
+        cumulative += f64::from(stem.length_m * density(stem)) / f64::from(total_length.max(1e-6))
+            * leaf_count as f64;
         let upto = if k + 1 == bearers.len() {
             leaf_count
         } else {
@@ -496,8 +515,8 @@ fn make_leaf(
 
 /// Appends a stem as a tapered tube: rings of `sides + 1` vertices (the seam duplicated so `u`
 /// runs continuously from 0 to a whole number of texture repeats), `v` growing with the
-/// distance along the stem.
-fn mesh_stem(mesh: &mut Mesh, stem: &Stem, params: &TreeParams) {
+/// distance along the stem. With `cap_tip`, the last ring is closed by a triangle fan.
+fn mesh_stem(mesh: &mut Mesh, stem: &Stem, params: &TreeParams, cap_tip: bool) {
     let sides = params.levels[stem.level].sides.max(3);
     let circumference_m = std::f32::consts::TAU * stem.radii[0];
     let repeats_around = (circumference_m / params.bark_tile_m).round().max(1.0);
@@ -531,6 +550,13 @@ fn mesh_stem(mesh: &mut Mesh, stem: &Stem, params: &TreeParams) {
             // Counter-clockwise seen from outside.
             mesh.push_triangle([a, b, d], Surface::Bark);
             mesh.push_triangle([a, d, c], Surface::Bark);
+        }
+    }
+    if cap_tip {
+        // A fan over the last ring, counter-clockwise seen from beyond the tip.
+        let last = first + (stem.points.len() as u32 - 1) * ring;
+        for k in 1..sides - 1 {
+            mesh.push_triangle([last, last + k, last + k + 1], Surface::Bark);
         }
     }
 }
