@@ -43,6 +43,7 @@ pub struct LbBenchArgs {
 /// Runs the LB benchmarks and prints their figures.
 pub fn run_lb_bench(args: LbBenchArgs) -> anyhow::Result<()> {
     println!("threads: {}", rayon::current_num_threads());
+    convergence_budget();
     if !args.no_mlups {
         for &n in &args.sizes {
             for (label, g, fill) in [
@@ -129,6 +130,63 @@ pub fn run_lb_bench(args: LbBenchArgs) -> anyhow::Result<()> {
         println!("peak RSS: {:.0} MiB", peak as f64 / (1024.0 * 1024.0));
     }
     Ok(())
+}
+
+/// LB-SPEC §10 T17, the convergence budget: steps of a 64-site slab (periodic 1 × 1 × 64, f64)
+/// until the relative change of φ per step is below 1e-10.
+fn convergence_budget() {
+    use sylva_core::lb::AbsorptionMode;
+    for (label, mode, sigma_a, sigma_s) in [
+        ("sink (0.3, 0.7, g=0)", AbsorptionMode::Sink, 0.3, 0.7),
+        ("sink (0, 1, g=0)", AbsorptionMode::Sink, 0.0, 1.0),
+        (
+            "reemit sigma_t=1 (0.3, 0.7, g=0)",
+            AbsorptionMode::Reemit,
+            0.3,
+            0.7,
+        ),
+    ] {
+        let dims = Dims {
+            nx: 1,
+            ny: 1,
+            nz: 64,
+        };
+        let mut sources = Sources::default();
+        sources.inflow[5] = 1.0;
+        let config = SolverConfig {
+            mode,
+            periodic: [true, true, false],
+            max_steps: 200_000,
+            tolerance: 1e-10,
+            energy_tolerance: 1e-8,
+            check_interval: 1,
+            warm_start: false,
+            ..SolverConfig::default()
+        };
+        let params = ScatterParams {
+            sigma_a,
+            sigma_s,
+            g: 0.0,
+        };
+        let start = Instant::now();
+        match Solver::<f64>::new(
+            &Medium::uniform(dims, 1.0),
+            &ChannelOptics::single(params),
+            &sources,
+            &config,
+        ) {
+            Ok(mut solver) => {
+                let r = solver.run();
+                println!(
+                    "T17 slab 64 {label}: {} steps to 1e-10 per step (converged {}), {:.3} s",
+                    r.steps,
+                    r.converged,
+                    start.elapsed().as_secs_f64()
+                );
+            }
+            Err(e) => println!("T17 slab 64 {label}: {e}"),
+        }
+    }
 }
 
 /// Million lattice updates per second of `steps` steps on an n³ lattice.
