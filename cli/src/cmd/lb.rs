@@ -392,3 +392,112 @@ fn run_species(args: &LbArgs, name: String) -> anyhow::Result<()> {
     }
     Ok(())
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::Parser;
+
+    #[derive(Parser)]
+    struct Cli {
+        #[command(flatten)]
+        lb: LbArgs,
+    }
+
+    fn scratch(name: &str) -> PathBuf {
+        let dir = std::env::temp_dir().join(format!("sylva-lb-cli-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).expect("temp dir");
+        dir.join(name)
+    }
+
+    fn run_with(density: &std::path::Path, extra: &[&str]) -> anyhow::Result<()> {
+        let out = scratch("phi.npy");
+        let mut argv = vec![
+            "sylva-lb".to_string(),
+            "--density".into(),
+            density.display().to_string(),
+        ];
+        argv.extend(extra.iter().map(|s| s.to_string()));
+        argv.extend(["-o".to_string(), out.display().to_string()]);
+        run(Cli::try_parse_from(argv)?.lb)
+    }
+
+    fn cube(name: &str, n: usize, edit: impl Fn(&mut Vec<f32>)) -> PathBuf {
+        let mut d = vec![0.25f32; n * n * n];
+        edit(&mut d);
+        let path = scratch(name);
+        std::fs::write(&path, sylva_core::npy::write_f32(&[n, n, n], &d)).expect("write");
+        path
+    }
+
+    #[test]
+    fn density_solve_writes_phi_and_sidecar() {
+        let d = cube("ok.npy", 6, |_| {});
+        run_with(
+            &d,
+            &[
+                "--sigma-t-max",
+                "2",
+                "--albedo",
+                "0.9,0.5,0.1",
+                "--g",
+                "-0.3",
+                "--sun-dir",
+                "0.2,0.1,-1",
+                "--sky",
+                "0.1",
+            ],
+        )
+        .expect("solves");
+        let phi = sylva_core::npy::read_file(&scratch("phi.npy")).expect("phi.npy");
+        assert_eq!(phi.shape, vec![6, 6, 6, 3]);
+        assert!(phi.data.iter().all(|v| v.is_finite() && *v > 0.0));
+        let json: serde_json::Value = serde_json::from_str(
+            &std::fs::read_to_string(scratch("phi.npy.json")).expect("sidecar"),
+        )
+        .expect("json");
+        assert_eq!(json["channels"].as_array().map(Vec::len), Some(3));
+        assert!(json["channels"][0]["iterations"]
+            .as_u64()
+            .is_some_and(|n| n > 0));
+        assert!(json["channels"][0]["energy"]["in"]
+            .as_f64()
+            .is_some_and(|e| e > 0.0));
+    }
+
+    #[test]
+    fn bad_density_inputs_give_clear_errors() {
+        let rank2 = scratch("rank2.npy");
+        std::fs::write(&rank2, sylva_core::npy::write_f32(&[4, 16], &[0.5; 64])).expect("write");
+        let e = run_with(&rank2, &[]).expect_err("rank 2");
+        assert!(e.to_string().contains("rank 2"), "{e}");
+        let flat = scratch("flat.npy");
+        std::fs::write(&flat, sylva_core::npy::write_f32(&[4, 4, 2], &[0.5; 32])).expect("write");
+        assert!(run_with(&flat, &[])
+            .expect_err("non-cubic")
+            .to_string()
+            .contains("nx = ny = nz"));
+        let nan = cube("nan.npy", 4, |d| d[9] = f32::NAN);
+        assert!(run_with(&nan, &[])
+            .expect_err("NaN")
+            .to_string()
+            .contains("d[0, 2, 1] = NaN"));
+        let big = cube("big.npy", 4, |d| d[1] = 1.5);
+        assert!(run_with(&big, &[])
+            .expect_err("> 1")
+            .to_string()
+            .contains("not a number in [0, 1]"));
+        let ok = cube("fine.npy", 4, |_| {});
+        let e = run_with(&ok, &["--sun-dir", "0,0,0"]).expect_err("zero sun");
+        assert!(format!("{e:#}").contains("--sun-dir"), "{e:#}");
+        let e = run_with(&ok, &["--albedo", "0.5,1.2,0.5"]).expect_err("albedo");
+        assert!(format!("{e:#}").contains("--albedo"), "{e:#}");
+        let mut int = std::fs::read(&ok).expect("read");
+        let at = int.windows(3).position(|w| w == b"<f4").expect("descr");
+        int[at + 1] = b'i';
+        let bad_dtype = scratch("int.npy");
+        std::fs::write(&bad_dtype, int).expect("write");
+        let e = run_with(&bad_dtype, &[]).expect_err("dtype");
+        assert!(format!("{e:#}").contains("unsupported dtype"), "{e:#}");
+    }
+}
