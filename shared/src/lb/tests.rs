@@ -1193,3 +1193,56 @@ fn split_sun_carries_the_exact_flux_vector() {
         }
     }
 }
+
+#[test]
+fn lambertian_ground_reflects_albedo_times_the_downward_flux() {
+    use super::boundary::{sky_inflow, SkyMode};
+    let dims = Dims {
+        nx: 1,
+        ny: 1,
+        nz: 8,
+    };
+    let sources = Sources {
+        inflow: sky_inflow(0.7, SkyMode::Hemisphere),
+        ground_albedo: 0.3,
+        volume: Vec::new(),
+    };
+    let config = SolverConfig {
+        periodic: [true, true, false],
+        warm_start: false,
+        tolerance: 1e-13,
+        energy_tolerance: 1e-12,
+        ..SolverConfig::default()
+    };
+    let mut s = Solver::<f64>::new(
+        &Medium::empty(dims),
+        &ChannelOptics::single(params(0.2, 0.5, 0.0)),
+        &sources,
+        &config,
+    )
+    .expect("valid");
+    let r = s.run();
+    assert!(r.converged);
+    let down = r.energy.outflow_faces[4];
+    let up = r.energy.outflow_faces[5];
+    close(up / down, 0.3, 1e-12, "reflected / incident flux");
+    // In a periodic column only the downward sky directions enter; every upward direction
+    // carries the reflected light with the Lambertian lattice weights w_m/|e_m|, normalised so
+    // that the upward flux is a·E_down.
+    let e_down: f64 = (1..Q)
+        .filter(|&m| E[m][2] < 0)
+        .map(|m| sources.inflow[m] * f64::from(-E[m][2]))
+        .sum();
+    let phi_sky: f64 = (1..Q)
+        .filter(|&m| E[m][2] < 0)
+        .map(|m| lattice::length(m) * sources.inflow[m])
+        .sum();
+    let phi = s.phi()[0];
+    let want = phi_sky
+        + 0.3 * e_down * (1..Q).filter(|&m| E[m][2] > 0).map(|m| W[m]).sum::<f64>()
+            / (1..Q)
+                .filter(|&m| E[m][2] > 0)
+                .map(|m| W[m] * f64::from(E[m][2]) / lattice::length(m))
+                .sum::<f64>();
+    close(phi, want, 1e-9, "φ with ground");
+}
