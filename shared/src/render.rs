@@ -73,6 +73,14 @@ pub enum IndirectLight {
     Lb(Vec<LbSpeciesLight>),
 }
 
+/// The EXR layer name of a scene's indirect term: `lb` or `ambient`.
+pub fn indirect_layer_name(scene: &Scene) -> &'static str {
+    match scene.lighting.model {
+        LightingModel::Lb => "lb",
+        LightingModel::Ambient => "ambient",
+    }
+}
+
 impl IndirectLight {
     /// The EXR layer name of the indirect term: `lb` or `ambient`.
     pub fn layer_name(&self) -> &'static str {
@@ -192,10 +200,20 @@ impl PreparedScene {
     }
 
     /// Loads or generates every species (in parallel), builds the BVHs and, when the scene asks
-    /// for it, solves every species' lattice-Boltzmann lighting (no cache; callers that cache use
-    /// [`Self::from_models`] and [`Self::attach_lb`]). The expensive step that a worker does once
-    /// per scene digest.
+    /// for it, solves every species' lattice-Boltzmann lighting (no cache). The expensive step
+    /// that a worker does once per scene digest.
     pub fn prepare(scene: &Scene) -> Result<PreparedScene, PrepareError> {
+        Self::prepare_with_lb_cache(scene, None, &|_, _| {})
+    }
+
+    /// [`Self::prepare`], reading and writing species lighting in the on-disk cache `lb_cache`
+    /// ([`crate::lb::cache`]) when given, and calling `on_species_lit(done, total)` as each
+    /// species' lighting becomes ready.
+    pub fn prepare_with_lb_cache(
+        scene: &Scene,
+        lb_cache: Option<&std::path::Path>,
+        on_species_lit: &(dyn Fn(usize, usize) + Sync),
+    ) -> Result<PreparedScene, PrepareError> {
         scene
             .validate()
             .map_err(|e| PrepareError(format!("invalid scene: {e}")))?;
@@ -210,26 +228,38 @@ impl PreparedScene {
         let mut ps = Self::from_models(scene, species)?;
         if ps.wants_lb() {
             let lights = crate::lb::species::SceneLights::from_scene(scene);
+            let total = ps.species.len();
+            let done = std::sync::atomic::AtomicUsize::new(0);
             let solved = ps
                 .species
                 .par_iter()
                 .zip(&scene.species)
                 .map(|(m, def)| {
-                    crate::lb::species::LbSpeciesLight::solve(
+                    let (light, outcome) = crate::lb::cache::load_or_solve(
+                        lb_cache,
                         &m.mesh,
                         &scene.lighting,
                         &lights,
                         &mut |_| {},
                     )
-                    .map(|(light, _stats)| light)
                     .map_err(|e| {
                         PrepareError(format!(
-                            "species {:?}: lattice-Boltzmann solve: {e}",
+                            "species {:?}: lattice-Boltzmann lighting: {e}",
                             def.name
                         ))
-                    })
+                    })?;
+                    tracing::info!(
+                        "species {:?}: LB lighting {outcome:?} (key {})",
+                        def.name,
+                        light.key()
+                    );
+                    on_species_lit(
+                        done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1,
+                        total,
+                    );
+                    Ok(light)
                 })
-                .collect::<Result<Vec<_>, _>>()?;
+                .collect::<Result<Vec<_>, PrepareError>>()?;
             ps.attach_lb(solved)?;
         }
         Ok(ps)
