@@ -1,1 +1,5 @@
-//! sylva-worker: task execution on CPU and GPU backends (filled by the distribution work).
+//! sylva-worker: task execution on CPU and GPU backends.
+//!
+//! [`gpu`] owns the wgpu side: adapters, devices, buffers and the pipelines of the WGSL kernels.
+
+pub mod gpu;

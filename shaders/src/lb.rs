@@ -1,0 +1,212 @@
+//! The lattice-Boltzmann passes: one D3Q19 step (`lb_step.wgsl`, completed by [`step_source`]
+//! with unrolled code) and the residual reduction (`lb_reduce.wgsl`), with their parameter blocks.
+//!
+//! Populations are stored direction-major ("planes" of `site_count` f32s, site index
+//! `x + nx·(y + ny·z)`), with the 19 planes spread over as many storage buffers as the device's
+//! binding limit requires (lavapipe allows 128 MiB per binding; a 128³ lattice needs 152 MiB).
+
+use bytemuck::{Pod, Zeroable};
+
+/// The D3Q19 directions in the order of LB-SPEC §1.1.
+pub const DIRECTIONS: [[i32; 3]; 19] = [
+    [0, 0, 0],
+    [1, 0, 0],
+    [-1, 0, 0],
+    [0, 1, 0],
+    [0, -1, 0],
+    [0, 0, 1],
+    [0, 0, -1],
+    [1, 1, 0],
+    [-1, -1, 0],
+    [1, -1, 0],
+    [-1, 1, 0],
+    [1, 0, 1],
+    [-1, 0, -1],
+    [1, 0, -1],
+    [-1, 0, 1],
+    [0, 1, 1],
+    [0, -1, -1],
+    [0, 1, -1],
+    [0, -1, 1],
+];
+
+/// Emission weight w_m of LB-SPEC §1.2 (1/12 axis, 1/24 diagonal; w_0 unused and 0 here).
+pub fn weight(m: usize) -> f64 {
+    match m {
+        0 => 0.0,
+        1..=6 => 1.0 / 12.0,
+        _ => 1.0 / 24.0,
+    }
+}
+
+/// Template of the step pass; [`step_source`] fills its generated sections.
+pub const STEP_TEMPLATE: &str = include_str!("lb_step.wgsl");
+/// Step entry point.
+pub const STEP_ENTRY_POINT: &str = "lb_step_main";
+/// Sites per workgroup of the step pass (also the number of sites per residual partial).
+pub const STEP_WORKGROUP_SIZE: u32 = 128;
+/// WGSL source of the reduction pass.
+pub const REDUCE_SOURCE: &str = include_str!("lb_reduce.wgsl");
+/// Reduction entry point (a single workgroup).
+pub const REDUCE_ENTRY_POINT: &str = "lb_reduce_main";
+
+/// Binding of the first population buffer read by the step; the `buffer_count` input buffers
+/// follow, then the `buffer_count` output buffers.
+pub const FIRST_POPULATION_BINDING: u32 = 5;
+
+/// Uniform parameters of the step; mirrored by `struct LbStepParams` in WGSL.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Pod, Zeroable)]
+pub struct LbStepParams {
+    /// Lattice sites along x.
+    pub nx: u32,
+    /// Lattice sites along y.
+    pub ny: u32,
+    /// Lattice sites along z.
+    pub nz: u32,
+    /// `nx·ny·nz`.
+    pub site_count: u32,
+    /// Bit 0/1/2: the x/y/z faces wrap around instead of taking inflow.
+    pub periodic_mask: u32,
+    /// 1 for `Reemit` (absorbed density re-emitted next step), 0 for `Sink`.
+    pub reemit: u32,
+    /// 1 on steps that write φ and the residual partials.
+    pub check: u32,
+    /// Workgroups along x of the dispatch grid (the kernel rebuilds the linear index).
+    pub grid_x_workgroups: u32,
+    /// Inflow f_m written into the inflow set B_m of each direction (m = 0..18, one pad).
+    pub inflow: [f32; 20],
+    /// σ_a per class: [green, brown, pad, pad].
+    pub sigma_a: [f32; 4],
+    /// σ_s per class: [green, brown, pad, pad].
+    pub sigma_s: [f32; 4],
+}
+const _: () = assert!(size_of::<LbStepParams>() == 144);
+
+/// Scattering kernels K_ij = w_i p̂_ij for i, j = 1..18 (row i, column j), green then brown;
+/// mirrored by `struct LbScatterKernels` in WGSL.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, PartialEq, Pod, Zeroable)]
+pub struct LbScatterKernels {
+    /// `k[class·324 + (i−1)·18 + (j−1)]`.
+    pub k: [f32; 648],
+}
+const _: () = assert!(size_of::<LbScatterKernels>() == 2592);
+
+/// Uniform parameters of the reduction; mirrored by `struct LbReduceParams` in WGSL.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Pod, Zeroable)]
+pub struct LbReduceParams {
+    /// Number of `vec2<f32>` partials to sum.
+    pub partial_count: u32,
+    /// Padding to 16 bytes.
+    pub _pad: [u32; 3],
+}
+const _: () = assert!(size_of::<LbReduceParams>() == 16);
+
+/// How the 19 direction planes are spread over storage buffers.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct PlaneSplit {
+    /// Direction planes per buffer (the last buffer may hold fewer).
+    pub planes_per_buffer: u32,
+}
+
+impl PlaneSplit {
+    /// Number of storage buffers for one copy of the populations.
+    pub fn buffer_count(self) -> u32 {
+        19u32.div_ceil(self.planes_per_buffer)
+    }
+
+    /// Planes held by buffer `b`.
+    pub fn planes_in(self, b: u32) -> u32 {
+        (19 - b * self.planes_per_buffer).min(self.planes_per_buffer)
+    }
+
+    /// (buffer, plane within it) of direction `m`.
+    pub fn locate(self, m: u32) -> (u32, u32) {
+        (m / self.planes_per_buffer, m % self.planes_per_buffer)
+    }
+}
+
+fn replace_section(source: &mut String, name: &str, body: &str) {
+    let begin = format!("// @generated {name} begin\n");
+    let end = format!("// @generated {name} end\n");
+    let start = source.find(&begin).map(|i| i + begin.len());
+    let stop = source.find(&end);
+    match (start, stop) {
+        (Some(a), Some(b)) if a <= b => source.replace_range(a..b, body),
+        _ => panic!("lb_step.wgsl lacks the @generated {name} markers"),
+    }
+}
+
+fn indent(lines: &[String], spaces: usize) -> String {
+    let pad = " ".repeat(spaces);
+    lines.iter().map(|l| format!("{pad}{l}\n")).collect()
+}
+
+/// The complete step pass for populations spread as `split` says: bindings, an unrolled gather
+/// of the 19 populations, an unrolled 18×18 scattering mat-vec, and the stores.
+pub fn step_source(split: PlaneSplit) -> String {
+    assert!(
+        (1..=19).contains(&split.planes_per_buffer),
+        "1..=19 planes per buffer"
+    );
+    let buffers = split.buffer_count();
+    let mut bindings = Vec::new();
+    for b in 0..buffers {
+        let binding = FIRST_POPULATION_BINDING + b;
+        bindings.push(format!(
+            "@group(0) @binding({binding}) var<storage, read> f_in_{b}: array<f32>;"
+        ));
+    }
+    for b in 0..buffers {
+        let binding = FIRST_POPULATION_BINDING + buffers + b;
+        bindings.push(format!(
+            "@group(0) @binding({binding}) var<storage, read_write> f_out_{b}: array<f32>;"
+        ));
+    }
+
+    let mut gather = Vec::new();
+    for (m, e) in DIRECTIONS.iter().enumerate() {
+        let (b, p) = split.locate(m as u32);
+        if m == 0 {
+            gather.push(format!("var f0 = f_in_{b}[{p}u * n + idx];"));
+            continue;
+        }
+        gather.push(format!("var f{m} = params.inflow[{}][{}];", m / 4, m % 4));
+        gather.push(format!(
+            "let s{m} = source_index(x, y, z, vec3<i32>({}, {}, {}));",
+            e[0], e[1], e[2]
+        ));
+        gather.push(format!(
+            "if s{m} >= 0 {{ f{m} = f_in_{b}[{p}u * n + u32(s{m})]; }}"
+        ));
+    }
+
+    let mut collide = Vec::new();
+    for i in 1..19usize {
+        let terms: Vec<String> = (1..19usize)
+            .map(|j| format!("kernel_entry(kb + {}u) * f{j}", (i - 1) * 18 + (j - 1)))
+            .collect();
+        collide.push(format!("let k{i} = {};", terms.join(" + ")));
+    }
+    for i in 1..19usize {
+        collide.push(format!(
+            "f{i} = f{i} + d * (ss * k{i} - st * f{i} + {:?} * e0);",
+            weight(i) as f32
+        ));
+    }
+
+    let mut store = Vec::new();
+    for m in 0..19u32 {
+        let (b, p) = split.locate(m);
+        store.push(format!("f_out_{b}[{p}u * n + idx] = f{m};"));
+    }
+
+    let mut source = STEP_TEMPLATE.to_string();
+    replace_section(&mut source, "bindings", &indent(&bindings, 0));
+    replace_section(&mut source, "gather", &indent(&gather, 8));
+    replace_section(&mut source, "collide", &indent(&collide, 12));
+    replace_section(&mut source, "store", &indent(&store, 8));
+    source
+}

@@ -1,0 +1,163 @@
+//! Every shader parses and validates with naga, and every WGSL struct that mirrors a Rust Pod
+//! type has the Rust type's size and field offsets (naga's layout is what the driver will see).
+
+use std::mem::{offset_of, size_of};
+
+use sylva_shaders::{lb, tonemap};
+
+fn parse_and_validate(name: &str, source: &str) -> naga::Module {
+    let module = naga::front::wgsl::parse_str(source)
+        .unwrap_or_else(|e| panic!("{name}: {}", e.emit_to_string(source)));
+    naga::valid::Validator::new(
+        naga::valid::ValidationFlags::all(),
+        naga::valid::Capabilities::empty(),
+    )
+    .validate(&module)
+    .unwrap_or_else(|e| panic!("{name}: {}", e.emit_to_string(source)));
+    module
+}
+
+/// Asserts that WGSL struct `name` has `size` bytes and exactly the given (member, offset) list.
+fn assert_layout(module: &naga::Module, name: &str, size: usize, fields: &[(&str, usize)]) {
+    let mut layouter = naga::proc::Layouter::default();
+    layouter.update(module.to_ctx()).expect("layout");
+    let (handle, ty) = module
+        .types
+        .iter()
+        .find(|(_, t)| t.name.as_deref() == Some(name))
+        .unwrap_or_else(|| panic!("struct {name} not in module"));
+    let naga::TypeInner::Struct { members, span } = &ty.inner else {
+        panic!("{name} is not a struct")
+    };
+    assert_eq!(
+        *span as usize, size,
+        "{name}: WGSL size {span} vs Rust {size}"
+    );
+    assert_eq!(
+        layouter[handle].size as usize, size,
+        "{name}: layouter size"
+    );
+    let wgsl: Vec<(String, usize)> = members
+        .iter()
+        .map(|m| (m.name.clone().unwrap_or_default(), m.offset as usize))
+        .filter(|(n, _)| !n.starts_with("_pad"))
+        .collect();
+    let rust: Vec<(String, usize)> = fields.iter().map(|(n, o)| (n.to_string(), *o)).collect();
+    assert_eq!(wgsl, rust, "{name}: member offsets differ");
+}
+
+#[test]
+fn tonemap_shader_validates_and_params_match_rust_layout() {
+    use tonemap::ToneMapParams as P;
+    let module = parse_and_validate("tonemap.wgsl", tonemap::SOURCE);
+    assert_layout(
+        &module,
+        "ToneMapParams",
+        size_of::<P>(),
+        &[
+            ("out_width_px", offset_of!(P, out_width_px)),
+            ("out_height_px", offset_of!(P, out_height_px)),
+            ("samples_per_side", offset_of!(P, samples_per_side)),
+            ("mapper", offset_of!(P, mapper)),
+            ("exposure_scale", offset_of!(P, exposure_scale)),
+        ],
+    );
+}
+
+#[test]
+fn lb_step_shader_validates_for_every_plane_split() {
+    for planes_per_buffer in 1..=19 {
+        let split = lb::PlaneSplit { planes_per_buffer };
+        let source = lb::step_source(split);
+        assert!(
+            source.len() > lb::STEP_TEMPLATE.len() + 4000,
+            "generated sections missing"
+        );
+        parse_and_validate(
+            &format!("lb_step.wgsl ({planes_per_buffer} planes/buffer)"),
+            &source,
+        );
+    }
+}
+
+#[test]
+fn lb_step_generated_code_reads_and_writes_each_plane_once() {
+    let split = lb::PlaneSplit {
+        planes_per_buffer: 7,
+    };
+    let source = lb::step_source(split);
+    for m in 0..19u32 {
+        let (b, p) = split.locate(m);
+        assert_eq!(
+            source
+                .matches(&format!("f_out_{b}[{p}u * n + idx] = f{m};"))
+                .count(),
+            1
+        );
+        let read = if m == 0 {
+            format!("f_in_{b}[{p}u * n + idx]")
+        } else {
+            format!("f_in_{b}[{p}u * n + u32(s{m})]")
+        };
+        assert_eq!(source.matches(&read).count(), 1, "direction {m}");
+    }
+    assert_eq!(split.buffer_count(), 3);
+    assert_eq!((0..3).map(|b| split.planes_in(b)).sum::<u32>(), 19);
+}
+
+#[test]
+fn lb_params_match_rust_layout() {
+    use lb::{LbReduceParams as R, LbScatterKernels as K, LbStepParams as P};
+    let module = parse_and_validate(
+        "lb_step.wgsl",
+        &lb::step_source(lb::PlaneSplit {
+            planes_per_buffer: 19,
+        }),
+    );
+    assert_layout(
+        &module,
+        "LbStepParams",
+        size_of::<P>(),
+        &[
+            ("nx", offset_of!(P, nx)),
+            ("ny", offset_of!(P, ny)),
+            ("nz", offset_of!(P, nz)),
+            ("site_count", offset_of!(P, site_count)),
+            ("periodic_mask", offset_of!(P, periodic_mask)),
+            ("reemit", offset_of!(P, reemit)),
+            ("check", offset_of!(P, check)),
+            ("grid_x_workgroups", offset_of!(P, grid_x_workgroups)),
+            ("inflow", offset_of!(P, inflow)),
+            ("sigma_a", offset_of!(P, sigma_a)),
+            ("sigma_s", offset_of!(P, sigma_s)),
+        ],
+    );
+    assert_layout(
+        &module,
+        "LbScatterKernels",
+        size_of::<K>(),
+        &[("k", offset_of!(K, k))],
+    );
+    let reduce = parse_and_validate("lb_reduce.wgsl", lb::REDUCE_SOURCE);
+    assert_layout(
+        &reduce,
+        "LbReduceParams",
+        size_of::<R>(),
+        &[("partial_count", offset_of!(R, partial_count))],
+    );
+}
+
+#[test]
+fn lb_directions_match_the_spec_order_and_weights() {
+    // LB-SPEC §1.1: opposite pairs are adjacent (m, m+1) for m odd; §1.2: weights sum to 1.
+    for m in (1..19).step_by(2) {
+        let (a, b) = (lb::DIRECTIONS[m], lb::DIRECTIONS[m + 1]);
+        assert_eq!(
+            [a[0] + b[0], a[1] + b[1], a[2] + b[2]],
+            [0, 0, 0],
+            "pair {m}"
+        );
+    }
+    let total: f64 = (1..19).map(lb::weight).sum();
+    assert!((total - 1.0).abs() < 1e-15);
+}
