@@ -74,6 +74,10 @@ pub struct LbStepParams {
     pub check: u32,
     /// Workgroups along x of the dispatch grid (the kernel rebuilds the linear index).
     pub grid_x_workgroups: u32,
+    /// 1 for per-direction extinction (diagonal columns scaled per unit length), 0 per step.
+    pub per_direction: u32,
+    /// Padding to the 16-byte alignment of `inflow`.
+    pub _pad: [u32; 3],
     /// Inflow f_m written into the inflow set B_m of each direction (m = 0..18, one pad).
     pub inflow: [f32; 20],
     /// σ_a per class: [green, brown, pad, pad].
@@ -81,9 +85,10 @@ pub struct LbStepParams {
     /// σ_s per class: [green, brown, pad, pad].
     pub sigma_s: [f32; 4],
 }
-const _: () = assert!(size_of::<LbStepParams>() == 144);
+const _: () = assert!(size_of::<LbStepParams>() == 160);
 
-/// Scattering kernels K_ij = w_i p̂_ij for i, j = 1..18 (row i, column j), green then brown;
+/// Dense in-scatter kernels K_ij = σ_s w_i p̂_ij for i, j = 1..18 (row i, column j), green then
+/// brown (read only by classes whose [`ScatterKind`] is `Dense`);
 /// mirrored by `struct LbScatterKernels` in WGSL.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, PartialEq, Pod, Zeroable)]
@@ -105,7 +110,7 @@ pub struct LbReduceParams {
 const _: () = assert!(size_of::<LbReduceParams>() == 16);
 
 /// How the 19 direction planes are spread over storage buffers.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub struct PlaneSplit {
     /// Direction planes per buffer (the last buffer may hold fewer).
     pub planes_per_buffer: u32,
@@ -144,9 +149,90 @@ fn indent(lines: &[String], spaces: usize) -> String {
     lines.iter().map(|l| format!("{pad}{l}\n")).collect()
 }
 
-/// The complete step pass for populations spread as `split` says: bindings, an unrolled gather
-/// of the 19 populations, an unrolled 18×18 scattering mat-vec, and the stores.
-pub fn step_source(split: PlaneSplit) -> String {
+/// How a material's in-scattering is applied, mirroring the CPU solver's kernels; the step is
+/// generated per pair of kinds so that the common cases cost no matrix product.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum ScatterKind {
+    /// σ_s = 0: no in-scatter.
+    None,
+    /// g = 0: in_i = σ_s w_i Σ_j b_j.
+    Isotropic,
+    /// g = −1: in_i = σ_s b_ī.
+    BounceBack,
+    /// g = +1: in_i = σ_s b_i.
+    Forward,
+    /// General g: in_i = Σ_j K_ij b_j from [`LbScatterKernels`].
+    Dense,
+}
+
+/// What the generated step is specialised to.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub struct StepVariant {
+    /// Spread of the direction planes over buffers.
+    pub split: PlaneSplit,
+    /// In-scatter of the leaf material.
+    pub green: ScatterKind,
+    /// In-scatter of the bark material, or `None` when the medium has no brown density.
+    pub brown: Option<ScatterKind>,
+}
+
+/// Index of the direction opposite to `m` (pairs are adjacent, LB-SPEC §1.1).
+pub fn opposite(m: usize) -> usize {
+    match m {
+        0 => 0,
+        m if m % 2 == 1 => m + 1,
+        m => m - 1,
+    }
+}
+
+fn class_block(class: usize, kind: ScatterKind, out: &mut Vec<String>) {
+    let (name, density) = match class {
+        0 => ("green", "density[idx]"),
+        _ => ("brown", "density[n + idx]"),
+    };
+    let c = ["x", "y"][class];
+    out.push(format!("// {name} material"));
+    out.push("{".into());
+    out.push(format!("    let dc = {density};"));
+    out.push(format!("    let sa = params.sigma_a.{c};"));
+    out.push(format!("    let ss = params.sigma_s.{c};"));
+    out.push("    let st = sa + ss;".into());
+    out.push("    rest_scale += dc;".into());
+    out.push("    if dc > 0.0 && st > 0.0 {".into());
+    out.push("        let sd = diagonal_scale(dc, st);".into());
+    for j in 1..19 {
+        let s = if j <= 6 { "dc" } else { "sd" };
+        out.push(format!("        let b{j} = {s} * f{j};"));
+    }
+    let all: Vec<String> = (1..19).map(|j| format!("b{j}")).collect();
+    out.push(format!("        let sb = {};", all.join(" + ")));
+    out.push("        absorbed += sa * sb;".into());
+    for i in 1..19usize {
+        let inscatter = match kind {
+            ScatterKind::None => String::new(),
+            ScatterKind::Isotropic => format!(" + ss * {:?} * sb", weight(i) as f32),
+            ScatterKind::BounceBack => format!(" + ss * b{}", opposite(i)),
+            ScatterKind::Forward => format!(" + ss * b{i}"),
+            ScatterKind::Dense => {
+                let terms: Vec<String> = (1..19usize)
+                    .map(|j| {
+                        let k = class * 324 + (i - 1) * 18 + (j - 1);
+                        format!("kernel_entry({k}u) * b{j}")
+                    })
+                    .collect();
+                format!(" + ({})", terms.join(" + "))
+            }
+        };
+        out.push(format!("        o{i} += -st * b{i}{inscatter};"));
+    }
+    out.push("    }".into());
+    out.push("}".into());
+}
+
+/// The complete step pass for `variant`: bindings, an unrolled gather of the 19 populations, the
+/// collision of each material class, and the stores.
+pub fn step_source(variant: StepVariant) -> String {
+    let split = variant.split;
     assert!(
         (1..=19).contains(&split.planes_per_buffer),
         "1..=19 planes per buffer"
@@ -184,29 +270,37 @@ pub fn step_source(split: PlaneSplit) -> String {
     }
 
     let mut collide = Vec::new();
-    for i in 1..19usize {
-        let terms: Vec<String> = (1..19usize)
-            .map(|j| format!("kernel_entry(kb + {}u) * f{j}", (i - 1) * 18 + (j - 1)))
-            .collect();
-        collide.push(format!("let k{i} = {};", terms.join(" + ")));
+    for i in 1..19 {
+        collide.push(format!("var o{i} = f{i};"));
     }
+    class_block(0, variant.green, &mut collide);
+    if let Some(kind) = variant.brown {
+        class_block(1, kind, &mut collide);
+    }
+    collide.push("if params.reemit != 0u {".into());
     for i in 1..19usize {
         collide.push(format!(
-            "f{i} = f{i} + d * (ss * k{i} - st * f{i} + {:?} * e0);",
+            "    o{i} += {:?} * rest_scale * f0;",
             weight(i) as f32
         ));
     }
+    collide.push("}".into());
 
     let mut store = Vec::new();
     for m in 0..19u32 {
         let (b, p) = split.locate(m);
-        store.push(format!("f_out_{b}[{p}u * n + idx] = f{m};"));
+        let value = if m == 0 {
+            "f0".to_string()
+        } else {
+            format!("o{m}")
+        };
+        store.push(format!("f_out_{b}[{p}u * n + idx] = {value};"));
     }
 
     let mut source = STEP_TEMPLATE.to_string();
     replace_section(&mut source, "bindings", &indent(&bindings, 0));
     replace_section(&mut source, "gather", &indent(&gather, 8));
-    replace_section(&mut source, "collide", &indent(&collide, 12));
+    replace_section(&mut source, "collide", &indent(&collide, 8));
     replace_section(&mut source, "store", &indent(&store, 8));
     source
 }

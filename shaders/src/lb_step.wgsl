@@ -1,13 +1,16 @@
-// One lattice-Boltzmann step on a D3Q19 lattice (LB-SPEC §1–2, §4), "pull" form: the buffers
-// hold post-collision populations; each site gathers f_i(r) = post_i(r - e_i) (or the boundary
-// inflow of direction i when r - e_i lies outside a non-periodic face), collides
-//   post_i = f_i + d(r) * (Σ_j Ω_ij f_j),  Ω_ij = -σ_t δ_ij + σ_s K_ij (+ w_i re-emission of f_0)
-// and writes post(r). K_ij = w_i p̂_ij(g) is the normalised scattering kernel of the site's class.
-// On check steps it also writes φ = Σ_{i≥1} f_i and one (Σ|Δφ|, Σφ) partial per workgroup.
+// One lattice-Boltzmann step on a D3Q19 lattice (LB-SPEC §1–2, §4), the same fused
+// pull-stream-collide step as the CPU reference `sylva_core::lb::Solver`: the buffers hold
+// post-collision populations; each site gathers the arrivals f_m(r) = post_m(r − e_m) (or the
+// boundary inflow of direction m where r − e_m lies outside an open face) and collides them:
+//   b^c_j = s^c_j f_j,  post_i = f_i + Σ_c ( −σ_t^c b^c_i + in^c_i(b^c) )   (+ rest slot, §2.6)
+// for the classes c = green, brown, with s^c_j the site density d_c (or the per-direction
+// extinction scale on diagonal j) and in^c the class's in-scatter kernel (isotropic, bounce-back,
+// forward or a dense 18×18 K_ij = σ_s w_i p̂_ij). On check steps it writes φ = Σ_{m≥1} |e_m| f_m
+// and one (Σ|Δφ|, Σφ) partial per workgroup for the steady-state test (§4.6).
 //
-// The lines between the @generated markers are replaced by `sylva_shaders::lb::step_source`
-// with unrolled code: buffer bindings for the direction planes, the gather and the collision.
-// Unrolling keeps the 19 populations in registers instead of a dynamically indexed array.
+// The lines between the @generated markers are filled by `sylva_shaders::lb::step_source` with
+// unrolled code (bindings of the direction planes, gather, collision, stores) specialised to the
+// two classes' kernels: the 19 populations stay in registers, never in an indexed array.
 
 struct LbStepParams {
     nx: u32,
@@ -22,6 +25,11 @@ struct LbStepParams {
     check: u32,
     // Workgroups along x of the 2-D dispatch grid.
     grid_x_workgroups: u32,
+    // 1: Extinction::PerDirection (diagonal scale (1 − (1 − dσ_t)^√2)/σ_t), 0: per step.
+    per_direction: u32,
+    _pad0: u32,
+    _pad1: u32,
+    _pad2: u32,
     // Boundary inflow per direction (index m in component m % 4 of inflow[m / 4]).
     inflow: array<vec4<f32>, 5>,
     // Per class (x: green, y: brown): absorption and scattering probability at d = 1.
@@ -36,8 +44,8 @@ struct LbScatterKernels {
 
 @group(0) @binding(0) var<uniform> params: LbStepParams;
 @group(0) @binding(1) var<uniform> kernels: LbScatterKernels;
-// site_count f32 densities (as bits), then a bitset of brown sites (bit i % 32 of word i / 32).
-@group(0) @binding(2) var<storage, read> geometry: array<u32>;
+// Green density per site, then (when the medium has bark) brown density per site.
+@group(0) @binding(2) var<storage, read> density: array<f32>;
 @group(0) @binding(3) var<storage, read_write> phi_ref: array<f32>;
 @group(0) @binding(4) var<storage, read_write> partials: array<vec2<f32>>;
 // @generated bindings begin
@@ -66,6 +74,14 @@ fn kernel_entry(index: u32) -> f32 {
     return kernels.k[index / 4u][index % 4u];
 }
 
+// Scale of diagonal-incoming columns: d, or (1 − (1 − dσ_t)^√2)/σ_t per unit length.
+fn diagonal_scale(d: f32, st: f32) -> f32 {
+    if params.per_direction == 0u || st == 0.0 || d == 0.0 {
+        return d;
+    }
+    return (1.0 - pow(max(1.0 - d * st, 0.0), 1.4142135)) / st;
+}
+
 @compute @workgroup_size(128, 1, 1)
 fn lb_step_main(
     @builtin(workgroup_id) wg: vec3<u32>,
@@ -80,20 +96,17 @@ fn lb_step_main(
         let x = i32(idx % params.nx);
         let y = i32((idx / params.nx) % params.ny);
         let z = i32(idx / (params.nx * params.ny));
-        let d = bitcast<f32>(geometry[idx]);
-        let brown = (geometry[n + idx / 32u] >> (idx % 32u)) & 1u;
         // @generated gather begin
         // @generated gather end
-        phi = f1 + f2 + f3 + f4 + f5 + f6 + f7 + f8 + f9 + f10 + f11 + f12 + f13 + f14 + f15 + f16 + f17 + f18;
-        if d > 0.0 {
-            let sa = select(params.sigma_a.x, params.sigma_a.y, brown == 1u);
-            let ss = select(params.sigma_s.x, params.sigma_s.y, brown == 1u);
-            let st = sa + ss;
-            let kb = brown * 324u;
-            let e0 = select(0.0, f0, params.reemit != 0u);
-            f0 = f0 + d * (sa * phi - f0);
-            // @generated collide begin
-            // @generated collide end
+        phi = (f1 + f2 + f3 + f4 + f5 + f6) + 1.4142135 * (f7 + f8 + f9 + f10 + f11 + f12 + f13 + f14 + f15 + f16 + f17 + f18);
+        var absorbed = 0.0;
+        var rest_scale = 0.0;
+        // @generated collide begin
+        // @generated collide end
+        if params.reemit != 0u {
+            f0 = f0 - rest_scale * f0 + absorbed;
+        } else {
+            f0 = absorbed;
         }
         // @generated store begin
         // @generated store end

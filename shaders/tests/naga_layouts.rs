@@ -65,18 +65,27 @@ fn tonemap_shader_validates_and_params_match_rust_layout() {
 }
 
 #[test]
-fn lb_step_shader_validates_for_every_plane_split() {
-    for planes_per_buffer in 1..=19 {
+fn lb_step_shader_validates_for_every_plane_split_and_kernel_pair() {
+    use lb::ScatterKind::{BounceBack, Dense, Forward, Isotropic};
+    let kinds = [
+        (Dense, Some(BounceBack)),
+        (Isotropic, None),
+        (lb::ScatterKind::None, Some(Forward)),
+        (Dense, Some(Dense)),
+    ];
+    for (planes_per_buffer, (green, brown)) in (1..=19).zip(kinds.iter().cycle()) {
         let split = lb::PlaneSplit { planes_per_buffer };
-        let source = lb::step_source(split);
+        let variant = lb::StepVariant {
+            split,
+            green: *green,
+            brown: *brown,
+        };
+        let source = lb::step_source(variant);
         assert!(
-            source.len() > lb::STEP_TEMPLATE.len() + 4000,
+            source.len() > lb::STEP_TEMPLATE.len() + 2000,
             "generated sections missing"
         );
-        parse_and_validate(
-            &format!("lb_step.wgsl ({planes_per_buffer} planes/buffer)"),
-            &source,
-        );
+        parse_and_validate(&format!("lb_step.wgsl ({variant:?})"), &source);
     }
 }
 
@@ -85,15 +94,21 @@ fn lb_step_generated_code_reads_and_writes_each_plane_once() {
     let split = lb::PlaneSplit {
         planes_per_buffer: 7,
     };
-    let source = lb::step_source(split);
+    let variant = lb::StepVariant {
+        split,
+        green: lb::ScatterKind::Dense,
+        brown: Some(lb::ScatterKind::BounceBack),
+    };
+    let source = lb::step_source(variant);
     for m in 0..19u32 {
         let (b, p) = split.locate(m);
-        assert_eq!(
-            source
-                .matches(&format!("f_out_{b}[{p}u * n + idx] = f{m};"))
-                .count(),
-            1
-        );
+        let value = if m == 0 {
+            "f0".to_string()
+        } else {
+            format!("o{m}")
+        };
+        let store = format!("f_out_{b}[{p}u * n + idx] = {value};");
+        assert_eq!(source.matches(&store).count(), 1, "direction {m}");
         let read = if m == 0 {
             format!("f_in_{b}[{p}u * n + idx]")
         } else {
@@ -101,6 +116,8 @@ fn lb_step_generated_code_reads_and_writes_each_plane_once() {
         };
         assert_eq!(source.matches(&read).count(), 1, "direction {m}");
     }
+    // The dense green kernel reads all 324 entries, the bounce-back bark kernel none.
+    assert_eq!(source.matches("kernel_entry(").count(), 324 + 1);
     assert_eq!(split.buffer_count(), 3);
     assert_eq!((0..3).map(|b| split.planes_in(b)).sum::<u32>(), 19);
 }
@@ -108,12 +125,14 @@ fn lb_step_generated_code_reads_and_writes_each_plane_once() {
 #[test]
 fn lb_params_match_rust_layout() {
     use lb::{LbReduceParams as R, LbScatterKernels as K, LbStepParams as P};
-    let module = parse_and_validate(
-        "lb_step.wgsl",
-        &lb::step_source(lb::PlaneSplit {
+    let variant = lb::StepVariant {
+        split: lb::PlaneSplit {
             planes_per_buffer: 19,
-        }),
-    );
+        },
+        green: lb::ScatterKind::Dense,
+        brown: None,
+    };
+    let module = parse_and_validate("lb_step.wgsl", &lb::step_source(variant));
     assert_layout(
         &module,
         "LbStepParams",
@@ -127,6 +146,7 @@ fn lb_params_match_rust_layout() {
             ("reemit", offset_of!(P, reemit)),
             ("check", offset_of!(P, check)),
             ("grid_x_workgroups", offset_of!(P, grid_x_workgroups)),
+            ("per_direction", offset_of!(P, per_direction)),
             ("inflow", offset_of!(P, inflow)),
             ("sigma_a", offset_of!(P, sigma_a)),
             ("sigma_s", offset_of!(P, sigma_s)),

@@ -4,10 +4,15 @@
 mod common;
 
 use common::gpu_or_skip;
+use sylva_core::lb::sun::beam_fluxes;
+use sylva_core::lb::{
+    AbsorptionMode, ChannelOptics, Dims, Extinction, Medium, ScatterParams, Solver, SolverConfig,
+    Sources, SunForm,
+};
 use sylva_core::scene::ToneMapper;
 use sylva_core::tonemap::to_display_srgb8;
 use sylva_worker::gpu::enumerate_adapters;
-use sylva_worker::gpu::lb::{GpuLbSolver, LbChannelOptics, LbGrid, LbRunConfig};
+use sylva_worker::gpu::lb::GpuLbSolver;
 use sylva_worker::gpu::tonemap::{GpuToneMap, ToneMapInput};
 
 /// A small deterministic generator for test inputs (SplitMix64).
@@ -119,73 +124,82 @@ fn tonemap_kernel_rejects_a_sample_count_that_does_not_match_the_size() {
         exposure_ev: 0.0,
         mapper: ToneMapper::Aces,
     };
-    let err = tonemap.run(ctx, &input).expect_err("5 samples cannot fill 2x2 pixels");
+    let err = tonemap
+        .run(ctx, &input)
+        .expect_err("5 samples cannot fill 2x2 pixels");
     assert!(err.to_string().contains("expected 4"), "{err}");
 }
 
-fn slab_config(inflow_direction: usize, steps: u32) -> LbRunConfig {
+fn slab_sources(inflow_direction: usize) -> Sources {
     let mut inflow = [0.0; 19];
     inflow[inflow_direction] = 1.0;
-    LbRunConfig {
-        reemit: false,
+    Sources {
         inflow,
-        periodic: [true, true, false],
+        ..Sources::default()
+    }
+}
+
+fn fixed_steps(steps: u32, mode: AbsorptionMode, periodic: [bool; 3]) -> SolverConfig {
+    SolverConfig {
+        mode,
+        periodic,
         max_steps: steps,
-        check_every_steps: 8,
-        tolerance_per_step: 0.0,
+        tolerance: 0.0,
+        check_interval: 8,
+        warm_start: false,
+        ..SolverConfig::default()
+    }
+}
+
+fn material(sigma_a: f64, sigma_s: f64, g: f64) -> ScatterParams {
+    ScatterParams {
+        sigma_a,
+        sigma_s,
+        g,
     }
 }
 
 /// LB-SPEC §10 T8: a beam through N collision sites (Sink, σ_s = 0) keeps (1 − σ_a)^N; N = 40,
-/// σ_a = 0.1 → 0.014781. Checked for an axis beam and a diagonal beam, with the 19 planes split
-/// over 3 buffers (as a 128³ lattice is on lavapipe's 128 MiB bindings).
+/// σ_a = 0.1 → 0.014781 (φ carries |e_m|, so √2 times that for the diagonal beam). Axis and
+/// face-diagonal beams, with the 19 planes split over 3 buffers as a 128³ lattice is on
+/// lavapipe's 128 MiB bindings. Tolerance 1e-5 relative (f32 on lavapipe).
 #[test]
 fn lb_kernel_beam_follows_beer_lambert_through_a_slab() {
     let Some(ctx) = gpu_or_skip("lb_kernel_beam_follows_beer_lambert_through_a_slab") else {
         return;
     };
-    let (nx, ny, nz) = (4u32, 4u32, 44u32);
-    let n = (nx * ny * nz) as usize;
-    let solver = GpuLbSolver::new(ctx, n as u64, Some(7)).expect("lb pipeline");
+    let dims = Dims {
+        nx: 4,
+        ny: 4,
+        nz: 44,
+    };
+    let solver = GpuLbSolver::new(ctx, dims.sites() as u64, Some(7)).expect("lb pipeline");
     assert_eq!(solver.split().buffer_count(), 3);
-    let density: Vec<f32> = (0..n)
-        .map(|i| {
-            let z = i as u32 / (nx * ny);
-            if (1..=40).contains(&z) {
-                1.0
-            } else {
-                0.0
-            }
-        })
-        .collect();
-    let brown = vec![false; n];
-    let grid = LbGrid {
-        size: [nx, ny, nz],
-        density: &density,
-        brown: &brown,
-    };
-    let optics = LbChannelOptics {
-        sigma_a: [0.1, 0.1],
-        sigma_s: [0.0, 0.0],
-        g: [0.0, 0.0],
-    };
-    // Axis beam +z (m = 5) and face-diagonal beam (0, 1, 1) (m = 15).
-    for (m, expected) in [(5usize, 0.9f64.powi(40)), (15, 0.9f64.powi(40))] {
-        let solution = solver
-            .solve(ctx, &grid, &optics, &slab_config(m, 80))
+    let mut medium = Medium::empty(dims);
+    for (i, d) in medium.green.iter_mut().enumerate() {
+        let z = i / (dims.nx * dims.ny);
+        *d = if (1..=40).contains(&z) { 1.0 } else { 0.0 };
+    }
+    let optics = ChannelOptics::single(material(0.1, 0.0, 0.0));
+    let config = fixed_steps(80, AbsorptionMode::Sink, [true, true, false]);
+    for (m, length) in [(5usize, 1.0), (15, std::f64::consts::SQRT_2)] {
+        let expected = 0.9f64.powi(40) * length;
+        let report = solver
+            .solve(ctx, &medium, &optics, &slab_sources(m), &config)
             .expect("lb solve");
-        for z in 41..nz {
-            for i in 0..(nx * ny) {
-                let phi = solution.phi[(z * nx * ny + i) as usize] as f64;
+        assert_eq!(report.steps, 80);
+        for z in 41..dims.nz {
+            for i in 0..(dims.nx * dims.ny) {
+                let phi = report.phi[z * dims.nx * dims.ny + i] as f64;
                 assert!(
                     (phi / expected - 1.0).abs() < 1e-5,
                     "m={m} z={z}: φ {phi} vs {expected}"
                 );
             }
         }
-        let before = solution.phi[0] as f64;
+        let before = report.phi[0] as f64;
         assert!(
-            (before - 1.0).abs() < 1e-6,
+            (before - length).abs() < 1e-6,
             "m={m}: φ before the slab {before}"
         );
     }
@@ -198,29 +212,27 @@ fn lb_kernel_brown_wall_bounces_back_one_minus_sigma_a() {
     let Some(ctx) = gpu_or_skip("lb_kernel_brown_wall_bounces_back_one_minus_sigma_a") else {
         return;
     };
-    let (nx, ny, nz) = (3u32, 3u32, 6u32);
-    let n = (nx * ny * nz) as usize;
-    let solver = GpuLbSolver::new(ctx, n as u64, None).expect("lb pipeline");
-    let layer = |i: usize| i as u32 / (nx * ny);
-    let density: Vec<f32> = (0..n)
+    let dims = Dims {
+        nx: 3,
+        ny: 3,
+        nz: 6,
+    };
+    let solver = GpuLbSolver::new(ctx, dims.sites() as u64, None).expect("lb pipeline");
+    let layer = |i: usize| i / (dims.nx * dims.ny);
+    let mut medium = Medium::empty(dims);
+    medium.brown = (0..dims.sites())
         .map(|i| if layer(i) == 3 { 1.0 } else { 0.0 })
         .collect();
-    let brown: Vec<bool> = (0..n).map(|i| layer(i) == 3).collect();
-    let grid = LbGrid {
-        size: [nx, ny, nz],
-        density: &density,
-        brown: &brown,
-    };
     // Green optics would scatter isotropically; only the brown class may act here.
-    let optics = LbChannelOptics {
-        sigma_a: [0.9, 0.3],
-        sigma_s: [0.1, 0.7],
-        g: [0.0, -1.0],
+    let optics = ChannelOptics {
+        green: material(0.9, 0.1, 0.0),
+        brown: ScatterParams::brown(0.7),
     };
-    let solution = solver
-        .solve(ctx, &grid, &optics, &slab_config(5, 24))
+    let config = fixed_steps(24, AbsorptionMode::Sink, [true, true, false]);
+    let report = solver
+        .solve(ctx, &medium, &optics, &slab_sources(5), &config)
         .expect("lb solve");
-    for (i, phi) in solution.phi.iter().enumerate() {
+    for (i, phi) in report.phi.iter().enumerate() {
         let expected = match layer(i) {
             0..=2 => 1.7,
             3 => 1.0,
@@ -235,50 +247,50 @@ fn lb_kernel_brown_wall_bounces_back_one_minus_sigma_a() {
 }
 
 /// LB-SPEC §10 T13: with d ≡ 0 every direction's inflow streams through unchanged: after one step
-/// only the inflow sets are lit, and after max(n) steps φ ≡ Σ F everywhere. Open on all faces.
+/// only the inflow sets are lit, and after max(n) steps φ ≡ Σ |e_m| F_m everywhere (all faces
+/// open).
 #[test]
 fn lb_kernel_empty_lattice_passes_inflow_through_unchanged() {
     let Some(ctx) = gpu_or_skip("lb_kernel_empty_lattice_passes_inflow_through_unchanged") else {
         return;
     };
-    let size = [5u32, 4, 6];
-    let n = (size[0] * size[1] * size[2]) as usize;
-    let solver = GpuLbSolver::new(ctx, n as u64, None).expect("lb pipeline");
-    let density = vec![0.0f32; n];
-    let brown = vec![false; n];
-    let grid = LbGrid {
-        size,
-        density: &density,
-        brown: &brown,
+    let dims = Dims {
+        nx: 5,
+        ny: 4,
+        nz: 6,
     };
-    let optics = LbChannelOptics {
-        sigma_a: [0.5, 0.5],
-        sigma_s: [0.5, 0.5],
-        g: [0.3, -1.0],
-    };
-    let mut inflow = [0.0f32; 19];
-    for (m, f) in inflow.iter_mut().enumerate().skip(1) {
-        *f = 0.25 + m as f32 / 16.0;
+    let solver = GpuLbSolver::new(ctx, dims.sites() as u64, None).expect("lb pipeline");
+    let medium = Medium::empty(dims);
+    let optics = ChannelOptics::single(material(0.5, 0.5, 0.3));
+    let mut sources = Sources::default();
+    for (m, f) in sources.inflow.iter_mut().enumerate().skip(1) {
+        *f = 0.25 + m as f64 / 16.0;
     }
-    let total: f32 = inflow[1..].iter().sum();
-    let config = |steps| LbRunConfig {
-        reemit: true,
-        inflow,
-        periodic: [false; 3],
-        max_steps: steps,
-        check_every_steps: 4,
-        tolerance_per_step: 0.0,
+    let length = |m: usize| {
+        if m <= 6 {
+            1.0
+        } else {
+            std::f64::consts::SQRT_2
+        }
     };
+    let total: f64 = (1..19).map(|m| length(m) * sources.inflow[m]).sum();
     let one = solver
-        .solve(ctx, &grid, &optics, &config(1))
+        .solve(
+            ctx,
+            &medium,
+            &optics,
+            &sources,
+            &fixed_steps(1, AbsorptionMode::Reemit, [false; 3]),
+        )
         .expect("lb solve");
+    let size = [dims.nx, dims.ny, dims.nz];
     for (i, phi) in one.phi.iter().enumerate() {
         let r = [
-            i as u32 % size[0],
-            (i as u32 / size[0]) % size[1],
-            i as u32 / (size[0] * size[1]),
+            i % dims.nx,
+            (i / dims.nx) % dims.ny,
+            i / (dims.nx * dims.ny),
         ];
-        let expected: f32 = (1..19)
+        let expected: f64 = (1..19)
             .filter(|&m| {
                 let e = sylva_shaders::lb::DIRECTIONS[m];
                 (0..3).any(|a| {
@@ -286,19 +298,211 @@ fn lb_kernel_empty_lattice_passes_inflow_through_unchanged() {
                     s < 0 || s >= size[a] as i32
                 })
             })
-            .map(|m| inflow[m])
+            .map(|m| length(m) * sources.inflow[m])
             .sum();
         assert!(
-            (phi - expected).abs() < 1e-5,
+            (*phi as f64 - expected).abs() < 1e-5,
             "site {r:?}: φ {phi} vs {expected}"
         );
     }
     let steady = solver
-        .solve(ctx, &grid, &optics, &config(6))
+        .solve(
+            ctx,
+            &medium,
+            &optics,
+            &sources,
+            &fixed_steps(6, AbsorptionMode::Reemit, [false; 3]),
+        )
         .expect("lb solve");
     assert!(
-        steady.phi.iter().all(|phi| (phi - total).abs() < 1e-4),
+        steady
+            .phi
+            .iter()
+            .all(|phi| (*phi as f64 - total).abs() < 1e-4),
         "not Σ F = {total}"
     );
-    assert_eq!(steady.steps, 6);
+}
+
+/// A small tree-like medium: a crown of varying leaf density over a bark trunk, on a lattice with
+/// an empty margin, lit by a split sun beam and an isotropic sky.
+fn tree_problem(dims: Dims) -> (Medium, Sources) {
+    let mut medium = Medium::empty(dims);
+    medium.brown = vec![0.0; dims.sites()];
+    let c = [
+        dims.nx as f64 / 2.0,
+        dims.ny as f64 / 2.0,
+        dims.nz as f64 * 0.6,
+    ];
+    let radius = dims.nx as f64 * 0.35;
+    let mut rng = TestRng(11);
+    for z in 0..dims.nz {
+        for y in 0..dims.ny {
+            for x in 0..dims.nx {
+                let i = dims.index(x, y, z);
+                let p = [x as f64 - c[0], y as f64 - c[1], (z as f64 - c[2]) * 1.3];
+                let r = (p[0] * p[0] + p[1] * p[1] + p[2] * p[2]).sqrt();
+                let leaf = if r < radius {
+                    0.8 * rng.next_f32()
+                } else {
+                    0.0
+                };
+                let trunk = p[0].abs() < 1.5 && p[1].abs() < 1.5 && (z as f64) < c[2];
+                let bark = if trunk { 0.9 } else { 0.0 };
+                medium.green[i] = leaf.min(1.0 - bark as f32);
+                medium.brown[i] = bark as f32;
+            }
+        }
+    }
+    let mut sources = Sources::default();
+    let travel = [0.3f64, -0.2, -0.933];
+    let norm = (travel.iter().map(|v| v * v).sum::<f64>()).sqrt();
+    let travel = travel.map(|v| v / norm);
+    for (m, flux) in beam_fluxes(SunForm::Split, travel, 1.0) {
+        sources.inflow[m] += flux
+            / if m <= 6 {
+                1.0
+            } else {
+                std::f64::consts::SQRT_2
+            };
+    }
+    for m in 1..19 {
+        let ez = sylva_shaders::lb::DIRECTIONS[m][2];
+        let w = sylva_shaders::lb::weight(m);
+        sources.inflow[m] += match ez {
+            -1 => 4.0 * 0.3 * w,
+            0 => 2.0 * 0.3 * w,
+            _ => 0.0,
+        };
+    }
+    (medium, sources)
+}
+
+fn relative_l2(gpu: &[f32], cpu: &[f64]) -> f64 {
+    let num: f64 = gpu
+        .iter()
+        .zip(cpu)
+        .map(|(g, c)| (*g as f64 - c).powi(2))
+        .sum();
+    let den: f64 = cpu.iter().map(|c| c * c).sum();
+    (num / den).sqrt()
+}
+
+/// Parity with `sylva_core::lb::Solver<f32>` step by step: leaf HG (the stand-in optics of
+/// LB-SPEC §7, green channel: dense kernel) and bark bounce-back in Sink mode, and isotropic
+/// leaves with per-direction extinction in Reemit mode, 3-buffer split. Tolerance: relative L2
+/// of φ ≤ 1e-4 (set on lavapipe; measured values are printed).
+#[test]
+fn lb_kernel_matches_cpu_solver_step_for_step() {
+    let Some(ctx) = gpu_or_skip("lb_kernel_matches_cpu_solver_step_for_step") else {
+        return;
+    };
+    let dims = Dims {
+        nx: 20,
+        ny: 18,
+        nz: 24,
+    };
+    let (medium, sources) = tree_problem(dims);
+    let solver = GpuLbSolver::new(ctx, dims.sites() as u64, Some(8)).expect("lb pipeline");
+    let leaf = ScatterParams::from_leaf(0.114, 0.107, 1.0).expect("leaf optics");
+    let cases = [
+        (
+            ChannelOptics {
+                green: leaf,
+                brown: ScatterParams::brown(0.2),
+            },
+            AbsorptionMode::Sink,
+            Extinction::PerStep,
+        ),
+        (
+            ChannelOptics {
+                green: material(0.2, 0.7, 0.0),
+                brown: material(0.5, 0.3, 0.6),
+            },
+            AbsorptionMode::Reemit,
+            Extinction::PerDirection,
+        ),
+    ];
+    for (optics, mode, extinction) in cases {
+        let steps = 70;
+        let config = SolverConfig {
+            extinction,
+            ..fixed_steps(steps, mode, [false; 3])
+        };
+        let mut cpu = Solver::<f32>::new(&medium, &optics, &sources, &config).expect("cpu solver");
+        for _ in 0..steps {
+            cpu.step();
+        }
+        let gpu = solver
+            .solve(ctx, &medium, &optics, &sources, &config)
+            .expect("gpu solve");
+        assert_eq!(gpu.steps, steps);
+        let err = relative_l2(&gpu.phi, cpu.phi());
+        eprintln!(
+            "{mode:?} {extinction:?}: relative L2 of φ after {steps} steps = {err:.3e} on {}",
+            ctx.adapter.name
+        );
+        assert!(err <= 1e-4, "{mode:?}: relative L2 {err}");
+        assert!(cpu.phi().iter().any(|p| *p > 0.1), "the problem is lit");
+    }
+}
+
+/// Parity at steady state: the CPU solver's `run()` (warm start, both criteria) against the GPU
+/// solve from zero to the same relative-change tolerance. Relative L2 of φ ≤ 1e-4 (lavapipe).
+#[test]
+fn lb_kernel_reaches_the_cpu_steady_state() {
+    let Some(ctx) = gpu_or_skip("lb_kernel_reaches_the_cpu_steady_state") else {
+        return;
+    };
+    let dims = Dims {
+        nx: 16,
+        ny: 16,
+        nz: 20,
+    };
+    let (medium, sources) = tree_problem(dims);
+    let solver = GpuLbSolver::new(ctx, dims.sites() as u64, None).expect("lb pipeline");
+    let optics = ChannelOptics {
+        green: ScatterParams::from_leaf(0.055, 0.038, 1.0).expect("leaf optics"),
+        brown: ScatterParams::brown(0.2),
+    };
+    let config = SolverConfig {
+        tolerance: 1e-7,
+        ..SolverConfig::default()
+    };
+    let mut cpu = Solver::<f32>::new(&medium, &optics, &sources, &config).expect("cpu solver");
+    let cpu_report = cpu.run();
+    assert!(cpu_report.converged);
+    let gpu = solver
+        .solve(ctx, &medium, &optics, &sources, &config)
+        .expect("gpu solve");
+    assert!(gpu.converged, "GPU did not converge in {} steps", gpu.steps);
+    let err = relative_l2(&gpu.phi, cpu.phi());
+    eprintln!(
+        "steady state: CPU {} steps, GPU {} steps, relative L2 of φ = {err:.3e} on {}",
+        cpu_report.steps, gpu.steps, ctx.adapter.name
+    );
+    assert!(err <= 1e-4, "relative L2 {err}");
+}
+
+/// Inputs the GPU solver does not implement are refused, not approximated.
+#[test]
+fn lb_kernel_refuses_ground_albedo_and_volume_sources() {
+    let Some(ctx) = gpu_or_skip("lb_kernel_refuses_ground_albedo_and_volume_sources") else {
+        return;
+    };
+    let dims = Dims::cube(4);
+    let solver = GpuLbSolver::new(ctx, dims.sites() as u64, None).expect("lb pipeline");
+    let sources = Sources {
+        ground_albedo: 0.2,
+        ..slab_sources(6)
+    };
+    let err = solver
+        .solve(
+            ctx,
+            &Medium::empty(dims),
+            &ChannelOptics::single(material(0.1, 0.1, 0.0)),
+            &sources,
+            &SolverConfig::default(),
+        )
+        .expect_err("ground albedo is not supported on the GPU");
+    assert!(err.to_string().contains("ground albedo"), "{err}");
 }
