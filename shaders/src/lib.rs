@@ -8,3 +8,4 @@
 
 pub mod lb;
 pub mod tonemap;
+pub mod trace;

@@ -3,7 +3,7 @@
 
 use std::mem::{offset_of, size_of};
 
-use sylva_shaders::{lb, tonemap};
+use sylva_shaders::{lb, tonemap, trace};
 
 fn parse_and_validate(name: &str, source: &str) -> naga::Module {
     let module = naga::front::wgsl::parse_str(source)
@@ -180,4 +180,111 @@ fn lb_directions_match_the_spec_order_and_weights() {
     }
     let total: f64 = (1..19).map(lb::weight).sum();
     assert!((total - 1.0).abs() < 1e-15);
+}
+
+#[test]
+fn trace_and_shade_shaders_validate_and_mirror_the_accel_pod_types() {
+    use sylva_core::accel::{BvhNode, InstanceData, TextureInfo, TriangleGeom, TriangleShading};
+    use sylva_shaders::trace::{ShadeConstants as C, TraceParams as P};
+    parse_and_validate("trace.wgsl", trace::TRACE_SOURCE);
+    let module = parse_and_validate("trace.wgsl + shade.wgsl", trace::SHADE_SOURCE);
+    assert_layout(
+        &module,
+        "BvhNode",
+        size_of::<BvhNode>(),
+        &[
+            ("min", offset_of!(BvhNode, min)),
+            ("prim_count", offset_of!(BvhNode, prim_count)),
+            ("max", offset_of!(BvhNode, max)),
+            ("first_index", offset_of!(BvhNode, first_index)),
+        ],
+    );
+    assert_layout(
+        &module,
+        "TriangleGeom",
+        size_of::<TriangleGeom>(),
+        &[
+            ("v0", offset_of!(TriangleGeom, v0)),
+            ("texture", offset_of!(TriangleGeom, texture)),
+            ("e1", offset_of!(TriangleGeom, e1)),
+            ("is_leaf", offset_of!(TriangleGeom, is_leaf)),
+            ("e2", offset_of!(TriangleGeom, e2)),
+            ("species", offset_of!(TriangleGeom, species)),
+        ],
+    );
+    assert_layout(
+        &module,
+        "TriangleShading",
+        size_of::<TriangleShading>(),
+        &[
+            ("normals", offset_of!(TriangleShading, normals)),
+            ("uvs", offset_of!(TriangleShading, uvs)),
+        ],
+    );
+    assert_layout(
+        &module,
+        "InstanceData",
+        size_of::<InstanceData>(),
+        &[
+            (
+                "world_from_object",
+                offset_of!(InstanceData, world_from_object),
+            ),
+            (
+                "object_from_world",
+                offset_of!(InstanceData, object_from_world),
+            ),
+            ("root_node", offset_of!(InstanceData, root_node)),
+            ("species", offset_of!(InstanceData, species)),
+            ("rotation_rad", offset_of!(InstanceData, rotation_rad)),
+            ("scene_index", offset_of!(InstanceData, scene_index)),
+        ],
+    );
+    assert_layout(
+        &module,
+        "TextureInfo",
+        size_of::<TextureInfo>(),
+        &[
+            ("offset", offset_of!(TextureInfo, offset)),
+            ("width", offset_of!(TextureInfo, width)),
+            ("height", offset_of!(TextureInfo, height)),
+        ],
+    );
+    assert_layout(
+        &module,
+        "TraceParams",
+        size_of::<P>(),
+        &[
+            ("origin", offset_of!(P, origin)),
+            ("image_width_px", offset_of!(P, image_width_px)),
+            ("forward", offset_of!(P, forward)),
+            ("image_height_px", offset_of!(P, image_height_px)),
+            ("right", offset_of!(P, right)),
+            ("tile_x0", offset_of!(P, tile_x0)),
+            ("up", offset_of!(P, up)),
+            ("tile_y0", offset_of!(P, tile_y0)),
+            ("sun_dir", offset_of!(P, sun_dir)),
+            ("tile_width_px", offset_of!(P, tile_width_px)),
+            ("sun_irradiance", offset_of!(P, sun_irradiance)),
+            ("tile_height_px", offset_of!(P, tile_height_px)),
+            ("sky_radiance", offset_of!(P, sky_radiance)),
+            ("samples_per_pixel", offset_of!(P, samples_per_pixel)),
+            ("ground_albedo", offset_of!(P, ground_albedo)),
+            ("strata_x", offset_of!(P, strata_x)),
+            (
+                "leaf_transmittance_over_reflectance",
+                offset_of!(P, leaf_transmittance_over_reflectance),
+            ),
+            ("strata_y", offset_of!(P, strata_y)),
+            ("seed_lo", offset_of!(P, seed_lo)),
+            ("seed_hi", offset_of!(P, seed_hi)),
+            ("instance_count", offset_of!(P, instance_count)),
+        ],
+    );
+    assert_layout(
+        &module,
+        "ShadeConstants",
+        size_of::<C>(),
+        &[("srgb_to_linear", offset_of!(C, srgb_to_linear))],
+    );
 }

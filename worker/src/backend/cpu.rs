@@ -18,12 +18,16 @@ pub struct CpuBackend {
 impl CpuBackend {
     /// A backend with `threads` threads, or one per core when `None`.
     pub fn new(threads: Option<usize>) -> Result<Self, BackendError> {
-        let threads = threads.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get())).max(1);
+        let threads = threads
+            .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
+            .max(1);
         let pool = rayon::ThreadPoolBuilder::new()
             .num_threads(threads)
             .thread_name(|i| format!("sylva-cpu-{i}"))
             .build()
-            .map_err(|e| BackendError::Device(format!("cannot start {threads} render threads: {e}")))?;
+            .map_err(|e| {
+                BackendError::Device(format!("cannot start {threads} render threads: {e}"))
+            })?;
         Ok(Self { pool, threads })
     }
 }
@@ -39,9 +43,18 @@ impl Backend for CpuBackend {
         }
     }
 
-    fn render_tiles(&self, scene: &WorkerScene, tiles: &[Tile]) -> Result<Vec<TileImage>, BackendError> {
+    fn render_tiles(
+        &self,
+        scene: &WorkerScene,
+        tiles: &[Tile],
+    ) -> Result<Vec<TileImage>, BackendError> {
         let prepared = &scene.prepared;
-        Ok(self.pool.install(|| tiles.par_iter().map(|&t| sylva_core::render::render_tile(prepared, t)).collect()))
+        Ok(self.pool.install(|| {
+            tiles
+                .par_iter()
+                .map(|&t| sylva_core::render::render_tile(prepared, t))
+                .collect()
+        }))
     }
 }
 

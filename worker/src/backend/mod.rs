@@ -109,5 +109,9 @@ pub trait Backend: Send + Sync + 'static {
 
     /// Renders `tiles` of `scene`, returning one image per tile in the same order. The CPU backend's
     /// result for a tile is bit-identical whatever the other tiles in the call (Decision 4).
-    fn render_tiles(&self, scene: &WorkerScene, tiles: &[Tile]) -> Result<Vec<TileImage>, BackendError>;
+    fn render_tiles(
+        &self,
+        scene: &WorkerScene,
+        tiles: &[Tile],
+    ) -> Result<Vec<TileImage>, BackendError>;
 }

@@ -10,6 +10,7 @@
 pub mod buffers;
 pub mod lb;
 pub mod tonemap;
+pub mod trace;
 
 use std::fmt;
 

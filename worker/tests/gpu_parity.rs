@@ -1,0 +1,172 @@
+//! Ray-tracing parity between the wgpu kernels and the CPU reference (`sylva_core::trace`,
+//! `sylva_core::render`) on a procedural forest patch with alpha-tested leaves. Tolerances from
+//! the GPU backend's contract: ≥ 99.9% identical primary hits, mean absolute difference ≤ 1/255
+//! in the tone-mapped image. Set on lavapipe (Mesa llvmpipe); measured values are printed.
+
+mod common;
+
+use common::gpu_or_skip;
+use sylva_core::render::{render_tile, PreparedScene};
+use sylva_core::scene::{Scene, ToneMapper};
+use sylva_core::species;
+use sylva_core::tile::{split_frame, Tile};
+use sylva_core::tonemap::to_display_srgb8;
+use sylva_core::trace::{closest_hit, ground_hit, stratified_offset, RAY_EPSILON_M};
+use sylva_shaders::trace::NO_HIT;
+use sylva_worker::gpu::trace::{GpuScene, GpuTracer};
+
+const PATCH: &str = r#"
+[[species]]
+name = "maple"
+procedural = { preset = "red_maple", seed = 5 }
+
+[[instances]]
+species = "maple"
+position = [0.0, 0.0, 0.0]
+
+[[instances]]
+species = "maple"
+position = [6.0, 4.0, 0.0]
+rotation_deg = 40.0
+scale = 0.9
+
+[[instances]]
+species = "maple"
+position = [-5.0, 7.0, 0.0]
+rotation_deg = 200.0
+scale = 1.15
+
+[camera]
+position = [1.0, -9.0, 4.0]
+look_at = [0.0, 2.0, 6.0]
+vertical_fov_deg = 55.0
+width = 96
+height = 64
+
+[render]
+samples_per_pixel = 2
+"#;
+
+fn prepared_patch() -> PreparedScene {
+    let scene = Scene::from_toml_str(PATCH).expect("test scene parses");
+    let models = scene
+        .species
+        .iter()
+        .map(|d| species::load(d).expect("species"))
+        .collect();
+    PreparedScene::from_models(&scene, models).expect("prepares")
+}
+
+#[test]
+fn gpu_primary_hits_match_the_cpu_tracer() {
+    let Some(ctx) = gpu_or_skip("gpu_primary_hits_match_the_cpu_tracer") else {
+        return;
+    };
+    let ps = prepared_patch();
+    let gpu_scene = GpuScene::upload(ctx, &ps).expect("upload");
+    let tracer = GpuTracer::new(ctx).expect("pipelines");
+    let (w, h) = (ps.camera.width, ps.camera.height);
+    let spp = ps.scene.render.samples_per_pixel;
+    let seed = ps.scene.render.seed;
+    let hits = tracer
+        .primary_hits(
+            ctx,
+            &gpu_scene,
+            Tile {
+                x0: 0,
+                y0: 0,
+                width: w,
+                height: h,
+            },
+        )
+        .expect("trace");
+    let (mut same, mut tree_hits) = (0usize, 0usize);
+    for y in 0..h {
+        for x in 0..w {
+            let pixel = y * w + x;
+            for s in 0..spp {
+                let off = stratified_offset(seed, pixel, s, spp);
+                let ray = ps.camera.ray(x as f32 + off.x, y as f32 + off.y);
+                let ground_t = ground_hit(ray).unwrap_or(f32::INFINITY);
+                let cpu = closest_hit(&ps.accel, ray, RAY_EPSILON_M, ground_t);
+                let gpu = hits[(pixel * spp + s) as usize];
+                let matches = match cpu {
+                    Some(c) => {
+                        tree_hits += 1;
+                        gpu.instance == c.instance
+                            && gpu.triangle == c.triangle
+                            && (gpu.t - c.t).abs() <= 1e-4 * c.t
+                    }
+                    None => gpu.triangle == NO_HIT,
+                };
+                same += usize::from(matches);
+            }
+        }
+    }
+    let total = (w * h * spp) as usize;
+    let fraction = same as f64 / total as f64;
+    eprintln!(
+        "primary hits: {same}/{total} identical ({:.4}%), {tree_hits} on trees, on {}",
+        100.0 * fraction,
+        ctx.adapter.name
+    );
+    assert!(
+        tree_hits * 4 > total,
+        "the camera should see mostly trees ({tree_hits}/{total})"
+    );
+    assert!(
+        fraction >= 0.999,
+        "only {:.4}% identical primary hits",
+        100.0 * fraction
+    );
+}
+
+#[test]
+fn gpu_tiles_match_the_cpu_renderer_after_tone_mapping() {
+    let Some(ctx) = gpu_or_skip("gpu_tiles_match_the_cpu_renderer_after_tone_mapping") else {
+        return;
+    };
+    let ps = prepared_patch();
+    let gpu_scene = GpuScene::upload(ctx, &ps).expect("upload");
+    let tracer = GpuTracer::new(ctx).expect("pipelines");
+    let tiles = split_frame(ps.camera.width, ps.camera.height, 32);
+    let gpu_tiles = tracer
+        .render_tiles(ctx, &gpu_scene, &tiles)
+        .expect("render");
+    let (mut abs_sum, mut count, mut worst) = (0u64, 0u64, 0i32);
+    let (mut gpu_rays, mut cpu_rays) = (0u64, 0u64);
+    for (tile, gpu) in tiles.iter().zip(&gpu_tiles) {
+        let cpu = render_tile(&ps, *tile);
+        assert_eq!(gpu.tile, cpu.tile);
+        cpu_rays += cpu.rays_cast;
+        gpu_rays += gpu.rays_cast;
+        for i in 0..tile.pixel_count() {
+            let a = to_display_srgb8(cpu.combined[i], 0.0, ToneMapper::Aces);
+            let b = to_display_srgb8(gpu.combined[i], 0.0, ToneMapper::Aces);
+            for c in 0..3 {
+                let d = (a[c] as i32 - b[c] as i32).abs();
+                abs_sum += d as u64;
+                worst = worst.max(d);
+                count += 1;
+            }
+            assert_eq!(
+                cpu.depth[i].is_finite(),
+                gpu.depth[i].is_finite(),
+                "tile {tile:?} pixel {i}"
+            );
+        }
+    }
+    let mean = abs_sum as f64 / count as f64;
+    eprintln!(
+        "tone-mapped image: mean |Δ| = {mean:.4}/255, worst {worst}/255; rays CPU {cpu_rays} GPU \
+         {gpu_rays}; on {}",
+        ctx.adapter.name
+    );
+    assert!(mean <= 1.0, "mean absolute difference {mean}/255");
+    let ray_diff = (gpu_rays as f64 - cpu_rays as f64).abs() / cpu_rays as f64;
+    assert!(
+        ray_diff < 0.01,
+        "ray counts differ by {:.3}%",
+        100.0 * ray_diff
+    );
+}
