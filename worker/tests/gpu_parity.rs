@@ -5,6 +5,8 @@
 
 mod common;
 
+use std::sync::Arc;
+
 use common::gpu_or_skip;
 use sylva_core::render::{render_tile, PreparedScene};
 use sylva_core::scene::{Scene, ToneMapper};
@@ -13,6 +15,9 @@ use sylva_core::tile::{split_frame, Tile};
 use sylva_core::tonemap::to_display_srgb8;
 use sylva_core::trace::{closest_hit, ground_hit, stratified_offset, RAY_EPSILON_M};
 use sylva_shaders::trace::NO_HIT;
+use sylva_worker::backend::cpu::CpuBackend;
+use sylva_worker::backend::wgpu::WgpuBackend;
+use sylva_worker::backend::{Backend, BackendKind, WorkerScene};
 use sylva_worker::gpu::trace::{GpuScene, GpuTracer};
 
 const PATCH: &str = r#"
@@ -169,4 +174,62 @@ fn gpu_tiles_match_the_cpu_renderer_after_tone_mapping() {
         "ray counts differ by {:.3}%",
         100.0 * ray_diff
     );
+}
+
+#[test]
+fn wgpu_backend_renders_the_same_tiles_as_the_cpu_backend() {
+    let Some(ctx) = gpu_or_skip("wgpu_backend_renders_the_same_tiles_as_the_cpu_backend") else {
+        return;
+    };
+    let index = Some(ctx.adapter.index);
+    let gpu = WgpuBackend::open(index).expect("wgpu backend");
+    let cpu = CpuBackend::new(Some(2)).expect("cpu backend");
+    let info = gpu.describe();
+    assert_eq!(info.backend, BackendKind::Wgpu);
+    assert_eq!(info.adapter_name, ctx.adapter.name);
+    let scene = WorkerScene {
+        digest_hex: "ab".repeat(32),
+        prepared: Arc::new(prepared_patch()),
+    };
+    let tiles = split_frame(
+        scene.prepared.camera.width,
+        scene.prepared.camera.height,
+        48,
+    );
+    // Two calls with the same digest reuse the uploaded scene; both must give the CPU's image.
+    for batch in [&tiles[..1], &tiles[1..]] {
+        let from_gpu = gpu.render_tiles(&scene, batch).expect("gpu tiles");
+        let from_cpu = cpu.render_tiles(&scene, batch).expect("cpu tiles");
+        assert_eq!(from_gpu.len(), batch.len());
+        for (g, c) in from_gpu.iter().zip(&from_cpu) {
+            assert_eq!(g.tile, c.tile);
+            let mean: f64 = g
+                .combined
+                .iter()
+                .zip(&c.combined)
+                .map(|(a, b)| {
+                    let (a, b) = (
+                        to_display_srgb8(*a, 0.0, ToneMapper::Aces),
+                        to_display_srgb8(*b, 0.0, ToneMapper::Aces),
+                    );
+                    (0..3)
+                        .map(|k| (a[k] as i32 - b[k] as i32).abs() as f64)
+                        .sum::<f64>()
+                        / 3.0
+                })
+                .sum::<f64>()
+                / g.combined.len() as f64;
+            assert!(mean <= 1.0, "tile {:?}: mean |Δ| {mean}/255", g.tile);
+        }
+    }
+    let outside = Tile {
+        x0: 90,
+        y0: 0,
+        width: 16,
+        height: 16,
+    };
+    let err = gpu
+        .render_tiles(&scene, &[outside])
+        .expect_err("tile outside the image");
+    assert!(err.to_string().contains("outside"), "{err}");
 }

@@ -10,6 +10,7 @@
 //! solver's input and result types; until then the worker only schedules tile tasks.
 
 pub mod cpu;
+pub mod wgpu;
 
 use std::sync::Arc;
 

@@ -1,0 +1,123 @@
+//! The wgpu backend: the WGSL kernels of `sylva-shaders` on one GPU adapter, through
+//! [`crate::gpu`]. A worker opens one [`WgpuBackend`] per adapter ([`WgpuBackend::open_all`], or
+//! [`WgpuBackend::open`] for `--adapter N`) and runs one task loop on each.
+//!
+//! A scene is uploaded once per scene digest and kept while tiles of that digest arrive (the
+//! last [`SCENE_CACHE_ENTRIES`] digests stay resident); each `render_tiles` call renders its tiles
+//! in one submission, so the coordinator's batch keeps the device busy.
+
+use std::collections::VecDeque;
+use std::sync::{Arc, Mutex};
+
+use sylva_core::tile::{Tile, TileImage};
+
+use super::{AdapterInfo, AdapterType, Backend, BackendError, BackendKind, WorkerScene};
+use crate::gpu::trace::{GpuScene, GpuTracer};
+use crate::gpu::{enumerate_adapters, GpuContext, GpuError};
+
+/// Scenes kept on the device at once.
+pub const SCENE_CACHE_ENTRIES: usize = 2;
+
+/// One adapter's device, pipelines and resident scenes.
+pub struct WgpuBackend {
+    ctx: GpuContext,
+    tracer: GpuTracer,
+    /// (digest, scene), most recent last.
+    scenes: Mutex<VecDeque<(String, Arc<GpuScene>)>>,
+}
+
+fn device_error(e: GpuError) -> BackendError {
+    match e {
+        GpuError::Input(m) | GpuError::Limits(m) => BackendError::Unsupported(m),
+        other => BackendError::Device(other.to_string()),
+    }
+}
+
+impl WgpuBackend {
+    /// Opens adapter `index` of [`enumerate_adapters`] (the first when `None`) and builds the
+    /// pipelines.
+    pub fn open(index: Option<usize>) -> Result<Self, BackendError> {
+        let ctx = GpuContext::new(index).map_err(device_error)?;
+        let tracer = GpuTracer::new(&ctx).map_err(device_error)?;
+        Ok(Self {
+            ctx,
+            tracer,
+            scenes: Mutex::new(VecDeque::new()),
+        })
+    }
+
+    /// One backend per adapter that opens; adapters that fail are logged and skipped.
+    pub fn open_all() -> Vec<Self> {
+        enumerate_adapters()
+            .into_iter()
+            .filter_map(|a| match Self::open(Some(a.index)) {
+                Ok(b) => Some(b),
+                Err(e) => {
+                    tracing::warn!(adapter = %a, error = %e, "skipping GPU adapter");
+                    None
+                }
+            })
+            .collect()
+    }
+
+    /// The device and adapter this backend runs on.
+    pub fn context(&self) -> &GpuContext {
+        &self.ctx
+    }
+
+    fn scene(&self, scene: &WorkerScene) -> Result<Arc<GpuScene>, BackendError> {
+        let mut cache = self
+            .scenes
+            .lock()
+            .map_err(|_| BackendError::Device("scene cache poisoned by a panic".into()))?;
+        if let Some(pos) = cache.iter().position(|(d, _)| *d == scene.digest_hex) {
+            let entry = cache.remove(pos).expect("position is in range");
+            let gpu = entry.1.clone();
+            cache.push_back(entry);
+            return Ok(gpu);
+        }
+        let gpu = Arc::new(GpuScene::upload(&self.ctx, &scene.prepared).map_err(device_error)?);
+        tracing::info!(
+            digest = %scene.digest_hex,
+            size_mib = gpu.size_bytes >> 20,
+            adapter = %self.ctx.adapter.name,
+            "scene uploaded"
+        );
+        cache.push_back((scene.digest_hex.clone(), gpu.clone()));
+        while cache.len() > SCENE_CACHE_ENTRIES {
+            cache.pop_front();
+        }
+        Ok(gpu)
+    }
+}
+
+impl Backend for WgpuBackend {
+    fn describe(&self) -> AdapterInfo {
+        let a = &self.ctx.adapter;
+        AdapterInfo {
+            backend: BackendKind::Wgpu,
+            adapter_name: a.name.clone(),
+            adapter_type: match a.device_type {
+                wgpu::DeviceType::Cpu => AdapterType::Cpu,
+                wgpu::DeviceType::DiscreteGpu => AdapterType::DiscreteGpu,
+                wgpu::DeviceType::IntegratedGpu => AdapterType::IntegratedGpu,
+                wgpu::DeviceType::VirtualGpu => AdapterType::VirtualGpu,
+                wgpu::DeviceType::Other => AdapterType::Other,
+            },
+            // wgpu reports no memory size; the largest buffer is the closest portable hint.
+            memory_bytes: a.max_buffer_size_bytes,
+            cores: 0,
+        }
+    }
+
+    fn render_tiles(
+        &self,
+        scene: &WorkerScene,
+        tiles: &[Tile],
+    ) -> Result<Vec<TileImage>, BackendError> {
+        let gpu = self.scene(scene)?;
+        self.tracer
+            .render_tiles(&self.ctx, &gpu, tiles)
+            .map_err(device_error)
+    }
+}
