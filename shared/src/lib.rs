@@ -1,11 +1,14 @@
 //! sylva-core: the domain of the sylva render farm.
 //!
 //! Owns the scene model and its validation ([`scene`]), meshes and textures ([`mesh`],
-//! [`texture`]), procedural species ([`species`]), tiles ([`tile`]) and, in later modules, the
-//! acceleration structures, the CPU ray tracer, shading, the lattice-Boltzmann solver and image
-//! output. Everything here is pure computation with no network or process concerns.
+//! [`texture`]), procedural species ([`species`]), the demo scenes ([`demo`]), glTF export
+//! ([`gltf`]), the acceleration structures ([`accel`]), the CPU ray tracer ([`trace`]), tile
+//! rendering and shading ([`render`]), tiles ([`tile`]), tone mapping ([`tonemap`]) and image
+//! output ([`output`]). Everything here is pure computation with no network or process concerns.
 
 pub mod accel;
+pub mod demo;
+pub mod gltf;
 pub mod lb;
 pub mod mesh;
 pub mod output;
