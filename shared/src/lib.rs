@@ -11,6 +11,7 @@ pub mod demo;
 pub mod gltf;
 pub mod lb;
 pub mod mesh;
+pub mod npy;
 pub mod output;
 pub mod render;
 pub mod scene;
