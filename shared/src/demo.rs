@@ -146,6 +146,7 @@ fn forest(counts: &[(&str, usize)], stand: &Stand, camera: Camera, sun: Sun) -> 
         ground: Ground::default(),
         camera,
         render: RenderSettings::default(),
+        lighting: Default::default(),
     }
 }
 
