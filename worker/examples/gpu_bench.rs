@@ -1,0 +1,351 @@
+//! GPU benchmarks against the CPU reference, printed as one table for `BENCHMARKS.md`:
+//!
+//! - `lb`: D3Q19 steps on a synthetic tree lattice, MLUPS (million lattice-site updates per
+//!   second) of the wgpu kernel and of `sylva_core::lb::Solver<f32>` (rayon, all cores);
+//! - `species`: the beech demo's five species voxelised at the default 128³, each solved to
+//!   steady state on the GPU for R, G, B × (sky + the nearest sun basis direction), the work of
+//!   the per-species LB lighting (without the ground bounce, which the GPU solver refuses);
+//! - `trace`: primary rays of the beech demo at its 896×448 (1 ray per pixel), Mrays/s of the
+//!   wgpu traversal kernel and of `sylva_core::trace::closest_hit` (rayon, all cores).
+//!
+//! Usage: `gpu_bench [all|lb|species|trace] [--lb-size N] [--lb-steps S] [--no-cpu]`.
+//! Set `WGPU_BACKEND` and `SYLVA_BENCH_ADAPTER=<index>` to choose the adapter.
+
+use std::time::Instant;
+
+use rayon::prelude::*;
+use sylva_core::lb::boundary::{sky_inflow, SkyMode};
+use sylva_core::lb::settings::LightingSettings;
+use sylva_core::lb::{
+    lattice, voxel, ChannelOptics, Dims, Medium, ScatterParams, Solver, SolverConfig, Sources,
+};
+use sylva_core::render::PreparedScene;
+use sylva_core::tile::Tile;
+use sylva_core::trace::{self, RAY_EPSILON_M};
+use sylva_worker::gpu::lb::GpuLbSolver;
+use sylva_worker::gpu::trace::{GpuScene, GpuTracer};
+use sylva_worker::gpu::GpuContext;
+
+struct Row {
+    metric: String,
+    device: String,
+    value: String,
+}
+
+fn arg_value(args: &[String], name: &str, default: u32) -> u32 {
+    args.iter()
+        .position(|a| a == name)
+        .and_then(|i| args.get(i + 1))
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(default)
+}
+
+fn tree_medium(n: usize) -> Medium {
+    let dims = Dims::cube(n);
+    let mut medium = Medium::empty(dims);
+    medium.brown = vec![0.0; dims.sites()];
+    let c = [n as f64 / 2.0, n as f64 / 2.0, n as f64 * 0.6];
+    let radius = n as f64 * 0.35;
+    let mut state = 0x1234_5678_u32;
+    for z in 0..n {
+        for y in 0..n {
+            for x in 0..n {
+                let i = dims.index(x, y, z);
+                let p = [x as f64 - c[0], y as f64 - c[1], z as f64 - c[2]];
+                let r = (p[0] * p[0] + p[1] * p[1] + p[2] * p[2]).sqrt();
+                state = state.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
+                let leaf = if r < radius {
+                    0.6 * (state >> 8) as f32 / (1 << 24) as f32
+                } else {
+                    0.0
+                };
+                let trunk = p[0].abs() < 2.0 && p[1].abs() < 2.0 && (z as f64) < c[2];
+                medium.brown[i] = if trunk { 0.9 } else { 0.0 };
+                medium.green[i] = if trunk { 0.0 } else { leaf };
+            }
+        }
+    }
+    medium
+}
+
+fn lb_bench(
+    ctx: &GpuContext,
+    size: usize,
+    steps: u32,
+    cpu: bool,
+    rows: &mut Vec<Row>,
+) -> anyhow::Result<()> {
+    let medium = tree_medium(size);
+    let optics = ChannelOptics {
+        green: ScatterParams::from_leaf(0.114, 0.107, 1.0)?,
+        brown: ScatterParams::brown(0.2),
+    };
+    let sources = Sources {
+        inflow: sky_inflow(1.0, SkyMode::Hemisphere),
+        ..Sources::default()
+    };
+    let config = SolverConfig {
+        max_steps: steps,
+        tolerance: 0.0,
+        check_interval: steps,
+        warm_start: false,
+        ..SolverConfig::default()
+    };
+    let sites = medium.dims.sites() as f64;
+    let solver = GpuLbSolver::new(ctx, sites as u64, None)?;
+    // Warm-up: the first dispatch compiles the pipeline.
+    let warm = SolverConfig {
+        max_steps: 2,
+        check_interval: 2,
+        ..config.clone()
+    };
+    solver.solve(ctx, &medium, &optics, &sources, &warm)?;
+    let start = Instant::now();
+    let report = solver.solve(ctx, &medium, &optics, &sources, &config)?;
+    let gpu_s = start.elapsed().as_secs_f64();
+    let metric = format!(
+        "LB D3Q19 step, {size}³, {} buffers, green HG + bark",
+        solver.split().buffer_count()
+    );
+    rows.push(Row {
+        metric: metric.clone(),
+        device: ctx.adapter.name.clone(),
+        value: format!(
+            "{:.1} MLUPS ({} steps in {gpu_s:.3} s)",
+            sites * report.steps as f64 / gpu_s / 1e6,
+            report.steps
+        ),
+    });
+    if cpu {
+        let mut cpu_solver = Solver::<f32>::new(&medium, &optics, &sources, &config)?;
+        let start = Instant::now();
+        for _ in 0..steps {
+            cpu_solver.step();
+        }
+        let cpu_s = start.elapsed().as_secs_f64();
+        rows.push(Row {
+            metric,
+            device: format!("CPU, {} threads", rayon::current_num_threads()),
+            value: format!(
+                "{:.1} MLUPS ({steps} steps in {cpu_s:.3} s)",
+                sites * steps as f64 / cpu_s / 1e6
+            ),
+        });
+    }
+    Ok(())
+}
+
+fn species_bench(ctx: &GpuContext, rows: &mut Vec<Row>) -> anyhow::Result<()> {
+    let scene = sylva_core::demo::beech();
+    let settings = LightingSettings::default();
+    let optics = settings.channel_optics()?;
+    let models: Vec<_> = scene
+        .species
+        .par_iter()
+        .map(sylva_core::species::load)
+        .collect::<Result<_, _>>()?;
+    let travel_z = -scene.sun.direction_to_sun().z as f64;
+    let basis = sylva_core::lb::species::basis_directions(settings.sun_form, travel_z);
+    let config = SolverConfig {
+        mode: settings.absorption,
+        extinction: settings.extinction,
+        max_steps: settings.max_steps,
+        tolerance: settings.tolerance,
+        check_interval: 10,
+        ..SolverConfig::default()
+    };
+    let mut voxelized = Vec::new();
+    for m in &models {
+        voxelized.push(voxel::voxelize(&m.mesh, &settings.voxel_settings())?);
+    }
+    let max_sites = voxelized
+        .iter()
+        .map(|v| v.medium.dims.sites())
+        .max()
+        .unwrap_or(1) as u64;
+    let solver = GpuLbSolver::new(ctx, max_sites, None)?;
+    let mut inflows = vec![sky_inflow(1.0, SkyMode::Hemisphere)];
+    for &m in &basis {
+        let mut inflow = [0.0; lattice::Q];
+        inflow[m] = 1.0 / lattice::length(m);
+        inflows.push(inflow);
+    }
+    // Warm-up compile on the first species.
+    let warm = SolverConfig {
+        max_steps: 2,
+        tolerance: 0.0,
+        check_interval: 2,
+        ..config.clone()
+    };
+    let sources0 = Sources {
+        inflow: inflows[0],
+        ..Sources::default()
+    };
+    solver.solve(ctx, &voxelized[0].medium, &optics[0], &sources0, &warm)?;
+    let start = Instant::now();
+    let (mut solves, mut steps, mut site_steps) = (0u32, 0u64, 0f64);
+    for v in &voxelized {
+        for inflow in &inflows {
+            for channel in &optics {
+                let sources = Sources {
+                    inflow: *inflow,
+                    ..Sources::default()
+                };
+                let report = solver.solve(ctx, &v.medium, channel, &sources, &config)?;
+                solves += 1;
+                steps += u64::from(report.steps);
+                site_steps += v.medium.dims.sites() as f64 * report.steps as f64;
+            }
+        }
+    }
+    let total_s = start.elapsed().as_secs_f64();
+    let d = voxelized[0].medium.dims;
+    rows.push(Row {
+        metric: format!(
+            "beech LB lighting: 5 species × RGB × (sky + {} sun), lattice {}x{}x{}, to tolerance {:e}",
+            basis.len(),
+            d.nx,
+            d.ny,
+            d.nz,
+            settings.tolerance
+        ),
+        device: ctx.adapter.name.clone(),
+        value: format!(
+            "{total_s:.2} s total ({solves} solves, {steps} steps, {:.1} MLUPS)",
+            site_steps / total_s / 1e6
+        ),
+    });
+    Ok(())
+}
+
+fn trace_bench(ctx: &GpuContext, cpu: bool, rows: &mut Vec<Row>) -> anyhow::Result<()> {
+    let mut scene = sylva_core::demo::beech();
+    scene.render.samples_per_pixel = 1;
+    let start = Instant::now();
+    let ps = PreparedScene::prepare(&scene).map_err(anyhow::Error::msg)?;
+    let prep_s = start.elapsed().as_secs_f64();
+    let (w, h) = (ps.camera.width, ps.camera.height);
+    let gpu_scene = GpuScene::upload(ctx, &ps)?;
+    let tracer = GpuTracer::new(ctx)?;
+    let frame = Tile {
+        x0: 0,
+        y0: 0,
+        width: w,
+        height: h,
+    };
+    tracer.primary_hits(
+        ctx,
+        &gpu_scene,
+        Tile {
+            width: 8,
+            height: 8,
+            ..frame
+        },
+    )?;
+    let start = Instant::now();
+    let hits = tracer.primary_hits(ctx, &gpu_scene, frame)?;
+    let gpu_s = start.elapsed().as_secs_f64();
+    let rays = (w * h) as f64;
+    let metric = format!(
+        "primary rays, beech demo {w}x{h} ({} instanced triangles; prepared in {prep_s:.1} s, {} MiB on the device)",
+        ps.instanced_triangles(),
+        gpu_scene.size_bytes >> 20
+    );
+    let tree_hits = hits.iter().filter(|h| h.triangle != u32::MAX).count();
+    rows.push(Row {
+        metric: metric.clone(),
+        device: ctx.adapter.name.clone(),
+        value: format!(
+            "{:.2} Mrays/s ({gpu_s:.3} s incl. read-back, {:.0}% on trees)",
+            rays / gpu_s / 1e6,
+            100.0 * tree_hits as f64 / rays
+        ),
+    });
+    if cpu {
+        let seed = ps.scene.render.seed;
+        let start = Instant::now();
+        let cpu_hits = (0..h * w)
+            .into_par_iter()
+            .filter(|&pixel| {
+                let (x, y) = (pixel % w, pixel / w);
+                let off = trace::stratified_offset(seed, pixel, 0, 1);
+                let ray = ps.camera.ray(x as f32 + off.x, y as f32 + off.y);
+                let ground = trace::ground_hit(ray).unwrap_or(f32::INFINITY);
+                trace::closest_hit(&ps.accel, ray, RAY_EPSILON_M, ground).is_some()
+            })
+            .count();
+        let cpu_s = start.elapsed().as_secs_f64();
+        rows.push(Row {
+            metric,
+            device: format!("CPU, {} threads", rayon::current_num_threads()),
+            value: format!(
+                "{:.2} Mrays/s ({cpu_s:.3} s, {:.0}% on trees)",
+                rays / cpu_s / 1e6,
+                100.0 * cpu_hits as f64 / rays
+            ),
+        });
+    }
+    Ok(())
+}
+
+fn main() -> anyhow::Result<()> {
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    let what = args
+        .first()
+        .filter(|a| !a.starts_with("--"))
+        .map(String::as_str)
+        .unwrap_or("all");
+    let cpu = !args.iter().any(|a| a == "--no-cpu");
+    let adapter = std::env::var("SYLVA_BENCH_ADAPTER")
+        .ok()
+        .and_then(|s| s.parse().ok());
+    let ctx = GpuContext::new(adapter)?;
+    println!("adapter: {}", ctx.adapter);
+    let mut rows = Vec::new();
+    if matches!(what, "all" | "lb") {
+        let size = arg_value(&args, "--lb-size", 128) as usize;
+        let steps = arg_value(&args, "--lb-steps", 20);
+        lb_bench(&ctx, size, steps, cpu, &mut rows)?;
+    }
+    if matches!(what, "all" | "species") {
+        species_bench(&ctx, &mut rows)?;
+    }
+    if matches!(what, "all" | "trace") {
+        trace_bench(&ctx, cpu, &mut rows)?;
+    }
+    let widths = [
+        rows.iter()
+            .map(|r| r.metric.len())
+            .max()
+            .unwrap_or(6)
+            .max(6),
+        rows.iter()
+            .map(|r| r.device.len())
+            .max()
+            .unwrap_or(6)
+            .max(6),
+    ];
+    println!(
+        "| {:w0$} | {:w1$} | result |",
+        "metric",
+        "device",
+        w0 = widths[0],
+        w1 = widths[1]
+    );
+    println!(
+        "|{}|{}|---|",
+        "-".repeat(widths[0] + 2),
+        "-".repeat(widths[1] + 2)
+    );
+    for r in &rows {
+        println!(
+            "| {:w0$} | {:w1$} | {} |",
+            r.metric,
+            r.device,
+            r.value,
+            w0 = widths[0],
+            w1 = widths[1]
+        );
+    }
+    Ok(())
+}
