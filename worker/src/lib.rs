@@ -6,4 +6,8 @@
 //! [`gpu`] owns the wgpu side: adapters, devices, buffers and the pipelines of the WGSL kernels.
 
 pub mod backend;
+pub mod blob_cache;
+pub mod client;
 pub mod gpu;
+pub mod runner;
+pub mod scenes;
