@@ -52,7 +52,26 @@ pub const REDUCE_ENTRY_POINT: &str = "lb_reduce_main";
 
 /// Binding of the first population buffer read by the step; the `buffer_count` input buffers
 /// follow, then the `buffer_count` output buffers.
-pub const FIRST_POPULATION_BINDING: u32 = 5;
+pub const FIRST_POPULATION_BINDING: u32 = 6;
+/// WGSL source of the ground pass (sums a step's downward flux over the bottom face).
+pub const GROUND_SOURCE: &str = include_str!("lb_ground.wgsl");
+/// Ground pass entry point (a single workgroup).
+pub const GROUND_ENTRY_POINT: &str = "lb_ground_main";
+
+/// Uniform parameters of the ground pass; mirrored by `struct LbGroundParams` in WGSL.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Pod, Zeroable)]
+pub struct LbGroundParams {
+    /// Bottom-face columns, nx·ny.
+    pub column_count: u32,
+    /// Offset of the region to sum.
+    pub offset: u32,
+    /// Where the total goes (2·nx·ny).
+    pub total_index: u32,
+    /// Padding to 16 bytes.
+    pub _pad: u32,
+}
+const _: () = assert!(size_of::<LbGroundParams>() == 16);
 
 /// Uniform parameters of the step; mirrored by `struct LbStepParams` in WGSL.
 #[repr(C)]
@@ -76,16 +95,22 @@ pub struct LbStepParams {
     pub grid_x_workgroups: u32,
     /// 1 for per-direction extinction (diagonal columns scaled per unit length), 0 per step.
     pub per_direction: u32,
-    /// Padding to the 16-byte alignment of `inflow`.
-    pub _pad: [u32; 3],
+    /// Lambertian ground albedo under the z = 0 face (0: vacuum, and always 0 with periodic z).
+    pub ground_albedo: f32,
+    /// Offset in the ground buffer of the downward flux read this step (previous step's).
+    pub ground_in_offset: u32,
+    /// Offset in the ground buffer of the downward flux written this step.
+    pub ground_out_offset: u32,
     /// Inflow f_m written into the inflow set B_m of each direction (m = 0..18, one pad).
     pub inflow: [f32; 20],
     /// σ_a per class: [green, brown, pad, pad].
     pub sigma_a: [f32; 4],
     /// σ_s per class: [green, brown, pad, pad].
     pub sigma_s: [f32; 4],
+    /// `W_m / |e_m| / c_up` for upward m (0 elsewhere): the ground re-emission distribution.
+    pub ground_weight: [f32; 20],
 }
-const _: () = assert!(size_of::<LbStepParams>() == 160);
+const _: () = assert!(size_of::<LbStepParams>() == 240);
 
 /// Dense in-scatter kernels K_ij = σ_s w_i p̂_ij for i, j = 1..18 (row i, column j), green then
 /// brown (read only by classes whose [`ScatterKind`] is `Dense`);
@@ -264,9 +289,16 @@ pub fn step_source(variant: StepVariant) -> String {
             "let s{m} = source_index(x, y, z, vec3<i32>({}, {}, {}));",
             e[0], e[1], e[2]
         ));
-        gather.push(format!(
-            "if s{m} >= 0 {{ f{m} = f_in_{b}[{p}u * n + u32(s{m})]; }}"
-        ));
+        let read = format!("if s{m} >= 0 {{ f{m} = f_in_{b}[{p}u * n + u32(s{m})]; }}");
+        if e[2] > 0 {
+            gather.push(format!(
+                "{read} else if params.ground_albedo > 0.0 {{ f{m} += ground_inflow(x, y, z, \
+                 vec3<i32>({}, {}, {}), {m}u); }}",
+                e[0], e[1], e[2]
+            ));
+        } else {
+            gather.push(read);
+        }
     }
 
     let mut collide = Vec::new();

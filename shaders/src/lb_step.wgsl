@@ -27,14 +27,19 @@ struct LbStepParams {
     grid_x_workgroups: u32,
     // 1: Extinction::PerDirection (diagonal scale (1 − (1 − dσ_t)^√2)/σ_t), 0: per step.
     per_direction: u32,
-    _pad0: u32,
-    _pad1: u32,
-    _pad2: u32,
+    // Lambertian ground albedo under the z = 0 face of this channel (0: vacuum).
+    ground_albedo: f32,
+    // Offsets in `ground` of the previous step's downward flux per bottom column (read) and of
+    // this step's (written); the total of the read region sits at 2·nx·ny.
+    ground_in_offset: u32,
+    ground_out_offset: u32,
     // Boundary inflow per direction (index m in component m % 4 of inflow[m / 4]).
     inflow: array<vec4<f32>, 5>,
     // Per class (x: green, y: brown): absorption and scattering probability at d = 1.
     sigma_a: vec4<f32>,
     sigma_s: vec4<f32>,
+    // W_m / |e_m| / c_up per direction: spreads a reflected ground flux over upward directions.
+    ground_weight: array<vec4<f32>, 5>,
 }
 
 struct LbScatterKernels {
@@ -48,6 +53,8 @@ struct LbScatterKernels {
 @group(0) @binding(2) var<storage, read> density: array<f32>;
 @group(0) @binding(3) var<storage, read_write> phi_ref: array<f32>;
 @group(0) @binding(4) var<storage, read_write> partials: array<vec2<f32>>;
+// Downward post-collision flux per bottom column, two regions (ping-pong) and their total.
+@group(0) @binding(5) var<storage, read_write> ground: array<f32>;
 // @generated bindings begin
 // @generated bindings end
 
@@ -68,6 +75,19 @@ fn source_index(x: i32, y: i32, z: i32, e: vec3<i32>) -> i32 {
     s = select(s, s + n, low);
     s = select(s, s - n, high);
     return s.x + n.x * (s.y + n.y * s.z);
+}
+
+// The reflected ground flux entering through r − e (upward e): the column below for sites on the
+// bottom face (clamped to the lattice, as the CPU does), the face mean through the side faces.
+fn ground_inflow(x: i32, y: i32, z: i32, e: vec3<i32>, m: u32) -> f32 {
+    let w = params.ground_weight[m / 4u][m % 4u] * params.ground_albedo;
+    if z - e.z < 0 {
+        let cx = u32(clamp(x - e.x, 0, i32(params.nx) - 1));
+        let cy = u32(clamp(y - e.y, 0, i32(params.ny) - 1));
+        return w * ground[params.ground_in_offset + cx + params.nx * cy];
+    }
+    let columns = params.nx * params.ny;
+    return w * ground[2u * columns] / f32(columns);
 }
 
 fn kernel_entry(index: u32) -> f32 {
@@ -107,6 +127,9 @@ fn lb_step_main(
             f0 = f0 - rest_scale * f0 + absorbed;
         } else {
             f0 = absorbed;
+        }
+        if params.ground_albedo > 0.0 && z == 0 {
+            ground[params.ground_out_offset + idx] = o6 + o12 + o13 + o16 + o17;
         }
         // @generated store begin
         // @generated store end

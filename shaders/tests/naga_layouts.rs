@@ -147,9 +147,13 @@ fn lb_params_match_rust_layout() {
             ("check", offset_of!(P, check)),
             ("grid_x_workgroups", offset_of!(P, grid_x_workgroups)),
             ("per_direction", offset_of!(P, per_direction)),
+            ("ground_albedo", offset_of!(P, ground_albedo)),
+            ("ground_in_offset", offset_of!(P, ground_in_offset)),
+            ("ground_out_offset", offset_of!(P, ground_out_offset)),
             ("inflow", offset_of!(P, inflow)),
             ("sigma_a", offset_of!(P, sigma_a)),
             ("sigma_s", offset_of!(P, sigma_s)),
+            ("ground_weight", offset_of!(P, ground_weight)),
         ],
     );
     assert_layout(
@@ -157,6 +161,17 @@ fn lb_params_match_rust_layout() {
         "LbScatterKernels",
         size_of::<K>(),
         &[("k", offset_of!(K, k))],
+    );
+    let ground = parse_and_validate("lb_ground.wgsl", lb::GROUND_SOURCE);
+    assert_layout(
+        &ground,
+        "LbGroundParams",
+        size_of::<lb::LbGroundParams>(),
+        &[
+            ("column_count", offset_of!(lb::LbGroundParams, column_count)),
+            ("offset", offset_of!(lb::LbGroundParams, offset)),
+            ("total_index", offset_of!(lb::LbGroundParams, total_index)),
+        ],
     );
     let reduce = parse_and_validate("lb_reduce.wgsl", lb::REDUCE_SOURCE);
     assert_layout(

@@ -4,6 +4,7 @@
 mod common;
 
 use common::gpu_or_skip;
+use sylva_core::lb::solver::VolumeSource;
 use sylva_core::lb::sun::beam_fluxes;
 use sylva_core::lb::{
     AbsorptionMode, ChannelOptics, Dims, Extinction, Medium, ScatterParams, Solver, SolverConfig,
@@ -412,6 +413,7 @@ fn lb_kernel_matches_cpu_solver_step_for_step() {
             },
             AbsorptionMode::Sink,
             Extinction::PerStep,
+            0.0,
         ),
         (
             ChannelOptics {
@@ -420,9 +422,24 @@ fn lb_kernel_matches_cpu_solver_step_for_step() {
             },
             AbsorptionMode::Reemit,
             Extinction::PerDirection,
+            0.0,
+        ),
+        (
+            ChannelOptics {
+                green: leaf,
+                brown: ScatterParams::brown(0.2),
+            },
+            AbsorptionMode::Sink,
+            Extinction::PerStep,
+            0.35,
         ),
     ];
-    for (optics, mode, extinction) in cases {
+    let mut sink_without_ground: Option<Vec<f32>> = None;
+    for (optics, mode, extinction, ground_albedo) in cases {
+        let sources = Sources {
+            ground_albedo,
+            ..sources.clone()
+        };
         let steps = 70;
         let config = SolverConfig {
             extinction,
@@ -438,11 +455,22 @@ fn lb_kernel_matches_cpu_solver_step_for_step() {
         assert_eq!(gpu.steps, steps);
         let err = relative_l2(&gpu.phi, cpu.phi());
         eprintln!(
-            "{mode:?} {extinction:?}: relative L2 of φ after {steps} steps = {err:.3e} on {}",
+            "{mode:?} {extinction:?} ground {ground_albedo}: relative L2 of φ after {steps} steps \
+             = {err:.3e} on {}",
             ctx.adapter.name
         );
         assert!(err <= 1e-4, "{mode:?}: relative L2 {err}");
         assert!(cpu.phi().iter().any(|p| *p > 0.1), "the problem is lit");
+        if mode == AbsorptionMode::Sink && ground_albedo == 0.0 {
+            sink_without_ground = Some(gpu.phi.clone());
+        } else if let (true, Some(dark)) = (ground_albedo > 0.0, &sink_without_ground) {
+            let cpu_f64: Vec<f64> = dark.iter().map(|v| f64::from(*v)).collect();
+            let effect = relative_l2(&gpu.phi, &cpu_f64);
+            assert!(
+                effect > 1e-3,
+                "the ground bounce should change φ (relative {effect})"
+            );
+        }
     }
 }
 
@@ -485,14 +513,17 @@ fn lb_kernel_reaches_the_cpu_steady_state() {
 
 /// Inputs the GPU solver does not implement are refused, not approximated.
 #[test]
-fn lb_kernel_refuses_ground_albedo_and_volume_sources() {
-    let Some(ctx) = gpu_or_skip("lb_kernel_refuses_ground_albedo_and_volume_sources") else {
+fn lb_kernel_refuses_volume_sources() {
+    let Some(ctx) = gpu_or_skip("lb_kernel_refuses_volume_sources") else {
         return;
     };
     let dims = Dims::cube(4);
     let solver = GpuLbSolver::new(ctx, dims.sites() as u64, None).expect("lb pipeline");
     let sources = Sources {
-        ground_albedo: 0.2,
+        volume: vec![VolumeSource {
+            sites: vec![(0, 1.0)],
+            weights: [1.0 / 18.0; 19],
+        }],
         ..slab_sources(6)
     };
     let err = solver
@@ -503,6 +534,6 @@ fn lb_kernel_refuses_ground_albedo_and_volume_sources() {
             &sources,
             &SolverConfig::default(),
         )
-        .expect_err("ground albedo is not supported on the GPU");
-    assert!(err.to_string().contains("ground albedo"), "{err}");
+        .expect_err("volume sources are not supported on the GPU");
+    assert!(err.to_string().contains("volume sources"), "{err}");
 }

@@ -6,7 +6,7 @@
 //! SolverConfig}`) and runs the same step as `sylva_core::lb::Solver` (same arrivals, collision,
 //! rest slot, per-direction extinction, φ = Σ_{m≥1} |e_m| f_m), one channel per call, with the
 //! populations on the device only. Differences, each refused or stated rather than approximated:
-//! - a ground albedo and volume sources are refused ([`GpuError::Input`]);
+//! - volume sources are refused ([`GpuError::Input`]);
 //! - the state starts at zero (no uncollided warm start), so a solve may take more steps than
 //!   the CPU's; the steady state is the same;
 //! - convergence uses the relative change of φ only (the CPU also checks the energy balance).
@@ -16,11 +16,12 @@
 use std::collections::HashMap;
 use std::sync::Mutex;
 
+use sylva_core::lb::lattice;
 use sylva_core::lb::optics::ScatterKernel;
 use sylva_core::lb::{AbsorptionMode, ChannelOptics, Extinction, Medium, SolverConfig, Sources};
 use sylva_shaders::lb::{
-    self as kernel, LbReduceParams, LbScatterKernels, LbStepParams, PlaneSplit, ScatterKind,
-    StepVariant,
+    self as kernel, LbGroundParams, LbReduceParams, LbScatterKernels, LbStepParams, PlaneSplit,
+    ScatterKind, StepVariant,
 };
 
 use super::buffers::{self, layout_entry, STORAGE_RO, STORAGE_RW, UNIFORM};
@@ -60,6 +61,23 @@ pub struct GpuLbSolver {
     step_pipelines: Mutex<HashMap<StepVariant, wgpu::ComputePipeline>>,
     reduce_layout: wgpu::BindGroupLayout,
     reduce_pipeline: wgpu::ComputePipeline,
+    ground_layout: wgpu::BindGroupLayout,
+    ground_pipeline: wgpu::ComputePipeline,
+}
+
+/// `W_m / |e_m| / c_up` for upward directions m, with c_up = Σ_{e_z > 0} W_m e_z / |e_m|: the
+/// lattice Lambertian distribution of the CPU solver's ground re-emission.
+fn ground_weights() -> [f32; 20] {
+    let up = |m: usize| lattice::E[m][2] > 0;
+    let norm: f64 = (1..lattice::Q)
+        .filter(|&m| up(m))
+        .map(|m| lattice::W[m] * f64::from(lattice::E[m][2]) / lattice::length(m))
+        .sum();
+    let mut w = [0.0; 20];
+    for m in (1..lattice::Q).filter(|&m| up(m)) {
+        w[m] = (lattice::W[m] / lattice::length(m) / norm) as f32;
+    }
+    w
 }
 
 /// Bytes of one direction plane.
@@ -92,7 +110,7 @@ impl GpuLbSolver {
         }
         let split = PlaneSplit { planes_per_buffer };
         let buffers = split.buffer_count();
-        let storage_needed = 3 + 2 * buffers;
+        let storage_needed = 4 + 2 * buffers;
         if storage_needed > ctx.limits.max_storage_buffers_per_shader_stage {
             return Err(GpuError::Limits(format!(
                 "the LB step needs {storage_needed} storage buffers, {} allows {}",
@@ -105,6 +123,7 @@ impl GpuLbSolver {
             layout_entry(2, STORAGE_RO),
             layout_entry(3, STORAGE_RW),
             layout_entry(4, STORAGE_RW),
+            layout_entry(5, STORAGE_RW),
         ];
         for b in 0..buffers {
             entries.push(layout_entry(
@@ -139,12 +158,27 @@ impl GpuLbSolver {
             kernel::REDUCE_ENTRY_POINT,
             &[&reduce_layout],
         )?;
+        let ground_layout = ctx
+            .device
+            .create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
+                label: Some("lb ground"),
+                entries: &[layout_entry(0, UNIFORM), layout_entry(1, STORAGE_RW)],
+            });
+        let ground_pipeline = buffers::compute_pipeline(
+            ctx,
+            "lb ground",
+            kernel::GROUND_SOURCE,
+            kernel::GROUND_ENTRY_POINT,
+            &[&ground_layout],
+        )?;
         Ok(Self {
             split,
             step_layout,
             step_pipelines: Mutex::new(HashMap::new()),
             reduce_layout,
             reduce_pipeline,
+            ground_layout,
+            ground_pipeline,
         })
     }
 
@@ -195,12 +229,18 @@ impl GpuLbSolver {
             p.validate()
                 .map_err(|e| GpuError::Input(format!("LB {name} optics: {e}")))?;
         }
-        if sources.ground_albedo != 0.0 || !sources.volume.is_empty() {
+        if !sources.volume.is_empty() {
             return Err(GpuError::Input(
-                "the GPU LB solver supports boundary inflow only (no ground albedo, no volume \
-                 sources); use the CPU backend for this solve"
+                "the GPU LB solver supports boundary inflow and the ground, not volume sources; \
+                 use the CPU backend for this solve"
                     .into(),
             ));
+        }
+        if !(sources.ground_albedo.is_finite() && (0.0..=1.0).contains(&sources.ground_albedo)) {
+            return Err(GpuError::Input(format!(
+                "ground albedo {} must be in [0, 1]",
+                sources.ground_albedo
+            )));
         }
         if sources.inflow.iter().any(|v| !v.is_finite() || *v < 0.0) {
             return Err(GpuError::Input(
@@ -264,7 +304,15 @@ impl GpuLbSolver {
             .enumerate()
             .map(|(a, p)| u32::from(*p) << a)
             .sum();
-        let step_params = |check: bool| LbStepParams {
+        let columns = (dims.nx * dims.ny) as u32;
+        // The CPU solver never updates the ground with a periodic z axis.
+        let ground_albedo = if config.periodic[2] {
+            0.0
+        } else {
+            sources.ground_albedo as f32
+        };
+        let ground_weight = ground_weights();
+        let step_params = |src: u32, check: bool| LbStepParams {
             nx: dims.nx as u32,
             ny: dims.ny as u32,
             nz: dims.nz as u32,
@@ -274,7 +322,9 @@ impl GpuLbSolver {
             check: u32::from(check),
             grid_x_workgroups: grid_x,
             per_direction: u32::from(config.extinction == Extinction::PerDirection),
-            _pad: [0; 3],
+            ground_albedo,
+            ground_in_offset: src * columns,
+            ground_out_offset: (1 - src) * columns,
             inflow,
             sigma_a: [
                 optics.green.sigma_a as f32,
@@ -288,13 +338,41 @@ impl GpuLbSolver {
                 0.0,
                 0.0,
             ],
+            ground_weight,
         };
 
         let no_usage = wgpu::BufferUsages::empty();
         let buffer_count = self.split.buffer_count();
         let resources = ctx.checked("allocating LB buffers", || {
-            let params =
-                [false, true].map(|c| buffers::uniform_init(ctx, "lb params", &step_params(c)));
+            // params[source copy][check]
+            let params = [0u32, 1].map(|src| {
+                [false, true].map(|c| buffers::uniform_init(ctx, "lb params", &step_params(src, c)))
+            });
+            let ground =
+                buffers::storage_zeroed(ctx, "lb ground", (2 * columns as u64 + 1) * 4, no_usage);
+            let ground_groups = [0u32, 1].map(|src| {
+                let p = LbGroundParams {
+                    column_count: columns,
+                    offset: (1 - src) * columns,
+                    total_index: 2 * columns,
+                    _pad: 0,
+                };
+                let uniform = buffers::uniform_init(ctx, "lb ground params", &p);
+                ctx.device.create_bind_group(&wgpu::BindGroupDescriptor {
+                    label: Some("lb ground"),
+                    layout: &self.ground_layout,
+                    entries: &[
+                        wgpu::BindGroupEntry {
+                            binding: 0,
+                            resource: uniform.as_entire_binding(),
+                        },
+                        wgpu::BindGroupEntry {
+                            binding: 1,
+                            resource: ground.as_entire_binding(),
+                        },
+                    ],
+                })
+            });
             let kernels_buf = buffers::uniform_init(ctx, "lb kernels", &kernels);
             let density_buf = buffers::storage_init(ctx, "lb density", &density, no_usage);
             let phi = buffers::storage_zeroed(
@@ -329,7 +407,7 @@ impl GpuLbSolver {
                     let mut entries = vec![
                         wgpu::BindGroupEntry {
                             binding: 0,
-                            resource: params[check].as_entire_binding(),
+                            resource: params[src][check].as_entire_binding(),
                         },
                         wgpu::BindGroupEntry {
                             binding: 1,
@@ -346,6 +424,10 @@ impl GpuLbSolver {
                         wgpu::BindGroupEntry {
                             binding: 4,
                             resource: partials.as_entire_binding(),
+                        },
+                        wgpu::BindGroupEntry {
+                            binding: 5,
+                            resource: ground.as_entire_binding(),
                         },
                     ];
                     for b in 0..buffer_count {
@@ -389,9 +471,18 @@ impl GpuLbSolver {
                 usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
                 mapped_at_creation: false,
             });
-            (bind_groups, reduce_group, phi, total, staging, populations)
+            (
+                bind_groups,
+                reduce_group,
+                ground_groups,
+                phi,
+                total,
+                staging,
+                populations,
+            )
         })?;
-        let (bind_groups, reduce_group, phi, total, staging, _populations) = resources;
+        let (bind_groups, reduce_group, ground_groups, phi, total, staging, _populations) =
+            resources;
 
         let check_every = config.check_interval;
         let mut steps = 0u32;
@@ -412,6 +503,12 @@ impl GpuLbSolver {
                     let check = usize::from(s + 1 == batch);
                     pass.set_bind_group(0, &bind_groups[src][check], &[]);
                     pass.dispatch_workgroups(grid_x, grid_y, 1);
+                    if ground_albedo > 0.0 {
+                        pass.set_pipeline(&self.ground_pipeline);
+                        pass.set_bind_group(0, &ground_groups[src], &[]);
+                        pass.dispatch_workgroups(1, 1, 1);
+                        pass.set_pipeline(&step_pipeline);
+                    }
                 }
                 pass.set_pipeline(&self.reduce_pipeline);
                 pass.set_bind_group(0, &reduce_group, &[]);
