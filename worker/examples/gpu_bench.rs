@@ -4,11 +4,13 @@
 //!   second) of the wgpu kernel and of `sylva_core::lb::Solver<f32>` (rayon, all cores);
 //! - `species`: the beech demo's five species voxelised at the default 128³, each solved to
 //!   steady state on the GPU for R, G, B × (sky + the nearest sun basis direction), the work of
-//!   the per-species LB lighting (without the ground bounce, which the GPU solver refuses);
+//!   the per-species LB lighting (`LbSpeciesLight::solve`, with the scene's ground bounce; the
+//!   subtraction of the uncollided sun, a CPU post-process, is not included);
 //! - `trace`: primary rays of the beech demo at its 896×448 (1 ray per pixel), Mrays/s of the
 //!   wgpu traversal kernel and of `sylva_core::trace::closest_hit` (rayon, all cores).
 //!
-//! Usage: `gpu_bench [all|lb|species|trace] [--lb-size N] [--lb-steps S] [--no-cpu]`.
+//! Usage: `gpu_bench [all|lb|species|trace] [--lb-size N] [--lb-steps S] [--species-lattice N]
+//! [--no-cpu]` (defaults: 128, 20, 128).
 //! Set `WGPU_BACKEND` and `SYLVA_BENCH_ADAPTER=<index>` to choose the adapter.
 
 use std::time::Instant;
@@ -135,17 +137,22 @@ fn lb_bench(
     Ok(())
 }
 
-fn species_bench(ctx: &GpuContext, rows: &mut Vec<Row>) -> anyhow::Result<()> {
+fn species_bench(ctx: &GpuContext, lattice_size: u32, rows: &mut Vec<Row>) -> anyhow::Result<()> {
     let scene = sylva_core::demo::beech();
-    let settings = LightingSettings::default();
+    let settings = LightingSettings {
+        lattice_size,
+        ..LightingSettings::default()
+    };
     let optics = settings.channel_optics()?;
     let models: Vec<_> = scene
         .species
         .par_iter()
         .map(sylva_core::species::load)
         .collect::<Result<_, _>>()?;
-    let travel_z = -scene.sun.direction_to_sun().z as f64;
-    let basis = sylva_core::lb::species::basis_directions(settings.sun_form, travel_z);
+    let lights = sylva_core::lb::species::SceneLights::from_scene(&scene);
+    let sun = lights.direction_to_sun.map(f64::from);
+    let norm = (sun[0] * sun[0] + sun[1] * sun[1] + sun[2] * sun[2]).sqrt();
+    let basis = sylva_core::lb::species::basis_directions(settings.sun_form, -sun[2] / norm);
     let config = SolverConfig {
         mode: settings.absorption,
         extinction: settings.extinction,
@@ -186,9 +193,10 @@ fn species_bench(ctx: &GpuContext, rows: &mut Vec<Row>) -> anyhow::Result<()> {
     let (mut solves, mut steps, mut site_steps) = (0u32, 0u64, 0f64);
     for v in &voxelized {
         for inflow in &inflows {
-            for channel in &optics {
+            for (c, channel) in optics.iter().enumerate() {
                 let sources = Sources {
                     inflow: *inflow,
+                    ground_albedo: f64::from(lights.ground_albedo[c]),
                     ..Sources::default()
                 };
                 let report = solver.solve(ctx, &v.medium, channel, &sources, &config)?;
@@ -308,7 +316,7 @@ fn main() -> anyhow::Result<()> {
         lb_bench(&ctx, size, steps, cpu, &mut rows)?;
     }
     if matches!(what, "all" | "species") {
-        species_bench(&ctx, &mut rows)?;
+        species_bench(&ctx, arg_value(&args, "--species-lattice", 128), &mut rows)?;
     }
     if matches!(what, "all" | "trace") {
         trace_bench(&ctx, cpu, &mut rows)?;
