@@ -15,6 +15,9 @@ pub enum BenchCommand {
     /// CPU ray tracer: BVH build time, primary and shadow Mrays/s, frame times at 1 and 4 spp,
     /// peak memory.
     Trace(TraceBenchArgs),
+    /// Lattice-Boltzmann solver: MLUPS at 64³ and 128³, steps and wall time to steady state per
+    /// species, peak memory.
+    Lb(super::bench_lb::LbBenchArgs),
 }
 
 /// Arguments of `sylva bench trace`.
@@ -31,6 +34,7 @@ pub struct TraceBenchArgs {
 pub fn run(command: BenchCommand) -> anyhow::Result<()> {
     match command {
         BenchCommand::Trace(args) => trace_bench(args),
+        BenchCommand::Lb(args) => super::bench_lb::run_lb_bench(args),
     }
 }
 
@@ -104,24 +108,24 @@ fn trace_bench(args: TraceBenchArgs) -> anyhow::Result<()> {
         points
             .par_iter()
             .filter(|&&p| {
-                trace::occluded(
-                    &ps.accel,
-                    Ray {
-                        origin: p + ps.sun_dir * 1e-3,
-                        dir: ps.sun_dir,
-                    },
-                    0.0,
-                    f32::INFINITY,
-                )
+                let r = Ray {
+                    origin: p + ps.sun_dir * 1e-3,
+                    dir: ps.sun_dir,
+                };
+                trace::occluded(&ps.accel, r, 0.0, f32::INFINITY)
             })
             .count()
     });
+    let mrays = |n: usize, s: f64| n as f64 / s / 1e6;
     println!(
-        "primary rays: {} in {primary_s:.3} s = {:.2} Mrays/s; shadow rays: {} in {shadow_s:.3} s = {:.2} Mrays/s ({:.0}% in shadow)",
+        "primary rays: {} in {primary_s:.3} s = {:.2} Mrays/s",
         rays.len(),
-        rays.len() as f64 / primary_s / 1e6,
+        mrays(rays.len(), primary_s),
+    );
+    println!(
+        "shadow rays: {} in {shadow_s:.3} s = {:.2} Mrays/s ({:.0}% in shadow)",
         points.len(),
-        points.len() as f64 / shadow_s / 1e6,
+        mrays(points.len(), shadow_s),
         100.0 * blocked as f64 / points.len().max(1) as f64
     );
     for spp in [1u32, 4] {

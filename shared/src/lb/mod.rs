@@ -9,6 +9,7 @@
 //! - [`settings`]: the `[lighting]` scene table.
 //! - [`species`]: per-species solve, sun basis for instance rotation, key digest, blob.
 //! - [`volume`]: the standalone solve on a density volume and the physical mapping.
+//! - [`visualize`]: PNG pictures of a field (maximum projection and slice).
 //! - [`boundary`]: sky and sun inflow populations and their units (§4.2–4.3).
 //! - [`solver`]: the stepping solver, boundaries, sources, steady state and energy balance (§2, §4).
 
@@ -20,6 +21,7 @@ pub mod settings;
 pub mod solver;
 pub mod species;
 pub mod sun;
+pub mod visualize;
 pub mod volume;
 pub mod voxel;
 

@@ -875,11 +875,19 @@ impl<T: Real> Solver<T> {
             }
         };
         for y in 0..d.ny {
-            // Gather arrivals.
+            let row_index = y + d.ny * z;
+            let active = self.row_active[row_index];
+            // Gather arrivals: into the scratch row for a collision, or straight into the output
+            // where the row has no density and only streams.
             let mut inflow_sum = 0.0;
             for m in 0..Q {
                 let e = lattice::E[m];
-                let row = &mut a[m * nx..(m + 1) * nx];
+                let row: &mut [T] = if active {
+                    &mut a[m * nx..(m + 1) * nx]
+                } else {
+                    let dst = (m * d.ny + y) * nx;
+                    &mut out[dst..dst + nx]
+                };
                 let sz = wrap(z as i64 - i64::from(e[2]), d.nz, periodic[2]);
                 let sy = wrap(y as i64 - i64::from(e[1]), d.ny, periodic[1]);
                 match (sz, sy) {
@@ -922,23 +930,38 @@ impl<T: Real> Solver<T> {
                 }
             }
             stats.energy.inflow += inflow_sum;
-            let row_index = y + d.ny * z;
             let site0 = d.index(0, y, z);
+            // φ from the arrivals, before the collision.
+            if update_phi {
+                phi_row.fill(0.0);
+                for m in 1..Q {
+                    let l = lattice::length(m);
+                    let src = if active {
+                        &a[m * nx..(m + 1) * nx]
+                    } else {
+                        let dst = (m * d.ny + y) * nx;
+                        &out[dst..dst + nx]
+                    };
+                    for (p, v) in phi_row.iter_mut().zip(src) {
+                        *p += l * v.to_f64();
+                    }
+                }
+                let dst = &mut phi_plane[y * nx..(y + 1) * nx];
+                for (o, &p) in dst.iter_mut().zip(phi_row.iter()) {
+                    stats.dphi_l1 += (p - *o).abs();
+                    stats.phi_l1 += p.abs();
+                    *o = p;
+                }
+            }
             // Collide.
             let mut abs_row = 0.0;
-            if self.row_active[row_index] {
+            if active {
                 self.collide_row(site0, a, b, absorbed, sum_b, s0, out, y);
                 if self.config.mode == AbsorptionMode::Sink {
                     abs_row = absorbed.iter().map(|v| v.to_f64()).sum();
                 }
-            } else {
-                for m in 0..Q {
-                    let dst = (m * d.ny + y) * nx;
-                    out[dst..dst + nx].copy_from_slice(&a[m * nx..(m + 1) * nx]);
-                }
-                if self.config.mode == AbsorptionMode::Sink {
-                    out[y * nx..y * nx + nx].fill(T::default());
-                }
+            } else if self.config.mode == AbsorptionMode::Sink {
+                out[y * nx..y * nx + nx].fill(T::default());
             }
             stats.energy.absorbed += abs_row;
             // Volume sources.
@@ -983,22 +1006,6 @@ impl<T: Real> Solver<T> {
                 } else if e[0] != 0 && !periodic[0] {
                     let (x, face) = if e[0] > 0 { (nx - 1, 1) } else { (0, 0) };
                     stats.energy.outflow_faces[face] += row[x].to_f64();
-                }
-            }
-            // φ from the arrivals.
-            if update_phi {
-                phi_row.fill(0.0);
-                for m in 1..Q {
-                    let l = lattice::length(m);
-                    for (p, v) in phi_row.iter_mut().zip(&a[m * nx..(m + 1) * nx]) {
-                        *p += l * v.to_f64();
-                    }
-                }
-                let dst = &mut phi_plane[y * nx..(y + 1) * nx];
-                for (o, &p) in dst.iter_mut().zip(phi_row.iter()) {
-                    stats.dphi_l1 += (p - *o).abs();
-                    stats.phi_l1 += p.abs();
-                    *o = p;
                 }
             }
         }
