@@ -43,6 +43,8 @@ pub fn weight(m: usize) -> f64 {
 pub const STEP_TEMPLATE: &str = include_str!("lb_step.wgsl");
 /// Step entry point.
 pub const STEP_ENTRY_POINT: &str = "lb_step_main";
+/// Warm-start entry point (same module and bindings as the step; writes the output copy).
+pub const WARM_ENTRY_POINT: &str = "lb_warm_main";
 /// Sites per workgroup of the step pass (also the number of sites per residual partial).
 pub const STEP_WORKGROUP_SIZE: u32 = 128;
 /// WGSL source of the reduction pass.
@@ -254,6 +256,55 @@ fn class_block(class: usize, kind: ScatterKind, out: &mut Vec<String>) {
     out.push("}".into());
 }
 
+/// The warm start's per-direction marches (see `lb_warm_main`).
+fn warm_start(variant: StepVariant) -> Vec<String> {
+    let mut out = Vec::new();
+    for (m, e) in DIRECTIONS.iter().enumerate() {
+        let (b, p) = variant.split.locate(m as u32);
+        if m == 0 {
+            out.push(format!("f_out_{b}[{p}u * n + idx] = 0.0;"));
+            continue;
+        }
+        let diagonal = m > 6;
+        out.push("{".into());
+        out.push(format!("    var v = params.inflow[{}][{}];", m / 4, m % 4));
+        out.push("    if v > 0.0 {".into());
+        out.push(format!("        let e = vec3<i32>({}, {}, {});", e[0], e[1], e[2]));
+        out.push("        var p = r;".into());
+        out.push("        var k = 0;".into());
+        out.push("        loop {".into());
+        out.push("            let q = p - e;".into());
+        out.push("            if any(q < vec3<i32>(0)) || any(q >= dims) { break; }".into());
+        out.push("            p = q;".into());
+        out.push("            k += 1;".into());
+        out.push("        }".into());
+        out.push("        for (var j = 0; j <= k; j++) {".into());
+        out.push("            let i = u32(p.x + dims.x * (p.y + dims.y * p.z));".into());
+        out.push("            var loss = 0.0;".into());
+        let mut classes = vec![("density[i]", "x")];
+        if variant.brown.is_some() {
+            classes.push(("density[n + i]", "y"));
+        }
+        for (density, c) in classes {
+            out.push("            {".into());
+            out.push(format!("                let dc = {density};"));
+            out.push(format!(
+                "                let st = params.sigma_a.{c} + params.sigma_s.{c};"
+            ));
+            let scale = if diagonal { "diagonal_scale(dc, st)" } else { "dc" };
+            out.push(format!("                loss += {scale} * st;"));
+            out.push("            }".into());
+        }
+        out.push("            v = v - v * loss;".into());
+        out.push("            p += e;".into());
+        out.push("        }".into());
+        out.push("    }".into());
+        out.push(format!("    f_out_{b}[{p}u * n + idx] = v;"));
+        out.push("}".into());
+    }
+    out
+}
+
 /// The complete step pass for `variant`: bindings, an unrolled gather of the 19 populations, the
 /// collision of each material class, and the stores.
 pub fn step_source(variant: StepVariant) -> String {
@@ -334,5 +385,6 @@ pub fn step_source(variant: StepVariant) -> String {
     replace_section(&mut source, "gather", &indent(&gather, 8));
     replace_section(&mut source, "collide", &indent(&collide, 8));
     replace_section(&mut source, "store", &indent(&store, 8));
+    replace_section(&mut source, "warm", &indent(&warm_start(variant), 4));
     source
 }

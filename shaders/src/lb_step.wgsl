@@ -154,3 +154,23 @@ fn lb_step_main(
         }
     }
 }
+
+// The uncollided boundary field (LB-SPEC §4.5), the CPU solver's warm start: for every moving
+// direction m with inflow, march from where the lattice line through r enters the lattice to r,
+// keeping the arrival times the survival 1 − Σ_c s^c σ_t^c of each site (the post-collision
+// population of m at r). Writes every plane of the output copy; f_0 and unlit directions are 0.
+@compute @workgroup_size(128, 1, 1)
+fn lb_warm_main(
+    @builtin(workgroup_id) wg: vec3<u32>,
+    @builtin(local_invocation_index) lane: u32,
+) {
+    let idx = (wg.x + wg.y * params.grid_x_workgroups) * WORKGROUP_SIZE + lane;
+    let n = params.site_count;
+    if idx >= n {
+        return;
+    }
+    let r = vec3<i32>(i32(idx % params.nx), i32((idx / params.nx) % params.ny), i32(idx / (params.nx * params.ny)));
+    let dims = vec3<i32>(i32(params.nx), i32(params.ny), i32(params.nz));
+    // @generated warm begin
+    // @generated warm end
+}

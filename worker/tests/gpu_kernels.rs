@@ -474,6 +474,66 @@ fn lb_kernel_matches_cpu_solver_step_for_step() {
     }
 }
 
+/// The warm start (the uncollided boundary field, LB-SPEC §4.5) matches the CPU solver's
+/// `warm_start_uncollided`, seen through φ after a few steps: relative L2 ≤ 1e-4 (lavapipe).
+#[test]
+fn lb_kernel_warm_start_matches_the_cpu_uncollided_field() {
+    let Some(ctx) = gpu_or_skip("lb_kernel_warm_start_matches_the_cpu_uncollided_field") else {
+        return;
+    };
+    let dims = Dims {
+        nx: 18,
+        ny: 16,
+        nz: 22,
+    };
+    let (medium, sources) = tree_problem(dims);
+    let solver = GpuLbSolver::new(ctx, dims.sites() as u64, Some(10)).expect("lb pipeline");
+    let optics = ChannelOptics {
+        green: ScatterParams::from_leaf(0.055, 0.038, 1.0).expect("leaf optics"),
+        brown: ScatterParams::brown(0.2),
+    };
+    for extinction in [Extinction::PerStep, Extinction::PerDirection] {
+        let steps = 3;
+        let config = SolverConfig {
+            extinction,
+            warm_start: true,
+            ..fixed_steps(steps, AbsorptionMode::Sink, [false; 3])
+        };
+        let mut cpu = Solver::<f32>::new(&medium, &optics, &sources, &config).expect("cpu solver");
+        cpu.warm_start_uncollided();
+        for _ in 0..steps {
+            cpu.step();
+        }
+        let cold = solver
+            .solve(
+                ctx,
+                &medium,
+                &optics,
+                &sources,
+                &SolverConfig {
+                    warm_start: false,
+                    ..config.clone()
+                },
+            )
+            .expect("gpu solve");
+        let gpu = solver
+            .solve(ctx, &medium, &optics, &sources, &config)
+            .expect("gpu solve");
+        let err = relative_l2(&gpu.phi, cpu.phi());
+        let effect = relative_l2(&cold.phi, cpu.phi());
+        eprintln!(
+            "warm start {extinction:?}: relative L2 of φ after {steps} steps = {err:.3e} (cold \
+             start differs by {effect:.3e}) on {}",
+            ctx.adapter.name
+        );
+        assert!(err <= 1e-4, "relative L2 {err}");
+        assert!(
+            effect > 0.1,
+            "the warm start should matter after {steps} steps ({effect})"
+        );
+    }
+}
+
 /// Parity at steady state: the CPU solver's `run()` (warm start, both criteria) against the GPU
 /// solve from zero to the same relative-change tolerance. Relative L2 of φ ≤ 1e-4 (lavapipe).
 #[test]

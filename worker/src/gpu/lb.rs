@@ -3,12 +3,11 @@
 //! change of φ per step falls below the tolerance (LB-SPEC §4.6), and reads φ back.
 //!
 //! It takes the CPU reference's own inputs (`sylva_core::lb::{Medium, ChannelOptics, Sources,
-//! SolverConfig}`) and runs the same step as `sylva_core::lb::Solver` (same arrivals, collision,
-//! rest slot, per-direction extinction, φ = Σ_{m≥1} |e_m| f_m), one channel per call, with the
-//! populations on the device only. Differences, each refused or stated rather than approximated:
+//! SolverConfig}`) and runs the same step as `sylva_core::lb::Solver`: the same arrivals,
+//! collision, rest slot, per-direction extinction, ground bounce, uncollided warm start and
+//! φ = Σ_{m≥1} |e_m| f_m, one channel per call, with the populations on the device only.
+//! Differences, each refused or stated rather than approximated:
 //! - volume sources are refused ([`GpuError::Input`]);
-//! - the state starts at zero (no uncollided warm start), so a solve may take more steps than
-//!   the CPU's; the steady state is the same;
 //! - convergence uses the relative change of φ only (the CPU also checks the energy balance).
 //!
 //! The 19 direction planes are spread over as many storage buffers as the binding limit needs.
@@ -57,8 +56,8 @@ fn scatter_kind(
 pub struct GpuLbSolver {
     split: PlaneSplit,
     step_layout: wgpu::BindGroupLayout,
-    /// Step pipelines per (green, brown) kernel pair, built on first use.
-    step_pipelines: Mutex<HashMap<StepVariant, wgpu::ComputePipeline>>,
+    /// (step, warm start) pipelines per (green, brown) kernel pair, built on first use.
+    step_pipelines: Mutex<HashMap<StepVariant, [wgpu::ComputePipeline; 2]>>,
     reduce_layout: wgpu::BindGroupLayout,
     reduce_pipeline: wgpu::ComputePipeline,
     ground_layout: wgpu::BindGroupLayout,
@@ -191,7 +190,7 @@ impl GpuLbSolver {
         &self,
         ctx: &GpuContext,
         variant: StepVariant,
-    ) -> Result<wgpu::ComputePipeline> {
+    ) -> Result<[wgpu::ComputePipeline; 2]> {
         let mut cache = self
             .step_pipelines
             .lock()
@@ -200,15 +199,23 @@ impl GpuLbSolver {
             return Ok(p.clone());
         }
         let source = kernel::step_source(variant);
-        let pipeline = buffers::compute_pipeline(
+        let step = buffers::compute_pipeline(
             ctx,
             &format!("lb step {variant:?}"),
             &source,
             kernel::STEP_ENTRY_POINT,
             &[&self.step_layout],
         )?;
-        cache.insert(variant, pipeline.clone());
-        Ok(pipeline)
+        let warm = buffers::compute_pipeline(
+            ctx,
+            &format!("lb warm start {variant:?}"),
+            &source,
+            kernel::WARM_ENTRY_POINT,
+            &[&self.step_layout],
+        )?;
+        let pipelines = [step, warm];
+        cache.insert(variant, pipelines.clone());
+        Ok(pipelines)
     }
 
     /// Solves one channel: steps until the relative change of φ per step, checked every
@@ -292,7 +299,7 @@ impl GpuLbSolver {
             green: green_kind,
             brown: has_brown.then_some(brown_kind),
         };
-        let step_pipeline = self.step_pipeline(ctx, variant)?;
+        let [step_pipeline, warm_pipeline] = self.step_pipeline(ctx, variant)?;
 
         let mut inflow = [0.0f32; 20];
         for (dst, src) in inflow.iter_mut().zip(sources.inflow.iter()) {
@@ -484,6 +491,20 @@ impl GpuLbSolver {
         let (bind_groups, reduce_group, ground_groups, phi, total, staging, _populations) =
             resources;
 
+        // The CPU solver's warm start, under the same conditions: the uncollided field written
+        // into the copy that step 0 reads.
+        if config.warm_start && !config.periodic.iter().any(|&p| p) && config.max_steps > 0 {
+            ctx.checked("LB warm start", || {
+                let mut encoder = ctx.device.create_command_encoder(&Default::default());
+                {
+                    let mut pass = encoder.begin_compute_pass(&Default::default());
+                    pass.set_pipeline(&warm_pipeline);
+                    pass.set_bind_group(0, &bind_groups[1][0], &[]);
+                    pass.dispatch_workgroups(grid_x, grid_y, 1);
+                }
+                ctx.queue.submit([encoder.finish()]);
+            })?;
+        }
         let check_every = config.check_interval;
         let mut steps = 0u32;
         let mut relative_change = f32::INFINITY;
