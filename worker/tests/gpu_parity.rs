@@ -16,7 +16,7 @@ use sylva_core::tonemap::to_display_srgb8;
 use sylva_core::trace::{closest_hit, ground_hit, stratified_offset, RAY_EPSILON_M};
 use sylva_shaders::trace::NO_HIT;
 use sylva_worker::backend::cpu::CpuBackend;
-use sylva_worker::backend::wgpu::WgpuBackend;
+use sylva_worker::backend::wgpu::{open_backends, WgpuBackend};
 use sylva_worker::backend::{Backend, BackendKind, WorkerScene};
 use sylva_worker::gpu::trace::{GpuScene, GpuTracer};
 
@@ -232,4 +232,21 @@ fn wgpu_backend_renders_the_same_tiles_as_the_cpu_backend() {
         .render_tiles(&scene, &[outside])
         .expect_err("tile outside the image");
     assert!(err.to_string().contains("outside"), "{err}");
+}
+
+#[test]
+fn open_backends_picks_the_requested_adapter_and_rejects_a_missing_one() {
+    let Some(ctx) =
+        gpu_or_skip("open_backends_picks_the_requested_adapter_and_rejects_a_missing_one")
+    else {
+        return;
+    };
+    let one = open_backends(Some(ctx.adapter.index)).expect("the test adapter opens");
+    assert_eq!(one.len(), 1);
+    assert_eq!(one[0].describe().adapter_name, ctx.adapter.name);
+    let count = sylva_worker::gpu::enumerate_adapters().len();
+    let err = open_backends(Some(count + 3))
+        .err()
+        .expect("no such adapter");
+    assert!(err.to_string().contains("requested"), "{err}");
 }

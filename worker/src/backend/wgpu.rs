@@ -1,6 +1,7 @@
 //! The wgpu backend: the WGSL kernels of `sylva-shaders` on one GPU adapter, through
-//! [`crate::gpu`]. A worker opens one [`WgpuBackend`] per adapter ([`WgpuBackend::open_all`], or
-//! [`WgpuBackend::open`] for `--adapter N`) and runs one task loop on each.
+//! [`crate::gpu`]. A worker opens one [`WgpuBackend`] per adapter ([`open_backends`], with
+//! `--adapter N` picking one; [`open_hardware_backends`] for `--backend auto`) and runs one task
+//! loop on each.
 //!
 //! A scene is uploaded once per scene digest and kept while tiles of that digest arrive (the
 //! last [`SCENE_CACHE_ENTRIES`] digests stay resident); each `render_tiles` call renders its tiles
@@ -89,6 +90,35 @@ impl WgpuBackend {
         }
         Ok(gpu)
     }
+}
+
+/// The backends of `sylva worker --backend wgpu [--adapter N]`: adapter N only, or one per adapter
+/// that opens. An error when none opens, so a misconfigured GPU worker fails loudly.
+pub fn open_backends(adapter: Option<usize>) -> Result<Vec<Arc<dyn Backend>>, BackendError> {
+    let opened = match adapter {
+        Some(i) => vec![WgpuBackend::open(Some(i))?],
+        None => WgpuBackend::open_all(),
+    };
+    if opened.is_empty() {
+        let listed: Vec<String> = enumerate_adapters().iter().map(|a| a.to_string()).collect();
+        return Err(BackendError::Device(format!(
+            "no GPU adapter could be opened (adapters: {listed:?}; WGPU_BACKEND selects the API)"
+        )));
+    }
+    Ok(opened
+        .into_iter()
+        .map(|b| Arc::new(b) as Arc<dyn Backend>)
+        .collect())
+}
+
+/// The backends of `--backend auto`: every hardware GPU adapter (software ones such as lavapipe
+/// are slower than the CPU backend and are skipped); empty when there is none.
+pub fn open_hardware_backends() -> Vec<Arc<dyn Backend>> {
+    WgpuBackend::open_all()
+        .into_iter()
+        .filter(|b| !b.context().adapter.is_software())
+        .map(|b| Arc::new(b) as Arc<dyn Backend>)
+        .collect()
 }
 
 impl Backend for WgpuBackend {
