@@ -269,7 +269,10 @@ fn warm_start(variant: StepVariant) -> Vec<String> {
         out.push("{".into());
         out.push(format!("    var v = params.inflow[{}][{}];", m / 4, m % 4));
         out.push("    if v > 0.0 {".into());
-        out.push(format!("        let e = vec3<i32>({}, {}, {});", e[0], e[1], e[2]));
+        out.push(format!(
+            "        let e = vec3<i32>({}, {}, {});",
+            e[0], e[1], e[2]
+        ));
         out.push("        var p = r;".into());
         out.push("        var k = 0;".into());
         out.push("        loop {".into());
@@ -291,7 +294,11 @@ fn warm_start(variant: StepVariant) -> Vec<String> {
             out.push(format!(
                 "                let st = params.sigma_a.{c} + params.sigma_s.{c};"
             ));
-            let scale = if diagonal { "diagonal_scale(dc, st)" } else { "dc" };
+            let scale = if diagonal {
+                "diagonal_scale(dc, st)"
+            } else {
+                "dc"
+            };
             out.push(format!("                loss += {scale} * st;"));
             out.push("            }".into());
         }

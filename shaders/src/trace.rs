@@ -61,7 +61,7 @@ pub struct TraceParams {
     pub ground_albedo: [f32; 3],
     /// Sample strata along x, ⌈√spp⌉ (computed on the CPU so both sides agree).
     pub strata_x: u32,
-    /// Back-lit leaf colour factor (`sylva_core::render::LEAF_TRANSMITTANCE_OVER_REFLECTANCE`).
+    /// Back-lit leaf colour factor, T/R per channel (`PreparedScene::leaf_t_over_r`).
     pub leaf_transmittance_over_reflectance: [f32; 3],
     /// Sample strata along y, ⌈spp / strata_x⌉.
     pub strata_y: u32,

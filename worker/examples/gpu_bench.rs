@@ -229,6 +229,9 @@ fn species_bench(ctx: &GpuContext, lattice_size: u32, rows: &mut Vec<Row>) -> an
 fn trace_bench(ctx: &GpuContext, cpu: bool, rows: &mut Vec<Row>) -> anyhow::Result<()> {
     let mut scene = sylva_core::demo::beech();
     scene.render.samples_per_pixel = 1;
+    // Traversal only: the indirect model does not change primary hits, and ambient skips the
+    // CPU LB solve in `prepare`.
+    scene.lighting.model = sylva_core::lb::settings::LightingModel::Ambient;
     let start = Instant::now();
     let ps = PreparedScene::prepare(&scene).map_err(anyhow::Error::msg)?;
     let prep_s = start.elapsed().as_secs_f64();

@@ -2,11 +2,13 @@
 //! BVHs, triangles, instances and textures once ([`GpuScene`]), then traces primary hits or
 //! renders whole tiles in batches ([`GpuTracer`]), mirroring `sylva_core::render::render_tile`.
 //!
-//! The shading is the CPU's current one: sun with shadow rays, two-sided translucent leaves, the
-//! ambient sky term, the ground plane and the sky. The LB trilinear lookup is not in the CPU
-//! renderer yet, so it is not in the kernel either.
+//! The shading is the CPU's with `lighting.model = "ambient"`: sun with shadow rays, two-sided
+//! translucent leaves (T/R from the scene's leaf optics), the ambient sky term, the ground plane
+//! and the sky. The lattice-Boltzmann indirect term (trilinear φ per instance) is not in the
+//! kernel yet: scenes prepared with LB lighting are refused, so the coordinator gives their tiles
+//! to a CPU worker.
 
-use sylva_core::render::{PreparedScene, LEAF_TRANSMITTANCE_OVER_REFLECTANCE};
+use sylva_core::render::{IndirectLight, PreparedScene};
 use sylva_core::texture::srgb_to_linear;
 use sylva_core::tile::{Tile, TileImage};
 use sylva_shaders::trace::{self as kernel, ShadeConstants, TraceParams};
@@ -36,6 +38,13 @@ pub struct GpuHit {
 impl GpuScene {
     /// Uploads `ps`'s arrays as they are.
     pub fn upload(ctx: &GpuContext, ps: &PreparedScene) -> Result<Self> {
+        if let IndirectLight::Lb(_) = ps.indirect {
+            return Err(GpuError::Input(
+                "the wgpu shading kernel has the ambient indirect term only; scenes with \
+                 lattice-Boltzmann lighting render on the CPU backend"
+                    .into(),
+            ));
+        }
         let accel = &ps.accel;
         let limit = ctx
             .limits
@@ -95,7 +104,7 @@ impl GpuScene {
             samples_per_pixel: spp,
             ground_albedo: scene.ground.albedo,
             strata_x,
-            leaf_transmittance_over_reflectance: LEAF_TRANSMITTANCE_OVER_REFLECTANCE,
+            leaf_transmittance_over_reflectance: ps.leaf_t_over_r.into(),
             strata_y: spp.div_ceil(strata_x),
             seed_lo: scene.render.seed as u32,
             seed_hi: (scene.render.seed >> 32) as u32,
