@@ -18,6 +18,8 @@ pub enum BenchCommand {
     /// Lattice-Boltzmann solver: MLUPS at 64³ and 128³, steps and wall time to steady state per
     /// species, peak memory.
     Lb(super::bench_lb::LbBenchArgs),
+    /// Coordinator dispatch capacity with 64 simulated workers, and 1 → 2 CPU worker scaling.
+    Dispatch(crate::cmd::bench_dispatch::DispatchBenchArgs),
 }
 
 /// Arguments of `sylva bench trace`.
@@ -35,6 +37,7 @@ pub fn run(command: BenchCommand) -> anyhow::Result<()> {
     match command {
         BenchCommand::Trace(args) => trace_bench(args),
         BenchCommand::Lb(args) => super::bench_lb::run_lb_bench(args),
+        BenchCommand::Dispatch(args) => crate::cmd::bench_dispatch::run(args),
     }
 }
 

@@ -1,7 +1,12 @@
 //! One module per `sylva` subcommand.
 
 pub mod bench;
+pub mod bench_dispatch;
 pub mod bench_lb;
+pub mod coordinator;
 pub mod lb;
 pub mod render;
 pub mod scene;
+pub mod status;
+pub mod submit;
+pub mod worker;
