@@ -1,0 +1,397 @@
+//! The lattice-Boltzmann passes: one D3Q19 step (`lb_step.wgsl`, completed by [`step_source`]
+//! with unrolled code) and the residual reduction (`lb_reduce.wgsl`), with their parameter blocks.
+//!
+//! Populations are stored direction-major ("planes" of `site_count` f32s, site index
+//! `x + nx·(y + ny·z)`), with the 19 planes spread over as many storage buffers as the device's
+//! binding limit requires (lavapipe allows 128 MiB per binding; a 128³ lattice needs 152 MiB).
+
+use bytemuck::{Pod, Zeroable};
+
+/// The D3Q19 directions in the order of LB-SPEC §1.1.
+pub const DIRECTIONS: [[i32; 3]; 19] = [
+    [0, 0, 0],
+    [1, 0, 0],
+    [-1, 0, 0],
+    [0, 1, 0],
+    [0, -1, 0],
+    [0, 0, 1],
+    [0, 0, -1],
+    [1, 1, 0],
+    [-1, -1, 0],
+    [1, -1, 0],
+    [-1, 1, 0],
+    [1, 0, 1],
+    [-1, 0, -1],
+    [1, 0, -1],
+    [-1, 0, 1],
+    [0, 1, 1],
+    [0, -1, -1],
+    [0, 1, -1],
+    [0, -1, 1],
+];
+
+/// Emission weight w_m of LB-SPEC §1.2 (1/12 axis, 1/24 diagonal; w_0 unused and 0 here).
+pub fn weight(m: usize) -> f64 {
+    match m {
+        0 => 0.0,
+        1..=6 => 1.0 / 12.0,
+        _ => 1.0 / 24.0,
+    }
+}
+
+/// Template of the step pass; [`step_source`] fills its generated sections.
+pub const STEP_TEMPLATE: &str = include_str!("lb_step.wgsl");
+/// Step entry point.
+pub const STEP_ENTRY_POINT: &str = "lb_step_main";
+/// Warm-start entry point (same module and bindings as the step; writes the output copy).
+pub const WARM_ENTRY_POINT: &str = "lb_warm_main";
+/// Sites per workgroup of the step pass (also the number of sites per residual partial).
+pub const STEP_WORKGROUP_SIZE: u32 = 128;
+/// WGSL source of the reduction pass.
+pub const REDUCE_SOURCE: &str = include_str!("lb_reduce.wgsl");
+/// Reduction entry point (a single workgroup).
+pub const REDUCE_ENTRY_POINT: &str = "lb_reduce_main";
+
+/// Binding of the first population buffer read by the step; the `buffer_count` input buffers
+/// follow, then the `buffer_count` output buffers.
+pub const FIRST_POPULATION_BINDING: u32 = 6;
+/// WGSL source of the ground pass (sums a step's downward flux over the bottom face).
+pub const GROUND_SOURCE: &str = include_str!("lb_ground.wgsl");
+/// Ground pass entry point (a single workgroup).
+pub const GROUND_ENTRY_POINT: &str = "lb_ground_main";
+
+/// Uniform parameters of the ground pass; mirrored by `struct LbGroundParams` in WGSL.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Pod, Zeroable)]
+pub struct LbGroundParams {
+    /// Bottom-face columns, nx·ny.
+    pub column_count: u32,
+    /// Offset of the region to sum.
+    pub offset: u32,
+    /// Where the total goes (2·nx·ny).
+    pub total_index: u32,
+    /// Padding to 16 bytes.
+    pub _pad: u32,
+}
+const _: () = assert!(size_of::<LbGroundParams>() == 16);
+
+/// Uniform parameters of the step; mirrored by `struct LbStepParams` in WGSL.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Pod, Zeroable)]
+pub struct LbStepParams {
+    /// Lattice sites along x.
+    pub nx: u32,
+    /// Lattice sites along y.
+    pub ny: u32,
+    /// Lattice sites along z.
+    pub nz: u32,
+    /// `nx·ny·nz`.
+    pub site_count: u32,
+    /// Bit 0/1/2: the x/y/z faces wrap around instead of taking inflow.
+    pub periodic_mask: u32,
+    /// 1 for `Reemit` (absorbed density re-emitted next step), 0 for `Sink`.
+    pub reemit: u32,
+    /// 1 on steps that write φ and the residual partials.
+    pub check: u32,
+    /// Workgroups along x of the dispatch grid (the kernel rebuilds the linear index).
+    pub grid_x_workgroups: u32,
+    /// 1 for per-direction extinction (diagonal columns scaled per unit length), 0 per step.
+    pub per_direction: u32,
+    /// Lambertian ground albedo under the z = 0 face (0: vacuum, and always 0 with periodic z).
+    pub ground_albedo: f32,
+    /// Offset in the ground buffer of the downward flux read this step (previous step's).
+    pub ground_in_offset: u32,
+    /// Offset in the ground buffer of the downward flux written this step.
+    pub ground_out_offset: u32,
+    /// Inflow f_m written into the inflow set B_m of each direction (m = 0..18, one pad).
+    pub inflow: [f32; 20],
+    /// σ_a per class: [green, brown, pad, pad].
+    pub sigma_a: [f32; 4],
+    /// σ_s per class: [green, brown, pad, pad].
+    pub sigma_s: [f32; 4],
+    /// `W_m / |e_m| / c_up` for upward m (0 elsewhere): the ground re-emission distribution.
+    pub ground_weight: [f32; 20],
+}
+const _: () = assert!(size_of::<LbStepParams>() == 240);
+
+/// Dense in-scatter kernels K_ij = σ_s w_i p̂_ij for i, j = 1..18 (row i, column j), green then
+/// brown (read only by classes whose [`ScatterKind`] is `Dense`);
+/// mirrored by `struct LbScatterKernels` in WGSL.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, PartialEq, Pod, Zeroable)]
+pub struct LbScatterKernels {
+    /// `k[class·324 + (i−1)·18 + (j−1)]`.
+    pub k: [f32; 648],
+}
+const _: () = assert!(size_of::<LbScatterKernels>() == 2592);
+
+/// Uniform parameters of the reduction; mirrored by `struct LbReduceParams` in WGSL.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Pod, Zeroable)]
+pub struct LbReduceParams {
+    /// Number of `vec2<f32>` partials to sum.
+    pub partial_count: u32,
+    /// Padding to 16 bytes.
+    pub _pad: [u32; 3],
+}
+const _: () = assert!(size_of::<LbReduceParams>() == 16);
+
+/// How the 19 direction planes are spread over storage buffers.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub struct PlaneSplit {
+    /// Direction planes per buffer (the last buffer may hold fewer).
+    pub planes_per_buffer: u32,
+}
+
+impl PlaneSplit {
+    /// Number of storage buffers for one copy of the populations.
+    pub fn buffer_count(self) -> u32 {
+        19u32.div_ceil(self.planes_per_buffer)
+    }
+
+    /// Planes held by buffer `b`.
+    pub fn planes_in(self, b: u32) -> u32 {
+        (19 - b * self.planes_per_buffer).min(self.planes_per_buffer)
+    }
+
+    /// (buffer, plane within it) of direction `m`.
+    pub fn locate(self, m: u32) -> (u32, u32) {
+        (m / self.planes_per_buffer, m % self.planes_per_buffer)
+    }
+}
+
+fn replace_section(source: &mut String, name: &str, body: &str) {
+    let begin = format!("// @generated {name} begin\n");
+    let end = format!("// @generated {name} end\n");
+    let start = source.find(&begin).map(|i| i + begin.len());
+    let stop = source.find(&end);
+    match (start, stop) {
+        (Some(a), Some(b)) if a <= b => source.replace_range(a..b, body),
+        _ => panic!("lb_step.wgsl lacks the @generated {name} markers"),
+    }
+}
+
+fn indent(lines: &[String], spaces: usize) -> String {
+    let pad = " ".repeat(spaces);
+    lines.iter().map(|l| format!("{pad}{l}\n")).collect()
+}
+
+/// How a material's in-scattering is applied, mirroring the CPU solver's kernels; the step is
+/// generated per pair of kinds so that the common cases cost no matrix product.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum ScatterKind {
+    /// σ_s = 0: no in-scatter.
+    None,
+    /// g = 0: in_i = σ_s w_i Σ_j b_j.
+    Isotropic,
+    /// g = −1: in_i = σ_s b_ī.
+    BounceBack,
+    /// g = +1: in_i = σ_s b_i.
+    Forward,
+    /// General g: in_i = Σ_j K_ij b_j from [`LbScatterKernels`].
+    Dense,
+}
+
+/// What the generated step is specialised to.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub struct StepVariant {
+    /// Spread of the direction planes over buffers.
+    pub split: PlaneSplit,
+    /// In-scatter of the leaf material.
+    pub green: ScatterKind,
+    /// In-scatter of the bark material, or `None` when the medium has no brown density.
+    pub brown: Option<ScatterKind>,
+}
+
+/// Index of the direction opposite to `m` (pairs are adjacent, LB-SPEC §1.1).
+pub fn opposite(m: usize) -> usize {
+    match m {
+        0 => 0,
+        m if m % 2 == 1 => m + 1,
+        m => m - 1,
+    }
+}
+
+fn class_block(class: usize, kind: ScatterKind, out: &mut Vec<String>) {
+    let (name, density) = match class {
+        0 => ("green", "density[idx]"),
+        _ => ("brown", "density[n + idx]"),
+    };
+    let c = ["x", "y"][class];
+    out.push(format!("// {name} material"));
+    out.push("{".into());
+    out.push(format!("    let dc = {density};"));
+    out.push(format!("    let sa = params.sigma_a.{c};"));
+    out.push(format!("    let ss = params.sigma_s.{c};"));
+    out.push("    let st = sa + ss;".into());
+    out.push("    rest_scale += dc;".into());
+    out.push("    if dc > 0.0 && st > 0.0 {".into());
+    out.push("        let sd = diagonal_scale(dc, st);".into());
+    for j in 1..19 {
+        let s = if j <= 6 { "dc" } else { "sd" };
+        out.push(format!("        let b{j} = {s} * f{j};"));
+    }
+    let all: Vec<String> = (1..19).map(|j| format!("b{j}")).collect();
+    out.push(format!("        let sb = {};", all.join(" + ")));
+    out.push("        absorbed += sa * sb;".into());
+    for i in 1..19usize {
+        let inscatter = match kind {
+            ScatterKind::None => String::new(),
+            ScatterKind::Isotropic => format!(" + ss * {:?} * sb", weight(i) as f32),
+            ScatterKind::BounceBack => format!(" + ss * b{}", opposite(i)),
+            ScatterKind::Forward => format!(" + ss * b{i}"),
+            ScatterKind::Dense => {
+                let terms: Vec<String> = (1..19usize)
+                    .map(|j| {
+                        let k = class * 324 + (i - 1) * 18 + (j - 1);
+                        format!("kernel_entry({k}u) * b{j}")
+                    })
+                    .collect();
+                format!(" + ({})", terms.join(" + "))
+            }
+        };
+        out.push(format!("        o{i} += -st * b{i}{inscatter};"));
+    }
+    out.push("    }".into());
+    out.push("}".into());
+}
+
+/// The warm start's per-direction marches (see `lb_warm_main`).
+fn warm_start(variant: StepVariant) -> Vec<String> {
+    let mut out = Vec::new();
+    for (m, e) in DIRECTIONS.iter().enumerate() {
+        let (b, p) = variant.split.locate(m as u32);
+        if m == 0 {
+            out.push(format!("f_out_{b}[{p}u * n + idx] = 0.0;"));
+            continue;
+        }
+        let diagonal = m > 6;
+        out.push("{".into());
+        out.push(format!("    var v = params.inflow[{}][{}];", m / 4, m % 4));
+        out.push("    if v > 0.0 {".into());
+        out.push(format!(
+            "        let e = vec3<i32>({}, {}, {});",
+            e[0], e[1], e[2]
+        ));
+        out.push("        var p = r;".into());
+        out.push("        var k = 0;".into());
+        out.push("        loop {".into());
+        out.push("            let q = p - e;".into());
+        out.push("            if any(q < vec3<i32>(0)) || any(q >= dims) { break; }".into());
+        out.push("            p = q;".into());
+        out.push("            k += 1;".into());
+        out.push("        }".into());
+        out.push("        for (var j = 0; j <= k; j++) {".into());
+        out.push("            let i = u32(p.x + dims.x * (p.y + dims.y * p.z));".into());
+        out.push("            var loss = 0.0;".into());
+        let mut classes = vec![("density[i]", "x")];
+        if variant.brown.is_some() {
+            classes.push(("density[n + i]", "y"));
+        }
+        for (density, c) in classes {
+            out.push("            {".into());
+            out.push(format!("                let dc = {density};"));
+            out.push(format!(
+                "                let st = params.sigma_a.{c} + params.sigma_s.{c};"
+            ));
+            let scale = if diagonal {
+                "diagonal_scale(dc, st)"
+            } else {
+                "dc"
+            };
+            out.push(format!("                loss += {scale} * st;"));
+            out.push("            }".into());
+        }
+        out.push("            v = v - v * loss;".into());
+        out.push("            p += e;".into());
+        out.push("        }".into());
+        out.push("    }".into());
+        out.push(format!("    f_out_{b}[{p}u * n + idx] = v;"));
+        out.push("}".into());
+    }
+    out
+}
+
+/// The complete step pass for `variant`: bindings, an unrolled gather of the 19 populations, the
+/// collision of each material class, and the stores.
+pub fn step_source(variant: StepVariant) -> String {
+    let split = variant.split;
+    assert!(
+        (1..=19).contains(&split.planes_per_buffer),
+        "1..=19 planes per buffer"
+    );
+    let buffers = split.buffer_count();
+    let mut bindings = Vec::new();
+    for b in 0..buffers {
+        let binding = FIRST_POPULATION_BINDING + b;
+        bindings.push(format!(
+            "@group(0) @binding({binding}) var<storage, read> f_in_{b}: array<f32>;"
+        ));
+    }
+    for b in 0..buffers {
+        let binding = FIRST_POPULATION_BINDING + buffers + b;
+        bindings.push(format!(
+            "@group(0) @binding({binding}) var<storage, read_write> f_out_{b}: array<f32>;"
+        ));
+    }
+
+    let mut gather = Vec::new();
+    for (m, e) in DIRECTIONS.iter().enumerate() {
+        let (b, p) = split.locate(m as u32);
+        if m == 0 {
+            gather.push(format!("var f0 = f_in_{b}[{p}u * n + idx];"));
+            continue;
+        }
+        gather.push(format!("var f{m} = params.inflow[{}][{}];", m / 4, m % 4));
+        gather.push(format!(
+            "let s{m} = source_index(x, y, z, vec3<i32>({}, {}, {}));",
+            e[0], e[1], e[2]
+        ));
+        let read = format!("if s{m} >= 0 {{ f{m} = f_in_{b}[{p}u * n + u32(s{m})]; }}");
+        if e[2] > 0 {
+            gather.push(format!(
+                "{read} else if params.ground_albedo > 0.0 {{ f{m} += ground_inflow(x, y, z, \
+                 vec3<i32>({}, {}, {}), {m}u); }}",
+                e[0], e[1], e[2]
+            ));
+        } else {
+            gather.push(read);
+        }
+    }
+
+    let mut collide = Vec::new();
+    for i in 1..19 {
+        collide.push(format!("var o{i} = f{i};"));
+    }
+    class_block(0, variant.green, &mut collide);
+    if let Some(kind) = variant.brown {
+        class_block(1, kind, &mut collide);
+    }
+    collide.push("if params.reemit != 0u {".into());
+    for i in 1..19usize {
+        collide.push(format!(
+            "    o{i} += {:?} * rest_scale * f0;",
+            weight(i) as f32
+        ));
+    }
+    collide.push("}".into());
+
+    let mut store = Vec::new();
+    for m in 0..19u32 {
+        let (b, p) = split.locate(m);
+        let value = if m == 0 {
+            "f0".to_string()
+        } else {
+            format!("o{m}")
+        };
+        store.push(format!("f_out_{b}[{p}u * n + idx] = {value};"));
+    }
+
+    let mut source = STEP_TEMPLATE.to_string();
+    replace_section(&mut source, "bindings", &indent(&bindings, 0));
+    replace_section(&mut source, "gather", &indent(&gather, 8));
+    replace_section(&mut source, "collide", &indent(&collide, 8));
+    replace_section(&mut source, "store", &indent(&store, 8));
+    replace_section(&mut source, "warm", &indent(&warm_start(variant), 4));
+    source
+}
