@@ -48,25 +48,36 @@ pub struct WorkerArgs {
     /// Tasks kept in flight.
     #[arg(long, default_value_t = 2)]
     pub credits: u32,
+    /// With `--backend wgpu`: run on this adapter only (its index in the list the worker logs at
+    /// start); default: one worker loop per adapter.
+    #[arg(long)]
+    pub adapter: Option<usize>,
     /// Name shown by `sylva status` (default: host name and backend).
     #[arg(long)]
     pub name: Option<String>,
 }
 
-/// The backends (one per adapter) for a choice.
+/// The backends (one per adapter) for a choice: `cpu` is the CPU reference on all cores;
+/// `wgpu` opens every adapter wgpu finds (or only `adapter`), software ones included, and fails
+/// when none opens; `auto` opens the hardware GPU adapters and falls back to the CPU when there
+/// are none. The wgpu backend renders ambient-lit scenes only (LB shading on the GPU is not
+/// implemented yet); LB-lit tiles fail there with a clear error and are retried on other workers.
 pub fn backends(
     choice: BackendChoice,
     threads: Option<usize>,
+    adapter: Option<usize>,
 ) -> anyhow::Result<Vec<Arc<dyn Backend>>> {
     match choice {
-        BackendChoice::Cpu | BackendChoice::Auto => {
-            if choice == BackendChoice::Auto {
-                tracing::info!("no GPU backend in this build; using the CPU backend");
+        BackendChoice::Cpu => Ok(vec![Arc::new(CpuBackend::new(threads)?)]),
+        BackendChoice::Wgpu => Ok(sylva_worker::backend::wgpu::open_backends(adapter)?),
+        BackendChoice::Auto => {
+            let gpus = sylva_worker::backend::wgpu::open_hardware_backends();
+            if gpus.is_empty() {
+                tracing::info!("no hardware GPU adapter; using the CPU backend");
+                Ok(vec![Arc::new(CpuBackend::new(threads)?)])
+            } else {
+                Ok(gpus)
             }
-            Ok(vec![Arc::new(CpuBackend::new(threads)?)])
-        }
-        BackendChoice::Wgpu => {
-            anyhow::bail!("this build of sylva has no wgpu backend yet; use --backend cpu")
         }
     }
 }
@@ -81,7 +92,7 @@ fn host_name() -> String {
 
 /// Runs `sylva worker`.
 pub fn run(args: WorkerArgs) -> anyhow::Result<()> {
-    let backends = backends(args.backend, args.threads)?;
+    let backends = backends(args.backend, args.threads, args.adapter)?;
     let cache_dir = args
         .cache_dir
         .clone()
