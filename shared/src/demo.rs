@@ -146,7 +146,20 @@ fn forest(counts: &[(&str, usize)], stand: &Stand, camera: Camera, sun: Sun) -> 
         ground: Ground::default(),
         camera,
         render: RenderSettings::default(),
-        lighting: Default::default(),
+        lighting: demo_lighting(),
+    }
+}
+
+/// Lattice size of the demo scenes: 64³, the seed's "64³ would make LB sub-second", so that the
+/// demo's first render (which solves every species) takes seconds rather than minutes on a
+/// small machine. Scenes of their own default to the seed's 128³; `sylva render --lattice-size
+/// 128` renders the demo that way.
+pub const DEMO_LATTICE_SIZE: u32 = 64;
+
+fn demo_lighting() -> crate::lb::settings::LightingSettings {
+    crate::lb::settings::LightingSettings {
+        lattice_size: DEMO_LATTICE_SIZE,
+        ..Default::default()
     }
 }
 
