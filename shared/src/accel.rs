@@ -135,6 +135,9 @@ pub struct SceneAccel {
     pub tlas_nodes: Vec<BvhNode>,
     /// Instances in top-level leaf order.
     pub instances: Vec<InstanceData>,
+    /// `instances[i].object_from_world` unpacked for the CPU tracer (same values, no per-visit
+    /// rebuild).
+    pub object_from_world: Vec<Affine3A>,
     /// All species' bottom-level nodes, absolute indices.
     pub blas_nodes: Vec<BvhNode>,
     /// All species' triangles in leaf order.
@@ -327,6 +330,11 @@ impl SceneAccel {
                         scene_index: p.scene_index,
                     }
                 })
+                .collect();
+            accel.object_from_world = accel
+                .instances
+                .iter()
+                .map(|i| cols_to_affine(&i.object_from_world))
                 .collect();
         }
         accel.tlas_build_time = start.elapsed();

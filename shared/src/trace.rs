@@ -6,7 +6,7 @@
 
 use glam::{BVec4A, Mat4, Vec2, Vec3, Vec4};
 
-use crate::accel::{cols_to_affine, BvhNode, SceneAccel};
+use crate::accel::{BvhNode, SceneAccel};
 use crate::scene::Camera;
 use crate::texture::ALPHA_CUTOFF;
 
@@ -321,8 +321,7 @@ fn walk(
 /// Object-space origin and direction of `ray` in instance `inst_id`.
 #[inline]
 fn ray_in_instance(accel: &SceneAccel, inst_id: u32, ray: Ray) -> (Vec3, Vec3) {
-    let inst = &accel.instances[inst_id as usize];
-    let object_from_world = cols_to_affine(&inst.object_from_world);
+    let object_from_world = &accel.object_from_world[inst_id as usize];
     (
         object_from_world.transform_point3(ray.origin),
         object_from_world.transform_vector3(ray.dir),

@@ -46,10 +46,11 @@ async fn farm_with_two_wgpu_workers_renders_the_cpu_image() {
     eprintln!("{test}: running on {}", first.context().adapter);
     let dir = tempfile::tempdir().expect("scratch dir");
     let scene = tiny_tree_scene(dir.path(), 96, 64, 16, 2).expect("scene");
-    // The wgpu shading kernel has the ambient indirect term only (LB-lit scenes are refused).
-    let mut text = std::fs::read_to_string(&scene).expect("scene text");
-    text.push_str("\n[lighting]\nmodel = \"ambient\"\n");
-    std::fs::write(&scene, text).expect("scene written");
+    // The wgpu shading kernel has the ambient indirect term only (LB-lit scenes are refused);
+    // `tiny_tree_scene` is ambient-lit.
+    assert!(std::fs::read_to_string(&scene)
+        .expect("scene text")
+        .contains("model = \"ambient\""));
     let (_, ref_png) = reference_render(&scene).expect("reference render");
     let mut farm = Farm::start(CoordinatorConfig::default())
         .await
