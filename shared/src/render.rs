@@ -175,7 +175,7 @@ impl PreparedScene {
 
     /// Attaches solved LB lighting, one per species in order; checks that each was solved for
     /// this species and these settings (its key), and sets the scene's current lights on it.
-    pub fn attach_lb(&mut self, mut lights: Vec<LbSpeciesLight>) -> Result<(), PrepareError> {
+    pub fn attach_lb(&mut self, lights: Vec<LbSpeciesLight>) -> Result<(), PrepareError> {
         let keys = self.lb_keys();
         if lights.len() != keys.len() {
             return Err(PrepareError(format!(
@@ -184,8 +184,7 @@ impl PreparedScene {
                 keys.len()
             )));
         }
-        let scene_lights = crate::lb::species::SceneLights::from_scene(&self.scene);
-        for ((light, key), def) in lights.iter_mut().zip(&keys).zip(&self.scene.species) {
+        for ((light, key), def) in lights.iter().zip(&keys).zip(&self.scene.species) {
             if light.key() != *key {
                 return Err(PrepareError(format!(
                     "species {:?}: LB result {} was solved for another species or settings (expected {key})",
@@ -193,10 +192,21 @@ impl PreparedScene {
                     light.key()
                 )));
             }
+        }
+        self.install_lb(lights);
+        Ok(())
+    }
+
+    /// Sets the scene's current lights on each species' lighting and makes it the indirect
+    /// term. Callers have checked the keys (or obtained the lights from
+    /// [`crate::lb::cache::load_or_solve`], which guarantees them).
+    fn install_lb(&mut self, mut lights: Vec<LbSpeciesLight>) {
+        debug_assert_eq!(lights.len(), self.species.len());
+        let scene_lights = crate::lb::species::SceneLights::from_scene(&self.scene);
+        for light in &mut lights {
             light.set_lights(scene_lights);
         }
         self.indirect = IndirectLight::Lb(lights);
-        Ok(())
     }
 
     /// Loads or generates every species (in parallel), builds the BVHs and, when the scene asks
@@ -260,7 +270,9 @@ impl PreparedScene {
                     Ok(light)
                 })
                 .collect::<Result<Vec<_>, PrepareError>>()?;
-            ps.attach_lb(solved)?;
+            // load_or_solve returns lighting keyed by exactly this mesh and these settings, so
+            // the key check of attach_lb (another hash of every mesh) is not repeated.
+            ps.install_lb(solved);
         }
         Ok(ps)
     }

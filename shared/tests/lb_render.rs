@@ -153,3 +153,48 @@ fn cache_returns_the_solved_lighting_and_replaces_corrupt_entries() {
     assert_eq!(o4, CacheOutcome::Hit);
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[test]
+fn cache_entry_holding_another_species_solution_is_solved_again() {
+    let scene = scene();
+    let maple = sylva_core::species::load(&scene.species[0]).expect("maple");
+    let buckeye = sylva_core::species::load(&scene.species[1]).expect("buckeye");
+    let lights = SceneLights::from_scene(&scene);
+    let dir = std::env::temp_dir().join(format!("sylva-lb-cache-swap-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let (buckeye_light, _) = load_or_solve(
+        Some(&dir),
+        &buckeye.mesh,
+        &scene.lighting,
+        &lights,
+        &mut |_| {},
+    )
+    .expect("solves the buckeye");
+    // Put the buckeye's blob where the maple's entry belongs.
+    let maple_path = sylva_core::lb::cache::cache_path(&dir, &maple.mesh, &scene.lighting, &lights);
+    std::fs::write(&maple_path, buckeye_light.to_bytes()).expect("plant the wrong entry");
+    let (maple_light, outcome) = load_or_solve(
+        Some(&dir),
+        &maple.mesh,
+        &scene.lighting,
+        &lights,
+        &mut |_| {},
+    )
+    .expect("solves the maple");
+    assert_eq!(
+        outcome,
+        CacheOutcome::Solved,
+        "a wrong-key entry is not a hit"
+    );
+    assert_ne!(maple_light.key(), buckeye_light.key());
+    let (_, again) = load_or_solve(
+        Some(&dir),
+        &maple.mesh,
+        &scene.lighting,
+        &lights,
+        &mut |_| {},
+    )
+    .expect("reads the replaced entry");
+    assert_eq!(again, CacheOutcome::Hit);
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -5,7 +5,7 @@
 use std::path::{Path, PathBuf};
 
 use super::settings::LightingSettings;
-use super::species::{species_key, LbError, LbSpeciesLight, Progress, SceneLights};
+use super::species::{species_key, LbError, LbKey, LbSpeciesLight, Progress, SceneLights};
 use crate::mesh::Mesh;
 
 /// Where a species' lighting is cached: `<dir>/<key hex>.sylva-lb`.
@@ -15,7 +15,11 @@ pub fn cache_path(
     settings: &LightingSettings,
     lights: &SceneLights,
 ) -> PathBuf {
-    dir.join(format!("{}.sylva-lb", species_key(mesh, settings, lights)))
+    path_for_key(dir, species_key(mesh, settings, lights))
+}
+
+fn path_for_key(dir: &Path, key: LbKey) -> PathBuf {
+    dir.join(format!("{key}.sylva-lb"))
 }
 
 /// Whether the lighting came from the cache or was solved now.
@@ -28,9 +32,10 @@ pub enum CacheOutcome {
 }
 
 /// Reads the species' lighting from `dir`, or solves and stores it. A corrupt or unreadable
-/// cache entry is solved again and replaced (with a warning); a cache that cannot be written only
-/// costs a warning. Entries are written to a temporary file and renamed, so a reader never sees
-/// half a blob.
+/// cache entry, or one holding another key's solution, is solved again and replaced (with a
+/// warning); a cache that cannot be written only costs a warning. Entries are written to a
+/// temporary file and renamed, so a reader never sees half a blob. The returned lighting's key is
+/// always `species_key(mesh, settings, lights)`.
 pub fn load_or_solve(
     dir: Option<&Path>,
     mesh: &Mesh,
@@ -38,10 +43,17 @@ pub fn load_or_solve(
     lights: &SceneLights,
     progress: &mut dyn FnMut(Progress),
 ) -> Result<(LbSpeciesLight, CacheOutcome), LbError> {
-    let path = dir.map(|d| cache_path(d, mesh, settings, lights));
+    // Hashing the mesh is the cost of a cache hit: do it once.
+    let key = species_key(mesh, settings, lights);
+    let path = dir.map(|d| path_for_key(d, key));
     if let Some(path) = &path {
         match std::fs::read(path) {
             Ok(bytes) => match LbSpeciesLight::from_bytes(&bytes) {
+                Ok(light) if light.key() != key => tracing::warn!(
+                    "ignoring LB cache entry {}: it holds the solution for key {}",
+                    path.display(),
+                    light.key()
+                ),
                 Ok(mut light) => {
                     // The key leaves out what relighting can change without a new solve.
                     light.set_lights(*lights);
