@@ -1,7 +1,10 @@
 // Shading of a tile (appended to trace.wgsl): per pixel and sample, a primary ray, the sun term
-// with a shadow ray (two-sided leaves transmit when back-lit), the ambient sky term, the ground
-// plane and the sky, box-filtered over the samples into the AOVs of sylva_core::tile::TileImage.
-// It mirrors sylva_core::render::trace_primary and render_tile.
+// with a shadow ray (two-sided leaves transmit when back-lit), the indirect term (the ambient sky,
+// or at tree hits the lattice-Boltzmann fluence of the instance's species, LB-SPEC §6), the
+// ground plane and the sky, box-filtered over the samples into the AOVs of
+// sylva_core::tile::TileImage. It mirrors sylva_core::render::trace_primary and render_tile, and
+// the LB lookup mirrors sylva_core::lb::species::InstanceLight::sample and
+// sylva_core::lb::field::LbField::sample_lattice.
 
 const PI: f32 = 3.14159265358979;
 const WORDS_PER_PIXEL: u32 = 14u;
@@ -12,6 +15,129 @@ struct Sample {
     depth: f32,
     normal: vec3<f32>,
     rays: u32,
+}
+
+// Mirrors sylva_shaders::trace::LbInstance (32 bytes).
+struct LbInstance {
+    origin_m: vec3<f32>,
+    spacing_m: f32,
+    n: u32,
+    first_term: u32,
+    term_count: u32,
+    is_f16: u32,
+}
+
+// Mirrors sylva_shaders::trace::LbTerm (16 bytes).
+struct LbTerm {
+    weight: vec3<f32>,
+    value_offset: u32,
+}
+
+@group(0) @binding(10) var<storage, read> lb_instances: array<LbInstance>;
+@group(0) @binding(11) var<storage, read> lb_terms: array<LbTerm>;
+@group(0) @binding(12) var<storage, read> lb_data0: array<u32>;
+@group(0) @binding(13) var<storage, read> lb_data1: array<u32>;
+@group(0) @binding(14) var<storage, read> lb_data2: array<u32>;
+@group(0) @binding(15) var<storage, read> lb_data3: array<u32>;
+
+// Word w of the LB value stream, split over the lb_data buffers in chunks of
+// 2^params.lb_chunk_words_log2 words.
+fn lb_word(w: u32) -> u32 {
+    let shift = params.lb_chunk_words_log2;
+    let i = w & ((1u << shift) - 1u);
+    switch w >> shift {
+        case 0u: { return lb_data0[i]; }
+        case 1u: { return lb_data1[i]; }
+        case 2u: { return lb_data2[i]; }
+        default: { return lb_data3[i]; }
+    }
+}
+
+// IEEE half bits (low 16 bits of h) to f32, exactly (the integer form needs no f16 capability,
+// unlike unpack2x16float).
+fn half_to_f32(h: u32) -> f32 {
+    let sign = (h & 0x8000u) << 16u;
+    let e = (h >> 10u) & 0x1fu;
+    let m = h & 0x3ffu;
+    if e == 0u {
+        // Zero or subnormal: m · 2^-24, exact in f32.
+        return bitcast<f32>(bitcast<u32>(ldexp(f32(m), -24)) | sign);
+    }
+    if e == 31u {
+        return bitcast<f32>(sign | 0x7f800000u | (m << 13u));
+    }
+    return bitcast<f32>(sign | ((e + 112u) << 23u) | (m << 13u));
+}
+
+// Value k of the stream: a half (two per word, low half first) or an f32 word.
+fn lb_value(is_f16: bool, k: u32) -> f32 {
+    if is_f16 {
+        let w = lb_word(k >> 1u);
+        if (k & 1u) == 0u {
+            return half_to_f32(w & 0xffffu);
+        }
+        return half_to_f32(w >> 16u);
+    }
+    return bitcast<f32>(lb_word(k));
+}
+
+fn lb_node(is_f16: bool, base: u32) -> vec3<f32> {
+    return vec3<f32>(lb_value(is_f16, base), lb_value(is_f16, base + 1u), lb_value(is_f16, base + 2u));
+}
+
+// One corner of the trilinear sum; zero weights are skipped as on the CPU.
+fn lb_corner(acc: vec3<f32>, is_f16: bool, w: f32, base: u32) -> vec3<f32> {
+    if w == 0.0 {
+        return acc;
+    }
+    return acc + w * lb_node(is_f16, base);
+}
+
+// φ of one instance at continuous lattice coordinates u: Σ_terms weight ⊙ trilinear(field), with
+// the trilinear lookup of LbField::sample_lattice (clamped to [0, N − 1], NaN to 0, corners in
+// z, y, x order, zero weights skipped).
+fn lb_phi(li: LbInstance, u_in: vec3<f32>) -> vec3<f32> {
+    let n = li.n;
+    let top = f32(n - 1u);
+    // glam's clamp maps NaN to the lower bound (f32::max returns the other operand).
+    let u = clamp(select(u_in, vec3<f32>(0.0), u_in != u_in), vec3<f32>(0.0), vec3<f32>(top));
+    let i0 = min(u32(floor(u.x)), n - 2u);
+    let j0 = min(u32(floor(u.y)), n - 2u);
+    let k0 = min(u32(floor(u.z)), n - 2u);
+    let fx = u.x - f32(i0);
+    let fy = u.y - f32(j0);
+    let fz = u.z - f32(k0);
+    let i1 = min(i0 + 1u, n - 1u);
+    let j1 = min(j0 + 1u, n - 1u);
+    let k1 = min(k0 + 1u, n - 1u);
+    let wx0 = 1.0 - fx;
+    let wy0 = 1.0 - fy;
+    let wz0 = 1.0 - fz;
+    let z0 = n * (j0 + n * k0);
+    let z1 = n * (j1 + n * k0);
+    let z2 = n * (j0 + n * k1);
+    let z3 = n * (j1 + n * k1);
+    let is_f16 = li.is_f16 != 0u;
+    var out = vec3<f32>(0.0);
+    for (var t = 0u; t < li.term_count; t++) {
+        let term = lb_terms[li.first_term + t];
+        let o = term.value_offset;
+        var field = vec3<f32>(0.0);
+        field = lb_corner(field, is_f16, wx0 * wy0 * wz0, o + 3u * (i0 + z0));
+        field = lb_corner(field, is_f16, fx * wy0 * wz0, o + 3u * (i1 + z0));
+        field = lb_corner(field, is_f16, wx0 * fy * wz0, o + 3u * (i0 + z1));
+        field = lb_corner(field, is_f16, fx * fy * wz0, o + 3u * (i1 + z1));
+        field = lb_corner(field, is_f16, wx0 * wy0 * fz, o + 3u * (i0 + z2));
+        field = lb_corner(field, is_f16, fx * wy0 * fz, o + 3u * (i1 + z2));
+        field = lb_corner(field, is_f16, wx0 * fy * fz, o + 3u * (i0 + z3));
+        field = lb_corner(field, is_f16, fx * fy * fz, o + 3u * (i1 + z3));
+        if t == 0u {
+            out = term.weight * field;
+        } else {
+            out += term.weight * field;
+        }
+    }
+    return out;
 }
 
 fn texel_linear(t: u32) -> vec3<f32> {
@@ -72,7 +198,18 @@ fn shade_primary(ray: Ray) -> Sample {
                 out.direct = albedo * side * sun_e * (cos / PI);
             }
         }
-        out.indirect = albedo * sky_l;
+        if params.indirect_lb != 0u {
+            let li = lb_instances[hit.instance];
+            let local = transform_point(inst.object_from_world, p);
+            let phi = lb_phi(li, (local - li.origin_m) / li.spacing_m);
+            var sides = vec3<f32>(1.0);
+            if g.is_leaf != 0u {
+                sides = vec3<f32>(1.0) + params.leaf_transmittance_over_reflectance;
+            }
+            out.indirect = albedo * sides * phi * (0.25 / PI);
+        } else {
+            out.indirect = albedo * sky_l;
+        }
         out.depth = hit.t;
         out.normal = n;
     } else if ground_t < INFINITY {

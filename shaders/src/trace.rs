@@ -2,7 +2,12 @@
 //! tile shading (`shade.wgsl`, appended to the traversal code, entry [`SHADE_ENTRY_POINT`]), with
 //! their parameter blocks. The scene arrays they read are `sylva_core::accel`'s Pod types,
 //! uploaded as they are (`BvhNode`, `TriangleGeom`, `TriangleShading`, `InstanceData`,
-//! `TextureInfo`), mirrored by WGSL structs of the same names.
+//! `TextureInfo`), mirrored by WGSL structs of the same names. The lattice-Boltzmann indirect
+//! term reads [`LbInstance`] records (one per instance: lattice frame and the range of its
+//! [`LbTerm`]s), the terms (a field's weight and where its values start) and the fields' values,
+//! packed as stored (f16 pairs or f32 words) and split over [`LB_DATA_BINDINGS`] buffers of
+//! 2^`TraceParams::lb_chunk_words_log2` words each, sized to the device's storage-binding limit
+//! (128 MiB on lavapipe).
 
 use bytemuck::{Pod, Zeroable};
 
@@ -71,10 +76,16 @@ pub struct TraceParams {
     pub seed_hi: u32,
     /// Number of instances (0: nothing to hit).
     pub instance_count: u32,
+    /// 1: the indirect term of tree hits is the lattice-Boltzmann lookup (`lighting.model =
+    /// "lb"`); 0: the ambient sky term.
+    pub indirect_lb: u32,
+    /// log2 of the words per LB data buffer: value word w is word `w & (2^k − 1)` of buffer
+    /// `w >> k` (k ≤ [`MAX_LB_CHUNK_WORDS_LOG2`]).
+    pub lb_chunk_words_log2: u32,
     /// Padding to 16 bytes.
-    pub _pad: u32,
+    pub _pad: [u32; 3],
 }
-const _: () = assert!(size_of::<TraceParams>() == 160);
+const _: () = assert!(size_of::<TraceParams>() == 176);
 
 /// Constant tables; mirrored by `struct ShadeConstants` in WGSL.
 #[repr(C)]
@@ -84,3 +95,56 @@ pub struct ShadeConstants {
     pub srgb_to_linear: [f32; 256],
 }
 const _: () = assert!(size_of::<ShadeConstants>() == 1024);
+
+/// Binding of the [`LbInstance`] array in the shading module (after the output at 9).
+pub const LB_INSTANCES_BINDING: u32 = 10;
+/// Binding of the [`LbTerm`] array.
+pub const LB_TERMS_BINDING: u32 = 11;
+/// First of the [`LB_DATA_BINDINGS`] bindings holding field values (`lb_data0`, `lb_data1`, …).
+pub const FIRST_LB_DATA_BINDING: u32 = 12;
+/// Buffers the field values are split over (see [`TraceParams::lb_chunk_words_log2`]). Four keep
+/// the shading module at 14 storage buffers, within lavapipe's 16 per shader stage.
+pub const LB_DATA_BINDINGS: u32 = 4;
+/// The largest chunk: 2^30 words (4 GiB), the most a u32 word index can address per buffer.
+pub const MAX_LB_CHUNK_WORDS_LOG2: u32 = 30;
+
+/// log2 of the words per LB data chunk for a device whose storage bindings hold at most
+/// `binding_limit_bytes` (the largest power of two that fits, at most
+/// [`MAX_LB_CHUNK_WORDS_LOG2`]).
+pub fn lb_chunk_words_log2(binding_limit_bytes: u64) -> u32 {
+    let words = (binding_limit_bytes / 4).max(1);
+    (63 - words.leading_zeros()).min(MAX_LB_CHUNK_WORDS_LOG2)
+}
+
+/// The LB lookup of one instance (index = `SceneAccel::instances` index); mirrored by
+/// `struct LbInstance` in WGSL. φ = Σ_t weight_t ⊙ trilinear(field_t, (p_object − origin)/λ),
+/// the terms in the order `sylva_core::lb::species::InstanceLight::sample` adds them (sky first).
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Pod, Zeroable)]
+pub struct LbInstance {
+    /// Lattice origin (node 0,0,0) in the species frame, metres.
+    pub origin_m: [f32; 3],
+    /// Lattice spacing λ, metres.
+    pub spacing_m: f32,
+    /// Nodes per axis N (≥ 2).
+    pub n: u32,
+    /// First of this instance's terms in the term array.
+    pub first_term: u32,
+    /// Number of terms (1 sky + the sun basis fields the instance's rotation uses).
+    pub term_count: u32,
+    /// 1: the fields' values are f16, two per word (low half first); 0: f32 words.
+    pub is_f16: u32,
+}
+const _: () = assert!(size_of::<LbInstance>() == 32);
+
+/// One weighted field of an instance's LB lookup; mirrored by `struct LbTerm` in WGSL.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Pod, Zeroable)]
+pub struct LbTerm {
+    /// RGB weight: the sky radiance for the sky field, E_sun ⊙ a_k for sun basis field k.
+    pub weight: [f32; 3],
+    /// Index of the field's first value (node 0, red) in the value stream: a half index for f16
+    /// fields (word = index / 2), a word index for f32 fields. Values are RGB per node, x fastest.
+    pub value_offset: u32,
+}
+const _: () = assert!(size_of::<LbTerm>() == 16);

@@ -27,7 +27,11 @@ struct TraceParams {
     seed_lo: u32,
     seed_hi: u32,
     instance_count: u32,
-    _pad0: u32,
+    indirect_lb: u32,
+    lb_chunk_words_log2: u32,
+    _pad1: u32,
+    _pad2: u32,
+    _pad3: u32,
 }
 
 // Mirrors sylva_core::accel::BvhNode (32 bytes).

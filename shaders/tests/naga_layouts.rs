@@ -294,6 +294,31 @@ fn trace_and_shade_shaders_validate_and_mirror_the_accel_pod_types() {
             ("seed_lo", offset_of!(P, seed_lo)),
             ("seed_hi", offset_of!(P, seed_hi)),
             ("instance_count", offset_of!(P, instance_count)),
+            ("indirect_lb", offset_of!(P, indirect_lb)),
+            ("lb_chunk_words_log2", offset_of!(P, lb_chunk_words_log2)),
+        ],
+    );
+    use sylva_shaders::trace::{LbInstance as I, LbTerm as T};
+    assert_layout(
+        &module,
+        "LbInstance",
+        size_of::<I>(),
+        &[
+            ("origin_m", offset_of!(I, origin_m)),
+            ("spacing_m", offset_of!(I, spacing_m)),
+            ("n", offset_of!(I, n)),
+            ("first_term", offset_of!(I, first_term)),
+            ("term_count", offset_of!(I, term_count)),
+            ("is_f16", offset_of!(I, is_f16)),
+        ],
+    );
+    assert_layout(
+        &module,
+        "LbTerm",
+        size_of::<T>(),
+        &[
+            ("weight", offset_of!(T, weight)),
+            ("value_offset", offset_of!(T, value_offset)),
         ],
     );
     assert_layout(
@@ -302,4 +327,49 @@ fn trace_and_shade_shaders_validate_and_mirror_the_accel_pod_types() {
         size_of::<C>(),
         &[("srgb_to_linear", offset_of!(C, srgb_to_linear))],
     );
+}
+
+#[test]
+fn shade_shader_declares_the_lb_bindings_and_chunk_size_of_the_rust_side() {
+    let source = trace::SHADE_SOURCE;
+    let module = parse_and_validate("trace.wgsl + shade.wgsl", source);
+    let binding_of = |name: &str| {
+        module
+            .global_variables
+            .iter()
+            .find(|(_, v)| v.name.as_deref() == Some(name))
+            .and_then(|(_, v)| v.binding.as_ref())
+            .map(|b| (b.group, b.binding))
+            .unwrap_or_else(|| panic!("global {name} not bound"))
+    };
+    assert_eq!(binding_of("lb_instances"), (0, trace::LB_INSTANCES_BINDING));
+    assert_eq!(binding_of("lb_terms"), (0, trace::LB_TERMS_BINDING));
+    for k in 0..trace::LB_DATA_BINDINGS {
+        assert_eq!(
+            binding_of(&format!("lb_data{k}")),
+            (0, trace::FIRST_LB_DATA_BINDING + k)
+        );
+    }
+    // The switch in lb_word names every data binding, and no more.
+    for k in 0..trace::LB_DATA_BINDINGS {
+        assert!(
+            source.contains(&format!("return lb_data{k}[i];")),
+            "lb_data{k}"
+        );
+    }
+    assert!(!source.contains(&format!("lb_data{}", trace::LB_DATA_BINDINGS)));
+}
+
+#[test]
+fn lb_chunk_size_is_the_largest_power_of_two_within_the_binding_limit() {
+    // lavapipe and WebGPU's default: 128 MiB = 2^25 words.
+    assert_eq!(trace::lb_chunk_words_log2(128 << 20), 25);
+    assert_eq!(trace::lb_chunk_words_log2((128 << 20) - 4), 24);
+    // NVIDIA's Vulkan limit (4 GiB − 1 bytes) gives 2^29 words; nothing exceeds 2^30.
+    assert_eq!(trace::lb_chunk_words_log2(u64::from(u32::MAX)), 29);
+    assert_eq!(
+        trace::lb_chunk_words_log2(u64::MAX),
+        trace::MAX_LB_CHUNK_WORDS_LOG2
+    );
+    assert_eq!(trace::lb_chunk_words_log2(0), 0);
 }

@@ -7,10 +7,16 @@
 //!   the per-species LB lighting (`LbSpeciesLight::solve`, with the scene's ground bounce; the
 //!   subtraction of the uncollided sun, a CPU post-process, is not included);
 //! - `trace`: primary rays of the beech demo at its 896×448 (1 ray per pixel), Mrays/s of the
-//!   wgpu traversal kernel and of `sylva_core::trace::closest_hit` (rayon, all cores).
+//!   wgpu traversal kernel and of `sylva_core::trace::closest_hit` (rayon, all cores);
+//! - `shade`: whole shaded tiles of the beech demo (primary and shadow rays, 1 sample per pixel,
+//!   64×64 tiles in one batch), LB-lit (species lighting solved on the CPU on an N³ lattice
+//!   first, not timed) and ambient-lit, Mrays/s (rays cast per second) of the wgpu shading
+//!   kernel and of `sylva_core::render::render_tile` (rayon, all cores); `--shade-div D` divides
+//!   the image size (lavapipe needs minutes at full size).
 //!
-//! Usage: `gpu_bench [all|lb|species|trace] [--lb-size N] [--lb-steps S] [--species-lattice N]
-//! [--no-cpu]` (defaults: 128, 20, 128).
+//! Usage: `gpu_bench [all|lb|species|trace|shade] [--lb-size N] [--lb-steps S]
+//! [--species-lattice N] [--shade-lattice N] [--shade-div D] [--no-cpu]` (defaults: 128, 20,
+//! 128, 32, 1).
 //! Set `WGPU_BACKEND` and `SYLVA_BENCH_ADAPTER=<index>` to choose the adapter.
 
 use std::time::Instant;
@@ -299,6 +305,76 @@ fn trace_bench(ctx: &GpuContext, cpu: bool, rows: &mut Vec<Row>) -> anyhow::Resu
     Ok(())
 }
 
+fn shade_bench(
+    ctx: &GpuContext,
+    lattice_size: u32,
+    div: u32,
+    cpu: bool,
+    rows: &mut Vec<Row>,
+) -> anyhow::Result<()> {
+    let tracer = GpuTracer::new(ctx)?;
+    for lb in [true, false] {
+        let mut scene = sylva_core::demo::beech();
+        scene.render.samples_per_pixel = 1;
+        scene.camera.width = (scene.camera.width / div.max(1)).max(8);
+        scene.camera.height = (scene.camera.height / div.max(1)).max(8);
+        scene.lighting.lattice_size = lattice_size;
+        scene.lighting.model = if lb {
+            sylva_core::lb::settings::LightingModel::Lb
+        } else {
+            sylva_core::lb::settings::LightingModel::Ambient
+        };
+        let start = Instant::now();
+        let ps = PreparedScene::prepare(&scene).map_err(anyhow::Error::msg)?;
+        let prep_s = start.elapsed().as_secs_f64();
+        let (w, h) = (ps.camera.width, ps.camera.height);
+        let gpu_scene = GpuScene::upload(ctx, &ps)?;
+        let tiles = sylva_core::tile::split_frame(w, h, 64);
+        // Compiles the pipeline and touches the scene once.
+        tracer.render_tiles(ctx, &gpu_scene, &tiles[..1])?;
+        let start = Instant::now();
+        let images = tracer.render_tiles(ctx, &gpu_scene, &tiles)?;
+        let gpu_s = start.elapsed().as_secs_f64();
+        let gpu_rays: u64 = images.iter().map(|i| i.rays_cast).sum();
+        let metric = if lb {
+            format!(
+                "shaded tiles, LB-lit ({lattice_size}³ lattices, solved on the CPU in {prep_s:.1} s), beech demo {w}x{h}, 1 spp, {} MiB on the device",
+                gpu_scene.size_bytes >> 20
+            )
+        } else {
+            format!(
+                "shaded tiles, ambient-lit, beech demo {w}x{h}, 1 spp, {} MiB on the device",
+                gpu_scene.size_bytes >> 20
+            )
+        };
+        rows.push(Row {
+            metric: metric.clone(),
+            device: ctx.adapter.name.clone(),
+            value: format!(
+                "{:.3} Mrays/s ({gpu_s:.2} s incl. read-back, {gpu_rays} rays)",
+                gpu_rays as f64 / gpu_s / 1e6
+            ),
+        });
+        if cpu {
+            let start = Instant::now();
+            let cpu_rays: u64 = tiles
+                .par_iter()
+                .map(|&t| sylva_core::render::render_tile(&ps, t).rays_cast)
+                .sum();
+            let cpu_s = start.elapsed().as_secs_f64();
+            rows.push(Row {
+                metric,
+                device: format!("CPU, {} threads", rayon::current_num_threads()),
+                value: format!(
+                    "{:.3} Mrays/s ({cpu_s:.2} s, {cpu_rays} rays)",
+                    cpu_rays as f64 / cpu_s / 1e6
+                ),
+            });
+        }
+    }
+    Ok(())
+}
+
 fn main() -> anyhow::Result<()> {
     let args: Vec<String> = std::env::args().skip(1).collect();
     let what = args
@@ -323,6 +399,15 @@ fn main() -> anyhow::Result<()> {
     }
     if matches!(what, "all" | "trace") {
         trace_bench(&ctx, cpu, &mut rows)?;
+    }
+    if matches!(what, "all" | "shade") {
+        shade_bench(
+            &ctx,
+            arg_value(&args, "--shade-lattice", 32),
+            arg_value(&args, "--shade-div", 1),
+            cpu,
+            &mut rows,
+        )?;
     }
     let widths = [
         rows.iter()

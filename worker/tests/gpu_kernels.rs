@@ -597,3 +597,100 @@ fn lb_kernel_refuses_volume_sources() {
         .expect_err("volume sources are not supported on the GPU");
     assert!(err.to_string().contains("volume sources"), "{err}");
 }
+
+/// The species solve (`LbSpeciesLight::solve_with_solver`) with every channel on the device
+/// matches the CPU reference's `LbSpeciesLight::solve`: the same key, frame and basis, and every
+/// field (sky and each sun basis direction, per channel) within a relative L2 of 1e-4. Settings:
+/// a procedural maple on a 16³ lattice, f32 storage (so that f16 rounding of nearly equal values
+/// does not hide solver differences), and a relative-change tolerance of 1e-7 so that the GPU's
+/// relative-change-only stopping test and the CPU's (relative change and energy balance) stop
+/// at practically the same steady state. Set on lavapipe; measured values are printed.
+#[test]
+fn gpu_species_solve_matches_the_cpu_species_solve() {
+    use sylva_core::lb::field::Precision;
+    use sylva_core::lb::settings::LightingSettings;
+    use sylva_core::lb::species::{LbSpeciesLight, SceneLights};
+    use sylva_worker::backend::wgpu::WgpuBackend;
+    use sylva_worker::backend::Backend;
+
+    let test = "gpu_species_solve_matches_the_cpu_species_solve";
+    let Some(ctx) = gpu_or_skip(test) else {
+        return;
+    };
+    let scene = sylva_core::scene::Scene::from_toml_str(
+        r#"
+[[species]]
+name = "maple"
+procedural = { preset = "red_maple", seed = 5 }
+
+[[instances]]
+species = "maple"
+position = [0.0, 0.0, 0.0]
+"#,
+    )
+    .expect("scene parses");
+    let mesh = sylva_core::species::load(&scene.species[0])
+        .expect("species")
+        .mesh;
+    let settings = LightingSettings {
+        lattice_size: 16,
+        precision: Precision::F32,
+        tolerance: 1e-7,
+        max_steps: 20_000,
+        ..LightingSettings::default()
+    };
+    let lights = SceneLights::from_scene(&scene);
+    let t0 = std::time::Instant::now();
+    let (cpu, stats) =
+        LbSpeciesLight::solve(&mesh, &settings, &lights, &mut |_| {}).expect("CPU solve");
+    let cpu_s = t0.elapsed().as_secs_f64();
+    assert!(
+        stats.solves.iter().all(|s| s.report.converged),
+        "CPU solve converged"
+    );
+    let backend = WgpuBackend::open(Some(ctx.adapter.index)).expect("wgpu backend");
+    let t0 = std::time::Instant::now();
+    let mut calls = 0;
+    let gpu = backend
+        .solve_lb(&mesh, &settings, &lights, &mut |_| calls += 1)
+        .expect("GPU solve");
+    let gpu_s = t0.elapsed().as_secs_f64();
+    assert_eq!(
+        calls,
+        stats.solves.len() + 1,
+        "progress after every channel solve"
+    );
+    assert_eq!(gpu.key(), cpu.key());
+    assert_eq!(gpu.frame(), cpu.frame());
+    let ((cpu_sky, cpu_basis), (gpu_sky, gpu_basis)) = (cpu.fields(), gpu.fields());
+    assert_eq!(cpu_basis.len(), gpu_basis.len());
+    assert!(!cpu_basis.is_empty());
+    let mut worst = 0.0f64;
+    let fields = std::iter::once(("sky".to_string(), cpu_sky, gpu_sky)).chain(
+        cpu_basis.iter().zip(gpu_basis).map(|(c, g)| {
+            assert_eq!(c.direction, g.direction);
+            (format!("sun e{}", c.direction), &c.field, &g.field)
+        }),
+    );
+    for (label, c, g) in fields {
+        for channel in 0..3 {
+            let cpu_values: Vec<f64> = c.channel(channel).iter().map(|&v| f64::from(v)).collect();
+            let err = relative_l2(&g.channel(channel), &cpu_values);
+            worst = worst.max(err);
+            assert!(
+                cpu_values.iter().any(|&v| v > 0.0),
+                "{label} channel {channel}: the CPU field is empty"
+            );
+            assert!(
+                err <= 1e-4,
+                "{label} channel {channel}: relative L2 {err:.3e}"
+            );
+        }
+    }
+    eprintln!(
+        "{test}: {} fields × 3 channels, worst relative L2 {worst:.3e}; CPU {cpu_s:.2} s, GPU \
+         {gpu_s:.2} s, on {}",
+        1 + cpu_basis.len(),
+        ctx.adapter.name
+    );
+}

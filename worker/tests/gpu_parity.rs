@@ -1,13 +1,16 @@
 //! Ray-tracing parity between the wgpu kernels and the CPU reference (`sylva_core::trace`,
 //! `sylva_core::render`) on a procedural forest patch with alpha-tested leaves. Tolerances from
 //! the GPU backend's contract: ≥ 99.9% identical primary hits, mean absolute difference ≤ 1/255
-//! in the tone-mapped image. Set on lavapipe (Mesa llvmpipe); measured values are printed.
+//! in the tone-mapped image. Set on lavapipe (Mesa llvmpipe); measured values are printed. The
+//! same tolerances hold with lattice-Boltzmann lighting (the `lb` indirect term, looked up on the
+//! device from the uploaded species fields).
 
 mod common;
 
 use std::sync::Arc;
 
 use common::gpu_or_skip;
+use sylva_core::lb::species::{LbSpeciesLight, SceneLights};
 use sylva_core::render::{render_tile, PreparedScene};
 use sylva_core::scene::{Scene, ToneMapper};
 use sylva_core::species;
@@ -53,7 +56,11 @@ samples_per_pixel = 2
 "#;
 
 fn prepared_patch() -> PreparedScene {
-    let scene = Scene::from_toml_str(PATCH).expect("test scene parses");
+    prepared(PATCH)
+}
+
+fn prepared(text: &str) -> PreparedScene {
+    let scene = Scene::from_toml_str(text).expect("test scene parses");
     let models = scene
         .species
         .iter()
@@ -62,13 +69,33 @@ fn prepared_patch() -> PreparedScene {
     PreparedScene::from_models(&scene, models).expect("prepares")
 }
 
-#[test]
-fn gpu_primary_hits_match_the_cpu_tracer() {
-    let Some(ctx) = gpu_or_skip("gpu_primary_hits_match_the_cpu_tracer") else {
-        return;
-    };
-    let ps = prepared_patch();
-    let gpu_scene = GpuScene::upload(ctx, &ps).expect("upload");
+/// The patch lit by lattice-Boltzmann on a 20³ lattice (a quick CPU solve), solved on the CPU.
+fn prepared_patch_lb() -> PreparedScene {
+    let mut ps = prepared(&format!(
+        "{PATCH}\n[lighting]\nmodel = \"lb\"\nlattice_size = 20\n"
+    ));
+    assert!(ps.wants_lb());
+    let lights = SceneLights::from_scene(&ps.scene);
+    let solved = ps
+        .species
+        .iter()
+        .map(|m| {
+            LbSpeciesLight::solve(&m.mesh, &ps.scene.lighting, &lights, &mut |_| {})
+                .expect("LB solve")
+                .0
+        })
+        .collect();
+    ps.attach_lb(solved).expect("attach LB");
+    ps
+}
+
+/// Identical primary hits of the GPU and CPU tracers over the whole frame: (same, total, hits
+/// on trees).
+fn primary_hit_agreement(
+    ctx: &sylva_worker::gpu::GpuContext,
+    ps: &PreparedScene,
+) -> (usize, usize, usize) {
+    let gpu_scene = GpuScene::upload(ctx, ps).expect("upload");
     let tracer = GpuTracer::new(ctx).expect("pipelines");
     let (w, h) = (ps.camera.width, ps.camera.height);
     let spp = ps.scene.render.samples_per_pixel;
@@ -108,7 +135,35 @@ fn gpu_primary_hits_match_the_cpu_tracer() {
             }
         }
     }
-    let total = (w * h * spp) as usize;
+    (same, (w * h * spp) as usize, tree_hits)
+}
+
+/// Mean absolute difference of two linear RGB images after ACES tone mapping, in 1/255 steps.
+fn tone_mapped_mean_abs(a: &[[f32; 3]], b: &[[f32; 3]]) -> f64 {
+    assert_eq!(a.len(), b.len());
+    let sum: u64 = a
+        .iter()
+        .zip(b)
+        .map(|(x, y)| {
+            let (x, y) = (
+                to_display_srgb8(*x, 0.0, ToneMapper::Aces),
+                to_display_srgb8(*y, 0.0, ToneMapper::Aces),
+            );
+            (0..3)
+                .map(|k| (x[k] as i32 - y[k] as i32).unsigned_abs() as u64)
+                .sum::<u64>()
+        })
+        .sum();
+    sum as f64 / (3 * a.len()) as f64
+}
+
+#[test]
+fn gpu_primary_hits_match_the_cpu_tracer() {
+    let Some(ctx) = gpu_or_skip("gpu_primary_hits_match_the_cpu_tracer") else {
+        return;
+    };
+    let ps = prepared_patch();
+    let (same, total, tree_hits) = primary_hit_agreement(ctx, &ps);
     let fraction = same as f64 / total as f64;
     eprintln!(
         "primary hits: {same}/{total} identical ({:.4}%), {tree_hits} on trees, on {}",
@@ -249,4 +304,102 @@ fn open_backends_picks_the_requested_adapter_and_rejects_a_missing_one() {
         .err()
         .expect("no such adapter");
     assert!(err.to_string().contains("requested"), "{err}");
+}
+
+#[test]
+fn gpu_lb_lit_tiles_match_the_cpu_renderer_and_the_lb_term_is_not_ambient() {
+    let test = "gpu_lb_lit_tiles_match_the_cpu_renderer_and_the_lb_term_is_not_ambient";
+    let Some(ctx) = gpu_or_skip(test) else {
+        return;
+    };
+    let ps = prepared_patch_lb();
+    let (same, total, tree_hits) = primary_hit_agreement(ctx, &ps);
+    let hit_fraction = same as f64 / total as f64;
+    assert!(tree_hits * 4 > total, "the camera should see mostly trees");
+    assert!(
+        hit_fraction >= 0.999,
+        "only {:.4}% identical primary hits",
+        100.0 * hit_fraction
+    );
+
+    let gpu_scene = GpuScene::upload(ctx, &ps).expect("upload with LB lighting");
+    let tracer = GpuTracer::new(ctx).expect("pipelines");
+    let tiles = split_frame(ps.camera.width, ps.camera.height, 32);
+    let gpu_tiles = tracer
+        .render_tiles(ctx, &gpu_scene, &tiles)
+        .expect("render");
+    // The same scene with the ambient term, to show that the LB term is what the GPU rendered.
+    let ambient = prepared_patch();
+    let (mut gpu_combined, mut cpu_combined) = (Vec::new(), Vec::new());
+    let (mut lb_diff, mut lb_sum, mut lb_vs_ambient) = (0.0f64, 0.0f64, 0.0f64);
+    for (tile, gpu) in tiles.iter().zip(&gpu_tiles) {
+        let cpu = render_tile(&ps, *tile);
+        let amb = render_tile(&ambient, *tile);
+        assert_eq!(gpu.tile, cpu.tile);
+        gpu_combined.extend_from_slice(&gpu.combined);
+        cpu_combined.extend_from_slice(&cpu.combined);
+        for i in 0..tile.pixel_count() {
+            for c in 0..3 {
+                let (g, k, a) = (
+                    f64::from(gpu.indirect[i][c]),
+                    f64::from(cpu.indirect[i][c]),
+                    f64::from(amb.indirect[i][c]),
+                );
+                lb_diff += (g - k).abs();
+                lb_sum += k.abs();
+                lb_vs_ambient += (k - a).abs();
+            }
+        }
+    }
+    let mean = tone_mapped_mean_abs(&cpu_combined, &gpu_combined);
+    let lb_rel = lb_diff / lb_sum;
+    let ambient_rel = lb_vs_ambient / lb_sum;
+    eprintln!(
+        "{test}: hits {same}/{total} identical ({:.4}%); tone-mapped mean |Δ| = {mean:.4}/255; \
+         LB layer relative L1 GPU vs CPU {lb_rel:.2e}, LB vs ambient {ambient_rel:.3}; on {}",
+        100.0 * hit_fraction,
+        ctx.adapter.name
+    );
+    assert!(mean <= 1.0, "mean absolute difference {mean}/255");
+    assert!(lb_sum > 0.0, "the LB layer is black");
+    // The LB term differs from the ambient one by far more than the GPU differs from the CPU
+    // (lavapipe: 9% vs 2e-9; the bound 1e-5 leaves room for fused multiply-adds elsewhere).
+    assert!(
+        ambient_rel > 0.05,
+        "LB light is indistinguishable from ambient ({ambient_rel})"
+    );
+    assert!(
+        lb_rel < 0.1 * ambient_rel && lb_rel <= 1e-5,
+        "the GPU's LB layer differs from the CPU's by {lb_rel} (relative L1)"
+    );
+}
+
+#[test]
+fn wgpu_backend_renders_lb_lit_tiles_like_the_cpu_backend() {
+    let test = "wgpu_backend_renders_lb_lit_tiles_like_the_cpu_backend";
+    let Some(ctx) = gpu_or_skip(test) else {
+        return;
+    };
+    let gpu = WgpuBackend::open(Some(ctx.adapter.index)).expect("wgpu backend");
+    let cpu = CpuBackend::new(Some(2)).expect("cpu backend");
+    let scene = WorkerScene {
+        digest_hex: "cd".repeat(32),
+        prepared: Arc::new(prepared_patch_lb()),
+    };
+    let tiles = split_frame(
+        scene.prepared.camera.width,
+        scene.prepared.camera.height,
+        48,
+    );
+    let from_gpu = gpu
+        .render_tiles(&scene, &tiles)
+        .expect("gpu renders LB tiles");
+    let from_cpu = cpu.render_tiles(&scene, &tiles).expect("cpu tiles");
+    for (g, c) in from_gpu.iter().zip(&from_cpu) {
+        assert_eq!(g.tile, c.tile);
+        let mean = tone_mapped_mean_abs(&c.combined, &g.combined);
+        assert!(mean <= 1.0, "tile {:?}: mean |Δ| {mean}/255", g.tile);
+        let lb: f32 = g.indirect.iter().map(|p| p[0] + p[1] + p[2]).sum();
+        assert!(lb > 0.0, "tile {:?}: black LB layer", g.tile);
+    }
 }

@@ -77,8 +77,8 @@ impl LbField {
         }
     }
 
-    /// Raw storage bytes (little endian), 3 values per node.
-    pub(crate) fn raw_bytes(&self) -> Vec<u8> {
+    /// Raw storage bytes (little endian), 3 values per node (what the blob and the GPU store).
+    pub fn raw_bytes(&self) -> Vec<u8> {
         match &self.data {
             Data::F16(v) => v.iter().flat_map(|b| b.to_le_bytes()).collect(),
             Data::F32(v) => v.iter().flat_map(|b| b.to_le_bytes()).collect(),

@@ -21,6 +21,10 @@
 //!
 //! Each solve runs on the [`ActiveBox`], the sites holding density plus one empty layer: the
 //! rest of the cube only streams light and has no surfaces to light.
+//!
+//! The per-channel solves are pluggable ([`ChannelSolver`]): [`LbSpeciesLight::solve`] uses the
+//! CPU reference ([`CpuChannelSolver`], `Solver::<f32>`); [`LbSpeciesLight::solve_with_solver`]
+//! takes any other, e.g. the worker's GPU solver.
 
 use std::time::Instant;
 
@@ -31,7 +35,9 @@ use super::boundary::{self, SkyMode};
 use super::field::{LbField, Precision};
 use super::lattice::{self, Q};
 use super::settings::LightingSettings;
-use super::solver::{Dims, Medium, SolveReport, Solver, SolverConfig, SolverError, Sources};
+use super::solver::{
+    ChannelOptics, Dims, Medium, SolveReport, Solver, SolverConfig, SolverError, Sources,
+};
 use super::sun::{self, SunForm};
 use super::voxel::{self, LatticeFrame, VoxelError};
 use crate::mesh::Mesh;
@@ -132,6 +138,14 @@ pub enum LbError {
     /// The solver rejected its inputs.
     #[error(transparent)]
     Solver(#[from] SolverError),
+    /// A [`ChannelSolver`] other than the CPU reference failed.
+    #[error("{solver} channel solve: {message}")]
+    Channel {
+        /// Which solver, e.g. the GPU adapter's name.
+        solver: String,
+        /// What failed.
+        message: String,
+    },
     /// Invalid lighting settings.
     #[error("lighting.{field}: {message}")]
     Settings {
@@ -140,6 +154,55 @@ pub enum LbError {
         /// What is wrong.
         message: String,
     },
+}
+
+/// Solves one colour channel of one source to steady state: what a species solve runs
+/// 3 × (1 + basis) times. Implementations must step the same model as [`Solver`] (LB-SPEC §2,
+/// §4) and return φ = Σ_{m≥1} |e_m| f_m per site ([`Dims::index`] order).
+pub trait ChannelSolver {
+    /// φ and the solve's report for `medium` lit by `sources`. With `subtract_uncollided` the
+    /// uncollided fluence of the boundary inflow ([`Solver::uncollided_fluence`]) is subtracted
+    /// and the result clamped at 0 (the sun basis: the renderer adds the direct beam itself).
+    fn solve_channel(
+        &self,
+        medium: &Medium,
+        optics: &ChannelOptics,
+        sources: &Sources,
+        config: &SolverConfig,
+        subtract_uncollided: bool,
+    ) -> Result<(Vec<f64>, SolveReport), LbError>;
+}
+
+/// The CPU reference: [`Solver::<f32>`], run to steady state (relative change and energy
+/// balance, LB-SPEC §4.6).
+#[derive(Clone, Copy, Debug, Default)]
+pub struct CpuChannelSolver;
+
+impl ChannelSolver for CpuChannelSolver {
+    fn solve_channel(
+        &self,
+        medium: &Medium,
+        optics: &ChannelOptics,
+        sources: &Sources,
+        config: &SolverConfig,
+        subtract_uncollided: bool,
+    ) -> Result<(Vec<f64>, SolveReport), LbError> {
+        let mut solver = Solver::<f32>::new(medium, optics, sources, config)?;
+        let report = solver.run();
+        let mut phi = solver.phi().to_vec();
+        if subtract_uncollided {
+            subtract_clamped(&mut phi, &solver.uncollided_fluence());
+        }
+        Ok((phi, report))
+    }
+}
+
+/// `phi ← max(phi − uncollided, 0)` per site.
+pub fn subtract_clamped(phi: &mut [f64], uncollided: &[f64]) {
+    debug_assert_eq!(phi.len(), uncollided.len());
+    for (p, u) in phi.iter_mut().zip(uncollided) {
+        *p = (*p - u).max(0.0);
+    }
 }
 
 /// One channel solve of a species.
@@ -204,6 +267,17 @@ pub struct InstanceLight<'a> {
 }
 
 impl InstanceLight<'_> {
+    /// The weight of the sky field in [`Self::sample`]: the sky radiance per channel.
+    pub fn sky_weight(&self) -> [f32; 3] {
+        self.light.lights.sky_radiance
+    }
+
+    /// The sun basis terms of [`Self::sample`], in the order it adds them: (index into
+    /// [`LbSpeciesLight::fields`]'s basis fields, RGB weight E_sun ⊙ a_k). For GPU shading.
+    pub fn weights(&self) -> &[(usize, [f32; 3])] {
+        &self.weights
+    }
+
     /// φ per channel at a species-frame position, metres (trilinear, clamped to the lattice).
     pub fn sample(&self, local_pos_m: Vec3) -> [f32; 3] {
         let u = self.light.frame.lattice_coords(local_pos_m);
@@ -228,7 +302,19 @@ impl LbSpeciesLight {
         lights: &SceneLights,
         progress: &mut dyn FnMut(Progress),
     ) -> Result<(Self, SpeciesSolveStats), LbError> {
-        Self::solve_with(mesh, settings, lights, progress, true)
+        Self::solve_with(mesh, settings, lights, progress, true, &CpuChannelSolver)
+    }
+
+    /// [`Self::solve`] with every channel solve done by `solver` (e.g. on a GPU). The
+    /// voxelisation, active box, basis, key and field assembly are the same.
+    pub fn solve_with_solver(
+        mesh: &Mesh,
+        settings: &LightingSettings,
+        lights: &SceneLights,
+        progress: &mut dyn FnMut(Progress),
+        solver: &dyn ChannelSolver,
+    ) -> Result<(Self, SpeciesSolveStats), LbError> {
+        Self::solve_with(mesh, settings, lights, progress, true, solver)
     }
 
     /// Like [`Self::solve`] but without the sun basis (one RGB lattice): for benchmarks and for
@@ -238,7 +324,14 @@ impl LbSpeciesLight {
         settings: &LightingSettings,
         lights: &SceneLights,
     ) -> Result<(Self, SpeciesSolveStats), LbError> {
-        Self::solve_with(mesh, settings, lights, &mut |_| {}, false)
+        Self::solve_with(
+            mesh,
+            settings,
+            lights,
+            &mut |_| {},
+            false,
+            &CpuChannelSolver,
+        )
     }
 
     fn solve_with(
@@ -247,6 +340,7 @@ impl LbSpeciesLight {
         lights: &SceneLights,
         progress: &mut dyn FnMut(Progress),
         with_sun: bool,
+        channel_solver: &dyn ChannelSolver,
     ) -> Result<(Self, SpeciesSolveStats), LbError> {
         settings.validate().map_err(|e| LbError::Settings {
             field: e.field,
@@ -305,14 +399,13 @@ impl LbSpeciesLight {
                     ground_albedo: f64::from(lights.ground_albedo[c]),
                     volume: Vec::new(),
                 };
-                let mut solver = Solver::<f32>::new(&sub_medium, &optics[c], &sources, &config)?;
-                let report = solver.run();
-                let mut phi = solver.phi().to_vec();
-                if subtract_uncollided {
-                    for (p, u) in phi.iter_mut().zip(solver.uncollided_fluence()) {
-                        *p = (*p - u).max(0.0);
-                    }
-                }
+                let (phi, report) = channel_solver.solve_channel(
+                    &sub_medium,
+                    &optics[c],
+                    &sources,
+                    &config,
+                    subtract_uncollided,
+                )?;
                 let phi = active.embed(&phi, vox.medium.dims, outside);
                 debug_assert_eq!(phi.len(), n);
                 *ch = phi;
@@ -788,6 +881,62 @@ mod tests {
                 );
             }
         }
+    }
+
+    /// Forwards to the CPU reference and records the `subtract_uncollided` flag of each call.
+    struct Recording(std::cell::RefCell<Vec<bool>>);
+
+    impl ChannelSolver for Recording {
+        fn solve_channel(
+            &self,
+            medium: &Medium,
+            optics: &ChannelOptics,
+            sources: &Sources,
+            config: &SolverConfig,
+            subtract_uncollided: bool,
+        ) -> Result<(Vec<f64>, SolveReport), LbError> {
+            self.0.borrow_mut().push(subtract_uncollided);
+            CpuChannelSolver.solve_channel(medium, optics, sources, config, subtract_uncollided)
+        }
+    }
+
+    struct Failing;
+
+    impl ChannelSolver for Failing {
+        fn solve_channel(
+            &self,
+            _: &Medium,
+            _: &ChannelOptics,
+            _: &Sources,
+            _: &SolverConfig,
+            _: bool,
+        ) -> Result<(Vec<f64>, SolveReport), LbError> {
+            Err(LbError::Channel {
+                solver: "test device".into(),
+                message: "lost".into(),
+            })
+        }
+    }
+
+    #[test]
+    fn solve_with_solver_runs_every_channel_through_the_given_solver() {
+        let (mesh, s, l) = (toy_tree(), settings(), lights(135.0));
+        let recording = Recording(Default::default());
+        let (light, stats) =
+            LbSpeciesLight::solve_with_solver(&mesh, &s, &l, &mut |_| {}, &recording)
+                .expect("solves");
+        let calls = recording.0.into_inner();
+        let basis = light.fields().1.len();
+        assert!(basis > 0);
+        assert_eq!(calls.len(), 3 * (1 + basis));
+        assert_eq!(stats.solves.len(), calls.len());
+        // The sky keeps its uncollided light; every sun basis solve subtracts it.
+        assert_eq!(calls[..3], [false; 3]);
+        assert!(calls[3..].iter().all(|&subtract| subtract));
+        assert_eq!(light, solved(135.0));
+        let err = LbSpeciesLight::solve_with_solver(&mesh, &s, &l, &mut |_| {}, &Failing)
+            .expect_err("a failing channel solver fails the species solve");
+        assert_eq!(err.to_string(), "test device channel solve: lost");
     }
 
     #[test]

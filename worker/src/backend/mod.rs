@@ -6,14 +6,17 @@
 //! already prepared once per scene digest ([`WorkerScene`]) and render whole tiles, so a backend may
 //! cache device-side uploads keyed by [`WorkerScene::digest_hex`].
 //!
-//! Lattice-Boltzmann solves get their own entry point here when `sylva_core::lb` provides the
-//! solver's input and result types; until then the worker only schedules tile tasks.
+//! A backend also solves one species' lattice-Boltzmann lighting ([`Backend::solve_lb`]): the CPU
+//! backend with the reference solver, the wgpu backend with the LB kernels on its device.
 
 pub mod cpu;
 pub mod wgpu;
 
 use std::sync::Arc;
 
+use sylva_core::lb::settings::LightingSettings;
+use sylva_core::lb::species::{LbSpeciesLight, Progress, SceneLights};
+use sylva_core::mesh::Mesh;
 use sylva_core::render::PreparedScene;
 use sylva_core::tile::{Tile, TileImage};
 
@@ -115,4 +118,22 @@ pub trait Backend: Send + Sync + 'static {
         scene: &WorkerScene,
         tiles: &[Tile],
     ) -> Result<Vec<TileImage>, BackendError>;
+
+    /// Solves one species' lattice-Boltzmann lighting (voxelise `mesh`, then 3 channels × (sky +
+    /// sun basis)) for `settings` and `lights`, calling `progress` after each channel solve.
+    /// The default refuses ([`BackendError::Unsupported`]), for backends that only render.
+    fn solve_lb(
+        &self,
+        mesh: &Mesh,
+        settings: &LightingSettings,
+        lights: &SceneLights,
+        progress: &mut dyn FnMut(Progress),
+    ) -> Result<LbSpeciesLight, BackendError> {
+        let _ = (mesh, settings, lights, progress);
+        Err(BackendError::Unsupported(format!(
+            "{} backend {:?} does not solve lattice-Boltzmann lighting",
+            self.describe().backend.as_str(),
+            self.describe().adapter_name
+        )))
+    }
 }

@@ -5,14 +5,21 @@
 //!
 //! A scene is uploaded once per scene digest and kept while tiles of that digest arrive (the
 //! last [`SCENE_CACHE_ENTRIES`] digests stay resident); each `render_tiles` call renders its tiles
-//! in one submission, so the coordinator's batch keeps the device busy.
+//! in one submission, so the coordinator's batch keeps the device busy. Scenes with
+//! lattice-Boltzmann lighting shade with the LB term on the device. Species LB solves
+//! ([`Backend::solve_lb`]) run the LB kernels through `crate::gpu::lb::GpuChannelSolver`, with
+//! the passes compiled on first use for the largest lattice seen so far.
 
 use std::collections::VecDeque;
 use std::sync::{Arc, Mutex};
 
+use sylva_core::lb::settings::LightingSettings;
+use sylva_core::lb::species::{LbSpeciesLight, Progress, SceneLights};
+use sylva_core::mesh::Mesh;
 use sylva_core::tile::{Tile, TileImage};
 
 use super::{AdapterInfo, AdapterType, Backend, BackendError, BackendKind, WorkerScene};
+use crate::gpu::lb::{GpuChannelSolver, GpuLbSolver};
 use crate::gpu::trace::{GpuScene, GpuTracer};
 use crate::gpu::{enumerate_adapters, GpuContext, GpuError};
 
@@ -25,6 +32,9 @@ pub struct WgpuBackend {
     tracer: GpuTracer,
     /// (digest, scene), most recent last.
     scenes: Mutex<VecDeque<(String, Arc<GpuScene>)>>,
+    /// The LB passes and the site count they were prepared for; built on the first solve and
+    /// rebuilt for a larger lattice.
+    lb: Mutex<Option<(u64, Arc<GpuLbSolver>)>>,
 }
 
 fn device_error(e: GpuError) -> BackendError {
@@ -44,6 +54,7 @@ impl WgpuBackend {
             ctx,
             tracer,
             scenes: Mutex::new(VecDeque::new()),
+            lb: Mutex::new(None),
         })
     }
 
@@ -64,6 +75,21 @@ impl WgpuBackend {
     /// The device and adapter this backend runs on.
     pub fn context(&self) -> &GpuContext {
         &self.ctx
+    }
+
+    fn lb_solver(&self, site_count: u64) -> Result<Arc<GpuLbSolver>, BackendError> {
+        let mut slot = self
+            .lb
+            .lock()
+            .map_err(|_| BackendError::Device("LB solver cache poisoned by a panic".into()))?;
+        if let Some((sites, solver)) = slot.as_ref() {
+            if *sites >= site_count {
+                return Ok(solver.clone());
+            }
+        }
+        let solver = Arc::new(GpuLbSolver::new(&self.ctx, site_count, None).map_err(device_error)?);
+        *slot = Some((site_count, solver.clone()));
+        Ok(solver)
     }
 
     fn scene(&self, scene: &WorkerScene) -> Result<Arc<GpuScene>, BackendError> {
@@ -149,5 +175,29 @@ impl Backend for WgpuBackend {
         self.tracer
             .render_tiles(&self.ctx, &gpu, tiles)
             .map_err(device_error)
+    }
+
+    fn solve_lb(
+        &self,
+        mesh: &Mesh,
+        settings: &LightingSettings,
+        lights: &SceneLights,
+        progress: &mut dyn FnMut(Progress),
+    ) -> Result<LbSpeciesLight, BackendError> {
+        // The active box of a species never exceeds its cube.
+        let site_count = u64::from(settings.lattice_size).pow(3);
+        let solver = self.lb_solver(site_count)?;
+        let channel = GpuChannelSolver {
+            ctx: &self.ctx,
+            solver: &solver,
+        };
+        LbSpeciesLight::solve_with_solver(mesh, settings, lights, progress, &channel)
+            .map(|(light, _)| light)
+            .map_err(|e| {
+                BackendError::Device(format!(
+                    "lattice-Boltzmann solve on {}: {e}",
+                    self.ctx.adapter.name
+                ))
+            })
     }
 }

@@ -2,16 +2,19 @@
 //! BVHs, triangles, instances and textures once ([`GpuScene`]), then traces primary hits or
 //! renders whole tiles in batches ([`GpuTracer`]), mirroring `sylva_core::render::render_tile`.
 //!
-//! The shading is the CPU's with `lighting.model = "ambient"`: sun with shadow rays, two-sided
-//! translucent leaves (T/R from the scene's leaf optics), the ambient sky term, the ground plane
-//! and the sky. The lattice-Boltzmann indirect term (trilinear φ per instance) is not in the
-//! kernel yet: scenes prepared with LB lighting are refused, so the coordinator gives their tiles
-//! to a CPU worker.
+//! The shading is the CPU's: sun with shadow rays, two-sided translucent leaves (T/R from the
+//! scene's leaf optics), the ground plane and the sky, and as the indirect term of tree hits
+//! either the ambient sky or, for scenes prepared with lattice-Boltzmann lighting, the trilinear
+//! φ of the instance's species (LB-SPEC §6). For LB the upload adds, per instance, its lattice
+//! frame and basis weights (`InstanceLight`'s sky and sun-basis weights for its rotation), and
+//! every species' fields (sky and sun basis) as stored: f16 pairs or f32 words, split over
+//! [`kernel::LB_DATA_BINDINGS`] buffers of at most 128 MiB ([`LbUpload`]).
 
+use sylva_core::lb::field::Precision;
 use sylva_core::render::{IndirectLight, PreparedScene};
 use sylva_core::texture::srgb_to_linear;
 use sylva_core::tile::{Tile, TileImage};
-use sylva_shaders::trace::{self as kernel, ShadeConstants, TraceParams};
+use sylva_shaders::trace::{self as kernel, LbInstance, LbTerm, ShadeConstants, TraceParams};
 
 use super::buffers::{self, layout_entry, STORAGE_RO, STORAGE_RW, UNIFORM};
 use super::{GpuContext, GpuError, Result};
@@ -19,6 +22,9 @@ use super::{GpuContext, GpuError, Result};
 /// A prepared scene on the device; built once per scene digest and reused for every tile.
 pub struct GpuScene {
     bind_inputs: [wgpu::Buffer; 8],
+    /// Bindings 10 (LB instances), 11 (LB terms) and the LB data chunks, in binding order
+    /// (placeholders when the scene is ambient-lit).
+    lb_inputs: Vec<wgpu::Buffer>,
     /// Bytes uploaded (the scene's device footprint, without per-tile outputs).
     pub size_bytes: u64,
     base_params: TraceParams,
@@ -35,16 +41,138 @@ pub struct GpuHit {
     pub triangle: u32,
 }
 
-impl GpuScene {
-    /// Uploads `ps`'s arrays as they are.
-    pub fn upload(ctx: &GpuContext, ps: &PreparedScene) -> Result<Self> {
-        if let IndirectLight::Lb(_) = ps.indirect {
-            return Err(GpuError::Input(
-                "the wgpu shading kernel has the ambient indirect term only; scenes with \
-                 lattice-Boltzmann lighting render on the CPU backend"
-                    .into(),
-            ));
+/// The lattice-Boltzmann arrays of a prepared scene as the shading kernel reads them.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct LbUpload {
+    /// One record per `SceneAccel::instances` entry.
+    pub instances: Vec<LbInstance>,
+    /// The weighted fields of every instance, instance after instance.
+    pub terms: Vec<LbTerm>,
+    /// Every species' fields (sky, then sun basis), each starting on a word boundary.
+    pub words: Vec<u32>,
+}
+
+impl LbUpload {
+    /// Builds the arrays from `ps`'s LB lighting; `None` for an ambient-lit scene.
+    pub fn from_scene(ps: &PreparedScene) -> Result<Option<Self>> {
+        let IndirectLight::Lb(lights) = &ps.indirect else {
+            return Ok(None);
+        };
+        let mut up = Self::default();
+        // Per species: the value offset of its sky field and of each basis field.
+        let mut field_offsets: Vec<Vec<u32>> = Vec::with_capacity(lights.len());
+        for (s, light) in lights.iter().enumerate() {
+            let (sky, basis) = light.fields();
+            let frame = light.frame();
+            if frame.n < 2 {
+                return Err(GpuError::Input(format!(
+                    "species {s}: an LB lattice of {} nodes per axis cannot be interpolated",
+                    frame.n
+                )));
+            }
+            let is_f16 = sky.precision() == Precision::F16;
+            let mut offsets = Vec::with_capacity(1 + basis.len());
+            for field in std::iter::once(sky).chain(basis.iter().map(|b| &b.field)) {
+                if field.precision() != sky.precision() || field.frame() != frame {
+                    return Err(GpuError::Input(format!(
+                        "species {s}: LB fields differ in precision or lattice frame"
+                    )));
+                }
+                let word = up.words.len() as u64;
+                let value = if is_f16 { 2 * word } else { word };
+                offsets.push(u32::try_from(value).map_err(|_| {
+                    GpuError::Limits(format!("LB fields of species {s} start beyond 2^32 values"))
+                })?);
+                let bytes = field.raw_bytes();
+                up.words.extend(bytes.chunks(4).map(|c| {
+                    let mut w = [0u8; 4];
+                    w[..c.len()].copy_from_slice(c);
+                    u32::from_le_bytes(w)
+                }));
+            }
+            field_offsets.push(offsets);
         }
+        let scene = &ps.scene;
+        for (i, inst) in ps.accel.instances.iter().enumerate() {
+            let def = scene
+                .instances
+                .get(inst.scene_index as usize)
+                .ok_or_else(|| {
+                    GpuError::Input(format!(
+                        "accel instance {i} names scene instance {} of {}",
+                        inst.scene_index,
+                        scene.instances.len()
+                    ))
+                })?;
+            let s = scene.species_index(&def.species).ok_or_else(|| {
+                GpuError::Input(format!("instance {i}: unknown species {:?}", def.species))
+            })?;
+            let (light, offsets) = (&lights[s], &field_offsets[s]);
+            // The same weights as render_tile: InstanceLight for the scene rotation.
+            let view = light.instance(def.rotation_deg.to_radians());
+            let first_term = up.terms.len() as u32;
+            up.terms.push(LbTerm {
+                weight: view.sky_weight(),
+                value_offset: offsets[0],
+            });
+            for &(b, weight) in view.weights() {
+                up.terms.push(LbTerm {
+                    weight,
+                    value_offset: offsets[1 + b],
+                });
+            }
+            let frame = light.frame();
+            up.instances.push(LbInstance {
+                origin_m: frame.origin_m,
+                spacing_m: frame.spacing_m,
+                n: frame.n,
+                first_term,
+                term_count: up.terms.len() as u32 - first_term,
+                is_f16: u32::from(light.fields().0.precision() == Precision::F16),
+            });
+        }
+        Ok(Some(up))
+    }
+
+    /// The value words split into chunks of 2^`chunk_words_log2` words, one per data binding.
+    pub fn chunks(&self, chunk_words_log2: u32) -> Result<Vec<&[u32]>> {
+        split_words(
+            &self.words,
+            chunk_words_log2,
+            kernel::LB_DATA_BINDINGS as usize,
+        )
+    }
+}
+
+/// `words` in chunks of 2^`chunk_log2` words, at most `max_chunks` of them.
+fn split_words(words: &[u32], chunk_log2: u32, max_chunks: usize) -> Result<Vec<&[u32]>> {
+    let chunk = 1usize << chunk_log2;
+    let chunks: Vec<&[u32]> = words.chunks(chunk).collect();
+    if chunks.len() > max_chunks {
+        return Err(GpuError::Limits(format!(
+            "LB fields of {} KiB exceed the {max_chunks} × {} KiB the shading kernel binds",
+            (words.len() * 4) >> 10,
+            (chunk * 4) >> 10
+        )));
+    }
+    Ok(chunks)
+}
+
+impl GpuScene {
+    /// Uploads `ps`'s arrays as they are, with its LB lighting when it has one.
+    pub fn upload(ctx: &GpuContext, ps: &PreparedScene) -> Result<Self> {
+        let lb = LbUpload::from_scene(ps)?;
+        let binding_limit = ctx
+            .limits
+            .max_storage_buffer_binding_size
+            .min(ctx.limits.max_buffer_size);
+        let chunk_words_log2 = kernel::lb_chunk_words_log2(binding_limit);
+        let lb_chunks = match &lb {
+            Some(up) => up.chunks(chunk_words_log2).map_err(|e| {
+                GpuError::Limits(format!("{e} (storage bindings of {})", ctx.adapter.name))
+            })?,
+            None => Vec::new(),
+        };
         let accel = &ps.accel;
         let limit = ctx
             .limits
@@ -78,7 +206,47 @@ impl GpuScene {
         for (v, out) in constants.srgb_to_linear.iter_mut().enumerate() {
             *out = srgb_to_linear(v as u8);
         }
-        let size_bytes = arrays.iter().map(|(_, b)| b.len() as u64).sum::<u64>() + 1024;
+        let mut size_bytes = arrays.iter().map(|(_, b)| b.len() as u64).sum::<u64>() + 1024;
+        if let Some(up) = &lb {
+            size_bytes += (up.words.len() * 4
+                + up.instances.len() * size_of::<LbInstance>()
+                + up.terms.len() * size_of::<LbTerm>()) as u64;
+        }
+        let lb_inputs = ctx.checked("uploading the scene's LB lighting", || {
+            // Unused bindings get one zeroed placeholder, large enough for any element type.
+            let placeholder = buffers::storage_zeroed(
+                ctx,
+                "unused LB binding",
+                size_of::<LbInstance>() as u64,
+                wgpu::BufferUsages::empty(),
+            );
+            let none = wgpu::BufferUsages::empty();
+            let mut out = Vec::with_capacity(2 + kernel::LB_DATA_BINDINGS as usize);
+            match &lb {
+                Some(up) => {
+                    out.push(buffers::storage_init(
+                        ctx,
+                        "LB instances",
+                        &up.instances,
+                        none,
+                    ));
+                    out.push(buffers::storage_init(ctx, "LB terms", &up.terms, none));
+                }
+                None => {
+                    out.push(placeholder.clone());
+                    out.push(placeholder.clone());
+                }
+            }
+            for k in 0..kernel::LB_DATA_BINDINGS as usize {
+                out.push(match lb_chunks.get(k) {
+                    Some(words) => {
+                        buffers::storage_init(ctx, &format!("LB fields {k}"), words, none)
+                    }
+                    None => placeholder.clone(),
+                });
+            }
+            out
+        })?;
         let buffers = ctx.checked("uploading the scene", || {
             let storage = arrays.map(|(name, bytes)| {
                 buffers::storage_init(ctx, name, bytes, wgpu::BufferUsages::empty())
@@ -109,10 +277,13 @@ impl GpuScene {
             seed_lo: scene.render.seed as u32,
             seed_hi: (scene.render.seed >> 32) as u32,
             instance_count: accel.instances.len() as u32,
+            indirect_lb: u32::from(lb.is_some()),
+            lb_chunk_words_log2: chunk_words_log2,
             ..TraceParams::default()
         };
         Ok(Self {
             bind_inputs: buffers,
+            lb_inputs,
             size_bytes,
             base_params,
         })
@@ -139,6 +310,17 @@ impl GpuTracer {
             entries.push(layout_entry(binding, STORAGE_RO));
         }
         entries.push(layout_entry(9, STORAGE_RW));
+        let lb_bindings = kernel::FIRST_LB_DATA_BINDING + kernel::LB_DATA_BINDINGS;
+        for binding in kernel::LB_INSTANCES_BINDING..lb_bindings {
+            entries.push(layout_entry(binding, STORAGE_RO));
+        }
+        let storage_needed = entries.len() as u32 - 2;
+        if storage_needed > ctx.limits.max_storage_buffers_per_shader_stage {
+            return Err(GpuError::Limits(format!(
+                "the shading kernel binds {storage_needed} storage buffers; {} allows {}",
+                ctx.adapter.name, ctx.limits.max_storage_buffers_per_shader_stage
+            )));
+        }
         let layout = ctx
             .device
             .create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
@@ -229,6 +411,12 @@ impl GpuTracer {
                     binding: 9,
                     resource: output.as_entire_binding(),
                 });
+                for (i, b) in scene.lb_inputs.iter().enumerate() {
+                    entries.push(wgpu::BindGroupEntry {
+                        binding: kernel::LB_INSTANCES_BINDING + i as u32,
+                        resource: b.as_entire_binding(),
+                    });
+                }
                 let group = ctx.device.create_bind_group(&wgpu::BindGroupDescriptor {
                     label: Some("trace"),
                     layout: &self.layout,
@@ -321,5 +509,198 @@ impl GpuTracer {
                 img
             })
             .collect())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use glam::Vec3;
+    use sylva_core::lb::species::{LbSpeciesLight, SceneLights};
+    use sylva_core::scene::Scene;
+
+    /// shade.wgsl's `lb_value`, `lb_node` and `lb_phi` transcribed over an [`LbUpload`], so that
+    /// the packing is checked on machines without a GPU.
+    fn kernel_phi(up: &LbUpload, instance: usize, u_in: Vec3) -> [f32; 3] {
+        let li = up.instances[instance];
+        let value = |k: u32| -> f32 {
+            if li.is_f16 != 0 {
+                let w = up.words[(k >> 1) as usize];
+                let bits = if k & 1 == 0 {
+                    w as u16
+                } else {
+                    (w >> 16) as u16
+                };
+                half::f16::from_bits(bits).to_f32()
+            } else {
+                f32::from_bits(up.words[k as usize])
+            }
+        };
+        let n = li.n;
+        let top = (n - 1) as f32;
+        let u = Vec3::from_array(u_in.to_array().map(|v| if v.is_nan() { 0.0 } else { v }))
+            .clamp(Vec3::ZERO, Vec3::splat(top));
+        let lo = u.to_array().map(|v| (v.floor() as u32).min(n - 2));
+        let f = [u.x - lo[0] as f32, u.y - lo[1] as f32, u.z - lo[2] as f32];
+        let mut out = [0.0f32; 3];
+        for t in 0..li.term_count {
+            let term = up.terms[(li.first_term + t) as usize];
+            let mut field = [0.0f32; 3];
+            for c in 0..8u32 {
+                let (dx, dy, dz) = (c & 1, (c >> 1) & 1, c >> 2);
+                let w = |d: u32, a: usize| if d == 0 { 1.0 - f[a] } else { f[a] };
+                let weight = w(dx, 0) * w(dy, 1) * w(dz, 2);
+                if weight == 0.0 {
+                    continue;
+                }
+                let idx = (lo[0] + dx).min(n - 1)
+                    + n * ((lo[1] + dy).min(n - 1) + n * (lo[2] + dz).min(n - 1));
+                let base = term.value_offset + 3 * idx;
+                for (ch, acc) in field.iter_mut().enumerate() {
+                    *acc += weight * value(base + ch as u32);
+                }
+            }
+            for ch in 0..3 {
+                let v = term.weight[ch] * field[ch];
+                out[ch] = if t == 0 { v } else { out[ch] + v };
+            }
+        }
+        out
+    }
+
+    fn lb_scene(precision: &str) -> PreparedScene {
+        let text = format!(
+            r#"
+[[species]]
+name = "maple"
+procedural = {{ preset = "red_maple", seed = 3 }}
+
+[[species]]
+name = "birch"
+procedural = {{ preset = "paper_birch", seed = 4 }}
+
+[[instances]]
+species = "maple"
+position = [0.0, 0.0, 0.0]
+
+[[instances]]
+species = "birch"
+position = [5.0, 1.0, 0.0]
+rotation_deg = 75.0
+
+[[instances]]
+species = "maple"
+position = [-4.0, 3.0, 0.0]
+rotation_deg = 200.0
+scale = 1.2
+
+[lighting]
+model = "lb"
+lattice_size = 8
+precision = "{precision}"
+"#
+        );
+        let scene = Scene::from_toml_str(&text).expect("scene parses");
+        let models = scene
+            .species
+            .iter()
+            .map(|d| sylva_core::species::load(d).expect("species"))
+            .collect();
+        let mut ps = PreparedScene::from_models(&scene, models).expect("prepares");
+        let lights = SceneLights::from_scene(&scene);
+        let solved = ps
+            .species
+            .iter()
+            .map(|m| {
+                LbSpeciesLight::solve(&m.mesh, &scene.lighting, &lights, &mut |_| {})
+                    .expect("solves")
+                    .0
+            })
+            .collect();
+        ps.attach_lb(solved).expect("attaches");
+        ps
+    }
+
+    #[test]
+    fn lb_upload_lookup_equals_instance_light_sample_for_f16_and_f32_fields() {
+        for precision in ["f16", "f32"] {
+            let ps = lb_scene(precision);
+            let up = LbUpload::from_scene(&ps)
+                .expect("packs")
+                .expect("the scene is LB-lit");
+            let IndirectLight::Lb(lights) = &ps.indirect else {
+                panic!("LB-lit scene");
+            };
+            assert_eq!(up.instances.len(), ps.accel.instances.len());
+            let expected_f16 = u32::from(precision == "f16");
+            let mut checked = 0;
+            for (i, inst) in ps.accel.instances.iter().enumerate() {
+                let li = up.instances[i];
+                assert_eq!(li.is_f16, expected_f16);
+                let def = &ps.scene.instances[inst.scene_index as usize];
+                let s = ps.scene.species_index(&def.species).expect("species");
+                let view = lights[s].instance(def.rotation_deg.to_radians());
+                assert_eq!(li.term_count as usize, 1 + view.weights().len());
+                let frame = lights[s].frame();
+                let extent = frame.spacing_m * (frame.n - 1) as f32;
+                // Nodes, cell interiors, faces and points outside the lattice (clamped).
+                for k in 0..64 {
+                    let t = Vec3::new(
+                        (k % 4) as f32 / 3.0,
+                        ((k / 4) % 4) as f32 / 3.0,
+                        (k / 16) as f32 / 3.0,
+                    ) * 1.2
+                        - Vec3::splat(0.1)
+                        + Vec3::new(0.013, 0.027, 0.041) * (k % 5) as f32;
+                    let p = Vec3::from(frame.origin_m) + t * extent;
+                    let want = view.sample(p);
+                    let got = kernel_phi(&up, i, frame.lattice_coords(p));
+                    for c in 0..3 {
+                        assert!(
+                            (got[c] - want[c]).abs() <= 1e-6 * want[c].abs().max(1e-3),
+                            "{precision} instance {i} at {p}: {got:?} vs {want:?}"
+                        );
+                    }
+                    checked += usize::from(want.iter().any(|&v| v > 0.0));
+                }
+            }
+            assert!(checked > 100, "too few lit sample points ({checked})");
+        }
+    }
+
+    #[test]
+    fn lb_words_split_into_chunks_and_refuse_more_than_the_bindings() {
+        let words: Vec<u32> = (0..10).collect();
+        let chunks = split_words(&words, 2, 3).expect("fits 3 chunks of 4");
+        assert_eq!(chunks, vec![&words[0..4], &words[4..8], &words[8..10]]);
+        let err = split_words(&words, 1, 3).expect_err("5 chunks of 2 do not fit 3 bindings");
+        assert!(err.to_string().contains("3 ×"), "{err}");
+        assert!(LbUpload::from_scene(&ambient_scene())
+            .expect("ambient scene")
+            .is_none());
+    }
+
+    fn ambient_scene() -> PreparedScene {
+        let scene = Scene::from_toml_str(
+            r#"
+[[species]]
+name = "maple"
+procedural = { preset = "red_maple", seed = 3 }
+
+[[instances]]
+species = "maple"
+position = [0.0, 0.0, 0.0]
+
+[lighting]
+model = "ambient"
+"#,
+        )
+        .expect("scene parses");
+        let models = scene
+            .species
+            .iter()
+            .map(|d| sylva_core::species::load(d).expect("species"))
+            .collect();
+        PreparedScene::from_models(&scene, models).expect("prepares")
     }
 }

@@ -1,0 +1,97 @@
+//! The farm with wgpu workers on a lattice-Boltzmann-lit scene: two workers whose backend is
+//! `sylva_worker::backend::wgpu::WgpuBackend` prepare the scene (the species' LB lighting is
+//! solved on the worker) and shade its tiles on the device with the LB indirect term. The image
+//! is compared with the direct CPU render of the same scene within the GPU backend's tolerance
+//! (mean absolute difference ≤ 1/255 of the tone-mapped PNG; set on lavapipe), and must differ
+//! from the ambient-lit render so that the test fails if the LB term were dropped. With `CI=true`
+//! a missing adapter fails; elsewhere the test says it skipped.
+
+use std::sync::Arc;
+use std::time::Duration;
+
+use sylva_coordinator::CoordinatorConfig;
+use sylva_tests::{reference_render, tiny_tree_scene, tiny_tree_scene_lb, Farm};
+use sylva_worker::backend::wgpu::WgpuBackend;
+use sylva_worker::backend::{Backend, BackendKind};
+
+fn wgpu_backend_or_skip(test: &str) -> Option<WgpuBackend> {
+    match WgpuBackend::open(None) {
+        Ok(b) => Some(b),
+        Err(e) => {
+            if std::env::var("CI").as_deref() == Ok("true") {
+                panic!("{test}: CI=true and no usable GPU adapter: {e}");
+            }
+            eprintln!(
+                "SKIPPED {test}: no usable GPU adapter ({e}). Install a Vulkan driver (Debian: \
+                 mesa-vulkan-drivers) and set WGPU_BACKEND=vulkan to run it."
+            );
+            None
+        }
+    }
+}
+
+fn decode_png(bytes: &[u8]) -> Vec<u8> {
+    image::load_from_memory_with_format(bytes, image::ImageFormat::Png)
+        .expect("the PNG decodes")
+        .to_rgb8()
+        .into_raw()
+}
+
+fn mean_abs(a: &[u8], b: &[u8]) -> f64 {
+    assert_eq!(a.len(), b.len());
+    let total: u64 = a
+        .iter()
+        .zip(b)
+        .map(|(x, y)| (*x as i32 - *y as i32).unsigned_abs() as u64)
+        .sum();
+    total as f64 / a.len() as f64
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn farm_with_two_wgpu_workers_renders_the_lb_lit_cpu_image() {
+    let test = "farm_with_two_wgpu_workers_renders_the_lb_lit_cpu_image";
+    let Some(first) = wgpu_backend_or_skip(test) else {
+        return;
+    };
+    let second = WgpuBackend::open(Some(first.context().adapter.index))
+        .expect("second device on the adapter");
+    assert_eq!(first.describe().backend, BackendKind::Wgpu);
+    eprintln!("{test}: running on {}", first.context().adapter);
+    let dir = tempfile::tempdir().expect("scratch dir");
+    let scene = tiny_tree_scene_lb(&dir.path().join("lb"), 96, 64, 16, 16).expect("LB scene");
+    let ambient = tiny_tree_scene(&dir.path().join("ambient"), 96, 64, 16, 1).expect("scene");
+    let (_, ref_png) = reference_render(&scene).expect("reference render");
+    let (_, ambient_png) = reference_render(&ambient).expect("ambient render");
+    let mut farm = Farm::start(CoordinatorConfig::default())
+        .await
+        .expect("coordinator");
+    farm.add_worker_with(Arc::new(first))
+        .await
+        .expect("worker 1");
+    farm.add_worker_with(Arc::new(second))
+        .await
+        .expect("worker 2");
+    let (status, _exr, png) = tokio::time::timeout(Duration::from_secs(300), farm.render(&scene))
+        .await
+        .expect("in time")
+        .expect("render");
+    let p = status.progress.as_ref().expect("progress");
+    assert_eq!((p.tiles_done, p.tiles_total), (24, 24));
+    let (gpu, cpu, amb) = (
+        decode_png(&png),
+        decode_png(&ref_png),
+        decode_png(&ambient_png),
+    );
+    let mean = mean_abs(&gpu, &cpu);
+    let lb_vs_ambient = mean_abs(&cpu, &amb);
+    eprintln!(
+        "{test}: mean |Δ| of the PNG vs the CPU render = {mean:.4}/255; LB vs ambient render \
+         {lb_vs_ambient:.4}/255"
+    );
+    assert!(mean <= 1.0, "mean absolute difference {mean}/255");
+    assert!(
+        lb_vs_ambient > 4.0 * mean.max(0.25),
+        "the LB-lit image is too close to the ambient one ({lb_vs_ambient}/255) to show the LB term"
+    );
+    farm.shutdown().await.expect("shutdown");
+}
