@@ -626,6 +626,12 @@ procedural = { preset = "red_maple", seed = 5 }
 [[instances]]
 species = "maple"
 position = [0.0, 0.0, 0.0]
+
+[camera]
+position = [1.0, -9.0, 4.0]
+look_at = [0.0, 2.0, 6.0]
+width = 16
+height = 16
 "#,
     )
     .expect("scene parses");

@@ -594,6 +594,12 @@ position = [-4.0, 3.0, 0.0]
 rotation_deg = 200.0
 scale = 1.2
 
+[camera]
+position = [1.0, -9.0, 4.0]
+look_at = [0.0, 2.0, 6.0]
+width = 16
+height = 16
+
 [lighting]
 model = "lb"
 lattice_size = 8
@@ -690,6 +696,12 @@ procedural = { preset = "red_maple", seed = 3 }
 [[instances]]
 species = "maple"
 position = [0.0, 0.0, 0.0]
+
+[camera]
+position = [1.0, -9.0, 4.0]
+look_at = [0.0, 2.0, 6.0]
+width = 16
+height = 16
 
 [lighting]
 model = "ambient"
