@@ -83,15 +83,31 @@ async fn farm_with_two_wgpu_workers_renders_the_lb_lit_cpu_image() {
         decode_png(&ambient_png),
     );
     let mean = mean_abs(&gpu, &cpu);
-    let lb_vs_ambient = mean_abs(&cpu, &amb);
+    // Where the LB term visibly changes the CPU image (≥ 2/255 against the ambient render), the
+    // GPU image must be the LB one, not the ambient one.
+    let changed: Vec<usize> = (0..cpu.len())
+        .filter(|&i| (cpu[i] as i32 - amb[i] as i32).abs() >= 2)
+        .collect();
+    let lb_like = changed
+        .iter()
+        .filter(|&&i| (gpu[i] as i32 - cpu[i] as i32).abs() < (gpu[i] as i32 - amb[i] as i32).abs())
+        .count();
     eprintln!(
-        "{test}: mean |Δ| of the PNG vs the CPU render = {mean:.4}/255; LB vs ambient render \
-         {lb_vs_ambient:.4}/255"
+        "{test}: mean |Δ| of the PNG vs the CPU render = {mean:.4}/255; {} of {} values differ \
+         from the ambient render by ≥ 2/255, the GPU's is the LB value at {lb_like}",
+        changed.len(),
+        cpu.len()
     );
     assert!(mean <= 1.0, "mean absolute difference {mean}/255");
     assert!(
-        lb_vs_ambient > 4.0 * mean.max(0.25),
-        "the LB-lit image is too close to the ambient one ({lb_vs_ambient}/255) to show the LB term"
+        changed.len() * 20 > cpu.len(),
+        "the LB term changes too few values ({}) to be tested",
+        changed.len()
+    );
+    assert!(
+        lb_like * 100 >= changed.len() * 99,
+        "the GPU image follows the LB render at only {lb_like} of {} values",
+        changed.len()
     );
     farm.shutdown().await.expect("shutdown");
 }

@@ -46,8 +46,8 @@ async fn farm_with_two_wgpu_workers_renders_the_cpu_image() {
     eprintln!("{test}: running on {}", first.context().adapter);
     let dir = tempfile::tempdir().expect("scratch dir");
     let scene = tiny_tree_scene(dir.path(), 96, 64, 16, 2).expect("scene");
-    // The wgpu shading kernel has the ambient indirect term only (LB-lit scenes are refused);
-    // `tiny_tree_scene` is ambient-lit.
+    // This test covers the ambient term (`tiny_tree_scene` is ambient-lit); farm_gpu_lb.rs covers
+    // the lattice-Boltzmann one.
     assert!(std::fs::read_to_string(&scene)
         .expect("scene text")
         .contains("model = \"ambient\""));
