@@ -5,7 +5,9 @@
 //! - `species`: the beech demo's five species voxelised at the default 128³, each solved to
 //!   steady state on the GPU for R, G, B × (sky + the nearest sun basis direction), the work of
 //!   the per-species LB lighting (`LbSpeciesLight::solve`, with the scene's ground bounce; the
-//!   subtraction of the uncollided sun, a CPU post-process, is not included);
+//!   subtraction of the uncollided sun, a CPU post-process, is not included), and then the same
+//!   five species end to end through `Backend::solve_lb` of the wgpu backend (voxelisation,
+//!   active box, every channel on the device, the uncollided subtraction on the CPU);
 //! - `trace`: primary rays of the beech demo at its 896×448 (1 ray per pixel), Mrays/s of the
 //!   wgpu traversal kernel and of `sylva_core::trace::closest_hit` (rayon, all cores);
 //! - `shade`: whole shaded tiles of the beech demo (primary and shadow rays, 1 sample per pixel,
@@ -143,7 +145,12 @@ fn lb_bench(
     Ok(())
 }
 
-fn species_bench(ctx: &GpuContext, lattice_size: u32, rows: &mut Vec<Row>) -> anyhow::Result<()> {
+fn species_bench(
+    ctx: &GpuContext,
+    lattice_size: u32,
+    cpu: bool,
+    rows: &mut Vec<Row>,
+) -> anyhow::Result<()> {
     let scene = sylva_core::demo::beech();
     let settings = LightingSettings {
         lattice_size,
@@ -213,6 +220,46 @@ fn species_bench(ctx: &GpuContext, lattice_size: u32, rows: &mut Vec<Row>) -> an
         }
     }
     let total_s = start.elapsed().as_secs_f64();
+    let backend = sylva_worker::backend::wgpu::WgpuBackend::open(Some(ctx.adapter.index))?;
+    let start = Instant::now();
+    for m in &models {
+        sylva_worker::backend::Backend::solve_lb(
+            &backend,
+            &m.mesh,
+            &settings,
+            &lights,
+            &mut |_| {},
+        )?;
+    }
+    let end_to_end_s = start.elapsed().as_secs_f64();
+    let metric = format!(
+        "beech LB lighting end to end (`Backend::solve_lb`, {lattice_size}³, sky + {} sun, RGB, to {:e}), 5 species",
+        basis.len(),
+        settings.tolerance
+    );
+    rows.push(Row {
+        metric: metric.clone(),
+        device: ctx.adapter.name.clone(),
+        value: format!("{end_to_end_s:.2} s total"),
+    });
+    if cpu {
+        let cpu_backend = sylva_worker::backend::cpu::CpuBackend::new(None)?;
+        let start = Instant::now();
+        for m in &models {
+            sylva_worker::backend::Backend::solve_lb(
+                &cpu_backend,
+                &m.mesh,
+                &settings,
+                &lights,
+                &mut |_| {},
+            )?;
+        }
+        rows.push(Row {
+            metric,
+            device: format!("CPU, {} threads", rayon::current_num_threads()),
+            value: format!("{:.2} s total", start.elapsed().as_secs_f64()),
+        });
+    }
     let d = voxelized[0].medium.dims;
     rows.push(Row {
         metric: format!(
@@ -395,7 +442,12 @@ fn main() -> anyhow::Result<()> {
         lb_bench(&ctx, size, steps, cpu, &mut rows)?;
     }
     if matches!(what, "all" | "species") {
-        species_bench(&ctx, arg_value(&args, "--species-lattice", 128), &mut rows)?;
+        species_bench(
+            &ctx,
+            arg_value(&args, "--species-lattice", 128),
+            cpu,
+            &mut rows,
+        )?;
     }
     if matches!(what, "all" | "trace") {
         trace_bench(&ctx, cpu, &mut rows)?;
