@@ -8,6 +8,7 @@ use std::pin::Pin;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
+use sylva_core::lb::species::LbSpeciesLight;
 use sylva_proto::convert::pixels_from_proto;
 use sylva_proto::digest::{chunks, BlobDigest};
 use sylva_proto::v1::{self, blob_service_server, render_service_server, worker_service_server};
@@ -21,7 +22,7 @@ use tonic::{Request, Response, Status, Streaming};
 use crate::error::CoordinatorError;
 use crate::scheduler::{AttemptError, WorkerId};
 use crate::state::{
-    parse_job_id, worker_id_string, CoordinatorConfig, JobState, Shared, WorkerConn,
+    parse_job_id, worker_id_string, CoordinatorConfig, JobState, Shared, TaskKind, WorkerConn,
 };
 
 type BoxStream<T> = Pin<Box<dyn Stream<Item = Result<T, Status>> + Send + 'static>>;
@@ -594,19 +595,41 @@ impl Connection {
             return Ok(());
         }
         let bytes = self.partial.remove(&attempt).unwrap_or_default();
-        let decoded = <v1::TilePixels as prost::Message>::decode(bytes.as_slice())
-            .map_err(|e| e.to_string())
-            .and_then(|p| pixels_from_proto(&p).map_err(|e| e.to_string()));
-        match decoded {
-            Ok(image) => match self.shared.complete_tile(self.worker, attempt, image) {
-                Ok(()) | Err(AttemptError::Stale(_)) => Ok(()),
-                Err(e) => Err(CoordinatorError::Protocol(e.to_string())),
-            },
-            Err(e) => {
-                self.shared
-                    .fail_task(self.worker, attempt, &format!("malformed tile result: {e}"));
-                Ok(())
+        let kind = match self.shared.task_kind(self.worker, attempt) {
+            Ok(k) => k,
+            Err(AttemptError::Stale(_)) => return Ok(()),
+            Err(e) => return Err(CoordinatorError::Protocol(e.to_string())),
+        };
+        let accepted = match kind {
+            TaskKind::Tile(_) => {
+                let decoded = <v1::TilePixels as prost::Message>::decode(bytes.as_slice())
+                    .map_err(|e| e.to_string())
+                    .and_then(|p| pixels_from_proto(&p).map_err(|e| e.to_string()));
+                match decoded {
+                    Ok(image) => self.shared.complete_tile(self.worker, attempt, image),
+                    Err(e) => {
+                        let error = format!("malformed tile result: {e}");
+                        self.shared.fail_task(self.worker, attempt, &error);
+                        Ok(())
+                    }
+                }
             }
+            TaskKind::Lighting(_) => {
+                // Checked here (magic, format version, header, sizes, trailing sha256) so that a
+                // broken solve is retried elsewhere instead of failing every tile that reads it.
+                match LbSpeciesLight::from_bytes(&bytes) {
+                    Ok(_) => self.shared.complete_lighting(self.worker, attempt, bytes),
+                    Err(e) => {
+                        let error = format!("malformed species lighting result: {e}");
+                        self.shared.fail_task(self.worker, attempt, &error);
+                        Ok(())
+                    }
+                }
+            }
+        };
+        match accepted {
+            Ok(()) | Err(AttemptError::Stale(_)) => Ok(()),
+            Err(e) => Err(CoordinatorError::Protocol(e.to_string())),
         }
     }
 }

@@ -6,7 +6,7 @@
 //! sent on the workers' unbounded downlinks (bounded in practice by their credits). Nothing here
 //! awaits while holding the lock; output encoding runs on a blocking thread.
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, HashMap};
 use std::sync::{Arc, Mutex, MutexGuard, PoisonError};
 use std::time::{Duration, Instant};
 
@@ -20,6 +20,7 @@ use tokio::sync::{broadcast, mpsc};
 
 use crate::blob_store::BlobStore;
 use crate::error::CoordinatorError;
+use crate::lighting::{solve_keys, LightingTask, SolveKey};
 use crate::scheduler::{
     AttemptError, AttemptId, JobId, JobPhase, Scheduler, SchedulerConfig, WorkerId,
 };
@@ -97,7 +98,14 @@ pub struct JobRecord {
     pub scene_digest: BlobDigest,
     /// The scene's files, sent with every assignment.
     pub assets: Vec<v1::WorkerAsset>,
-    /// Tile `i` is scheduler task `i`.
+    /// Species lighting solves: LB task `i` is scheduler task `i`.
+    pub lighting_tasks: Vec<LightingTask>,
+    /// The solved lighting blob of every species (in scene order) once known; filled from the
+    /// coordinator's solutions at submission and by the LB tasks. Empty for ambient lighting.
+    pub lighting: Vec<Option<BlobDigest>>,
+    /// LB tasks finished.
+    pub lighting_done: u32,
+    /// Tile `i` is scheduler task `lighting_tasks.len() + i`; every tile depends on every LB task.
     pub tiles: Vec<Tile>,
     /// Where tile pixels are assembled; taken out when the outputs are encoded.
     pub framebuffer: Option<Framebuffer>,
@@ -147,6 +155,17 @@ pub struct Inner {
     pub jobs: BTreeMap<JobId, JobRecord>,
     /// Connected workers by id.
     pub workers: BTreeMap<WorkerId, WorkerConn>,
+    /// Finished species lighting solves by solve key: the blob every later job reuses.
+    pub solutions: HashMap<SolveKey, BlobDigest>,
+}
+
+/// What one scheduler task of a job is.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum TaskKind {
+    /// Solve the lighting of species `species` (an index into `JobRecord::lighting`).
+    Lighting(usize),
+    /// Render this tile.
+    Tile(Tile),
 }
 
 /// State shared by the three services and the expiry ticker.
@@ -183,6 +202,7 @@ impl Shared {
                 sched: Scheduler::new(config.scheduler.clone()),
                 jobs: BTreeMap::new(),
                 workers: BTreeMap::new(),
+                solutions: HashMap::new(),
             }),
             blobs: BlobStore::new(config.max_blob_store_bytes, config.max_blob_bytes),
             config,
@@ -254,7 +274,33 @@ impl Shared {
         })?;
         let (events, _) = broadcast::channel(1024);
         let mut inner = self.lock();
-        let id = inner.sched.add_job(vec![Vec::new(); tiles.len()]);
+        // Species lighting: reuse stored solves, schedule the others before every tile.
+        let mut lighting = Vec::new();
+        let mut lighting_tasks = Vec::new();
+        if scene.lighting.model == sylva_core::lb::settings::LightingModel::Lb {
+            for (i, key) in solve_keys(&scene, &assets).into_iter().enumerate() {
+                let stored = inner
+                    .solutions
+                    .get(&key)
+                    .copied()
+                    .filter(|d| self.blobs.contains(d));
+                if stored.is_none() {
+                    lighting_tasks.push(LightingTask {
+                        species: i,
+                        species_name: scene.species[i].name.clone(),
+                        key,
+                    });
+                }
+                lighting.push(stored);
+            }
+        }
+        let n_lighting = lighting_tasks.len();
+        let mut deps = vec![Vec::new(); n_lighting];
+        deps.extend(std::iter::repeat_n(
+            (0..n_lighting).collect::<Vec<_>>(),
+            tiles.len(),
+        ));
+        let id = inner.sched.add_job(deps);
         inner.jobs.insert(
             id,
             JobRecord {
@@ -262,6 +308,9 @@ impl Shared {
                 scene,
                 scene_digest,
                 assets,
+                lighting_tasks,
+                lighting,
+                lighting_done: 0,
                 tiles,
                 framebuffer: Some(Framebuffer::new(width, height)),
                 state: JobState::Running,
@@ -278,10 +327,16 @@ impl Shared {
         );
         inner.forget_old_jobs(self.config.keep_finished_jobs);
         inner.pump(Instant::now());
-        tracing::info!(job = id, tiles = tiles_total, "job submitted");
+        tracing::info!(
+            job = id,
+            tiles = tiles_total,
+            lighting_tasks = n_lighting,
+            "job submitted"
+        );
         Ok(v1::SubmitJobResponse {
             job_id: job_id_string(id),
             tiles_total,
+            lighting_tasks: n_lighting as u32,
         })
     }
 
@@ -296,12 +351,12 @@ impl Shared {
         let now = Instant::now();
         let mut inner = self.lock();
         let at = inner.sched.check_lease(worker, attempt)?;
-        let expected = inner
+        let kind = inner
             .jobs
             .get(&at.job)
             .expect("a leased task's job is in the store")
-            .tiles[at.task];
-        if image.tile != expected {
+            .task_kind(at.task);
+        if kind != TaskKind::Tile(image.tile) {
             drop(inner);
             // A wrong tile is a failed attempt, not a result.
             self.fail_task(
@@ -316,6 +371,7 @@ impl Shared {
             sched,
             jobs,
             workers,
+            ..
         } = &mut *inner;
         let job = jobs
             .get_mut(&at.job)
@@ -356,6 +412,72 @@ impl Shared {
             let job_id = at.job;
             tokio::task::spawn_blocking(move || shared.finalize(job_id, fb));
         }
+        Ok(())
+    }
+
+    /// What the leased attempt `attempt` of `worker` is, so its result can be decoded.
+    pub fn task_kind(
+        &self,
+        worker: WorkerId,
+        attempt: AttemptId,
+    ) -> Result<TaskKind, AttemptError> {
+        let inner = self.lock();
+        let at = inner.sched.check_lease(worker, attempt)?;
+        Ok(inner
+            .jobs
+            .get(&at.job)
+            .expect("a leased task's job is in the store")
+            .task_kind(at.task))
+    }
+
+    /// Accepts the solved lighting of one species from `worker`: the blob (already checked to be
+    /// a readable sylva-lb blob) enters the blob store, becomes the stored solution of its solve
+    /// key and the species' lighting in this job; tiles become ready once every species is lit.
+    pub fn complete_lighting(
+        &self,
+        worker: WorkerId,
+        attempt: AttemptId,
+        blob: Vec<u8>,
+    ) -> Result<(), AttemptError> {
+        let digest = BlobDigest::of(&blob);
+        if let Err(e) = self.blobs.put(digest, blob) {
+            self.fail_task(
+                worker,
+                attempt,
+                &format!("cannot store the species lighting: {e}"),
+            );
+            return Ok(());
+        }
+        let now = Instant::now();
+        let mut inner = self.lock();
+        let at = inner.sched.check_lease(worker, attempt)?;
+        inner.sched.complete(worker, attempt, now)?;
+        let Inner {
+            jobs,
+            workers,
+            solutions,
+            ..
+        } = &mut *inner;
+        let job = jobs
+            .get_mut(&at.job)
+            .expect("a leased task's job is in the store");
+        let task = job.lighting_tasks[at.task].clone();
+        job.lighting[task.species] = Some(digest);
+        solutions.insert(task.key, digest);
+        job.lighting_done += 1;
+        *job.tasks_per_worker.entry(worker).or_insert(0) += 1;
+        if let Some(w) = workers.get_mut(&worker) {
+            w.tasks_done += 1;
+        }
+        tracing::info!(
+            job = at.job,
+            worker,
+            species = %task.species_name,
+            blob = %digest,
+            "species lighting solved"
+        );
+        job.maybe_send_progress(at.job, now, true);
+        inner.pump(now);
         Ok(())
     }
 
@@ -433,12 +555,18 @@ impl Shared {
             job.failed_attempts += 1;
         }
         if let Some(revoked) = outcome.job_failed {
-            let task = outcome.attempt.task;
+            let task = inner
+                .jobs
+                .get(&job_id)
+                .map(|j| j.task_label(outcome.attempt.task))
+                .unwrap_or_else(|| format!("task {}", outcome.attempt.task));
             let message = if outcome.no_eligible_worker {
-                format!("tile {task} failed on every connected worker that may run it; last error: {error}")
+                format!(
+                    "{task} failed on every connected worker that may run it; last error: {error}"
+                )
             } else {
                 let n = inner.sched.config().max_task_failures;
-                format!("tile {task} failed on {n} workers; last error: {error}")
+                format!("{task} failed on {n} workers; last error: {error}")
             };
             inner.end_job(job_id, JobState::Failed(message), &revoked, now);
         }
@@ -527,16 +655,40 @@ impl Inner {
             let Some(job) = self.jobs.get(&d.job) else {
                 continue;
             };
-            let tile = job.tiles[d.task];
+            let (task, lb_lighting) = match job.task_kind(d.task) {
+                TaskKind::Lighting(i) => {
+                    let t = &job.lighting_tasks[i];
+                    let lb = v1::LbTask {
+                        species_index: t.species as u32,
+                        species_name: t.species_name.clone(),
+                    };
+                    (v1::assignment::Task::Lb(lb), Vec::new())
+                }
+                TaskKind::Tile(tile) => {
+                    let tile = v1::TileTask {
+                        tile: Some(tile_to_proto(tile)),
+                    };
+                    // A tile is ready only after every LB task of its job, so every species
+                    // has its lighting here.
+                    let lighting = job
+                        .lighting
+                        .iter()
+                        .map(|d| {
+                            d.expect("tiles wait for every species' lighting")
+                                .to_proto()
+                        })
+                        .collect();
+                    (v1::assignment::Task::Tile(tile), lighting)
+                }
+            };
             let msg = v1::CoordinatorMessage {
                 kind: Some(v1::coordinator_message::Kind::Assignment(v1::Assignment {
                     task_id: d.attempt,
                     job_id: job_id_string(d.job),
                     scene: Some(job.scene_digest.to_proto()),
                     assets: job.assets.clone(),
-                    task: Some(v1::assignment::Task::Tile(v1::TileTask {
-                        tile: Some(tile_to_proto(tile)),
-                    })),
+                    task: Some(task),
+                    lb_lighting,
                 })),
             };
             if let Some(w) = self.workers.get(&d.worker) {
@@ -612,6 +764,33 @@ impl Inner {
 }
 
 impl JobRecord {
+    /// What scheduler task `task` of this job is.
+    pub fn task_kind(&self, task: usize) -> TaskKind {
+        match task.checked_sub(self.lighting_tasks.len()) {
+            None => TaskKind::Lighting(task),
+            Some(t) => TaskKind::Tile(self.tiles[t]),
+        }
+    }
+
+    /// A task's name for errors: `tile 12 (at 0, 64, 64×64)` or `the lighting solve of species
+    /// "beech"`.
+    pub fn task_label(&self, task: usize) -> String {
+        match self.task_kind(task) {
+            TaskKind::Lighting(i) => format!(
+                "the lighting solve of species {:?}",
+                self.lighting_tasks[i].species_name
+            ),
+            TaskKind::Tile(t) => format!(
+                "tile {} (at {}, {}, {}×{})",
+                task - self.lighting_tasks.len(),
+                t.x0,
+                t.y0,
+                t.width,
+                t.height
+            ),
+        }
+    }
+
     /// The job's status as the wire describes it.
     pub fn status(&self, id: JobId) -> v1::JobStatus {
         let end = self.ended_at.unwrap_or_else(Instant::now);
@@ -656,6 +835,8 @@ impl JobRecord {
                     .collect(),
                 rays_cast: self.rays_cast,
                 failed_attempts: self.failed_attempts,
+                lighting_done: self.lighting_done,
+                lighting_total: self.lighting_tasks.len() as u32,
             }),
             error,
             width: self.scene.camera.width,

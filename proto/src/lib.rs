@@ -11,7 +11,7 @@ pub mod v1 {
 }
 
 /// The protocol revision of `proto/sylva/v1`, sent in a worker's hello.
-pub const PROTOCOL_VERSION: u32 = 1;
+pub const PROTOCOL_VERSION: u32 = 2;
 
 /// The largest payload of any chunked message (blob chunks, result chunks, output chunks): 1 MiB,
 /// well under gRPC's 4 MiB default message limit.

@@ -209,6 +209,24 @@ impl PreparedScene {
         self.indirect = IndirectLight::Lb(lights);
     }
 
+    /// Loads or generates every species (in parallel) and builds the BVHs, leaving the indirect
+    /// term ambient: what a farm worker prepares before attaching the species lighting that its
+    /// coordinator hands it ([`Self::attach_lb`]).
+    pub fn prepare_geometry(scene: &Scene) -> Result<PreparedScene, PrepareError> {
+        scene
+            .validate()
+            .map_err(|e| PrepareError(format!("invalid scene: {e}")))?;
+        let species = scene
+            .species
+            .par_iter()
+            .map(|def| {
+                crate::species::load(def)
+                    .map_err(|e| PrepareError(format!("species {:?}: {e}", def.name)))
+            })
+            .collect::<Result<Vec<_>, _>>()?;
+        Self::from_models(scene, species)
+    }
+
     /// Loads or generates every species (in parallel), builds the BVHs and, when the scene asks
     /// for it, solves every species' lattice-Boltzmann lighting (no cache). The expensive step
     /// that a worker does once per scene digest.
@@ -224,18 +242,7 @@ impl PreparedScene {
         lb_cache: Option<&std::path::Path>,
         on_species_lit: &(dyn Fn(usize, usize) + Sync),
     ) -> Result<PreparedScene, PrepareError> {
-        scene
-            .validate()
-            .map_err(|e| PrepareError(format!("invalid scene: {e}")))?;
-        let species = scene
-            .species
-            .par_iter()
-            .map(|def| {
-                crate::species::load(def)
-                    .map_err(|e| PrepareError(format!("species {:?}: {e}", def.name)))
-            })
-            .collect::<Result<Vec<_>, _>>()?;
-        let mut ps = Self::from_models(scene, species)?;
+        let mut ps = Self::prepare_geometry(scene)?;
         if ps.wants_lb() {
             let lights = crate::lb::species::SceneLights::from_scene(scene);
             let total = ps.species.len();

@@ -10,6 +10,9 @@ use std::time::{Duration, Instant};
 use sylva_coordinator::client::{self, RenderApi};
 use sylva_coordinator::scheduler::SchedulerConfig;
 use sylva_coordinator::CoordinatorConfig;
+use sylva_core::lb::settings::LightingSettings;
+use sylva_core::lb::species::{LbSpeciesLight, Progress, SceneLights};
+use sylva_core::mesh::Mesh;
 use sylva_core::tile::{Tile, TileImage};
 use sylva_proto::digest::BlobDigest;
 use sylva_proto::v1;
@@ -39,6 +42,15 @@ impl Backend for SlowBackend {
         std::thread::sleep(self.delay);
         self.inner.render_tiles(scene, tiles)
     }
+    fn solve_lb(
+        &self,
+        mesh: &Mesh,
+        settings: &LightingSettings,
+        lights: &SceneLights,
+        progress: &mut (dyn FnMut(Progress) + Send),
+    ) -> Result<LbSpeciesLight, BackendError> {
+        self.inner.solve_lb(mesh, settings, lights, progress)
+    }
 }
 
 fn slow(delay_ms: u64) -> (Arc<SlowBackend>, Arc<AtomicUsize>) {
@@ -61,6 +73,15 @@ impl Backend for BrokenBackend {
         self.inner.describe()
     }
     fn render_tiles(&self, _: &WorkerScene, _: &[Tile]) -> Result<Vec<TileImage>, BackendError> {
+        Err(BackendError::Device("simulated device loss".into()))
+    }
+    fn solve_lb(
+        &self,
+        _: &Mesh,
+        _: &LightingSettings,
+        _: &SceneLights,
+        _: &mut (dyn FnMut(Progress) + Send),
+    ) -> Result<LbSpeciesLight, BackendError> {
         Err(BackendError::Device("simulated device loss".into()))
     }
 }
@@ -526,6 +547,15 @@ impl Backend for TimedBackend {
         self.latencies.lock().unwrap().push(t0.elapsed());
         r
     }
+    fn solve_lb(
+        &self,
+        mesh: &Mesh,
+        settings: &LightingSettings,
+        lights: &SceneLights,
+        progress: &mut (dyn FnMut(Progress) + Send),
+    ) -> Result<LbSpeciesLight, BackendError> {
+        self.inner.solve_lb(mesh, settings, lights, progress)
+    }
 }
 
 fn percentile(sorted: &[Duration], q: f64) -> Duration {
@@ -709,7 +739,12 @@ async fn lattice_boltzmann_lit_scene_renders_identically_on_two_workers() {
     farm.add_cpu_worker(1).await.unwrap();
     farm.add_cpu_worker(1).await.unwrap();
     let (status, exr, png) = within(farm.render(&scene)).await.unwrap();
-    assert_eq!(sum_tasks(&status), 12);
+    assert_eq!(status.progress.as_ref().unwrap().lighting_total, 1);
+    assert_eq!(
+        sum_tasks(&status),
+        12 + 1,
+        "12 tiles and one species lighting solve"
+    );
     assert!(
         exr == ref_exr,
         "EXR (with its `lb` layer) differs from the direct render"

@@ -324,8 +324,9 @@ async fn send_result(up: &mpsc::Sender<v1::WorkerMessage>, task_id: u64, bytes: 
     true
 }
 
-/// Prepares the assignment's scene (cached per digest) and renders its tile; returns the encoded
-/// `TilePixels`.
+/// Runs one assignment: a tile task renders its tile on the prepared scene (cached per scene and
+/// lighting) and returns the encoded `TilePixels`; an LB task solves one species' lighting and
+/// returns the sylva-lb blob.
 async fn run_task<L: BlobSource>(
     task: &v1::Assignment,
     link: &L,
@@ -335,6 +336,21 @@ async fn run_task<L: BlobSource>(
     let tile = match &task.task {
         Some(v1::assignment::Task::Tile(t)) => tile_from_proto(t.tile.as_ref())
             .map_err(|e| format!("assignment {}: {e}", task.task_id))?,
+        Some(v1::assignment::Task::Lb(lb)) => {
+            let species = usize::try_from(lb.species_index)
+                .map_err(|e| format!("assignment {}: species index: {e}", task.task_id))?;
+            tracing::info!(task = task.task_id, species = %lb.species_name, "solving species lighting");
+            return scenes
+                .solve_lighting(
+                    link,
+                    task.scene.as_ref(),
+                    &task.assets,
+                    species,
+                    Arc::clone(backend),
+                )
+                .await
+                .map_err(|e| e.to_string());
+        }
         None => {
             return Err(format!(
                 "assignment {} carries no task this worker knows",
@@ -343,7 +359,7 @@ async fn run_task<L: BlobSource>(
         }
     };
     let scene = scenes
-        .get_or_prepare(link, task.scene.as_ref(), &task.assets)
+        .get_or_prepare(link, task.scene.as_ref(), &task.assets, &task.lb_lighting)
         .await
         .map_err(|e| e.to_string())?;
     let backend = Arc::clone(backend);

@@ -1,17 +1,21 @@
 //! Scene preparation on the worker: fetching a scene's blobs through the on-disk cache, generating
-//! or loading its species, building its BVHs, and keeping the result per scene digest so that
-//! every tile and frame of that scene reuses it (Decision 6).
+//! or loading its species, building its BVHs, attaching the species lighting blobs that tile
+//! tasks of LB-lit scenes carry, and keeping the result per scene and lighting so that every tile
+//! and frame of that scene reuses it (Decision 6). Also the LB task: one species' lighting
+//! solve on the worker's backend, through the worker's on-disk lighting cache.
 
 use std::collections::VecDeque;
 use std::sync::{Arc, Mutex};
 
+use sha2::{Digest as _, Sha256};
+use sylva_core::lb::species::{LbSpeciesLight, SceneLights};
 use sylva_core::render::PreparedScene;
 use sylva_core::scene::Scene;
 use sylva_proto::digest::BlobDigest;
 use sylva_proto::v1;
 use tokio::sync::Mutex as AsyncMutex;
 
-use crate::backend::WorkerScene;
+use crate::backend::{Backend, WorkerScene};
 use crate::blob_cache::BlobCache;
 use crate::client::BlobSource;
 
@@ -34,6 +38,8 @@ pub struct SceneCache {
     blobs: Arc<BlobCache>,
     /// Seconds the most recent preparation took (for `sylva render`'s summary).
     last_prepare_s: Mutex<Option<f64>>,
+    /// Seconds spent in LB tasks, summed (for `sylva render`'s summary).
+    lighting_s: Mutex<f64>,
     /// Folder of cached species lighting (`sylva_core::lb::cache`), if any: an unchanged species
     /// is never solved twice on this machine.
     lb_cache: Option<std::path::PathBuf>,
@@ -48,6 +54,7 @@ impl SceneCache {
             preparing: AsyncMutex::new(()),
             blobs,
             last_prepare_s: Mutex::new(None),
+            lighting_s: Mutex::new(0.0),
             lb_cache: None,
         }
     }
@@ -69,9 +76,21 @@ impl SceneCache {
         Some(entry)
     }
 
-    /// The prepared scene of a digest, if held.
-    pub fn get(&self, digest_hex: &str) -> Option<WorkerScene> {
-        self.lookup(digest_hex)
+    /// The most recently used prepared scene, if any.
+    pub fn most_recent(&self) -> Option<WorkerScene> {
+        self.entries
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner)
+            .front()
+            .cloned()
+    }
+
+    /// Seconds this worker spent in LB tasks (solving or reading its lighting cache), in all.
+    pub fn lighting_s(&self) -> f64 {
+        *self
+            .lighting_s
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner)
     }
 
     /// Seconds the most recent preparation took, if any happened.
@@ -95,25 +114,19 @@ impl SceneCache {
         self.len() == 0
     }
 
-    /// The prepared scene of an assignment, preparing it (and fetching its blobs) on first use.
-    pub async fn get_or_prepare<S: BlobSource>(
+    /// The assignment's scene, parsed, with every mesh species pointing at its cached asset file
+    /// (fetched on first use). Returns the scene blob's digest too.
+    async fn load_scene<S: BlobSource>(
         &self,
         source: &S,
         scene: Option<&v1::Digest>,
         assets: &[v1::WorkerAsset],
-    ) -> Result<WorkerScene, PrepareFailure> {
+    ) -> Result<(BlobDigest, Scene), PrepareFailure> {
         let digest = BlobDigest::from_proto_opt(scene).map_err(|e| PrepareFailure {
             digest: "?".into(),
             message: format!("assignment's scene digest: {e}"),
         })?;
         let hex = digest.hex();
-        if let Some(hit) = self.lookup(&hex) {
-            return Ok(hit);
-        }
-        let _guard = self.preparing.lock().await;
-        if let Some(hit) = self.lookup(&hex) {
-            return Ok(hit);
-        }
         let fail = |message: String| PrepareFailure {
             digest: hex.clone(),
             message,
@@ -138,21 +151,97 @@ impl SceneCache {
                 *mesh = self.blobs.path_of(&d);
             }
         }
+        Ok((digest, scene))
+    }
+
+    /// The prepared scene of a tile assignment, preparing it (and fetching its blobs) on first
+    /// use. `lighting` is the assignment's species lighting: one sylva-lb blob per species for a
+    /// scene lit by the lattice-Boltzmann model, none for ambient lighting.
+    pub async fn get_or_prepare<S: BlobSource>(
+        &self,
+        source: &S,
+        scene: Option<&v1::Digest>,
+        assets: &[v1::WorkerAsset],
+        lighting: &[v1::Digest],
+    ) -> Result<WorkerScene, PrepareFailure> {
+        let scene_digest = BlobDigest::from_proto_opt(scene).map_err(|e| PrepareFailure {
+            digest: "?".into(),
+            message: format!("assignment's scene digest: {e}"),
+        })?;
+        let fail = |message: String| PrepareFailure {
+            digest: scene_digest.hex(),
+            message,
+        };
+        let lighting = lighting
+            .iter()
+            .enumerate()
+            .map(|(i, d)| {
+                BlobDigest::from_proto_opt(Some(d))
+                    .map_err(|e| fail(format!("species lighting {i}: {e}")))
+            })
+            .collect::<Result<Vec<_>, _>>()?;
+        let key = preparation_key(&scene_digest, &lighting);
+        if let Some(hit) = self.lookup(&key) {
+            return Ok(hit);
+        }
+        let _guard = self.preparing.lock().await;
+        if let Some(hit) = self.lookup(&key) {
+            return Ok(hit);
+        }
+        let (_, scene) = self.load_scene(source, scene, assets).await?;
         let started = std::time::Instant::now();
-        let lb_cache = self.lb_cache.clone();
-        let prepared = tokio::task::spawn_blocking(move || {
-            PreparedScene::prepare_with_lb_cache(&scene, lb_cache.as_deref(), &|_, _| {})
-        })
-        .await
-        .map_err(|e| fail(format!("preparation task failed: {e}")))?
-        .map_err(|e| fail(e.to_string()))?;
+        let prepared = if scene.lighting.model == sylva_core::lb::settings::LightingModel::Lb {
+            if lighting.len() != scene.species.len() {
+                return Err(fail(format!(
+                    "the tile task carries {} species lighting blobs for {} species",
+                    lighting.len(),
+                    scene.species.len()
+                )));
+            }
+            let mut blobs = Vec::with_capacity(lighting.len());
+            for (d, def) in lighting.iter().zip(&scene.species) {
+                let bytes = self
+                    .fetch(source, *d)
+                    .await
+                    .map_err(|e| fail(format!("species {:?} lighting: {e}", def.name)))?;
+                blobs.push(bytes);
+            }
+            tokio::task::spawn_blocking(move || -> Result<PreparedScene, String> {
+                let lights = scene
+                    .species
+                    .iter()
+                    .zip(&blobs)
+                    .map(|(def, b)| {
+                        LbSpeciesLight::from_bytes(b)
+                            .map_err(|e| format!("species {:?} lighting blob: {e}", def.name))
+                    })
+                    .collect::<Result<Vec<_>, _>>()?;
+                let mut ps = PreparedScene::prepare_geometry(&scene).map_err(|e| e.to_string())?;
+                ps.attach_lb(lights).map_err(|e| e.to_string())?;
+                Ok(ps)
+            })
+            .await
+            .map_err(|e| fail(format!("preparation task failed: {e}")))?
+            .map_err(&fail)?
+        } else {
+            if !lighting.is_empty() {
+                return Err(fail(format!(
+                    "the tile task carries {} species lighting blobs for a scene with ambient lighting",
+                    lighting.len()
+                )));
+            }
+            tokio::task::spawn_blocking(move || PreparedScene::prepare_geometry(&scene))
+                .await
+                .map_err(|e| fail(format!("preparation task failed: {e}")))?
+                .map_err(|e| fail(e.to_string()))?
+        };
         *self
             .last_prepare_s
             .lock()
             .unwrap_or_else(std::sync::PoisonError::into_inner) =
             Some(started.elapsed().as_secs_f64());
         let entry = WorkerScene {
-            digest_hex: hex.clone(),
+            digest_hex: key.clone(),
             prepared: Arc::new(prepared),
         };
         let mut entries = self
@@ -161,8 +250,71 @@ impl SceneCache {
             .unwrap_or_else(std::sync::PoisonError::into_inner);
         entries.push_front(entry.clone());
         entries.truncate(self.capacity);
-        tracing::info!(scene = %hex, "scene prepared");
+        tracing::info!(scene = %scene_digest, preparation = %key, "scene prepared");
         Ok(entry)
+    }
+
+    /// Runs an LB task: generates or loads species `species_index` of the assignment's scene and
+    /// returns its solved lighting as a sylva-lb blob, solved on `backend` unless the on-disk
+    /// lighting cache holds it. The blob also enters the blob cache, so this worker's own tile
+    /// tasks do not fetch it back.
+    pub async fn solve_lighting<S: BlobSource>(
+        &self,
+        source: &S,
+        scene: Option<&v1::Digest>,
+        assets: &[v1::WorkerAsset],
+        species_index: usize,
+        backend: Arc<dyn Backend>,
+    ) -> Result<Vec<u8>, PrepareFailure> {
+        let (digest, scene) = self.load_scene(source, scene, assets).await?;
+        let fail = |message: String| PrepareFailure {
+            digest: digest.hex(),
+            message,
+        };
+        let def = scene.species.get(species_index).cloned().ok_or_else(|| {
+            fail(format!(
+                "the LB task names species {species_index}, but the scene has {}",
+                scene.species.len()
+            ))
+        })?;
+        if scene.lighting.model != sylva_core::lb::settings::LightingModel::Lb {
+            return Err(fail(
+                "an LB task for a scene with ambient lighting".to_string(),
+            ));
+        }
+        let lb_cache = self.lb_cache.clone();
+        let started = std::time::Instant::now();
+        let bytes = tokio::task::spawn_blocking(move || -> Result<Vec<u8>, String> {
+            let name = &def.name;
+            let model =
+                sylva_core::species::load(&def).map_err(|e| format!("species {name:?}: {e}"))?;
+            let lights = SceneLights::from_scene(&scene);
+            let (light, outcome) = sylva_core::lb::cache::load_or_solve_with(
+                lb_cache.as_deref(),
+                &model.mesh,
+                &scene.lighting,
+                &lights,
+                &mut || backend.solve_lb(&model.mesh, &scene.lighting, &lights, &mut |_| {}),
+            )
+            .map_err(|e| format!("species {name:?}: {e}"))?;
+            tracing::info!(
+                "species {name:?}: LB lighting {outcome:?} (key {})",
+                light.key()
+            );
+            Ok(light.to_bytes())
+        })
+        .await
+        .map_err(|e| fail(format!("lighting task failed: {e}")))?
+        .map_err(&fail)?;
+        *self
+            .lighting_s
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner) += started.elapsed().as_secs_f64();
+        let blob = BlobDigest::of(&bytes);
+        if let Err(e) = self.blobs.put(&blob, &bytes) {
+            tracing::warn!("cannot keep species lighting {blob} in the blob cache: {e}");
+        }
+        Ok(bytes)
     }
 
     /// A blob's bytes from the cache, or from the coordinator into the cache.
@@ -185,6 +337,21 @@ impl SceneCache {
         self.blobs.put(&digest, &data).map_err(|e| e.to_string())?;
         Ok(data)
     }
+}
+
+/// Names one preparation: the scene blob's sha256 for ambient lighting, and for LB lighting the
+/// sha256 of it together with every species lighting blob's.
+fn preparation_key(scene: &BlobDigest, lighting: &[BlobDigest]) -> String {
+    if lighting.is_empty() {
+        return scene.hex();
+    }
+    let mut h = Sha256::new();
+    h.update(scene.hex().as_bytes());
+    for d in lighting {
+        h.update(b"\0");
+        h.update(d.hex().as_bytes());
+    }
+    hex::encode(h.finalize())
 }
 
 #[cfg(test)]
@@ -232,7 +399,7 @@ model = "ambient"
         };
         let digest = BlobDigest::of(SCENE.as_bytes());
         let err = cache
-            .get_or_prepare(&source, Some(&digest.to_proto()), &[])
+            .get_or_prepare(&source, Some(&digest.to_proto()), &[], &[])
             .await
             .err()
             .unwrap();
@@ -259,11 +426,11 @@ model = "ambient"
             digest: Some(obj_digest.to_proto()),
         }];
         let a = cache
-            .get_or_prepare(&source, Some(&digest.to_proto()), &assets)
+            .get_or_prepare(&source, Some(&digest.to_proto()), &assets, &[])
             .await
             .unwrap();
         let b = cache
-            .get_or_prepare(&source, Some(&digest.to_proto()), &assets)
+            .get_or_prepare(&source, Some(&digest.to_proto()), &assets, &[])
             .await
             .unwrap();
         assert!(

@@ -72,6 +72,9 @@ height = {size_px}
 
 [render]
 tile_size = {tile_px}
+
+[lighting]
+model = "ambient"
 "#
     )
 }
@@ -94,6 +97,10 @@ async fn simulated_worker(channel: tonic::transport::Channel, index: usize) -> a
         if let Some(coordinator_message::Kind::Assignment(a)) = m.kind {
             let tile: Tile = match &a.task {
                 Some(v1::assignment::Task::Tile(t)) => tile_from_proto(t.tile.as_ref())?,
+                // The benchmark's scene is ambient-lit: the coordinator schedules no solves.
+                Some(v1::assignment::Task::Lb(_)) => {
+                    anyhow::bail!("a simulated worker got an LB task for an ambient-lit scene")
+                }
                 None => continue,
             };
             let data = prost::Message::encode_to_vec(&pixels_to_proto(&TileImage::zeroed(tile)));

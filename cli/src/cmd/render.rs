@@ -181,18 +181,19 @@ async fn embedded(
     server.await.context("coordinator panicked")??;
     let status = result?;
     let p = status.progress.unwrap_or_default();
-    let digest = blobs.scene.hex();
     let instanced = caches
         .iter()
-        .find_map(|c| c.get(&digest))
+        .find_map(|c| c.most_recent())
         .map_or(0, |s| s.prepared.instanced_triangles());
     let prep_s = caches
         .iter()
         .filter_map(|c| c.last_prepare_s())
         .fold(0.0, f64::max);
-    let trace_s = (p.elapsed_s - prep_s).max(1e-9);
+    // Workers solve species in parallel: the longest total is the lighting phase's length.
+    let lighting_s = caches.iter().map(|c| c.lighting_s()).fold(0.0, f64::max);
+    let trace_s = (p.elapsed_s - prep_s - lighting_s).max(1e-9);
     println!(
-        "rendered {}x{} at {} spp in {:.2} s (prepare {prep_s:.2} s, trace {trace_s:.2} s) on {n} local worker(s): {} rays, {:.2} Mrays/s, {} instanced triangles",
+        "rendered {}x{} at {} spp in {:.2} s (lighting {lighting_s:.2} s, prepare {prep_s:.2} s, trace {trace_s:.2} s) on {n} local worker(s): {} rays, {:.2} Mrays/s, {} instanced triangles",
         scene.camera.width,
         scene.camera.height,
         scene.render.samples_per_pixel,

@@ -52,18 +52,36 @@ pub async fn submit_and_fetch(
                 s.code()
             )
         })?;
-    let progress = crate::progress::Progress::new(u64::from(job.tiles_total), "tiles");
+    // Species lighting first (when the job solves any), then the tiles.
+    let mut lighting = (job.lighting_tasks > 0).then(|| {
+        crate::progress::Progress::new(u64::from(job.lighting_tasks), "species lighting solves")
+    });
+    let mut tiles: Option<crate::progress::Progress> = None;
     let status = client::watch_until_done(&mut c, &job.job_id, false, |e| {
         if let Some(v1::job_event::Event::Progress(s) | v1::job_event::Event::Finished(s)) =
             &e.event
         {
             if let Some(p) = &s.progress {
-                progress.set(u64::from(p.tiles_done));
+                if let Some(l) = &lighting {
+                    l.set(u64::from(p.lighting_done));
+                    if p.lighting_done < p.lighting_total {
+                        return;
+                    }
+                    l.finish();
+                    lighting = None;
+                }
+                tiles
+                    .get_or_insert_with(|| {
+                        crate::progress::Progress::new(u64::from(job.tiles_total), "tiles")
+                    })
+                    .set(u64::from(p.tiles_done));
             }
         }
     })
     .await?;
-    progress.finish();
+    for p in lighting.iter().chain(&tiles) {
+        p.finish();
+    }
     if status.state != v1::JobState::Succeeded as i32 {
         let state = v1::JobState::try_from(status.state).map_or("unknown", |s| s.as_str_name());
         anyhow::bail!("job {} ended as {state}: {}", job.job_id, status.error);
@@ -100,8 +118,14 @@ pub fn run(args: SubmitArgs) -> anyhow::Result<()> {
     ))?;
     let p = status.progress.unwrap_or_default();
     println!(
-        "{}: {} tiles in {:.2} s ({:.1} tiles/s), {} rays, {} failed attempts",
-        status.job_id, p.tiles_total, p.elapsed_s, p.tiles_per_s, p.rays_cast, p.failed_attempts
+        "{}: {} species lighting solves and {} tiles in {:.2} s ({:.1} tiles/s), {} rays, {} failed attempts",
+        status.job_id,
+        p.lighting_total,
+        p.tiles_total,
+        p.elapsed_s,
+        p.tiles_per_s,
+        p.rays_cast,
+        p.failed_attempts
     );
     Ok(())
 }

@@ -43,35 +43,73 @@ pub fn load_or_solve(
     lights: &SceneLights,
     progress: &mut dyn FnMut(Progress),
 ) -> Result<(LbSpeciesLight, CacheOutcome), LbError> {
+    load_or_solve_with(dir, mesh, settings, lights, &mut || {
+        LbSpeciesLight::solve(mesh, settings, lights, progress).map(|(light, _stats)| light)
+    })
+}
+
+/// [`load_or_solve`] with the solve supplied by the caller (a worker's backend, which may run it
+/// on a GPU). `solve` must return the lighting of exactly `mesh`, `settings` and `lights`; its
+/// key is checked before the result is cached, and a mismatch is an error.
+pub fn load_or_solve_with<E: From<LbError>>(
+    dir: Option<&Path>,
+    mesh: &Mesh,
+    settings: &LightingSettings,
+    lights: &SceneLights,
+    solve: &mut dyn FnMut() -> Result<LbSpeciesLight, E>,
+) -> Result<(LbSpeciesLight, CacheOutcome), E> {
     // Hashing the mesh is the cost of a cache hit: do it once.
     let key = species_key(mesh, settings, lights);
     let path = dir.map(|d| path_for_key(d, key));
     if let Some(path) = &path {
-        match std::fs::read(path) {
-            Ok(bytes) => match LbSpeciesLight::from_bytes(&bytes) {
-                Ok(light) if light.key() != key => tracing::warn!(
-                    "ignoring LB cache entry {}: it holds the solution for key {}",
-                    path.display(),
-                    light.key()
-                ),
-                Ok(mut light) => {
-                    // The key leaves out what relighting can change without a new solve.
-                    light.set_lights(*lights);
-                    return Ok((light, CacheOutcome::Hit));
-                }
-                Err(e) => tracing::warn!("ignoring corrupt LB cache entry {}: {e}", path.display()),
-            },
-            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
-            Err(e) => tracing::warn!("cannot read LB cache entry {}: {e}", path.display()),
+        if let Some(light) = read_entry(path, key, lights) {
+            return Ok((light, CacheOutcome::Hit));
         }
     }
-    let (light, _stats) = LbSpeciesLight::solve(mesh, settings, lights, progress)?;
+    let light = solve()?;
+    if light.key() != key {
+        return Err(E::from(LbError::KeyMismatch {
+            expected: key.to_string(),
+            actual: light.key().to_string(),
+        }));
+    }
     if let Some(path) = &path {
         if let Err(e) = write_atomically(path, &light.to_bytes()) {
             tracing::warn!("cannot write LB cache entry {}: {e}", path.display());
         }
     }
     Ok((light, CacheOutcome::Solved))
+}
+
+/// The entry at `path` if it holds a readable solution for `key` (relit with `lights`); `None`,
+/// with a warning for anything but a missing file, otherwise.
+fn read_entry(path: &Path, key: LbKey, lights: &SceneLights) -> Option<LbSpeciesLight> {
+    match std::fs::read(path) {
+        Ok(bytes) => match LbSpeciesLight::from_bytes(&bytes) {
+            Ok(light) if light.key() != key => {
+                tracing::warn!(
+                    "ignoring LB cache entry {}: it holds the solution for key {}",
+                    path.display(),
+                    light.key()
+                );
+                None
+            }
+            Ok(mut light) => {
+                // The key leaves out what relighting can change without a new solve.
+                light.set_lights(*lights);
+                Some(light)
+            }
+            Err(e) => {
+                tracing::warn!("ignoring corrupt LB cache entry {}: {e}", path.display());
+                None
+            }
+        },
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => None,
+        Err(e) => {
+            tracing::warn!("cannot read LB cache entry {}: {e}", path.display());
+            None
+        }
+    }
 }
 
 fn write_atomically(path: &Path, bytes: &[u8]) -> std::io::Result<()> {

@@ -140,6 +140,14 @@ pub enum LbError {
         /// What is wrong.
         message: String,
     },
+    /// A solve returned the lighting of another species or other settings.
+    #[error("the solve returned lighting with key {actual}, expected {expected}")]
+    KeyMismatch {
+        /// The key of the requested mesh and settings.
+        expected: String,
+        /// The key of what came back.
+        actual: String,
+    },
 }
 
 /// One channel solve of a species.

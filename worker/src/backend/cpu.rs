@@ -2,6 +2,9 @@
 //! the exact reference that every other backend is compared with.
 
 use rayon::prelude::*;
+use sylva_core::lb::settings::LightingSettings;
+use sylva_core::lb::species::{LbSpeciesLight, Progress, SceneLights};
+use sylva_core::mesh::Mesh;
 use sylva_core::tile::{Tile, TileImage};
 
 use super::{AdapterInfo, AdapterType, Backend, BackendError, BackendKind, WorkerScene};
@@ -55,6 +58,19 @@ impl Backend for CpuBackend {
                 .map(|&t| sylva_core::render::render_tile(prepared, t))
                 .collect()
         }))
+    }
+
+    fn solve_lb(
+        &self,
+        mesh: &Mesh,
+        settings: &LightingSettings,
+        lights: &SceneLights,
+        progress: &mut (dyn FnMut(Progress) + Send),
+    ) -> Result<LbSpeciesLight, BackendError> {
+        self.pool
+            .install(|| LbSpeciesLight::solve(mesh, settings, lights, progress))
+            .map(|(light, _stats)| light)
+            .map_err(BackendError::from)
     }
 }
 

@@ -6,14 +6,17 @@
 //! already prepared once per scene digest ([`WorkerScene`]) and render whole tiles, so a backend may
 //! cache device-side uploads keyed by [`WorkerScene::digest_hex`].
 //!
-//! Lattice-Boltzmann solves get their own entry point here when `sylva_core::lb` provides the
-//! solver's input and result types; until then the worker only schedules tile tasks.
+//! Lattice-Boltzmann solve tasks (one species' lighting) go through [`Backend::solve_lb`], so a
+//! GPU worker can run them on its device and a CPU worker on the core solver.
 
 pub mod cpu;
 pub mod wgpu;
 
 use std::sync::Arc;
 
+use sylva_core::lb::settings::LightingSettings;
+use sylva_core::lb::species::{LbSpeciesLight, Progress, SceneLights};
+use sylva_core::mesh::Mesh;
 use sylva_core::render::PreparedScene;
 use sylva_core::tile::{Tile, TileImage};
 
@@ -83,8 +86,9 @@ pub struct AdapterInfo {
 /// every task of that scene digest.
 #[derive(Clone)]
 pub struct WorkerScene {
-    /// Lowercase hexadecimal sha256 of the scene blob the preparation came from; stable across
-    /// jobs, so a backend can key device uploads by it.
+    /// Names the preparation: the lowercase hexadecimal sha256 of the scene blob, combined with
+    /// the digests of the species lighting blobs for LB-lit scenes. Stable across jobs, so a
+    /// backend can key device uploads by it.
     pub digest_hex: String,
     /// The prepared scene.
     pub prepared: Arc<PreparedScene>,
@@ -100,6 +104,16 @@ pub enum BackendError {
     /// The task asks for something this backend does not implement.
     #[error("not supported by this backend: {0}")]
     Unsupported(String),
+    /// A lattice-Boltzmann solve failed (bad settings, a mesh that cannot be voxelised, no
+    /// convergence).
+    #[error("lattice-Boltzmann solve: {0}")]
+    Solve(String),
+}
+
+impl From<sylva_core::lb::species::LbError> for BackendError {
+    fn from(e: sylva_core::lb::species::LbError) -> Self {
+        BackendError::Solve(e.to_string())
+    }
 }
 
 /// One compute adapter. Implementations are used from one worker task loop at a time but must be
@@ -115,4 +129,15 @@ pub trait Backend: Send + Sync + 'static {
         scene: &WorkerScene,
         tiles: &[Tile],
     ) -> Result<Vec<TileImage>, BackendError>;
+
+    /// Voxelises `mesh` and solves its lattice-Boltzmann lighting (sky and sun basis, three
+    /// channels) for `settings` and `lights`, calling `progress` as channel solves finish. The
+    /// result's key is `species_key(mesh, settings, lights)`.
+    fn solve_lb(
+        &self,
+        mesh: &Mesh,
+        settings: &LightingSettings,
+        lights: &SceneLights,
+        progress: &mut (dyn FnMut(Progress) + Send),
+    ) -> Result<LbSpeciesLight, BackendError>;
 }

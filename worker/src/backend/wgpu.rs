@@ -10,6 +10,9 @@
 use std::collections::VecDeque;
 use std::sync::{Arc, Mutex};
 
+use sylva_core::lb::settings::LightingSettings;
+use sylva_core::lb::species::{LbSpeciesLight, Progress, SceneLights};
+use sylva_core::mesh::Mesh;
 use sylva_core::tile::{Tile, TileImage};
 
 use super::{AdapterInfo, AdapterType, Backend, BackendError, BackendKind, WorkerScene};
@@ -149,5 +152,18 @@ impl Backend for WgpuBackend {
         self.tracer
             .render_tiles(&self.ctx, &gpu, tiles)
             .map_err(device_error)
+    }
+
+    fn solve_lb(
+        &self,
+        _mesh: &Mesh,
+        _settings: &LightingSettings,
+        _lights: &SceneLights,
+        _progress: &mut (dyn FnMut(Progress) + Send),
+    ) -> Result<LbSpeciesLight, BackendError> {
+        // The coordinator retries the task on another worker.
+        Err(BackendError::Unsupported(
+            "species lighting solves run on CPU workers for now".into(),
+        ))
     }
 }

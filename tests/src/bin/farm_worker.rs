@@ -1,0 +1,87 @@
+//! `farm_worker`: a worker process for the end-to-end tests, so that a test can kill a real
+//! process (SIGKILL) in the middle of a job. It runs the same worker loop as `sylva worker
+//! --backend cpu`, over a CPU backend that can be slowed down per tile.
+//!
+//! Usage: `farm_worker COORDINATOR_URL CACHE_DIR [TILE_DELAY_MS]`. It prints `ready` once its
+//! worker loop is started and exits when the coordinator is gone for good or on SIGTERM (drain).
+
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::Duration;
+
+use anyhow::Context as _;
+use sylva_core::lb::settings::LightingSettings;
+use sylva_core::lb::species::{LbSpeciesLight, Progress, SceneLights};
+use sylva_core::mesh::Mesh;
+use sylva_core::tile::{Tile, TileImage};
+use sylva_worker::backend::cpu::CpuBackend;
+use sylva_worker::backend::{AdapterInfo, Backend, BackendError, WorkerScene};
+use sylva_worker::blob_cache::BlobCache;
+use sylva_worker::client::GrpcCoordinator;
+use sylva_worker::runner::{run_worker, WorkerConfig};
+use sylva_worker::scenes::SceneCache;
+
+/// The CPU backend with a sleep before every tile.
+struct DelayedCpu {
+    inner: CpuBackend,
+    tile_delay: Duration,
+}
+
+impl Backend for DelayedCpu {
+    fn describe(&self) -> AdapterInfo {
+        self.inner.describe()
+    }
+    fn render_tiles(
+        &self,
+        scene: &WorkerScene,
+        tiles: &[Tile],
+    ) -> Result<Vec<TileImage>, BackendError> {
+        std::thread::sleep(self.tile_delay);
+        self.inner.render_tiles(scene, tiles)
+    }
+    fn solve_lb(
+        &self,
+        mesh: &Mesh,
+        settings: &LightingSettings,
+        lights: &SceneLights,
+        progress: &mut (dyn FnMut(Progress) + Send),
+    ) -> Result<LbSpeciesLight, BackendError> {
+        self.inner.solve_lb(mesh, settings, lights, progress)
+    }
+}
+
+fn main() -> anyhow::Result<()> {
+    let mut args = std::env::args().skip(1);
+    let url = args
+        .next()
+        .context("usage: farm_worker COORDINATOR_URL CACHE_DIR [TILE_DELAY_MS]")?;
+    let cache_dir = PathBuf::from(args.next().context("missing CACHE_DIR")?);
+    let tile_delay_ms: u64 = match args.next() {
+        Some(s) => s
+            .parse()
+            .with_context(|| format!("TILE_DELAY_MS {s:?} is not a number"))?,
+        None => 0,
+    };
+    let backend: Arc<dyn Backend> = Arc::new(DelayedCpu {
+        inner: CpuBackend::new(Some(1))?,
+        tile_delay: Duration::from_millis(tile_delay_ms),
+    });
+    let blobs = Arc::new(BlobCache::open(&cache_dir, 1 << 30)?);
+    let scenes = Arc::new(SceneCache::new(2, blobs).with_lb_cache(Some(cache_dir.join("lb"))));
+    let runtime = tokio::runtime::Runtime::new().context("starting the async runtime")?;
+    runtime.block_on(async {
+        let channel = tonic::transport::Endpoint::from_shared(url.clone())
+            .with_context(|| format!("bad coordinator URL {url:?}"))?
+            .connect_lazy();
+        let link = Arc::new(GrpcCoordinator::new(channel));
+        let (_stop, stop_rx) = tokio::sync::watch::channel(false);
+        let config = WorkerConfig {
+            name: format!("farm_worker/{}", std::process::id()),
+            max_connect_attempts: Some(50),
+            ..WorkerConfig::default()
+        };
+        println!("ready");
+        run_worker(config, link, backend, scenes, stop_rx).await?;
+        Ok(())
+    })
+}
