@@ -196,3 +196,78 @@ async fn a_lighting_solve_failing_everywhere_fails_the_job_naming_the_species() 
     assert!(png.starts_with(b"\x89PNG"));
     farm.shutdown().await.unwrap();
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_worker_returning_garbage_for_a_lighting_task_fails_that_attempt_with_a_clear_error() {
+    use sylva_proto::v1::worker_service_client::WorkerServiceClient;
+    let dir = tempfile::tempdir().unwrap();
+    let scene = tiny_tree_scene_lb(dir.path(), 32, 32, 16, 16).unwrap();
+    let farm = Farm::start(CoordinatorConfig::default()).await.unwrap();
+    // A hand-driven worker: hello, one credit, then garbage as the LB task's result.
+    let channel = tonic::transport::Endpoint::from_shared(farm.url.clone())
+        .unwrap()
+        .connect()
+        .await
+        .unwrap();
+    let mut workers = WorkerServiceClient::new(channel);
+    let (tx, rx) = tokio::sync::mpsc::channel(8);
+    let send = |kind| v1::WorkerMessage { kind: Some(kind) };
+    tx.send(send(v1::worker_message::Kind::Hello(v1::Hello {
+        name: "rogue".into(),
+        capabilities: None,
+        protocol_version: sylva_proto::PROTOCOL_VERSION,
+    })))
+    .await
+    .unwrap();
+    tx.send(send(v1::worker_message::Kind::Credit(v1::Credit {
+        tasks: 1,
+    })))
+    .await
+    .unwrap();
+    let mut down = workers
+        .connect(tokio_stream::wrappers::ReceiverStream::new(rx))
+        .await
+        .unwrap()
+        .into_inner();
+    let job = farm.submit(&scene).await.unwrap();
+    let assignment = within(async {
+        loop {
+            match down.message().await.unwrap().unwrap().kind {
+                Some(v1::coordinator_message::Kind::Assignment(a)) => break a,
+                _ => continue,
+            }
+        }
+    })
+    .await;
+    let Some(v1::assignment::Task::Lb(lb)) = &assignment.task else {
+        panic!("the first task of an LB-lit job is its lighting solve");
+    };
+    assert_eq!((lb.species_index, lb.species_name.as_str()), (0, "tiny"));
+    assert!(assignment.lb_lighting.is_empty());
+    let garbage = b"not a lighting blob".to_vec();
+    tx.send(send(v1::worker_message::Kind::Result(v1::ResultChunk {
+        task_id: assignment.task_id,
+        offset_bytes: 0,
+        total_size_bytes: garbage.len() as u64,
+        data: garbage,
+    })))
+    .await
+    .unwrap();
+    let mut c = farm.client().await.unwrap();
+    let status = within(client::watch_until_done(&mut c, &job, false, |_| {}))
+        .await
+        .unwrap();
+    assert_eq!(status.state, v1::JobState::Failed as i32);
+    assert!(
+        status.error.contains("malformed species lighting result"),
+        "{}",
+        status.error
+    );
+    // The coordinator keeps serving: nothing was stored as that species' solution, so a new job
+    // schedules the solve again.
+    let again = farm.submit(&scene).await.unwrap();
+    let status = c.get_job(&again).await.unwrap();
+    assert_eq!(progress(&status).lighting_total, 1);
+    drop(tx);
+    farm.shutdown().await.unwrap();
+}
