@@ -65,11 +65,12 @@ impl Backend for CpuBackend {
         mesh: &Mesh,
         settings: &LightingSettings,
         lights: &SceneLights,
-        progress: &mut dyn FnMut(Progress),
+        progress: &mut (dyn FnMut(Progress) + Send),
     ) -> Result<LbSpeciesLight, BackendError> {
-        LbSpeciesLight::solve(mesh, settings, lights, progress)
-            .map(|(light, _)| light)
-            .map_err(|e| BackendError::Device(format!("CPU lattice-Boltzmann solve: {e}")))
+        self.pool
+            .install(|| LbSpeciesLight::solve(mesh, settings, lights, progress))
+            .map(|(light, _stats)| light)
+            .map_err(BackendError::from)
     }
 }
 

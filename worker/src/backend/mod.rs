@@ -6,8 +6,8 @@
 //! already prepared once per scene digest ([`WorkerScene`]) and render whole tiles, so a backend may
 //! cache device-side uploads keyed by [`WorkerScene::digest_hex`].
 //!
-//! A backend also solves one species' lattice-Boltzmann lighting ([`Backend::solve_lb`]): the CPU
-//! backend with the reference solver, the wgpu backend with the LB kernels on its device.
+//! Lattice-Boltzmann solve tasks (one species' lighting) go through [`Backend::solve_lb`], so a
+//! GPU worker can run them on its device and a CPU worker on the core solver.
 
 pub mod cpu;
 pub mod wgpu;
@@ -86,8 +86,9 @@ pub struct AdapterInfo {
 /// every task of that scene digest.
 #[derive(Clone)]
 pub struct WorkerScene {
-    /// Lowercase hexadecimal sha256 of the scene blob the preparation came from; stable across
-    /// jobs, so a backend can key device uploads by it.
+    /// Names the preparation: the lowercase hexadecimal sha256 of the scene blob, combined with
+    /// the digests of the species lighting blobs for LB-lit scenes. Stable across jobs, so a
+    /// backend can key device uploads by it.
     pub digest_hex: String,
     /// The prepared scene.
     pub prepared: Arc<PreparedScene>,
@@ -103,6 +104,16 @@ pub enum BackendError {
     /// The task asks for something this backend does not implement.
     #[error("not supported by this backend: {0}")]
     Unsupported(String),
+    /// A lattice-Boltzmann solve failed (bad settings, a mesh that cannot be voxelised, no
+    /// convergence).
+    #[error("lattice-Boltzmann solve: {0}")]
+    Solve(String),
+}
+
+impl From<sylva_core::lb::species::LbError> for BackendError {
+    fn from(e: sylva_core::lb::species::LbError) -> Self {
+        BackendError::Solve(e.to_string())
+    }
 }
 
 /// One compute adapter. Implementations are used from one worker task loop at a time but must be
@@ -119,21 +130,14 @@ pub trait Backend: Send + Sync + 'static {
         tiles: &[Tile],
     ) -> Result<Vec<TileImage>, BackendError>;
 
-    /// Solves one species' lattice-Boltzmann lighting (voxelise `mesh`, then 3 channels × (sky +
-    /// sun basis)) for `settings` and `lights`, calling `progress` after each channel solve.
-    /// The default refuses ([`BackendError::Unsupported`]), for backends that only render.
+    /// Voxelises `mesh` and solves its lattice-Boltzmann lighting (sky and sun basis, three
+    /// channels) for `settings` and `lights`, calling `progress` as channel solves finish. The
+    /// result's key is `species_key(mesh, settings, lights)`.
     fn solve_lb(
         &self,
         mesh: &Mesh,
         settings: &LightingSettings,
         lights: &SceneLights,
-        progress: &mut dyn FnMut(Progress),
-    ) -> Result<LbSpeciesLight, BackendError> {
-        let _ = (mesh, settings, lights, progress);
-        Err(BackendError::Unsupported(format!(
-            "{} backend {:?} does not solve lattice-Boltzmann lighting",
-            self.describe().backend.as_str(),
-            self.describe().adapter_name
-        )))
-    }
+        progress: &mut (dyn FnMut(Progress) + Send),
+    ) -> Result<LbSpeciesLight, BackendError>;
 }

@@ -14,7 +14,7 @@ use std::collections::VecDeque;
 use std::sync::{Arc, Mutex};
 
 use sylva_core::lb::settings::LightingSettings;
-use sylva_core::lb::species::{LbSpeciesLight, Progress, SceneLights};
+use sylva_core::lb::species::{LbError, LbSpeciesLight, Progress, SceneLights};
 use sylva_core::mesh::Mesh;
 use sylva_core::tile::{Tile, TileImage};
 
@@ -182,7 +182,7 @@ impl Backend for WgpuBackend {
         mesh: &Mesh,
         settings: &LightingSettings,
         lights: &SceneLights,
-        progress: &mut dyn FnMut(Progress),
+        progress: &mut (dyn FnMut(Progress) + Send),
     ) -> Result<LbSpeciesLight, BackendError> {
         // The active box of a species never exceeds its cube.
         let site_count = u64::from(settings.lattice_size).pow(3);
@@ -193,11 +193,13 @@ impl Backend for WgpuBackend {
         };
         LbSpeciesLight::solve_with_solver(mesh, settings, lights, progress, &channel)
             .map(|(light, _)| light)
-            .map_err(|e| {
-                BackendError::Device(format!(
+            .map_err(|e| match e {
+                // The device failed: the coordinator retries the task on another worker.
+                LbError::Channel { .. } => BackendError::Device(format!(
                     "lattice-Boltzmann solve on {}: {e}",
                     self.ctx.adapter.name
-                ))
+                )),
+                other => BackendError::from(other),
             })
     }
 }
