@@ -1,18 +1,56 @@
 //! The farm with wgpu workers on a lattice-Boltzmann-lit scene: two workers whose backend is
-//! `sylva_worker::backend::wgpu::WgpuBackend` prepare the scene (the species' LB lighting is
-//! solved on the worker) and shade its tiles on the device with the LB indirect term. The image
+//! `sylva_worker::backend::wgpu::WgpuBackend` take the species lighting task (solved on the
+//! device through `Backend::solve_lb`) and shade the tiles on the device with the LB indirect
+//! term. The image
 //! is compared with the direct CPU render of the same scene within the GPU backend's tolerance
 //! (mean absolute difference ≤ 1/255 of the tone-mapped PNG; set on lavapipe), and must differ
 //! from the ambient-lit render so that the test fails if the LB term were dropped. With `CI=true`
 //! a missing adapter fails; elsewhere the test says it skipped.
 
+use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
 
 use sylva_coordinator::CoordinatorConfig;
+use sylva_core::lb::settings::LightingSettings;
+use sylva_core::lb::species::{LbSpeciesLight, Progress, SceneLights};
+use sylva_core::mesh::Mesh;
+use sylva_core::tile::{Tile, TileImage};
 use sylva_tests::{reference_render, tiny_tree_scene, tiny_tree_scene_lb, Farm};
 use sylva_worker::backend::wgpu::WgpuBackend;
-use sylva_worker::backend::{Backend, BackendKind};
+use sylva_worker::backend::{AdapterInfo, Backend, BackendError, BackendKind, WorkerScene};
+
+/// A wgpu backend that counts the species lighting solves it runs.
+struct Counting {
+    inner: WgpuBackend,
+    solves: Arc<AtomicUsize>,
+}
+
+impl Backend for Counting {
+    fn describe(&self) -> AdapterInfo {
+        self.inner.describe()
+    }
+
+    fn render_tiles(
+        &self,
+        scene: &WorkerScene,
+        tiles: &[Tile],
+    ) -> Result<Vec<TileImage>, BackendError> {
+        self.inner.render_tiles(scene, tiles)
+    }
+
+    fn solve_lb(
+        &self,
+        mesh: &Mesh,
+        settings: &LightingSettings,
+        lights: &SceneLights,
+        progress: &mut (dyn FnMut(Progress) + Send),
+    ) -> Result<LbSpeciesLight, BackendError> {
+        let light = self.inner.solve_lb(mesh, settings, lights, progress)?;
+        self.solves.fetch_add(1, Ordering::SeqCst);
+        Ok(light)
+    }
+}
 
 fn wgpu_backend_or_skip(test: &str) -> Option<WgpuBackend> {
     match WgpuBackend::open(None) {
@@ -65,12 +103,15 @@ async fn farm_with_two_wgpu_workers_renders_the_lb_lit_cpu_image() {
     let mut farm = Farm::start(CoordinatorConfig::default())
         .await
         .expect("coordinator");
-    farm.add_worker_with(Arc::new(first))
+    let solves = Arc::new(AtomicUsize::new(0));
+    for (i, inner) in [first, second].into_iter().enumerate() {
+        farm.add_worker_with(Arc::new(Counting {
+            inner,
+            solves: solves.clone(),
+        }))
         .await
-        .expect("worker 1");
-    farm.add_worker_with(Arc::new(second))
-        .await
-        .expect("worker 2");
+        .unwrap_or_else(|e| panic!("worker {i}: {e}"));
+    }
     let (status, _exr, png) = tokio::time::timeout(Duration::from_secs(300), farm.render(&scene))
         .await
         .expect("in time")
@@ -99,6 +140,8 @@ async fn farm_with_two_wgpu_workers_renders_the_lb_lit_cpu_image() {
         cpu.len()
     );
     assert!(mean <= 1.0, "mean absolute difference {mean}/255");
+    // The scene's one species was lit by a wgpu worker, on its device.
+    assert_eq!(solves.load(Ordering::SeqCst), 1, "species lighting solves");
     assert!(
         changed.len() * 20 > cpu.len(),
         "the LB term changes too few values ({}) to be tested",
