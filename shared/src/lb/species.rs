@@ -181,7 +181,7 @@ pub trait ChannelSolver {
     ) -> Result<(Vec<f64>, SolveReport), LbError>;
 }
 
-/// The CPU reference: [`Solver::<f32>`], run to steady state (relative change and energy
+/// The CPU reference: [`Solver`] in f32, run to steady state (relative change and energy
 /// balance, LB-SPEC §4.6).
 #[derive(Clone, Copy, Debug, Default)]
 pub struct CpuChannelSolver;
