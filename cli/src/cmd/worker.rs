@@ -60,8 +60,7 @@ pub struct WorkerArgs {
 /// The backends (one per adapter) for a choice: `cpu` is the CPU reference on all cores;
 /// `wgpu` opens every adapter wgpu finds (or only `adapter`), software ones included, and fails
 /// when none opens; `auto` opens the hardware GPU adapters and falls back to the CPU when there
-/// are none. The wgpu backend renders ambient-lit scenes only (LB shading on the GPU is not
-/// implemented yet); LB-lit tiles fail there with a clear error and are retried on other workers.
+/// are none. Both backends render ambient- and LB-lit tiles and solve species lighting tasks.
 pub fn backends(
     choice: BackendChoice,
     threads: Option<usize>,
