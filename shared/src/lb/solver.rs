@@ -32,6 +32,8 @@ use rayon::prelude::*;
 use super::lattice::{self, Q, W};
 use super::optics::{AbsorptionMode, ScatterKernel, ScatterParams};
 
+mod sweep;
+
 /// Floating-point storage of the populations: `f32` for production and the GPU parity, `f64` for
 /// the exact validation tests.
 pub trait Real:
@@ -234,9 +236,14 @@ pub struct SolverConfig {
     pub energy_tolerance: f64,
     /// Steps between convergence checks, k. Default 10.
     pub check_interval: u32,
-    /// Start from the uncollided boundary field (LB-SPEC §4.5) instead of zero. Default true.
-    /// Ignored with periodic axes.
+    /// Start from a warm state (LB-SPEC §4.5) instead of zero. Default true. In `sink` mode with
+    /// open faces and [`Self::max_sweeps`] > 0 the start is transport sweeps (source iteration
+    /// with exact streaming along lattice lines, to the lattice's own steady state within the step
+    /// tolerance); otherwise the uncollided boundary field. Ignored with periodic axes.
     pub warm_start: bool,
+    /// Most transport sweeps of the warm start; 0 starts from the uncollided field instead.
+    /// Default 100 (leaf crowns need about 5–15).
+    pub max_sweeps: u32,
 }
 
 impl Default for SolverConfig {
@@ -250,6 +257,7 @@ impl Default for SolverConfig {
             energy_tolerance: 1e-4,
             check_interval: 10,
             warm_start: true,
+            max_sweeps: 100,
         }
     }
 }
@@ -316,6 +324,8 @@ impl EnergyBalance {
 pub struct SolveReport {
     /// Steps taken.
     pub steps: u32,
+    /// Transport sweeps of the warm start before the steps (0: none).
+    pub sweeps: u32,
     /// Whether both criteria were met before the cap.
     pub converged: bool,
     /// Last relative change of φ per step.
@@ -725,8 +735,13 @@ impl<T: Real> Solver<T> {
     /// Steps until steady state or the cap; reports iterations, the relative change and the
     /// energy balance.
     pub fn run(&mut self) -> SolveReport {
+        let mut sweeps = 0;
         if self.config.warm_start && self.steps == 0 {
-            self.warm_start_uncollided();
+            if self.sweeps_apply() {
+                sweeps = self.sweep_start();
+            } else {
+                self.warm_start_uncollided();
+            }
         }
         let k = self.config.check_interval;
         let mut relative_change = f64::INFINITY;
@@ -755,6 +770,7 @@ impl<T: Real> Solver<T> {
         }
         SolveReport {
             steps: self.steps,
+            sweeps,
             converged,
             relative_change,
             energy: self.last,
@@ -825,21 +841,28 @@ impl<T: Real> Solver<T> {
     /// Reflected flux per bottom column for the next step's upward inflow.
     fn update_ground(&mut self) {
         let d = self.dims;
-        let mut total = 0.0;
+        let mut down = vec![0.0; d.nx * d.ny];
         for y in 0..d.ny {
             for x in 0..d.nx {
-                let mut down = 0.0;
                 for m in 1..Q {
                     if lattice::E[m][2] < 0 {
-                        down += self.post[self.slot(x, y, 0, m)].to_f64();
+                        down[x + d.nx * y] += self.post[self.slot(x, y, 0, m)].to_f64();
                     }
                 }
-                let reflected = self.ground_albedo * down;
-                self.ground_flux[x + d.nx * y] = reflected;
-                total += reflected;
             }
         }
-        self.ground_mean = total / (d.nx * d.ny) as f64;
+        self.set_ground(&down);
+    }
+
+    /// The ground's upward flux per bottom column from the downward flux leaving the z = 0 face
+    /// there (index x + nx·y), and its mean.
+    fn set_ground(&mut self, down: &[f64]) {
+        let mut total = 0.0;
+        for (g, &v) in self.ground_flux.iter_mut().zip(down) {
+            *g = self.ground_albedo * v;
+            total += *g;
+        }
+        self.ground_mean = total / down.len() as f64;
     }
 
     /// Boundary inflow at site (x, y, z) for direction m whose source r − e_m is outside.

@@ -279,6 +279,7 @@ impl LbSpeciesLight {
             energy_tolerance: settings.energy_tolerance,
             check_interval: 10,
             warm_start: true,
+            ..SolverConfig::default()
         };
         let total = 3 * (1 + basis.len());
         let mut done = 0;

@@ -54,6 +54,7 @@ fn slab_with(
         energy_tolerance: 1e-11,
         check_interval: 16,
         warm_start: false,
+        max_sweeps: 0,
     };
     let mut solver = Solver::<f64>::new(&medium, &ChannelOptics::single(p), &sources, &config)
         .expect("valid slab");
@@ -1245,4 +1246,180 @@ fn lambertian_ground_reflects_albedo_times_the_downward_flux() {
                 .map(|m| W[m] * f64::from(E[m][2]) / lattice::length(m))
                 .sum::<f64>();
     close(phi, want, 1e-9, "φ with ground");
+}
+
+// ---- Transport sweeps: the warm start of §4.5 as a better iteration (§11) --------------------
+
+/// A crown-like open box (not a cube, large enough for the parallel paths): lumpy green density
+/// with brown sites, empty margins, sky plus a split sun, a ground, and a small volume source.
+fn crown_problem() -> (Medium, Sources) {
+    use super::boundary::{self, SkyMode};
+    use super::sun::SunForm;
+    let dims = Dims {
+        nx: 30,
+        ny: 24,
+        nz: 26,
+    };
+    let mut m = Medium::empty(dims);
+    m.brown = vec![0.0; dims.sites()];
+    for z in 2..dims.nz - 3 {
+        for y in 3..dims.ny - 2 {
+            for x in 2..dims.nx - 4 {
+                let h = (x * 73 + y * 151 + z * 283 + x * y * 7) % 17;
+                let i = dims.index(x, y, z);
+                if h < 6 {
+                    m.green[i] = 0.16 * h as f32;
+                } else if h == 9 {
+                    m.brown[i] = 0.6;
+                    m.green[i] = 0.3;
+                }
+            }
+        }
+    }
+    let travel = [0.35, -0.25, -(1.0f64 - 0.185).sqrt()];
+    let sources = Sources {
+        inflow: boundary::add(
+            boundary::sun_inflow(SunForm::Split, travel, 2.0),
+            boundary::sky_inflow(0.4, SkyMode::Hemisphere),
+        ),
+        ground_albedo: 0.25,
+        volume: vec![VolumeSource {
+            sites: vec![(dims.index(15, 12, 13), 0.5), (dims.index(3, 20, 1), 0.2)],
+            weights: W,
+        }],
+    };
+    (m, sources)
+}
+
+/// The materials the sweeps must handle: each in-scatter kernel, per-step and per-direction
+/// extinction.
+fn sweep_cases() -> Vec<(&'static str, ChannelOptics, Extinction)> {
+    let leaf = |g: f64| ChannelOptics {
+        green: params(0.75, 0.25, g),
+        brown: ScatterParams::brown(0.2),
+    };
+    vec![
+        (
+            "HG leaves, bounce-back bark",
+            leaf(-0.4),
+            Extinction::PerStep,
+        ),
+        ("isotropic leaves", leaf(0.0), Extinction::PerStep),
+        (
+            "forward leaves, per direction",
+            leaf(1.0),
+            Extinction::PerDirection,
+        ),
+        (
+            "absorbing only",
+            ChannelOptics::single(params(0.6, 0.0, 0.0)),
+            Extinction::PerStep,
+        ),
+        (
+            "HG leaves, per direction",
+            leaf(0.5),
+            Extinction::PerDirection,
+        ),
+    ]
+}
+
+fn solve_crown<T: Real>(optics: &ChannelOptics, config: &SolverConfig) -> (Vec<f64>, SolveReport) {
+    let (medium, sources) = crown_problem();
+    let mut s = Solver::<T>::new(&medium, optics, &sources, config).expect("valid crown");
+    let report = s.run();
+    (s.phi().to_vec(), report)
+}
+
+fn relative_l1(a: &[f64], b: &[f64]) -> f64 {
+    let diff: f64 = a.iter().zip(b).map(|(x, y)| (x - y).abs()).sum();
+    diff / b.iter().map(|v| v.abs()).sum::<f64>()
+}
+
+#[test]
+fn sweep_start_is_already_a_steady_state_of_the_step() {
+    // If the sweeps solved anything but the step's own fixed point (edge inflow, ground, the
+    // self-scatter split, sources), the step would need the box-crossing time to settle again.
+    for (label, optics, extinction) in sweep_cases() {
+        let config = SolverConfig {
+            extinction,
+            tolerance: 1e-12,
+            energy_tolerance: 1e-10,
+            ..SolverConfig::default()
+        };
+        let (_, r) = solve_crown::<f64>(&optics, &config);
+        assert!(r.converged, "{label}: {r:?}");
+        assert!(r.sweeps > 1, "{label}: {} sweeps", r.sweeps);
+        assert_eq!(r.steps, config.check_interval, "{label}: {r:?}");
+    }
+}
+
+#[test]
+fn sweep_start_gives_the_cold_start_steady_state_in_fewer_steps() {
+    for (label, optics, extinction) in sweep_cases() {
+        let exact_config = SolverConfig {
+            extinction,
+            warm_start: false,
+            tolerance: 1e-13,
+            energy_tolerance: 1e-12,
+            ..SolverConfig::default()
+        };
+        let (exact, cold) = solve_crown::<f64>(&optics, &exact_config);
+        assert!(cold.converged && cold.sweeps == 0, "{label}: {cold:?}");
+        // Production settings: f32, default tolerances; the sweeps against the uncollided start.
+        let swept_config = SolverConfig {
+            extinction,
+            ..SolverConfig::default()
+        };
+        let uncollided_config = SolverConfig {
+            max_sweeps: 0,
+            ..swept_config.clone()
+        };
+        let (swept, rs) = solve_crown::<f32>(&optics, &swept_config);
+        let (stepped, ru) = solve_crown::<f32>(&optics, &uncollided_config);
+        assert!(rs.converged && ru.converged, "{label}: {rs:?} {ru:?}");
+        assert_eq!(ru.sweeps, 0, "{label}");
+        let (es, eu) = (relative_l1(&swept, &exact), relative_l1(&stepped, &exact));
+        eprintln!(
+            "{label}: cold {} steps; swept {} sweeps + {} steps, error {es:.2e}; uncollided start {} steps, error {eu:.2e}",
+            cold.steps, rs.sweeps, rs.steps, ru.steps
+        );
+        assert!(es <= 1e-5, "{label}: swept error {es}");
+        assert!(
+            es <= eu.max(2e-7),
+            "{label}: swept {es} vs uncollided start {eu}"
+        );
+        assert!(rs.steps < ru.steps, "{label}: {rs:?} vs {ru:?}");
+    }
+}
+
+#[test]
+fn sweeps_are_skipped_in_reemit_mode_with_periodic_axes_or_when_disabled() {
+    let optics = ChannelOptics::single(params(0.3, 0.6, 0.0));
+    for config in [
+        SolverConfig {
+            mode: AbsorptionMode::Reemit,
+            max_steps: 50,
+            ..SolverConfig::default()
+        },
+        SolverConfig {
+            periodic: [true, false, false],
+            max_steps: 50,
+            ..SolverConfig::default()
+        },
+        SolverConfig {
+            max_sweeps: 0,
+            max_steps: 50,
+            ..SolverConfig::default()
+        },
+        SolverConfig {
+            warm_start: false,
+            max_steps: 50,
+            ..SolverConfig::default()
+        },
+    ] {
+        let (_, r) = solve_crown::<f32>(&optics, &config);
+        assert_eq!(r.sweeps, 0, "{config:?}");
+    }
+    let (_, r) = solve_crown::<f32>(&optics, &SolverConfig::default());
+    assert!(r.sweeps > 0);
 }

@@ -256,6 +256,7 @@ pub fn solve_volume(p: &VolumeProblem) -> Result<VolumeSolution, VolumeError> {
         energy_tolerance: 1e-4,
         check_interval: 10,
         warm_start: true,
+        ..SolverConfig::default()
     };
     let q = optics::phase_for_direction(p.g, travel);
     let mut phi: [Vec<f64>; 3] = [Vec::new(), Vec::new(), Vec::new()];
