@@ -186,7 +186,7 @@ async fn dispatch(args: &DispatchBenchArgs) -> anyhow::Result<()> {
 
 /// CPU seconds (user + system) this process has used so far, from `/proc/self/stat` (Linux; the
 /// kernel reports them in clock ticks of 1/100 s).
-fn process_cpu_s() -> Option<f64> {
+pub(crate) fn process_cpu_s() -> Option<f64> {
     let stat = std::fs::read_to_string("/proc/self/stat").ok()?;
     // Fields after the parenthesised command name; utime and stime are fields 14 and 15.
     let rest = stat.rsplit_once(')')?.1;

@@ -91,10 +91,12 @@ pub fn run_lb_bench(args: LbBenchArgs) -> anyhow::Result<()> {
     };
     let mut all_s = 0.0;
     let mut sky_s = 0.0;
+    let mut cpu_total_s = 0.0;
     for def in &defs {
         let model = sylva_core::species::load(def)
             .map_err(|e| anyhow::anyhow!("species {}: {e}", def.name))?;
         let start = Instant::now();
+        let cpu_before = super::bench_dispatch::process_cpu_s();
         let (_, stats) = if args.sky_only {
             LbSpeciesLight::solve_sky_only(&model.mesh, &settings, &lights)
         } else {
@@ -102,30 +104,38 @@ pub fn run_lb_bench(args: LbBenchArgs) -> anyhow::Result<()> {
         }
         .map_err(|e| anyhow::anyhow!("species {}: {e}", def.name))?;
         let wall = start.elapsed().as_secs_f64();
+        let cpu_s = super::bench_dispatch::process_cpu_s()
+            .zip(cpu_before)
+            .map(|(after, before)| after - before);
         all_s += wall;
+        cpu_total_s += cpu_s.unwrap_or(0.0);
         let sky: Vec<_> = stats.solves.iter().filter(|s| s.source == "sky").collect();
         let sky_wall: f64 = sky.iter().map(|s| s.wall_s).sum();
         sky_s += sky_wall + stats.voxelize_s;
         let steps: Vec<String> = stats
             .solves
             .iter()
-            .map(|s| format!("{}:{}", s.source, s.report.steps))
+            .map(|s| format!("{}:{}+{}", s.source, s.report.sweeps, s.report.steps))
             .collect();
         println!(
-            "species {} ({} triangles) {}^3: voxelise {:.3} s; one RGB lattice (sky) {:.2} s, steps {:?}; full basis ({} RGB lattices) {:.2} s; steps {}; all converged {}",
+            "species {} ({} triangles) {}^3: voxelise {:.3} s; one RGB lattice (sky) {:.2} s, sweeps {:?} + steps {:?}; full basis ({} RGB lattices) {:.2} s, CPU {:.2} s; sweeps+steps {}; all converged {}",
             def.name,
             model.mesh.triangle_count(),
             args.species_lattice,
             stats.voxelize_s,
             sky_wall,
+            sky.iter().map(|s| s.report.sweeps).collect::<Vec<_>>(),
             sky.iter().map(|s| s.report.steps).collect::<Vec<_>>(),
             stats.solves.len() / 3,
             wall,
+            cpu_s.unwrap_or(f64::NAN),
             steps.join(" "),
             stats.solves.iter().all(|s| s.report.converged)
         );
     }
-    println!("all species: one RGB lattice each {sky_s:.2} s; full sun basis {all_s:.2} s");
+    println!(
+        "all species: one RGB lattice each {sky_s:.2} s; full sun basis {all_s:.2} s (CPU {cpu_total_s:.2} s)"
+    );
     if let Some(peak) = super::bench::peak_rss_bytes() {
         println!("peak RSS: {:.0} MiB", peak as f64 / (1024.0 * 1024.0));
     }

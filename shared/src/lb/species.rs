@@ -36,8 +36,9 @@ use super::sun::{self, SunForm};
 use super::voxel::{self, LatticeFrame, VoxelError};
 use crate::mesh::Mesh;
 
-/// Version of the solver and of its output; part of every key.
-pub const SOLVER_VERSION: &str = "sylva-lb-cpu/1";
+/// Version of the solver and of its output; part of every key. `/2`: sink-mode solves start from
+/// transport sweeps and so stop closer to the steady state than the stepped warm start of `/1`.
+pub const SOLVER_VERSION: &str = "sylva-lb-cpu/2";
 
 /// The sun, sky and ground a species is lit by (world frame, z up).
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
