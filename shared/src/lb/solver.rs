@@ -1,8 +1,10 @@
 //! The CPU reference solver of LB-SPEC §2 and §4: populations on an nx × ny × nz D3Q19 lattice,
 //! one colour channel per solve, the fused pull-stream-collide step, vacuum/periodic faces,
 //! uniform boundary inflow (sky, sun beams), a Lambertian ground under the z = 0 face, volume
-//! sources, absorption in `reemit` or `sink` mode, the per-direction extinction option, steady-state
-//! detection (§4.6) and the energy balance (in, out per face, absorbed).
+//! sources, absorption in `reemit` or `sink` mode, the per-direction extinction option, the warm
+//! start (§4.5: transport sweeps in `sink` mode with open faces, submodule `sweep`, else the
+//! uncollided field), steady-state detection (§4.6) and the energy balance (in, out per face,
+//! absorbed).
 //!
 //! Layout and step. The stored state is the *post-collision* population of every site, laid out
 //! `[z][m][y][x]` (x fastest), double-buffered. One step computes, for every site r, the arrivals
