@@ -635,6 +635,8 @@ impl ChannelSolver for GpuChannelSolver<'_> {
             phi,
             SolveReport {
                 steps: report.steps,
+                // The device kernel starts from the uncollided field; it runs no transport sweeps.
+                sweeps: 0,
                 converged: report.converged,
                 relative_change: f64::from(report.relative_change),
                 energy: EnergyBalance::default(),
