@@ -71,6 +71,19 @@ impl BlobStore {
         if actual != declared {
             return Err(CoordinatorError::WrongDigest { declared, actual });
         }
+        self.store(actual, data)
+    }
+
+    /// Stores `data` the coordinator produced itself (no digest was declared) and returns its
+    /// digest; the bytes are hashed once.
+    pub fn insert(&self, data: Vec<u8>) -> Result<BlobDigest, CoordinatorError> {
+        let digest = BlobDigest::of(&data);
+        self.store(digest, data)?;
+        Ok(digest)
+    }
+
+    /// Stores `data` under `actual`, its verified digest, within the limits.
+    fn store(&self, actual: BlobDigest, data: Vec<u8>) -> Result<(), CoordinatorError> {
         self.check_size(actual.size_bytes)?;
         let mut inner = self.lock();
         if !inner.blobs.contains_key(&actual) {

@@ -34,8 +34,7 @@ pub struct LightingTask {
 /// by which a mesh species is identified.
 pub fn solve_keys(scene: &Scene, assets: &[v1::WorkerAsset]) -> Vec<SolveKey> {
     let lights = SceneLights::from_scene(scene);
-    let travel_z = -f64::from(lights.direction_to_sun[2]);
-    let basis = basis_directions(scene.lighting.sun_form, travel_z);
+    let basis = basis_directions(scene.lighting.sun_form, lights.travel()[2]);
     let lighting =
         serde_json::to_vec(&scene.lighting).expect("lighting settings serialise to JSON");
     scene

@@ -439,15 +439,17 @@ impl Shared {
         attempt: AttemptId,
         blob: Vec<u8>,
     ) -> Result<(), AttemptError> {
-        let digest = BlobDigest::of(&blob);
-        if let Err(e) = self.blobs.put(digest, blob) {
-            self.fail_task(
-                worker,
-                attempt,
-                &format!("cannot store the species lighting: {e}"),
-            );
-            return Ok(());
-        }
+        let digest = match self.blobs.insert(blob) {
+            Ok(d) => d,
+            Err(e) => {
+                self.fail_task(
+                    worker,
+                    attempt,
+                    &format!("cannot store the species lighting: {e}"),
+                );
+                return Ok(());
+            }
+        };
         let now = Instant::now();
         let mut inner = self.lock();
         let at = inner.sched.check_lease(worker, attempt)?;

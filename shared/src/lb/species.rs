@@ -70,7 +70,8 @@ impl SceneLights {
         }
     }
 
-    fn travel(&self) -> [f64; 3] {
+    /// Unit vector in which sunlight travels (the negated direction to the sun), f64.
+    pub fn travel(&self) -> [f64; 3] {
         let d = self.direction_to_sun.map(|v| -f64::from(v));
         let len = lattice::dot(d, d).sqrt();
         d.map(|v| v / len)
