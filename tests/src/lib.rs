@@ -91,6 +91,16 @@ impl Farm {
 
     /// Adds a worker over any backend; returns its index.
     pub async fn add_worker_with(&mut self, backend: Arc<dyn Backend>) -> anyhow::Result<usize> {
+        self.add_worker_with_credits(backend, WorkerConfig::default().credits)
+            .await
+    }
+
+    /// Adds a worker over any backend that keeps `credits` tasks in flight; returns its index.
+    pub async fn add_worker_with_credits(
+        &mut self,
+        backend: Arc<dyn Backend>,
+        credits: u32,
+    ) -> anyhow::Result<usize> {
         let index = self.workers.len();
         let cache_dir = self.dir.path().join(format!("worker-{index}"));
         let blobs = Arc::new(BlobCache::open(&cache_dir, 1 << 30)?);
@@ -100,6 +110,7 @@ impl Farm {
         let (shutdown, shutdown_rx) = watch::channel(false);
         let config = WorkerConfig {
             name: format!("test-worker-{index}"),
+            credits,
             ..WorkerConfig::default()
         };
         let task = tokio::spawn(run_worker(

@@ -1,5 +1,6 @@
 //! The worker loop for one adapter: dial the coordinator, say hello, grant credits, run
-//! assignments one after another on the backend, stream results back in chunks, heartbeat, and
+//! assignments on the backend (the queued tile tasks of one scene in one backend call, LB tasks
+//! alone), stream results back in chunks, heartbeat, and
 //! reconnect with exponential backoff when the stream breaks. On shutdown it drains: it tells the
 //! coordinator, takes no new tasks, finishes those it holds, then closes the stream.
 
@@ -7,6 +8,7 @@ use std::collections::{HashSet, VecDeque};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
+use sylva_core::tile::Tile;
 use sylva_proto::convert::{pixels_to_proto, tile_from_proto};
 use sylva_proto::digest::chunks;
 use sylva_proto::v1::{self, coordinator_message, worker_message};
@@ -252,7 +254,42 @@ async fn begin_drain(queue: &Queue, up: &mpsc::Sender<v1::WorkerMessage>) {
         .await;
 }
 
-/// Runs queued assignments one at a time, returning a credit after each.
+/// The most tile tasks rendered in one backend call.
+const MAX_TILE_BATCH: usize = 16;
+
+/// Takes the next batch from the queue: an LB task alone, or a tile task together with the tile
+/// tasks of the same scene and lighting queued right behind it (so a GPU renders them in one
+/// submission). Empty when the queue is.
+fn take_batch(queue: &Queue) -> Vec<v1::Assignment> {
+    let mut tasks = queue.lock_tasks();
+    let Some(first) = tasks.pop_front() else {
+        return Vec::new();
+    };
+    let is_tile = |a: &v1::Assignment| matches!(a.task, Some(v1::assignment::Task::Tile(_)));
+    let mut batch = vec![first];
+    if is_tile(&batch[0]) {
+        while batch.len() < MAX_TILE_BATCH {
+            let same = tasks.front().is_some_and(|next| {
+                is_tile(next)
+                    && next.scene == batch[0].scene
+                    && next.assets == batch[0].assets
+                    && next.lb_lighting == batch[0].lb_lighting
+            });
+            match tasks.pop_front() {
+                Some(next) if same => batch.push(next),
+                Some(other) => {
+                    tasks.push_front(other);
+                    break;
+                }
+                None => break,
+            }
+        }
+    }
+    batch
+}
+
+/// Runs queued assignments in batches ([`take_batch`]), reporting each task's result or failure
+/// and returning one credit per task.
 async fn execute<L: BlobSource>(
     queue: Arc<Queue>,
     up: mpsc::Sender<v1::WorkerMessage>,
@@ -261,45 +298,127 @@ async fn execute<L: BlobSource>(
     scenes: Arc<SceneCache>,
 ) {
     loop {
-        let next = queue.lock_tasks().pop_front();
-        let Some(task) = next else {
+        let batch = take_batch(&queue);
+        if batch.is_empty() {
             if queue.is_closing() {
                 return;
             }
             queue.wake.notified().await;
             continue;
-        };
-        let id = task.task_id;
-        if !queue.lock_cancelled().remove(&id) {
-            let outcome = run_task(&task, &*link, &backend, &scenes).await;
+        }
+        let taken = batch.len() as u32;
+        // Tasks cancelled before they started are dropped unreported.
+        let live: Vec<v1::Assignment> = batch
+            .into_iter()
+            .filter(|t| !queue.lock_cancelled().remove(&t.task_id))
+            .collect();
+        let outcomes = run_batch(&live, &*link, &backend, &scenes).await;
+        for (task, outcome) in live.iter().zip(outcomes) {
+            let id = task.task_id;
             // A task cancelled while it ran is not reported.
-            if !queue.lock_cancelled().remove(&id) {
-                let sent = match outcome {
-                    Ok(bytes) => send_result(&up, id, &bytes).await,
-                    Err(error) => {
-                        tracing::warn!(task = id, "task failed: {error}");
-                        up.send(msg(worker_message::Kind::Failed(v1::TaskFailed {
-                            task_id: id,
-                            error,
-                        })))
-                        .await
-                        .is_ok()
-                    }
-                };
-                if !sent {
-                    return;
+            if queue.lock_cancelled().remove(&id) {
+                continue;
+            }
+            let sent = match outcome {
+                Ok(bytes) => send_result(&up, id, &bytes).await,
+                Err(error) => {
+                    tracing::warn!(task = id, "task failed: {error}");
+                    up.send(msg(worker_message::Kind::Failed(v1::TaskFailed {
+                        task_id: id,
+                        error,
+                    })))
+                    .await
+                    .is_ok()
                 }
+            };
+            if !sent {
+                return;
             }
         }
         if !queue.is_closing()
             && up
-                .send(msg(worker_message::Kind::Credit(v1::Credit { tasks: 1 })))
+                .send(msg(worker_message::Kind::Credit(v1::Credit {
+                    tasks: taken,
+                })))
                 .await
                 .is_err()
         {
             return;
         }
     }
+}
+
+/// Runs a batch from [`take_batch`]: several tile tasks of one scene in one `render_tiles` call,
+/// anything else one by one. Returns one outcome per task, in order.
+async fn run_batch<L: BlobSource>(
+    batch: &[v1::Assignment],
+    link: &L,
+    backend: &Arc<dyn Backend>,
+    scenes: &SceneCache,
+) -> Vec<Result<Vec<u8>, String>> {
+    if batch.len() <= 1 {
+        let mut out = Vec::new();
+        for task in batch {
+            out.push(run_task(task, link, backend, scenes).await);
+        }
+        return out;
+    }
+    let first = &batch[0];
+    let tiles = batch
+        .iter()
+        .map(|task| match &task.task {
+            Some(v1::assignment::Task::Tile(t)) => tile_from_proto(t.tile.as_ref())
+                .map_err(|e| format!("assignment {}: {e}", task.task_id)),
+            _ => Err(format!(
+                "assignment {} is not a tile task in a tile batch",
+                task.task_id
+            )),
+        })
+        .collect::<Vec<_>>();
+    let valid: Vec<Tile> = tiles
+        .iter()
+        .filter_map(|t| t.as_ref().ok().copied())
+        .collect();
+    let rendered = async {
+        let scene = scenes
+            .get_or_prepare(
+                link,
+                first.scene.as_ref(),
+                &first.assets,
+                &first.lb_lighting,
+            )
+            .await
+            .map_err(|e| e.to_string())?;
+        let backend = Arc::clone(backend);
+        let wanted = valid.clone();
+        let images = tokio::task::spawn_blocking(move || backend.render_tiles(&scene, &wanted))
+            .await
+            .map_err(|e| format!("render task panicked: {e}"))?
+            .map_err(|e| format!("rendering {} tiles: {e}", valid.len()))?;
+        if images.len() != valid.len() {
+            return Err(format!(
+                "the backend returned {} images for {} tiles",
+                images.len(),
+                valid.len()
+            ));
+        }
+        Ok(images)
+    }
+    .await;
+    let mut images = match rendered {
+        Ok(images) => images.into_iter(),
+        Err(e) => return batch.iter().map(|_| Err(e.clone())).collect(),
+    };
+    tiles
+        .into_iter()
+        .map(|t| {
+            let _tile = t?;
+            let image = images
+                .next()
+                .ok_or_else(|| "the backend returned too few images".to_string())?;
+            Ok(prost::Message::encode_to_vec(&pixels_to_proto(&image)))
+        })
+        .collect()
 }
 
 async fn send_result(up: &mpsc::Sender<v1::WorkerMessage>, task_id: u64, bytes: &[u8]) -> bool {
