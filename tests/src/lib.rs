@@ -2,7 +2,10 @@
 //! number of in-process workers (each with its own blob cache and scene cache, as separate
 //! processes would have), talks to them through the real gRPC clients, and can kill a worker by
 //! aborting its task. [`reference_render`] renders a scene directly, without the farm, for
-//! comparisons; [`tiny_tree_scene`] is a small scene that keeps the suite fast on two cores.
+//! comparisons; [`tiny_tree_scene`] is a small scene that keeps the suite fast on two cores;
+//! [`backend::TestBackend`] wraps a real backend with delays, batches, failures and counters.
+
+pub mod backend;
 
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
@@ -91,16 +94,6 @@ impl Farm {
 
     /// Adds a worker over any backend; returns its index.
     pub async fn add_worker_with(&mut self, backend: Arc<dyn Backend>) -> anyhow::Result<usize> {
-        self.add_worker_with_credits(backend, WorkerConfig::default().credits)
-            .await
-    }
-
-    /// Adds a worker over any backend that keeps `credits` tasks in flight; returns its index.
-    pub async fn add_worker_with_credits(
-        &mut self,
-        backend: Arc<dyn Backend>,
-        credits: u32,
-    ) -> anyhow::Result<usize> {
         let index = self.workers.len();
         let cache_dir = self.dir.path().join(format!("worker-{index}"));
         let blobs = Arc::new(BlobCache::open(&cache_dir, 1 << 30)?);
@@ -110,7 +103,6 @@ impl Farm {
         let (shutdown, shutdown_rx) = watch::channel(false);
         let config = WorkerConfig {
             name: format!("test-worker-{index}"),
-            credits,
             ..WorkerConfig::default()
         };
         let task = tokio::spawn(run_worker(

@@ -3,87 +3,32 @@
 
 #![allow(clippy::unwrap_used)]
 
-use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use sylva_coordinator::client::{self, RenderApi};
 use sylva_coordinator::scheduler::SchedulerConfig;
 use sylva_coordinator::CoordinatorConfig;
-use sylva_core::lb::settings::LightingSettings;
-use sylva_core::lb::species::{LbSpeciesLight, Progress, SceneLights};
-use sylva_core::mesh::Mesh;
-use sylva_core::tile::{Tile, TileImage};
 use sylva_proto::digest::BlobDigest;
 use sylva_proto::v1;
+use sylva_tests::backend::{BackendStats, TestBackend};
 use sylva_tests::{reference_render, tiny_tree_scene, Farm};
-use sylva_worker::backend::cpu::CpuBackend;
-use sylva_worker::backend::{AdapterInfo, Backend, BackendError, WorkerScene};
+use sylva_worker::backend::Backend;
 
 const TIMEOUT: Duration = Duration::from_secs(120);
 
-/// A CPU backend that sleeps before each tile, so tests can act while tasks are in flight.
-struct SlowBackend {
-    inner: CpuBackend,
-    delay: Duration,
-    started: Arc<AtomicUsize>,
-}
-
-impl Backend for SlowBackend {
-    fn describe(&self) -> AdapterInfo {
-        self.inner.describe()
-    }
-    fn render_tiles(
-        &self,
-        scene: &WorkerScene,
-        tiles: &[Tile],
-    ) -> Result<Vec<TileImage>, BackendError> {
-        self.started.fetch_add(1, Ordering::SeqCst);
-        std::thread::sleep(self.delay);
-        self.inner.render_tiles(scene, tiles)
-    }
-    fn solve_lb(
-        &self,
-        mesh: &Mesh,
-        settings: &LightingSettings,
-        lights: &SceneLights,
-        progress: &mut (dyn FnMut(Progress) + Send),
-    ) -> Result<LbSpeciesLight, BackendError> {
-        self.inner.solve_lb(mesh, settings, lights, progress)
-    }
-}
-
-fn slow(delay_ms: u64) -> (Arc<SlowBackend>, Arc<AtomicUsize>) {
-    let started = Arc::new(AtomicUsize::new(0));
-    let b = SlowBackend {
-        inner: CpuBackend::new(Some(1)).unwrap(),
-        delay: Duration::from_millis(delay_ms),
-        started: Arc::clone(&started),
-    };
-    (Arc::new(b), started)
+/// A one-thread CPU backend that sleeps `delay_ms` before each tile, so tests can act while
+/// tasks are in flight, and its counters.
+fn slow(delay_ms: u64) -> (Arc<dyn Backend>, Arc<BackendStats>) {
+    TestBackend::cpu()
+        .unwrap()
+        .tile_delay(Duration::from_millis(delay_ms))
+        .build()
 }
 
 /// A backend whose every task fails.
-struct BrokenBackend {
-    inner: CpuBackend,
-}
-
-impl Backend for BrokenBackend {
-    fn describe(&self) -> AdapterInfo {
-        self.inner.describe()
-    }
-    fn render_tiles(&self, _: &WorkerScene, _: &[Tile]) -> Result<Vec<TileImage>, BackendError> {
-        Err(BackendError::Device("simulated device loss".into()))
-    }
-    fn solve_lb(
-        &self,
-        _: &Mesh,
-        _: &LightingSettings,
-        _: &SceneLights,
-        _: &mut (dyn FnMut(Progress) + Send),
-    ) -> Result<LbSpeciesLight, BackendError> {
-        Err(BackendError::Device("simulated device loss".into()))
-    }
+fn broken() -> Arc<dyn Backend> {
+    TestBackend::cpu().unwrap().broken().build().0
 }
 
 async fn within<T>(f: impl std::future::Future<Output = T>) -> T {
@@ -146,7 +91,7 @@ async fn worker_killed_mid_job_leaves_the_image_identical_and_no_tile_counted_tw
     let job = farm.submit(&scene).await.unwrap();
     // Kill the victim while it is inside a tile.
     within(async {
-        while victim_started.load(Ordering::SeqCst) < 2 {
+        while victim_started.renders_started() < 2 {
             tokio::time::sleep(Duration::from_millis(5)).await;
         }
     })
@@ -175,11 +120,7 @@ async fn worker_whose_tasks_fail_is_blocklisted_and_the_job_completes_on_the_oth
     let scene = tiny_tree_scene(dir.path(), 96, 64, 16, 1).unwrap();
     let (ref_exr, _) = reference_render(&scene).unwrap();
     let mut farm = Farm::start(CoordinatorConfig::default()).await.unwrap();
-    farm.add_worker_with(Arc::new(BrokenBackend {
-        inner: CpuBackend::new(Some(1)).unwrap(),
-    }))
-    .await
-    .unwrap();
+    farm.add_worker_with(broken()).await.unwrap();
     let (good, _) = slow(10);
     farm.add_worker_with(good).await.unwrap();
     let (status, exr, _) = within(farm.render(&scene)).await.unwrap();
@@ -205,11 +146,7 @@ async fn task_failing_on_three_workers_fails_the_job_with_its_error() {
     let scene = tiny_tree_scene(dir.path(), 32, 32, 32, 1).unwrap();
     let mut farm = Farm::start(CoordinatorConfig::default()).await.unwrap();
     for _ in 0..3 {
-        farm.add_worker_with(Arc::new(BrokenBackend {
-            inner: CpuBackend::new(Some(1)).unwrap(),
-        }))
-        .await
-        .unwrap();
+        farm.add_worker_with(broken()).await.unwrap();
     }
     let job = farm.submit(&scene).await.unwrap();
     let mut c = farm.client().await.unwrap();
@@ -237,7 +174,7 @@ async fn cancel_stops_the_job_and_frees_the_workers() {
     farm.add_worker_with(b).await.unwrap();
     let job = farm.submit(&big).await.unwrap();
     within(async {
-        while started.load(Ordering::SeqCst) < 1 {
+        while started.renders_started() < 1 {
             tokio::time::sleep(Duration::from_millis(5)).await;
         }
     })
@@ -319,7 +256,7 @@ async fn draining_worker_finishes_its_tasks_then_exits() {
     farm.add_worker_with(other).await.unwrap();
     let job = farm.submit(&scene).await.unwrap();
     within(async {
-        while started.load(Ordering::SeqCst) < 1 {
+        while started.renders_started() < 1 {
             tokio::time::sleep(Duration::from_millis(5)).await;
         }
     })
@@ -527,37 +464,6 @@ async fn bad_requests_get_clear_status_codes_and_the_coordinator_keeps_serving()
     assert_eq!(e.code(), tonic::Code::InvalidArgument);
 }
 
-/// A CPU backend that records how long each tile took.
-struct TimedBackend {
-    inner: CpuBackend,
-    latencies: Arc<Mutex<Vec<Duration>>>,
-}
-
-impl Backend for TimedBackend {
-    fn describe(&self) -> AdapterInfo {
-        self.inner.describe()
-    }
-    fn render_tiles(
-        &self,
-        scene: &WorkerScene,
-        tiles: &[Tile],
-    ) -> Result<Vec<TileImage>, BackendError> {
-        let t0 = Instant::now();
-        let r = self.inner.render_tiles(scene, tiles);
-        self.latencies.lock().unwrap().push(t0.elapsed());
-        r
-    }
-    fn solve_lb(
-        &self,
-        mesh: &Mesh,
-        settings: &LightingSettings,
-        lights: &SceneLights,
-        progress: &mut (dyn FnMut(Progress) + Send),
-    ) -> Result<LbSpeciesLight, BackendError> {
-        self.inner.solve_lb(mesh, settings, lights, progress)
-    }
-}
-
 fn percentile(sorted: &[Duration], q: f64) -> Duration {
     let i = ((sorted.len() as f64 - 1.0) * q).round() as usize;
     sorted[i.min(sorted.len() - 1)]
@@ -570,20 +476,18 @@ async fn tile_throughput_is_measured_for_one_two_and_four_workers() {
     let scene = tiny_tree_scene(dir.path(), 192, 128, 16, 2).unwrap();
     for n in [1usize, 2, 4] {
         let mut farm = Farm::start(CoordinatorConfig::default()).await.unwrap();
-        let latencies = Arc::new(Mutex::new(Vec::new()));
+        let mut stats = Vec::new();
         for _ in 0..n {
-            let b = TimedBackend {
-                inner: CpuBackend::new(Some(1)).unwrap(),
-                latencies: Arc::clone(&latencies),
-            };
-            farm.add_worker_with(Arc::new(b)).await.unwrap();
+            let (b, s) = TestBackend::cpu().unwrap().build();
+            farm.add_worker_with(b).await.unwrap();
+            stats.push(s);
         }
         let t0 = Instant::now();
         let (status, _, _) = within(farm.render(&scene)).await.unwrap();
         let wall_s = t0.elapsed().as_secs_f64();
         let tiles = status.progress.as_ref().unwrap().tiles_total;
         assert_eq!(sum_tasks(&status), tiles);
-        let mut l = latencies.lock().unwrap().clone();
+        let mut l: Vec<Duration> = stats.iter().flat_map(|s| s.render_times()).collect();
         l.sort();
         println!(
             "throughput: {n} worker(s): {tiles} tiles in {wall_s:.3} s = {:.1} tiles/s; per-tile render p50 {:.2} ms, p99 {:.2} ms",

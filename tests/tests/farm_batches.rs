@@ -1,49 +1,24 @@
-//! A worker with several tasks in flight renders the queued tiles of one scene in one backend
-//! call (so a GPU gets them in one submission), and the image stays byte-identical.
+//! Tile batches: a worker whose backend asks for batches (as the wgpu backend does) renders the
+//! queued tiles of one scene in one backend call, keeps two batches of tasks in flight by default,
+//! the image stays byte-identical, and a draining worker delivers every tile of the batch it was
+//! rendering before it leaves.
 
 #![allow(clippy::unwrap_used)]
 
-use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
+use sylva_coordinator::client;
 use sylva_coordinator::CoordinatorConfig;
-use sylva_core::lb::settings::LightingSettings;
-use sylva_core::lb::species::{LbSpeciesLight, Progress, SceneLights};
-use sylva_core::mesh::Mesh;
-use sylva_core::tile::{Tile, TileImage};
+use sylva_proto::v1;
+use sylva_tests::backend::TestBackend;
 use sylva_tests::{reference_render, tiny_tree_scene, Farm};
-use sylva_worker::backend::cpu::CpuBackend;
-use sylva_worker::backend::{AdapterInfo, Backend, BackendError, WorkerScene};
 
-/// A CPU backend that records how many tiles each call got, and takes 40 ms per call so the
-/// queue fills behind it.
-struct RecordingBackend {
-    inner: CpuBackend,
-    calls: Arc<Mutex<Vec<usize>>>,
-}
+const TIMEOUT: Duration = Duration::from_secs(120);
 
-impl Backend for RecordingBackend {
-    fn describe(&self) -> AdapterInfo {
-        self.inner.describe()
-    }
-    fn render_tiles(
-        &self,
-        scene: &WorkerScene,
-        tiles: &[Tile],
-    ) -> Result<Vec<TileImage>, BackendError> {
-        self.calls.lock().unwrap().push(tiles.len());
-        std::thread::sleep(Duration::from_millis(40));
-        self.inner.render_tiles(scene, tiles)
-    }
-    fn solve_lb(
-        &self,
-        mesh: &Mesh,
-        settings: &LightingSettings,
-        lights: &SceneLights,
-        progress: &mut (dyn FnMut(Progress) + Send),
-    ) -> Result<LbSpeciesLight, BackendError> {
-        self.inner.solve_lb(mesh, settings, lights, progress)
-    }
+async fn within<T>(f: impl std::future::Future<Output = T>) -> T {
+    tokio::time::timeout(TIMEOUT, f)
+        .await
+        .expect("test step timed out")
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
@@ -51,23 +26,21 @@ async fn queued_tiles_of_one_scene_are_rendered_in_one_backend_call_with_the_sam
     let dir = tempfile::tempdir().unwrap();
     let scene = tiny_tree_scene(dir.path(), 96, 64, 16, 1).unwrap();
     let (ref_exr, ref_png) = reference_render(&scene).unwrap();
-    let calls = Arc::new(Mutex::new(Vec::new()));
-    let backend = Arc::new(RecordingBackend {
-        inner: CpuBackend::new(Some(1)).unwrap(),
-        calls: Arc::clone(&calls),
-    });
+    // 40 ms per call so that the queue fills behind the running batch.
+    let (backend, stats) = TestBackend::cpu()
+        .unwrap()
+        .tile_batch(4)
+        .tile_delay(Duration::from_millis(40))
+        .build();
     let mut farm = Farm::start(CoordinatorConfig::default()).await.unwrap();
-    farm.add_worker_with_credits(backend, 8).await.unwrap();
-    let (status, exr, png) = tokio::time::timeout(Duration::from_secs(120), farm.render(&scene))
-        .await
-        .expect("render timed out")
-        .unwrap();
+    farm.add_worker_with(backend).await.unwrap();
+    let (status, exr, png) = within(farm.render(&scene)).await.unwrap();
     assert_eq!(status.progress.as_ref().unwrap().tiles_done, 24);
     assert!(
         exr == ref_exr && png == ref_png,
         "batched tiles changed the image"
     );
-    let calls = calls.lock().unwrap().clone();
+    let calls = stats.render_calls();
     assert_eq!(
         calls.iter().sum::<usize>(),
         24,
@@ -75,8 +48,72 @@ async fn queued_tiles_of_one_scene_are_rendered_in_one_backend_call_with_the_sam
     );
     assert!(
         calls.iter().any(|&n| n > 1),
-        "with 8 tasks in flight some call renders several tiles: {calls:?}"
+        "with the default 8 credits (twice the batch of 4) some call renders several tiles: {calls:?}"
     );
-    assert!(calls.iter().all(|&n| n <= 16), "{calls:?}");
+    assert!(
+        calls.iter().all(|&n| n <= 4),
+        "no call renders more than the backend's batch of 4: {calls:?}"
+    );
     farm.shutdown().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_draining_worker_delivers_every_tile_of_the_batch_it_was_rendering() {
+    let dir = tempfile::tempdir().unwrap();
+    let scene = tiny_tree_scene(dir.path(), 192, 128, 32, 1).unwrap();
+    let (ref_exr, _) = reference_render(&scene).unwrap();
+    let mut farm = Farm::start(CoordinatorConfig::default()).await.unwrap();
+    let (draining, stats) = TestBackend::cpu()
+        .unwrap()
+        .tile_batch(4)
+        .tile_delay(Duration::from_millis(300))
+        .build();
+    farm.add_worker_with(draining).await.unwrap();
+    let job = farm.submit(&scene).await.unwrap();
+    // Wait until the worker is inside a batch of several tiles (its 8 credits fill the queue).
+    within(async {
+        while !stats.render_calls().iter().any(|&n| n > 1) {
+            tokio::time::sleep(Duration::from_millis(5)).await;
+        }
+    })
+    .await;
+    let (other, _) = TestBackend::cpu().unwrap().build();
+    farm.add_worker_with(other).await.unwrap();
+    within(farm.workers[0].drain()).await.unwrap();
+    let mut c = farm.client().await.unwrap();
+    let status = within(client::watch_until_done(&mut c, &job, false, |_| {}))
+        .await
+        .unwrap();
+    assert_eq!(
+        status.state,
+        v1::JobState::Succeeded as i32,
+        "{}",
+        status.error
+    );
+    let progress = status.progress.unwrap();
+    let per_worker = |id: &str| {
+        progress
+            .tasks_per_worker
+            .iter()
+            .find(|w| w.worker_id == id)
+            .map_or(0, |w| w.tasks_done)
+    };
+    let rendered = stats.tiles_started();
+    assert!(rendered >= 2, "{:?}", stats.render_calls());
+    assert_eq!(
+        per_worker("worker-1") as usize,
+        rendered,
+        "the draining worker delivered every tile it rendered ({:?})",
+        stats.render_calls()
+    );
+    assert_eq!(
+        progress
+            .tasks_per_worker
+            .iter()
+            .map(|w| w.tasks_done)
+            .sum::<u32>(),
+        24,
+        "no tile missing or counted twice"
+    );
+    assert!(client::fetch_output(&mut c, &job, "exr").await.unwrap() == ref_exr);
 }

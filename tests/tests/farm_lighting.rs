@@ -4,20 +4,15 @@
 
 #![allow(clippy::unwrap_used)]
 
-use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
 
 use sylva_coordinator::client::{self, RenderApi};
 use sylva_coordinator::CoordinatorConfig;
-use sylva_core::lb::settings::LightingSettings;
-use sylva_core::lb::species::{LbSpeciesLight, Progress, SceneLights};
-use sylva_core::mesh::Mesh;
-use sylva_core::tile::{Tile, TileImage};
 use sylva_proto::v1;
+use sylva_tests::backend::{BackendStats, TestBackend};
 use sylva_tests::{reference_render, tiny_tree_scene_lb, Farm};
-use sylva_worker::backend::cpu::CpuBackend;
-use sylva_worker::backend::{AdapterInfo, Backend, BackendError, WorkerScene};
+use sylva_worker::backend::Backend;
 
 const TIMEOUT: Duration = Duration::from_secs(180);
 
@@ -27,49 +22,15 @@ async fn within<T>(f: impl std::future::Future<Output = T>) -> T {
         .expect("test step timed out")
 }
 
-/// A CPU backend that counts lighting solves and can be told to fail them after a delay.
-struct CountingBackend {
-    inner: CpuBackend,
-    solves: Arc<AtomicUsize>,
-    /// `Some(delay)`: every solve waits this long, then fails.
-    fail_after: Option<Duration>,
-}
-
-impl CountingBackend {
-    fn shared(solves: &Arc<AtomicUsize>, fail_after: Option<Duration>) -> Arc<dyn Backend> {
-        Arc::new(Self {
-            inner: CpuBackend::new(Some(1)).unwrap(),
-            solves: Arc::clone(solves),
-            fail_after,
-        })
+/// A one-thread CPU backend whose solves fail after `fail_after` when that is given, and its
+/// counters.
+fn counting(fail_after: Option<Duration>) -> (Arc<dyn Backend>, Arc<BackendStats>) {
+    let backend = TestBackend::cpu().unwrap();
+    match fail_after {
+        Some(delay) => backend.failing_solves_after(delay),
+        None => backend,
     }
-}
-
-impl Backend for CountingBackend {
-    fn describe(&self) -> AdapterInfo {
-        self.inner.describe()
-    }
-    fn render_tiles(
-        &self,
-        scene: &WorkerScene,
-        tiles: &[Tile],
-    ) -> Result<Vec<TileImage>, BackendError> {
-        self.inner.render_tiles(scene, tiles)
-    }
-    fn solve_lb(
-        &self,
-        mesh: &Mesh,
-        settings: &LightingSettings,
-        lights: &SceneLights,
-        progress: &mut (dyn FnMut(Progress) + Send),
-    ) -> Result<LbSpeciesLight, BackendError> {
-        self.solves.fetch_add(1, Ordering::SeqCst);
-        if let Some(delay) = self.fail_after {
-            std::thread::sleep(delay);
-            return Err(BackendError::Device("simulated device loss".into()));
-        }
-        self.inner.solve_lb(mesh, settings, lights, progress)
-    }
+    .build()
 }
 
 fn progress(status: &v1::JobStatus) -> &v1::Progress {
@@ -81,14 +42,14 @@ async fn species_lighting_is_solved_once_per_farm_and_reused_by_a_later_job() {
     let dir = tempfile::tempdir().unwrap();
     let scene = tiny_tree_scene_lb(dir.path(), 64, 48, 16, 16).unwrap();
     let (ref_exr, ref_png) = reference_render(&scene).unwrap();
-    let solves = Arc::new(AtomicUsize::new(0));
     let mut farm = Farm::start(CoordinatorConfig::default()).await.unwrap();
-    farm.add_worker_with(CountingBackend::shared(&solves, None))
-        .await
-        .unwrap();
-    farm.add_worker_with(CountingBackend::shared(&solves, None))
-        .await
-        .unwrap();
+    let mut stats = Vec::new();
+    for _ in 0..2 {
+        let (backend, s) = counting(None);
+        farm.add_worker_with(backend).await.unwrap();
+        stats.push(s);
+    }
+    let solves = || stats.iter().map(|s| s.solves_started()).sum::<usize>();
 
     let (first, exr, png) = within(farm.render(&scene)).await.unwrap();
     assert_eq!(
@@ -98,7 +59,7 @@ async fn species_lighting_is_solved_once_per_farm_and_reused_by_a_later_job() {
     );
     assert_eq!(progress(&first).lighting_done, 1);
     assert_eq!(
-        solves.load(Ordering::SeqCst),
+        solves(),
         1,
         "two workers, one solve: the tile workers fetch the solved blob"
     );
@@ -114,7 +75,7 @@ async fn species_lighting_is_solved_once_per_farm_and_reused_by_a_later_job() {
         0,
         "the second job reuses the stored solve"
     );
-    assert_eq!(solves.load(Ordering::SeqCst), 1, "no second solve");
+    assert_eq!(solves(), 1, "no second solve");
     assert_eq!(progress(&second).tiles_done, 12);
     assert!(exr2 == ref_exr && png2 == ref_png);
     farm.shutdown().await.unwrap();
@@ -125,19 +86,13 @@ async fn tiles_wait_for_the_lighting_and_a_failed_solve_is_retried_on_another_wo
     let dir = tempfile::tempdir().unwrap();
     let scene = tiny_tree_scene_lb(dir.path(), 64, 48, 16, 16).unwrap();
     let (ref_exr, _) = reference_render(&scene).unwrap();
-    let broken_solves = Arc::new(AtomicUsize::new(0));
-    let good_solves = Arc::new(AtomicUsize::new(0));
     let mut farm = Farm::start(CoordinatorConfig::default()).await.unwrap();
     // Only the failing worker is connected when the job arrives, so it takes the LB task.
-    farm.add_worker_with(CountingBackend::shared(
-        &broken_solves,
-        Some(Duration::from_secs(3)),
-    ))
-    .await
-    .unwrap();
+    let (broken, broken_stats) = counting(Some(Duration::from_secs(3)));
+    farm.add_worker_with(broken).await.unwrap();
     let job = farm.submit(&scene).await.unwrap();
     let deadline = std::time::Instant::now() + Duration::from_secs(30);
-    while broken_solves.load(Ordering::SeqCst) == 0 {
+    while broken_stats.solves_started() == 0 {
         assert!(std::time::Instant::now() < deadline, "no LB task started");
         tokio::time::sleep(Duration::from_millis(5)).await;
     }
@@ -146,9 +101,8 @@ async fn tiles_wait_for_the_lighting_and_a_failed_solve_is_retried_on_another_wo
     let status = c.get_job(&job).await.unwrap();
     assert_eq!(progress(&status).tiles_done, 0);
     assert_eq!(progress(&status).lighting_done, 0);
-    farm.add_worker_with(CountingBackend::shared(&good_solves, None))
-        .await
-        .unwrap();
+    let (good, good_stats) = counting(None);
+    farm.add_worker_with(good).await.unwrap();
     let status = within(client::watch_until_done(&mut c, &job, false, |_| {}))
         .await
         .unwrap();
@@ -158,8 +112,8 @@ async fn tiles_wait_for_the_lighting_and_a_failed_solve_is_retried_on_another_wo
         "{}",
         status.error
     );
-    assert_eq!(broken_solves.load(Ordering::SeqCst), 1);
-    assert_eq!(good_solves.load(Ordering::SeqCst), 1);
+    assert_eq!(broken_stats.solves_started(), 1);
+    assert_eq!(good_stats.solves_started(), 1);
     assert_eq!(progress(&status).failed_attempts, 1);
     assert_eq!(progress(&status).lighting_done, 1);
     let exr = client::fetch_output(&mut c, &job, "exr").await.unwrap();
@@ -171,11 +125,9 @@ async fn tiles_wait_for_the_lighting_and_a_failed_solve_is_retried_on_another_wo
 async fn a_lighting_solve_failing_everywhere_fails_the_job_naming_the_species() {
     let dir = tempfile::tempdir().unwrap();
     let scene = tiny_tree_scene_lb(dir.path(), 32, 32, 16, 16).unwrap();
-    let solves = Arc::new(AtomicUsize::new(0));
     let mut farm = Farm::start(CoordinatorConfig::default()).await.unwrap();
-    farm.add_worker_with(CountingBackend::shared(&solves, Some(Duration::ZERO)))
-        .await
-        .unwrap();
+    let (backend, _) = counting(Some(Duration::ZERO));
+    farm.add_worker_with(backend).await.unwrap();
     let job = farm.submit(&scene).await.unwrap();
     let mut c = farm.client().await.unwrap();
     let status = within(client::watch_until_done(&mut c, &job, false, |_| {}))

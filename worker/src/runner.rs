@@ -1,8 +1,8 @@
 //! The worker loop for one adapter: dial the coordinator, say hello, grant credits, run
-//! assignments on the backend (the queued tile tasks of one scene in one backend call, LB tasks
-//! alone), stream results back in chunks, heartbeat, and
-//! reconnect with exponential backoff when the stream breaks. On shutdown it drains: it tells the
-//! coordinator, takes no new tasks, finishes those it holds, then closes the stream.
+//! assignments on the backend (up to `Backend::tile_batch` queued tile tasks of one scene in one
+//! backend call, LB tasks alone), stream results back in chunks, heartbeat, and reconnect with
+//! exponential backoff when the stream breaks. On shutdown it drains: it tells the coordinator,
+//! takes no new tasks, finishes those it holds, delivers their results, then closes the stream.
 
 use std::collections::{HashSet, VecDeque};
 use std::sync::{Arc, Mutex};
@@ -16,7 +16,7 @@ use sylva_proto::PROTOCOL_VERSION;
 use tokio::sync::{mpsc, watch, Notify};
 
 use crate::backend::Backend;
-use crate::client::{BlobSource, CoordinatorLink};
+use crate::client::{BlobSource, CoordinatorLink, Downlink};
 use crate::scenes::SceneCache;
 
 /// How a worker loop behaves.
@@ -24,8 +24,10 @@ use crate::scenes::SceneCache;
 pub struct WorkerConfig {
     /// The name shown in listings. Default: host name and backend.
     pub name: String,
-    /// Tasks kept in flight (credits granted). Default 2: one running, one queued behind it.
-    pub credits: u32,
+    /// Tasks kept in flight (credits granted). `None` (the default): twice the backend's
+    /// [`Backend::tile_batch`], so that one batch runs while the next one queues behind it (2 for
+    /// the CPU backend).
+    pub credits: Option<u32>,
     /// First reconnect delay; doubles on each failure up to `max_backoff`. Default 200 ms.
     pub initial_backoff: Duration,
     /// Longest reconnect delay. Default 10 s.
@@ -38,7 +40,7 @@ impl Default for WorkerConfig {
     fn default() -> Self {
         Self {
             name: "worker".into(),
-            credits: 2,
+            credits: None,
             initial_backoff: Duration::from_millis(200),
             max_backoff: Duration::from_secs(10),
             max_connect_attempts: None,
@@ -57,6 +59,17 @@ pub enum WorkerError {
         /// The last error.
         last: String,
     },
+}
+
+/// The credits a worker loop grants: the configured number, else two batches' worth.
+fn credits_for(config: &WorkerConfig, backend: &dyn Backend) -> u32 {
+    config
+        .credits
+        .unwrap_or_else(|| {
+            let batch = backend.tile_batch().clamp(1, MAX_TILE_BATCH);
+            2 * u32::try_from(batch).unwrap_or(1)
+        })
+        .max(1)
 }
 
 /// How one session ended.
@@ -184,7 +197,7 @@ async fn session<L: CoordinatorLink + BlobSource>(
     tracing::info!(worker_id = %welcome.worker_id, "connected to the coordinator");
     let _ = up
         .send(msg(worker_message::Kind::Credit(v1::Credit {
-            tasks: config.credits,
+            tasks: credits_for(config, &**backend),
         })))
         .await;
     let queue = Arc::new(Queue {
@@ -234,13 +247,34 @@ async fn session<L: CoordinatorLink + BlobSource>(
                 if let Err(e) = r {
                     tracing::error!("task executor ended abnormally: {e}");
                 }
-                tracing::info!("drained: every task in flight is done");
-                return SessionEnd::Drained;
+                return finish_drain(up, down).await;
             }
         }
     };
     executor.abort();
     end
+}
+
+/// How long a drained worker waits for the coordinator to take its last results.
+const DRAIN_FLUSH_TIMEOUT: Duration = Duration::from_secs(10);
+
+/// Ends a drained session without losing what is still queued on the uplink: closes the uplink
+/// (the executor's sender is already gone), so the request stream ends after its last result,
+/// then waits for the coordinator to close its side (it does once it has read the end of the
+/// uplink). Dropping the streams at once would reset the call and could lose the last results.
+async fn finish_drain(up: mpsc::Sender<v1::WorkerMessage>, mut down: Downlink) -> SessionEnd {
+    drop(up);
+    let flushed = tokio::time::timeout(DRAIN_FLUSH_TIMEOUT, async {
+        while let Some(Ok(_)) = tokio_stream::StreamExt::next(&mut down).await {}
+    })
+    .await;
+    if flushed.is_err() {
+        tracing::warn!(
+            "drained, but the coordinator did not close the stream within {DRAIN_FLUSH_TIMEOUT:?}"
+        );
+    }
+    tracing::info!("drained: every task in flight is done and delivered");
+    SessionEnd::Drained
 }
 
 async fn begin_drain(queue: &Queue, up: &mpsc::Sender<v1::WorkerMessage>) {
@@ -254,13 +288,13 @@ async fn begin_drain(queue: &Queue, up: &mpsc::Sender<v1::WorkerMessage>) {
         .await;
 }
 
-/// The most tile tasks rendered in one backend call.
-const MAX_TILE_BATCH: usize = 16;
+/// The most tile tasks rendered in one backend call, whatever the backend asks for.
+const MAX_TILE_BATCH: usize = 64;
 
 /// Takes the next batch from the queue: an LB task alone, or a tile task together with the tile
-/// tasks of the same scene and lighting queued right behind it (so a GPU renders them in one
-/// submission). Empty when the queue is.
-fn take_batch(queue: &Queue) -> Vec<v1::Assignment> {
+/// tasks of the same scene and lighting queued right behind it, up to `max_tiles` (so a GPU
+/// renders them in one submission). Empty when the queue is.
+fn take_batch(queue: &Queue, max_tiles: usize) -> Vec<v1::Assignment> {
     let mut tasks = queue.lock_tasks();
     let Some(first) = tasks.pop_front() else {
         return Vec::new();
@@ -268,7 +302,7 @@ fn take_batch(queue: &Queue) -> Vec<v1::Assignment> {
     let is_tile = |a: &v1::Assignment| matches!(a.task, Some(v1::assignment::Task::Tile(_)));
     let mut batch = vec![first];
     if is_tile(&batch[0]) {
-        while batch.len() < MAX_TILE_BATCH {
+        while batch.len() < max_tiles {
             let same = tasks.front().is_some_and(|next| {
                 is_tile(next)
                     && next.scene == batch[0].scene
@@ -297,8 +331,9 @@ async fn execute<L: BlobSource>(
     backend: Arc<dyn Backend>,
     scenes: Arc<SceneCache>,
 ) {
+    let max_tiles = backend.tile_batch().clamp(1, MAX_TILE_BATCH);
     loop {
-        let batch = take_batch(&queue);
+        let batch = take_batch(&queue, max_tiles);
         if batch.is_empty() {
             if queue.is_closing() {
                 return;

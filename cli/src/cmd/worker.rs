@@ -45,9 +45,10 @@ pub struct WorkerArgs {
     /// Prepared scenes kept in memory.
     #[arg(long, default_value_t = 2)]
     pub scene_cache: usize,
-    /// Tasks kept in flight.
-    #[arg(long, default_value_t = 2)]
-    pub credits: u32,
+    /// Tasks kept in flight. Default: twice the backend's tile batch (2 for `cpu`, 32 for `wgpu`,
+    /// which renders up to 16 queued tiles of one scene in one submission).
+    #[arg(long)]
+    pub credits: Option<u32>,
     /// With `--backend wgpu`: run on this adapter only (its index in the list the worker logs at
     /// start); default: one worker loop per adapter.
     #[arg(long)]
@@ -119,7 +120,7 @@ pub fn run(args: WorkerArgs) -> anyhow::Result<()> {
             );
             let config = WorkerConfig {
                 name,
-                credits: args.credits.max(1),
+                credits: args.credits,
                 ..WorkerConfig::default()
             };
             // Solved species lighting lives beside the blobs, named by its solve key.

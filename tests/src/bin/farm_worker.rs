@@ -10,45 +10,11 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use anyhow::Context as _;
-use sylva_core::lb::settings::LightingSettings;
-use sylva_core::lb::species::{LbSpeciesLight, Progress, SceneLights};
-use sylva_core::mesh::Mesh;
-use sylva_core::tile::{Tile, TileImage};
-use sylva_worker::backend::cpu::CpuBackend;
-use sylva_worker::backend::{AdapterInfo, Backend, BackendError, WorkerScene};
+use sylva_tests::backend::TestBackend;
 use sylva_worker::blob_cache::BlobCache;
 use sylva_worker::client::GrpcCoordinator;
 use sylva_worker::runner::{run_worker, WorkerConfig};
 use sylva_worker::scenes::SceneCache;
-
-/// The CPU backend with a sleep before every tile.
-struct DelayedCpu {
-    inner: CpuBackend,
-    tile_delay: Duration,
-}
-
-impl Backend for DelayedCpu {
-    fn describe(&self) -> AdapterInfo {
-        self.inner.describe()
-    }
-    fn render_tiles(
-        &self,
-        scene: &WorkerScene,
-        tiles: &[Tile],
-    ) -> Result<Vec<TileImage>, BackendError> {
-        std::thread::sleep(self.tile_delay);
-        self.inner.render_tiles(scene, tiles)
-    }
-    fn solve_lb(
-        &self,
-        mesh: &Mesh,
-        settings: &LightingSettings,
-        lights: &SceneLights,
-        progress: &mut (dyn FnMut(Progress) + Send),
-    ) -> Result<LbSpeciesLight, BackendError> {
-        self.inner.solve_lb(mesh, settings, lights, progress)
-    }
-}
 
 fn main() -> anyhow::Result<()> {
     let mut args = std::env::args().skip(1);
@@ -62,10 +28,9 @@ fn main() -> anyhow::Result<()> {
             .with_context(|| format!("TILE_DELAY_MS {s:?} is not a number"))?,
         None => 0,
     };
-    let backend: Arc<dyn Backend> = Arc::new(DelayedCpu {
-        inner: CpuBackend::new(Some(1))?,
-        tile_delay: Duration::from_millis(tile_delay_ms),
-    });
+    let (backend, _) = TestBackend::cpu()?
+        .tile_delay(Duration::from_millis(tile_delay_ms))
+        .build();
     let blobs = Arc::new(BlobCache::open(&cache_dir, 1 << 30)?);
     let scenes = Arc::new(SceneCache::new(2, blobs).with_lb_cache(Some(cache_dir.join("lb"))));
     let runtime = tokio::runtime::Runtime::new().context("starting the async runtime")?;

@@ -130,6 +130,14 @@ pub trait Backend: Send + Sync + 'static {
         tiles: &[Tile],
     ) -> Result<Vec<TileImage>, BackendError>;
 
+    /// How many tile tasks this backend wants in one [`Backend::render_tiles`] call to keep its
+    /// device busy. The worker hands it up to this many queued tiles of one scene at a time and
+    /// by default keeps twice as many tasks in flight. Default 1 (the CPU backend already spreads
+    /// one tile over all its threads).
+    fn tile_batch(&self) -> usize {
+        1
+    }
+
     /// Voxelises `mesh` and solves its lattice-Boltzmann lighting (sky and sun basis, three
     /// channels) for `settings` and `lights`, calling `progress` as channel solves finish. The
     /// result's key is `species_key(mesh, settings, lights)`.

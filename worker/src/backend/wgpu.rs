@@ -166,6 +166,12 @@ impl Backend for WgpuBackend {
         }
     }
 
+    /// Sixteen 64-pixel tiles (65,536 pixels) per submission: enough threads to fill a large
+    /// GPU, few enough that results stream back steadily.
+    fn tile_batch(&self) -> usize {
+        16
+    }
+
     fn render_tiles(
         &self,
         scene: &WorkerScene,

@@ -1,56 +1,20 @@
-//! The farm with wgpu workers on a lattice-Boltzmann-lit scene: two workers whose backend is
-//! `sylva_worker::backend::wgpu::WgpuBackend` take the species lighting task (solved on the
-//! device through `Backend::solve_lb`) and shade the tiles on the device with the LB indirect
-//! term. The image
-//! is compared with the direct CPU render of the same scene within the GPU backend's tolerance
-//! (mean absolute difference ≤ 1/255 of the tone-mapped PNG; set on lavapipe), and must differ
-//! from the ambient-lit render so that the test fails if the LB term were dropped. With `CI=true`
-//! a missing adapter fails; elsewhere the test says it skipped.
+//! The farm with wgpu workers: a coordinator and two workers whose backend is
+//! `sylva_worker::backend::wgpu::WgpuBackend` render the same image as the direct CPU render,
+//! within the GPU backend's tolerance (mean absolute difference ≤ 1/255 of the tone-mapped PNG;
+//! set on lavapipe), with the queued tiles of a scene reaching the device in batches. The ambient
+//! test covers the ambient term; the lattice-Boltzmann test has the species lighting solved on a
+//! worker's device (`Backend::solve_lb`) and shaded with the LB indirect term, and its image must
+//! differ from the ambient-lit render so that it fails if the LB term were dropped. With
+//! `CI=true` a missing adapter fails; elsewhere the tests say they skipped.
 
-use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
 
 use sylva_coordinator::CoordinatorConfig;
-use sylva_core::lb::settings::LightingSettings;
-use sylva_core::lb::species::{LbSpeciesLight, Progress, SceneLights};
-use sylva_core::mesh::Mesh;
-use sylva_core::tile::{Tile, TileImage};
+use sylva_tests::backend::{BackendStats, TestBackend};
 use sylva_tests::{reference_render, tiny_tree_scene, tiny_tree_scene_lb, Farm};
 use sylva_worker::backend::wgpu::WgpuBackend;
-use sylva_worker::backend::{AdapterInfo, Backend, BackendError, BackendKind, WorkerScene};
-
-/// A wgpu backend that counts the species lighting solves it runs.
-struct Counting {
-    inner: WgpuBackend,
-    solves: Arc<AtomicUsize>,
-}
-
-impl Backend for Counting {
-    fn describe(&self) -> AdapterInfo {
-        self.inner.describe()
-    }
-
-    fn render_tiles(
-        &self,
-        scene: &WorkerScene,
-        tiles: &[Tile],
-    ) -> Result<Vec<TileImage>, BackendError> {
-        self.inner.render_tiles(scene, tiles)
-    }
-
-    fn solve_lb(
-        &self,
-        mesh: &Mesh,
-        settings: &LightingSettings,
-        lights: &SceneLights,
-        progress: &mut (dyn FnMut(Progress) + Send),
-    ) -> Result<LbSpeciesLight, BackendError> {
-        let light = self.inner.solve_lb(mesh, settings, lights, progress)?;
-        self.solves.fetch_add(1, Ordering::SeqCst);
-        Ok(light)
-    }
-}
+use sylva_worker::backend::{Backend, BackendKind};
 
 fn wgpu_backend_or_skip(test: &str) -> Option<WgpuBackend> {
     match WgpuBackend::open(None) {
@@ -85,6 +49,61 @@ fn mean_abs(a: &[u8], b: &[u8]) -> f64 {
     total as f64 / a.len() as f64
 }
 
+/// Adds one farm worker per backend, each wrapped to count what it is asked to do.
+async fn add_wgpu_workers(farm: &mut Farm, backends: [WgpuBackend; 2]) -> Vec<Arc<BackendStats>> {
+    let mut stats = Vec::new();
+    for (i, inner) in backends.into_iter().enumerate() {
+        let (backend, s) = TestBackend::over(Arc::new(inner)).build();
+        farm.add_worker_with(backend)
+            .await
+            .unwrap_or_else(|e| panic!("worker {i}: {e}"));
+        stats.push(s);
+    }
+    stats
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn farm_with_two_wgpu_workers_renders_the_cpu_image() {
+    let test = "farm_with_two_wgpu_workers_renders_the_cpu_image";
+    let Some(first) = wgpu_backend_or_skip(test) else {
+        return;
+    };
+    let second = WgpuBackend::open(Some(first.context().adapter.index))
+        .expect("second device on the adapter");
+    assert_eq!(first.describe().backend, BackendKind::Wgpu);
+    eprintln!("{test}: running on {}", first.context().adapter);
+    let dir = tempfile::tempdir().expect("scratch dir");
+    let scene = tiny_tree_scene(dir.path(), 96, 64, 16, 2).expect("scene");
+    // This test covers the ambient term (`tiny_tree_scene` is ambient-lit); the next one covers
+    // the lattice-Boltzmann one.
+    assert!(std::fs::read_to_string(&scene)
+        .expect("scene text")
+        .contains("model = \"ambient\""));
+    let (_, ref_png) = reference_render(&scene).expect("reference render");
+    let mut farm = Farm::start(CoordinatorConfig::default())
+        .await
+        .expect("coordinator");
+    let stats = add_wgpu_workers(&mut farm, [first, second]).await;
+    let (status, _exr, png) = tokio::time::timeout(Duration::from_secs(300), farm.render(&scene))
+        .await
+        .expect("in time")
+        .expect("render");
+    let p = status.progress.as_ref().expect("progress");
+    assert_eq!((p.tiles_done, p.tiles_total), (24, 24));
+    let (gpu, cpu) = (decode_png(&png), decode_png(&ref_png));
+    let mean = mean_abs(&gpu, &cpu);
+    eprintln!("{test}: mean |Δ| of the PNG = {mean:.4}/255");
+    assert!(mean <= 1.0, "mean absolute difference {mean}/255");
+    // The wgpu backend asks for batches of 16: the tiles queued behind the first reach the device
+    // together.
+    let calls: Vec<usize> = stats.iter().flat_map(|s| s.render_calls()).collect();
+    eprintln!("{test}: tiles per render call: {calls:?}");
+    assert_eq!(calls.iter().sum::<usize>(), 24, "{calls:?}");
+    assert!(calls.iter().any(|&n| n > 1), "no batch: {calls:?}");
+    assert!(calls.iter().all(|&n| n <= 16), "{calls:?}");
+    farm.shutdown().await.expect("shutdown");
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn farm_with_two_wgpu_workers_renders_the_lb_lit_cpu_image() {
     let test = "farm_with_two_wgpu_workers_renders_the_lb_lit_cpu_image";
@@ -103,15 +122,7 @@ async fn farm_with_two_wgpu_workers_renders_the_lb_lit_cpu_image() {
     let mut farm = Farm::start(CoordinatorConfig::default())
         .await
         .expect("coordinator");
-    let solves = Arc::new(AtomicUsize::new(0));
-    for (i, inner) in [first, second].into_iter().enumerate() {
-        farm.add_worker_with(Arc::new(Counting {
-            inner,
-            solves: solves.clone(),
-        }))
-        .await
-        .unwrap_or_else(|e| panic!("worker {i}: {e}"));
-    }
+    let stats = add_wgpu_workers(&mut farm, [first, second]).await;
     let (status, _exr, png) = tokio::time::timeout(Duration::from_secs(300), farm.render(&scene))
         .await
         .expect("in time")
@@ -141,7 +152,11 @@ async fn farm_with_two_wgpu_workers_renders_the_lb_lit_cpu_image() {
     );
     assert!(mean <= 1.0, "mean absolute difference {mean}/255");
     // The scene's one species was lit by a wgpu worker, on its device.
-    assert_eq!(solves.load(Ordering::SeqCst), 1, "species lighting solves");
+    assert_eq!(
+        stats.iter().map(|s| s.solves_started()).sum::<usize>(),
+        1,
+        "species lighting solves"
+    );
     assert!(
         changed.len() * 20 > cpu.len(),
         "the LB term changes too few values ({}) to be tested",

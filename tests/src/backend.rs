@@ -1,0 +1,180 @@
+//! [`TestBackend`]: a real backend (the CPU reference or wgpu) with the hooks farm tests need — a
+//! delay before each render call, a chosen tile batch, simulated device failures — and counters of
+//! what it was asked to do ([`BackendStats`]), so tests can act while tasks are in flight and
+//! check how work reached the backend.
+
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::{Arc, Mutex, PoisonError};
+use std::time::{Duration, Instant};
+
+use sylva_core::lb::settings::LightingSettings;
+use sylva_core::lb::species::{LbSpeciesLight, Progress, SceneLights};
+use sylva_core::mesh::Mesh;
+use sylva_core::tile::{Tile, TileImage};
+use sylva_worker::backend::cpu::CpuBackend;
+use sylva_worker::backend::{AdapterInfo, Backend, BackendError, WorkerScene};
+
+/// What a [`TestBackend`] was asked to do, shared with the test that made it.
+#[derive(Debug, Default)]
+pub struct BackendStats {
+    render_calls: Mutex<Vec<usize>>,
+    render_times: Mutex<Vec<Duration>>,
+    solves: AtomicUsize,
+}
+
+impl BackendStats {
+    /// The number of tiles of each `render_tiles` call so far, in call order (a call counts as
+    /// soon as it starts, before its delay).
+    pub fn render_calls(&self) -> Vec<usize> {
+        self.render_calls
+            .lock()
+            .unwrap_or_else(PoisonError::into_inner)
+            .clone()
+    }
+
+    /// `render_tiles` calls started so far.
+    pub fn renders_started(&self) -> usize {
+        self.render_calls
+            .lock()
+            .unwrap_or_else(PoisonError::into_inner)
+            .len()
+    }
+
+    /// Tiles handed to the backend so far, over all calls.
+    pub fn tiles_started(&self) -> usize {
+        self.render_calls().iter().sum()
+    }
+
+    /// How long the wrapped backend took for each finished `render_tiles` call (the test delay
+    /// not included), in finishing order.
+    pub fn render_times(&self) -> Vec<Duration> {
+        self.render_times
+            .lock()
+            .unwrap_or_else(PoisonError::into_inner)
+            .clone()
+    }
+
+    /// `solve_lb` calls started so far (failed ones included).
+    pub fn solves_started(&self) -> usize {
+        self.solves.load(Ordering::SeqCst)
+    }
+}
+
+/// A backend wrapper for tests; see the module documentation. Built with [`TestBackend::cpu`]
+/// or [`TestBackend::over`], configured with the builder methods, and finished with
+/// [`TestBackend::build`].
+pub struct TestBackend {
+    inner: Arc<dyn Backend>,
+    tile_delay: Duration,
+    tile_batch: Option<usize>,
+    fail_tiles: bool,
+    fail_solves_after: Option<Duration>,
+    stats: Arc<BackendStats>,
+}
+
+impl TestBackend {
+    /// Over a one-thread CPU backend.
+    pub fn cpu() -> anyhow::Result<Self> {
+        Ok(Self::over(Arc::new(CpuBackend::new(Some(1))?)))
+    }
+
+    /// Over any backend; without further settings it behaves exactly like `inner`.
+    pub fn over(inner: Arc<dyn Backend>) -> Self {
+        Self {
+            inner,
+            tile_delay: Duration::ZERO,
+            tile_batch: None,
+            fail_tiles: false,
+            fail_solves_after: None,
+            stats: Arc::default(),
+        }
+    }
+
+    /// Every `render_tiles` call sleeps this long first, so the worker's queue fills behind it.
+    #[must_use]
+    pub fn tile_delay(mut self, delay: Duration) -> Self {
+        self.tile_delay = delay;
+        self
+    }
+
+    /// The backend asks for batches of `tiles` tiles per `render_tiles` call.
+    #[must_use]
+    pub fn tile_batch(mut self, tiles: usize) -> Self {
+        self.tile_batch = Some(tiles);
+        self
+    }
+
+    /// Every render and every solve fails at once with a simulated device loss.
+    #[must_use]
+    pub fn broken(mut self) -> Self {
+        self.fail_tiles = true;
+        self.fail_solves_after = Some(Duration::ZERO);
+        self
+    }
+
+    /// Every solve waits `delay`, then fails with a simulated device loss.
+    #[must_use]
+    pub fn failing_solves_after(mut self, delay: Duration) -> Self {
+        self.fail_solves_after = Some(delay);
+        self
+    }
+
+    /// The backend, for a worker loop, and its counters, for the test.
+    pub fn build(self) -> (Arc<dyn Backend>, Arc<BackendStats>) {
+        let stats = Arc::clone(&self.stats);
+        (Arc::new(self), stats)
+    }
+}
+
+fn device_loss() -> BackendError {
+    BackendError::Device("simulated device loss".into())
+}
+
+impl Backend for TestBackend {
+    fn describe(&self) -> AdapterInfo {
+        self.inner.describe()
+    }
+
+    fn tile_batch(&self) -> usize {
+        self.tile_batch.unwrap_or_else(|| self.inner.tile_batch())
+    }
+
+    fn render_tiles(
+        &self,
+        scene: &WorkerScene,
+        tiles: &[Tile],
+    ) -> Result<Vec<TileImage>, BackendError> {
+        self.stats
+            .render_calls
+            .lock()
+            .unwrap_or_else(PoisonError::into_inner)
+            .push(tiles.len());
+        if self.fail_tiles {
+            return Err(device_loss());
+        }
+        std::thread::sleep(self.tile_delay);
+        let started = Instant::now();
+        let images = self.inner.render_tiles(scene, tiles);
+        self.stats
+            .render_times
+            .lock()
+            .unwrap_or_else(PoisonError::into_inner)
+            .push(started.elapsed());
+        images
+    }
+
+    fn solve_lb(
+        &self,
+        mesh: &Mesh,
+        settings: &LightingSettings,
+        lights: &SceneLights,
+        progress: &mut (dyn FnMut(Progress) + Send),
+    ) -> Result<LbSpeciesLight, BackendError> {
+        self.stats.solves.fetch_add(1, Ordering::SeqCst);
+        if let Some(delay) = self.fail_solves_after {
+            std::thread::sleep(delay);
+            return Err(device_loss());
+        }
+        self.inner.solve_lb(mesh, settings, lights, progress)
+    }
+}
