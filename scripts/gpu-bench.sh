@@ -2,10 +2,11 @@
 # GPU benchmarks of the wgpu backend against the CPU reference, printed as one table:
 #   LB MLUPS (128³ D3Q19 step), the beech demo's five species' LB lighting (128³, RGB, sky and
 #   sun basis, to tolerance), primary Mrays/s on the beech demo at 896×448, and shaded-tile
-#   Mrays/s (primary + shadow rays) with the LB term (32³ lattices) and with the ambient term.
+#   Mrays/s (primary + shadow rays) with the LB term (32³ lattices) and with the ambient term, and
+#   the same shaded tiles submitted 1, 4 and 16 per backend call (the worker's tile batches).
 # Targets on one H100: species LB lighting ≤ 1 s in all; ≥ 1000 Mrays/s primary.
 #
-# Usage: scripts/gpu-bench.sh [all|lb|species|trace|shade] [--no-cpu] [--lb-size N] [--lb-steps S]
+# Usage: scripts/gpu-bench.sh [all|lb|species|trace|shade|batch] [--no-cpu] [--lb-size N] [--lb-steps S]
 #        [--species-lattice N] [--shade-lattice N] [--shade-div D]
 # Environment:
 #   WGPU_BACKEND         backend to use (default vulkan, which NVIDIA drivers provide)

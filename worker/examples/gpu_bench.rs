@@ -14,9 +14,12 @@
 //!   64×64 tiles in one batch), LB-lit (species lighting solved on the CPU on an N³ lattice
 //!   first, not timed) and ambient-lit, Mrays/s (rays cast per second) of the wgpu shading
 //!   kernel and of `sylva_core::render::render_tile` (rayon, all cores); `--shade-div D` divides
-//!   the image size (lavapipe needs minutes at full size).
+//!   the image size (lavapipe needs minutes at full size);
+//! - `batch`: the ambient-lit shaded tiles of `shade` submitted 1, 4 and 16 per `render_tiles`
+//!   call (the worker's tile batches), tiles/s and the ratio to 1-tile calls, in one run
+//!   (`--shade-div` applies).
 //!
-//! Usage: `gpu_bench [all|lb|species|trace|shade] [--lb-size N] [--lb-steps S]
+//! Usage: `gpu_bench [all|lb|species|trace|shade|batch] [--lb-size N] [--lb-steps S]
 //! [--species-lattice N] [--shade-lattice N] [--shade-div D] [--no-cpu]` (defaults: 128, 20,
 //! 128, 32, 1).
 //! Set `WGPU_BACKEND` and `SYLVA_BENCH_ADAPTER=<index>` to choose the adapter.
@@ -422,6 +425,49 @@ fn shade_bench(
     Ok(())
 }
 
+/// Tile batches: the same shaded tiles submitted 1, 4 and 16 per `render_tiles` call (what a
+/// worker's batch size changes), in one run so that the ratios hold on a noisy machine.
+fn batch_bench(ctx: &GpuContext, div: u32, rows: &mut Vec<Row>) -> anyhow::Result<()> {
+    let tracer = GpuTracer::new(ctx)?;
+    let mut scene = sylva_core::demo::beech();
+    scene.render.samples_per_pixel = 1;
+    scene.camera.width = (scene.camera.width / div.max(1)).max(8);
+    scene.camera.height = (scene.camera.height / div.max(1)).max(8);
+    scene.lighting.model = sylva_core::lb::settings::LightingModel::Ambient;
+    let ps = PreparedScene::prepare(&scene).map_err(anyhow::Error::msg)?;
+    let (w, h) = (ps.camera.width, ps.camera.height);
+    let gpu_scene = GpuScene::upload(ctx, &ps)?;
+    let tiles = sylva_core::tile::split_frame(w, h, 64);
+    tracer.render_tiles(ctx, &gpu_scene, &tiles[..1])?;
+    let mut single_s = None;
+    for batch in [1usize, 4, 16] {
+        let start = Instant::now();
+        let mut rays = 0u64;
+        for chunk in tiles.chunks(batch) {
+            rays += tracer
+                .render_tiles(ctx, &gpu_scene, chunk)?
+                .iter()
+                .map(|i| i.rays_cast)
+                .sum::<u64>();
+        }
+        let s = start.elapsed().as_secs_f64();
+        let base = *single_s.get_or_insert(s);
+        rows.push(Row {
+            metric: format!(
+                "shaded 64-px tiles, {batch} per render_tiles call, ambient beech demo {w}x{h}, 1 spp"
+            ),
+            device: ctx.adapter.name.clone(),
+            value: format!(
+                "{:.1} tiles/s, {:.3} Mrays/s ({s:.2} s; {:.2}x the 1-tile calls)",
+                tiles.len() as f64 / s,
+                rays as f64 / s / 1e6,
+                base / s
+            ),
+        });
+    }
+    Ok(())
+}
+
 fn main() -> anyhow::Result<()> {
     let args: Vec<String> = std::env::args().skip(1).collect();
     let what = args
@@ -460,6 +506,9 @@ fn main() -> anyhow::Result<()> {
             cpu,
             &mut rows,
         )?;
+    }
+    if matches!(what, "all" | "batch") {
+        batch_bench(&ctx, arg_value(&args, "--shade-div", 1), &mut rows)?;
     }
     let widths = [
         rows.iter()
