@@ -1,5 +1,6 @@
 //! The lattice-Boltzmann passes: one D3Q19 step (`lb_step.wgsl`, completed by [`step_source`]
-//! with unrolled code) and the residual reduction (`lb_reduce.wgsl`), with their parameter blocks.
+//! with unrolled code, with the uncollided warm start and the transport-sweep marches in the same
+//! module) and the residual reduction (`lb_reduce.wgsl`), with their parameter blocks.
 //!
 //! Populations are stored direction-major ("planes" of `site_count` f32s, site index
 //! `x + nx·(y + ny·z)`), with the 19 planes spread over as many storage buffers as the device's
@@ -45,6 +46,12 @@ pub const STEP_TEMPLATE: &str = include_str!("lb_step.wgsl");
 pub const STEP_ENTRY_POINT: &str = "lb_step_main";
 /// Warm-start entry point (same module and bindings as the step; writes the output copy).
 pub const WARM_ENTRY_POINT: &str = "lb_warm_main";
+/// Transport-sweep march of the directions with e_z ≤ 0 (same module and bindings as the step).
+pub const MARCH_DOWN_ENTRY_POINT: &str = "lb_march_down_main";
+/// Transport-sweep march of the directions with e_z > 0, which reflect the ground.
+pub const MARCH_UP_ENTRY_POINT: &str = "lb_march_up_main";
+/// Stores the output copy's downward flux through the bottom face (between the two marches).
+pub const BOTTOM_ENTRY_POINT: &str = "lb_bottom_main";
 /// Sites per workgroup of the step pass (also the number of sites per residual partial).
 pub const STEP_WORKGROUP_SIZE: u32 = 128;
 /// WGSL source of the reduction pass.
@@ -68,7 +75,8 @@ pub struct LbGroundParams {
     pub column_count: u32,
     /// Offset of the region to sum.
     pub offset: u32,
-    /// Where the total goes (2·nx·ny).
+    /// Where the total goes: 2·nx·ny + 0 or 1, the index of the region summed (so each region
+    /// keeps its own total).
     pub total_index: u32,
     /// Padding to 16 bytes.
     pub _pad: u32,
@@ -312,6 +320,171 @@ fn warm_start(variant: StepVariant) -> Vec<String> {
     out
 }
 
+/// The part of the collision that keeps direction m's population in m at site `i`:
+/// `a = 1 + Σ_c s^c_m (K^c_mm − σ_t^c)`, as WGSL lines that update a `var a`.
+fn self_factor(variant: StepVariant, m: usize) -> Vec<String> {
+    let mut out = Vec::new();
+    let mut classes = vec![(0usize, variant.green)];
+    if let Some(kind) = variant.brown {
+        classes.push((1, kind));
+    }
+    for (class, kind) in classes {
+        let c = ["x", "y"][class];
+        let density = ["density[i]", "density[n + i]"][class];
+        let kmm = match kind {
+            ScatterKind::None | ScatterKind::BounceBack => "0.0".to_string(),
+            ScatterKind::Isotropic => format!("params.sigma_s.{c} * {:?}", weight(m) as f32),
+            ScatterKind::Forward => format!("params.sigma_s.{c}"),
+            ScatterKind::Dense => {
+                format!("kernel_entry({}u)", class * 324 + (m - 1) * 18 + (m - 1))
+            }
+        };
+        let scale = if m > 6 {
+            "diagonal_scale(dc, st)"
+        } else {
+            "dc"
+        };
+        out.push("{".into());
+        out.push(format!("    let dc = {density};"));
+        out.push(format!(
+            "    let st = params.sigma_a.{c} + params.sigma_s.{c};"
+        ));
+        out.push("    if dc > 0.0 && st > 0.0 {".into());
+        out.push(format!("        a += {scale} * ({kmm} - st);"));
+        out.push("    }".into());
+        out.push("}".into());
+    }
+    out
+}
+
+/// WGSL lines that set `var r` to the entry site of lattice line `l` along `e` and `var ok` to
+/// whether there is such a line: the sites whose r − e lies outside are the entry face of each
+/// moving axis (x, then y, then z; a site on several faces counted on the first), enumerated with
+/// the constants of `e` folded in (no dynamically indexed arrays, which software adapters run
+/// slowly).
+fn line_start(e: [i32; 3]) -> Vec<String> {
+    let axis = ["x", "y", "z"];
+    let mut out = vec![
+        "var q = i32(l);".to_string(),
+        "var ok = false;".into(),
+        "var r = vec3<i32>(0);".into(),
+    ];
+    let mut covered = [false; 3];
+    let mut closing = 0;
+    for k in (0..3).filter(|&k| e[k] != 0) {
+        let (a, b) = ((k + 1) % 3, (k + 2) % 3);
+        let size = |j: usize| {
+            if covered[j] {
+                format!("(dims.{} - 1)", axis[j])
+            } else {
+                format!("dims.{}", axis[j])
+            }
+        };
+        // A covered axis skips its entry value: 0 when e > 0 (shift by one); n − 1 needs none.
+        let shift = |j: usize| if covered[j] && e[j] > 0 { " + 1" } else { "" };
+        let mut comp = [String::new(), String::new(), String::new()];
+        comp[k] = if e[k] > 0 {
+            "0".into()
+        } else {
+            format!("dims.{} - 1", axis[k])
+        };
+        comp[a] = format!("q % {}{}", size(a), shift(a));
+        comp[b] = format!("q / {}{}", size(a), shift(b));
+        let count = format!("{} * {}", size(a), size(b));
+        let pad = "    ".repeat(closing);
+        out.push(format!("{pad}if q < {count} {{"));
+        out.push(format!(
+            "{pad}    r = vec3<i32>({}, {}, {});",
+            comp[0], comp[1], comp[2]
+        ));
+        out.push(format!("{pad}    ok = true;"));
+        out.push(format!("{pad}}} else {{"));
+        out.push(format!("{pad}    q -= {count};"));
+        closing += 1;
+        covered[k] = true;
+    }
+    for c in (0..closing).rev() {
+        out.push(format!("{}}}", "    ".repeat(c)));
+    }
+    out
+}
+
+/// The transport-sweep march of the upward (`up`) or the other directions: one invocation per
+/// (direction, lattice line), each marching its line (see `lb_march_down_main`).
+fn march(variant: StepVariant, up: bool) -> Vec<String> {
+    let directions: Vec<usize> = (1..19).filter(|&m| (DIRECTIONS[m][2] > 0) == up).collect();
+    let mut out = vec![
+        format!(
+            "for (var t = idx; t < {}u * lines; t += n) {{",
+            directions.len()
+        ),
+        "    let l = t % lines;".into(),
+        "    switch t / lines {".into(),
+    ];
+    for (k, &m) in directions.iter().enumerate() {
+        let e = DIRECTIONS[m];
+        let (b, p) = variant.split.locate(m as u32);
+        let mut body = vec![format!("let e = vec3<i32>({}, {}, {});", e[0], e[1], e[2])];
+        body.extend(line_start(e));
+        body.extend([
+            "if ok {".to_string(),
+            format!("    var f_new = params.inflow[{}][{}];", m / 4, m % 4),
+            "    var f_old = f_new;".into(),
+        ]);
+        if up {
+            body.push("    if params.ground_albedo > 0.0 {".into());
+            body.push(format!(
+                "        f_new += ground_inflow_at(r.x, r.y, r.z, e, {m}u, params.ground_out_offset);"
+            ));
+            body.push(format!(
+                "        f_old += ground_inflow_at(r.x, r.y, r.z, e, {m}u, params.ground_in_offset);"
+            ));
+            body.push("    }".into());
+        }
+        body.push("    loop {".into());
+        body.push("        let i = u32(r.x + dims.x * (r.y + dims.y * r.z));".into());
+        body.push("        var a = 1.0;".into());
+        for line in self_factor(variant, m) {
+            body.push(format!("        {line}"));
+        }
+        body.push(format!(
+            "        let post = f_out_{b}[{p}u * n + i] + a * (f_new - f_old);"
+        ));
+        body.push(format!("        f_out_{b}[{p}u * n + i] = post;"));
+        body.push("        let next = r + e;".into());
+        body.push("        if any(next < vec3<i32>(0)) || any(next >= dims) { break; }".into());
+        body.push(format!("        f_old = f_in_{b}[{p}u * n + i];"));
+        body.push("        f_new = post;".into());
+        body.push("        r = next;".into());
+        body.push("    }".into());
+        body.push("}".into());
+        out.push(format!("        case {k}u: {{"));
+        for line in body {
+            out.push(format!("            {line}"));
+        }
+        out.push("        }".into());
+    }
+    out.push("        default: {}".into());
+    out.push("    }".into());
+    out.push("}".into());
+    out
+}
+
+/// `lb_bottom_main`'s sum of the output copy's downward populations at the bottom site `idx`.
+fn bottom(variant: StepVariant) -> Vec<String> {
+    let terms: Vec<String> = (1..19)
+        .filter(|&m| DIRECTIONS[m][2] < 0)
+        .map(|m| {
+            let (b, p) = variant.split.locate(m as u32);
+            format!("f_out_{b}[{p}u * n + idx]")
+        })
+        .collect();
+    vec![format!(
+        "ground[params.ground_out_offset + idx] = {};",
+        terms.join(" + ")
+    )]
+}
+
 /// The complete step pass for `variant`: bindings, an unrolled gather of the 19 populations, the
 /// collision of each material class, and the stores.
 pub fn step_source(variant: StepVariant) -> String {
@@ -393,5 +566,12 @@ pub fn step_source(variant: StepVariant) -> String {
     replace_section(&mut source, "collide", &indent(&collide, 8));
     replace_section(&mut source, "store", &indent(&store, 8));
     replace_section(&mut source, "warm", &indent(&warm_start(variant), 4));
+    replace_section(
+        &mut source,
+        "march_down",
+        &indent(&march(variant, false), 4),
+    );
+    replace_section(&mut source, "march_up", &indent(&march(variant, true), 4));
+    replace_section(&mut source, "bottom", &indent(&bottom(variant), 4));
     source
 }

@@ -53,7 +53,8 @@ struct LbScatterKernels {
 @group(0) @binding(2) var<storage, read> density: array<f32>;
 @group(0) @binding(3) var<storage, read_write> phi_ref: array<f32>;
 @group(0) @binding(4) var<storage, read_write> partials: array<vec2<f32>>;
-// Downward post-collision flux per bottom column, two regions (ping-pong) and their total.
+// Downward post-collision flux per bottom column, two regions (ping-pong), then each region's
+// total.
 @group(0) @binding(5) var<storage, read_write> ground: array<f32>;
 // @generated bindings begin
 // @generated bindings end
@@ -79,15 +80,21 @@ fn source_index(x: i32, y: i32, z: i32, e: vec3<i32>) -> i32 {
 
 // The reflected ground flux entering through r − e (upward e): the column below for sites on the
 // bottom face (clamped to the lattice, as the CPU does), the face mean through the side faces.
-fn ground_inflow(x: i32, y: i32, z: i32, e: vec3<i32>, m: u32) -> f32 {
+// `offset` names the downward-flux region (0 or nx·ny); its total sits at 2·nx·ny + offset/(nx·ny).
+fn ground_inflow_at(x: i32, y: i32, z: i32, e: vec3<i32>, m: u32, offset: u32) -> f32 {
     let w = params.ground_weight[m / 4u][m % 4u] * params.ground_albedo;
     if z - e.z < 0 {
         let cx = u32(clamp(x - e.x, 0, i32(params.nx) - 1));
         let cy = u32(clamp(y - e.y, 0, i32(params.ny) - 1));
-        return w * ground[params.ground_in_offset + cx + params.nx * cy];
+        return w * ground[offset + cx + params.nx * cy];
     }
     let columns = params.nx * params.ny;
-    return w * ground[2u * columns] / f32(columns);
+    return w * ground[2u * columns + offset / columns] / f32(columns);
+}
+
+// The ground inflow a step reads: the previous step's downward flux.
+fn ground_inflow(x: i32, y: i32, z: i32, e: vec3<i32>, m: u32) -> f32 {
+    return ground_inflow_at(x, y, z, e, m, params.ground_in_offset);
 }
 
 fn kernel_entry(index: u32) -> f32 {
@@ -173,4 +180,71 @@ fn lb_warm_main(
     let dims = vec3<i32>(i32(params.nx), i32(params.ny), i32(params.nz));
     // @generated warm begin
     // @generated warm end
+}
+
+// Transport sweeps (the CPU solver's `sweep_start`, sink mode with open faces): after a step has
+// turned the state A (f_in) into B = C(S(A)) (f_out), each moving direction m is marched along
+// its lattice lines in the order of e_m, so that every site reads a source site already done:
+//   f'_m(r) = B'_m(r − e_m)   (the inflow where r − e_m is outside)
+//   B'_m(r) = B_m(r) + a_m(r) (f'_m(r) − f_m(r)),   f_m(r) = A_m(r − e_m) (or the old inflow)
+// with a_m = 1 + Σ_c s^c_m (K^c_mm − σ_t^c) the part of the collision that keeps a population in
+// its own direction. B_m − a_m f_m is the in-scatter from the other directions, so this is the
+// source iteration f' = S(a f' + q(f)) of discrete-ordinates transport with the step's own
+// operator; its fixed point is the step's. The downward and horizontal directions (e_z ≤ 0) go
+// first; `lb_bottom_main` then stores their new flux through the bottom face, which the upward
+// march reflects (the entry inflow of an upward line differs between f and f' by the ground).
+// One invocation per lattice line of each direction of the phase; the lines of a direction
+// start on its entry faces (the sites whose r − e_m lies outside).
+
+// Lines per direction, an upper bound: the three face areas.
+fn lines_per_direction() -> u32 {
+    return params.nx * params.ny + params.ny * params.nz + params.nx * params.nz;
+}
+
+@compute @workgroup_size(128, 1, 1)
+fn lb_march_down_main(
+    @builtin(workgroup_id) wg: vec3<u32>,
+    @builtin(local_invocation_index) lane: u32,
+) {
+    let idx = (wg.x + wg.y * params.grid_x_workgroups) * WORKGROUP_SIZE + lane;
+    let n = params.site_count;
+    if idx >= n {
+        return;
+    }
+    let dims = vec3<i32>(i32(params.nx), i32(params.ny), i32(params.nz));
+    let lines = lines_per_direction();
+    // @generated march_down begin
+    // @generated march_down end
+}
+
+@compute @workgroup_size(128, 1, 1)
+fn lb_march_up_main(
+    @builtin(workgroup_id) wg: vec3<u32>,
+    @builtin(local_invocation_index) lane: u32,
+) {
+    let idx = (wg.x + wg.y * params.grid_x_workgroups) * WORKGROUP_SIZE + lane;
+    let n = params.site_count;
+    if idx >= n {
+        return;
+    }
+    let dims = vec3<i32>(i32(params.nx), i32(params.ny), i32(params.nz));
+    let lines = lines_per_direction();
+    // @generated march_up begin
+    // @generated march_up end
+}
+
+// The downward flux of f_out through the bottom face per column, into the region the next step
+// reads (what the step writes for its own output).
+@compute @workgroup_size(128, 1, 1)
+fn lb_bottom_main(
+    @builtin(workgroup_id) wg: vec3<u32>,
+    @builtin(local_invocation_index) lane: u32,
+) {
+    let idx = (wg.x + wg.y * params.grid_x_workgroups) * WORKGROUP_SIZE + lane;
+    let n = params.site_count;
+    if idx >= params.nx * params.ny {
+        return;
+    }
+    // @generated bottom begin
+    // @generated bottom end
 }

@@ -116,8 +116,29 @@ fn lb_step_generated_code_reads_and_writes_each_plane_once() {
         };
         assert_eq!(source.matches(&read).count(), 1, "direction {m}");
     }
-    // The dense green kernel reads all 324 entries, the bounce-back bark kernel none.
-    assert_eq!(source.matches("kernel_entry(").count(), 324 + 1);
+    // The dense green kernel reads all 324 entries in the collision and its diagonal once per
+    // direction in the sweep marches; the bounce-back bark kernel none.
+    assert_eq!(source.matches("kernel_entry(").count(), 324 + 18 + 1);
+    // Each moving direction is marched once, in the phase of the sign of its e_z, and its plane
+    // of the output copy is updated there once.
+    for m in 1..19u32 {
+        let (b, p) = split.locate(m);
+        let update = format!("f_out_{b}[{p}u * n + i] = post;");
+        assert_eq!(source.matches(&update).count(), 1, "direction {m}");
+    }
+    let entry = |name: &str| source.find(&format!("fn {name}(")).expect(name);
+    let (down, up, bottom) = (
+        entry(lb::MARCH_DOWN_ENTRY_POINT),
+        entry(lb::MARCH_UP_ENTRY_POINT),
+        entry(lb::BOTTOM_ENTRY_POINT),
+    );
+    assert_eq!(source[down..up].matches("case ").count(), 13, "e_z ≤ 0");
+    assert_eq!(source[up..bottom].matches("case ").count(), 5, "e_z > 0");
+    assert_eq!(
+        source[up..bottom].matches("ground_inflow_at(").count(),
+        10,
+        "new and old ground inflow of each upward direction"
+    );
     assert_eq!(split.buffer_count(), 3);
     assert_eq!((0..3).map(|b| split.planes_in(b)).sum::<u32>(), 19);
 }

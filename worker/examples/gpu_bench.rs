@@ -5,7 +5,8 @@
 //! - `species`: the beech demo's five species voxelised at the default 128³, each solved to
 //!   steady state on the GPU for R, G, B × (sky + the nearest sun basis direction), the work of
 //!   the per-species LB lighting (`LbSpeciesLight::solve`, with the scene's ground bounce; the
-//!   subtraction of the uncollided sun, a CPU post-process, is not included), and then the same
+//!   subtraction of the uncollided sun, a CPU post-process, is not included) from transport
+//!   sweeps (the default) and from the uncollided field (`max_sweeps = 0`), and then the same
 //!   five species end to end through `Backend::solve_lb` of the wgpu backend (voxelisation,
 //!   active box, every channel on the device, the uncollided subtraction on the CPU);
 //! - `trace`: primary rays of the beech demo at its 896×448 (1 ray per pixel), Mrays/s of the
@@ -193,36 +194,59 @@ fn species_bench(
         inflow[m] = 1.0 / lattice::length(m);
         inflows.push(inflow);
     }
-    // Warm-up compile on the first species.
+    // Warm-up: compiles every species' kernel variant (step, sweeps) before the timed runs.
     let warm = SolverConfig {
         max_steps: 2,
+        max_sweeps: 1,
         tolerance: 0.0,
         check_interval: 2,
         ..config.clone()
     };
     let sources0 = Sources {
         inflow: inflows[0],
+        ground_albedo: 0.1,
         ..Sources::default()
     };
-    solver.solve(ctx, &voxelized[0].medium, &optics[0], &sources0, &warm)?;
-    let start = Instant::now();
-    let (mut solves, mut steps, mut site_steps) = (0u32, 0u64, 0f64);
     for v in &voxelized {
-        for inflow in &inflows {
-            for (c, channel) in optics.iter().enumerate() {
-                let sources = Sources {
-                    inflow: *inflow,
-                    ground_albedo: f64::from(lights.ground_albedo[c]),
-                    ..Sources::default()
-                };
-                let report = solver.solve(ctx, &v.medium, channel, &sources, &config)?;
-                solves += 1;
-                steps += u64::from(report.steps);
-                site_steps += v.medium.dims.sites() as f64 * report.steps as f64;
-            }
+        for channel in &optics {
+            solver.solve(ctx, &v.medium, channel, &sources0, &warm)?;
         }
     }
-    let total_s = start.elapsed().as_secs_f64();
+    // The raw channel solves from transport sweeps (the default) and from the uncollided field
+    // (`max_sweeps = 0`), in one run.
+    let mut raw = Vec::new();
+    for max_sweeps in [config.max_sweeps, 0] {
+        let config = SolverConfig {
+            max_sweeps,
+            ..config.clone()
+        };
+        let start = Instant::now();
+        let (mut solves, mut sweeps, mut steps, mut site_steps) = (0u32, 0u64, 0u64, 0f64);
+        for v in &voxelized {
+            for inflow in &inflows {
+                for (c, channel) in optics.iter().enumerate() {
+                    let sources = Sources {
+                        inflow: *inflow,
+                        ground_albedo: f64::from(lights.ground_albedo[c]),
+                        ..Sources::default()
+                    };
+                    let report = solver.solve(ctx, &v.medium, channel, &sources, &config)?;
+                    solves += 1;
+                    sweeps += u64::from(report.sweeps);
+                    steps += u64::from(report.steps);
+                    site_steps += v.medium.dims.sites() as f64 * report.steps as f64;
+                }
+            }
+        }
+        raw.push((
+            max_sweeps,
+            start.elapsed().as_secs_f64(),
+            solves,
+            sweeps,
+            steps,
+            site_steps,
+        ));
+    }
     let backend = sylva_worker::backend::wgpu::WgpuBackend::open(Some(ctx.adapter.index))?;
     let start = Instant::now();
     for m in &models {
@@ -264,21 +288,30 @@ fn species_bench(
         });
     }
     let d = voxelized[0].medium.dims;
-    rows.push(Row {
-        metric: format!(
-            "beech LB lighting: 5 species × RGB × (sky + {} sun), lattice {}x{}x{}, to tolerance {:e}",
-            basis.len(),
-            d.nx,
-            d.ny,
-            d.nz,
-            settings.tolerance
-        ),
-        device: ctx.adapter.name.clone(),
-        value: format!(
-            "{total_s:.2} s total ({solves} solves, {steps} steps, {:.1} MLUPS)",
-            site_steps / total_s / 1e6
-        ),
-    });
+    let cold_s = raw[1].1;
+    for (max_sweeps, total_s, solves, sweeps, steps, site_steps) in raw {
+        let start = if max_sweeps > 0 {
+            "from transport sweeps"
+        } else {
+            "from the uncollided field"
+        };
+        rows.push(Row {
+            metric: format!(
+                "beech LB lighting {start}: 5 species × RGB × (sky + {} sun), lattice {}x{}x{}, to tolerance {:e}",
+                basis.len(),
+                d.nx,
+                d.ny,
+                d.nz,
+                settings.tolerance
+            ),
+            device: ctx.adapter.name.clone(),
+            value: format!(
+                "{total_s:.2} s total, {:.2}x the unswept ({solves} solves, {sweeps} sweeps + {steps} steps, {:.1} MLUPS over the steps)",
+                cold_s / total_s,
+                site_steps / total_s / 1e6
+            ),
+        });
+    }
     Ok(())
 }
 

@@ -494,9 +494,11 @@ fn lb_kernel_warm_start_matches_the_cpu_uncollided_field() {
     };
     for extinction in [Extinction::PerStep, Extinction::PerDirection] {
         let steps = 3;
+        // The uncollided start, not the transport sweeps that replace it by default in sink mode.
         let config = SolverConfig {
             extinction,
             warm_start: true,
+            max_sweeps: 0,
             ..fixed_steps(steps, AbsorptionMode::Sink, [false; 3])
         };
         let mut cpu = Solver::<f32>::new(&medium, &optics, &sources, &config).expect("cpu solver");
@@ -569,6 +571,85 @@ fn lb_kernel_reaches_the_cpu_steady_state() {
         cpu_report.steps, gpu.steps, ctx.adapter.name
     );
     assert!(err <= 1e-4, "relative L2 {err}");
+}
+
+/// The transport-sweep start on the device (the CPU's `sweep_start`, LB-SPEC §11): on the tree
+/// problem with a dense leaf kernel, bark and a reflecting ground, split over 3 buffers, the
+/// solve from sweeps reaches the steady state of the solve without them (relative L2 of φ ≤ 1e-4,
+/// lavapipe) in at most half the steps, and matches the CPU's `run()`, which also starts with
+/// sweeps (relative L2 ≤ 1e-4). On this small lattice light crosses in a few dozen steps; on a
+/// crown's 128³ box the saving is larger (BENCHMARKS.md).
+#[test]
+fn lb_kernel_sweep_start_reaches_the_steady_state_in_fewer_steps() {
+    let Some(ctx) = gpu_or_skip("lb_kernel_sweep_start_reaches_the_steady_state_in_fewer_steps")
+    else {
+        return;
+    };
+    let dims = Dims {
+        nx: 18,
+        ny: 16,
+        nz: 22,
+    };
+    let (medium, sources) = tree_problem(dims);
+    let solver = GpuLbSolver::new(ctx, dims.sites() as u64, Some(7)).expect("lb pipeline");
+    let optics = ChannelOptics {
+        green: ScatterParams::from_leaf(0.114, 0.107, 1.0).expect("leaf optics"),
+        brown: ScatterParams::brown(0.2),
+    };
+    for (ground_albedo, extinction) in [(0.0, Extinction::PerStep), (0.3, Extinction::PerDirection)]
+    {
+        let sources = Sources {
+            ground_albedo,
+            ..sources.clone()
+        };
+        let config = SolverConfig {
+            tolerance: 1e-7,
+            extinction,
+            ..SolverConfig::default()
+        };
+        let swept = solver
+            .solve(ctx, &medium, &optics, &sources, &config)
+            .expect("gpu solve with sweeps");
+        let stepped = solver
+            .solve(
+                ctx,
+                &medium,
+                &optics,
+                &sources,
+                &SolverConfig {
+                    max_sweeps: 0,
+                    ..config.clone()
+                },
+            )
+            .expect("gpu solve from the uncollided field");
+        let mut cpu = Solver::<f32>::new(&medium, &optics, &sources, &config).expect("cpu solver");
+        let cpu_report = cpu.run();
+        let stepped_f64: Vec<f64> = stepped.phi.iter().map(|&v| f64::from(v)).collect();
+        let err = relative_l2(&swept.phi, &stepped_f64);
+        let err_cpu = relative_l2(&swept.phi, cpu.phi());
+        eprintln!(
+            "ground {ground_albedo} {extinction:?}: GPU {} sweeps + {} steps vs {} steps without \
+             sweeps (CPU {} sweeps + {} steps); relative L2 of φ {err:.3e} to the unswept GPU \
+             solve, {err_cpu:.3e} to the CPU, on {}",
+            swept.sweeps,
+            swept.steps,
+            stepped.steps,
+            cpu_report.sweeps,
+            cpu_report.steps,
+            ctx.adapter.name
+        );
+        assert!(swept.converged && stepped.converged);
+        assert!(swept.sweeps >= 2, "{} sweeps", swept.sweeps);
+        assert_eq!(stepped.sweeps, 0);
+        assert!(
+            swept.steps * 2 <= stepped.steps,
+            "{} steps after the sweeps, {} without",
+            swept.steps,
+            stepped.steps
+        );
+        assert!(err <= 1e-4, "relative L2 to the unswept solve {err}");
+        assert!(err_cpu <= 1e-4, "relative L2 to the CPU {err_cpu}");
+    }
 }
 
 /// Inputs the GPU solver does not implement are refused, not approximated.

@@ -4,11 +4,13 @@
 //!
 //! It takes the CPU reference's own inputs (`sylva_core::lb::{Medium, ChannelOptics, Sources,
 //! SolverConfig}`) and runs the same step as `sylva_core::lb::Solver`: the same arrivals,
-//! collision, rest slot, per-direction extinction, ground bounce, uncollided warm start and
-//! φ = Σ_{m≥1} |e_m| f_m, one channel per call, with the populations on the device only.
+//! collision, rest slot, per-direction extinction, ground bounce, start (transport sweeps in sink
+//! mode with open faces, `lb_march_*_main`; else the uncollided field) and φ = Σ_{m≥1} |e_m| f_m,
+//! one channel per call, with the populations on the device only.
 //! Differences, each refused or stated rather than approximated:
 //! - volume sources are refused ([`GpuError::Input`]);
-//! - convergence uses the relative change of φ only (the CPU also checks the energy balance).
+//! - convergence uses the relative change of φ only (the CPU also checks the energy balance);
+//!   the sweeps stop on the relative change of φ per sweep (the CPU: of the arrivals).
 //!
 //! The 19 direction planes are spread over as many storage buffers as the binding limit needs.
 //! [`GpuChannelSolver`] plugs the solver into a species solve (sky and sun basis, every channel).
@@ -36,7 +38,9 @@ use super::{dispatch_grid, GpuContext, GpuError, Result};
 pub struct GpuSolveReport {
     /// φ = Σ_{m≥1} |e_m| f_m per site after the last step, index `x + nx·(y + ny·z)`.
     pub phi: Vec<f32>,
-    /// Steps run.
+    /// Transport sweeps run before the steps (sink mode with open faces; 0 otherwise).
+    pub sweeps: u32,
+    /// Steps run after them.
     pub steps: u32,
     /// Whether the relative change fell below the tolerance before the step cap.
     pub converged: bool,
@@ -61,12 +65,22 @@ fn scatter_kind(
 pub struct GpuLbSolver {
     split: PlaneSplit,
     step_layout: wgpu::BindGroupLayout,
-    /// (step, warm start) pipelines per (green, brown) kernel pair, built on first use.
-    step_pipelines: Mutex<HashMap<StepVariant, [wgpu::ComputePipeline; 2]>>,
+    /// The step module's pipelines per (green, brown) kernel pair, built on first use.
+    step_pipelines: Mutex<HashMap<StepVariant, StepPipelines>>,
     reduce_layout: wgpu::BindGroupLayout,
     reduce_pipeline: wgpu::ComputePipeline,
     ground_layout: wgpu::BindGroupLayout,
     ground_pipeline: wgpu::ComputePipeline,
+}
+
+/// The entry points of one generated step module.
+#[derive(Clone)]
+struct StepPipelines {
+    step: wgpu::ComputePipeline,
+    warm: wgpu::ComputePipeline,
+    march_down: wgpu::ComputePipeline,
+    march_up: wgpu::ComputePipeline,
+    bottom: wgpu::ComputePipeline,
 }
 
 /// `W_m / |e_m| / c_up` for upward directions m, with c_up = Σ_{e_z > 0} W_m e_z / |e_m|: the
@@ -191,11 +205,7 @@ impl GpuLbSolver {
         self.split
     }
 
-    fn step_pipeline(
-        &self,
-        ctx: &GpuContext,
-        variant: StepVariant,
-    ) -> Result<[wgpu::ComputePipeline; 2]> {
+    fn step_pipeline(&self, ctx: &GpuContext, variant: StepVariant) -> Result<StepPipelines> {
         let mut cache = self
             .step_pipelines
             .lock()
@@ -204,26 +214,28 @@ impl GpuLbSolver {
             return Ok(p.clone());
         }
         let source = kernel::step_source(variant);
-        let step = buffers::compute_pipeline(
-            ctx,
-            &format!("lb step {variant:?}"),
-            &source,
-            kernel::STEP_ENTRY_POINT,
-            &[&self.step_layout],
-        )?;
-        let warm = buffers::compute_pipeline(
-            ctx,
-            &format!("lb warm start {variant:?}"),
-            &source,
-            kernel::WARM_ENTRY_POINT,
-            &[&self.step_layout],
-        )?;
-        let pipelines = [step, warm];
+        let build = |what: &str, entry: &str| {
+            buffers::compute_pipeline(
+                ctx,
+                &format!("lb {what} {variant:?}"),
+                &source,
+                entry,
+                &[&self.step_layout],
+            )
+        };
+        let pipelines = StepPipelines {
+            step: build("step", kernel::STEP_ENTRY_POINT)?,
+            warm: build("warm start", kernel::WARM_ENTRY_POINT)?,
+            march_down: build("march down", kernel::MARCH_DOWN_ENTRY_POINT)?,
+            march_up: build("march up", kernel::MARCH_UP_ENTRY_POINT)?,
+            bottom: build("bottom flux", kernel::BOTTOM_ENTRY_POINT)?,
+        };
         cache.insert(variant, pipelines.clone());
         Ok(pipelines)
     }
 
-    /// Solves one channel: steps until the relative change of φ per step, checked every
+    /// Solves one channel: starts as the CPU solver does (see the module documentation), then
+    /// steps until the relative change of φ per step, checked every
     /// `config.check_interval` steps, is below `config.tolerance`, or `config.max_steps` steps
     /// (a tolerance of 0 runs exactly `max_steps`).
     pub fn solve(
@@ -304,7 +316,8 @@ impl GpuLbSolver {
             green: green_kind,
             brown: has_brown.then_some(brown_kind),
         };
-        let [step_pipeline, warm_pipeline] = self.step_pipeline(ctx, variant)?;
+        let pipelines = self.step_pipeline(ctx, variant)?;
+        let step_pipeline = &pipelines.step;
 
         let mut inflow = [0.0f32; 20];
         for (dst, src) in inflow.iter_mut().zip(sources.inflow.iter()) {
@@ -360,13 +373,14 @@ impl GpuLbSolver {
             let params = [0u32, 1].map(|src| {
                 [false, true].map(|c| buffers::uniform_init(ctx, "lb params", &step_params(src, c)))
             });
+            // Two regions of downward flux per bottom column, then their two totals.
             let ground =
-                buffers::storage_zeroed(ctx, "lb ground", (2 * columns as u64 + 1) * 4, no_usage);
+                buffers::storage_zeroed(ctx, "lb ground", (2 * columns as u64 + 2) * 4, no_usage);
             let ground_groups = [0u32, 1].map(|src| {
                 let p = LbGroundParams {
                     column_count: columns,
                     offset: (1 - src) * columns,
-                    total_index: 2 * columns,
+                    total_index: 2 * columns + (1 - src),
                     _pad: 0,
                 };
                 let uniform = buffers::uniform_init(ctx, "lb ground params", &p);
@@ -496,19 +510,70 @@ impl GpuLbSolver {
         let (bind_groups, reduce_group, ground_groups, phi, total, staging, _populations) =
             resources;
 
-        // The CPU solver's warm start, under the same conditions: the uncollided field written
-        // into the copy that step 0 reads.
-        if config.warm_start && !config.periodic.iter().any(|&p| p) && config.max_steps > 0 {
+        // The CPU solver's start, under the same conditions: transport sweeps in sink mode
+        // (`Solver::sweep_start`), else the uncollided field written into the copy that step 0
+        // reads.
+        let open_faces = !config.periodic.iter().any(|&p| p);
+        let warm = config.warm_start && open_faces && config.max_steps > 0;
+        let sweep = warm && config.mode == AbsorptionMode::Sink && config.max_sweeps > 0;
+        if warm && !sweep {
             ctx.checked("LB warm start", || {
                 let mut encoder = ctx.device.create_command_encoder(&Default::default());
                 {
                     let mut pass = encoder.begin_compute_pass(&Default::default());
-                    pass.set_pipeline(&warm_pipeline);
+                    pass.set_pipeline(&pipelines.warm);
                     pass.set_bind_group(0, &bind_groups[1][0], &[]);
                     pass.dispatch_workgroups(grid_x, grid_y, 1);
                 }
                 ctx.queue.submit([encoder.finish()]);
             })?;
+        }
+        let mut sweeps = 0u32;
+        while sweep && sweeps < config.max_sweeps {
+            let src = (sweeps % 2) as usize;
+            let mut encoder = ctx
+                .device
+                .create_command_encoder(&wgpu::CommandEncoderDescriptor {
+                    label: Some("lb sweep"),
+                });
+            {
+                let mut pass = encoder.begin_compute_pass(&Default::default());
+                // A checked step: B = C(S(A)), and φ of the arrivals S(A) against the last
+                // sweep's.
+                pass.set_pipeline(step_pipeline);
+                pass.set_bind_group(0, &bind_groups[src][1], &[]);
+                pass.dispatch_workgroups(grid_x, grid_y, 1);
+                pass.set_bind_group(0, &bind_groups[src][0], &[]);
+                pass.set_pipeline(&pipelines.march_down);
+                pass.dispatch_workgroups(grid_x, grid_y, 1);
+                if ground_albedo > 0.0 {
+                    pass.set_pipeline(&pipelines.bottom);
+                    pass.dispatch_workgroups(grid_x, grid_y, 1);
+                    pass.set_pipeline(&self.ground_pipeline);
+                    pass.set_bind_group(0, &ground_groups[src], &[]);
+                    pass.dispatch_workgroups(1, 1, 1);
+                    pass.set_bind_group(0, &bind_groups[src][0], &[]);
+                }
+                pass.set_pipeline(&pipelines.march_up);
+                pass.dispatch_workgroups(grid_x, grid_y, 1);
+                pass.set_pipeline(&self.reduce_pipeline);
+                pass.set_bind_group(0, &reduce_group, &[]);
+                pass.dispatch_workgroups(1, 1, 1);
+            }
+            encoder.copy_buffer_to_buffer(&total, 0, &staging, 0, 8);
+            ctx.queue.submit([encoder.finish()]);
+            let [delta_sum, phi_sum]: [f32; 2] = read_mapped_pair(ctx, &staging)?;
+            sweeps += 1;
+            if !(delta_sum.is_finite() && phi_sum.is_finite()) {
+                return Err(GpuError::Input(format!(
+                    "LB transport sweeps diverged or produced NaN after {sweeps} sweeps"
+                )));
+            }
+            // The CPU stops on the relative change of the arrivals per sweep; φ's is the
+            // device's measure of the same.
+            if phi_sum <= 0.0 || f64::from(delta_sum / phi_sum) < config.tolerance {
+                break;
+            }
         }
         let check_every = config.check_interval;
         let mut steps = 0u32;
@@ -523,9 +588,10 @@ impl GpuLbSolver {
                 });
             {
                 let mut pass = encoder.begin_compute_pass(&Default::default());
-                pass.set_pipeline(&step_pipeline);
+                pass.set_pipeline(step_pipeline);
                 for s in 0..batch {
-                    let src = ((steps + s) % 2) as usize;
+                    // Each sweep's step flipped the copies too.
+                    let src = ((sweeps + steps + s) % 2) as usize;
                     let check = usize::from(s + 1 == batch);
                     pass.set_bind_group(0, &bind_groups[src][check], &[]);
                     pass.dispatch_workgroups(grid_x, grid_y, 1);
@@ -533,7 +599,7 @@ impl GpuLbSolver {
                         pass.set_pipeline(&self.ground_pipeline);
                         pass.set_bind_group(0, &ground_groups[src], &[]);
                         pass.dispatch_workgroups(1, 1, 1);
-                        pass.set_pipeline(&step_pipeline);
+                        pass.set_pipeline(step_pipeline);
                     }
                 }
                 pass.set_pipeline(&self.reduce_pipeline);
@@ -562,6 +628,7 @@ impl GpuLbSolver {
         let phi = buffers::read_back(ctx, "reading LB phi", &phi, site_count * 4)?;
         Ok(GpuSolveReport {
             phi,
+            sweeps,
             steps,
             converged,
             relative_change,
@@ -635,8 +702,7 @@ impl ChannelSolver for GpuChannelSolver<'_> {
             phi,
             SolveReport {
                 steps: report.steps,
-                // The device kernel starts from the uncollided field; it runs no transport sweeps.
-                sweeps: 0,
+                sweeps: report.sweeps,
                 converged: report.converged,
                 relative_change: f64::from(report.relative_change),
                 energy: EnergyBalance::default(),
