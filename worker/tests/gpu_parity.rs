@@ -229,6 +229,27 @@ fn gpu_tiles_match_the_cpu_renderer_after_tone_mapping() {
         "ray counts differ by {:.3}%",
         100.0 * ray_diff
     );
+    // The batch shares one output buffer; split over several submissions (here at most two
+    // tiles' output each) it gives the same images bit for bit.
+    let two_tiles = 2 * 32 * 32 * 4 * u64::from(sylva_shaders::trace::WORDS_PER_PIXEL);
+    let split = GpuTracer::new(ctx)
+        .expect("pipelines")
+        .with_batch_bytes(two_tiles)
+        .render_tiles(ctx, &gpu_scene, &tiles)
+        .expect("render in several submissions");
+    assert_eq!(split.len(), tiles.len());
+    for (a, b) in split.iter().zip(&gpu_tiles) {
+        assert_eq!(a.tile, b.tile);
+        assert!(
+            a.combined == b.combined
+                && a.depth
+                    .iter()
+                    .zip(&b.depth)
+                    .all(|(x, y)| x.to_bits() == y.to_bits()),
+            "tile {:?} differs when the batch is split",
+            a.tile
+        );
+    }
 }
 
 #[test]

@@ -300,6 +300,8 @@ pub struct GpuTracer {
     layout: wgpu::BindGroupLayout,
     primary_pipeline: wgpu::ComputePipeline,
     shade_pipeline: wgpu::ComputePipeline,
+    /// Most bytes of tile output per submission; `None`: the device's buffer limit.
+    batch_bytes: Option<u64>,
 }
 
 impl GpuTracer {
@@ -345,7 +347,16 @@ impl GpuTracer {
             layout,
             primary_pipeline,
             shade_pipeline,
+            batch_bytes: None,
         })
+    }
+
+    /// Caps the tile output of one submission at `bytes` (at least one tile per submission), so
+    /// that a batch is split earlier than the device's buffer limit requires.
+    #[must_use]
+    pub fn with_batch_bytes(mut self, bytes: u64) -> Self {
+        self.batch_bytes = Some(bytes);
+        self
     }
 
     fn check_tile(scene: &GpuScene, tile: &Tile) -> Result<()> {
@@ -363,7 +374,10 @@ impl GpuTracer {
         Ok(())
     }
 
-    /// Runs `pipeline` once per tile in one submission and returns each tile's output words.
+    /// Runs `pipeline` once per tile and returns each tile's output words. The tiles' outputs
+    /// share one buffer (each at an offset aligned for storage bindings) so that a batch costs one
+    /// submission and one read-back, not one per tile; a batch larger than the device's buffer
+    /// limit is split into as few submissions as fit.
     fn dispatch_tiles(
         &self,
         ctx: &GpuContext,
@@ -376,53 +390,80 @@ impl GpuTracer {
         for tile in tiles {
             Self::check_tile(scene, tile)?;
         }
-        let outputs = ctx.checked(what, || {
-            let mut encoder = ctx
-                .device
-                .create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some(what) });
-            let mut outputs = Vec::with_capacity(tiles.len());
-            for tile in tiles {
-                let params = TraceParams {
-                    tile_x0: tile.x0,
-                    tile_y0: tile.y0,
-                    tile_width_px: tile.width,
-                    tile_height_px: tile.height,
-                    ..scene.base_params
-                };
-                let size = tile.pixel_count() as u64 * words_per_pixel * 4;
-                let uniform = buffers::uniform_init(ctx, "trace params", &params);
-                let output = buffers::storage_zeroed(
-                    ctx,
-                    "trace output",
-                    size,
-                    wgpu::BufferUsages::COPY_SRC,
-                );
-                let mut entries = vec![wgpu::BindGroupEntry {
-                    binding: 0,
-                    resource: uniform.as_entire_binding(),
-                }];
-                for (i, b) in scene.bind_inputs.iter().enumerate() {
-                    entries.push(wgpu::BindGroupEntry {
-                        binding: 1 + i as u32,
-                        resource: b.as_entire_binding(),
-                    });
+        let align = u64::from(ctx.limits.min_storage_buffer_offset_alignment).max(4);
+        let buffer_limit = ctx.limits.max_buffer_size;
+        let batch_limit = self.batch_bytes.unwrap_or(buffer_limit).min(buffer_limit);
+        let size_of = |tile: &Tile| tile.pixel_count() as u64 * words_per_pixel * 4;
+        if let Some(tile) = tiles
+            .iter()
+            .find(|t| size_of(t) > buffer_limit.min(ctx.limits.max_storage_buffer_binding_size))
+        {
+            return Err(GpuError::Limits(format!(
+                "the output of tile {tile:?} ({} MiB) exceeds the storage-binding limit of {}",
+                size_of(tile) >> 20,
+                ctx.adapter.name
+            )));
+        }
+        let mut outputs = Vec::with_capacity(tiles.len());
+        let mut rest = tiles;
+        while !rest.is_empty() {
+            // As many tiles as fit in one output buffer.
+            let mut ranges = Vec::new();
+            let mut end = 0u64;
+            for tile in rest {
+                let offset = end.next_multiple_of(align);
+                if !ranges.is_empty() && offset + size_of(tile) > batch_limit {
+                    break;
                 }
-                entries.push(wgpu::BindGroupEntry {
-                    binding: 9,
-                    resource: output.as_entire_binding(),
-                });
-                for (i, b) in scene.lb_inputs.iter().enumerate() {
+                ranges.push((offset, size_of(tile)));
+                end = offset + size_of(tile);
+            }
+            let (batch, later) = rest.split_at(ranges.len());
+            rest = later;
+            let output = ctx.checked(what, || {
+                let output =
+                    buffers::storage_zeroed(ctx, "trace output", end, wgpu::BufferUsages::COPY_SRC);
+                let mut encoder = ctx
+                    .device
+                    .create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some(what) });
+                for (tile, &(offset, size)) in batch.iter().zip(&ranges) {
+                    let params = TraceParams {
+                        tile_x0: tile.x0,
+                        tile_y0: tile.y0,
+                        tile_width_px: tile.width,
+                        tile_height_px: tile.height,
+                        ..scene.base_params
+                    };
+                    let uniform = buffers::uniform_init(ctx, "trace params", &params);
+                    let mut entries = vec![wgpu::BindGroupEntry {
+                        binding: 0,
+                        resource: uniform.as_entire_binding(),
+                    }];
+                    for (i, b) in scene.bind_inputs.iter().enumerate() {
+                        entries.push(wgpu::BindGroupEntry {
+                            binding: 1 + i as u32,
+                            resource: b.as_entire_binding(),
+                        });
+                    }
                     entries.push(wgpu::BindGroupEntry {
-                        binding: kernel::LB_INSTANCES_BINDING + i as u32,
-                        resource: b.as_entire_binding(),
+                        binding: 9,
+                        resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding {
+                            buffer: &output,
+                            offset,
+                            size: std::num::NonZeroU64::new(size),
+                        }),
                     });
-                }
-                let group = ctx.device.create_bind_group(&wgpu::BindGroupDescriptor {
-                    label: Some("trace"),
-                    layout: &self.layout,
-                    entries: &entries,
-                });
-                {
+                    for (i, b) in scene.lb_inputs.iter().enumerate() {
+                        entries.push(wgpu::BindGroupEntry {
+                            binding: kernel::LB_INSTANCES_BINDING + i as u32,
+                            resource: b.as_entire_binding(),
+                        });
+                    }
+                    let group = ctx.device.create_bind_group(&wgpu::BindGroupDescriptor {
+                        label: Some("trace"),
+                        layout: &self.layout,
+                        entries: &entries,
+                    });
                     let mut pass = encoder.begin_compute_pass(&Default::default());
                     pass.set_pipeline(pipeline);
                     pass.set_bind_group(0, &group, &[]);
@@ -432,15 +473,16 @@ impl GpuTracer {
                         1,
                     );
                 }
-                outputs.push((output, size));
+                ctx.queue.submit([encoder.finish()]);
+                output
+            })?;
+            let words: Vec<u32> = buffers::read_back(ctx, what, &output, end)?;
+            for &(offset, size) in &ranges {
+                let first = (offset / 4) as usize;
+                outputs.push(words[first..first + (size / 4) as usize].to_vec());
             }
-            ctx.queue.submit([encoder.finish()]);
-            outputs
-        })?;
-        outputs
-            .iter()
-            .map(|(buffer, size)| buffers::read_back(ctx, what, buffer, *size))
-            .collect()
+        }
+        Ok(outputs)
     }
 
     /// The closest hit of every primary sample of `tile` (pixel-major, then sample).
