@@ -409,8 +409,37 @@ fn line_start(e: [i32; 3]) -> Vec<String> {
     out
 }
 
-/// The transport-sweep march of the upward (`up`) or the other directions: one invocation per
-/// (direction, lattice line), each marching its line (see `lb_march_down_main`).
+/// The two transport-sweep entry points: [`MARCH_DOWN_ENTRY_POINT`] and [`MARCH_UP_ENTRY_POINT`].
+fn marches(variant: StepVariant) -> Vec<String> {
+    let mut out = Vec::new();
+    for (name, up) in [
+        (MARCH_DOWN_ENTRY_POINT, false),
+        (MARCH_UP_ENTRY_POINT, true),
+    ] {
+        out.extend([
+            "@compute @workgroup_size(128, 1, 1)".to_string(),
+            format!("fn {name}("),
+            "    @builtin(workgroup_id) wg: vec3<u32>,".into(),
+            "    @builtin(local_invocation_index) lane: u32,".into(),
+            ") {".into(),
+            "    let idx = (wg.x + wg.y * params.grid_x_workgroups) * WORKGROUP_SIZE + lane;"
+                .into(),
+            "    let n = params.site_count;".into(),
+            "    if idx >= n {".into(),
+            "        return;".into(),
+            "    }".into(),
+            "    let dims = vec3<i32>(i32(params.nx), i32(params.ny), i32(params.nz));".into(),
+            "    let lines = lines_per_direction();".into(),
+        ]);
+        out.extend(march(variant, up).into_iter().map(|l| format!("    {l}")));
+        out.push("}".into());
+        out.push(String::new());
+    }
+    out
+}
+
+/// The body of the transport-sweep march of the upward (`up`) or the other directions: one
+/// invocation per (direction, lattice line), each marching its line (see the template).
 fn march(variant: StepVariant, up: bool) -> Vec<String> {
     let directions: Vec<usize> = (1..19).filter(|&m| (DIRECTIONS[m][2] > 0) == up).collect();
     let mut out = vec![
@@ -566,12 +595,7 @@ pub fn step_source(variant: StepVariant) -> String {
     replace_section(&mut source, "collide", &indent(&collide, 8));
     replace_section(&mut source, "store", &indent(&store, 8));
     replace_section(&mut source, "warm", &indent(&warm_start(variant), 4));
-    replace_section(
-        &mut source,
-        "march_down",
-        &indent(&march(variant, false), 4),
-    );
-    replace_section(&mut source, "march_up", &indent(&march(variant, true), 4));
+    replace_section(&mut source, "march", &indent(&marches(variant), 0));
     replace_section(&mut source, "bottom", &indent(&bottom(variant), 4));
     source
 }

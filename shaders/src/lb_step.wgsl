@@ -193,6 +193,7 @@ fn lb_warm_main(
 // operator; its fixed point is the step's. The downward and horizontal directions (e_z ≤ 0) go
 // first; `lb_bottom_main` then stores their new flux through the bottom face, which the upward
 // march reflects (the entry inflow of an upward line differs between f and f' by the ground).
+// The two entry points, `lb_march_down_main` and `lb_march_up_main`, are generated below.
 // One invocation per lattice line of each direction of the phase; the lines of a direction
 // start on its entry faces (the sites whose r − e_m lies outside).
 
@@ -201,37 +202,8 @@ fn lines_per_direction() -> u32 {
     return params.nx * params.ny + params.ny * params.nz + params.nx * params.nz;
 }
 
-@compute @workgroup_size(128, 1, 1)
-fn lb_march_down_main(
-    @builtin(workgroup_id) wg: vec3<u32>,
-    @builtin(local_invocation_index) lane: u32,
-) {
-    let idx = (wg.x + wg.y * params.grid_x_workgroups) * WORKGROUP_SIZE + lane;
-    let n = params.site_count;
-    if idx >= n {
-        return;
-    }
-    let dims = vec3<i32>(i32(params.nx), i32(params.ny), i32(params.nz));
-    let lines = lines_per_direction();
-    // @generated march_down begin
-    // @generated march_down end
-}
-
-@compute @workgroup_size(128, 1, 1)
-fn lb_march_up_main(
-    @builtin(workgroup_id) wg: vec3<u32>,
-    @builtin(local_invocation_index) lane: u32,
-) {
-    let idx = (wg.x + wg.y * params.grid_x_workgroups) * WORKGROUP_SIZE + lane;
-    let n = params.site_count;
-    if idx >= n {
-        return;
-    }
-    let dims = vec3<i32>(i32(params.nx), i32(params.ny), i32(params.nz));
-    let lines = lines_per_direction();
-    // @generated march_up begin
-    // @generated march_up end
-}
+// @generated march begin
+// @generated march end
 
 // The downward flux of f_out through the bottom face per column, into the region the next step
 // reads (what the step writes for its own output).

@@ -220,6 +220,17 @@ impl Farm {
     }
 }
 
+/// How long one step of a farm test may take before it counts as hung.
+pub const STEP_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(180);
+
+/// Awaits `f`, panicking with "test step timed out" after [`STEP_TIMEOUT`], so that a hung farm
+/// fails its test instead of stalling the suite.
+pub async fn within<T>(f: impl std::future::Future<Output = T>) -> T {
+    tokio::time::timeout(STEP_TIMEOUT, f)
+        .await
+        .expect("test step timed out")
+}
+
 impl Drop for Farm {
     fn drop(&mut self) {
         for w in &mut self.workers {

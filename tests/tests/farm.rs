@@ -12,10 +12,8 @@ use sylva_coordinator::CoordinatorConfig;
 use sylva_proto::digest::BlobDigest;
 use sylva_proto::v1;
 use sylva_tests::backend::{BackendStats, TestBackend};
-use sylva_tests::{reference_render, tiny_tree_scene, Farm};
+use sylva_tests::{reference_render, tiny_tree_scene, within, Farm};
 use sylva_worker::backend::Backend;
-
-const TIMEOUT: Duration = Duration::from_secs(120);
 
 /// A one-thread CPU backend that sleeps `delay_ms` before each tile, so tests can act while
 /// tasks are in flight, and its counters.
@@ -29,12 +27,6 @@ fn slow(delay_ms: u64) -> (Arc<dyn Backend>, Arc<BackendStats>) {
 /// A backend whose every task fails.
 fn broken() -> Arc<dyn Backend> {
     TestBackend::cpu().unwrap().broken().build().0
-}
-
-async fn within<T>(f: impl std::future::Future<Output = T>) -> T {
-    tokio::time::timeout(TIMEOUT, f)
-        .await
-        .expect("test step timed out")
 }
 
 fn sum_tasks(status: &v1::JobStatus) -> u32 {

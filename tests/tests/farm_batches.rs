@@ -11,15 +11,7 @@ use sylva_coordinator::client;
 use sylva_coordinator::CoordinatorConfig;
 use sylva_proto::v1;
 use sylva_tests::backend::TestBackend;
-use sylva_tests::{reference_render, tiny_tree_scene, Farm};
-
-const TIMEOUT: Duration = Duration::from_secs(120);
-
-async fn within<T>(f: impl std::future::Future<Output = T>) -> T {
-    tokio::time::timeout(TIMEOUT, f)
-        .await
-        .expect("test step timed out")
-}
+use sylva_tests::{reference_render, tiny_tree_scene, within, Farm};
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn queued_tiles_of_one_scene_are_rendered_in_one_backend_call_with_the_same_image() {

@@ -49,6 +49,17 @@ fn mean_abs(a: &[u8], b: &[u8]) -> f64 {
     total as f64 / a.len() as f64
 }
 
+/// Two wgpu backends (two devices) on the first adapter, or `None` after saying why they are
+/// skipped.
+fn two_wgpu_backends_or_skip(test: &str) -> Option<[WgpuBackend; 2]> {
+    let first = wgpu_backend_or_skip(test)?;
+    let second = WgpuBackend::open(Some(first.context().adapter.index))
+        .expect("second device on the adapter");
+    assert_eq!(first.describe().backend, BackendKind::Wgpu);
+    eprintln!("{test}: running on {}", first.context().adapter);
+    Some([first, second])
+}
+
 /// Adds one farm worker per backend, each wrapped to count what it is asked to do.
 async fn add_wgpu_workers(farm: &mut Farm, backends: [WgpuBackend; 2]) -> Vec<Arc<BackendStats>> {
     let mut stats = Vec::new();
@@ -65,13 +76,9 @@ async fn add_wgpu_workers(farm: &mut Farm, backends: [WgpuBackend; 2]) -> Vec<Ar
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn farm_with_two_wgpu_workers_renders_the_cpu_image() {
     let test = "farm_with_two_wgpu_workers_renders_the_cpu_image";
-    let Some(first) = wgpu_backend_or_skip(test) else {
+    let Some([first, second]) = two_wgpu_backends_or_skip(test) else {
         return;
     };
-    let second = WgpuBackend::open(Some(first.context().adapter.index))
-        .expect("second device on the adapter");
-    assert_eq!(first.describe().backend, BackendKind::Wgpu);
-    eprintln!("{test}: running on {}", first.context().adapter);
     let dir = tempfile::tempdir().expect("scratch dir");
     let scene = tiny_tree_scene(dir.path(), 96, 64, 16, 2).expect("scene");
     // This test covers the ambient term (`tiny_tree_scene` is ambient-lit); the next one covers
@@ -107,13 +114,9 @@ async fn farm_with_two_wgpu_workers_renders_the_cpu_image() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn farm_with_two_wgpu_workers_renders_the_lb_lit_cpu_image() {
     let test = "farm_with_two_wgpu_workers_renders_the_lb_lit_cpu_image";
-    let Some(first) = wgpu_backend_or_skip(test) else {
+    let Some([first, second]) = two_wgpu_backends_or_skip(test) else {
         return;
     };
-    let second = WgpuBackend::open(Some(first.context().adapter.index))
-        .expect("second device on the adapter");
-    assert_eq!(first.describe().backend, BackendKind::Wgpu);
-    eprintln!("{test}: running on {}", first.context().adapter);
     let dir = tempfile::tempdir().expect("scratch dir");
     let scene = tiny_tree_scene_lb(&dir.path().join("lb"), 96, 64, 16, 16).expect("LB scene");
     let ambient = tiny_tree_scene(&dir.path().join("ambient"), 96, 64, 16, 1).expect("scene");

@@ -11,16 +11,8 @@ use sylva_coordinator::client::{self, RenderApi};
 use sylva_coordinator::CoordinatorConfig;
 use sylva_proto::v1;
 use sylva_tests::backend::{BackendStats, TestBackend};
-use sylva_tests::{reference_render, tiny_tree_scene_lb, Farm};
+use sylva_tests::{reference_render, tiny_tree_scene_lb, within, Farm};
 use sylva_worker::backend::Backend;
-
-const TIMEOUT: Duration = Duration::from_secs(180);
-
-async fn within<T>(f: impl std::future::Future<Output = T>) -> T {
-    tokio::time::timeout(TIMEOUT, f)
-        .await
-        .expect("test step timed out")
-}
 
 /// A one-thread CPU backend whose solves fail after `fail_after` when that is given, and its
 /// counters.

@@ -509,6 +509,12 @@ impl GpuLbSolver {
         })?;
         let (bind_groups, reduce_group, ground_groups, phi, total, staging, _populations) =
             resources;
+        let reduction = Reduction {
+            pipeline: &self.reduce_pipeline,
+            group: &reduce_group,
+            total: &total,
+            staging: &staging,
+        };
 
         // The CPU solver's start, under the same conditions: transport sweeps in sink mode
         // (`Solver::sweep_start`), else the uncollided field written into the copy that step 0
@@ -531,13 +537,7 @@ impl GpuLbSolver {
         let mut sweeps = 0u32;
         while sweep && sweeps < config.max_sweeps {
             let src = (sweeps % 2) as usize;
-            let mut encoder = ctx
-                .device
-                .create_command_encoder(&wgpu::CommandEncoderDescriptor {
-                    label: Some("lb sweep"),
-                });
-            {
-                let mut pass = encoder.begin_compute_pass(&Default::default());
+            let [delta_sum, phi_sum] = run_checked(ctx, "lb sweep", &reduction, |pass| {
                 // A checked step: B = C(S(A)), and φ of the arrivals S(A) against the last
                 // sweep's.
                 pass.set_pipeline(step_pipeline);
@@ -556,13 +556,7 @@ impl GpuLbSolver {
                 }
                 pass.set_pipeline(&pipelines.march_up);
                 pass.dispatch_workgroups(grid_x, grid_y, 1);
-                pass.set_pipeline(&self.reduce_pipeline);
-                pass.set_bind_group(0, &reduce_group, &[]);
-                pass.dispatch_workgroups(1, 1, 1);
-            }
-            encoder.copy_buffer_to_buffer(&total, 0, &staging, 0, 8);
-            ctx.queue.submit([encoder.finish()]);
-            let [delta_sum, phi_sum]: [f32; 2] = read_mapped_pair(ctx, &staging)?;
+            })?;
             sweeps += 1;
             if !(delta_sum.is_finite() && phi_sum.is_finite()) {
                 return Err(GpuError::Input(format!(
@@ -581,13 +575,7 @@ impl GpuLbSolver {
         let mut converged = false;
         while steps < config.max_steps {
             let batch = check_every.min(config.max_steps - steps);
-            let mut encoder = ctx
-                .device
-                .create_command_encoder(&wgpu::CommandEncoderDescriptor {
-                    label: Some("lb steps"),
-                });
-            {
-                let mut pass = encoder.begin_compute_pass(&Default::default());
+            let [delta_sum, phi_sum] = run_checked(ctx, "lb steps", &reduction, |pass| {
                 pass.set_pipeline(step_pipeline);
                 for s in 0..batch {
                     // Each sweep's step flipped the copies too.
@@ -602,13 +590,7 @@ impl GpuLbSolver {
                         pass.set_pipeline(step_pipeline);
                     }
                 }
-                pass.set_pipeline(&self.reduce_pipeline);
-                pass.set_bind_group(0, &reduce_group, &[]);
-                pass.dispatch_workgroups(1, 1, 1);
-            }
-            encoder.copy_buffer_to_buffer(&total, 0, &staging, 0, 8);
-            ctx.queue.submit([encoder.finish()]);
-            let [delta_sum, phi_sum]: [f32; 2] = read_mapped_pair(ctx, &staging)?;
+            })?;
             steps += batch;
             if !(delta_sum.is_finite() && phi_sum.is_finite()) {
                 return Err(GpuError::Input(format!(
@@ -634,6 +616,37 @@ impl GpuLbSolver {
             relative_change,
         })
     }
+}
+
+/// The residual reduction that ends every checked submission.
+struct Reduction<'a> {
+    pipeline: &'a wgpu::ComputePipeline,
+    group: &'a wgpu::BindGroup,
+    total: &'a wgpu::Buffer,
+    staging: &'a wgpu::Buffer,
+}
+
+/// Records `passes` and the residual reduction in one compute pass, submits them, and returns the
+/// reduced (Σ|Δφ|, Σφ) of the checked step among them.
+fn run_checked(
+    ctx: &GpuContext,
+    label: &str,
+    reduction: &Reduction<'_>,
+    passes: impl FnOnce(&mut wgpu::ComputePass<'_>),
+) -> Result<[f32; 2]> {
+    let mut encoder = ctx
+        .device
+        .create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some(label) });
+    {
+        let mut pass = encoder.begin_compute_pass(&Default::default());
+        passes(&mut pass);
+        pass.set_pipeline(reduction.pipeline);
+        pass.set_bind_group(0, reduction.group, &[]);
+        pass.dispatch_workgroups(1, 1, 1);
+    }
+    encoder.copy_buffer_to_buffer(reduction.total, 0, reduction.staging, 0, 8);
+    ctx.queue.submit([encoder.finish()]);
+    read_mapped_pair(ctx, reduction.staging)
 }
 
 /// Maps an 8-byte staging buffer after the submitted copy into it, and reads two f32s.
