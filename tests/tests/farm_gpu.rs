@@ -60,8 +60,16 @@ fn two_wgpu_backends_or_skip(test: &str) -> Option<[WgpuBackend; 2]> {
     Some([first, second])
 }
 
-/// Adds one farm worker per backend, each wrapped to count what it is asked to do.
-async fn add_wgpu_workers(farm: &mut Farm, backends: [WgpuBackend; 2]) -> Vec<Arc<BackendStats>> {
+/// Renders `scene` on a fresh farm with one worker per backend (each wrapped to count what it is
+/// asked to do), checks that all 24 tiles came back, and returns the PNG (decoded to RGB8) and
+/// the workers' counters.
+async fn render_on_wgpu_workers(
+    scene: &std::path::Path,
+    backends: [WgpuBackend; 2],
+) -> (Vec<u8>, Vec<Arc<BackendStats>>) {
+    let mut farm = Farm::start(CoordinatorConfig::default())
+        .await
+        .expect("coordinator");
     let mut stats = Vec::new();
     for (i, inner) in backends.into_iter().enumerate() {
         let (backend, s) = TestBackend::over(Arc::new(inner)).build();
@@ -70,7 +78,14 @@ async fn add_wgpu_workers(farm: &mut Farm, backends: [WgpuBackend; 2]) -> Vec<Ar
             .unwrap_or_else(|e| panic!("worker {i}: {e}"));
         stats.push(s);
     }
-    stats
+    let (status, _exr, png) = tokio::time::timeout(Duration::from_secs(300), farm.render(scene))
+        .await
+        .expect("in time")
+        .expect("render");
+    let p = status.progress.as_ref().expect("progress");
+    assert_eq!((p.tiles_done, p.tiles_total), (24, 24));
+    farm.shutdown().await.expect("shutdown");
+    (decode_png(&png), stats)
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
@@ -87,17 +102,8 @@ async fn farm_with_two_wgpu_workers_renders_the_cpu_image() {
         .expect("scene text")
         .contains("model = \"ambient\""));
     let (_, ref_png) = reference_render(&scene).expect("reference render");
-    let mut farm = Farm::start(CoordinatorConfig::default())
-        .await
-        .expect("coordinator");
-    let stats = add_wgpu_workers(&mut farm, [first, second]).await;
-    let (status, _exr, png) = tokio::time::timeout(Duration::from_secs(300), farm.render(&scene))
-        .await
-        .expect("in time")
-        .expect("render");
-    let p = status.progress.as_ref().expect("progress");
-    assert_eq!((p.tiles_done, p.tiles_total), (24, 24));
-    let (gpu, cpu) = (decode_png(&png), decode_png(&ref_png));
+    let (gpu, stats) = render_on_wgpu_workers(&scene, [first, second]).await;
+    let cpu = decode_png(&ref_png);
     let mean = mean_abs(&gpu, &cpu);
     eprintln!("{test}: mean |Δ| of the PNG = {mean:.4}/255");
     assert!(mean <= 1.0, "mean absolute difference {mean}/255");
@@ -108,7 +114,6 @@ async fn farm_with_two_wgpu_workers_renders_the_cpu_image() {
     assert_eq!(calls.iter().sum::<usize>(), 24, "{calls:?}");
     assert!(calls.iter().any(|&n| n > 1), "no batch: {calls:?}");
     assert!(calls.iter().all(|&n| n <= 16), "{calls:?}");
-    farm.shutdown().await.expect("shutdown");
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
@@ -122,21 +127,8 @@ async fn farm_with_two_wgpu_workers_renders_the_lb_lit_cpu_image() {
     let ambient = tiny_tree_scene(&dir.path().join("ambient"), 96, 64, 16, 1).expect("scene");
     let (_, ref_png) = reference_render(&scene).expect("reference render");
     let (_, ambient_png) = reference_render(&ambient).expect("ambient render");
-    let mut farm = Farm::start(CoordinatorConfig::default())
-        .await
-        .expect("coordinator");
-    let stats = add_wgpu_workers(&mut farm, [first, second]).await;
-    let (status, _exr, png) = tokio::time::timeout(Duration::from_secs(300), farm.render(&scene))
-        .await
-        .expect("in time")
-        .expect("render");
-    let p = status.progress.as_ref().expect("progress");
-    assert_eq!((p.tiles_done, p.tiles_total), (24, 24));
-    let (gpu, cpu, amb) = (
-        decode_png(&png),
-        decode_png(&ref_png),
-        decode_png(&ambient_png),
-    );
+    let (gpu, stats) = render_on_wgpu_workers(&scene, [first, second]).await;
+    let (cpu, amb) = (decode_png(&ref_png), decode_png(&ambient_png));
     let mean = mean_abs(&gpu, &cpu);
     // Where the LB term visibly changes the CPU image (≥ 2/255 against the ambient render), the
     // GPU image must be the LB one, not the ambient one.
@@ -170,5 +162,4 @@ async fn farm_with_two_wgpu_workers_renders_the_lb_lit_cpu_image() {
         "the GPU image follows the LB render at only {lb_like} of {} values",
         changed.len()
     );
-    farm.shutdown().await.expect("shutdown");
 }
