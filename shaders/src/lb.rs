@@ -359,8 +359,8 @@ fn self_factor(variant: StepVariant, m: usize) -> Vec<String> {
 
 /// WGSL lines that set `var r` to the entry site of lattice line `l` along `e` and `var ok` to
 /// whether there is such a line: the sites whose r − e lies outside are the entry face of each
-/// moving axis (x, then y, then z; a site on several faces counted on the first), enumerated with
-/// the constants of `e` folded in (no dynamically indexed arrays, which software adapters run
+/// moving axis (x, then y, then z; a site on several faces counted on the first), enumerated
+/// lower axis fastest with the constants of `e` folded in (no dynamically indexed arrays, which software adapters run
 /// slowly).
 fn line_start(e: [i32; 3]) -> Vec<String> {
     let axis = ["x", "y", "z"];
@@ -372,7 +372,13 @@ fn line_start(e: [i32; 3]) -> Vec<String> {
     let mut covered = [false; 3];
     let mut closing = 0;
     for k in (0..3).filter(|&k| e[k] != 0) {
-        let (a, b) = ((k + 1) % 3, (k + 2) % 3);
+        // The other two axes, lower first: neighbouring invocations then start at neighbouring x
+        // wherever x is not the marching axis, so their loads along the lines coalesce.
+        let (a, b) = match k {
+            0 => (1, 2),
+            1 => (0, 2),
+            _ => (0, 1),
+        };
         let size = |j: usize| {
             if covered[j] {
                 format!("(dims.{} - 1)", axis[j])
