@@ -10,6 +10,7 @@ FetchResult and verifies their sha256 against the header.
     pip install grpcio grpcio-tools
     cargo build -p sylva
     python3 scripts/interop.py --sylva target/debug/sylva        # starts its own coordinator + worker
+    python3 scripts/interop.py --sylva target/debug/sylva --backend wgpu   # ... with a GPU worker
     python3 scripts/interop.py --coordinator 127.0.0.1:7400      # or uses a running farm
 
 Exits non-zero on any failure.
@@ -169,6 +170,8 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--coordinator", help="host:port of a running coordinator with workers")
     ap.add_argument("--sylva", help="path of the sylva binary: start a coordinator and a worker for the run")
+    ap.add_argument("--backend", choices=["cpu", "wgpu"], default="cpu",
+                    help="with --sylva: the started worker's backend (default cpu)")
     args = ap.parse_args()
     if not args.coordinator and not args.sylva:
         ap.error("give --coordinator or --sylva")
@@ -185,11 +188,18 @@ def main():
                 time.sleep(0.3)
                 children.append(
                     subprocess.Popen(
-                        [args.sylva, "worker", "--coordinator", f"http://{address}", "--backend", "cpu",
+                        [args.sylva, "worker", "--coordinator", f"http://{address}", "--backend", args.backend,
                          "--cache-dir", str(pathlib.Path(tmp) / "cache")],
                         env=env,
                     )
                 )
+            if args.sylva:
+                # A worker that cannot start (no adapter for --backend wgpu) would leave the job
+                # waiting; fail at once instead.
+                time.sleep(1.0)
+                if children[-1].poll() is not None:
+                    sys.exit(f"the {args.backend} worker exited at start (status {children[-1].returncode})")
+                print(f"worker backend: {args.backend}")
             run(address)
         finally:
             for c in reversed(children):
