@@ -2,8 +2,9 @@
 //! this machine, with a progress bar and a closing summary.
 //!
 //! This is the embedded mode of DESIGN.md Decision 7: it starts a coordinator on a loopback port
-//! and local CPU workers in this process, then submits the scene through the same gRPC client
-//! as `sylva submit`. There is one code path for local and distributed rendering.
+//! and local workers in this process (CPU by default; `--backend wgpu|auto` for GPUs), then
+//! submits the scene through the same gRPC client as `sylva submit`. There is one code path for
+//! local and distributed rendering.
 
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -14,6 +15,9 @@ use clap::Args;
 use sylva_coordinator::{client, Coordinator, CoordinatorConfig};
 use sylva_core::scene::Scene;
 use sylva_worker::backend::cpu::CpuBackend;
+use sylva_worker::backend::Backend;
+
+use super::worker::BackendChoice;
 use sylva_worker::blob_cache::BlobCache;
 use sylva_worker::client::GrpcCoordinator;
 use sylva_worker::runner::{run_worker, WorkerConfig};
@@ -37,9 +41,17 @@ pub struct RenderArgs {
     /// Override the image height (pixels).
     #[arg(long)]
     pub height: Option<u32>,
-    /// Local workers to start (their threads split the cores evenly).
+    /// Local CPU workers to start (their threads split the cores evenly).
     #[arg(long, default_value_t = 1)]
     pub workers: usize,
+    /// The local workers' backend: `cpu` (default; `--workers` of them), `wgpu` (one worker per
+    /// GPU adapter, software adapters included; fails without one), or `auto` (one per hardware
+    /// GPU, else the CPU workers).
+    #[arg(long, value_enum, default_value_t = BackendChoice::Cpu)]
+    pub backend: BackendChoice,
+    /// With `--backend wgpu`: only this adapter (its index in the list `sylva worker` logs).
+    #[arg(long)]
+    pub adapter: Option<usize>,
     /// Use the constant ambient term instead of lattice-Boltzmann lighting (the seed's "local
     /// plus ambient" image), whatever the scene says.
     #[arg(long)]
@@ -122,7 +134,32 @@ pub fn run(args: RenderArgs) -> anyhow::Result<()> {
     runtime.block_on(embedded(&scene, &blobs, &args))
 }
 
-/// A coordinator and `args.workers` CPU workers in this process, one job through gRPC.
+/// The local workers' backends for `--backend`: `args.workers` CPU backends sharing the cores,
+/// or one wgpu backend per adapter.
+fn local_backends(args: &RenderArgs) -> anyhow::Result<Vec<Arc<dyn Backend>>> {
+    let cpu = || -> anyhow::Result<Vec<Arc<dyn Backend>>> {
+        let n = args.workers.max(1);
+        let cores = std::thread::available_parallelism().map_or(1, |c| c.get());
+        (0..n)
+            .map(|_| Ok(Arc::new(CpuBackend::new(Some((cores / n).max(1)))?) as Arc<dyn Backend>))
+            .collect()
+    };
+    match args.backend {
+        BackendChoice::Cpu => cpu(),
+        BackendChoice::Wgpu => Ok(sylva_worker::backend::wgpu::open_backends(args.adapter)?),
+        BackendChoice::Auto => {
+            let gpus = sylva_worker::backend::wgpu::open_hardware_backends();
+            if gpus.is_empty() {
+                tracing::info!("no hardware GPU adapter; rendering on the CPU");
+                cpu()
+            } else {
+                Ok(gpus)
+            }
+        }
+    }
+}
+
+/// A coordinator and the local workers of `args` in this process, one job through gRPC.
 async fn embedded(
     scene: &Scene,
     blobs: &client::SceneBlobs,
@@ -145,13 +182,12 @@ async fn embedded(
     let channel = tonic::transport::Endpoint::from_shared(url.clone())?.connect_lazy();
     let link = Arc::new(GrpcCoordinator::new(channel));
     let (stop_workers, stop_rx) = tokio::sync::watch::channel(false);
-    let n = args.workers.max(1);
-    let cores = std::thread::available_parallelism().map_or(1, |c| c.get());
+    let backends = local_backends(args)?;
+    let n = backends.len();
     let mut workers = Vec::new();
     let mut caches = Vec::new();
-    for i in 0..n {
-        let threads = (cores / n).max(1);
-        let backend = Arc::new(CpuBackend::new(Some(threads))?);
+    for (i, backend) in backends.into_iter().enumerate() {
+        let kind = backend.describe().backend.as_str();
         let lb_cache = if args.no_lb_cache {
             None
         } else {
@@ -160,7 +196,7 @@ async fn embedded(
         let scenes = Arc::new(SceneCache::new(1, Arc::clone(&blob_cache)).with_lb_cache(lb_cache));
         caches.push(Arc::clone(&scenes));
         let config = WorkerConfig {
-            name: format!("local/cpu{i}"),
+            name: format!("local/{kind}{i}"),
             ..WorkerConfig::default()
         };
         workers.push(tokio::spawn(run_worker(
