@@ -229,8 +229,8 @@ fn gpu_tiles_match_the_cpu_renderer_after_tone_mapping() {
         "ray counts differ by {:.3}%",
         100.0 * ray_diff
     );
-    // The batch shares one output buffer; split over several submissions (here at most two
-    // tiles' output each) it gives the same images bit for bit.
+    // The batch comes back through one staging buffer; split over several submissions (here at
+    // most two tiles' output each) it gives the same images bit for bit.
     let two_tiles = 2 * 32 * 32 * 4 * u64::from(sylva_shaders::trace::WORDS_PER_PIXEL);
     let split = GpuTracer::new(ctx)
         .expect("pipelines")

@@ -52,26 +52,30 @@ pub fn uniform_init<T: bytemuck::Pod>(ctx: &GpuContext, label: &str, value: &T) 
         })
 }
 
-/// Copies `size_bytes` from the start of `source` (which needs `COPY_SRC`) and returns them as
-/// `T`s. Blocks until the copy is done.
-pub fn read_back<T: bytemuck::Pod>(
+/// Copies every `(buffer, size_bytes)` into one staging buffer (at consecutive offsets; sizes
+/// are multiples of 4) in one submission, maps it once, and returns each buffer's contents.
+pub fn read_back_all<T: bytemuck::Pod>(
     ctx: &GpuContext,
     what: &str,
-    source: &wgpu::Buffer,
-    size_bytes: u64,
-) -> Result<Vec<T>> {
+    sources: &[(&wgpu::Buffer, u64)],
+) -> Result<Vec<Vec<T>>> {
+    let total: u64 = sources.iter().map(|(_, size)| size).sum();
     let staging = ctx.device.create_buffer(&wgpu::BufferDescriptor {
         label: Some("read-back staging"),
-        size: size_bytes.max(4),
+        size: total.max(4),
         usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
         mapped_at_creation: false,
     });
     let mut encoder = ctx
         .device
         .create_command_encoder(&wgpu::CommandEncoderDescriptor {
-            label: Some("read-back copy"),
+            label: Some("read-back copies"),
         });
-    encoder.copy_buffer_to_buffer(source, 0, &staging, 0, size_bytes);
+    let mut offset = 0;
+    for (buffer, size) in sources {
+        encoder.copy_buffer_to_buffer(buffer, 0, &staging, offset, *size);
+        offset += size;
+    }
     ctx.queue.submit([encoder.finish()]);
     let (tx, rx) = std::sync::mpsc::channel();
     staging.map_async(wgpu::MapMode::Read, .., move |r| {
@@ -93,11 +97,30 @@ pub fn read_back<T: bytemuck::Pod>(
             what: format!("viewing {what}"),
             message: e.to_string(),
         })?;
-        let bytes = &view[..size_bytes as usize];
-        bytemuck::pod_collect_to_vec(bytes)
+        let mut at = 0usize;
+        sources
+            .iter()
+            .map(|(_, size)| {
+                let bytes = &view[at..at + *size as usize];
+                at += *size as usize;
+                bytemuck::pod_collect_to_vec(bytes)
+            })
+            .collect()
     };
     staging.unmap();
     Ok(out)
+}
+
+/// Copies `size_bytes` from the start of `source` (which needs `COPY_SRC`) and returns them as
+/// `T`s. Blocks until the copy is done.
+pub fn read_back<T: bytemuck::Pod>(
+    ctx: &GpuContext,
+    what: &str,
+    source: &wgpu::Buffer,
+    size_bytes: u64,
+) -> Result<Vec<T>> {
+    let mut all = read_back_all(ctx, what, &[(source, size_bytes)])?;
+    Ok(all.pop().unwrap_or_default())
 }
 
 /// A bind group layout entry for a compute-stage buffer binding.

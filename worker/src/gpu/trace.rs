@@ -351,8 +351,8 @@ impl GpuTracer {
         })
     }
 
-    /// Caps the tile output of one submission at `bytes` (at least one tile per submission), so
-    /// that a batch is split earlier than the device's buffer limit requires.
+    /// Caps the tile output read back per submission at `bytes` (at least one tile per
+    /// submission), so that a batch is split earlier than the device's buffer limit requires.
     #[must_use]
     pub fn with_batch_bytes(mut self, bytes: u64) -> Self {
         self.batch_bytes = Some(bytes);
@@ -374,10 +374,11 @@ impl GpuTracer {
         Ok(())
     }
 
-    /// Runs `pipeline` once per tile and returns each tile's output words. The tiles' outputs
-    /// share one buffer (each at an offset aligned for storage bindings) so that a batch costs one
-    /// submission and one read-back, not one per tile; a batch larger than the device's buffer
-    /// limit is split into as few submissions as fit.
+    /// Runs `pipeline` once per tile and returns each tile's output words. Each tile writes its
+    /// own output buffer, so the dispatches need no barrier between them and can overlap on the
+    /// device; the batch is one submission, and the outputs come back through one staging buffer
+    /// with one map. A batch whose outputs exceed the device's buffer limit (or
+    /// [`Self::with_batch_bytes`]) is split into as few submissions as fit.
     fn dispatch_tiles(
         &self,
         ctx: &GpuContext,
@@ -390,7 +391,6 @@ impl GpuTracer {
         for tile in tiles {
             Self::check_tile(scene, tile)?;
         }
-        let align = u64::from(ctx.limits.min_storage_buffer_offset_alignment).max(4);
         let buffer_limit = ctx.limits.max_buffer_size;
         let batch_limit = self.batch_bytes.unwrap_or(buffer_limit).min(buffer_limit);
         let size_of = |tile: &Tile| tile.pixel_count() as u64 * words_per_pixel * 4;
@@ -407,80 +407,91 @@ impl GpuTracer {
         let mut outputs = Vec::with_capacity(tiles.len());
         let mut rest = tiles;
         while !rest.is_empty() {
-            // As many tiles as fit in one output buffer.
-            let mut ranges = Vec::new();
-            let mut end = 0u64;
+            // As many tiles as fit in one staging buffer.
+            let mut count = 0;
+            let mut total = 0u64;
             for tile in rest {
-                let offset = end.next_multiple_of(align);
-                if !ranges.is_empty() && offset + size_of(tile) > batch_limit {
+                if count > 0 && total + size_of(tile) > batch_limit {
                     break;
                 }
-                ranges.push((offset, size_of(tile)));
-                end = offset + size_of(tile);
+                total += size_of(tile);
+                count += 1;
             }
-            let (batch, later) = rest.split_at(ranges.len());
+            let (batch, later) = rest.split_at(count);
             rest = later;
-            let output = ctx.checked(what, || {
-                let output =
-                    buffers::storage_zeroed(ctx, "trace output", end, wgpu::BufferUsages::COPY_SRC);
+            let buffers_out = ctx.checked(what, || {
+                let groups: Vec<(wgpu::Buffer, wgpu::BindGroup)> = batch
+                    .iter()
+                    .map(|tile| {
+                        let params = TraceParams {
+                            tile_x0: tile.x0,
+                            tile_y0: tile.y0,
+                            tile_width_px: tile.width,
+                            tile_height_px: tile.height,
+                            ..scene.base_params
+                        };
+                        let uniform = buffers::uniform_init(ctx, "trace params", &params);
+                        let output = buffers::storage_zeroed(
+                            ctx,
+                            "trace output",
+                            size_of(tile),
+                            wgpu::BufferUsages::COPY_SRC,
+                        );
+                        let mut entries = vec![wgpu::BindGroupEntry {
+                            binding: 0,
+                            resource: uniform.as_entire_binding(),
+                        }];
+                        for (i, b) in scene.bind_inputs.iter().enumerate() {
+                            entries.push(wgpu::BindGroupEntry {
+                                binding: 1 + i as u32,
+                                resource: b.as_entire_binding(),
+                            });
+                        }
+                        entries.push(wgpu::BindGroupEntry {
+                            binding: 9,
+                            resource: output.as_entire_binding(),
+                        });
+                        for (i, b) in scene.lb_inputs.iter().enumerate() {
+                            entries.push(wgpu::BindGroupEntry {
+                                binding: kernel::LB_INSTANCES_BINDING + i as u32,
+                                resource: b.as_entire_binding(),
+                            });
+                        }
+                        let group = ctx.device.create_bind_group(&wgpu::BindGroupDescriptor {
+                            label: Some("trace"),
+                            layout: &self.layout,
+                            entries: &entries,
+                        });
+                        (output, group)
+                    })
+                    .collect();
                 let mut encoder = ctx
                     .device
                     .create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some(what) });
-                for (tile, &(offset, size)) in batch.iter().zip(&ranges) {
-                    let params = TraceParams {
-                        tile_x0: tile.x0,
-                        tile_y0: tile.y0,
-                        tile_width_px: tile.width,
-                        tile_height_px: tile.height,
-                        ..scene.base_params
-                    };
-                    let uniform = buffers::uniform_init(ctx, "trace params", &params);
-                    let mut entries = vec![wgpu::BindGroupEntry {
-                        binding: 0,
-                        resource: uniform.as_entire_binding(),
-                    }];
-                    for (i, b) in scene.bind_inputs.iter().enumerate() {
-                        entries.push(wgpu::BindGroupEntry {
-                            binding: 1 + i as u32,
-                            resource: b.as_entire_binding(),
-                        });
-                    }
-                    entries.push(wgpu::BindGroupEntry {
-                        binding: 9,
-                        resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding {
-                            buffer: &output,
-                            offset,
-                            size: std::num::NonZeroU64::new(size),
-                        }),
-                    });
-                    for (i, b) in scene.lb_inputs.iter().enumerate() {
-                        entries.push(wgpu::BindGroupEntry {
-                            binding: kernel::LB_INSTANCES_BINDING + i as u32,
-                            resource: b.as_entire_binding(),
-                        });
-                    }
-                    let group = ctx.device.create_bind_group(&wgpu::BindGroupDescriptor {
-                        label: Some("trace"),
-                        layout: &self.layout,
-                        entries: &entries,
-                    });
+                {
                     let mut pass = encoder.begin_compute_pass(&Default::default());
                     pass.set_pipeline(pipeline);
-                    pass.set_bind_group(0, &group, &[]);
-                    pass.dispatch_workgroups(
-                        tile.width.div_ceil(kernel::WORKGROUP_SIDE_PX),
-                        tile.height.div_ceil(kernel::WORKGROUP_SIDE_PX),
-                        1,
-                    );
+                    for (tile, (_, group)) in batch.iter().zip(&groups) {
+                        pass.set_bind_group(0, group, &[]);
+                        pass.dispatch_workgroups(
+                            tile.width.div_ceil(kernel::WORKGROUP_SIDE_PX),
+                            tile.height.div_ceil(kernel::WORKGROUP_SIDE_PX),
+                            1,
+                        );
+                    }
                 }
                 ctx.queue.submit([encoder.finish()]);
-                output
+                groups
+                    .into_iter()
+                    .map(|(output, _)| output)
+                    .collect::<Vec<_>>()
             })?;
-            let words: Vec<u32> = buffers::read_back(ctx, what, &output, end)?;
-            for &(offset, size) in &ranges {
-                let first = (offset / 4) as usize;
-                outputs.push(words[first..first + (size / 4) as usize].to_vec());
-            }
+            let sources: Vec<(&wgpu::Buffer, u64)> = buffers_out
+                .iter()
+                .zip(batch)
+                .map(|(b, tile)| (b, size_of(tile)))
+                .collect();
+            outputs.extend(buffers::read_back_all(ctx, what, &sources)?);
         }
         Ok(outputs)
     }
