@@ -68,6 +68,7 @@ pub struct TestBackend {
     tile_delay: Duration,
     tile_batch: Option<usize>,
     fail_tiles: bool,
+    fail_batches: bool,
     fail_solves_after: Option<Duration>,
     stats: Arc<BackendStats>,
 }
@@ -85,6 +86,7 @@ impl TestBackend {
             tile_delay: Duration::ZERO,
             tile_batch: None,
             fail_tiles: false,
+            fail_batches: false,
             fail_solves_after: None,
             stats: Arc::default(),
         }
@@ -109,6 +111,14 @@ impl TestBackend {
     pub fn broken(mut self) -> Self {
         self.fail_tiles = true;
         self.fail_solves_after = Some(Duration::ZERO);
+        self
+    }
+
+    /// Every `render_tiles` call with more than one tile fails with a simulated device loss
+    /// (single tiles render).
+    #[must_use]
+    pub fn failing_batches(mut self) -> Self {
+        self.fail_batches = true;
         self
     }
 
@@ -149,7 +159,7 @@ impl Backend for TestBackend {
             .lock()
             .unwrap_or_else(PoisonError::into_inner)
             .push(tiles.len());
-        if self.fail_tiles {
+        if self.fail_tiles || (self.fail_batches && tiles.len() > 1) {
             return Err(device_loss());
         }
         std::thread::sleep(self.tile_delay);

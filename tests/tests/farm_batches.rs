@@ -1,6 +1,7 @@
 //! Tile batches: a worker whose backend asks for batches (as the wgpu backend does) renders the
 //! queued tiles of one scene in one backend call, keeps two batches of tasks in flight by default,
-//! the image stays byte-identical, and a draining worker delivers every tile of the batch it was
+//! the image stays byte-identical, a failed batch is retried tile by tile on the same worker
+//! without failing its tasks, and a draining worker delivers every tile of the batch it was
 //! rendering before it leaves.
 
 #![allow(clippy::unwrap_used)]
@@ -45,6 +46,44 @@ async fn queued_tiles_of_one_scene_are_rendered_in_one_backend_call_with_the_sam
     assert!(
         calls.iter().all(|&n| n <= 4),
         "no call renders more than the backend's batch of 4: {calls:?}"
+    );
+    assert!(
+        calls.contains(&4),
+        "a full batch of 4 reaches the backend: {calls:?}"
+    );
+    farm.shutdown().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_failed_batch_is_rendered_tile_by_tile_without_failing_its_tasks() {
+    let dir = tempfile::tempdir().unwrap();
+    let scene = tiny_tree_scene(dir.path(), 96, 64, 16, 1).unwrap();
+    let (ref_exr, _) = reference_render(&scene).unwrap();
+    let (backend, stats) = TestBackend::cpu()
+        .unwrap()
+        .tile_batch(4)
+        .tile_delay(Duration::from_millis(40))
+        .failing_batches()
+        .build();
+    let mut farm = Farm::start(CoordinatorConfig::default()).await.unwrap();
+    farm.add_worker_with(backend).await.unwrap();
+    let (status, exr, _) = within(farm.render(&scene)).await.unwrap();
+    let progress = status.progress.as_ref().unwrap();
+    assert_eq!(progress.tiles_done, 24);
+    assert_eq!(
+        progress.failed_attempts, 0,
+        "the batch's failure was not reported against its tasks"
+    );
+    assert!(exr == ref_exr);
+    let calls = stats.render_calls();
+    assert!(
+        calls.iter().any(|&n| n > 1),
+        "some batch was attempted: {calls:?}"
+    );
+    assert_eq!(
+        calls.iter().filter(|&&n| n == 1).count(),
+        24,
+        "every tile rendered alone once: {calls:?}"
     );
     farm.shutdown().await.unwrap();
 }

@@ -8,14 +8,14 @@ use std::collections::{HashSet, VecDeque};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
-use sylva_core::tile::Tile;
+use sylva_core::tile::{Tile, TileImage};
 use sylva_proto::convert::{pixels_to_proto, tile_from_proto};
 use sylva_proto::digest::chunks;
 use sylva_proto::v1::{self, coordinator_message, worker_message};
 use sylva_proto::PROTOCOL_VERSION;
 use tokio::sync::{mpsc, watch, Notify};
 
-use crate::backend::Backend;
+use crate::backend::{Backend, WorkerScene};
 use crate::client::{BlobSource, CoordinatorLink, Downlink};
 use crate::scenes::SceneCache;
 
@@ -273,7 +273,7 @@ async fn finish_drain(up: mpsc::Sender<v1::WorkerMessage>, mut down: Downlink) -
             "drained, but the coordinator did not close the stream within {DRAIN_FLUSH_TIMEOUT:?}"
         );
     }
-    tracing::info!("drained: every task in flight is done and delivered");
+    tracing::info!("drained: the tasks it took are done and their results sent");
     SessionEnd::Drained
 }
 
@@ -288,8 +288,9 @@ async fn begin_drain(queue: &Queue, up: &mpsc::Sender<v1::WorkerMessage>) {
         .await;
 }
 
-/// The most tile tasks rendered in one backend call, whatever the backend asks for.
-const MAX_TILE_BATCH: usize = 64;
+/// The most tile tasks rendered in one backend call, whatever the backend asks for (twice it,
+/// the default credits, stays within the coordinator's default credit cap of 64).
+const MAX_TILE_BATCH: usize = 32;
 
 /// Takes the next batch from the queue: an LB task alone, or a tile task together with the tile
 /// tasks of the same scene and lighting queued right behind it, up to `max_tiles` (so a GPU
@@ -414,35 +415,35 @@ async fn run_batch<L: BlobSource>(
         .iter()
         .filter_map(|t| t.as_ref().ok().copied())
         .collect();
-    let rendered = async {
-        let scene = scenes
-            .get_or_prepare(
-                link,
-                first.scene.as_ref(),
-                &first.assets,
-                &first.lb_lighting,
-            )
-            .await
-            .map_err(|e| e.to_string())?;
-        let backend = Arc::clone(backend);
-        let wanted = valid.clone();
-        let images = tokio::task::spawn_blocking(move || backend.render_tiles(&scene, &wanted))
-            .await
-            .map_err(|e| format!("render task panicked: {e}"))?
-            .map_err(|e| format!("rendering {} tiles: {e}", valid.len()))?;
-        if images.len() != valid.len() {
-            return Err(format!(
-                "the backend returned {} images for {} tiles",
-                images.len(),
-                valid.len()
-            ));
-        }
-        Ok(images)
-    }
-    .await;
+    // One preparation for the batch: a scene that cannot be prepared fails every task of it.
+    let scene = match scenes
+        .get_or_prepare(
+            link,
+            first.scene.as_ref(),
+            &first.assets,
+            &first.lb_lighting,
+        )
+        .await
+    {
+        Ok(scene) => scene,
+        Err(e) => return batch.iter().map(|_| Err(e.to_string())).collect(),
+    };
+    let rendered = render_on_backend(backend, &scene, valid.clone()).await;
     let mut images = match rendered {
         Ok(images) => images.into_iter(),
-        Err(e) => return batch.iter().map(|_| Err(e.clone())).collect(),
+        Err(e) => {
+            // One bad tile or a transient device error must not fail (and count against this
+            // worker) every task of the batch: render them one by one, each with its own outcome.
+            tracing::warn!(
+                tiles = valid.len(),
+                "a batch failed ({e}); rendering its tiles one at a time"
+            );
+            let mut out = Vec::with_capacity(batch.len());
+            for task in batch {
+                out.push(run_task(task, link, backend, scenes).await);
+            }
+            return out;
+        }
     };
     tiles
         .into_iter()
@@ -454,6 +455,32 @@ async fn run_batch<L: BlobSource>(
             Ok(prost::Message::encode_to_vec(&pixels_to_proto(&image)))
         })
         .collect()
+}
+
+/// Renders `tiles` of `scene` on a blocking thread; exactly one image per tile or an error.
+async fn render_on_backend(
+    backend: &Arc<dyn Backend>,
+    scene: &WorkerScene,
+    tiles: Vec<Tile>,
+) -> Result<Vec<TileImage>, String> {
+    let backend = Arc::clone(backend);
+    let scene = scene.clone();
+    let count = tiles.len();
+    let what = match tiles.as_slice() {
+        [tile] => format!("rendering tile {tile:?}"),
+        _ => format!("rendering {count} tiles"),
+    };
+    let images = tokio::task::spawn_blocking(move || backend.render_tiles(&scene, &tiles))
+        .await
+        .map_err(|e| format!("render task panicked: {e}"))?
+        .map_err(|e| format!("{what}: {e}"))?;
+    if images.len() != count {
+        return Err(format!(
+            "the backend returned {} images for {count} tiles",
+            images.len()
+        ));
+    }
+    Ok(images)
 }
 
 async fn send_result(up: &mpsc::Sender<v1::WorkerMessage>, task_id: u64, bytes: &[u8]) -> bool {
@@ -516,11 +543,7 @@ async fn run_task<L: BlobSource>(
         .get_or_prepare(link, task.scene.as_ref(), &task.assets, &task.lb_lighting)
         .await
         .map_err(|e| e.to_string())?;
-    let backend = Arc::clone(backend);
-    let images = tokio::task::spawn_blocking(move || backend.render_tiles(&scene, &[tile]))
-        .await
-        .map_err(|e| format!("render task panicked: {e}"))?
-        .map_err(|e| format!("rendering tile {tile:?}: {e}"))?;
+    let images = render_on_backend(backend, &scene, vec![tile]).await?;
     let image = images
         .into_iter()
         .next()
