@@ -322,6 +322,29 @@ fn lb_kernel_empty_lattice_passes_inflow_through_unchanged() {
             .all(|phi| (*phi as f64 - total).abs() < 1e-4),
         "not Σ F = {total}"
     );
+    // One transport sweep marches every lattice line of every direction from its entry face, so
+    // on the empty lattice one sweep and one step already give the steady state everywhere; a
+    // line start missed or a site marched twice would leave a site off it.
+    let swept = solver
+        .solve(
+            ctx,
+            &medium,
+            &optics,
+            &sources,
+            &SolverConfig {
+                warm_start: true,
+                max_sweeps: 1,
+                ..fixed_steps(1, AbsorptionMode::Sink, [false; 3])
+            },
+        )
+        .expect("lb solve with a sweep");
+    assert_eq!((swept.sweeps, swept.steps), (1, 1));
+    for (i, phi) in swept.phi.iter().enumerate() {
+        assert!(
+            (*phi as f64 - total).abs() < 1e-4,
+            "site {i} after one sweep: φ {phi}, not Σ F = {total}"
+        );
+    }
 }
 
 /// A small tree-like medium: a crown of varying leaf density over a bark trunk, on a lattice with
@@ -640,6 +663,12 @@ fn lb_kernel_sweep_start_reaches_the_steady_state_in_fewer_steps() {
         );
         assert!(swept.converged && stepped.converged);
         assert!(swept.sweeps >= 2, "{} sweeps", swept.sweeps);
+        // The swept state is already steady: the first check or the one after it stops.
+        assert!(
+            swept.steps <= 2 * config.check_interval,
+            "{} steps after the sweeps",
+            swept.steps
+        );
         assert_eq!(stepped.sweeps, 0);
         assert!(
             swept.steps * 2 <= stepped.steps,
