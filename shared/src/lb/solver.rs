@@ -248,6 +248,18 @@ pub struct SolverConfig {
     pub max_sweeps: u32,
 }
 
+impl SolverConfig {
+    /// Whether a solve with a warm start starts with transport sweeps (`solver/sweep.rs`): sink
+    /// mode (reemit parks light in f_0 for a step, which the sweeps' splitting does not model),
+    /// no periodic axis (a periodic line has no start), and a non-zero [`Self::max_sweeps`].
+    /// Shared by the CPU solver and the GPU one so that both start alike.
+    pub fn sweeps_apply(&self) -> bool {
+        self.mode == AbsorptionMode::Sink
+            && !self.periodic.iter().any(|&p| p)
+            && self.max_sweeps > 0
+    }
+}
+
 impl Default for SolverConfig {
     fn default() -> Self {
         Self {

@@ -521,7 +521,7 @@ impl GpuLbSolver {
         // reads.
         let open_faces = !config.periodic.iter().any(|&p| p);
         let warm = config.warm_start && open_faces && config.max_steps > 0;
-        let sweep = warm && config.mode == AbsorptionMode::Sink && config.max_sweeps > 0;
+        let sweep = warm && config.sweeps_apply();
         if warm && !sweep {
             ctx.checked("LB warm start", || {
                 let mut encoder = ctx.device.create_command_encoder(&Default::default());

@@ -33,7 +33,6 @@ use rayon::prelude::*;
 
 use super::{Kernel, Real, Solver};
 use crate::lb::lattice::{self, OPPOSITE, Q, W};
-use crate::lb::optics::AbsorptionMode;
 
 /// Per-direction coefficient K_mm − σ_t of each class (green, brown): a_m = 1 + Σ_c s^c_m coef^c_m.
 type SelfCoef<T> = [[T; Q]; 2];
@@ -59,13 +58,9 @@ struct MarchStats {
 }
 
 impl<T: Real> Solver<T> {
-    /// Whether [`Self::run`] starts with sweeps: sink mode (reemit parks light in f_0 for a step,
-    /// which the split above does not model), no periodic axis (a periodic line has no start),
-    /// and a non-zero [`super::SolverConfig::max_sweeps`].
+    /// Whether [`Self::run`] starts with sweeps ([`super::SolverConfig::sweeps_apply`]).
     pub(super) fn sweeps_apply(&self) -> bool {
-        self.config.mode == AbsorptionMode::Sink
-            && !self.config.periodic.iter().any(|&p| p)
-            && self.config.max_sweeps > 0
+        self.config.sweeps_apply()
     }
 
     /// Runs sweeps from f = 0 until the relative change of the arrivals per sweep,
