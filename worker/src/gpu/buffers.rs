@@ -77,6 +77,18 @@ pub fn read_back_all<T: bytemuck::Pod>(
         offset += size;
     }
     ctx.queue.submit([encoder.finish()]);
+    let sizes: Vec<u64> = sources.iter().map(|(_, size)| *size).collect();
+    map_staging(ctx, what, &staging, &sizes)
+}
+
+/// Maps `staging` (a `MAP_READ` buffer whose copies are submitted), waits for the device, and
+/// returns consecutive regions of `sizes` bytes as `T`s; unmaps it again.
+pub fn map_staging<T: bytemuck::Pod>(
+    ctx: &GpuContext,
+    what: &str,
+    staging: &wgpu::Buffer,
+    sizes: &[u64],
+) -> Result<Vec<Vec<T>>> {
     let (tx, rx) = std::sync::mpsc::channel();
     staging.map_async(wgpu::MapMode::Read, .., move |r| {
         // The receiver outlives the poll below; a failed send only means nobody is listening.
@@ -98,9 +110,9 @@ pub fn read_back_all<T: bytemuck::Pod>(
             message: e.to_string(),
         })?;
         let mut at = 0usize;
-        sources
+        sizes
             .iter()
-            .map(|(_, size)| {
+            .map(|size| {
                 let bytes = &view[at..at + *size as usize];
                 at += *size as usize;
                 bytemuck::pod_collect_to_vec(bytes)

@@ -651,30 +651,16 @@ fn run_checked(
 
 /// Maps an 8-byte staging buffer after the submitted copy into it, and reads two f32s.
 fn read_mapped_pair(ctx: &GpuContext, staging: &wgpu::Buffer) -> Result<[f32; 2]> {
-    let (tx, rx) = std::sync::mpsc::channel();
-    staging.map_async(wgpu::MapMode::Read, .., move |r| {
-        // The receiver is alive until after the poll below.
-        let _ = tx.send(r);
-    });
-    ctx.wait("running LB steps")?;
-    rx.recv()
-        .map_err(|e| GpuError::Poll {
-            what: "LB residual".into(),
-            message: e.to_string(),
-        })?
-        .map_err(|e| GpuError::Wgpu {
-            what: "mapping LB residual".into(),
-            message: e.to_string(),
-        })?;
-    let pair = {
-        let view = staging.get_mapped_range(..).map_err(|e| GpuError::Wgpu {
-            what: "viewing LB residual".into(),
-            message: e.to_string(),
-        })?;
-        bytemuck::pod_read_unaligned(&view[..8])
-    };
-    staging.unmap();
-    Ok(pair)
+    let words: Vec<f32> = buffers::map_staging(ctx, "LB residual", staging, &[8])?
+        .pop()
+        .unwrap_or_default();
+    match words[..] {
+        [delta, phi] => Ok([delta, phi]),
+        _ => Err(GpuError::Wgpu {
+            what: "reading the LB residual".into(),
+            message: format!("{} values instead of 2", words.len()),
+        }),
+    }
 }
 
 /// [`GpuLbSolver`] as the [`ChannelSolver`] of a species solve
