@@ -65,11 +65,13 @@ pub enum WorkerError {
 fn credits_for(config: &WorkerConfig, backend: &dyn Backend) -> u32 {
     config
         .credits
-        .unwrap_or_else(|| {
-            let batch = backend.tile_batch().clamp(1, MAX_TILE_BATCH);
-            2 * u32::try_from(batch).unwrap_or(1)
-        })
+        .unwrap_or_else(|| 2 * u32::try_from(tile_batch(backend)).unwrap_or(1))
         .max(1)
+}
+
+/// The tiles per backend call: what the backend asks for, within 1..=[`MAX_TILE_BATCH`].
+fn tile_batch(backend: &dyn Backend) -> usize {
+    backend.tile_batch().clamp(1, MAX_TILE_BATCH)
 }
 
 /// How one session ended.
@@ -332,7 +334,7 @@ async fn execute<L: BlobSource>(
     backend: Arc<dyn Backend>,
     scenes: Arc<SceneCache>,
 ) {
-    let max_tiles = backend.tile_batch().clamp(1, MAX_TILE_BATCH);
+    let max_tiles = tile_batch(&*backend);
     loop {
         let batch = take_batch(&queue, max_tiles);
         if batch.is_empty() {
@@ -393,11 +395,7 @@ async fn run_batch<L: BlobSource>(
     scenes: &SceneCache,
 ) -> Vec<Result<Vec<u8>, String>> {
     if batch.len() <= 1 {
-        let mut out = Vec::new();
-        for task in batch {
-            out.push(run_task(task, link, backend, scenes).await);
-        }
-        return out;
+        return run_one_by_one(batch, link, backend, scenes).await;
     }
     let first = &batch[0];
     let tiles = batch
@@ -438,11 +436,7 @@ async fn run_batch<L: BlobSource>(
                 tiles = valid.len(),
                 "a batch failed ({e}); rendering its tiles one at a time"
             );
-            let mut out = Vec::with_capacity(batch.len());
-            for task in batch {
-                out.push(run_task(task, link, backend, scenes).await);
-            }
-            return out;
+            return run_one_by_one(batch, link, backend, scenes).await;
         }
     };
     tiles
@@ -455,6 +449,20 @@ async fn run_batch<L: BlobSource>(
             Ok(prost::Message::encode_to_vec(&pixels_to_proto(&image)))
         })
         .collect()
+}
+
+/// Runs each task of `batch` on its own ([`run_task`]), in order.
+async fn run_one_by_one<L: BlobSource>(
+    batch: &[v1::Assignment],
+    link: &L,
+    backend: &Arc<dyn Backend>,
+    scenes: &SceneCache,
+) -> Vec<Result<Vec<u8>, String>> {
+    let mut out = Vec::with_capacity(batch.len());
+    for task in batch {
+        out.push(run_task(task, link, backend, scenes).await);
+    }
+    out
 }
 
 /// Renders `tiles` of `scene` on a blocking thread; exactly one image per tile or an error.
