@@ -134,29 +134,16 @@ pub fn run(args: RenderArgs) -> anyhow::Result<()> {
     runtime.block_on(embedded(&scene, &blobs, &args))
 }
 
-/// The local workers' backends for `--backend`: `args.workers` CPU backends sharing the cores,
-/// or one wgpu backend per adapter.
+/// The local workers' backends for `--backend` ([`super::worker::backends`]): `args.workers`
+/// CPU backends sharing the cores, or one wgpu backend per adapter.
 fn local_backends(args: &RenderArgs) -> anyhow::Result<Vec<Arc<dyn Backend>>> {
-    let cpu = || -> anyhow::Result<Vec<Arc<dyn Backend>>> {
+    super::worker::backends(args.backend, args.adapter, || {
         let n = args.workers.max(1);
         let cores = std::thread::available_parallelism().map_or(1, |c| c.get());
         (0..n)
             .map(|_| Ok(Arc::new(CpuBackend::new(Some((cores / n).max(1)))?) as Arc<dyn Backend>))
             .collect()
-    };
-    match args.backend {
-        BackendChoice::Cpu => cpu(),
-        BackendChoice::Wgpu => Ok(sylva_worker::backend::wgpu::open_backends(args.adapter)?),
-        BackendChoice::Auto => {
-            let gpus = sylva_worker::backend::wgpu::open_hardware_backends();
-            if gpus.is_empty() {
-                tracing::info!("no hardware GPU adapter; rendering on the CPU");
-                cpu()
-            } else {
-                Ok(gpus)
-            }
-        }
-    }
+    })
 }
 
 /// A coordinator and the local workers of `args` in this process, one job through gRPC.

@@ -58,23 +58,23 @@ pub struct WorkerArgs {
     pub name: Option<String>,
 }
 
-/// The backends (one per adapter) for a choice: `cpu` is the CPU reference on all cores;
+/// The backends (one per adapter) for a choice: `cpu` is what `cpu` builds (the CPU reference);
 /// `wgpu` opens every adapter wgpu finds (or only `adapter`), software ones included, and fails
-/// when none opens; `auto` opens the hardware GPU adapters and falls back to the CPU when there
-/// are none. Both backends render ambient- and LB-lit tiles and solve species lighting tasks.
+/// when none opens; `auto` opens the hardware GPU adapters and falls back to `cpu` when there
+/// are none. Shared by `sylva worker` and `sylva render`. Both backends render ambient- and LB-lit tiles and solve species lighting tasks.
 pub fn backends(
     choice: BackendChoice,
-    threads: Option<usize>,
     adapter: Option<usize>,
+    cpu: impl FnOnce() -> anyhow::Result<Vec<Arc<dyn Backend>>>,
 ) -> anyhow::Result<Vec<Arc<dyn Backend>>> {
     match choice {
-        BackendChoice::Cpu => Ok(vec![Arc::new(CpuBackend::new(threads)?)]),
+        BackendChoice::Cpu => cpu(),
         BackendChoice::Wgpu => Ok(sylva_worker::backend::wgpu::open_backends(adapter)?),
         BackendChoice::Auto => {
             let gpus = sylva_worker::backend::wgpu::open_hardware_backends();
             if gpus.is_empty() {
                 tracing::info!("no hardware GPU adapter; using the CPU backend");
-                Ok(vec![Arc::new(CpuBackend::new(threads)?)])
+                cpu()
             } else {
                 Ok(gpus)
             }
@@ -92,7 +92,10 @@ fn host_name() -> String {
 
 /// Runs `sylva worker`.
 pub fn run(args: WorkerArgs) -> anyhow::Result<()> {
-    let backends = backends(args.backend, args.threads, args.adapter)?;
+    let threads = args.threads;
+    let backends = backends(args.backend, args.adapter, || {
+        Ok(vec![Arc::new(CpuBackend::new(threads)?) as Arc<dyn Backend>])
+    })?;
     let cache_dir = args
         .cache_dir
         .clone()
