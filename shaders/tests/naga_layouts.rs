@@ -3,6 +3,8 @@
 
 use std::mem::{offset_of, size_of};
 
+use sylva_core::lb::lattice;
+use sylva_core::lb::optics::ScatterKernel;
 use sylva_shaders::{lb, tonemap, trace};
 
 fn parse_and_validate(name: &str, source: &str) -> naga::Module {
@@ -66,11 +68,11 @@ fn tonemap_shader_validates_and_params_match_rust_layout() {
 
 #[test]
 fn lb_step_shader_validates_for_every_plane_split_and_kernel_pair() {
-    use lb::ScatterKind::{BounceBack, Dense, Forward, Isotropic};
+    use ScatterKernel::{BounceBack, Dense, Forward, Isotropic};
     let kinds = [
         (Dense, Some(BounceBack)),
         (Isotropic, None),
-        (lb::ScatterKind::None, Some(Forward)),
+        (ScatterKernel::None, Some(Forward)),
         (Dense, Some(Dense)),
     ];
     for (planes_per_buffer, (green, brown)) in (1..=19).zip(kinds.iter().cycle()) {
@@ -85,7 +87,7 @@ fn lb_step_shader_validates_for_every_plane_split_and_kernel_pair() {
             source.len() > lb::STEP_TEMPLATE.len() + 2000,
             "generated sections missing"
         );
-        parse_and_validate(&format!("lb_step.wgsl ({variant:?})"), &source);
+        parse_and_validate(&format!("lb/step.wgsl ({variant:?})"), &source);
     }
 }
 
@@ -96,8 +98,8 @@ fn lb_step_generated_code_reads_and_writes_each_plane_once() {
     };
     let variant = lb::StepVariant {
         split,
-        green: lb::ScatterKind::Dense,
-        brown: Some(lb::ScatterKind::BounceBack),
+        green: ScatterKernel::Dense,
+        brown: Some(ScatterKernel::BounceBack),
     };
     let source = lb::step_source(variant);
     for m in 0..19u32 {
@@ -150,10 +152,10 @@ fn lb_params_match_rust_layout() {
         split: lb::PlaneSplit {
             planes_per_buffer: 19,
         },
-        green: lb::ScatterKind::Dense,
+        green: ScatterKernel::Dense,
         brown: None,
     };
-    let module = parse_and_validate("lb_step.wgsl", &lb::step_source(variant));
+    let module = parse_and_validate("lb/step.wgsl", &lb::step_source(variant));
     assert_layout(
         &module,
         "LbStepParams",
@@ -183,7 +185,7 @@ fn lb_params_match_rust_layout() {
         size_of::<K>(),
         &[("k", offset_of!(K, k))],
     );
-    let ground = parse_and_validate("lb_ground.wgsl", lb::GROUND_SOURCE);
+    let ground = parse_and_validate("lb/ground.wgsl", lb::GROUND_SOURCE);
     assert_layout(
         &ground,
         "LbGroundParams",
@@ -194,7 +196,7 @@ fn lb_params_match_rust_layout() {
             ("total_index", offset_of!(lb::LbGroundParams, total_index)),
         ],
     );
-    let reduce = parse_and_validate("lb_reduce.wgsl", lb::REDUCE_SOURCE);
+    let reduce = parse_and_validate("lb/reduce.wgsl", lb::REDUCE_SOURCE);
     assert_layout(
         &reduce,
         "LbReduceParams",
@@ -205,16 +207,17 @@ fn lb_params_match_rust_layout() {
 
 #[test]
 fn lb_directions_match_the_spec_order_and_weights() {
-    // LB-SPEC §1.1: opposite pairs are adjacent (m, m+1) for m odd; §1.2: weights sum to 1.
+    // The generator's tables are sylva-core's. lb-model §1.1: opposite pairs are adjacent
+    // (m, m+1) for m odd; §1.2: weights sum to 1.
     for m in (1..19).step_by(2) {
-        let (a, b) = (lb::DIRECTIONS[m], lb::DIRECTIONS[m + 1]);
+        let (a, b) = (lattice::E[m], lattice::E[m + 1]);
         assert_eq!(
             [a[0] + b[0], a[1] + b[1], a[2] + b[2]],
             [0, 0, 0],
             "pair {m}"
         );
     }
-    let total: f64 = (1..19).map(lb::weight).sum();
+    let total: f64 = (1..19).map(|m| lattice::W[m]).sum();
     assert!((total - 1.0).abs() < 1e-15);
 }
 

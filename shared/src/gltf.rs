@@ -502,6 +502,52 @@ mod tests {
     }
 
     #[test]
+    fn glb_passes_the_gltf_crates_validation_and_reads_back_every_triangle() {
+        let (scene, models) = two_species_scene();
+        let mut bytes = Vec::new();
+        write_glb(&scene, &models, &mut bytes).expect("export succeeds");
+        // An independent, maintained reader: it parses the container and validates the document
+        // (indices in range, accessor types, required fields) before it hands anything out.
+        let glb = gltf::Gltf::from_slice(&bytes)
+            .unwrap_or_else(|e| panic!("the gltf crate rejects the export: {e}"));
+        let bin = glb.blob.as_deref().expect("a binary chunk");
+        assert_eq!(glb.document.meshes().count(), models.len());
+        for mesh in glb.document.meshes() {
+            let model = models
+                .iter()
+                .find(|m| Some(m.name.as_str()) == mesh.name())
+                .unwrap_or_else(|| panic!("mesh {:?} names no species", mesh.name()));
+            let mut triangles = 0;
+            for primitive in mesh.primitives() {
+                assert_eq!(primitive.mode(), gltf::mesh::Mode::Triangles);
+                let reader = primitive.reader(|b| (b.index() == 0).then_some(bin));
+                let positions: Vec<[f32; 3]> =
+                    reader.read_positions().expect("positions").collect();
+                let indices: Vec<u32> =
+                    reader.read_indices().expect("indices").into_u32().collect();
+                assert!(indices.iter().all(|&i| (i as usize) < positions.len()));
+                assert_eq!(
+                    reader.read_normals().expect("normals").count(),
+                    positions.len()
+                );
+                let uvs = reader.read_tex_coords(0).expect("texture coordinates");
+                assert_eq!(uvs.into_f32().count(), positions.len());
+                assert_eq!(indices.len() % 3, 0);
+                triangles += indices.len() / 3;
+            }
+            assert_eq!(
+                triangles,
+                model.mesh.triangles.len(),
+                "species {}",
+                model.name
+            );
+        }
+        let instances = glb.document.nodes().filter(|n| n.mesh().is_some()).count();
+        assert_eq!(instances, scene.instances.len());
+        assert_eq!(glb.document.cameras().count(), 1);
+    }
+
+    #[test]
     fn glb_leaf_material_is_masked_and_two_sided_and_textures_are_embedded_pngs() {
         let (scene, models) = two_species_scene();
         let mut bytes = Vec::new();

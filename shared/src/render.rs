@@ -5,7 +5,7 @@
 //!   flipped towards the viewer; when the sun is on the far side of a leaf, the leaf transmits
 //!   (the texture colour times T/R of the scene's leaf optics, `lighting.leaf_transmittance` over
 //!   `lighting.leaf_reflectance`), so back-lit leaves glow.
-//! - **Indirect, lattice-Boltzmann** (`lighting.model = "lb"`, LB-SPEC §6): at a tree hit the
+//! - **Indirect, lattice-Boltzmann** (`lighting.model = "lb"`, lb-model §6): at a tree hit the
 //!   point goes to the instance's species frame, the species' solved fluence φ (sky, ground and
 //!   scattered sun; the direct beam is excluded, so the sun is not counted twice) is interpolated
 //!   trilinearly for the instance's rotation, and modulated by the texture. An isotropic field of

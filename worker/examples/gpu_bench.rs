@@ -1,4 +1,5 @@
-//! GPU benchmarks against the CPU reference, printed as one table for `BENCHMARKS.md`:
+//! GPU benchmarks against the CPU reference, printed as one table for `BENCHMARKS.md`: the passes
+//! of `sylva-shaders` directly, and the species solve through the worker's wgpu backend.
 //!
 //! - `lb`: D3Q19 steps on a synthetic tree lattice, MLUPS (million lattice-site updates per
 //!   second) of the wgpu kernel and of `sylva_core::lb::Solver<f32>` (rayon, all cores);
@@ -36,9 +37,9 @@ use sylva_core::lb::{
 use sylva_core::render::PreparedScene;
 use sylva_core::tile::Tile;
 use sylva_core::trace::{self, RAY_EPSILON_M};
-use sylva_worker::gpu::lb::GpuLbSolver;
-use sylva_worker::gpu::trace::{GpuScene, GpuTracer};
-use sylva_worker::gpu::GpuContext;
+use sylva_shaders::lb::GpuLbSolver;
+use sylva_shaders::trace::{GpuScene, GpuTracer};
+use sylva_shaders::GpuContext;
 
 struct Row {
     metric: String,

@@ -1,13 +1,14 @@
 //! sylva-worker: runs render tasks for a coordinator.
 //!
-//! Owns the [`backend::Backend`] trait and its CPU implementation (the wgpu one lives in
-//! `backend/wgpu*`), the bounded on-disk blob cache, the per-digest prepared-scene cache and the
-//! worker loop that dials the coordinator, grants credits, runs assignments and streams results.
-//! [`gpu`] owns the wgpu side: adapters, devices, buffers and the pipelines of the WGSL kernels.
+//! Owns the [`backend::Backend`] trait and its CPU implementation (the wgpu one, in
+//! `backend/wgpu.rs`, calls the GPU passes of `sylva-shaders`), the bounded on-disk blob cache,
+//! the per-digest prepared-scene cache and the worker loop that dials the coordinator, grants
+//! credits, runs assignments and streams results. [`local_farm`] runs a coordinator and worker
+//! loops in one process (the embedded mode, the benchmarks and the test harness).
 
 pub mod backend;
 pub mod blob_cache;
 pub mod client;
-pub mod gpu;
+pub mod local_farm;
 pub mod runner;
 pub mod scenes;

@@ -1,4 +1,4 @@
-//! Boundary inflow for the sky and the sun (LB-SPEC §4.2–4.3), as uniform populations per lattice
+//! Boundary inflow for the sky and the sun (lb-model §4.2–4.3), as uniform populations per lattice
 //! direction for [`super::solver::Sources::inflow`].
 //!
 //! Units. A population is energy per site; one moving along e_m crosses |e_m| sites per step, so a
@@ -6,7 +6,7 @@
 //! lattice bin of direction m, of solid angle 4π w_m, carries the flux 4π w_m L, hence
 //! f_m = 4π w_m L/|e_m|. With this choice the fluence φ = Σ |e_m| f_m of free space is exactly
 //! 4πL under a full-sphere sky, 2πL under a hemisphere sky, and E under a beam of irradiance E.
-//! (LB-SPEC §4.2 writes 4 E_sky w_m, which matches the downward irradiance instead of the fluence;
+//! (lb-model §4.2 writes 4 E_sky w_m, which matches the downward irradiance instead of the fluence;
 //! both are lattice quadratures of the same sky and differ by the quadrature error.)
 
 use serde::{Deserialize, Serialize};
@@ -21,7 +21,7 @@ pub enum SkyMode {
     /// Radiance from every direction (a medium floating in a uniform environment).
     Sphere,
     /// Radiance from the upper hemisphere only: light travelling down gets full weight,
-    /// horizontal directions half weight (LB-SPEC §4.2), upward none.
+    /// horizontal directions half weight (lb-model §4.2), upward none.
     #[default]
     Hemisphere,
 }

@@ -1,5 +1,5 @@
 //! A solved light field on a species lattice: φ per colour channel at the N³ nodes, stored as f16
-//! or f32, with the trilinear lookup the renderer uses (LB-SPEC §6: u = (p − o)/λ clamped to
+//! or f32, with the trilinear lookup the renderer uses (lb-model §6: u = (p − o)/λ clamped to
 //! [0, N−1], interpolated over the 8 surrounding nodes; §10 T18).
 
 use glam::Vec3;
@@ -11,7 +11,7 @@ use super::voxel::LatticeFrame;
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Precision {
-    /// IEEE half: 6 bytes per node for RGB (LB-SPEC §6: ≈ 12.6 MB per 128³ species).
+    /// IEEE half: 6 bytes per node for RGB (lb-model §6: ≈ 12.6 MB per 128³ species).
     F16,
     /// IEEE single.
     F32,

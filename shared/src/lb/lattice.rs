@@ -1,11 +1,11 @@
-//! The D3Q19 direction set of LB-SPEC §1.1 in the spec's fixed order, the emission weights of
+//! The D3Q19 direction set of lb-model §1.1 in the spec's fixed order, the emission weights of
 //! §1.2, the opposite map, direction classes, and the lattice-symmetry permutations used by the
 //! symmetry tests and the instance-rotation basis.
 
 /// Number of lattice directions, rest direction included.
 pub const Q: usize = 19;
 
-/// Lattice vectors e_m, m = 0..18, in the order of LB-SPEC §1.1.
+/// Lattice vectors e_m, m = 0..18, in the order of lb-model §1.1.
 pub const E: [[i32; 3]; Q] = [
     [0, 0, 0],
     [1, 0, 0],
@@ -33,9 +33,9 @@ pub const OPPOSITE: [usize; Q] = [
     0, 2, 1, 4, 3, 6, 5, 8, 7, 10, 9, 12, 11, 14, 13, 16, 15, 18, 17,
 ];
 
-/// Weight of an axis direction (m = 1..6), LB-SPEC §1.2.
+/// Weight of an axis direction (m = 1..6), lb-model §1.2.
 pub const W_AXIS: f64 = 1.0 / 12.0;
-/// Weight of a face-diagonal direction (m = 7..18), LB-SPEC §1.2.
+/// Weight of a face-diagonal direction (m = 7..18), lb-model §1.2.
 pub const W_DIAG: f64 = 1.0 / 24.0;
 
 /// Emission weights w_m; w_0 is unused and set to 0.
@@ -44,7 +44,7 @@ pub const W: [f64; Q] = [
     W_DIAG, W_DIAG, W_DIAG, W_DIAG, W_DIAG, W_DIAG, W_DIAG,
 ];
 
-/// The class of a direction, LB-SPEC §1.1.
+/// The class of a direction, lb-model §1.1.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub enum DirectionClass {
     /// m = 0, does not move.
@@ -93,6 +93,23 @@ pub fn unit(m: usize) -> [f64; 3] {
 /// Dot product of two 3-vectors.
 pub fn dot(a: [f64; 3], b: [f64; 3]) -> f64 {
     a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+}
+
+/// The lattice Lambertian distribution of the ground's re-emission: `W_m / |e_m| / c_up` for the
+/// upward directions m (e_z > 0) and 0 for the others, with c_up = Σ_{e_z > 0} W_m e_z / |e_m|.
+/// A reflected flux F re-emitted as f_m = F · weight_m carries an upward flux of exactly F. The
+/// CPU and GPU solvers both take their ground from this table.
+pub fn ground_weights() -> [f64; Q] {
+    let up = |m: usize| E[m][2] > 0;
+    let c_up: f64 = (1..Q)
+        .filter(|&m| up(m))
+        .map(|m| W[m] * f64::from(E[m][2]) / length(m))
+        .sum();
+    let mut weights = [0.0; Q];
+    for m in (1..Q).filter(|&m| up(m)) {
+        weights[m] = W[m] / length(m) / c_up;
+    }
+    weights
 }
 
 /// The direction index whose lattice vector is `e`, if any.

@@ -1,4 +1,4 @@
-//! Lattice-Boltzmann lighting (LB-SPEC.md): the CPU reference solver of the radiative transfer
+//! Lattice-Boltzmann lighting (docs/lb-model.md): the CPU reference solver of the radiative transfer
 //! model of Geist & Steele, per species and per colour channel, and everything around it.
 //!
 //! - [`lattice`]: the D3Q19 directions, weights and symmetries (§1).
@@ -35,7 +35,7 @@ mod tests;
 
 pub use optics::{AbsorptionMode, ScatterParams};
 pub use solver::{
-    ChannelOptics, Dims, EnergyBalance, Extinction, Medium, SolveReport, Solver, SolverConfig,
-    Sources,
+    validate_inputs, ChannelOptics, Dims, EnergyBalance, Extinction, Medium, SolveReport, Solver,
+    SolverConfig, Sources,
 };
 pub use sun::SunForm;

@@ -1,4 +1,4 @@
-//! Per-channel scattering parameters and the collision matrices of LB-SPEC §2: the leaf-optics
+//! Per-channel scattering parameters and the collision matrices of lb-model §2: the leaf-optics
 //! mapping of §2.5 (σ_a, σ_s and g from reflectance and transmittance), the normalised lattice
 //! Henyey–Greenstein kernel p̂ of §2.4 with its g = ±1 limits, the dense reference matrix Ω of
 //! §2.3/§2.4/§2.6, and the compact kernels the solver applies per site.
@@ -7,7 +7,7 @@ use serde::{Deserialize, Serialize};
 
 use super::lattice::{self, DirectionClass, Q, W};
 
-/// What happens to the density absorbed into the rest slot f_0 (LB-SPEC §2.6).
+/// What happens to the density absorbed into the rest slot f_0 (lb-model §2.6).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum AbsorptionMode {
@@ -19,7 +19,7 @@ pub enum AbsorptionMode {
 }
 
 /// Scattering parameters of one material in one colour channel, as per-step probabilities at a
-/// full-density site (LB-SPEC §1.4: dimensionless, not per-length).
+/// full-density site (lb-model §1.4: dimensionless, not per-length).
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ScatterParams {
@@ -42,7 +42,7 @@ impl ScatterParams {
         self.sigma_a + self.sigma_s
     }
 
-    /// Leaf parameters from reflectance `r` and transmittance `t` (LB-SPEC §2.5): σ_a = k(1 − R − T),
+    /// Leaf parameters from reflectance `r` and transmittance `t` (lb-model §2.5): σ_a = k(1 − R − T),
     /// σ_s = 1 − σ_a, g = (T − R)/(T + R) (0 when R + T = 0).
     pub fn from_leaf(r: f64, t: f64, absorptance_scale: f64) -> Result<Self, ParamsError> {
         if !(r.is_finite() && t.is_finite() && r >= 0.0 && t >= 0.0 && r + t <= 1.0) {
@@ -64,7 +64,7 @@ impl ScatterParams {
         })
     }
 
-    /// Brown (bark) parameters: scattering albedo `albedo`, σ_t = 1, g = −1 (LB-SPEC §2.5 item 4).
+    /// Brown (bark) parameters: scattering albedo `albedo`, σ_t = 1, g = −1 (lb-model §2.5 item 4).
     pub fn brown(albedo: f64) -> Self {
         Self {
             sigma_a: 1.0 - albedo,
@@ -89,15 +89,15 @@ impl ScatterParams {
     }
 }
 
-/// |g| within this distance of 1 uses the exact limits of LB-SPEC §2.4.
+/// |g| within this distance of 1 uses the exact limits of lb-model §2.4.
 const G_LIMIT_EPS: f64 = 1e-9;
 
-/// The unnormalised lattice HG value p(g) = (1 − g²)/(1 − 2g cos + g²)^{3/2} (LB-SPEC §2.4).
+/// The unnormalised lattice HG value p(g) = (1 − g²)/(1 − 2g cos + g²)^{3/2} (lb-model §2.4).
 pub fn hg(g: f64, cos: f64) -> f64 {
     (1.0 - g * g) / (1.0 - 2.0 * g * cos + g * g).powf(1.5)
 }
 
-/// N_j(g) = Σ_{i≥1} w_i p_ij(g), the normalisation for incoming direction `j` (LB-SPEC §2.4).
+/// N_j(g) = Σ_{i≥1} w_i p_ij(g), the normalisation for incoming direction `j` (lb-model §2.4).
 pub fn hg_normalisation(g: f64, j: usize) -> f64 {
     let nj = lattice::unit(j);
     (1..Q)
@@ -134,7 +134,7 @@ pub fn phase_matrix(g: f64) -> [[f64; Q]; Q] {
 
 /// The normalised phase function for a continuous incoming direction `dir` (unit vector):
 /// `q[i] = w_i p(g; n̂_i·dir) / Σ_k w_k p(g; n̂_k·dir)`, so Σ_i q_i = 1. Used by the first-collision
-/// source (LB-SPEC §4.3). At g = ±1 the lobe is split over the lattice directions spanning ±dir.
+/// source (lb-model §4.3). At g = ±1 the lobe is split over the lattice directions spanning ±dir.
 pub fn phase_for_direction(g: f64, dir: [f64; 3]) -> [f64; Q] {
     let mut q = [0.0; Q];
     if g.abs() >= 1.0 - G_LIMIT_EPS {
@@ -161,7 +161,7 @@ pub fn phase_for_direction(g: f64, dir: [f64; 3]) -> [f64; Q] {
     q
 }
 
-/// The dense 19×19 collision matrix Ω of one material (LB-SPEC §2.3, §2.4, §2.6): Ω_ij is the
+/// The dense 19×19 collision matrix Ω of one material (lb-model §2.3, §2.4, §2.6): Ω_ij is the
 /// rate from incoming j into outgoing i. This is the reference the compact kernels are tested
 /// against; the solver does not multiply by it.
 pub fn collision_matrix(params: &ScatterParams, mode: AbsorptionMode) -> [[f64; Q]; Q] {
@@ -190,8 +190,9 @@ pub fn collision_matrix(params: &ScatterParams, mode: AbsorptionMode) -> [[f64; 
     omega
 }
 
-/// How the in-scattering part of a material's collision is applied per site.
-#[derive(Clone, Debug, PartialEq)]
+/// How the in-scattering part of a material's collision is applied per site: the one
+/// classification that the CPU solver and the generated GPU step both branch on.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub enum ScatterKernel {
     /// σ_s = 0: no in-scattering.
     None,
@@ -201,38 +202,42 @@ pub enum ScatterKernel {
     BounceBack,
     /// g = +1: in_i = σ_s b_i (straight through).
     Forward,
-    /// General g: in_i = Σ_j K_ij b_j with K_ij = σ_s w_i p̂_ij, stored row-major for i, j = 1..18.
-    Dense(Box<[[f64; Q - 1]; Q - 1]>),
+    /// General g: in_i = Σ_j K_ij b_j with K = [`dense_kernel`].
+    Dense,
 }
 
 impl ScatterKernel {
     /// The kernel for a material.
     pub fn new(params: &ScatterParams) -> Self {
         if params.sigma_s == 0.0 {
-            return Self::None;
+            Self::None
+        } else if params.g == 0.0 {
+            Self::Isotropic
+        } else if params.g <= -1.0 + G_LIMIT_EPS {
+            Self::BounceBack
+        } else if params.g >= 1.0 - G_LIMIT_EPS {
+            Self::Forward
+        } else {
+            Self::Dense
         }
-        if params.g == 0.0 {
-            return Self::Isotropic;
-        }
-        if params.g <= -1.0 + G_LIMIT_EPS {
-            return Self::BounceBack;
-        }
-        if params.g >= 1.0 - G_LIMIT_EPS {
-            return Self::Forward;
-        }
-        let p = phase_matrix(params.g);
-        let mut k = Box::new([[0.0; Q - 1]; Q - 1]);
-        for i in 1..Q {
-            for j in 1..Q {
-                k[i - 1][j - 1] = params.sigma_s * W[i] * p[i][j];
-            }
-        }
-        Self::Dense(k)
     }
 }
 
+/// K_ij = σ_s w_i p̂_ij(g) for the moving directions i, j = 1..18, row-major (K[i − 1][j − 1]):
+/// the in-scattering matrix of a [`ScatterKernel::Dense`] material.
+pub fn dense_kernel(params: &ScatterParams) -> Box<[[f64; Q - 1]; Q - 1]> {
+    let p = phase_matrix(params.g);
+    let mut k = Box::new([[0.0; Q - 1]; Q - 1]);
+    for i in 1..Q {
+        for j in 1..Q {
+            k[i - 1][j - 1] = params.sigma_s * W[i] * p[i][j];
+        }
+    }
+    k
+}
+
 /// Σ_i Ω_ij e_i = κ_j e_j: the momentum relaxation rates (κ_axis, κ_diag) of a material, read off
-/// the dense matrix (LB-SPEC §2.2, §10 T4).
+/// the dense matrix (lb-model §2.2, §10 T4).
 pub fn momentum_relaxation(params: &ScatterParams) -> (f64, f64) {
     let omega = collision_matrix(params, AbsorptionMode::Reemit);
     let kappa = |j: usize| {

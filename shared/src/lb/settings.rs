@@ -1,5 +1,5 @@
 //! The `[lighting]` table of `scene.toml`: which lighting model the renderer uses and every
-//! setting of the lattice-Boltzmann solve, with documented defaults (LB-SPEC §7 for the leaf
+//! setting of the lattice-Boltzmann solve, with documented defaults (lb-model §7 for the leaf
 //! optics) and validation that names the offending field.
 
 use serde::{Deserialize, Serialize};
@@ -14,7 +14,7 @@ use super::voxel::{BarkModel, DensityModel, VoxelSettings};
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum LightingModel {
-    /// The lattice-Boltzmann solution per species (LB-SPEC).
+    /// The lattice-Boltzmann solution per species (docs/lb-model.md).
     #[default]
     Lb,
     /// A constant ambient term (the seed's "local plus ambient" comparison).
@@ -28,45 +28,45 @@ pub struct LightingSettings {
     /// `lb` (default) or `ambient`.
     #[serde(default)]
     pub model: LightingModel,
-    /// Lattice nodes per axis, N (the lattice is N³), 8..=512. Default 128 (LB-SPEC §1.4).
+    /// Lattice nodes per axis, N (the lattice is N³), 8..=512. Default 128 (lb-model §1.4).
     #[serde(default = "default_lattice_size")]
     pub lattice_size: u32,
-    /// `sink` (default, physical) or `reemit` (the faithful, mass-conserving form), LB-SPEC §2.6.
+    /// `sink` (default, physical) or `reemit` (the faithful, mass-conserving form), lb-model §2.6.
     #[serde(default)]
     pub absorption: AbsorptionMode,
     /// Leaf reflectance R per channel (R, G, B), each in [0, 1]. Default [0.055, 0.114, 0.042],
-    /// the PROSPECT-D stand-in of LB-SPEC §7.
+    /// the PROSPECT-D stand-in of lb-model §7.
     #[serde(default = "default_leaf_reflectance")]
     pub leaf_reflectance: [f32; 3],
-    /// Leaf transmittance T per channel, R + T ≤ 1. Default [0.038, 0.107, 0.004] (LB-SPEC §7).
+    /// Leaf transmittance T per channel, R + T ≤ 1. Default [0.038, 0.107, 0.004] (lb-model §7).
     #[serde(default = "default_leaf_transmittance")]
     pub leaf_transmittance: [f32; 3],
-    /// Scale k of absorptance: σ_a = k(1 − R − T), at most 1 (LB-SPEC §9 #6). Default 1.
+    /// Scale k of absorptance: σ_a = k(1 − R − T), at most 1 (lb-model §9 #6). Default 1.
     #[serde(default = "one")]
     pub absorptance_scale: f32,
     /// Scattering albedo of bark (brown sites, g = −1) per channel. Default: absent, meaning
-    /// bark absorbs like leaves, σ_a^bark = σ_a^leaf (LB-SPEC §9 #8).
+    /// bark absorbs like leaves, σ_a^bark = σ_a^leaf (lb-model §9 #8).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub bark_albedo: Option<[f32; 3]>,
     /// How the sun enters the lattice: `nearest` (default, faithful; the fewest basis solves),
-    /// or `split` over the lattice directions spanning it (LB-SPEC §4.3). Species lattices use a
+    /// or `split` over the lattice directions spanning it (lb-model §4.3). Species lattices use a
     /// linear basis of sun directions either way; `first-collision` is for density volumes only.
     #[serde(default = "default_sun_form")]
     pub sun_form: SunForm,
-    /// `per-step` (default, faithful) or `per-direction` extinction (LB-SPEC §2.6).
+    /// `per-step` (default, faithful) or `per-direction` extinction (lb-model §2.6).
     #[serde(default)]
     pub extinction: Extinction,
-    /// `leaf-area` (default, d = 1 − exp(−G a/λ²)) or `normalised-area` (LB-SPEC §5).
+    /// `leaf-area` (default, d = 1 − exp(−G a/λ²)) or `normalised-area` (lb-model §5).
     #[serde(default)]
     pub density: DensityModel,
-    /// `mixture` (default) or `label` for bark and leaves sharing a site (LB-SPEC §5).
+    /// `mixture` (default) or `label` for bark and leaves sharing a site (lb-model §5).
     #[serde(default)]
     pub bark_model: BarkModel,
     /// Step cap per solve, ≥ 1. Default 2000.
     #[serde(default = "default_max_steps")]
     pub max_steps: u32,
     /// Steady state: relative change of φ per step below this, in (0, 1). Default 1e-6
-    /// (LB-SPEC §4.6).
+    /// (lb-model §4.6).
     #[serde(default = "default_tolerance")]
     pub tolerance: f64,
     /// Steady state: energy residual |In − Out − Absorbed|/In below this, in (0, 1). Default 1e-4.
@@ -204,7 +204,7 @@ impl LightingSettings {
         Ok(())
     }
 
-    /// Green and brown parameters per channel (LB-SPEC §2.5).
+    /// Green and brown parameters per channel (lb-model §2.5).
     pub fn channel_optics(&self) -> Result<[ChannelOptics; 3], super::optics::ParamsError> {
         let mut out = [ChannelOptics::single(ScatterParams {
             sigma_a: 1.0,

@@ -1,4 +1,4 @@
-//! Putting a collimated sun onto the lattice (LB-SPEC §4.3): the faithful nearest-direction form
+//! Putting a collimated sun onto the lattice (lb-model §4.3): the faithful nearest-direction form
 //! and the improved split over the two or three lattice directions that span the exact direction
 //! (barycentric coordinates on the facet of the hull of the 18 unit vectors that the direction
 //! hits). Both return beam *fluxes* per lattice direction; a boundary population is flux/|e_i|.
@@ -17,7 +17,7 @@ pub enum SunForm {
     #[default]
     Split,
     /// Best: the uncollided beam is marched along the exact direction and only its once-scattered
-    /// light enters the lattice, as a volume source (LB-SPEC §4.3, §6 improvement 1).
+    /// light enters the lattice, as a volume source (lb-model §4.3, §6 improvement 1).
     FirstCollision,
 }
 

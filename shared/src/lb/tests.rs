@@ -1,4 +1,4 @@
-//! Validation tests of LB-SPEC §10, each named after its section and number (`spec_10_<n>_…`).
+//! Validation tests of lb-model §10, each named after its section and number (`spec_10_<n>_…`).
 //! Slab tests are periodic in x and y (a 1 × 1 × N column stands for an infinite slab), open in
 //! z, with the beam entering at z = 0; they run in f64 so that the spec's 6-digit numbers apply.
 

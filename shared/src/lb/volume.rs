@@ -1,13 +1,13 @@
 //! The standalone solve on a density volume (`sylva lb --density`), so the lattice can be checked
 //! against a volumetric path tracer on the same medium, and the mapping of physical extinction
-//! to the per-step probabilities of LB-SPEC §1.4.
+//! to the per-step probabilities of lb-model §1.4.
 //!
 //! Conventions. The medium fills the unit cube; the density d[ix, iy, iz] ∈ [0, 1] is sampled at
 //! cell centres of an n³ grid (cubic cells: nx = ny = nz = n), z is up. The extinction
 //! coefficient is κ = σ_t,max · d per unit of cube edge; the single-scattering albedo ω^X is per
 //! channel, the HG asymmetry g shared. The lattice sites are the cell centres, λ = 1/n.
 //!
-//! Mapping to LB-SPEC terms. Every site gets σ_a^X = 1 − ω^X, σ_s^X = ω^X (σ_t = 1) and the site
+//! Mapping to the terms of docs/lb-model.md. Every site gets σ_a^X = 1 − ω^X, σ_s^X = ω^X (σ_t = 1) and the site
 //! density
 //!
 //! ```text
@@ -17,10 +17,10 @@
 //! so that a population crossing one cell along an axis interacts with exactly the Beer–Lambert
 //! probability of a path of length λ. With the per-direction extinction option (the default
 //! here) a diagonal step interacts with 1 − (1 − d_LB)^√2 = 1 − exp(−κ√2λ), so every one of the
-//! 18 directions attenuates exactly per unit length (LB-SPEC §2.6, §10 T8). Of an interaction,
+//! 18 directions attenuates exactly per unit length (lb-model §2.6, §10 T8). Of an interaction,
 //! the fraction ω is scattered with the lattice HG kernel of §2.4, the rest absorbed (`sink`) or
 //! parked and re-emitted (`reemit`). In the diffusion limit this lattice diffuses 1.5× faster
-//! than physical light at the same κ (LB-SPEC §3, "physical calibration": σ_t ≈ 1.5 κ′λ would
+//! than physical light at the same κ (lb-model §3, "physical calibration": σ_t ≈ 1.5 κ′λ would
 //! match D instead); this mapping chooses the exact uncollided transport, which is what dominates
 //! a sparse canopy, over the diffusion constant of optically thick media.
 //!
@@ -31,7 +31,7 @@
 //! first-collision source: the uncollided beam E·exp(−τ) is traced exactly along `sun_dir`
 //! through the voxels (Amanatides–Woo), each cell removes I_u(centre)·2 sinh(κλ/2) (exact for an
 //! axis-aligned beam crossing the cell), and ω of that is injected into the lattice with the HG
-//! lobe around the true direction (LB-SPEC §4.3). The output φ = ∫ L dω at the cell centres is
+//! lobe around the true direction (lb-model §4.3). The output φ = ∫ L dω at the cell centres is
 //! the lattice fluence Σ |e_m| f_m plus, for (c), the uncollided sun fluence at the centre.
 
 use std::time::Instant;

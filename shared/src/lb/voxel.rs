@@ -1,4 +1,4 @@
-//! Voxelisation of a species mesh into the species' lattice (LB-SPEC §1.4, §5, §9 #11, #12, #19):
+//! Voxelisation of a species mesh into the species' lattice (lb-model §1.4, §5, §9 #11, #12, #19):
 //! the lattice frame (a cube enclosing the mesh bounds with empty padding sites), the one-sided
 //! leaf and bark area per site, and the green/brown densities derived from them.
 //!
@@ -62,7 +62,7 @@ impl LatticeFrame {
     }
 }
 
-/// How site density follows from the area inside a site (LB-SPEC §5).
+/// How site density follows from the area inside a site (lb-model §5).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum DensityModel {
@@ -73,7 +73,7 @@ pub enum DensityModel {
     NormalisedArea,
 }
 
-/// How bark and leaves share a site (LB-SPEC §5, §9 #12).
+/// How bark and leaves share a site (lb-model §5, §9 #12).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum BarkModel {

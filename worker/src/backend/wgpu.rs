@@ -1,5 +1,5 @@
-//! The wgpu backend: the WGSL kernels of `sylva-shaders` on one GPU adapter, through
-//! [`crate::gpu`]. A worker opens one [`WgpuBackend`] per adapter ([`open_backends`], with
+//! The wgpu backend: the [`Backend`] implementation over the GPU passes of `sylva-shaders` on one
+//! adapter. A worker opens one [`WgpuBackend`] per adapter ([`open_backends`], with
 //! `--adapter N` picking one; [`open_hardware_backends`] for `--backend auto`) and runs one task
 //! loop on each.
 //!
@@ -7,7 +7,7 @@
 //! last [`SCENE_CACHE_ENTRIES`] digests stay resident); each `render_tiles` call renders its tiles
 //! in one submission, so the coordinator's batch keeps the device busy. Scenes with
 //! lattice-Boltzmann lighting shade with the LB term on the device. Species LB solves
-//! ([`Backend::solve_lb`]) run the LB kernels through `crate::gpu::lb::GpuChannelSolver`, with
+//! ([`Backend::solve_lb`]) run the LB kernels through `sylva_shaders::lb::GpuChannelSolver`, with
 //! the passes compiled on first use for the largest lattice seen so far.
 
 use std::collections::VecDeque;
@@ -17,11 +17,11 @@ use sylva_core::lb::settings::LightingSettings;
 use sylva_core::lb::species::{LbError, LbSpeciesLight, Progress, SceneLights};
 use sylva_core::mesh::Mesh;
 use sylva_core::tile::{Tile, TileImage};
+use sylva_shaders::lb::{GpuChannelSolver, GpuLbSolver};
+use sylva_shaders::trace::{GpuScene, GpuTracer};
+use sylva_shaders::{enumerate_adapters, GpuContext, GpuError};
 
 use super::{AdapterInfo, AdapterType, Backend, BackendError, BackendKind, WorkerScene};
-use crate::gpu::lb::{GpuChannelSolver, GpuLbSolver};
-use crate::gpu::trace::{GpuScene, GpuTracer};
-use crate::gpu::{enumerate_adapters, GpuContext, GpuError};
 
 /// Scenes kept on the device at once.
 pub const SCENE_CACHE_ENTRIES: usize = 2;

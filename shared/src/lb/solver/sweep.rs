@@ -1,6 +1,6 @@
 //! Transport sweeps: the start [`Solver::run`] uses in `sink` mode with open faces, which brings
 //! the populations to the lattice's own steady state in a few passes instead of the 150–200
-//! steps that light needs to stream across a crown's box (LB-SPEC §4.5, §11 "a better
+//! steps that light needs to stream across a crown's box (lb-model §4.5, §11 "a better
 //! iteration").
 //!
 //! The steady state of the step is the fixed point of `f = S(C f) + b(f)`: arrivals f, site

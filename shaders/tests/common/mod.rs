@@ -1,4 +1,6 @@
-//! Shared set-up of the GPU tests: one device per test binary, or a plain skip notice.
+//! Shared set-up of the GPU tests of the passes (here) and of the wgpu backend (the worker's
+//! tests include this module by path): one device per test binary, or a plain skip notice, and
+//! in [`parity`] the scenes and measures that the parity tests share.
 //!
 //! With `CI=true` a missing adapter fails the test, so that CI cannot pass by skipping.
 //! Elsewhere the test prints that it was skipped and why, and passes.
@@ -6,7 +8,9 @@
 
 use std::sync::OnceLock;
 
-use sylva_worker::gpu::{enumerate_adapters, GpuContext};
+use sylva_shaders::{enumerate_adapters, GpuContext};
+
+pub mod parity;
 
 static CONTEXT: OnceLock<Result<GpuContext, String>> = OnceLock::new();
 

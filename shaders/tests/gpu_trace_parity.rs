@@ -1,100 +1,25 @@
-//! Ray-tracing parity between the wgpu kernels and the CPU reference (`sylva_core::trace`,
-//! `sylva_core::render`) on a procedural forest patch with alpha-tested leaves. Tolerances from
-//! the GPU backend's contract: ≥ 99.9% identical primary hits, mean absolute difference ≤ 1/255
-//! in the tone-mapped image. Set on lavapipe (Mesa llvmpipe); measured values are printed. The
-//! same tolerances hold with lattice-Boltzmann lighting (the `lb` indirect term, looked up on the
-//! device from the uploaded species fields).
+//! Ray-tracing parity between the traversal and shading passes and the CPU reference
+//! (`sylva_core::trace`, `sylva_core::render`) on a procedural forest patch with alpha-tested
+//! leaves. Tolerances from the GPU backend's contract: ≥ 99.9% identical primary hits, mean
+//! absolute difference ≤ 1/255 in the tone-mapped image. Set on lavapipe (Mesa llvmpipe);
+//! measured values are printed. The same tolerances hold with lattice-Boltzmann lighting (the
+//! `lb` indirect term, looked up on the device from the uploaded species fields).
 
 mod common;
 
-use std::sync::Arc;
-
 use common::gpu_or_skip;
-use sylva_core::lb::species::{LbSpeciesLight, SceneLights};
+use common::parity::{prepared_patch, prepared_patch_lb, tone_mapped_mean_abs};
 use sylva_core::render::{render_tile, PreparedScene};
-use sylva_core::scene::{Scene, ToneMapper};
-use sylva_core::species;
+use sylva_core::scene::ToneMapper;
 use sylva_core::tile::{split_frame, Tile};
 use sylva_core::tonemap::to_display_srgb8;
 use sylva_core::trace::{closest_hit, ground_hit, stratified_offset, RAY_EPSILON_M};
-use sylva_shaders::trace::NO_HIT;
-use sylva_worker::backend::cpu::CpuBackend;
-use sylva_worker::backend::wgpu::{open_backends, WgpuBackend};
-use sylva_worker::backend::{Backend, BackendKind, WorkerScene};
-use sylva_worker::gpu::trace::{GpuScene, GpuTracer};
-
-const PATCH: &str = r#"
-[[species]]
-name = "maple"
-procedural = { preset = "red_maple", seed = 5 }
-
-[[instances]]
-species = "maple"
-position = [0.0, 0.0, 0.0]
-
-[[instances]]
-species = "maple"
-position = [6.0, 4.0, 0.0]
-rotation_deg = 40.0
-scale = 0.9
-
-[[instances]]
-species = "maple"
-position = [-5.0, 7.0, 0.0]
-rotation_deg = 200.0
-scale = 1.15
-
-[camera]
-position = [1.0, -9.0, 4.0]
-look_at = [0.0, 2.0, 6.0]
-vertical_fov_deg = 55.0
-width = 96
-height = 64
-
-[render]
-samples_per_pixel = 2
-"#;
-
-fn prepared_patch() -> PreparedScene {
-    prepared(PATCH)
-}
-
-fn prepared(text: &str) -> PreparedScene {
-    let scene = Scene::from_toml_str(text).expect("test scene parses");
-    let models = scene
-        .species
-        .iter()
-        .map(|d| species::load(d).expect("species"))
-        .collect();
-    PreparedScene::from_models(&scene, models).expect("prepares")
-}
-
-/// The patch lit by lattice-Boltzmann on a 20³ lattice (a quick CPU solve), solved on the CPU.
-fn prepared_patch_lb() -> PreparedScene {
-    let mut ps = prepared(&format!(
-        "{PATCH}\n[lighting]\nmodel = \"lb\"\nlattice_size = 20\n"
-    ));
-    assert!(ps.wants_lb());
-    let lights = SceneLights::from_scene(&ps.scene);
-    let solved = ps
-        .species
-        .iter()
-        .map(|m| {
-            LbSpeciesLight::solve(&m.mesh, &ps.scene.lighting, &lights, &mut |_| {})
-                .expect("LB solve")
-                .0
-        })
-        .collect();
-    ps.attach_lb(solved).expect("attach LB");
-    ps
-}
+use sylva_shaders::trace::{GpuScene, GpuTracer, NO_HIT};
+use sylva_shaders::GpuContext;
 
 /// Identical primary hits of the GPU and CPU tracers over the whole frame: (same, total, hits
 /// on trees).
-fn primary_hit_agreement(
-    ctx: &sylva_worker::gpu::GpuContext,
-    ps: &PreparedScene,
-) -> (usize, usize, usize) {
+fn primary_hit_agreement(ctx: &GpuContext, ps: &PreparedScene) -> (usize, usize, usize) {
     let gpu_scene = GpuScene::upload(ctx, ps).expect("upload");
     let tracer = GpuTracer::new(ctx).expect("pipelines");
     let (w, h) = (ps.camera.width, ps.camera.height);
@@ -136,25 +61,6 @@ fn primary_hit_agreement(
         }
     }
     (same, (w * h * spp) as usize, tree_hits)
-}
-
-/// Mean absolute difference of two linear RGB images after ACES tone mapping, in 1/255 steps.
-fn tone_mapped_mean_abs(a: &[[f32; 3]], b: &[[f32; 3]]) -> f64 {
-    assert_eq!(a.len(), b.len());
-    let sum: u64 = a
-        .iter()
-        .zip(b)
-        .map(|(x, y)| {
-            let (x, y) = (
-                to_display_srgb8(*x, 0.0, ToneMapper::Aces),
-                to_display_srgb8(*y, 0.0, ToneMapper::Aces),
-            );
-            (0..3)
-                .map(|k| (x[k] as i32 - y[k] as i32).unsigned_abs() as u64)
-                .sum::<u64>()
-        })
-        .sum();
-    sum as f64 / (3 * a.len()) as f64
 }
 
 #[test]
@@ -253,81 +159,6 @@ fn gpu_tiles_match_the_cpu_renderer_after_tone_mapping() {
 }
 
 #[test]
-fn wgpu_backend_renders_the_same_tiles_as_the_cpu_backend() {
-    let Some(ctx) = gpu_or_skip("wgpu_backend_renders_the_same_tiles_as_the_cpu_backend") else {
-        return;
-    };
-    let index = Some(ctx.adapter.index);
-    let gpu = WgpuBackend::open(index).expect("wgpu backend");
-    let cpu = CpuBackend::new(Some(2)).expect("cpu backend");
-    let info = gpu.describe();
-    assert_eq!(info.backend, BackendKind::Wgpu);
-    assert_eq!(info.adapter_name, ctx.adapter.name);
-    let scene = WorkerScene {
-        digest_hex: "ab".repeat(32),
-        prepared: Arc::new(prepared_patch()),
-    };
-    let tiles = split_frame(
-        scene.prepared.camera.width,
-        scene.prepared.camera.height,
-        48,
-    );
-    // Two calls with the same digest reuse the uploaded scene; both must give the CPU's image.
-    for batch in [&tiles[..1], &tiles[1..]] {
-        let from_gpu = gpu.render_tiles(&scene, batch).expect("gpu tiles");
-        let from_cpu = cpu.render_tiles(&scene, batch).expect("cpu tiles");
-        assert_eq!(from_gpu.len(), batch.len());
-        for (g, c) in from_gpu.iter().zip(&from_cpu) {
-            assert_eq!(g.tile, c.tile);
-            let mean: f64 = g
-                .combined
-                .iter()
-                .zip(&c.combined)
-                .map(|(a, b)| {
-                    let (a, b) = (
-                        to_display_srgb8(*a, 0.0, ToneMapper::Aces),
-                        to_display_srgb8(*b, 0.0, ToneMapper::Aces),
-                    );
-                    (0..3)
-                        .map(|k| (a[k] as i32 - b[k] as i32).abs() as f64)
-                        .sum::<f64>()
-                        / 3.0
-                })
-                .sum::<f64>()
-                / g.combined.len() as f64;
-            assert!(mean <= 1.0, "tile {:?}: mean |Δ| {mean}/255", g.tile);
-        }
-    }
-    let outside = Tile {
-        x0: 90,
-        y0: 0,
-        width: 16,
-        height: 16,
-    };
-    let err = gpu
-        .render_tiles(&scene, &[outside])
-        .expect_err("tile outside the image");
-    assert!(err.to_string().contains("outside"), "{err}");
-}
-
-#[test]
-fn open_backends_picks_the_requested_adapter_and_rejects_a_missing_one() {
-    let Some(ctx) =
-        gpu_or_skip("open_backends_picks_the_requested_adapter_and_rejects_a_missing_one")
-    else {
-        return;
-    };
-    let one = open_backends(Some(ctx.adapter.index)).expect("the test adapter opens");
-    assert_eq!(one.len(), 1);
-    assert_eq!(one[0].describe().adapter_name, ctx.adapter.name);
-    let count = sylva_worker::gpu::enumerate_adapters().len();
-    let err = open_backends(Some(count + 3))
-        .err()
-        .expect("no such adapter");
-    assert!(err.to_string().contains("requested"), "{err}");
-}
-
-#[test]
 fn gpu_lb_lit_tiles_match_the_cpu_renderer_and_the_lb_term_is_not_ambient() {
     let test = "gpu_lb_lit_tiles_match_the_cpu_renderer_and_the_lb_term_is_not_ambient";
     let Some(ctx) = gpu_or_skip(test) else {
@@ -393,34 +224,4 @@ fn gpu_lb_lit_tiles_match_the_cpu_renderer_and_the_lb_term_is_not_ambient() {
         lb_rel < 0.1 * ambient_rel && lb_rel <= 1e-5,
         "the GPU's LB layer differs from the CPU's by {lb_rel} (relative L1)"
     );
-}
-
-#[test]
-fn wgpu_backend_renders_lb_lit_tiles_like_the_cpu_backend() {
-    let test = "wgpu_backend_renders_lb_lit_tiles_like_the_cpu_backend";
-    let Some(ctx) = gpu_or_skip(test) else {
-        return;
-    };
-    let gpu = WgpuBackend::open(Some(ctx.adapter.index)).expect("wgpu backend");
-    let cpu = CpuBackend::new(Some(2)).expect("cpu backend");
-    let scene = WorkerScene {
-        digest_hex: "cd".repeat(32),
-        prepared: Arc::new(prepared_patch_lb()),
-    };
-    let tiles = split_frame(
-        scene.prepared.camera.width,
-        scene.prepared.camera.height,
-        48,
-    );
-    let from_gpu = gpu
-        .render_tiles(&scene, &tiles)
-        .expect("gpu renders LB tiles");
-    let from_cpu = cpu.render_tiles(&scene, &tiles).expect("cpu tiles");
-    for (g, c) in from_gpu.iter().zip(&from_cpu) {
-        assert_eq!(g.tile, c.tile);
-        let mean = tone_mapped_mean_abs(&c.combined, &g.combined);
-        assert!(mean <= 1.0, "tile {:?}: mean |Δ| {mean}/255", g.tile);
-        let lb: f32 = g.indirect.iter().map(|p| p[0] + p[1] + p[2]).sum();
-        assert!(lb > 0.0, "tile {:?}: black LB layer", g.tile);
-    }
 }

@@ -1,6 +1,7 @@
 //! The ray-tracing passes: traversal (`trace.wgsl`, entry [`PRIMARY_HITS_ENTRY_POINT`]) and
 //! tile shading (`shade.wgsl`, appended to the traversal code, entry [`SHADE_ENTRY_POINT`]), with
-//! their parameter blocks. The scene arrays they read are `sylva_core::accel`'s Pod types,
+//! their parameter blocks; [`GpuScene`] uploads a prepared scene once and [`GpuTracer`] builds
+//! both pipelines, binds a scene and a batch of tiles, dispatches and reads the tiles back. The scene arrays they read are `sylva_core::accel`'s Pod types,
 //! uploaded as they are (`BvhNode`, `TriangleGeom`, `TriangleShading`, `InstanceData`,
 //! `TextureInfo`), mirrored by WGSL structs of the same names. The lattice-Boltzmann indirect
 //! term reads [`LbInstance`] records (one per instance: lattice frame and the range of its
@@ -10,6 +11,12 @@
 //! (128 MiB on lavapipe).
 
 use bytemuck::{Pod, Zeroable};
+
+mod scene;
+mod tracer;
+
+pub use scene::{GpuScene, LbUpload};
+pub use tracer::{GpuHit, GpuTracer};
 
 /// Traversal only: one closest hit per primary sample.
 pub const TRACE_SOURCE: &str = include_str!("trace.wgsl");

@@ -1,16 +1,9 @@
-//! The wgpu side of the worker: adapter enumeration, device setup, buffer helpers and the compute
-//! pipelines that run the WGSL kernels of `sylva-shaders`.
-//!
-//! Owns everything that touches `wgpu` objects. The kernels' sources and their `#[repr(C)]` Pod
-//! mirrors live in `sylva-shaders`; the CPU references they must match live in `sylva-core`.
+//! Adapters and devices: enumerating adapters, opening a device on one with the adapter's own
+//! limits, the errors of every GPU pass ([`GpuError`]), error scopes around wgpu calls and the
+//! dispatch grid that respects the per-dimension workgroup limit.
 //!
 //! Backend selection honours `WGPU_BACKEND` (e.g. `WGPU_BACKEND=vulkan`), so that CI can insist
 //! on the Vulkan software adapter (lavapipe) instead of silently falling back to another backend.
-
-pub mod buffers;
-pub mod lb;
-pub mod tonemap;
-pub mod trace;
 
 use std::fmt;
 
@@ -57,7 +50,7 @@ pub enum GpuError {
     Input(String),
 }
 
-/// Result alias of this module.
+/// Result alias of the GPU passes.
 pub type Result<T, E = GpuError> = std::result::Result<T, E>;
 
 /// What a worker reports about one adapter (also the `--adapter` menu).

@@ -1,5 +1,5 @@
 // Sums one step's downward post-collision flux over the bottom-face columns (written by
-// lb_step.wgsl) into the total that the next step spreads over the side faces' upward inflow
+// step.wgsl) into the total that the next step spreads over the side faces' upward inflow
 // (the CPU solver's `ground_mean`). One workgroup.
 
 struct LbGroundParams {

@@ -1,7 +1,8 @@
-//! Buffer management: creating storage and uniform buffers from Pod slices, and reading results
-//! back through a mappable staging buffer.
+//! Buffer management shared by the passes: creating storage and uniform buffers from Pod slices,
+//! reading results back through a mappable staging buffer, bind group layout entries, and compute
+//! pipelines from WGSL source with an explicit layout.
 
-use super::{GpuContext, GpuError, Result};
+use crate::context::{GpuContext, GpuError, Result};
 use wgpu::util::DeviceExt;
 
 /// A storage buffer initialised from `data` (at least 4 bytes, as zero-sized bindings are invalid).

@@ -1,9 +1,11 @@
-//! GPU kernels against the CPU references and against analytic answers (LB-SPEC §10).
+//! GPU kernels against the CPU references and against analytic answers (lb-model §10).
 //! Tolerances were set on Mesa's lavapipe (llvmpipe, Vulkan) and are stated per test.
 
 mod common;
 
 use common::gpu_or_skip;
+use common::parity::relative_l2;
+use sylva_core::lb::lattice;
 use sylva_core::lb::solver::VolumeSource;
 use sylva_core::lb::sun::beam_fluxes;
 use sylva_core::lb::{
@@ -12,9 +14,9 @@ use sylva_core::lb::{
 };
 use sylva_core::scene::ToneMapper;
 use sylva_core::tonemap::to_display_srgb8;
-use sylva_worker::gpu::enumerate_adapters;
-use sylva_worker::gpu::lb::GpuLbSolver;
-use sylva_worker::gpu::tonemap::{GpuToneMap, ToneMapInput};
+use sylva_shaders::enumerate_adapters;
+use sylva_shaders::lb::GpuLbSolver;
+use sylva_shaders::tonemap::{GpuToneMap, ToneMapInput};
 
 /// A small deterministic generator for test inputs (SplitMix64).
 struct TestRng(u64);
@@ -160,7 +162,7 @@ fn material(sigma_a: f64, sigma_s: f64, g: f64) -> ScatterParams {
     }
 }
 
-/// LB-SPEC §10 T8: a beam through N collision sites (Sink, σ_s = 0) keeps (1 − σ_a)^N; N = 40,
+/// lb-model §10 T8: a beam through N collision sites (Sink, σ_s = 0) keeps (1 − σ_a)^N; N = 40,
 /// σ_a = 0.1 → 0.014781 (φ carries |e_m|, so √2 times that for the diagonal beam). Axis and
 /// face-diagonal beams, with the 19 planes split over 3 buffers as a 128³ lattice is on
 /// lavapipe's 128 MiB bindings. Tolerance 1e-5 relative (f32 on lavapipe).
@@ -206,7 +208,7 @@ fn lb_kernel_beam_follows_beer_lambert_through_a_slab() {
     }
 }
 
-/// LB-SPEC §10 T12: a brown wall (d = 1, g = −1, σ_t = 1, Sink) reflects 1 − σ_a straight back
+/// lb-model §10 T12: a brown wall (d = 1, g = −1, σ_t = 1, Sink) reflects 1 − σ_a straight back
 /// and transmits nothing: φ = 1 + 0.7 in front of it, 0 behind it (σ_a = 0.3).
 #[test]
 fn lb_kernel_brown_wall_bounces_back_one_minus_sigma_a() {
@@ -247,7 +249,7 @@ fn lb_kernel_brown_wall_bounces_back_one_minus_sigma_a() {
     }
 }
 
-/// LB-SPEC §10 T13: with d ≡ 0 every direction's inflow streams through unchanged: after one step
+/// lb-model §10 T13: with d ≡ 0 every direction's inflow streams through unchanged: after one step
 /// only the inflow sets are lit, and after max(n) steps φ ≡ Σ |e_m| F_m everywhere (all faces
 /// open).
 #[test]
@@ -293,7 +295,7 @@ fn lb_kernel_empty_lattice_passes_inflow_through_unchanged() {
         ];
         let expected: f64 = (1..19)
             .filter(|&m| {
-                let e = sylva_shaders::lb::DIRECTIONS[m];
+                let e = lattice::E[m];
                 (0..3).any(|a| {
                     let s = r[a] as i32 - e[a];
                     s < 0 || s >= size[a] as i32
@@ -390,8 +392,8 @@ fn tree_problem(dims: Dims) -> (Medium, Sources) {
             };
     }
     for m in 1..19 {
-        let ez = sylva_shaders::lb::DIRECTIONS[m][2];
-        let w = sylva_shaders::lb::weight(m);
+        let ez = lattice::E[m][2];
+        let w = lattice::W[m];
         sources.inflow[m] += match ez {
             -1 => 4.0 * 0.3 * w,
             0 => 2.0 * 0.3 * w,
@@ -401,18 +403,8 @@ fn tree_problem(dims: Dims) -> (Medium, Sources) {
     (medium, sources)
 }
 
-fn relative_l2(gpu: &[f32], cpu: &[f64]) -> f64 {
-    let num: f64 = gpu
-        .iter()
-        .zip(cpu)
-        .map(|(g, c)| (*g as f64 - c).powi(2))
-        .sum();
-    let den: f64 = cpu.iter().map(|c| c * c).sum();
-    (num / den).sqrt()
-}
-
 /// Parity with `sylva_core::lb::Solver<f32>` step by step: leaf HG (the stand-in optics of
-/// LB-SPEC §7, green channel: dense kernel) and bark bounce-back in Sink mode, and isotropic
+/// lb-model §7, green channel: dense kernel) and bark bounce-back in Sink mode, and isotropic
 /// leaves with per-direction extinction in Reemit mode, 3-buffer split. Tolerance: relative L2
 /// of φ ≤ 1e-4 (set on lavapipe; measured values are printed).
 #[test]
@@ -497,7 +489,7 @@ fn lb_kernel_matches_cpu_solver_step_for_step() {
     }
 }
 
-/// The warm start (the uncollided boundary field, LB-SPEC §4.5) matches the CPU solver's
+/// The warm start (the uncollided boundary field, lb-model §4.5) matches the CPU solver's
 /// `warm_start_uncollided`, seen through φ after a few steps: relative L2 ≤ 1e-4 (lavapipe).
 #[test]
 fn lb_kernel_warm_start_matches_the_cpu_uncollided_field() {
@@ -596,7 +588,7 @@ fn lb_kernel_reaches_the_cpu_steady_state() {
     assert!(err <= 1e-4, "relative L2 {err}");
 }
 
-/// The transport-sweep start on the device (the CPU's `sweep_start`, LB-SPEC §11): on the tree
+/// The transport-sweep start on the device (the CPU's `sweep_start`, lb-model §11): on the tree
 /// problem with a dense leaf kernel, bark and a reflecting ground, split over 3 buffers, the
 /// solve from sweeps reaches the steady state of the solve without them (relative L2 of φ ≤ 1e-4,
 /// lavapipe) in at most half the steps, and matches the CPU's `run()`, which also starts with
@@ -706,107 +698,4 @@ fn lb_kernel_refuses_volume_sources() {
         )
         .expect_err("volume sources are not supported on the GPU");
     assert!(err.to_string().contains("volume sources"), "{err}");
-}
-
-/// The species solve (`LbSpeciesLight::solve_with_solver`) with every channel on the device
-/// matches the CPU reference's `LbSpeciesLight::solve`: the same key, frame and basis, and every
-/// field (sky and each sun basis direction, per channel) within a relative L2 of 1e-4. Settings:
-/// a procedural maple on a 16³ lattice, f32 storage (so that f16 rounding of nearly equal values
-/// does not hide solver differences), and a relative-change tolerance of 1e-7 so that the GPU's
-/// relative-change-only stopping test and the CPU's (relative change and energy balance) stop
-/// at practically the same steady state. Set on lavapipe; measured values are printed.
-#[test]
-fn gpu_species_solve_matches_the_cpu_species_solve() {
-    use sylva_core::lb::field::Precision;
-    use sylva_core::lb::settings::LightingSettings;
-    use sylva_core::lb::species::{LbSpeciesLight, SceneLights};
-    use sylva_worker::backend::wgpu::WgpuBackend;
-    use sylva_worker::backend::Backend;
-
-    let test = "gpu_species_solve_matches_the_cpu_species_solve";
-    let Some(ctx) = gpu_or_skip(test) else {
-        return;
-    };
-    let scene = sylva_core::scene::Scene::from_toml_str(
-        r#"
-[[species]]
-name = "maple"
-procedural = { preset = "red_maple", seed = 5 }
-
-[[instances]]
-species = "maple"
-position = [0.0, 0.0, 0.0]
-
-[camera]
-position = [1.0, -9.0, 4.0]
-look_at = [0.0, 2.0, 6.0]
-width = 16
-height = 16
-"#,
-    )
-    .expect("scene parses");
-    let mesh = sylva_core::species::load(&scene.species[0])
-        .expect("species")
-        .mesh;
-    let settings = LightingSettings {
-        lattice_size: 16,
-        precision: Precision::F32,
-        tolerance: 1e-7,
-        max_steps: 20_000,
-        ..LightingSettings::default()
-    };
-    let lights = SceneLights::from_scene(&scene);
-    let t0 = std::time::Instant::now();
-    let (cpu, stats) =
-        LbSpeciesLight::solve(&mesh, &settings, &lights, &mut |_| {}).expect("CPU solve");
-    let cpu_s = t0.elapsed().as_secs_f64();
-    assert!(
-        stats.solves.iter().all(|s| s.report.converged),
-        "CPU solve converged"
-    );
-    let backend = WgpuBackend::open(Some(ctx.adapter.index)).expect("wgpu backend");
-    let t0 = std::time::Instant::now();
-    let mut calls = 0;
-    let gpu = backend
-        .solve_lb(&mesh, &settings, &lights, &mut |_| calls += 1)
-        .expect("GPU solve");
-    let gpu_s = t0.elapsed().as_secs_f64();
-    assert_eq!(
-        calls,
-        stats.solves.len() + 1,
-        "progress after every channel solve"
-    );
-    assert_eq!(gpu.key(), cpu.key());
-    assert_eq!(gpu.frame(), cpu.frame());
-    let ((cpu_sky, cpu_basis), (gpu_sky, gpu_basis)) = (cpu.fields(), gpu.fields());
-    assert_eq!(cpu_basis.len(), gpu_basis.len());
-    assert!(!cpu_basis.is_empty());
-    let mut worst = 0.0f64;
-    let fields = std::iter::once(("sky".to_string(), cpu_sky, gpu_sky)).chain(
-        cpu_basis.iter().zip(gpu_basis).map(|(c, g)| {
-            assert_eq!(c.direction, g.direction);
-            (format!("sun e{}", c.direction), &c.field, &g.field)
-        }),
-    );
-    for (label, c, g) in fields {
-        for channel in 0..3 {
-            let cpu_values: Vec<f64> = c.channel(channel).iter().map(|&v| f64::from(v)).collect();
-            let err = relative_l2(&g.channel(channel), &cpu_values);
-            worst = worst.max(err);
-            assert!(
-                cpu_values.iter().any(|&v| v > 0.0),
-                "{label} channel {channel}: the CPU field is empty"
-            );
-            assert!(
-                err <= 1e-4,
-                "{label} channel {channel}: relative L2 {err:.3e}"
-            );
-        }
-    }
-    eprintln!(
-        "{test}: {} fields × 3 channels, worst relative L2 {worst:.3e}; CPU {cpu_s:.2} s, GPU \
-         {gpu_s:.2} s, on {}",
-        1 + cpu_basis.len(),
-        ctx.adapter.name
-    );
 }

@@ -1,47 +1,19 @@
-//! The lattice-Boltzmann passes: one D3Q19 step (`lb_step.wgsl`, completed by [`step_source`]
-//! with unrolled code, with the uncollided warm start and the transport-sweep marches in the same
-//! module) and the residual reduction (`lb_reduce.wgsl`), with their parameter blocks.
+//! The D3Q19 step pass: `step.wgsl`, completed by [`step_source`] with unrolled code per
+//! [`StepVariant`] (with the uncollided warm start, the transport-sweep marches and the bottom
+//! flux in the same module), its entry points and its parameter blocks.
 //!
 //! Populations are stored direction-major ("planes" of `site_count` f32s, site index
 //! `x + nx·(y + ny·z)`), with the 19 planes spread over as many storage buffers as the device's
 //! binding limit requires (lavapipe allows 128 MiB per binding; a 128³ lattice needs 152 MiB).
+//! The directions, weights and opposites are `sylva_core::lb::lattice`'s; the in-scatter kernels
+//! are `sylva_core::lb::optics::ScatterKernel`'s.
 
 use bytemuck::{Pod, Zeroable};
-
-/// The D3Q19 directions in the order of LB-SPEC §1.1.
-pub const DIRECTIONS: [[i32; 3]; 19] = [
-    [0, 0, 0],
-    [1, 0, 0],
-    [-1, 0, 0],
-    [0, 1, 0],
-    [0, -1, 0],
-    [0, 0, 1],
-    [0, 0, -1],
-    [1, 1, 0],
-    [-1, -1, 0],
-    [1, -1, 0],
-    [-1, 1, 0],
-    [1, 0, 1],
-    [-1, 0, -1],
-    [1, 0, -1],
-    [-1, 0, 1],
-    [0, 1, 1],
-    [0, -1, -1],
-    [0, 1, -1],
-    [0, -1, 1],
-];
-
-/// Emission weight w_m of LB-SPEC §1.2 (1/12 axis, 1/24 diagonal; w_0 unused and 0 here).
-pub fn weight(m: usize) -> f64 {
-    match m {
-        0 => 0.0,
-        1..=6 => 1.0 / 12.0,
-        _ => 1.0 / 24.0,
-    }
-}
+use sylva_core::lb::lattice::{E, OPPOSITE, W};
+use sylva_core::lb::optics::ScatterKernel;
 
 /// Template of the step pass; [`step_source`] fills its generated sections.
-pub const STEP_TEMPLATE: &str = include_str!("lb_step.wgsl");
+pub const STEP_TEMPLATE: &str = include_str!("step.wgsl");
 /// Step entry point.
 pub const STEP_ENTRY_POINT: &str = "lb_step_main";
 /// Warm-start entry point (same module and bindings as the step; writes the output copy).
@@ -54,35 +26,10 @@ pub const MARCH_UP_ENTRY_POINT: &str = "lb_march_up_main";
 pub const BOTTOM_ENTRY_POINT: &str = "lb_bottom_main";
 /// Sites per workgroup of the step pass (also the number of sites per residual partial).
 pub const STEP_WORKGROUP_SIZE: u32 = 128;
-/// WGSL source of the reduction pass.
-pub const REDUCE_SOURCE: &str = include_str!("lb_reduce.wgsl");
-/// Reduction entry point (a single workgroup).
-pub const REDUCE_ENTRY_POINT: &str = "lb_reduce_main";
 
 /// Binding of the first population buffer read by the step; the `buffer_count` input buffers
 /// follow, then the `buffer_count` output buffers.
 pub const FIRST_POPULATION_BINDING: u32 = 6;
-/// WGSL source of the ground pass (sums a step's downward flux over the bottom face).
-pub const GROUND_SOURCE: &str = include_str!("lb_ground.wgsl");
-/// Ground pass entry point (a single workgroup).
-pub const GROUND_ENTRY_POINT: &str = "lb_ground_main";
-
-/// Uniform parameters of the ground pass; mirrored by `struct LbGroundParams` in WGSL.
-#[repr(C)]
-#[derive(Clone, Copy, Debug, Default, PartialEq, Pod, Zeroable)]
-pub struct LbGroundParams {
-    /// Bottom-face columns, nx·ny.
-    pub column_count: u32,
-    /// Offset of the region to sum.
-    pub offset: u32,
-    /// Where the total goes: 2·nx·ny + 0 or 1, the index of the region summed (so each region
-    /// keeps its own total).
-    pub total_index: u32,
-    /// Padding to 16 bytes.
-    pub _pad: u32,
-}
-const _: () = assert!(size_of::<LbGroundParams>() == 16);
-
 /// Uniform parameters of the step; mirrored by `struct LbStepParams` in WGSL.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq, Pod, Zeroable)]
@@ -123,7 +70,7 @@ pub struct LbStepParams {
 const _: () = assert!(size_of::<LbStepParams>() == 240);
 
 /// Dense in-scatter kernels K_ij = σ_s w_i p̂_ij for i, j = 1..18 (row i, column j), green then
-/// brown (read only by classes whose [`ScatterKind`] is `Dense`);
+/// brown (read only by classes whose [`ScatterKernel`] is `Dense`);
 /// mirrored by `struct LbScatterKernels` in WGSL.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, PartialEq, Pod, Zeroable)]
@@ -132,17 +79,6 @@ pub struct LbScatterKernels {
     pub k: [f32; 648],
 }
 const _: () = assert!(size_of::<LbScatterKernels>() == 2592);
-
-/// Uniform parameters of the reduction; mirrored by `struct LbReduceParams` in WGSL.
-#[repr(C)]
-#[derive(Clone, Copy, Debug, Default, PartialEq, Pod, Zeroable)]
-pub struct LbReduceParams {
-    /// Number of `vec2<f32>` partials to sum.
-    pub partial_count: u32,
-    /// Padding to 16 bytes.
-    pub _pad: [u32; 3],
-}
-const _: () = assert!(size_of::<LbReduceParams>() == 16);
 
 /// How the 19 direction planes are spread over storage buffers.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
@@ -175,7 +111,7 @@ fn replace_section(source: &mut String, name: &str, body: &str) {
     let stop = source.find(&end);
     match (start, stop) {
         (Some(a), Some(b)) if a <= b => source.replace_range(a..b, body),
-        _ => panic!("lb_step.wgsl lacks the @generated {name} markers"),
+        _ => panic!("step.wgsl lacks the @generated {name} markers"),
     }
 }
 
@@ -184,43 +120,18 @@ fn indent(lines: &[String], spaces: usize) -> String {
     lines.iter().map(|l| format!("{pad}{l}\n")).collect()
 }
 
-/// How a material's in-scattering is applied, mirroring the CPU solver's kernels; the step is
-/// generated per pair of kinds so that the common cases cost no matrix product.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
-pub enum ScatterKind {
-    /// σ_s = 0: no in-scatter.
-    None,
-    /// g = 0: in_i = σ_s w_i Σ_j b_j.
-    Isotropic,
-    /// g = −1: in_i = σ_s b_ī.
-    BounceBack,
-    /// g = +1: in_i = σ_s b_i.
-    Forward,
-    /// General g: in_i = Σ_j K_ij b_j from [`LbScatterKernels`].
-    Dense,
-}
-
 /// What the generated step is specialised to.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub struct StepVariant {
     /// Spread of the direction planes over buffers.
     pub split: PlaneSplit,
     /// In-scatter of the leaf material.
-    pub green: ScatterKind,
+    pub green: ScatterKernel,
     /// In-scatter of the bark material, or `None` when the medium has no brown density.
-    pub brown: Option<ScatterKind>,
+    pub brown: Option<ScatterKernel>,
 }
 
-/// Index of the direction opposite to `m` (pairs are adjacent, LB-SPEC §1.1).
-pub fn opposite(m: usize) -> usize {
-    match m {
-        0 => 0,
-        m if m % 2 == 1 => m + 1,
-        m => m - 1,
-    }
-}
-
-fn class_block(class: usize, kind: ScatterKind, out: &mut Vec<String>) {
+fn class_block(class: usize, kind: ScatterKernel, out: &mut Vec<String>) {
     let (name, density) = match class {
         0 => ("green", "density[idx]"),
         _ => ("brown", "density[n + idx]"),
@@ -244,11 +155,11 @@ fn class_block(class: usize, kind: ScatterKind, out: &mut Vec<String>) {
     out.push("        absorbed += sa * sb;".into());
     for i in 1..19usize {
         let inscatter = match kind {
-            ScatterKind::None => String::new(),
-            ScatterKind::Isotropic => format!(" + ss * {:?} * sb", weight(i) as f32),
-            ScatterKind::BounceBack => format!(" + ss * b{}", opposite(i)),
-            ScatterKind::Forward => format!(" + ss * b{i}"),
-            ScatterKind::Dense => {
+            ScatterKernel::None => String::new(),
+            ScatterKernel::Isotropic => format!(" + ss * {:?} * sb", W[i] as f32),
+            ScatterKernel::BounceBack => format!(" + ss * b{}", OPPOSITE[i]),
+            ScatterKernel::Forward => format!(" + ss * b{i}"),
+            ScatterKernel::Dense => {
                 let terms: Vec<String> = (1..19usize)
                     .map(|j| {
                         let k = class * 324 + (i - 1) * 18 + (j - 1);
@@ -267,7 +178,7 @@ fn class_block(class: usize, kind: ScatterKind, out: &mut Vec<String>) {
 /// The warm start's per-direction marches (see `lb_warm_main`).
 fn warm_start(variant: StepVariant) -> Vec<String> {
     let mut out = Vec::new();
-    for (m, e) in DIRECTIONS.iter().enumerate() {
+    for (m, e) in E.iter().enumerate() {
         let (b, p) = variant.split.locate(m as u32);
         if m == 0 {
             out.push(format!("f_out_{b}[{p}u * n + idx] = 0.0;"));
@@ -332,10 +243,10 @@ fn self_factor(variant: StepVariant, m: usize) -> Vec<String> {
         let c = ["x", "y"][class];
         let density = ["density[i]", "density[n + i]"][class];
         let kmm = match kind {
-            ScatterKind::None | ScatterKind::BounceBack => "0.0".to_string(),
-            ScatterKind::Isotropic => format!("params.sigma_s.{c} * {:?}", weight(m) as f32),
-            ScatterKind::Forward => format!("params.sigma_s.{c}"),
-            ScatterKind::Dense => {
+            ScatterKernel::None | ScatterKernel::BounceBack => "0.0".to_string(),
+            ScatterKernel::Isotropic => format!("params.sigma_s.{c} * {:?}", W[m] as f32),
+            ScatterKernel::Forward => format!("params.sigma_s.{c}"),
+            ScatterKernel::Dense => {
                 format!("kernel_entry({}u)", class * 324 + (m - 1) * 18 + (m - 1))
             }
         };
@@ -447,7 +358,7 @@ fn marches(variant: StepVariant) -> Vec<String> {
 /// The body of the transport-sweep march of the upward (`up`) or the other directions: one
 /// invocation per (direction, lattice line), each marching its line (see the template).
 fn march(variant: StepVariant, up: bool) -> Vec<String> {
-    let directions: Vec<usize> = (1..19).filter(|&m| (DIRECTIONS[m][2] > 0) == up).collect();
+    let directions: Vec<usize> = (1..19).filter(|&m| (E[m][2] > 0) == up).collect();
     let mut out = vec![
         format!(
             "for (var t = idx; t < {}u * lines; t += n) {{",
@@ -457,7 +368,7 @@ fn march(variant: StepVariant, up: bool) -> Vec<String> {
         "    switch t / lines {".into(),
     ];
     for (k, &m) in directions.iter().enumerate() {
-        let e = DIRECTIONS[m];
+        let e = E[m];
         let (b, p) = variant.split.locate(m as u32);
         let mut body = vec![format!("let e = vec3<i32>({}, {}, {});", e[0], e[1], e[2])];
         body.extend(line_start(e));
@@ -508,7 +419,7 @@ fn march(variant: StepVariant, up: bool) -> Vec<String> {
 /// `lb_bottom_main`'s sum of the output copy's downward populations at the bottom site `idx`.
 fn bottom(variant: StepVariant) -> Vec<String> {
     let terms: Vec<String> = (1..19)
-        .filter(|&m| DIRECTIONS[m][2] < 0)
+        .filter(|&m| E[m][2] < 0)
         .map(|m| {
             let (b, p) = variant.split.locate(m as u32);
             format!("f_out_{b}[{p}u * n + idx]")
@@ -544,7 +455,7 @@ pub fn step_source(variant: StepVariant) -> String {
     }
 
     let mut gather = Vec::new();
-    for (m, e) in DIRECTIONS.iter().enumerate() {
+    for (m, e) in E.iter().enumerate() {
         let (b, p) = split.locate(m as u32);
         if m == 0 {
             gather.push(format!("var f0 = f_in_{b}[{p}u * n + idx];"));
@@ -577,10 +488,7 @@ pub fn step_source(variant: StepVariant) -> String {
     }
     collide.push("if params.reemit != 0u {".into());
     for i in 1..19usize {
-        collide.push(format!(
-            "    o{i} += {:?} * rest_scale * f0;",
-            weight(i) as f32
-        ));
+        collide.push(format!("    o{i} += {:?} * rest_scale * f0;", W[i] as f32));
     }
     collide.push("}".into());
 

@@ -1,4 +1,4 @@
-// Sums the per-workgroup (Σ|Δφ|, Σφ) partials of lb_step.wgsl into one pair, in one workgroup.
+// Sums the per-workgroup (Σ|Δφ|, Σφ) partials of step.wgsl into one pair, in one workgroup.
 
 struct LbReduceParams {
     partial_count: u32,

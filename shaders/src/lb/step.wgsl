@@ -1,4 +1,4 @@
-// One lattice-Boltzmann step on a D3Q19 lattice (LB-SPEC §1–2, §4), the same fused
+// One lattice-Boltzmann step on a D3Q19 lattice (lb-model §1–2, §4), the same fused
 // pull-stream-collide step as the CPU reference `sylva_core::lb::Solver`: the buffers hold
 // post-collision populations; each site gathers the arrivals f_m(r) = post_m(r − e_m) (or the
 // boundary inflow of direction m where r − e_m lies outside an open face) and collides them:
@@ -162,7 +162,7 @@ fn lb_step_main(
     }
 }
 
-// The uncollided boundary field (LB-SPEC §4.5), the CPU solver's warm start: for every moving
+// The uncollided boundary field (lb-model §4.5), the CPU solver's warm start: for every moving
 // direction m with inflow, march from where the lattice line through r enters the lattice to r,
 // keeping the arrival times the survival 1 − Σ_c s^c σ_t^c of each site (the post-collision
 // population of m at r). Writes every plane of the output copy; f_0 and unlit directions are 0.

@@ -1,11 +1,45 @@
-//! Binds the tone-mapping and downsampling pass (`sylva_shaders::tonemap`): one pipeline per
-//! device, one dispatch per image.
+//! The tone-mapping and downsampling pass: its source (`tonemap.wgsl`), its parameter block, and
+//! [`GpuToneMap`], which builds its pipeline, binds one image's buffers and dispatches it (one
+//! pipeline per device, one dispatch per image).
 
+use bytemuck::{Pod, Zeroable};
 use sylva_core::scene::ToneMapper;
-use sylva_shaders::tonemap::{self as kernel, ToneMapParams};
 
-use super::buffers::{self, layout_entry, STORAGE_RO, STORAGE_RW, UNIFORM};
-use super::{GpuContext, GpuError, Result};
+use crate::buffers::{self, layout_entry, STORAGE_RO, STORAGE_RW, UNIFORM};
+use crate::context::{GpuContext, GpuError, Result};
+
+/// WGSL source of the pass; entry point [`ENTRY_POINT`].
+pub const SOURCE: &str = include_str!("tonemap.wgsl");
+/// Compute entry point, workgroup 8×8 output pixels.
+pub const ENTRY_POINT: &str = "tonemap_main";
+/// Output pixels per workgroup along x and y.
+pub const WORKGROUP_SIDE_PX: u32 = 8;
+
+/// `mapper` code for ACES (Narkowicz 2015).
+pub const MAPPER_ACES: u32 = 0;
+/// `mapper` code for Reinhard.
+pub const MAPPER_REINHARD: u32 = 1;
+/// `mapper` code for clamping.
+pub const MAPPER_CLAMP: u32 = 2;
+
+/// Uniform parameters of the pass; mirrored by `struct ToneMapParams` in WGSL.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Pod, Zeroable)]
+pub struct ToneMapParams {
+    /// Output width in pixels.
+    pub out_width_px: u32,
+    /// Output height in pixels.
+    pub out_height_px: u32,
+    /// Supersampling factor: each output pixel averages this many samples squared.
+    pub samples_per_side: u32,
+    /// One of the `MAPPER_*` codes.
+    pub mapper: u32,
+    /// Linear multiplier, `2^exposure_ev`, computed on the CPU so both sides use the same value.
+    pub exposure_scale: f32,
+    /// Padding to the 16-byte multiple that uniform buffers need.
+    pub _pad: [u32; 3],
+}
+const _: () = assert!(size_of::<ToneMapParams>() == 32);
 
 /// One image to tone-map.
 #[derive(Clone, Copy, Debug)]
@@ -33,9 +67,9 @@ pub struct GpuToneMap {
 /// The shader's code for a CPU tone mapper.
 pub fn mapper_code(mapper: ToneMapper) -> u32 {
     match mapper {
-        ToneMapper::Aces => kernel::MAPPER_ACES,
-        ToneMapper::Reinhard => kernel::MAPPER_REINHARD,
-        ToneMapper::Clamp => kernel::MAPPER_CLAMP,
+        ToneMapper::Aces => MAPPER_ACES,
+        ToneMapper::Reinhard => MAPPER_REINHARD,
+        ToneMapper::Clamp => MAPPER_CLAMP,
     }
 }
 
@@ -52,13 +86,7 @@ impl GpuToneMap {
                     layout_entry(2, STORAGE_RW),
                 ],
             });
-        let pipeline = buffers::compute_pipeline(
-            ctx,
-            "tonemap",
-            kernel::SOURCE,
-            kernel::ENTRY_POINT,
-            &[&layout],
-        )?;
+        let pipeline = buffers::compute_pipeline(ctx, "tonemap", SOURCE, ENTRY_POINT, &[&layout])?;
         Ok(Self { layout, pipeline })
     }
 
@@ -129,8 +157,8 @@ impl GpuToneMap {
                 pass.set_pipeline(&self.pipeline);
                 pass.set_bind_group(0, &bind_group, &[]);
                 pass.dispatch_workgroups(
-                    out_width_px.div_ceil(kernel::WORKGROUP_SIDE_PX),
-                    out_height_px.div_ceil(kernel::WORKGROUP_SIDE_PX),
+                    out_width_px.div_ceil(WORKGROUP_SIDE_PX),
+                    out_height_px.div_ceil(WORKGROUP_SIDE_PX),
                     1,
                 );
             }
