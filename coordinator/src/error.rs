@@ -52,6 +52,9 @@ pub enum CoordinatorError {
     /// A worker broke the protocol.
     #[error("protocol violation: {0}")]
     Protocol(String),
+    /// The coordinator ends a worker's stream (lease expired, shutting down).
+    #[error("{0}")]
+    Unavailable(String),
     /// An output could not be produced.
     #[error("{0}")]
     Internal(String),
@@ -72,6 +75,7 @@ impl From<CoordinatorError> for tonic::Status {
             E::CorruptBlob(_) => tonic::Status::data_loss(message),
             E::TooLarge(_) => tonic::Status::resource_exhausted(message),
             E::UnknownJob(_) => tonic::Status::not_found(message),
+            E::Unavailable(_) => tonic::Status::unavailable(message),
             E::Internal(_) => tonic::Status::internal(message),
         }
     }

@@ -1,19 +1,30 @@
 //! sylva-coordinator: splits render jobs into tasks, leases them to workers and assembles results.
 //!
-//! Owns the scheduler state machine ([`scheduler`]), the content-addressed blob store
-//! ([`blob_store`]), species lighting solves as tasks and their reuse across jobs ([`lighting`]),
-//! the job store with framebuffer assembly and progress ([`state`]), the three
-//! gRPC services and their server ([`service`]), the errors and their mapping to gRPC status codes
-//! ([`error`]), and the clients of those services used by `sylva submit`, `sylva status` and the
-//! embedded `sylva render` ([`client`]).
+//! Its core speaks its own language ([`domain`]: job specs, assignments, task results, worker
+//! events, job statuses) and has no sockets: the [`hub`] ties together the scheduler state
+//! machine ([`scheduler`]), the job store with framebuffer assembly and progress (`jobs`), the
+//! connected workers and their downlinks (`workers`) and what results and failures do to a job
+//! (`results`). Species lighting solves as tasks and their reuse across jobs are in [`lighting`],
+//! the content-addressed blob store in [`blob_store`], the configuration in [`config`].
+//!
+//! At the edge, the three gRPC services and their server ([`service`]) convert wire messages with
+//! [`convert`]; errors map to gRPC status codes once, in [`error`]. The clients of those services
+//! used by `sylva submit`, `sylva status` and the embedded `sylva render` are in [`client`].
 
 pub mod blob_store;
 pub mod client;
+pub mod config;
+pub mod convert;
+pub mod domain;
 pub mod error;
+pub mod hub;
+mod jobs;
 pub mod lighting;
+mod results;
 pub mod scheduler;
 pub mod service;
-pub mod state;
+mod workers;
 
-pub use service::Coordinator;
-pub use state::CoordinatorConfig;
+pub use config::CoordinatorConfig;
+pub use service::{start, Coordinator, CoordinatorHandle, ServeError};
+pub use workers::Downlink;

@@ -13,8 +13,8 @@
 use sha2::{Digest as _, Sha256};
 use sylva_core::lb::species::{basis_directions, SceneLights, SOLVER_VERSION};
 use sylva_core::scene::Scene;
-use sylva_proto::digest::BlobDigest;
-use sylva_proto::v1;
+
+use crate::domain::Asset;
 
 /// The sha256 naming one species solve as the coordinator sees it.
 pub type SolveKey = [u8; 32];
@@ -32,7 +32,7 @@ pub struct LightingTask {
 
 /// The solve key of every species of `scene`, in species order; `assets` are the job's files,
 /// by which a mesh species is identified.
-pub fn solve_keys(scene: &Scene, assets: &[v1::WorkerAsset]) -> Vec<SolveKey> {
+pub fn solve_keys(scene: &Scene, assets: &[Asset]) -> Vec<SolveKey> {
     let lights = SceneLights::from_scene(scene);
     let basis = basis_directions(scene.lighting.sun_form, lights.travel()[2]);
     let lighting =
@@ -58,10 +58,7 @@ pub fn solve_keys(scene: &Scene, assets: &[v1::WorkerAsset]) -> Vec<SolveKey> {
                         .as_ref()
                         .map(|m| m.to_string_lossy().into_owned())
                         .unwrap_or_default();
-                    let digest = assets
-                        .iter()
-                        .find(|a| a.path == written)
-                        .and_then(|a| BlobDigest::from_proto_opt(a.digest.as_ref()).ok());
+                    let digest = assets.iter().find(|a| a.path == written).map(|a| a.digest);
                     // Submission checks that every mesh is among the assets.
                     h.update(digest.map(|d| d.hex()).unwrap_or_default().as_bytes());
                 }
@@ -81,6 +78,7 @@ pub fn solve_keys(scene: &Scene, assets: &[v1::WorkerAsset]) -> Vec<SolveKey> {
 #[allow(clippy::unwrap_used)]
 mod tests {
     use super::*;
+    use sylva_proto::digest::BlobDigest;
 
     const SCENE: &str = r#"
 [[species]]
@@ -106,10 +104,10 @@ model = "lb"
 lattice_size = 16
 "#;
 
-    fn asset(hex_byte: u8) -> Vec<v1::WorkerAsset> {
-        vec![v1::WorkerAsset {
+    fn asset(hex_byte: u8) -> Vec<Asset> {
+        vec![Asset {
             path: "c.obj".into(),
-            digest: Some(BlobDigest::of(&[hex_byte]).to_proto()),
+            digest: BlobDigest::of(&[hex_byte]),
         }]
     }
 

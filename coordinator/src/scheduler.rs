@@ -6,7 +6,7 @@
 //! sockets. It knows tasks only by `(JobId, task index)`; what a task *is* (a tile, its scene) lives
 //! in the job store.
 //!
-//! Rules (DESIGN.md, Decision 2):
+//! Rules (docs/architecture.md, decision 2):
 //! - a worker receives at most as many assignments as it granted credits (pull scheduling);
 //! - every assignment is a fresh [`AttemptId`] leased to one worker; a result for an attempt that is
 //!   no longer leased (cancelled, expired, already done) is ignored, so nothing is counted twice;

@@ -1,44 +1,52 @@
-//! The coordinator's gRPC edge: `RenderService`, `WorkerService` and `BlobService` over the shared
-//! state, and [`Coordinator::serve`], which runs them with the lease-expiry ticker until shutdown.
-//! Wire messages are checked and converted here; errors become `tonic::Status` only here.
+//! The coordinator's gRPC edge: `RenderService`, `WorkerService` and `BlobService` over the
+//! [`Hub`], and [`Coordinator::serve`] (or [`start`]), which runs them with the lease-expiry
+//! ticker until shutdown. Wire messages are checked and converted here (with [`crate::convert`]);
+//! errors become `tonic::Status` only here. Each worker stream runs in a tracing span naming the
+//! worker and its adapter; job calls run in a span naming the job.
 
 use std::collections::HashMap;
 use std::future::Future;
+use std::net::SocketAddr;
 use std::pin::Pin;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use sylva_core::lb::species::LbSpeciesLight;
-use sylva_proto::convert::pixels_from_proto;
 use sylva_proto::digest::{chunks, BlobDigest};
 use sylva_proto::v1::{self, blob_service_server, render_service_server, worker_service_server};
 use sylva_proto::{MAX_CHUNK_BYTES, MAX_MESSAGE_BYTES, PROTOCOL_VERSION};
 use tokio::net::TcpListener;
-use tokio::sync::{broadcast, mpsc, watch};
+use tokio::sync::{broadcast, mpsc, oneshot, watch};
+use tokio::task::JoinHandle;
 use tokio_stream::wrappers::{ReceiverStream, TcpListenerStream, UnboundedReceiverStream};
-use tokio_stream::Stream;
+use tokio_stream::{Stream, StreamExt as _};
 use tonic::{Request, Response, Status, Streaming};
+use tracing::Instrument as _;
 
+use crate::config::CoordinatorConfig;
+use crate::convert;
+use crate::domain::{worker_id_string, AttemptId, JobEvent, WorkerEvent, WorkerId};
 use crate::error::CoordinatorError;
-use crate::scheduler::{AttemptError, WorkerId};
-use crate::state::{
-    parse_job_id, worker_id_string, CoordinatorConfig, JobState, Shared, TaskKind, WorkerConn,
-};
+use crate::hub::{Hub, JobWatch};
 
 type BoxStream<T> = Pin<Box<dyn Stream<Item = Result<T, Status>> + Send + 'static>>;
 
-/// A coordinator: the state and the services over it.
+/// A coordinator: the hub and the services over it.
 #[derive(Clone)]
 pub struct Coordinator {
-    shared: Arc<Shared>,
+    hub: Arc<Hub>,
 }
 
 impl Coordinator {
     /// A coordinator with no jobs and no workers.
     pub fn new(config: CoordinatorConfig) -> Self {
         Self {
-            shared: Shared::new(config),
+            hub: Hub::new(config),
         }
+    }
+
+    /// The hub the services run over.
+    pub fn hub(&self) -> &Arc<Hub> {
+        &self.hub
     }
 
     /// Serves the three services on `listener` until `shutdown` resolves, then closes every worker
@@ -48,37 +56,37 @@ impl Coordinator {
         listener: TcpListener,
         shutdown: impl Future<Output = ()> + Send + 'static,
     ) -> Result<(), tonic::transport::Error> {
-        let shared = Arc::clone(&self.shared);
+        let hub = self.hub;
         let (stop_tx, stop_rx) = watch::channel(false);
-        let tick = (shared.config.scheduler.lease_timeout / 4).max(Duration::from_millis(20));
+        let tick = (hub.config().scheduler.lease_timeout / 4).max(Duration::from_millis(20));
         let ticker = {
-            let shared = Arc::clone(&shared);
+            let hub = Arc::clone(&hub);
             tokio::spawn(async move {
                 let mut interval = tokio::time::interval(tick);
                 loop {
                     interval.tick().await;
-                    shared.expire(Instant::now());
+                    hub.expire(Instant::now());
                 }
             })
         };
         let render = RenderApi {
-            shared: Arc::clone(&shared),
+            hub: Arc::clone(&hub),
             stop: stop_rx.clone(),
         };
         let workers = WorkerApi {
-            shared: Arc::clone(&shared),
+            hub: Arc::clone(&hub),
             stop: stop_rx.clone(),
         };
         let blobs = BlobApi {
-            shared: Arc::clone(&shared),
+            hub: Arc::clone(&hub),
         };
         let closing = {
-            let shared = Arc::clone(&shared);
+            let hub = Arc::clone(&hub);
             async move {
                 shutdown.await;
                 tracing::info!("coordinator shutting down");
                 let _ = stop_tx.send(true);
-                shared.close_all_workers();
+                hub.close_all_workers();
             }
         };
         let result = tonic::transport::Server::builder()
@@ -105,9 +113,71 @@ impl Coordinator {
     }
 }
 
-/// `RenderService` over the shared state.
+/// Why a coordinator started with [`start`] did not stop cleanly.
+#[derive(Debug, thiserror::Error)]
+pub enum ServeError {
+    /// The gRPC server failed.
+    #[error("the coordinator's server failed: {0}")]
+    Transport(#[from] tonic::transport::Error),
+    /// The server task panicked or was aborted.
+    #[error("the coordinator's server task ended abnormally: {0}")]
+    Task(#[from] tokio::task::JoinError),
+}
+
+/// A coordinator serving in a tokio task, from [`start`]. Dropping it shuts the coordinator down
+/// without waiting; [`CoordinatorHandle::shutdown`] waits.
+pub struct CoordinatorHandle {
+    /// Where it listens.
+    addr: SocketAddr,
+    /// Resolves the server's shutdown future when sent or dropped.
+    stop: Option<oneshot::Sender<()>>,
+    /// The server.
+    server: JoinHandle<Result<(), tonic::transport::Error>>,
+}
+
+impl CoordinatorHandle {
+    /// The address it listens on.
+    pub fn local_addr(&self) -> SocketAddr {
+        self.addr
+    }
+
+    /// Its URL for clients and workers: `http://ADDR`.
+    pub fn url(&self) -> String {
+        format!("http://{}", self.addr)
+    }
+
+    /// Shuts it down (worker streams and watchers end) and waits until its connections are done.
+    pub async fn shutdown(mut self) -> Result<(), ServeError> {
+        if let Some(stop) = self.stop.take() {
+            let _ = stop.send(());
+        }
+        (&mut self.server).await??;
+        Ok(())
+    }
+}
+
+/// Starts a coordinator with `config` serving on `listener` in a new tokio task (call it inside a
+/// tokio runtime). Fails only if the listener has no local address.
+pub fn start(
+    listener: TcpListener,
+    config: CoordinatorConfig,
+) -> std::io::Result<CoordinatorHandle> {
+    let addr = listener.local_addr()?;
+    let (stop, stopped) = oneshot::channel::<()>();
+    let server = tokio::spawn(Coordinator::new(config).serve(listener, async {
+        // Sent or dropped: either way the coordinator stops.
+        let _ = stopped.await;
+    }));
+    Ok(CoordinatorHandle {
+        addr,
+        stop: Some(stop),
+        server,
+    })
+}
+
+/// `RenderService` over the hub.
 struct RenderApi {
-    shared: Arc<Shared>,
+    hub: Arc<Hub>,
     /// Flips to true at shutdown, ending watch streams.
     stop: watch::Receiver<bool>,
 }
@@ -118,42 +188,36 @@ impl render_service_server::RenderService for RenderApi {
         &self,
         req: Request<v1::SubmitJobRequest>,
     ) -> Result<Response<v1::SubmitJobResponse>, Status> {
-        let shared = Arc::clone(&self.shared);
-        let req = req.into_inner();
+        let hub = Arc::clone(&self.hub);
+        let spec = convert::job_spec_from_proto(req.into_inner())?;
+        let span = tracing::info_span!("submit", name = %spec.name);
         // Parsing and validating a large scene is CPU work; keep it off the reactor.
-        let resp = tokio::task::spawn_blocking(move || shared.submit(req))
+        let submitted = tokio::task::spawn_blocking(move || span.in_scope(|| hub.submit(spec)))
             .await
             .map_err(|e| Status::internal(format!("submission task failed: {e}")))??;
-        Ok(Response::new(resp))
+        Ok(Response::new(convert::submitted_to_proto(submitted)))
     }
 
     async fn get_job(
         &self,
         req: Request<v1::GetJobRequest>,
     ) -> Result<Response<v1::JobStatus>, Status> {
-        let id = parse_job_id(&req.get_ref().job_id)?;
-        let inner = self.shared.lock();
-        let job = inner
-            .jobs
-            .get(&id)
-            .ok_or_else(|| CoordinatorError::UnknownJob(req.get_ref().job_id.clone()))?;
-        Ok(Response::new(job.status(id)))
+        let id = convert::job_id_from_proto(&req.get_ref().job_id)?;
+        let status = self.hub.job_status(id)?;
+        Ok(Response::new(convert::job_status_to_proto(&status)))
     }
 
     async fn list_jobs(
         &self,
         _req: Request<v1::ListJobsRequest>,
     ) -> Result<Response<v1::ListJobsResponse>, Status> {
-        let inner = self.shared.lock();
-        let jobs = inner
-            .jobs
-            .iter()
-            .rev()
-            .map(|(&id, j)| j.status(id))
-            .collect();
+        let (jobs, workers) = self.hub.overview();
         Ok(Response::new(v1::ListJobsResponse {
-            jobs,
-            workers: inner.worker_statuses(),
+            jobs: jobs.iter().map(convert::job_status_to_proto).collect(),
+            workers: workers
+                .iter()
+                .map(convert::worker_status_to_proto)
+                .collect(),
         }))
     }
 
@@ -161,8 +225,9 @@ impl render_service_server::RenderService for RenderApi {
         &self,
         req: Request<v1::CancelJobRequest>,
     ) -> Result<Response<v1::JobStatus>, Status> {
-        let id = parse_job_id(&req.get_ref().job_id)?;
-        Ok(Response::new(self.shared.cancel(id)?))
+        let id = convert::job_id_from_proto(&req.get_ref().job_id)?;
+        let status = tracing::info_span!("job", job = id).in_scope(|| self.hub.cancel(id))?;
+        Ok(Response::new(convert::job_status_to_proto(&status)))
     }
 
     type WatchJobStream = BoxStream<v1::JobEvent>;
@@ -172,62 +237,11 @@ impl render_service_server::RenderService for RenderApi {
         req: Request<v1::WatchJobRequest>,
     ) -> Result<Response<Self::WatchJobStream>, Status> {
         let req = req.into_inner();
-        let id = parse_job_id(&req.job_id)?;
+        let id = convert::job_id_from_proto(&req.job_id)?;
+        let JobWatch { first, events } = self.hub.watch(id)?;
         let (tx, rx) = mpsc::channel::<Result<v1::JobEvent, Status>>(256);
-        let (first, events) = {
-            let inner = self.shared.lock();
-            let job = inner
-                .jobs
-                .get(&id)
-                .ok_or_else(|| CoordinatorError::UnknownJob(req.job_id.clone()))?;
-            let status = job.status(id);
-            if job.ended() {
-                (v1::job_event::Event::Finished(status), None)
-            } else {
-                // Subscribing under the lock: no event between the snapshot and the subscription
-                // is lost.
-                (
-                    v1::job_event::Event::Progress(status),
-                    Some(job.events.subscribe()),
-                )
-            }
-        };
-        let include_tiles = req.include_tiles;
-        let mut stop = self.stop.clone();
-        tokio::spawn(async move {
-            if tx
-                .send(Ok(v1::JobEvent { event: Some(first) }))
-                .await
-                .is_err()
-            {
-                return;
-            }
-            let Some(mut events) = events else { return };
-            loop {
-                let event = tokio::select! {
-                    e = events.recv() => e,
-                    _ = stop.changed() => {
-                        let _ = tx.send(Err(Status::unavailable("the coordinator is shutting down"))).await;
-                        return;
-                    }
-                };
-                match event {
-                    Ok(e) => {
-                        let finished = matches!(e.event, Some(v1::job_event::Event::Finished(_)));
-                        let is_tile = matches!(e.event, Some(v1::job_event::Event::Tile(_)));
-                        if (!is_tile || include_tiles) && tx.send(Ok(e)).await.is_err() {
-                            return;
-                        }
-                        if finished {
-                            return;
-                        }
-                    }
-                    // A slow watcher misses some previews and progress; the final event still comes.
-                    Err(broadcast::error::RecvError::Lagged(_)) => continue,
-                    Err(broadcast::error::RecvError::Closed) => return,
-                }
-            }
-        });
+        let forward = forward_job_events(first, events, req.include_tiles, self.stop.clone(), tx);
+        tokio::spawn(forward.instrument(tracing::info_span!("watch", job = id)));
         Ok(Response::new(Box::pin(ReceiverStream::new(rx))))
     }
 
@@ -238,49 +252,25 @@ impl render_service_server::RenderService for RenderApi {
         req: Request<v1::FetchResultRequest>,
     ) -> Result<Response<Self::FetchResultStream>, Status> {
         let req = req.into_inner();
-        let id = parse_job_id(&req.job_id)?;
-        let (name, data) = {
-            let inner = self.shared.lock();
-            let job = inner
-                .jobs
-                .get(&id)
-                .ok_or_else(|| CoordinatorError::UnknownJob(req.job_id.clone()))?;
-            let outputs = match (&job.state, &job.outputs) {
-                (JobState::Succeeded, Some(o)) => o.clone(),
-                (JobState::Failed(e), _) => {
-                    return Err(CoordinatorError::NotReady(format!(
-                        "job {} failed: {e}",
-                        req.job_id
-                    ))
-                    .into())
-                }
-                (JobState::Cancelled, _) => {
-                    return Err(CoordinatorError::NotReady(format!(
-                        "job {} was cancelled",
-                        req.job_id
-                    ))
-                    .into())
-                }
-                _ => {
-                    return Err(CoordinatorError::NotReady(format!(
-                        "job {} is still running",
-                        req.job_id
-                    ))
-                    .into())
-                }
-            };
-            match req.format.as_str() {
-                "exr" => ("image.exr", outputs.exr),
-                "png" => ("image.png", outputs.png),
-                other => {
-                    return Err(CoordinatorError::InvalidArgument(format!(
-                        "unknown output format {other:?}; use \"exr\" or \"png\""
-                    ))
-                    .into())
-                }
+        let id = convert::job_id_from_proto(&req.job_id)?;
+        let outputs = self.hub.outputs(id)?;
+        let (name, data) = match req.format.as_str() {
+            "exr" => ("image.exr", outputs.exr),
+            "png" => ("image.png", outputs.png),
+            other => {
+                return Err(CoordinatorError::InvalidArgument(format!(
+                    "unknown output format {other:?}; use \"exr\" or \"png\""
+                ))
+                .into())
             }
         };
         let digest = BlobDigest::of(&data);
+        tracing::debug!(
+            job = id,
+            file = name,
+            size_bytes = digest.size_bytes,
+            "sending output"
+        );
         let mut messages = vec![Ok(v1::FetchResultResponse {
             part: Some(v1::fetch_result_response::Part::Header(v1::FileHeader {
                 name: name.to_string(),
@@ -297,9 +287,52 @@ impl render_service_server::RenderService for RenderApi {
     }
 }
 
+/// Sends a watcher `first`, then every later event (previews only with `include_tiles`) until the
+/// job's final event, the watcher's hang-up or the coordinator's shutdown.
+async fn forward_job_events(
+    first: JobEvent,
+    events: Option<broadcast::Receiver<JobEvent>>,
+    include_tiles: bool,
+    mut stop: watch::Receiver<bool>,
+    tx: mpsc::Sender<Result<v1::JobEvent, Status>>,
+) {
+    if tx
+        .send(Ok(convert::job_event_to_proto(&first)))
+        .await
+        .is_err()
+    {
+        return;
+    }
+    let Some(mut events) = events else { return };
+    loop {
+        let event = tokio::select! {
+            e = events.recv() => e,
+            _ = stop.changed() => {
+                let _ = tx.send(Err(Status::unavailable("the coordinator is shutting down"))).await;
+                return;
+            }
+        };
+        match event {
+            Ok(e) => {
+                let finished = matches!(e, JobEvent::Finished(_));
+                let wanted = include_tiles || !matches!(e, JobEvent::Tile(_));
+                if wanted && tx.send(Ok(convert::job_event_to_proto(&e))).await.is_err() {
+                    return;
+                }
+                if finished {
+                    return;
+                }
+            }
+            // A slow watcher misses some previews and progress; the final event still comes.
+            Err(broadcast::error::RecvError::Lagged(_)) => continue,
+            Err(broadcast::error::RecvError::Closed) => return,
+        }
+    }
+}
+
 /// `BlobService` over the blob store.
 struct BlobApi {
-    shared: Arc<Shared>,
+    hub: Arc<Hub>,
 }
 
 #[tonic::async_trait]
@@ -323,7 +356,7 @@ impl blob_service_server::BlobService for BlobApi {
                     context: format!("digests[{i}]"),
                     source,
                 })?;
-            if !self.shared.blobs.contains(&digest) {
+            if !self.hub.blobs().contains(&digest) {
                 missing.push(d.clone());
             }
         }
@@ -344,7 +377,7 @@ impl blob_service_server::BlobService for BlobApi {
                 source,
             }
         })?;
-        self.shared.blobs.check_size(declared.size_bytes)?;
+        self.hub.blobs().check_size(declared.size_bytes)?;
         let capacity = usize::try_from(declared.size_bytes)
             .unwrap_or(usize::MAX)
             .min(64 << 20);
@@ -369,7 +402,7 @@ impl blob_service_server::BlobService for BlobApi {
             next = stream.message().await?;
         }
         let committed_size_bytes = data.len() as u64;
-        self.shared.blobs.put(declared, data)?;
+        self.hub.blobs().put(declared, data)?;
         Ok(Response::new(v1::WriteResponse {
             digest: Some(declared.to_proto()),
             committed_size_bytes,
@@ -389,7 +422,7 @@ impl blob_service_server::BlobService for BlobApi {
                     source,
                 }
             })?;
-        let data = self.shared.blobs.get(&digest)?;
+        let data = self.hub.blobs().get(&digest)?;
         let messages: Vec<_> = chunks(&data)
             .map(|c| Ok(v1::ReadResponse { data: c.to_vec() }))
             .collect();
@@ -397,9 +430,9 @@ impl blob_service_server::BlobService for BlobApi {
     }
 }
 
-/// `WorkerService` over the shared state.
+/// `WorkerService` over the hub.
 struct WorkerApi {
-    shared: Arc<Shared>,
+    hub: Arc<Hub>,
     /// Flips to true at shutdown, ending uplink loops.
     stop: watch::Receiver<bool>,
 }
@@ -412,8 +445,8 @@ impl worker_service_server::WorkerService for WorkerApi {
         &self,
         req: Request<Streaming<v1::WorkerMessage>>,
     ) -> Result<Response<Self::ConnectStream>, Status> {
-        let mut uplink = req.into_inner();
-        let hello = match uplink.message().await? {
+        let mut messages = req.into_inner();
+        let hello = match messages.message().await? {
             Some(v1::WorkerMessage {
                 kind: Some(v1::worker_message::Kind::Hello(h)),
             }) => h,
@@ -431,25 +464,19 @@ impl worker_service_server::WorkerService for WorkerApi {
             ))
             .into());
         }
-        let (tx, rx) = mpsc::unbounded_channel();
-        let worker = {
-            let mut inner = self.shared.lock();
-            let id = inner.sched.add_worker(Instant::now());
-            inner.workers.insert(
-                id,
-                WorkerConn {
-                    name: hello.name.clone(),
-                    capabilities: hello.capabilities.unwrap_or_default(),
-                    tx: tx.clone(),
-                    tasks_done: 0,
-                    tasks_failed: 0,
-                    draining: false,
-                },
-            );
-            id
-        };
-        tracing::info!(worker, name = %hello.name, "worker connected");
-        let config = &self.shared.config;
+        let hello = convert::hello_from_proto(hello);
+        let span = tracing::info_span!(
+            "worker",
+            worker = tracing::field::Empty,
+            name = %hello.name,
+            backend = %hello.capabilities.backend,
+            adapter = %hello.capabilities.adapter_name,
+        );
+        let (downlink, commands) = mpsc::unbounded_channel();
+        let worker = self.hub.connect_worker(hello, downlink.clone());
+        span.record("worker", worker);
+        span.in_scope(|| tracing::info!("worker connected"));
+        let config = self.hub.config();
         let welcome = v1::Welcome {
             worker_id: worker_id_string(worker),
             heartbeat_interval_ms: u32::try_from(config.heartbeat_interval.as_millis())
@@ -457,108 +484,105 @@ impl worker_service_server::WorkerService for WorkerApi {
             lease_timeout_ms: u32::try_from(config.scheduler.lease_timeout.as_millis())
                 .unwrap_or(u32::MAX),
         };
-        let _ = tx.send(Ok(v1::CoordinatorMessage {
+        let uplink = Uplink {
+            hub: Arc::clone(&self.hub),
+            worker,
+            partial: HashMap::new(),
+        };
+        tokio::spawn(
+            uplink
+                .run(messages, downlink, self.stop.clone())
+                .instrument(span),
+        );
+        // The welcome goes first; assignments follow only after the worker's credits.
+        let welcome = v1::CoordinatorMessage {
             kind: Some(v1::coordinator_message::Kind::Welcome(welcome)),
-        }));
-        let shared = Arc::clone(&self.shared);
-        let mut stop = self.stop.clone();
-        tokio::spawn(async move {
-            let mut conn = Connection {
-                shared: Arc::clone(&shared),
-                worker,
-                partial: HashMap::new(),
-            };
-            loop {
-                let msg = tokio::select! {
-                    m = uplink.message() => m,
-                    _ = stop.changed() => break,
-                };
-                match msg {
-                    Ok(Some(m)) => {
-                        if let Err(e) = conn.handle(m) {
-                            tracing::warn!(worker, "closing worker stream: {e}");
-                            let _ = tx.send(Err(e.into()));
-                            break;
-                        }
-                        if !conn.still_registered() {
-                            break;
-                        }
-                    }
-                    Ok(None) => break,
-                    Err(status) => {
-                        tracing::info!(worker, "worker stream broke: {status}");
-                        break;
-                    }
-                }
-            }
-            shared.remove_worker(worker);
-            tracing::info!(worker, "worker disconnected");
-        });
-        Ok(Response::new(Box::pin(UnboundedReceiverStream::new(rx))))
+        };
+        let stream = tokio_stream::once(Ok(welcome))
+            .chain(UnboundedReceiverStream::new(commands).map(convert::worker_command_to_proto));
+        Ok(Response::new(Box::pin(stream)))
     }
 }
 
-/// One worker stream's uplink state: its id and its partly received results.
-struct Connection {
-    shared: Arc<Shared>,
+/// One worker stream's uplink: its id and its partly received results.
+struct Uplink {
+    hub: Arc<Hub>,
     worker: WorkerId,
     /// Result bytes received so far, by attempt.
-    partial: HashMap<u64, Vec<u8>>,
+    partial: HashMap<AttemptId, Vec<u8>>,
 }
 
-impl Connection {
-    fn still_registered(&self) -> bool {
-        self.shared.lock().workers.contains_key(&self.worker)
+impl Uplink {
+    /// Handles the worker's messages until its stream ends, it breaks the protocol, its lease
+    /// expires or the coordinator stops; then disconnects it, which requeues its tasks.
+    async fn run(
+        mut self,
+        mut messages: Streaming<v1::WorkerMessage>,
+        downlink: crate::workers::Downlink,
+        mut stop: watch::Receiver<bool>,
+    ) {
+        let worker = self.worker;
+        loop {
+            let msg = tokio::select! {
+                m = messages.message() => m,
+                _ = stop.changed() => break,
+            };
+            match msg {
+                Ok(Some(m)) => {
+                    if let Err(e) = self.handle(m) {
+                        tracing::warn!("closing worker stream: {e}");
+                        let _ = downlink.send(crate::domain::WorkerCommand::Close(e));
+                        break;
+                    }
+                    if !self.hub.is_connected(worker) {
+                        break;
+                    }
+                }
+                Ok(None) => break,
+                Err(status) => {
+                    tracing::info!("worker stream broke: {status}");
+                    break;
+                }
+            }
+        }
+        self.hub.disconnect_worker(worker);
+        tracing::info!("worker disconnected");
     }
 
     /// Handles one uplink message; an error ends the stream with that status.
     fn handle(&mut self, msg: v1::WorkerMessage) -> Result<(), CoordinatorError> {
         use v1::worker_message::Kind;
-        let now = Instant::now();
-        match msg.kind {
-            None => Err(CoordinatorError::Protocol("an empty WorkerMessage".into())),
-            Some(Kind::Hello(_)) => Err(CoordinatorError::Protocol(
-                "a second `hello` on the same stream".into(),
-            )),
-            Some(Kind::Heartbeat(_)) => {
-                self.shared.lock().sched.heartbeat(self.worker, now);
-                Ok(())
+        let event = match msg.kind {
+            None => return Err(CoordinatorError::Protocol("an empty WorkerMessage".into())),
+            Some(Kind::Hello(_)) => {
+                return Err(CoordinatorError::Protocol(
+                    "a second `hello` on the same stream".into(),
+                ))
             }
-            Some(Kind::Credit(c)) => {
-                let mut inner = self.shared.lock();
-                inner.sched.grant_credits(self.worker, c.tasks, now);
-                inner.pump(now);
-                Ok(())
-            }
-            Some(Kind::Drain(_)) => {
-                let mut inner = self.shared.lock();
-                inner.sched.set_draining(self.worker);
-                if let Some(w) = inner.workers.get_mut(&self.worker) {
-                    w.draining = true;
-                }
-                tracing::info!(worker = self.worker, "worker draining");
-                Ok(())
-            }
+            Some(Kind::Heartbeat(_)) => WorkerEvent::Heartbeat,
+            Some(Kind::Credit(c)) => WorkerEvent::Credit(c.tasks),
+            Some(Kind::Drain(_)) => WorkerEvent::Drain,
             Some(Kind::Failed(f)) => {
                 self.partial.remove(&f.task_id);
-                self.check(f.task_id)?;
-                self.shared.fail_task(self.worker, f.task_id, &f.error);
-                Ok(())
+                WorkerEvent::Failed {
+                    attempt: f.task_id,
+                    error: f.error,
+                }
             }
-            Some(Kind::Result(chunk)) => self.result_chunk(chunk),
-        }
+            Some(Kind::Result(chunk)) => match self.result_chunk(chunk)? {
+                Some(event) => event,
+                None => return Ok(()),
+            },
+        };
+        self.hub.handle(self.worker, event)
     }
 
-    /// Checks that `attempt` is this worker's; `Ok(false)` for a stale attempt to be ignored.
-    fn check(&self, attempt: u64) -> Result<bool, CoordinatorError> {
-        match self.shared.lock().sched.check_lease(self.worker, attempt) {
-            Ok(_) => Ok(true),
-            Err(AttemptError::Stale(_)) => Ok(false),
-            Err(e) => Err(CoordinatorError::Protocol(e.to_string())),
-        }
-    }
-
-    fn result_chunk(&mut self, chunk: v1::ResultChunk) -> Result<(), CoordinatorError> {
+    /// Adds one result chunk; after the last, the decoded result (or the failure a malformed one
+    /// is). `None` while chunks remain or for a stale attempt, whose bytes are dropped.
+    fn result_chunk(
+        &mut self,
+        chunk: v1::ResultChunk,
+    ) -> Result<Option<WorkerEvent>, CoordinatorError> {
         let attempt = chunk.task_id;
         if chunk.data.len() > MAX_CHUNK_BYTES {
             return Err(CoordinatorError::Protocol(format!(
@@ -566,15 +590,16 @@ impl Connection {
                 chunk.data.len()
             )));
         }
-        if chunk.total_size_bytes > self.shared.config.max_result_bytes {
+        let max_result_bytes = self.hub.config().max_result_bytes;
+        if chunk.total_size_bytes > max_result_bytes {
             return Err(CoordinatorError::Protocol(format!(
-                "a result of {} bytes is above the limit of {}",
-                chunk.total_size_bytes, self.shared.config.max_result_bytes
+                "a result of {} bytes is above the limit of {max_result_bytes}",
+                chunk.total_size_bytes
             )));
         }
-        if !self.check(attempt)? {
+        if self.hub.leased_task(self.worker, attempt)?.is_none() {
             self.partial.remove(&attempt);
-            return Ok(());
+            return Ok(None);
         }
         let buf = self.partial.entry(attempt).or_default();
         if chunk.offset_bytes != buf.len() as u64 {
@@ -592,44 +617,38 @@ impl Connection {
             )));
         }
         if (buf.len() as u64) < chunk.total_size_bytes {
-            return Ok(());
+            return Ok(None);
         }
         let bytes = self.partial.remove(&attempt).unwrap_or_default();
-        let kind = match self.shared.task_kind(self.worker, attempt) {
-            Ok(k) => k,
-            Err(AttemptError::Stale(_)) => return Ok(()),
-            Err(e) => return Err(CoordinatorError::Protocol(e.to_string())),
+        let Some(kind) = self.hub.leased_task(self.worker, attempt)? else {
+            return Ok(None);
         };
-        let accepted = match kind {
-            TaskKind::Tile(_) => {
-                let decoded = <v1::TilePixels as prost::Message>::decode(bytes.as_slice())
-                    .map_err(|e| e.to_string())
-                    .and_then(|p| pixels_from_proto(&p).map_err(|e| e.to_string()));
-                match decoded {
-                    Ok(image) => self.shared.complete_tile(self.worker, attempt, image),
-                    Err(e) => {
-                        let error = format!("malformed tile result: {e}");
-                        self.shared.fail_task(self.worker, attempt, &error);
-                        Ok(())
-                    }
-                }
-            }
-            TaskKind::Lighting(_) => {
-                // Checked here (magic, format version, header, sizes, trailing sha256) so that a
-                // broken solve is retried elsewhere instead of failing every tile that reads it.
-                match LbSpeciesLight::from_bytes(&bytes) {
-                    Ok(_) => self.shared.complete_lighting(self.worker, attempt, bytes),
-                    Err(e) => {
-                        let error = format!("malformed species lighting result: {e}");
-                        self.shared.fail_task(self.worker, attempt, &error);
-                        Ok(())
-                    }
-                }
-            }
-        };
-        match accepted {
-            Ok(()) | Err(AttemptError::Stale(_)) => Ok(()),
-            Err(e) => Err(CoordinatorError::Protocol(e.to_string())),
-        }
+        Ok(Some(match convert::task_result_from_bytes(&kind, bytes) {
+            Ok(result) => WorkerEvent::Finished { attempt, result },
+            Err(error) => WorkerEvent::Failed { attempt, error },
+        }))
+    }
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used)]
+mod tests {
+    use super::*;
+    use crate::client::{GrpcClient, RenderApi as _};
+
+    #[tokio::test]
+    async fn a_started_coordinator_answers_on_its_url_and_shuts_down_cleanly() {
+        let listener = TcpListener::bind("127.0.0.1:0").await.unwrap();
+        let handle = start(listener, CoordinatorConfig::default()).unwrap();
+        assert!(handle
+            .url()
+            .ends_with(&handle.local_addr().port().to_string()));
+        let mut client = GrpcClient::connect(&handle.url()).await.unwrap();
+        let listing = client.list_jobs().await.unwrap();
+        assert!(listing.jobs.is_empty() && listing.workers.is_empty());
+        let unknown = client.get_job("job-9").await.unwrap_err();
+        assert_eq!(unknown.code(), tonic::Code::NotFound);
+        drop(client);
+        handle.shutdown().await.unwrap();
     }
 }

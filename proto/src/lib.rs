@@ -1,8 +1,9 @@
 //! sylva-proto: the gRPC protocol of sylva, generated from `proto/sylva/v1/*.proto`.
 //!
-//! Owns only generated code and the protocol constants. The generated types stop at the edges:
-//! the coordinator and worker crates convert them to domain types in their service and client
-//! modules.
+//! Owns the generated code, the protocol constants, content digests ([`digest`]) and the wire
+//! form of `sylva_core`'s tiles and tile pixels ([`convert`]). The generated types stop at the
+//! edges: the coordinator converts them to its domain types in its `convert` module, called only
+//! by its services; the worker crate converts them on its side.
 
 /// Version 1 of the protocol: messages, clients (`*_client`) and servers (`*_server`).
 pub mod v1 {

@@ -1,0 +1,284 @@
+//! The coordinator's own language: what clients submit ([`JobSpec`]), what goes down a worker's
+//! downlink ([`Assignment`], [`WorkerCommand`]), what comes up from it ([`WorkerEvent`],
+//! [`TaskResult`]), and what watchers and listings see ([`JobStatus`], [`JobEvent`],
+//! [`WorkerStatus`]).
+//!
+//! The job store, the worker registry and the result handling speak only these types; the gRPC
+//! services convert them to and from the wire in [`crate::convert`].
+
+use std::collections::BTreeMap;
+use std::sync::Arc;
+
+use sylva_core::tile::{Tile, TileImage};
+use sylva_proto::digest::BlobDigest;
+
+use crate::error::CoordinatorError;
+pub use crate::scheduler::{AttemptId, JobId, WorkerId};
+
+/// A job's id as users (and the wire) spell it: `job-7`.
+pub fn job_id_string(id: JobId) -> String {
+    format!("job-{id}")
+}
+
+/// A worker's id as users (and the wire) spell it: `worker-3`.
+pub fn worker_id_string(id: WorkerId) -> String {
+    format!("worker-{id}")
+}
+
+/// A file the scene refers to (a mesh OBJ), uploaded as a blob.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Asset {
+    /// The path exactly as the scene file spells it.
+    pub path: String,
+    /// The file's blob.
+    pub digest: BlobDigest,
+}
+
+/// A job to render, as a client submits it; its blobs are already in the blob store.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct JobSpec {
+    /// A label for listings; may be empty.
+    pub name: String,
+    /// The scene TOML (UTF-8).
+    pub scene: BlobDigest,
+    /// The files the scene refers to.
+    pub assets: Vec<Asset>,
+}
+
+/// An accepted job.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct SubmittedJob {
+    /// Its id.
+    pub job: JobId,
+    /// Tile tasks the frame was split into.
+    pub tiles_total: u32,
+    /// Species lighting solves scheduled before the tiles (stored solves are not counted).
+    pub lighting_tasks: u32,
+}
+
+/// What one scheduler task of a job is.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum TaskKind {
+    /// Solve the lighting of the job's `i`-th lighting task (an index into its lighting tasks).
+    Lighting(usize),
+    /// Render this tile.
+    Tile(Tile),
+}
+
+/// The work of one assignment.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum TaskSpec {
+    /// Render the pixels of one tile.
+    Tile(Tile),
+    /// Solve one species' lattice-Boltzmann lighting.
+    Lighting {
+        /// Index of the species in the scene's `[[species]]` list.
+        species_index: usize,
+        /// The species' name, for logs and errors.
+        species_name: String,
+    },
+}
+
+/// One task leased to one worker: everything the worker needs to run it.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Assignment {
+    /// The lease; echoed in the worker's result or failure. A retry is a new attempt.
+    pub attempt: AttemptId,
+    /// The task's job.
+    pub job: JobId,
+    /// The scene blob.
+    pub scene: BlobDigest,
+    /// The scene's files.
+    pub assets: Vec<Asset>,
+    /// What to do.
+    pub task: TaskSpec,
+    /// For a tile of a scene lit by lattice-Boltzmann: every species' solved lighting, in scene
+    /// order. Empty for lighting tasks and ambient lighting.
+    pub lighting: Vec<BlobDigest>,
+}
+
+/// What the coordinator sends down a worker's downlink.
+#[derive(Debug)]
+pub enum WorkerCommand {
+    /// Run this task (consumes one of the worker's credits).
+    Assign(Assignment),
+    /// Drop these attempts; their results would be discarded.
+    Cancel(Vec<AttemptId>),
+    /// End the worker's stream with this error.
+    Close(CoordinatorError),
+}
+
+/// A finished task's result, decoded from the wire.
+#[derive(Clone, Debug, PartialEq)]
+pub enum TaskResult {
+    /// A tile's pixels.
+    Tile(TileImage),
+    /// A species lighting blob in the sylva-lb format (checked by the coordinator before use).
+    Lighting(Vec<u8>),
+}
+
+/// What a connected worker tells the coordinator.
+#[derive(Clone, Debug, PartialEq)]
+pub enum WorkerEvent {
+    /// Proof of life.
+    Heartbeat,
+    /// The worker accepts this many more assignments.
+    Credit(u32),
+    /// The worker takes no new tasks.
+    Drain,
+    /// An attempt finished with this result.
+    Finished {
+        /// The attempt, as in its assignment.
+        attempt: AttemptId,
+        /// Its result.
+        result: TaskResult,
+    },
+    /// An attempt failed.
+    Failed {
+        /// The attempt, as in its assignment.
+        attempt: AttemptId,
+        /// What went wrong, with context.
+        error: String,
+    },
+}
+
+/// What a worker's adapter can do, as reported in its hello.
+#[derive(Clone, Debug, Default, PartialEq, Eq)]
+pub struct Capabilities {
+    /// The backend kind: "cpu" or "wgpu".
+    pub backend: String,
+    /// Human-readable adapter name.
+    pub adapter_name: String,
+    /// Adapter type: "cpu", "discrete_gpu", "integrated_gpu", "virtual_gpu" or "other".
+    pub adapter_type: String,
+    /// Memory usable for scenes, bytes; 0 when unknown.
+    pub memory_bytes: u64,
+    /// CPU threads or compute units; 0 when unknown.
+    pub cores: u32,
+    /// The worker's software version.
+    pub version: String,
+}
+
+/// Who a connecting worker is.
+#[derive(Clone, Debug, Default, PartialEq, Eq)]
+pub struct WorkerHello {
+    /// A name for listings; need not be unique.
+    pub name: String,
+    /// What its adapter can do.
+    pub capabilities: Capabilities,
+}
+
+/// Where a job is, including the step after its last tile.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum JobState {
+    /// Tasks remain.
+    Running,
+    /// Every tile is in; the outputs are being encoded.
+    Finalizing,
+    /// Outputs ready.
+    Succeeded,
+    /// Failed with this error.
+    Failed(String),
+    /// Cancelled by a client.
+    Cancelled,
+}
+
+impl JobState {
+    /// Whether the job has ended (succeeded, failed or cancelled).
+    pub fn ended(&self) -> bool {
+        matches!(
+            self,
+            JobState::Succeeded | JobState::Failed(_) | JobState::Cancelled
+        )
+    }
+}
+
+/// A job's progress counters and rates.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Progress {
+    /// Tiles in the framebuffer.
+    pub tiles_done: u32,
+    /// Tiles in the job.
+    pub tiles_total: u32,
+    /// Tiles per second since submission.
+    pub tiles_per_s: f64,
+    /// Estimated seconds until the last tile; negative when unknown.
+    pub eta_s: f64,
+    /// Seconds since submission (until the end, once ended).
+    pub elapsed_s: f64,
+    /// Tasks completed for this job by each worker.
+    pub tasks_per_worker: BTreeMap<WorkerId, u32>,
+    /// Sum of the finished tiles' rays.
+    pub rays_cast: u64,
+    /// Failed attempts so far.
+    pub failed_attempts: u32,
+    /// Species lighting solves finished.
+    pub lighting_done: u32,
+    /// Species lighting solves the job needs.
+    pub lighting_total: u32,
+}
+
+/// A job's state and progress.
+#[derive(Clone, Debug, PartialEq)]
+pub struct JobStatus {
+    /// Its id.
+    pub job: JobId,
+    /// The label given at submission.
+    pub name: String,
+    /// Where it is.
+    pub state: JobState,
+    /// Its counters.
+    pub progress: Progress,
+    /// Image width, pixels.
+    pub width: u32,
+    /// Image height, pixels.
+    pub height: u32,
+}
+
+/// A tone-mapped 8-bit sRGB preview of a finished tile.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct TilePreview {
+    /// Where it belongs.
+    pub tile: Tile,
+    /// RGB triples, row-major within the tile.
+    pub rgb8: Vec<u8>,
+}
+
+/// One event for a job's watchers.
+#[derive(Clone, Debug, PartialEq)]
+pub enum JobEvent {
+    /// Counters after a change (throttled to 10 per second).
+    Progress(JobStatus),
+    /// A tile entered the framebuffer.
+    Tile(TilePreview),
+    /// The job ended; nothing follows.
+    Finished(JobStatus),
+}
+
+/// A connected worker, for listings.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct WorkerStatus {
+    /// Its id.
+    pub worker: WorkerId,
+    /// The name from its hello.
+    pub name: String,
+    /// What it can do.
+    pub capabilities: Capabilities,
+    /// Tasks leased to it now.
+    pub tasks_in_flight: u32,
+    /// Tasks it completed.
+    pub tasks_done: u64,
+    /// Attempts it failed.
+    pub tasks_failed: u64,
+    /// True after its drain message.
+    pub draining: bool,
+}
+
+/// The encoded outputs of a finished job.
+#[derive(Clone, Debug)]
+pub struct Outputs {
+    /// Linear OpenEXR with AOV layers.
+    pub exr: Arc<Vec<u8>>,
+    /// Tone-mapped 8-bit sRGB PNG.
+    pub png: Arc<Vec<u8>>,
+}

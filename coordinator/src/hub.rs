@@ -1,0 +1,318 @@
+//! The hub: the coordinator without its sockets. The gRPC services hand it submissions, queries
+//! and worker events in domain types; it updates the scheduler, the job store and the worker
+//! registry together and sends assignments and cancels down the workers' downlinks.
+//!
+//! Everything it knows sits in one [`Ledger`] behind one mutex. Every event takes the lock,
+//! updates the ledger and runs one dispatch pass ([`Ledger::dispatch_ready`]) whose assignments
+//! go straight onto the downlinks. Nothing awaits while holding the lock; output encoding runs on
+//! a blocking thread. How results change a job is in `results.rs`; the unit tests below drive a
+//! hub with channel downlinks and no sockets.
+
+use std::sync::{Arc, Mutex, MutexGuard, PoisonError};
+use std::time::Instant;
+
+use tokio::sync::broadcast;
+
+use crate::blob_store::BlobStore;
+use crate::config::CoordinatorConfig;
+use crate::domain::{
+    AttemptId, JobEvent, JobId, JobSpec, JobState, JobStatus, Outputs, SubmittedJob, TaskKind,
+    WorkerEvent, WorkerHello, WorkerId, WorkerStatus,
+};
+use crate::error::CoordinatorError;
+use crate::jobs::{JobStore, ValidJob};
+use crate::scheduler::{AttemptError, AttemptRef, Scheduler};
+use crate::workers::{Downlink, WorkerRegistry};
+
+/// Everything the hub knows, behind its lock: the three must change together.
+pub(crate) struct Ledger {
+    /// Task states, credits, leases and retries.
+    pub(crate) sched: Scheduler,
+    /// What every task is, and what its results make.
+    pub(crate) jobs: JobStore,
+    /// Where assignments go.
+    pub(crate) workers: WorkerRegistry,
+}
+
+/// A new watcher's view of a job: its current state, and the events after it unless it ended.
+pub struct JobWatch {
+    /// The job's progress now, or its final status if it has ended.
+    pub first: JobEvent,
+    /// Every later event, the final one last; `None` when `first` is final.
+    pub events: Option<broadcast::Receiver<JobEvent>>,
+}
+
+/// The coordinator's core, shared by the three services and the lease-expiry ticker.
+pub struct Hub {
+    ledger: Mutex<Ledger>,
+    /// The blob store (its own lock).
+    blobs: BlobStore,
+    /// The configuration.
+    config: CoordinatorConfig,
+}
+
+impl Hub {
+    /// A hub with no jobs and no workers.
+    pub fn new(config: CoordinatorConfig) -> Arc<Self> {
+        Arc::new(Self {
+            ledger: Mutex::new(Ledger {
+                sched: Scheduler::new(config.scheduler.clone()),
+                jobs: JobStore::default(),
+                workers: WorkerRegistry::default(),
+            }),
+            blobs: BlobStore::new(config.max_blob_store_bytes, config.max_blob_bytes),
+            config,
+        })
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &CoordinatorConfig {
+        &self.config
+    }
+
+    /// The blob store.
+    pub fn blobs(&self) -> &BlobStore {
+        &self.blobs
+    }
+
+    /// Takes the lock (a panic elsewhere does not make the state unusable: every update is
+    /// completed before anything that could panic).
+    pub(crate) fn lock(&self) -> MutexGuard<'_, Ledger> {
+        self.ledger.lock().unwrap_or_else(PoisonError::into_inner)
+    }
+
+    /// Validates and accepts a job; its first tasks go out at once.
+    pub fn submit(&self, spec: JobSpec) -> Result<SubmittedJob, CoordinatorError> {
+        // Parsing and validating the scene happens before the lock.
+        let valid = ValidJob::check(spec, &self.blobs)?;
+        let mut ledger = self.lock();
+        let record = ledger.jobs.new_record(valid, &self.blobs);
+        let id = ledger.sched.add_job(record.task_dependencies());
+        let submitted = SubmittedJob {
+            job: id,
+            tiles_total: record.tiles_total(),
+            lighting_tasks: record.lighting_total(),
+        };
+        ledger.jobs.insert(id, record);
+        for forgotten in ledger.jobs.forget_old(self.config.keep_finished_jobs) {
+            ledger.sched.remove_job(forgotten);
+        }
+        ledger.dispatch_ready(Instant::now());
+        tracing::info!(
+            job = id,
+            tiles = submitted.tiles_total,
+            lighting_tasks = submitted.lighting_tasks,
+            "job submitted"
+        );
+        Ok(submitted)
+    }
+
+    /// The state and progress of job `id`.
+    pub fn job_status(&self, id: JobId) -> Result<JobStatus, CoordinatorError> {
+        Ok(self.lock().jobs.find(id)?.status(id))
+    }
+
+    /// Every job, newest first, and every connected worker.
+    pub fn overview(&self) -> (Vec<JobStatus>, Vec<WorkerStatus>) {
+        let ledger = self.lock();
+        let jobs = ledger
+            .jobs
+            .newest_first()
+            .map(|(id, j)| j.status(id))
+            .collect();
+        (jobs, ledger.workers.statuses(&ledger.sched))
+    }
+
+    /// Starts watching job `id`.
+    pub fn watch(&self, id: JobId) -> Result<JobWatch, CoordinatorError> {
+        let (first, events) = self.lock().jobs.find(id)?.watch(id);
+        Ok(JobWatch { first, events })
+    }
+
+    /// The outputs of job `id`, once it succeeded.
+    pub fn outputs(&self, id: JobId) -> Result<Outputs, CoordinatorError> {
+        let ledger = self.lock();
+        let job = ledger.jobs.find(id)?;
+        let name = crate::domain::job_id_string(id);
+        match (&job.state, &job.outputs) {
+            (JobState::Succeeded, Some(o)) => Ok(o.clone()),
+            (JobState::Failed(e), _) => Err(CoordinatorError::NotReady(format!(
+                "job {name} failed: {e}"
+            ))),
+            (JobState::Cancelled, _) => Err(CoordinatorError::NotReady(format!(
+                "job {name} was cancelled"
+            ))),
+            _ => Err(CoordinatorError::NotReady(format!(
+                "job {name} is still running"
+            ))),
+        }
+    }
+
+    /// Cancels job `id` (a no-op once it ended); returns its status afterwards.
+    pub fn cancel(&self, id: JobId) -> Result<JobStatus, CoordinatorError> {
+        let now = Instant::now();
+        let mut ledger = self.lock();
+        if ledger.jobs.find(id)?.state == JobState::Running {
+            let revoked = ledger.sched.cancel_job(id);
+            ledger.end_job(id, JobState::Cancelled, &revoked, now);
+            ledger.sched.remove_job(id);
+            ledger.dispatch_ready(now);
+            tracing::info!(job = id, "job cancelled");
+        }
+        Ok(ledger.jobs.find(id)?.status(id))
+    }
+
+    /// Registers a worker whose commands go to `downlink`; returns its id.
+    pub fn connect_worker(&self, hello: WorkerHello, downlink: Downlink) -> WorkerId {
+        let mut ledger = self.lock();
+        let id = ledger.sched.add_worker(Instant::now());
+        ledger.workers.insert(id, hello, downlink);
+        id
+    }
+
+    /// Whether `worker` is still connected (it is not once its lease expired).
+    pub fn is_connected(&self, worker: WorkerId) -> bool {
+        self.lock().workers.contains(worker)
+    }
+
+    /// Drops a worker whose stream ended and requeues its tasks.
+    pub fn disconnect_worker(&self, worker: WorkerId) {
+        let mut ledger = self.lock();
+        ledger.workers.remove(worker);
+        let requeued = ledger.sched.remove_worker(worker);
+        if !requeued.is_empty() {
+            tracing::info!(
+                worker,
+                tasks = requeued.len(),
+                "worker gone; its tasks are back in the queue"
+            );
+        }
+        ledger.dispatch_ready(Instant::now());
+    }
+
+    /// What `worker`'s attempt `attempt` is, so its result can be decoded: `None` when the attempt
+    /// is stale (cancelled, expired, done) and its result is to be dropped, an error when it was
+    /// never leased to this worker.
+    pub fn leased_task(
+        &self,
+        worker: WorkerId,
+        attempt: AttemptId,
+    ) -> Result<Option<TaskKind>, CoordinatorError> {
+        let ledger = self.lock();
+        match ledger.sched.check_lease(worker, attempt) {
+            Ok(at) => Ok(Some(ledger.task_kind(at))),
+            Err(AttemptError::Stale(_)) => Ok(None),
+            Err(e) => Err(CoordinatorError::Protocol(e.to_string())),
+        }
+    }
+
+    /// Handles one event from `worker`. An error is a protocol violation that should end the
+    /// worker's stream; stale reports are dropped quietly.
+    pub fn handle(
+        self: &Arc<Self>,
+        worker: WorkerId,
+        event: WorkerEvent,
+    ) -> Result<(), CoordinatorError> {
+        let now = Instant::now();
+        match event {
+            WorkerEvent::Heartbeat => self.lock().sched.heartbeat(worker, now),
+            WorkerEvent::Credit(tasks) => {
+                let mut ledger = self.lock();
+                ledger.sched.grant_credits(worker, tasks, now);
+                ledger.dispatch_ready(now);
+            }
+            WorkerEvent::Drain => {
+                let mut ledger = self.lock();
+                ledger.sched.set_draining(worker);
+                ledger.workers.set_draining(worker);
+                tracing::info!(worker, "worker draining");
+            }
+            WorkerEvent::Failed { attempt, error } => {
+                if self.leased_task(worker, attempt)?.is_some() {
+                    self.fail_task(worker, attempt, &error);
+                }
+            }
+            WorkerEvent::Finished { attempt, result } => {
+                match self.complete(worker, attempt, result) {
+                    Ok(()) | Err(AttemptError::Stale(_)) => {}
+                    Err(e) => return Err(CoordinatorError::Protocol(e.to_string())),
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// Expires workers silent since before `now` minus the lease timeout: ends their streams and
+    /// requeues their tasks.
+    pub fn expire(&self, now: Instant) {
+        let mut ledger = self.lock();
+        let lost = ledger.sched.expire(now);
+        if lost.is_empty() {
+            return;
+        }
+        for l in lost {
+            tracing::warn!(
+                worker = l.worker,
+                tasks = l.requeued.len(),
+                "worker missed its heartbeats; lease expired"
+            );
+            ledger.workers.close(
+                l.worker,
+                CoordinatorError::Unavailable("no heartbeat within the lease timeout".into()),
+            );
+        }
+        ledger.dispatch_ready(now);
+    }
+
+    /// Ends every worker stream (coordinator shutdown).
+    pub fn close_all_workers(&self) {
+        self.lock()
+            .workers
+            .close_all(|| CoordinatorError::Unavailable("the coordinator is shutting down".into()));
+    }
+}
+
+impl Ledger {
+    /// What the task of a leased attempt is.
+    pub(crate) fn task_kind(&self, at: AttemptRef) -> TaskKind {
+        self.jobs
+            .get(at.job)
+            .expect("a leased task's job is in the store")
+            .task_kind(at.task)
+    }
+
+    /// One dispatch pass: every assignment the scheduler can make now (ready tasks, workers with
+    /// credits) goes down its worker's downlink.
+    pub(crate) fn dispatch_ready(&mut self, now: Instant) {
+        for d in self.sched.dispatch(now) {
+            let Some(job) = self.jobs.get(d.job) else {
+                continue;
+            };
+            if tracing::enabled!(tracing::Level::DEBUG) {
+                let span = job.task_span(d.job, d.task, d.attempt);
+                tracing::debug!(parent: &span, worker = d.worker, "task assigned");
+            }
+            self.workers
+                .assign(d.worker, job.assignment(d.job, d.task, d.attempt));
+        }
+    }
+
+    /// Ends job `id` with `state`, cancelling `revoked` leases on their workers and telling
+    /// watchers.
+    pub(crate) fn end_job(
+        &mut self,
+        id: JobId,
+        state: JobState,
+        revoked: &[(WorkerId, AttemptId)],
+        now: Instant,
+    ) {
+        self.workers.cancel(revoked);
+        if let Some(job) = self.jobs.get_mut(id) {
+            job.end(id, state, now);
+        }
+    }
+}
+
+#[cfg(test)]
+#[path = "hub_tests.rs"]
+mod tests;

@@ -1,0 +1,435 @@
+//! Unit tests of the hub without sockets: jobs are submitted as [`JobSpec`]s, workers are plain
+//! channels, results are delivered as [`WorkerEvent`]s.
+
+#![allow(clippy::unwrap_used)]
+
+use std::time::Duration;
+
+use sylva_core::tile::{Tile, TileImage};
+use tokio::sync::mpsc;
+
+use super::*;
+use crate::domain::{Assignment, Capabilities, TaskResult, TaskSpec, WorkerCommand};
+
+/// An 8×4 frame in two 4×4 tiles, lit by `lighting` (a `[lighting]` body).
+fn scene_toml(lighting: &str) -> String {
+    format!(
+        r#"
+[[species]]
+name = "maple"
+procedural = {{ preset = "red_maple", seed = 1 }}
+
+[[instances]]
+species = "maple"
+position = [0.0, 0.0, 0.0]
+
+[camera]
+position = [0.0, -10.0, 2.0]
+look_at = [0.0, 0.0, 2.0]
+width = 8
+height = 4
+
+[render]
+tile_size = 4
+
+[lighting]
+{lighting}
+"#
+    )
+}
+
+fn hub() -> Arc<Hub> {
+    Hub::new(CoordinatorConfig::default())
+}
+
+fn submit(hub: &Hub, lighting: &str) -> SubmittedJob {
+    let scene = hub
+        .blobs()
+        .insert(scene_toml(lighting).into_bytes())
+        .unwrap();
+    hub.submit(JobSpec {
+        name: "test".into(),
+        scene,
+        assets: Vec::new(),
+    })
+    .unwrap()
+}
+
+fn submit_ambient(hub: &Hub) -> SubmittedJob {
+    submit(hub, "model = \"ambient\"")
+}
+
+/// A worker as the hub sees it: an id and the receiving end of its downlink.
+struct FakeWorker {
+    id: WorkerId,
+    commands: mpsc::UnboundedReceiver<WorkerCommand>,
+}
+
+impl FakeWorker {
+    fn connect(hub: &Hub, name: &str) -> Self {
+        let (downlink, commands) = mpsc::unbounded_channel();
+        let hello = WorkerHello {
+            name: name.into(),
+            capabilities: Capabilities {
+                backend: "cpu".into(),
+                ..Capabilities::default()
+            },
+        };
+        let id = hub.connect_worker(hello, downlink);
+        Self { id, commands }
+    }
+
+    /// Every command sent so far.
+    fn drain(&mut self) -> Vec<WorkerCommand> {
+        std::iter::from_fn(|| self.commands.try_recv().ok()).collect()
+    }
+
+    /// Every assignment sent so far (other commands are dropped).
+    fn assignments(&mut self) -> Vec<Assignment> {
+        self.drain()
+            .into_iter()
+            .filter_map(|c| match c {
+                WorkerCommand::Assign(a) => Some(a),
+                _ => None,
+            })
+            .collect()
+    }
+
+    fn credit(&self, hub: &Arc<Hub>, tasks: u32) {
+        hub.handle(self.id, WorkerEvent::Credit(tasks)).unwrap();
+    }
+}
+
+fn tile_of(a: &Assignment) -> Tile {
+    match a.task {
+        TaskSpec::Tile(t) => t,
+        ref other => panic!("expected a tile task, got {other:?}"),
+    }
+}
+
+/// The pixels of `a`'s tile, every pixel `value`, with `rays` rays.
+fn pixels(a: &Assignment, value: f32, rays: u64) -> TaskResult {
+    let mut image = TileImage::zeroed(tile_of(a));
+    image.combined.iter_mut().for_each(|c| *c = [value; 3]);
+    image.rays_cast = rays;
+    TaskResult::Tile(image)
+}
+
+fn finish(hub: &Arc<Hub>, worker: &FakeWorker, attempt: AttemptId, result: TaskResult) {
+    hub.handle(worker.id, WorkerEvent::Finished { attempt, result })
+        .unwrap();
+}
+
+fn fail(hub: &Arc<Hub>, worker: &FakeWorker, attempt: AttemptId, error: &str) {
+    hub.handle(
+        worker.id,
+        WorkerEvent::Failed {
+            attempt,
+            error: error.into(),
+        },
+    )
+    .unwrap();
+}
+
+#[test]
+fn a_submitted_job_is_split_into_tiles_that_go_out_only_against_credits() {
+    let hub = hub();
+    let job = submit_ambient(&hub);
+    assert_eq!((job.tiles_total, job.lighting_tasks), (2, 0));
+    let mut w = FakeWorker::connect(&hub, "a");
+    assert!(w.drain().is_empty(), "no credits, no assignments");
+    w.credit(&hub, 1);
+    let a = w.assignments();
+    assert_eq!(a.len(), 1);
+    assert_eq!(a[0].job, job.job);
+    assert_eq!(
+        tile_of(&a[0]),
+        Tile {
+            x0: 0,
+            y0: 0,
+            width: 4,
+            height: 4
+        }
+    );
+    assert!(a[0].lighting.is_empty(), "ambient tiles carry no lighting");
+    w.credit(&hub, 5);
+    assert_eq!(w.assignments().len(), 1, "only one tile was left");
+    let (jobs, workers) = hub.overview();
+    assert_eq!(jobs[0].state, JobState::Running);
+    assert_eq!(workers[0].tasks_in_flight, 2);
+    assert_eq!(workers[0].capabilities.backend, "cpu");
+}
+
+#[tokio::test]
+async fn finished_tiles_fill_the_frame_and_the_job_succeeds_with_its_outputs() {
+    let hub = hub();
+    let job = submit_ambient(&hub).job;
+    let JobWatch { first, events } = hub.watch(job).unwrap();
+    assert!(matches!(first, JobEvent::Progress(ref s) if s.progress.tiles_done == 0));
+    let mut events = events.expect("a running job has a subscription");
+    let mut w = FakeWorker::connect(&hub, "a");
+    w.credit(&hub, 2);
+    let a = w.assignments();
+    finish(&hub, &w, a[0].attempt, pixels(&a[0], 0.25, 10));
+    finish(&hub, &w, a[1].attempt, pixels(&a[1], 0.5, 32));
+
+    let mut previews = Vec::new();
+    let finished = loop {
+        match tokio::time::timeout(Duration::from_secs(30), events.recv())
+            .await
+            .expect("the job finishes")
+            .unwrap()
+        {
+            JobEvent::Tile(p) => previews.push(p),
+            JobEvent::Progress(_) => {}
+            JobEvent::Finished(s) => break s,
+        }
+    };
+    assert_eq!(finished.state, JobState::Succeeded);
+    assert_eq!(finished.progress.tiles_done, 2);
+    assert_eq!(finished.progress.rays_cast, 42);
+    assert_eq!(finished.progress.tasks_per_worker.get(&w.id), Some(&2));
+    assert_eq!(previews.len(), 2);
+    let scene =
+        sylva_core::scene::Scene::from_toml_str(&scene_toml("model = \"ambient\"")).unwrap();
+    let r = &scene.render;
+    let expected =
+        sylva_core::tonemap::to_display_srgb8([0.5; 3], r.exposure_ev, r.tone_mapper).to_vec();
+    assert_eq!(previews[1].tile, tile_of(&a[1]));
+    assert_eq!(
+        previews[1].rgb8[..3],
+        expected[..],
+        "the preview is tone-mapped"
+    );
+    assert_eq!(previews[1].rgb8.len(), 16 * 3);
+    let outputs = hub.outputs(job).unwrap();
+    assert!(outputs.png.starts_with(b"\x89PNG"));
+    assert!(!outputs.exr.is_empty());
+    assert_eq!(hub.job_status(job).unwrap().state, JobState::Succeeded);
+}
+
+#[test]
+fn a_lost_worker_requeues_its_tasks_for_another_worker() {
+    let hub = hub();
+    submit_ambient(&hub);
+    let mut a = FakeWorker::connect(&hub, "a");
+    a.credit(&hub, 2);
+    let leased: Vec<Tile> = a.assignments().iter().map(tile_of).collect();
+    assert_eq!(leased.len(), 2);
+    hub.disconnect_worker(a.id);
+    let mut b = FakeWorker::connect(&hub, "b");
+    b.credit(&hub, 2);
+    let again: Vec<Tile> = b.assignments().iter().map(tile_of).collect();
+    assert_eq!(again.len(), 2);
+    assert!(leased.iter().all(|t| again.contains(t)));
+    let (jobs, workers) = hub.overview();
+    assert_eq!(
+        jobs[0].progress.failed_attempts, 0,
+        "a loss is not a failure"
+    );
+    assert_eq!(workers.len(), 1);
+}
+
+#[test]
+fn a_silent_worker_is_closed_and_its_tasks_requeued_when_its_lease_expires() {
+    let hub = hub();
+    submit_ambient(&hub);
+    let mut a = FakeWorker::connect(&hub, "a");
+    a.credit(&hub, 2);
+    assert_eq!(a.assignments().len(), 2);
+    let mut b = FakeWorker::connect(&hub, "b");
+    b.credit(&hub, 2);
+    assert!(b.assignments().is_empty());
+    // b keeps its lease fresh; a stays silent.
+    let later = Instant::now() + hub.config().scheduler.lease_timeout * 2;
+    hub.lock().sched.heartbeat(b.id, later);
+    hub.expire(later);
+    assert!(!hub.is_connected(a.id));
+    let closed = a.drain();
+    assert!(matches!(
+        closed.as_slice(),
+        [WorkerCommand::Close(CoordinatorError::Unavailable(_))]
+    ));
+    assert_eq!(b.assignments().len(), 2);
+}
+
+#[test]
+fn a_cancelled_job_stops_and_its_leases_are_cancelled_on_their_worker() {
+    let hub = hub();
+    let job = submit_ambient(&hub).job;
+    let mut w = FakeWorker::connect(&hub, "a");
+    w.credit(&hub, 1);
+    let a = w.assignments();
+    let status = hub.cancel(job).unwrap();
+    assert_eq!(status.state, JobState::Cancelled);
+    match w.drain().as_slice() {
+        [WorkerCommand::Cancel(attempts)] => assert_eq!(attempts, &vec![a[0].attempt]),
+        other => panic!("expected one cancel, got {other:?}"),
+    }
+    // A late result of the cancelled attempt is dropped quietly.
+    finish(&hub, &w, a[0].attempt, pixels(&a[0], 1.0, 1));
+    w.credit(&hub, 4);
+    assert!(w.drain().is_empty(), "nothing more goes out");
+    let status = hub.job_status(job).unwrap();
+    assert_eq!(status.state, JobState::Cancelled);
+    assert_eq!(status.progress.tiles_done, 0);
+    assert!(matches!(
+        hub.outputs(job),
+        Err(CoordinatorError::NotReady(m)) if m.contains("cancelled")
+    ));
+    assert_eq!(hub.cancel(job).unwrap().state, JobState::Cancelled);
+}
+
+#[test]
+fn pixels_for_another_tile_are_a_failed_attempt_retried_on_another_worker() {
+    let hub = hub();
+    let job = submit_ambient(&hub).job;
+    let mut a = FakeWorker::connect(&hub, "a");
+    // Connected before the failure, so that the tile has a worker left to retry on.
+    let mut b = FakeWorker::connect(&hub, "b");
+    a.credit(&hub, 1);
+    let first = a.assignments().remove(0);
+    let wrong = TileImage::zeroed(Tile {
+        x0: 4,
+        y0: 0,
+        width: 4,
+        height: 4,
+    });
+    finish(&hub, &a, first.attempt, TaskResult::Tile(wrong));
+    let status = hub.job_status(job).unwrap();
+    assert_eq!(status.progress.failed_attempts, 1);
+    assert_eq!(status.progress.tiles_done, 0);
+    a.credit(&hub, 1);
+    let next = a.assignments();
+    assert!(
+        next.iter().all(|n| tile_of(n) != tile_of(&first)),
+        "a task is never retried on a worker it failed on"
+    );
+    b.credit(&hub, 1);
+    assert_eq!(tile_of(&b.assignments()[0]), tile_of(&first));
+}
+
+#[test]
+fn a_tile_failing_on_three_workers_fails_its_job_with_the_last_error() {
+    let hub = hub();
+    let job = submit_ambient(&hub).job;
+    let mut workers: Vec<FakeWorker> = (0..3)
+        .map(|i| FakeWorker::connect(&hub, &format!("w{i}")))
+        .collect();
+    let mut failing = None;
+    for w in &mut workers {
+        w.credit(&hub, 1);
+        let a = w.assignments();
+        let a = a
+            .iter()
+            .find(|a| failing.is_none_or(|t| tile_of(a) == t))
+            .expect("the failing tile goes to the next worker");
+        failing = Some(tile_of(a));
+        fail(&hub, w, a.attempt, "out of memory");
+    }
+    let status = hub.job_status(job).unwrap();
+    match status.state {
+        JobState::Failed(e) => {
+            assert!(e.contains("tile 0"), "{e}");
+            assert!(e.contains("out of memory"), "{e}");
+        }
+        other => panic!("expected a failed job, got {other:?}"),
+    }
+    assert_eq!(status.progress.failed_attempts, 3);
+    let failed = hub.overview().1.iter().map(|w| w.tasks_failed).sum::<u64>();
+    assert_eq!(failed, 3);
+}
+
+#[test]
+fn lighting_solves_go_out_before_tiles_and_a_malformed_solve_is_retried() {
+    let hub = hub();
+    let job = submit(&hub, "model = \"lb\"\nlattice_size = 16");
+    assert_eq!((job.tiles_total, job.lighting_tasks), (2, 1));
+    let mut a = FakeWorker::connect(&hub, "a");
+    let mut b = FakeWorker::connect(&hub, "b");
+    a.credit(&hub, 4);
+    let sent = a.assignments();
+    assert_eq!(sent.len(), 1, "tiles wait for the species lighting");
+    assert_eq!(
+        sent[0].task,
+        TaskSpec::Lighting {
+            species_index: 0,
+            species_name: "maple".into()
+        }
+    );
+    finish(
+        &hub,
+        &a,
+        sent[0].attempt,
+        TaskResult::Lighting(b"junk".to_vec()),
+    );
+    let status = hub.job_status(job.job).unwrap();
+    assert_eq!(status.progress.failed_attempts, 1);
+    assert_eq!(status.progress.lighting_done, 0);
+    assert!(
+        a.assignments().is_empty(),
+        "not retried on the worker it failed on"
+    );
+    b.credit(&hub, 1);
+    assert!(matches!(
+        b.assignments()[..],
+        [Assignment {
+            task: TaskSpec::Lighting { .. },
+            ..
+        }]
+    ));
+}
+
+#[test]
+fn a_report_about_an_attempt_never_leased_to_the_worker_is_a_protocol_error() {
+    let hub = hub();
+    submit_ambient(&hub);
+    let mut a = FakeWorker::connect(&hub, "a");
+    let b = FakeWorker::connect(&hub, "b");
+    a.credit(&hub, 1);
+    let leased = a.assignments().remove(0);
+    let stolen = WorkerEvent::Finished {
+        attempt: leased.attempt,
+        result: pixels(&leased, 0.0, 0),
+    };
+    assert!(matches!(
+        hub.handle(b.id, stolen),
+        Err(CoordinatorError::Protocol(_))
+    ));
+    assert!(matches!(
+        hub.leased_task(b.id, 999),
+        Err(CoordinatorError::Protocol(_))
+    ));
+    assert_eq!(
+        hub.leased_task(a.id, leased.attempt).unwrap(),
+        Some(TaskKind::Tile(tile_of(&leased)))
+    );
+}
+
+#[test]
+fn a_submission_with_a_missing_scene_or_mesh_asset_is_rejected() {
+    let hub = hub();
+    let missing = hub.submit(JobSpec {
+        name: String::new(),
+        scene: sylva_proto::digest::BlobDigest::of(b"never uploaded"),
+        assets: Vec::new(),
+    });
+    assert!(matches!(
+        missing,
+        Err(CoordinatorError::MissingBlob { ref what, .. }) if what == "scene"
+    ));
+    let with_mesh = scene_toml("model = \"ambient\"").replace(
+        "procedural = { preset = \"red_maple\", seed = 1 }",
+        "mesh = \"tree.obj\"",
+    );
+    let scene = hub.blobs().insert(with_mesh.into_bytes()).unwrap();
+    let e = hub
+        .submit(JobSpec {
+            name: String::new(),
+            scene,
+            assets: Vec::new(),
+        })
+        .unwrap_err();
+    assert!(matches!(e, CoordinatorError::InvalidArgument(ref m) if m.contains("tree.obj")));
+    assert!(hub.overview().0.is_empty());
+}

@@ -1,0 +1,501 @@
+//! The job store: every job the coordinator knows (its scene, tasks, framebuffer, progress
+//! counters, watchers and outputs) and the species lighting solves kept for reuse across jobs.
+//!
+//! It speaks only domain types: a [`JobSpec`] comes in, [`Assignment`]s, [`JobStatus`]es and
+//! [`JobEvent`]s go out. It knows nothing of the scheduler's leases or of workers' streams; the
+//! hub ties the three together.
+
+use std::collections::{BTreeMap, HashMap};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use sylva_core::lb::settings::LightingModel;
+use sylva_core::output::Framebuffer;
+use sylva_core::scene::Scene;
+use sylva_core::tile::{split_frame, Tile, TileImage};
+use sylva_proto::digest::BlobDigest;
+use tokio::sync::broadcast;
+
+use crate::blob_store::BlobStore;
+use crate::domain::{
+    job_id_string, Asset, Assignment, JobEvent, JobId, JobSpec, JobState, JobStatus, Outputs,
+    Progress, TaskKind, TaskSpec, TilePreview, WorkerId,
+};
+use crate::error::CoordinatorError;
+use crate::lighting::{solve_keys, LightingTask, SolveKey};
+
+/// How many events a watcher may fall behind before it misses some (previews and progress only:
+/// the final event is always the last one sent).
+const WATCH_BUFFER_EVENTS: usize = 1024;
+
+/// The shortest gap between two progress broadcasts of one job.
+const PROGRESS_INTERVAL: Duration = Duration::from_millis(100);
+
+/// A submission whose scene parsed and whose blobs are all in the store; not yet a job.
+pub(crate) struct ValidJob {
+    name: String,
+    scene: Scene,
+    scene_digest: BlobDigest,
+    assets: Vec<Asset>,
+    tiles: Vec<Tile>,
+}
+
+impl ValidJob {
+    /// Checks a submission against the blob store: the scene blob is present, UTF-8 and a valid
+    /// scene, every asset is present and every mesh species has its asset.
+    pub(crate) fn check(spec: JobSpec, blobs: &BlobStore) -> Result<Self, CoordinatorError> {
+        let scene_bytes = blobs.get(&spec.scene).map_err(|e| match e {
+            CoordinatorError::MissingBlob { digest, .. } => CoordinatorError::MissingBlob {
+                what: "scene".into(),
+                digest,
+            },
+            other => other,
+        })?;
+        let text = std::str::from_utf8(&scene_bytes)
+            .map_err(|e| CoordinatorError::InvalidScene(format!("scene is not UTF-8 text: {e}")))?;
+        let scene = Scene::from_toml_str(text)
+            .map_err(|e| CoordinatorError::InvalidScene(e.to_string()))?;
+        for a in &spec.assets {
+            if !blobs.contains(&a.digest) {
+                return Err(CoordinatorError::MissingBlob {
+                    what: format!("asset {:?}", a.path),
+                    digest: a.digest,
+                });
+            }
+        }
+        for s in &scene.species {
+            if let Some(mesh) = &s.mesh {
+                let path = mesh.to_string_lossy();
+                if !spec.assets.iter().any(|a| a.path == path) {
+                    return Err(CoordinatorError::InvalidArgument(format!(
+                        "species {:?} uses mesh {path:?}, which is not among the submitted assets",
+                        s.name
+                    )));
+                }
+            }
+        }
+        let tiles = split_frame(
+            scene.camera.width,
+            scene.camera.height,
+            scene.render.tile_size,
+        );
+        u32::try_from(tiles.len()).map_err(|_| {
+            CoordinatorError::TooLarge(format!("{} tiles is too many", tiles.len()))
+        })?;
+        Ok(Self {
+            name: spec.name,
+            scene,
+            scene_digest: spec.scene,
+            assets: spec.assets,
+            tiles,
+        })
+    }
+}
+
+/// What the coordinator knows about one job.
+pub(crate) struct JobRecord {
+    /// The label given at submission.
+    name: String,
+    /// The parsed scene (for its camera and render settings).
+    pub(crate) scene: Scene,
+    /// The scene blob, sent with every assignment.
+    scene_digest: BlobDigest,
+    /// The scene's files, sent with every assignment.
+    assets: Vec<Asset>,
+    /// Species lighting solves: lighting task `i` is scheduler task `i`.
+    lighting_tasks: Vec<LightingTask>,
+    /// The solved lighting blob of every species (in scene order) once known; filled from the
+    /// stored solutions at submission and by the lighting tasks. Empty for ambient lighting.
+    lighting: Vec<Option<BlobDigest>>,
+    /// Lighting tasks finished.
+    lighting_done: u32,
+    /// Tile `i` is scheduler task `lighting_tasks.len() + i`; every tile depends on every
+    /// lighting task.
+    tiles: Vec<Tile>,
+    /// Where tile pixels are assembled; taken out when the outputs are encoded.
+    framebuffer: Option<Framebuffer>,
+    /// Where the job is.
+    pub(crate) state: JobState,
+    /// When it was submitted.
+    submitted_at: Instant,
+    /// When its last tile arrived or it ended otherwise (the end of its elapsed time).
+    ended_at: Option<Instant>,
+    /// Tiles in the framebuffer.
+    tiles_done: u32,
+    /// Sum of the finished tiles' rays.
+    rays_cast: u64,
+    /// Failed attempts so far.
+    failed_attempts: u32,
+    /// Tasks completed per worker.
+    tasks_per_worker: BTreeMap<WorkerId, u32>,
+    /// Set when the job succeeded.
+    pub(crate) outputs: Option<Outputs>,
+    /// Progress, previews and the final event go to every watcher.
+    events: broadcast::Sender<JobEvent>,
+    /// When progress was last broadcast (progress is throttled to [`PROGRESS_INTERVAL`]).
+    last_progress_at: Option<Instant>,
+}
+
+/// Every job by id, and the lighting solves later jobs reuse.
+#[derive(Default)]
+pub(crate) struct JobStore {
+    jobs: BTreeMap<JobId, JobRecord>,
+    /// Finished species lighting solves by solve key: the blob every later job reuses.
+    solutions: HashMap<SolveKey, BlobDigest>,
+}
+
+impl JobStore {
+    /// The job `id`.
+    pub(crate) fn get(&self, id: JobId) -> Option<&JobRecord> {
+        self.jobs.get(&id)
+    }
+
+    /// The job `id`, to update.
+    pub(crate) fn get_mut(&mut self, id: JobId) -> Option<&mut JobRecord> {
+        self.jobs.get_mut(&id)
+    }
+
+    /// The job `id`, or the error a client gets for an unknown id.
+    pub(crate) fn find(&self, id: JobId) -> Result<&JobRecord, CoordinatorError> {
+        self.get(id)
+            .ok_or_else(|| CoordinatorError::UnknownJob(job_id_string(id)))
+    }
+
+    /// Every job, newest first.
+    pub(crate) fn newest_first(&self) -> impl Iterator<Item = (JobId, &JobRecord)> {
+        self.jobs.iter().rev().map(|(&id, j)| (id, j))
+    }
+
+    /// A record for `job` whose species lighting comes from the stored solutions where their blob
+    /// is still in `blobs`; the other species get lighting tasks.
+    pub(crate) fn new_record(&self, job: ValidJob, blobs: &BlobStore) -> JobRecord {
+        let mut lighting = Vec::new();
+        let mut lighting_tasks = Vec::new();
+        if job.scene.lighting.model == LightingModel::Lb {
+            for (i, key) in solve_keys(&job.scene, &job.assets).into_iter().enumerate() {
+                let stored = self
+                    .solutions
+                    .get(&key)
+                    .copied()
+                    .filter(|d| blobs.contains(d));
+                if stored.is_none() {
+                    lighting_tasks.push(LightingTask {
+                        species: i,
+                        species_name: job.scene.species[i].name.clone(),
+                        key,
+                    });
+                }
+                lighting.push(stored);
+            }
+        }
+        let (width, height) = (job.scene.camera.width, job.scene.camera.height);
+        JobRecord {
+            name: job.name,
+            scene: job.scene,
+            scene_digest: job.scene_digest,
+            assets: job.assets,
+            lighting_tasks,
+            lighting,
+            lighting_done: 0,
+            tiles: job.tiles,
+            framebuffer: Some(Framebuffer::new(width, height)),
+            state: JobState::Running,
+            submitted_at: Instant::now(),
+            ended_at: None,
+            tiles_done: 0,
+            rays_cast: 0,
+            failed_attempts: 0,
+            tasks_per_worker: BTreeMap::new(),
+            outputs: None,
+            events: broadcast::channel(WATCH_BUFFER_EVENTS).0,
+            last_progress_at: None,
+        }
+    }
+
+    /// Stores `record` as job `id`.
+    pub(crate) fn insert(&mut self, id: JobId, record: JobRecord) {
+        self.jobs.insert(id, record);
+    }
+
+    /// Records the finished solve of job `id`'s lighting task `index` by `worker` (its blob
+    /// `digest`) and keeps it for later jobs.
+    pub(crate) fn record_lighting(
+        &mut self,
+        id: JobId,
+        index: usize,
+        worker: WorkerId,
+        digest: BlobDigest,
+    ) {
+        let Some(job) = self.jobs.get_mut(&id) else {
+            return;
+        };
+        let task = &job.lighting_tasks[index];
+        job.lighting[task.species] = Some(digest);
+        self.solutions.insert(task.key, digest);
+        job.lighting_done += 1;
+        *job.tasks_per_worker.entry(worker).or_insert(0) += 1;
+    }
+
+    /// Forgets the oldest ended jobs beyond `keep`; returns their ids.
+    pub(crate) fn forget_old(&mut self, keep: usize) -> Vec<JobId> {
+        let ended: Vec<JobId> = self
+            .jobs
+            .iter()
+            .filter(|(_, j)| j.state.ended())
+            .map(|(&id, _)| id)
+            .collect();
+        let forgotten = ended[..ended.len().saturating_sub(keep)].to_vec();
+        for id in &forgotten {
+            self.jobs.remove(id);
+        }
+        forgotten
+    }
+}
+
+impl JobRecord {
+    /// The scheduler's dependency lists of this job's tasks: lighting tasks first, with none, then
+    /// every tile, waiting for every lighting task.
+    pub(crate) fn task_dependencies(&self) -> Vec<Vec<usize>> {
+        let n_lighting = self.lighting_tasks.len();
+        let mut deps = vec![Vec::new(); n_lighting];
+        deps.extend(std::iter::repeat_n(
+            (0..n_lighting).collect::<Vec<_>>(),
+            self.tiles.len(),
+        ));
+        deps
+    }
+
+    /// Tiles in the job.
+    pub(crate) fn tiles_total(&self) -> u32 {
+        u32::try_from(self.tiles.len()).expect("submission checked the tile count fits in u32")
+    }
+
+    /// Lighting tasks in the job.
+    pub(crate) fn lighting_total(&self) -> u32 {
+        u32::try_from(self.lighting_tasks.len()).expect("one lighting task per species")
+    }
+
+    /// What scheduler task `task` of this job is.
+    pub(crate) fn task_kind(&self, task: usize) -> TaskKind {
+        match task.checked_sub(self.lighting_tasks.len()) {
+            None => TaskKind::Lighting(task),
+            Some(t) => TaskKind::Tile(self.tiles[t]),
+        }
+    }
+
+    /// A task's name for errors: `tile 12 (at 0, 64, 64×64)` or `the lighting solve of species
+    /// "beech"`.
+    pub(crate) fn task_label(&self, task: usize) -> String {
+        match self.task_kind(task) {
+            TaskKind::Lighting(i) => format!(
+                "the lighting solve of species {:?}",
+                self.lighting_tasks[i].species_name
+            ),
+            TaskKind::Tile(t) => format!(
+                "tile {} (at {}, {}, {}×{})",
+                task - self.lighting_tasks.len(),
+                t.x0,
+                t.y0,
+                t.width,
+                t.height
+            ),
+        }
+    }
+
+    /// A tracing span naming job `id`'s task `task` in its attempt `attempt`: its tile or species.
+    pub(crate) fn task_span(&self, id: JobId, task: usize, attempt: u64) -> tracing::Span {
+        match self.task_kind(task) {
+            TaskKind::Lighting(i) => tracing::info_span!(
+                "task",
+                job = id,
+                task = attempt,
+                species = %self.lighting_tasks[i].species_name
+            ),
+            TaskKind::Tile(t) => tracing::info_span!(
+                "task",
+                job = id,
+                task = attempt,
+                tile = %format!("{},{} {}x{}", t.x0, t.y0, t.width, t.height)
+            ),
+        }
+    }
+
+    /// The assignment of scheduler task `task` as attempt `attempt`.
+    pub(crate) fn assignment(&self, id: JobId, task: usize, attempt: u64) -> Assignment {
+        let (task, lighting) = match self.task_kind(task) {
+            TaskKind::Lighting(i) => {
+                let t = &self.lighting_tasks[i];
+                let spec = TaskSpec::Lighting {
+                    species_index: t.species,
+                    species_name: t.species_name.clone(),
+                };
+                (spec, Vec::new())
+            }
+            TaskKind::Tile(tile) => {
+                // A tile is ready only after every lighting task of its job, so every species
+                // has its lighting here.
+                let lighting = self
+                    .lighting
+                    .iter()
+                    .map(|d| d.expect("tiles wait for every species' lighting"))
+                    .collect();
+                (TaskSpec::Tile(tile), lighting)
+            }
+        };
+        Assignment {
+            attempt,
+            job: id,
+            scene: self.scene_digest,
+            assets: self.assets.clone(),
+            task,
+            lighting,
+        }
+    }
+
+    /// Puts a finished tile into the framebuffer, counts it for `worker` and shows watchers its
+    /// preview.
+    pub(crate) fn record_tile(&mut self, id: JobId, worker: WorkerId, image: &TileImage) {
+        if let Some(fb) = self.framebuffer.as_mut() {
+            if let Err(e) = fb.insert(image) {
+                // Cannot happen for a tile that matches its assignment and passed the length
+                // checks of the wire conversion; logged rather than trusted.
+                tracing::error!(job = id, "tile rejected by the framebuffer: {e}");
+            }
+        }
+        self.tiles_done += 1;
+        self.rays_cast += image.rays_cast;
+        *self.tasks_per_worker.entry(worker).or_insert(0) += 1;
+        if self.events.receiver_count() > 0 {
+            let _ = self.events.send(JobEvent::Tile(self.preview(image)));
+        }
+    }
+
+    /// Counts one failed attempt.
+    pub(crate) fn record_failed_attempt(&mut self) {
+        self.failed_attempts += 1;
+    }
+
+    /// Marks the job finalizing (its last tile arrived at `now`) and hands out its framebuffer for
+    /// encoding.
+    pub(crate) fn start_finalizing(&mut self, now: Instant) -> Option<Framebuffer> {
+        self.state = JobState::Finalizing;
+        self.ended_at = Some(now);
+        self.framebuffer.take()
+    }
+
+    /// Stores the outcome of encoding: the outputs, or why they could not be made; tells
+    /// watchers.
+    pub(crate) fn finish(&mut self, id: JobId, outcome: Result<Outputs, String>) {
+        match outcome {
+            Ok(outputs) => {
+                self.outputs = Some(outputs);
+                self.state = JobState::Succeeded;
+            }
+            Err(e) => self.state = JobState::Failed(e),
+        }
+        let _ = self.events.send(JobEvent::Finished(self.status(id)));
+    }
+
+    /// Ends the job with `state` at `now` (failed or cancelled) and tells watchers.
+    pub(crate) fn end(&mut self, id: JobId, state: JobState, now: Instant) {
+        self.state = state;
+        self.ended_at = Some(now);
+        self.framebuffer = None;
+        let _ = self.events.send(JobEvent::Finished(self.status(id)));
+    }
+
+    /// The job's state and progress.
+    pub(crate) fn status(&self, id: JobId) -> JobStatus {
+        let end = self.ended_at.unwrap_or_else(Instant::now);
+        let elapsed_s = end.duration_since(self.submitted_at).as_secs_f64();
+        let tiles_total = self.tiles_total();
+        let tiles_per_s = if elapsed_s > 0.0 {
+            f64::from(self.tiles_done) / elapsed_s
+        } else {
+            0.0
+        };
+        let remaining = f64::from(tiles_total - self.tiles_done.min(tiles_total));
+        let eta_s = if remaining == 0.0 {
+            0.0
+        } else if tiles_per_s > 0.0 {
+            remaining / tiles_per_s
+        } else {
+            -1.0
+        };
+        JobStatus {
+            job: id,
+            name: self.name.clone(),
+            state: self.state.clone(),
+            progress: Progress {
+                tiles_done: self.tiles_done,
+                tiles_total,
+                tiles_per_s,
+                eta_s,
+                elapsed_s,
+                tasks_per_worker: self.tasks_per_worker.clone(),
+                rays_cast: self.rays_cast,
+                failed_attempts: self.failed_attempts,
+                lighting_done: self.lighting_done,
+                lighting_total: self.lighting_total(),
+            },
+            width: self.scene.camera.width,
+            height: self.scene.camera.height,
+        }
+    }
+
+    /// The first event for a new watcher and, unless the job has ended, the subscription for the
+    /// rest (taken together under the store's lock, so no event between them is lost).
+    pub(crate) fn watch(&self, id: JobId) -> (JobEvent, Option<broadcast::Receiver<JobEvent>>) {
+        let status = self.status(id);
+        if self.state.ended() {
+            (JobEvent::Finished(status), None)
+        } else {
+            (JobEvent::Progress(status), Some(self.events.subscribe()))
+        }
+    }
+
+    /// Broadcasts progress if watchers exist and [`PROGRESS_INTERVAL`] passed since the last
+    /// broadcast (or `force`).
+    pub(crate) fn maybe_send_progress(&mut self, id: JobId, now: Instant, force: bool) {
+        if self.events.receiver_count() == 0 {
+            return;
+        }
+        let due = self
+            .last_progress_at
+            .is_none_or(|t| now.duration_since(t) >= PROGRESS_INTERVAL);
+        if due || force {
+            self.last_progress_at = Some(now);
+            let _ = self.events.send(JobEvent::Progress(self.status(id)));
+        }
+    }
+
+    /// An 8-bit preview of a finished tile, with the job's exposure and tone mapper.
+    fn preview(&self, image: &TileImage) -> TilePreview {
+        let r = &self.scene.render;
+        let rgb8 = image
+            .combined
+            .iter()
+            .flat_map(|&c| sylva_core::tonemap::to_display_srgb8(c, r.exposure_ev, r.tone_mapper))
+            .collect();
+        TilePreview {
+            tile: image.tile,
+            rgb8,
+        }
+    }
+}
+
+/// The outputs of a framebuffer, encoded with `scene`'s settings: the EXR and the PNG, or why one
+/// could not be made.
+pub(crate) fn encode_outputs(scene: &Scene, fb: &Framebuffer) -> Result<Outputs, String> {
+    let settings = &scene.render;
+    let exr = fb
+        .encode_exr(sylva_core::render::indirect_layer_name(scene))
+        .map_err(|e| format!("cannot encode the EXR output: {e}"))?;
+    let png = fb
+        .encode_png(settings.exposure_ev, settings.tone_mapper)
+        .map_err(|e| format!("cannot encode the PNG output: {e}"))?;
+    Ok(Outputs {
+        exr: Arc::new(exr),
+        png: Arc::new(png),
+    })
+}

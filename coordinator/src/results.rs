@@ -1,0 +1,209 @@
+//! Results and failures of task attempts: what a finished tile, a solved species lighting or a
+//! failed attempt does to its job (framebuffer, stored solves, retries, job failure), and the
+//! encoding of a job's outputs once its last tile is in.
+//!
+//! These are the hub's methods for [`WorkerEvent::Finished`](crate::domain::WorkerEvent) and
+//! [`WorkerEvent::Failed`](crate::domain::WorkerEvent); each takes the hub's lock once and ends
+//! with a dispatch pass, since a finished or failed task can make other tasks ready.
+
+use std::sync::Arc;
+use std::time::Instant;
+
+use sylva_core::lb::species::LbSpeciesLight;
+use sylva_core::output::Framebuffer;
+use sylva_core::tile::TileImage;
+
+use crate::domain::{AttemptId, JobId, JobState, TaskKind, TaskResult, WorkerId};
+use crate::hub::Hub;
+use crate::jobs::encode_outputs;
+use crate::scheduler::{AttemptError, JobPhase};
+
+impl Hub {
+    /// Accepts the result of `worker`'s attempt `attempt`. A result that does not fit its task (a
+    /// tile other than the one assigned, an unreadable lighting blob) is a failed attempt, not a
+    /// protocol error.
+    pub(crate) fn complete(
+        self: &Arc<Self>,
+        worker: WorkerId,
+        attempt: AttemptId,
+        result: TaskResult,
+    ) -> Result<(), AttemptError> {
+        let kind = {
+            let ledger = self.lock();
+            let at = ledger.sched.check_lease(worker, attempt)?;
+            ledger.task_kind(at)
+        };
+        match (kind, result) {
+            (TaskKind::Tile(tile), TaskResult::Tile(image)) if tile == image.tile => {
+                self.complete_tile(worker, attempt, image)
+            }
+            (TaskKind::Tile(_), TaskResult::Tile(_)) => {
+                self.fail_task(
+                    worker,
+                    attempt,
+                    "the worker returned pixels for a different tile than assigned",
+                );
+                Ok(())
+            }
+            (TaskKind::Lighting(index), TaskResult::Lighting(blob)) => {
+                // Checked here (magic, format version, header, sizes, trailing sha256) so that a
+                // broken solve is retried elsewhere instead of failing every tile that reads it.
+                match LbSpeciesLight::from_bytes(&blob) {
+                    Ok(_) => self.complete_lighting(worker, attempt, index, blob),
+                    Err(e) => {
+                        let error = format!("malformed species lighting result: {e}");
+                        self.fail_task(worker, attempt, &error);
+                        Ok(())
+                    }
+                }
+            }
+            (TaskKind::Tile(_), TaskResult::Lighting(_)) => {
+                self.fail_task(
+                    worker,
+                    attempt,
+                    "the worker returned lighting for a tile task",
+                );
+                Ok(())
+            }
+            (TaskKind::Lighting(_), TaskResult::Tile(_)) => {
+                self.fail_task(
+                    worker,
+                    attempt,
+                    "the worker returned pixels for a lighting task",
+                );
+                Ok(())
+            }
+        }
+    }
+
+    /// Puts a finished tile (already checked to be the assigned one) into its job; after the
+    /// job's last tile, encodes the outputs on a blocking thread.
+    fn complete_tile(
+        self: &Arc<Self>,
+        worker: WorkerId,
+        attempt: AttemptId,
+        image: TileImage,
+    ) -> Result<(), AttemptError> {
+        let now = Instant::now();
+        let mut ledger = self.lock();
+        let at = ledger.sched.complete(worker, attempt, now)?;
+        let all_done = ledger.sched.job_phase(at.job) == Some(&JobPhase::AllTasksDone);
+        ledger.workers.count_done(worker);
+        let job = ledger
+            .jobs
+            .get_mut(at.job)
+            .expect("a leased task's job is in the store");
+        let span = job.task_span(at.job, at.task, attempt);
+        let _entered = span.enter();
+        job.record_tile(at.job, worker, &image);
+        tracing::debug!(worker, rays = image.rays_cast, "tile done");
+        let framebuffer = if all_done {
+            job.start_finalizing(now)
+        } else {
+            None
+        };
+        job.maybe_send_progress(at.job, now, all_done);
+        ledger.dispatch_ready(now);
+        drop(ledger);
+        if let Some(fb) = framebuffer {
+            let hub = Arc::clone(self);
+            let job_span = tracing::info_span!("job", job = at.job);
+            tokio::task::spawn_blocking(move || job_span.in_scope(|| hub.finalize(at.job, fb)));
+        }
+        Ok(())
+    }
+
+    /// Accepts the solved lighting of the job's lighting task `index` (already checked to be a
+    /// readable sylva-lb blob): it enters the blob store, becomes the stored solution of its solve key and the
+    /// species' lighting in this job; tiles become ready once every species is lit.
+    fn complete_lighting(
+        &self,
+        worker: WorkerId,
+        attempt: AttemptId,
+        index: usize,
+        blob: Vec<u8>,
+    ) -> Result<(), AttemptError> {
+        let digest = match self.blobs().insert(blob) {
+            Ok(d) => d,
+            Err(e) => {
+                let error = format!("cannot store the species lighting: {e}");
+                self.fail_task(worker, attempt, &error);
+                return Ok(());
+            }
+        };
+        let now = Instant::now();
+        let mut ledger = self.lock();
+        let at = ledger.sched.complete(worker, attempt, now)?;
+        ledger.workers.count_done(worker);
+        let span = ledger
+            .jobs
+            .get(at.job)
+            .map(|j| j.task_span(at.job, at.task, attempt));
+        let _entered = span.as_ref().map(tracing::Span::enter);
+        ledger.jobs.record_lighting(at.job, index, worker, digest);
+        tracing::info!(worker, blob = %digest, "species lighting solved");
+        if let Some(job) = ledger.jobs.get_mut(at.job) {
+            job.maybe_send_progress(at.job, now, true);
+        }
+        ledger.dispatch_ready(now);
+        Ok(())
+    }
+
+    /// Encodes the outputs of a job whose tiles are all in, then marks it succeeded (or failed).
+    fn finalize(&self, id: JobId, fb: Framebuffer) {
+        let Some(scene) = self.lock().jobs.get(id).map(|j| j.scene.clone()) else {
+            return;
+        };
+        let outcome = encode_outputs(&scene, &fb);
+        let mut ledger = self.lock();
+        let Some(job) = ledger.jobs.get_mut(id) else {
+            return;
+        };
+        job.finish(id, outcome);
+        tracing::info!(job = id, state = ?job.state, "job ended");
+        ledger.sched.remove_job(id);
+    }
+
+    /// Records a failed attempt and its consequences (retry, blocklist, job failure). A report
+    /// the scheduler does not accept (stale, or not this worker's) is ignored.
+    pub(crate) fn fail_task(&self, worker: WorkerId, attempt: AttemptId, error: &str) {
+        let now = Instant::now();
+        let mut ledger = self.lock();
+        let outcome = match ledger.sched.fail(worker, attempt, error, now) {
+            Ok(o) => o,
+            Err(e) => {
+                tracing::debug!(worker, attempt, "ignored failure report: {e}");
+                return;
+            }
+        };
+        let (job_id, task) = (outcome.attempt.job, outcome.attempt.task);
+        ledger.workers.count_failed(worker);
+        let Some(job) = ledger.jobs.get_mut(job_id) else {
+            ledger.dispatch_ready(now);
+            return;
+        };
+        let span = job.task_span(job_id, task, attempt);
+        let _entered = span.enter();
+        job.record_failed_attempt();
+        let label = job.task_label(task);
+        if outcome.worker_blocklisted {
+            tracing::warn!(
+                worker,
+                "worker blocklisted for the job after repeated failures"
+            );
+        }
+        tracing::warn!(worker, "task failed: {error}");
+        if let Some(revoked) = outcome.job_failed {
+            let message = if outcome.no_eligible_worker {
+                format!(
+                    "{label} failed on every connected worker that may run it; last error: {error}"
+                )
+            } else {
+                let n = ledger.sched.config().max_task_failures;
+                format!("{label} failed on {n} workers; last error: {error}")
+            };
+            ledger.end_job(job_id, JobState::Failed(message), &revoked, now);
+        }
+        ledger.dispatch_ready(now);
+    }
+}
