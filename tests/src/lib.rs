@@ -1,6 +1,6 @@
 //! sylva-tests: the end-to-end harness. [`Farm`] starts a coordinator on `127.0.0.1:0` and any
-//! number of in-process workers (each with its own blob cache and scene cache, as separate
-//! processes would have), talks to them through the real gRPC clients, and can kill a worker by
+//! number of in-process workers (a [`LocalFarm`], each worker with its own blob cache and scene
+//! cache, as separate processes would have), talks to them through the real gRPC clients, and can kill a worker by
 //! aborting its task. [`reference_render`] renders a scene directly, without the farm, for
 //! comparisons; [`tiny_tree_scene`] is a small scene that keeps the suite fast on two cores;
 //! [`backend::TestBackend`] wraps a real backend with delays, batches, failures and counters.
@@ -13,7 +13,7 @@ use std::sync::Arc;
 
 use anyhow::Context as _;
 use sylva_coordinator::client::{self, GrpcClient};
-use sylva_coordinator::{Coordinator, CoordinatorConfig};
+use sylva_coordinator::CoordinatorConfig;
 use sylva_core::output::Framebuffer;
 use sylva_core::render::{render_tile, PreparedScene};
 use sylva_core::scene::Scene;
@@ -21,69 +21,35 @@ use sylva_core::tile::split_frame;
 use sylva_proto::v1;
 use sylva_worker::backend::cpu::CpuBackend;
 use sylva_worker::backend::Backend;
-use sylva_worker::blob_cache::BlobCache;
-use sylva_worker::client::GrpcCoordinator;
-use sylva_worker::runner::{run_worker, WorkerConfig, WorkerError};
-use sylva_worker::scenes::SceneCache;
-use tokio::sync::{oneshot, watch};
-use tokio::task::JoinHandle;
+use sylva_worker::local_farm::{scene_cache_in, LocalFarm, LocalWorker};
+use sylva_worker::runner::WorkerConfig;
 
-/// One in-process worker loop.
-pub struct WorkerHandle {
-    shutdown: watch::Sender<bool>,
-    task: Option<JoinHandle<Result<(), WorkerError>>>,
-    /// Its prepared scenes (to check reuse).
-    pub scenes: Arc<SceneCache>,
-}
-
-impl WorkerHandle {
-    /// Kills the worker abruptly, as if its process died: the stream drops mid-task.
-    pub fn kill(&mut self) {
-        if let Some(t) = self.task.take() {
-            t.abort();
-        }
-    }
-
-    /// Asks the worker to drain (as SIGTERM does) and waits for it to exit.
-    pub async fn drain(&mut self) -> anyhow::Result<()> {
-        let _ = self.shutdown.send(true);
-        if let Some(t) = self.task.take() {
-            t.await.context("worker task panicked")??;
-        }
-        Ok(())
-    }
-}
-
-/// A coordinator and its workers on loopback.
+/// A coordinator and its workers on loopback: a [`LocalFarm`] with a scratch folder, the
+/// workers' caches in it, and the gRPC helpers the tests use.
 pub struct Farm {
     /// `http://127.0.0.1:PORT`.
     pub url: String,
     /// The coordinator's address.
     pub addr: SocketAddr,
-    /// The workers started so far, by index.
-    pub workers: Vec<WorkerHandle>,
-    stop: Option<oneshot::Sender<()>>,
-    server: Option<JoinHandle<Result<(), tonic::transport::Error>>>,
+    local: LocalFarm,
     dir: tempfile::TempDir,
 }
 
 impl Farm {
     /// Starts a coordinator with `config` on an ephemeral port.
     pub async fn start(config: CoordinatorConfig) -> anyhow::Result<Farm> {
-        let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
-        let addr = listener.local_addr()?;
-        let (stop, stopped) = oneshot::channel::<()>();
-        let server = tokio::spawn(Coordinator::new(config).serve(listener, async {
-            let _ = stopped.await;
-        }));
+        let local = LocalFarm::start(config).await?;
         Ok(Farm {
-            url: format!("http://{addr}"),
-            addr,
-            workers: Vec::new(),
-            stop: Some(stop),
-            server: Some(server),
+            url: local.url(),
+            addr: local.addr(),
+            local,
             dir: tempfile::tempdir()?,
         })
+    }
+
+    /// The worker started `index`-th.
+    pub fn worker(&mut self, index: usize) -> &mut LocalWorker {
+        &mut self.local.workers[index]
     }
 
     /// Adds a CPU worker with `threads` render threads; returns its index.
@@ -92,56 +58,33 @@ impl Farm {
         self.add_worker_with(backend).await
     }
 
-    /// Adds a worker over any backend; returns its index.
+    /// Adds a worker over any backend (its own blob and scene caches, as a separate process
+    /// would have) and waits until it is connected; returns its index.
     pub async fn add_worker_with(&mut self, backend: Arc<dyn Backend>) -> anyhow::Result<usize> {
-        let index = self.workers.len();
+        let index = self.local.workers.len();
         let cache_dir = self.dir.path().join(format!("worker-{index}"));
-        let blobs = Arc::new(BlobCache::open(&cache_dir, 1 << 30)?);
-        let scenes = Arc::new(SceneCache::new(4, blobs).with_lb_cache(Some(cache_dir.join("lb"))));
-        let channel = tonic::transport::Endpoint::from_shared(self.url.clone())?.connect_lazy();
-        let link = Arc::new(GrpcCoordinator::new(channel));
-        let (shutdown, shutdown_rx) = watch::channel(false);
+        let scenes = scene_cache_in(&cache_dir, 1 << 30, 4)?;
         let config = WorkerConfig {
             name: format!("test-worker-{index}"),
             ..WorkerConfig::default()
         };
-        let task = tokio::spawn(run_worker(
-            config,
-            link,
-            backend,
-            Arc::clone(&scenes),
-            shutdown_rx,
-        ));
-        self.workers.push(WorkerHandle {
-            shutdown,
-            task: Some(task),
-            scenes,
-        });
-        let live = self.workers.iter().filter(|w| w.task.is_some()).count();
+        self.local.add_worker(config, backend, scenes);
+        let live = self.local.workers.iter().filter(|w| w.is_running()).count();
         self.wait_for_connected(live).await?;
         Ok(index)
     }
 
     /// Number of workers connected to the coordinator now.
     pub async fn connected(&self) -> anyhow::Result<usize> {
-        let mut c = self.client().await?;
-        Ok(sylva_coordinator::client::RenderApi::list_jobs(&mut c)
-            .await?
-            .workers
-            .len())
+        Ok(self.local.connected().await?)
     }
 
     /// Waits (up to 30 s) until at least `n` workers are connected.
     pub async fn wait_for_connected(&self, n: usize) -> anyhow::Result<()> {
-        let deadline = std::time::Instant::now() + std::time::Duration::from_secs(30);
-        while self.connected().await? < n {
-            anyhow::ensure!(
-                std::time::Instant::now() < deadline,
-                "fewer than {n} workers connected after 30 s"
-            );
-            tokio::time::sleep(std::time::Duration::from_millis(5)).await;
-        }
-        Ok(())
+        Ok(self
+            .local
+            .wait_for_connected(n, std::time::Duration::from_secs(30))
+            .await?)
     }
 
     /// A client of the coordinator.
@@ -182,36 +125,12 @@ impl Farm {
     /// Stops the coordinator (workers keep running and start reconnecting), then starts a fresh
     /// one with `config` on the same port.
     pub async fn restart_coordinator(&mut self, config: CoordinatorConfig) -> anyhow::Result<()> {
-        if let Some(s) = self.stop.take() {
-            let _ = s.send(());
-        }
-        if let Some(server) = self.server.take() {
-            server.await.context("coordinator task panicked")??;
-        }
-        let listener = tokio::net::TcpListener::bind(self.addr).await?;
-        let (stop, stopped) = oneshot::channel::<()>();
-        self.server = Some(tokio::spawn(Coordinator::new(config).serve(
-            listener,
-            async {
-                let _ = stopped.await;
-            },
-        )));
-        self.stop = Some(stop);
-        Ok(())
+        Ok(self.local.restart_coordinator(config).await?)
     }
 
-    /// Stops the coordinator and waits for it.
-    pub async fn shutdown(mut self) -> anyhow::Result<()> {
-        for w in &mut self.workers {
-            w.kill();
-        }
-        if let Some(s) = self.stop.take() {
-            let _ = s.send(());
-        }
-        if let Some(server) = self.server.take() {
-            server.await.context("coordinator task panicked")??;
-        }
-        Ok(())
+    /// Kills the workers, stops the coordinator and waits for it.
+    pub async fn shutdown(self) -> anyhow::Result<()> {
+        Ok(self.local.abort().await?)
     }
 
     /// A scratch folder that lives as long as the farm.
@@ -229,17 +148,6 @@ pub async fn within<T>(f: impl std::future::Future<Output = T>) -> T {
     tokio::time::timeout(STEP_TIMEOUT, f)
         .await
         .expect("test step timed out")
-}
-
-impl Drop for Farm {
-    fn drop(&mut self) {
-        for w in &mut self.workers {
-            w.kill();
-        }
-        if let Some(s) = self.stop.take() {
-            let _ = s.send(());
-        }
-    }
 }
 
 /// Renders a scene file directly (no farm): prepare, every tile, then the same encoders the

@@ -88,7 +88,7 @@ async fn worker_killed_mid_job_leaves_the_image_identical_and_no_tile_counted_tw
         }
     })
     .await;
-    farm.workers[0].kill();
+    farm.worker(0).kill();
     let mut c = farm.client().await.unwrap();
     let status = within(client::watch_until_done(&mut c, &job, false, |_| {}))
         .await
@@ -233,7 +233,7 @@ async fn worker_prepares_a_scene_once_and_reuses_it_across_jobs() {
     let (_, a, _) = within(farm.render(&scene)).await.unwrap();
     let (_, b, _) = within(farm.render(&scene)).await.unwrap();
     assert!(a == b);
-    assert_eq!(farm.workers[0].scenes.len(), 1);
+    assert_eq!(farm.worker(0).scenes.len(), 1);
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
@@ -253,7 +253,7 @@ async fn draining_worker_finishes_its_tasks_then_exits() {
         }
     })
     .await;
-    within(farm.workers[0].drain()).await.unwrap();
+    within(farm.worker(0).drain()).await.unwrap();
     let mut c = farm.client().await.unwrap();
     let status = within(client::watch_until_done(&mut c, &job, false, |_| {}))
         .await

@@ -110,7 +110,7 @@ async fn a_draining_worker_delivers_every_tile_of_the_batch_it_was_rendering() {
     .await;
     let (other, _) = TestBackend::cpu().unwrap().build();
     farm.add_worker_with(other).await.unwrap();
-    within(farm.workers[0].drain()).await.unwrap();
+    within(farm.worker(0).drain()).await.unwrap();
     let mut c = farm.client().await.unwrap();
     let status = within(client::watch_until_done(&mut c, &job, false, |_| {}))
         .await

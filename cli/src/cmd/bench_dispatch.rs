@@ -14,7 +14,7 @@ use std::time::{Duration, Instant};
 use anyhow::Context;
 use clap::Args;
 use sylva_coordinator::client::{self, GrpcClient, RenderApi};
-use sylva_coordinator::{Coordinator, CoordinatorConfig};
+use sylva_coordinator::CoordinatorConfig;
 use sylva_core::tile::{Tile, TileImage};
 use sylva_proto::convert::{pixels_to_proto, tile_from_proto};
 use sylva_proto::v1::{
@@ -22,8 +22,8 @@ use sylva_proto::v1::{
 };
 use sylva_worker::backend::cpu::CpuBackend;
 use sylva_worker::blob_cache::BlobCache;
-use sylva_worker::client::GrpcCoordinator;
-use sylva_worker::runner::{run_worker, WorkerConfig};
+use sylva_worker::local_farm::{LocalCoordinator, LocalFarm};
+use sylva_worker::runner::WorkerConfig;
 use sylva_worker::scenes::SceneCache;
 use tokio_stream::wrappers::ReceiverStream;
 
@@ -127,15 +127,8 @@ async fn simulated_worker(channel: tonic::transport::Channel, index: usize) -> a
 }
 
 async fn dispatch(args: &DispatchBenchArgs) -> anyhow::Result<()> {
-    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
-    let url = format!("http://{}", listener.local_addr()?);
-    let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
-    let server = tokio::spawn(Coordinator::new(CoordinatorConfig::default()).serve(
-        listener,
-        async {
-            let _ = stopped.await;
-        },
-    ));
+    let mut coordinator = LocalCoordinator::start(CoordinatorConfig::default()).await?;
+    let url = coordinator.url();
     let channel = tonic::transport::Endpoint::from_shared(url.clone())?
         .connect()
         .await?;
@@ -183,8 +176,7 @@ async fn dispatch(args: &DispatchBenchArgs) -> anyhow::Result<()> {
         f64::from(p.tiles_total) / p.elapsed_s,
         wall_s
     );
-    let _ = stop.send(());
-    server.await??;
+    coordinator.stop().await?;
     for s in sims {
         s.abort();
     }
@@ -210,21 +202,10 @@ async fn timed_farm(
     workers: usize,
     lb_cache: &std::path::Path,
 ) -> anyhow::Result<(f64, f64)> {
-    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
-    let url = format!("http://{}", listener.local_addr()?);
-    let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
-    let server = tokio::spawn(Coordinator::new(CoordinatorConfig::default()).serve(
-        listener,
-        async {
-            let _ = stopped.await;
-        },
-    ));
+    let mut farm = LocalFarm::start(CoordinatorConfig::default()).await?;
+    let url = farm.url();
     let dir = tempfile::tempdir()?;
     let blobs_cache = Arc::new(BlobCache::open(dir.path(), u64::MAX)?);
-    let channel = tonic::transport::Endpoint::from_shared(url.clone())?.connect_lazy();
-    let link = Arc::new(GrpcCoordinator::new(channel));
-    let (stop_w, stop_rx) = tokio::sync::watch::channel(false);
-    let mut loops = Vec::new();
     for i in 0..workers {
         let backend = Arc::new(CpuBackend::new(Some(1))?);
         let scenes = Arc::new(
@@ -235,20 +216,13 @@ async fn timed_farm(
             name: format!("bench/cpu{i}"),
             ..WorkerConfig::default()
         };
-        loops.push(tokio::spawn(run_worker(
-            config,
-            Arc::clone(&link),
-            backend,
-            scenes,
-            stop_rx.clone(),
-        )));
+        farm.add_worker(config, backend, scenes);
     }
     let blobs = client::scene_blobs_from_scene(scene)?;
     let mut c = GrpcClient::connect(&url).await?;
     client::upload_missing(&mut c, &blobs).await?;
-    while c.list_jobs().await?.workers.len() < workers {
-        tokio::time::sleep(Duration::from_millis(10)).await;
-    }
+    farm.wait_for_connected(workers, Duration::from_secs(60))
+        .await?;
     let mut elapsed_s = 0.0;
     let mut cpu_s = 0.0;
     for round in 0..2 {
@@ -270,12 +244,7 @@ async fn timed_farm(
             );
         }
     }
-    let _ = stop_w.send(true);
-    for l in loops {
-        l.await??;
-    }
-    let _ = stop.send(());
-    server.await??;
+    farm.shutdown().await?;
     Ok((elapsed_s, cpu_s))
 }
 

@@ -1,7 +1,7 @@
 //! `sylva render`: renders a scene (the built-in beech forest by default) to PNG and/or EXR on
 //! this machine, with a progress bar and a closing summary.
 //!
-//! This is the embedded mode of DESIGN.md Decision 7: it starts a coordinator on a loopback port
+//! This is the embedded mode of docs/architecture.md, decision 7: it starts a coordinator on a loopback port
 //! and local workers in this process (CPU by default; `--backend wgpu|auto` for GPUs), then
 //! submits the scene through the same gRPC client as `sylva submit`. There is one code path for
 //! local and distributed rendering.
@@ -12,15 +12,15 @@ use std::time::Instant;
 
 use anyhow::Context;
 use clap::Args;
-use sylva_coordinator::{client, Coordinator, CoordinatorConfig};
+use sylva_coordinator::{client, CoordinatorConfig};
 use sylva_core::scene::Scene;
 use sylva_worker::backend::cpu::CpuBackend;
 use sylva_worker::backend::Backend;
 
 use super::worker::BackendChoice;
 use sylva_worker::blob_cache::BlobCache;
-use sylva_worker::client::GrpcCoordinator;
-use sylva_worker::runner::{run_worker, WorkerConfig};
+use sylva_worker::local_farm::LocalFarm;
+use sylva_worker::runner::WorkerConfig;
 use sylva_worker::scenes::SceneCache;
 
 /// Arguments of `sylva render`.
@@ -153,25 +153,11 @@ async fn embedded(
     args: &RenderArgs,
 ) -> anyhow::Result<()> {
     let start = Instant::now();
-    let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
-        .await
-        .context("binding a loopback port")?;
-    let url = format!("http://{}", listener.local_addr()?);
-    let (stop_coordinator, stopped) = tokio::sync::oneshot::channel::<()>();
-    let server = tokio::spawn(Coordinator::new(CoordinatorConfig::default()).serve(
-        listener,
-        async {
-            let _ = stopped.await;
-        },
-    ));
+    let mut farm = LocalFarm::start(CoordinatorConfig::default()).await?;
     let cache_dir = tempfile::tempdir().context("creating the blob cache folder")?;
     let blob_cache = Arc::new(BlobCache::open(cache_dir.path(), u64::MAX)?);
-    let channel = tonic::transport::Endpoint::from_shared(url.clone())?.connect_lazy();
-    let link = Arc::new(GrpcCoordinator::new(channel));
-    let (stop_workers, stop_rx) = tokio::sync::watch::channel(false);
     let backends = local_backends(args)?;
     let n = backends.len();
-    let mut workers = Vec::new();
     let mut caches = Vec::new();
     for (i, backend) in backends.into_iter().enumerate() {
         let kind = backend.describe().backend.as_str();
@@ -186,22 +172,12 @@ async fn embedded(
             name: format!("local/{kind}{i}"),
             ..WorkerConfig::default()
         };
-        workers.push(tokio::spawn(run_worker(
-            config,
-            Arc::clone(&link),
-            backend,
-            scenes,
-            stop_rx.clone(),
-        )));
+        farm.add_worker(config, backend, scenes);
     }
     let result =
-        crate::cmd::submit::submit_and_fetch(&url, blobs, "sylva render", &args.outputs).await;
-    let _ = stop_workers.send(true);
-    for w in workers {
-        w.await.context("local worker panicked")??;
-    }
-    let _ = stop_coordinator.send(());
-    server.await.context("coordinator panicked")??;
+        crate::cmd::submit::submit_and_fetch(&farm.url(), blobs, "sylva render", &args.outputs)
+            .await;
+    farm.shutdown().await?;
     let status = result?;
     let p = status.progress.unwrap_or_default();
     let instanced = caches

@@ -9,8 +9,8 @@ use clap::{Args, ValueEnum};
 use sylva_worker::backend::cpu::CpuBackend;
 use sylva_worker::backend::Backend;
 use sylva_worker::blob_cache::BlobCache;
-use sylva_worker::client::GrpcCoordinator;
-use sylva_worker::runner::{run_worker, WorkerConfig};
+use sylva_worker::local_farm::{link_to, LocalWorker};
+use sylva_worker::runner::WorkerConfig;
 use sylva_worker::scenes::SceneCache;
 
 /// Which backend a worker runs.
@@ -103,12 +103,8 @@ pub fn run(args: WorkerArgs) -> anyhow::Result<()> {
     let blobs = Arc::new(BlobCache::open(&cache_dir, args.cache_max_bytes)?);
     let runtime = tokio::runtime::Runtime::new().context("starting the async runtime")?;
     runtime.block_on(async {
-        let channel = tonic::transport::Endpoint::from_shared(args.coordinator.clone())
-            .with_context(|| format!("bad coordinator URL {:?}", args.coordinator))?
-            .connect_lazy();
-        let link = Arc::new(GrpcCoordinator::new(channel));
-        let (stop, stop_rx) = tokio::sync::watch::channel(false);
-        let mut loops = Vec::new();
+        let link = link_to(&args.coordinator)?;
+        let mut workers = Vec::new();
         for (i, backend) in backends.into_iter().enumerate() {
             let info = backend.describe();
             let name = args
@@ -131,21 +127,28 @@ pub fn run(args: WorkerArgs) -> anyhow::Result<()> {
                 SceneCache::new(args.scene_cache, Arc::clone(&blobs))
                     .with_lb_cache(Some(cache_dir.join("lb"))),
             );
-            loops.push(tokio::spawn(run_worker(
-                config,
+            workers.push(LocalWorker::spawn(
                 Arc::clone(&link),
+                config,
                 backend,
                 scenes,
-                stop_rx.clone(),
-            )));
+            ));
         }
-        tokio::spawn(async move {
-            super::coordinator::shutdown_signal().await;
-            tracing::info!("signal received: draining");
-            let _ = stop.send(true);
-        });
-        for l in loops {
-            l.await.context("worker loop panicked")??;
+        // Every loop runs until the coordinator is gone for good or a signal asks for a drain.
+        let all_ended = async {
+            for w in &mut workers {
+                w.join().await?;
+            }
+            anyhow::Ok(())
+        };
+        tokio::select! {
+            result = all_ended => return result,
+            () = super::coordinator::shutdown_signal() => {
+                tracing::info!("signal received: draining");
+            }
+        }
+        for w in &mut workers {
+            w.drain().await?;
         }
         Ok(())
     })

@@ -6,15 +6,13 @@
 //! worker loop is started and exits when the coordinator is gone for good or on SIGTERM (drain).
 
 use std::path::PathBuf;
-use std::sync::Arc;
+
 use std::time::Duration;
 
 use anyhow::Context as _;
 use sylva_tests::backend::TestBackend;
-use sylva_worker::blob_cache::BlobCache;
-use sylva_worker::client::GrpcCoordinator;
-use sylva_worker::runner::{run_worker, WorkerConfig};
-use sylva_worker::scenes::SceneCache;
+use sylva_worker::local_farm::{link_to, scene_cache_in, LocalWorker};
+use sylva_worker::runner::WorkerConfig;
 
 fn main() -> anyhow::Result<()> {
     let mut args = std::env::args().skip(1);
@@ -31,22 +29,18 @@ fn main() -> anyhow::Result<()> {
     let (backend, _) = TestBackend::cpu()?
         .tile_delay(Duration::from_millis(tile_delay_ms))
         .build();
-    let blobs = Arc::new(BlobCache::open(&cache_dir, 1 << 30)?);
-    let scenes = Arc::new(SceneCache::new(2, blobs).with_lb_cache(Some(cache_dir.join("lb"))));
+    let scenes = scene_cache_in(&cache_dir, 1 << 30, 2)?;
     let runtime = tokio::runtime::Runtime::new().context("starting the async runtime")?;
     runtime.block_on(async {
-        let channel = tonic::transport::Endpoint::from_shared(url.clone())
-            .with_context(|| format!("bad coordinator URL {url:?}"))?
-            .connect_lazy();
-        let link = Arc::new(GrpcCoordinator::new(channel));
-        let (_stop, stop_rx) = tokio::sync::watch::channel(false);
+        let link = link_to(&url)?;
         let config = WorkerConfig {
             name: format!("farm_worker/{}", std::process::id()),
             max_connect_attempts: Some(50),
             ..WorkerConfig::default()
         };
+        let mut worker = LocalWorker::spawn(link, config, backend, scenes);
         println!("ready");
-        run_worker(config, link, backend, scenes, stop_rx).await?;
+        worker.join().await?;
         Ok(())
     })
 }
