@@ -37,12 +37,21 @@ enum Command {
     Lb(cmd::lb::LbArgs),
 }
 
+/// Whether log lines get ANSI colours: only when stderr (where they go) is a terminal and
+/// `NO_COLOR` is unset or empty.
+fn log_colours() -> bool {
+    use std::io::IsTerminal;
+    std::io::stderr().is_terminal() && std::env::var_os("NO_COLOR").is_none_or(|v| v.is_empty())
+}
+
 fn main() -> std::process::ExitCode {
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
         )
         .with_writer(std::io::stderr)
+        // Colour only on a terminal: a log redirected to a file or a pipe stays plain text.
+        .with_ansi(log_colours())
         .init();
     let cli = Cli::parse();
     let result = match cli.command {

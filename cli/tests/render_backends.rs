@@ -95,3 +95,31 @@ fn render_with_backend_wgpu_and_no_adapter_fails_saying_so() {
     assert!(log.contains("no GPU adapter could be opened"), "{log}");
     assert!(!out.exists(), "no image is written");
 }
+
+#[test]
+fn logs_to_a_pipe_carry_no_colour_codes_and_name_the_worker_job_and_task() {
+    let dir = tempfile::tempdir().expect("scratch dir");
+    let scene = sylva_tests::tiny_tree_scene_lb(dir.path(), 32, 24, 16, 16).expect("scene");
+    let png = dir.path().join("out.png");
+    // stderr is a pipe here, not a terminal.
+    let out = render(&scene, &png, "cpu", &[]);
+    let log = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "render failed: {log}");
+    assert!(
+        !log.contains('\u{1b}'),
+        "a log written to a pipe contains ANSI escape codes: {log:?}"
+    );
+    // The species solve logs inside its worker, session and task spans.
+    let line = log
+        .lines()
+        .find(|l| l.contains("solving species lighting"))
+        .unwrap_or_else(|| panic!("no species solve in the log: {log}"));
+    for part in [
+        "worker{name=local/cpu0}",
+        "session{worker_id=worker-",
+        "task{job=job-",
+        "what=lighting of ",
+    ] {
+        assert!(line.contains(part), "{part:?} missing from {line:?}");
+    }
+}

@@ -14,6 +14,7 @@ use sylva_proto::digest::chunks;
 use sylva_proto::v1::{self, coordinator_message, worker_message};
 use sylva_proto::PROTOCOL_VERSION;
 use tokio::sync::{mpsc, watch, Notify};
+use tracing::Instrument;
 
 use crate::backend::{Backend, WorkerScene};
 use crate::client::{BlobSource, CoordinatorLink, Downlink};
@@ -87,6 +88,20 @@ enum SessionEnd {
 /// Runs one worker loop until `shutdown` flips to true (then drains) or the coordinator stays
 /// unreachable for `config.max_connect_attempts`.
 pub async fn run_worker<L: CoordinatorLink + BlobSource>(
+    config: WorkerConfig,
+    link: Arc<L>,
+    backend: Arc<dyn Backend>,
+    scenes: Arc<SceneCache>,
+    shutdown: watch::Receiver<bool>,
+) -> Result<(), WorkerError> {
+    // Every log line of this loop, its sessions and its tasks names the worker.
+    let span = tracing::info_span!("worker", name = %config.name);
+    reconnect_loop(config, link, backend, scenes, shutdown)
+        .instrument(span)
+        .await
+}
+
+async fn reconnect_loop<L: CoordinatorLink + BlobSource>(
     config: WorkerConfig,
     link: Arc<L>,
     backend: Arc<dyn Backend>,
@@ -196,7 +211,27 @@ async fn session<L: CoordinatorLink + BlobSource>(
             )
         }
     };
-    tracing::info!(worker_id = %welcome.worker_id, "connected to the coordinator");
+    // One span per session: its lines carry the id the coordinator gave this worker.
+    let span = tracing::info_span!("session", worker_id = %welcome.worker_id);
+    serve_session(config, link, backend, scenes, shutdown, up, down, welcome)
+        .instrument(span)
+        .await
+}
+
+/// The connected part of a session: credits, the executor, heartbeats, assignments, cancels and
+/// the drain.
+#[allow(clippy::too_many_arguments)]
+async fn serve_session<L: CoordinatorLink + BlobSource>(
+    config: &WorkerConfig,
+    link: &Arc<L>,
+    backend: &Arc<dyn Backend>,
+    scenes: &Arc<SceneCache>,
+    shutdown: &mut watch::Receiver<bool>,
+    up: mpsc::Sender<v1::WorkerMessage>,
+    mut down: Downlink,
+    welcome: v1::Welcome,
+) -> SessionEnd {
+    tracing::info!("connected to the coordinator");
     let _ = up
         .send(msg(worker_message::Kind::Credit(v1::Credit {
             tasks: credits_for(config, &**backend),
@@ -208,13 +243,16 @@ async fn session<L: CoordinatorLink + BlobSource>(
         wake: Notify::new(),
         closing: std::sync::atomic::AtomicBool::new(false),
     });
-    let mut executor = tokio::spawn(execute(
-        Arc::clone(&queue),
-        up.clone(),
-        Arc::clone(link),
-        Arc::clone(backend),
-        Arc::clone(scenes),
-    ));
+    let mut executor = tokio::spawn(
+        execute(
+            Arc::clone(&queue),
+            up.clone(),
+            Arc::clone(link),
+            Arc::clone(backend),
+            Arc::clone(scenes),
+        )
+        .in_current_span(),
+    );
     let beat = Duration::from_millis(u64::from(welcome.heartbeat_interval_ms.max(50)));
     let mut heartbeat = tokio::time::interval(beat);
     let mut draining = *shutdown.borrow();
@@ -350,7 +388,15 @@ async fn execute<L: BlobSource>(
             .into_iter()
             .filter(|t| !queue.lock_cancelled().remove(&t.task_id))
             .collect();
-        let outcomes = run_batch(&live, &*link, &backend, &scenes).await;
+        let span = match live.as_slice() {
+            [first, _, ..] => {
+                tracing::info_span!("batch", job = %first.job_id, tiles = live.len())
+            }
+            _ => tracing::Span::none(),
+        };
+        let outcomes = run_batch(&live, &*link, &backend, &scenes)
+            .instrument(span)
+            .await;
         for (task, outcome) in live.iter().zip(outcomes) {
             let id = task.task_id;
             // A task cancelled while it ran is not reported.
@@ -360,7 +406,7 @@ async fn execute<L: BlobSource>(
             let sent = match outcome {
                 Ok(bytes) => send_result(&up, id, &bytes).await,
                 Err(error) => {
-                    tracing::warn!(task = id, "task failed: {error}");
+                    tracing::warn!(job = %task.job_id, task = id, "task failed: {error}");
                     up.send(msg(worker_message::Kind::Failed(v1::TaskFailed {
                         task_id: id,
                         error,
@@ -383,6 +429,18 @@ async fn execute<L: BlobSource>(
         {
             return;
         }
+    }
+}
+
+/// What a task is, for its log span: `tile 64,128 64x64` or `lighting of american_beech`.
+fn task_label(task: &v1::Assignment) -> String {
+    match &task.task {
+        Some(v1::assignment::Task::Tile(t)) => match t.tile.as_ref() {
+            Some(r) => format!("tile {},{} {}x{}", r.x0, r.y0, r.width, r.height),
+            None => "tile (missing rectangle)".into(),
+        },
+        Some(v1::assignment::Task::Lb(lb)) => format!("lighting of {}", lb.species_name),
+        None => "unknown".into(),
     }
 }
 
@@ -460,7 +518,8 @@ async fn run_one_by_one<L: BlobSource>(
 ) -> Vec<Result<Vec<u8>, String>> {
     let mut out = Vec::with_capacity(batch.len());
     for task in batch {
-        out.push(run_task(task, link, backend, scenes).await);
+        let span = tracing::info_span!("task", job = %task.job_id, task = task.task_id, what = %task_label(task));
+        out.push(run_task(task, link, backend, scenes).instrument(span).await);
     }
     out
 }
