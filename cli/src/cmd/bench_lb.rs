@@ -142,7 +142,7 @@ pub fn run_lb_bench(args: LbBenchArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// LB-SPEC §10 T17, the convergence budget: steps of a 64-site slab (periodic 1 × 1 × 64, f64)
+/// lb-model §10 T17, the convergence budget: steps of a 64-site slab (periodic 1 × 1 × 64, f64)
 /// until the relative change of φ per step is below 1e-10.
 fn convergence_budget() {
     use sylva_core::lb::AbsorptionMode;
