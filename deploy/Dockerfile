@@ -16,4 +16,5 @@ USER sylva
 WORKDIR /var/lib/sylva
 EXPOSE 7400
 ENTRYPOINT ["/usr/local/bin/sylva"]
+# The coordinator needs its tokens in SYLVA_COORDINATOR_TOKENS (or --insecure on a trusted network).
 CMD ["coordinator", "--listen", "0.0.0.0:7400"]

@@ -1,6 +1,9 @@
-# A coordinator and two CPU workers on one host:
+# A coordinator and two CPU workers on one host. Put the tokens in deploy/.env first:
+#   SYLVA_COORDINATOR_TOKENS=submit:me:<token>,worker:nodes:<worker token>
+#   SYLVA_WORKER_TOKEN=<worker token>
+# (tokens of at least 16 characters, e.g. `openssl rand -hex 16`), then:
 #   docker compose -f deploy/compose.yaml up --build --scale worker=2
-#   sylva submit scene.toml --coordinator http://127.0.0.1:7400 -o out.exr
+#   SYLVA_TOKEN=<token> sylva submit scene.toml --coordinator http://127.0.0.1:7400 -o out.exr
 services:
   coordinator:
     build:
@@ -8,6 +11,8 @@ services:
       dockerfile: deploy/Dockerfile
     image: sylva
     command: ["coordinator", "--listen", "0.0.0.0:7400"]
+    environment:
+      SYLVA_COORDINATOR_TOKENS: ${SYLVA_COORDINATOR_TOKENS:?set the coordinator's tokens in deploy/.env}
     ports:
       - "7400:7400"
   worker:
@@ -16,6 +21,8 @@ services:
     # Workers dial out to the coordinator; they need no published ports.
     command: ["worker", "--coordinator", "http://coordinator:7400", "--backend", "auto",
               "--cache-dir", "/var/lib/sylva/blobs"]
+    environment:
+      SYLVA_TOKEN: ${SYLVA_WORKER_TOKEN:?set the workers' token in deploy/.env}
     # SIGTERM drains: finish the tasks in flight, then exit.
     stop_signal: SIGTERM
     stop_grace_period: 60s

@@ -5,7 +5,10 @@ The stubs are generated at run time from proto/sylva/v1/*.proto with grpcio-tool
 that the .proto files alone are enough to talk to a sylva coordinator. It uploads a small scene
 and its mesh through BlobService (FindMissing, then Write in chunks of at most 1 MiB), submits it
 through RenderService.SubmitJob, follows WatchJob to the end, fetches the PNG and EXR outputs with
-FetchResult and verifies their sha256 against the header.
+FetchResult and verifies their sha256 against the header. Every call presents a bearer token:
+with --sylva the started coordinator gets a submit token for this client and a worker token for
+its worker (and a call without the token must be refused); with --coordinator the token comes
+from --token or SYLVA_TOKEN.
 
     pip install grpcio grpcio-tools
     cargo build -p sylva
@@ -20,6 +23,7 @@ import argparse
 import hashlib
 import os
 import pathlib
+import secrets
 import socket
 import subprocess
 import sys
@@ -99,7 +103,7 @@ def digest_of(pb, data):
     return pb.Digest(sha256_hex=hashlib.sha256(data).hexdigest(), size_bytes=len(data))
 
 
-def run(address):
+def run(address, token):
     import grpc
     from sylva.v1 import blob_pb2, blob_pb2_grpc, common_pb2, render_pb2, render_pb2_grpc
 
@@ -107,6 +111,18 @@ def run(address):
     grpc.channel_ready_future(channel).result(timeout=30)
     blobs = blob_pb2_grpc.BlobServiceStub(channel)
     render = render_pb2_grpc.RenderServiceStub(channel)
+    # Every call presents the bearer token (when the farm has tokens).
+    auth = (("authorization", f"Bearer {token}"),) if token else ()
+
+    if token:
+        # Without the token the coordinator must refuse the caller.
+        try:
+            render.ListJobs(render_pb2.ListJobsRequest())
+            sys.exit("ListJobs without a token succeeded on a farm with tokens")
+        except grpc.RpcError as e:
+            if e.code() != grpc.StatusCode.UNAUTHENTICATED:
+                sys.exit(f"ListJobs without a token returned {e.code()}")
+        print("a call without the token is refused: UNAUTHENTICATED")
 
     scene = SCENE.encode()
     mesh = TREE_OBJ.encode()
@@ -114,7 +130,9 @@ def run(address):
     mesh_digest = digest_of(common_pb2, mesh)
     by_hex = {scene_digest.sha256_hex: scene, mesh_digest.sha256_hex: mesh}
 
-    missing = blobs.FindMissing(blob_pb2.FindMissingRequest(digests=[scene_digest, mesh_digest])).missing
+    missing = blobs.FindMissing(
+        blob_pb2.FindMissingRequest(digests=[scene_digest, mesh_digest]), metadata=auth
+    ).missing
     for d in missing:
         data = by_hex[d.sha256_hex]
 
@@ -122,12 +140,12 @@ def run(address):
             for i in range(0, max(len(data), 1), CHUNK_BYTES):
                 yield blob_pb2.WriteRequest(digest=d if i == 0 else None, data=data[i : i + CHUNK_BYTES])
 
-        blobs.Write(chunks())
+        blobs.Write(chunks(), metadata=auth)
     print(f"uploaded {len(missing)} blob(s)")
 
     # A hostile request first: an unknown job must be NOT_FOUND.
     try:
-        render.GetJob(render_pb2.GetJobRequest(job_id="job-999999"))
+        render.GetJob(render_pb2.GetJobRequest(job_id="job-999999"), metadata=auth)
         sys.exit("GetJob of an unknown job succeeded")
     except grpc.RpcError as e:
         if e.code() != grpc.StatusCode.NOT_FOUND:
@@ -138,11 +156,14 @@ def run(address):
             scene=scene_digest,
             assets=[render_pb2.Asset(path="tree.obj", digest=mesh_digest)],
             name="interop.py",
-        )
+        ),
+        metadata=auth,
     )
     print(f"submitted {job.job_id}: {job.tiles_total} tiles")
     final = None
-    for event in render.WatchJob(render_pb2.WatchJobRequest(job_id=job.job_id), timeout=300):
+    for event in render.WatchJob(
+        render_pb2.WatchJobRequest(job_id=job.job_id), timeout=300, metadata=auth
+    ):
         if event.HasField("finished"):
             final = event.finished
             break
@@ -153,7 +174,9 @@ def run(address):
 
     for fmt, magic in (("png", b"\x89PNG"), ("exr", b"\x76\x2f\x31\x01")):
         header, data = None, bytearray()
-        for part in render.FetchResult(render_pb2.FetchResultRequest(job_id=job.job_id, format=fmt)):
+        for part in render.FetchResult(
+            render_pb2.FetchResultRequest(job_id=job.job_id, format=fmt), metadata=auth
+        ):
             if part.HasField("header"):
                 header = part.header
             else:
@@ -172,6 +195,8 @@ def main():
     ap.add_argument("--sylva", help="path of the sylva binary: start a coordinator and a worker for the run")
     ap.add_argument("--backend", choices=["cpu", "wgpu"], default="cpu",
                     help="with --sylva: the started worker's backend (default cpu)")
+    ap.add_argument("--token", default=os.environ.get("SYLVA_TOKEN"),
+                    help="with --coordinator: the submit token to present (default: $SYLVA_TOKEN)")
     args = ap.parse_args()
     if not args.coordinator and not args.sylva:
         ap.error("give --coordinator or --sylva")
@@ -180,11 +205,21 @@ def main():
         children = []
         try:
             address = args.coordinator
+            token = args.token
             if args.sylva:
                 port = free_port()
                 address = f"127.0.0.1:{port}"
                 env = dict(os.environ, RUST_LOG=os.environ.get("RUST_LOG", "warn"))
-                children.append(subprocess.Popen([args.sylva, "coordinator", "--listen", address], env=env))
+                # The started farm has tokens: this client submits, the worker has its own.
+                token = secrets.token_hex(16)
+                worker_token = secrets.token_hex(16)
+                coordinator_env = dict(
+                    env, SYLVA_COORDINATOR_TOKENS=f"submit:interop:{token},worker:interop-worker:{worker_token}"
+                )
+                children.append(
+                    subprocess.Popen([args.sylva, "coordinator", "--listen", address], env=coordinator_env)
+                )
+                env = dict(env, SYLVA_TOKEN=worker_token)
                 time.sleep(0.3)
                 children.append(
                     subprocess.Popen(
@@ -200,7 +235,7 @@ def main():
                 if children[-1].poll() is not None:
                     sys.exit(f"the {args.backend} worker exited at start (status {children[-1].returncode})")
                 print(f"worker backend: {args.backend}")
-            run(address)
+            run(address, token)
         finally:
             for c in reversed(children):
                 c.terminate()

@@ -7,12 +7,17 @@ use std::future::Future;
 use std::path::Path;
 
 use sylva_core::scene::Scene;
+use sylva_proto::auth::BearerToken;
 use sylva_proto::digest::{chunks, BlobDigest};
 use sylva_proto::v1::{
     self, blob_service_client::BlobServiceClient, render_service_client::RenderServiceClient,
 };
 use sylva_proto::MAX_MESSAGE_BYTES;
+use tonic::service::interceptor::InterceptedService;
 use tonic::transport::Channel;
+
+/// A channel whose every request carries the client's bearer token (if it has one).
+pub type TokenChannel = InterceptedService<Channel, BearerToken>;
 
 /// Why a client operation failed, with context.
 #[derive(Debug, thiserror::Error)]
@@ -98,31 +103,41 @@ pub trait BlobApi: Send {
 /// Both services over one channel.
 #[derive(Clone)]
 pub struct GrpcClient {
-    render: RenderServiceClient<Channel>,
-    blobs: BlobServiceClient<Channel>,
+    render: RenderServiceClient<TokenChannel>,
+    blobs: BlobServiceClient<TokenChannel>,
 }
 
 impl GrpcClient {
-    /// Clients over `channel`.
+    /// Clients over `channel`, without a token.
     pub fn new(channel: Channel) -> Self {
+        Self::with_token(channel, BearerToken::none())
+    }
+
+    /// Clients over `channel` whose requests carry `token`.
+    pub fn with_token(channel: Channel, token: BearerToken) -> Self {
         Self {
-            render: RenderServiceClient::new(channel.clone())
+            render: RenderServiceClient::with_interceptor(channel.clone(), token.clone())
                 .max_decoding_message_size(MAX_MESSAGE_BYTES)
                 .max_encoding_message_size(MAX_MESSAGE_BYTES),
-            blobs: BlobServiceClient::new(channel)
+            blobs: BlobServiceClient::with_interceptor(channel, token)
                 .max_decoding_message_size(MAX_MESSAGE_BYTES)
                 .max_encoding_message_size(MAX_MESSAGE_BYTES),
         }
     }
 
-    /// Connects to a coordinator URL such as `http://127.0.0.1:7400`.
+    /// Connects to a coordinator URL such as `http://127.0.0.1:7400`, without a token.
     pub async fn connect(url: &str) -> Result<Self, ClientError> {
+        Self::connect_with_token(url, BearerToken::none()).await
+    }
+
+    /// Connects to a coordinator URL; every request carries `token`.
+    pub async fn connect_with_token(url: &str, token: BearerToken) -> Result<Self, ClientError> {
         let endpoint = tonic::transport::Endpoint::from_shared(url.to_string())
             .map_err(|e| ClientError::Protocol(format!("bad coordinator URL {url:?}: {e}")))?;
         let channel = endpoint.connect().await.map_err(|e| {
             ClientError::Protocol(format!("cannot connect to the coordinator at {url}: {e}"))
         })?;
-        Ok(Self::new(channel))
+        Ok(Self::with_token(channel, token))
     }
 }
 

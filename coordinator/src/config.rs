@@ -1,6 +1,9 @@
 //! How a coordinator runs: its scheduling rules, timing and size limits.
 
+use std::sync::Arc;
 use std::time::Duration;
+
+use crate::auth::TokenTable;
 
 use crate::scheduler::SchedulerConfig;
 
@@ -19,6 +22,11 @@ pub struct CoordinatorConfig {
     pub max_result_bytes: u64,
     /// Ended jobs kept for GetJob/FetchResult before the oldest are forgotten. Default 64.
     pub keep_finished_jobs: usize,
+    /// What one job, and all running jobs together, may cost.
+    pub admission: AdmissionLimits,
+    /// The tokens callers must present; default none (open mode: every caller is an anonymous
+    /// admin, for loopback farms).
+    pub tokens: Arc<TokenTable>,
 }
 
 impl Default for CoordinatorConfig {
@@ -30,6 +38,38 @@ impl Default for CoordinatorConfig {
             max_blob_bytes: 1 << 30,
             max_result_bytes: 1 << 30,
             keep_finished_jobs: 64,
+            tokens: Arc::new(TokenTable::open()),
+            admission: AdmissionLimits::default(),
+        }
+    }
+}
+
+/// The price limits a submission is checked against before anything is allocated for it. A job
+/// over a limit is refused with `RESOURCE_EXHAUSTED` and a message naming the limit; other jobs go
+/// on.
+#[derive(Clone, Debug)]
+pub struct AdmissionLimits {
+    /// The most framebuffer memory one job may take, bytes (53 bytes a pixel). Default 4 GiB
+    /// (about 81 megapixels, e.g. 9000 × 9000).
+    pub max_job_framebuffer_bytes: u64,
+    /// The most framebuffer memory all running jobs may take together, bytes. Default 8 GiB.
+    pub max_framebuffer_bytes: u64,
+    /// The most tasks (tiles plus lighting solves) one job may have. Default 1,048,576.
+    pub max_tasks_per_job: u64,
+    /// The smallest tile edge accepted, pixels (for frames of more than one tile). Default 4.
+    pub min_tile_size_px: u32,
+    /// The most running jobs one token may have at a time. Default 16.
+    pub max_running_jobs_per_owner: usize,
+}
+
+impl Default for AdmissionLimits {
+    fn default() -> Self {
+        Self {
+            max_job_framebuffer_bytes: 4 << 30,
+            max_framebuffer_bytes: 8 << 30,
+            max_tasks_per_job: 1 << 20,
+            min_tile_size_px: 4,
+            max_running_jobs_per_owner: 16,
         }
     }
 }

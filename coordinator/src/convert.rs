@@ -13,11 +13,10 @@ use crate::domain::{
 };
 use crate::error::CoordinatorError;
 
-/// Parses a wire job id (`job-7`).
+/// Parses a wire job id ([`crate::domain::job_id_string`]); an id this coordinator did not hand
+/// out is an unknown job.
 pub fn job_id_from_proto(s: &str) -> Result<JobId, CoordinatorError> {
-    s.strip_prefix("job-")
-        .and_then(|n| n.parse().ok())
-        .ok_or_else(|| CoordinatorError::UnknownJob(s.to_string()))
+    crate::domain::job_id_from_string(s).ok_or_else(|| CoordinatorError::UnknownJob(s.to_string()))
 }
 
 fn digest_from_proto(
@@ -46,6 +45,8 @@ pub fn job_spec_from_proto(req: v1::SubmitJobRequest) -> Result<JobSpec, Coordin
         .collect::<Result<_, CoordinatorError>>()?;
     Ok(JobSpec {
         name: req.name,
+        // The service sets the owner from the authenticated caller, never from the request.
+        owner: String::new(),
         scene,
         assets,
     })
@@ -218,8 +219,17 @@ mod tests {
 
     #[test]
     fn job_ids_round_trip_and_foreign_ids_are_unknown_jobs() {
-        assert_eq!(job_id_from_proto(&job_id_string(42)).unwrap(), 42);
-        for bad in ["42", "job-", "job-x", "worker-1"] {
+        let id = job_id_string(42);
+        assert_eq!(job_id_from_proto(&id).unwrap(), 42);
+        // `job-42-` and 128 bits of tag: another job's id does not give this one away.
+        let tag = id.strip_prefix("job-42-").expect("job-N-TAG");
+        assert_eq!(tag.len(), 32);
+        assert_ne!(job_id_string(43).strip_prefix("job-43-"), Some(tag));
+        let mut forged = id.clone();
+        let last = forged.pop().expect("non-empty");
+        forged.push(if last == '0' { '1' } else { '0' });
+        let untagged = "job-42".to_string();
+        for bad in ["42", "job-", "job-x", "worker-1", &untagged, &forged] {
             assert!(matches!(
                 job_id_from_proto(bad),
                 Err(CoordinatorError::UnknownJob(s)) if s == bad

@@ -9,15 +9,50 @@
 use std::collections::BTreeMap;
 use std::sync::Arc;
 
+use sha2::Digest as _;
 use sylva_core::tile::{Tile, TileImage};
 use sylva_proto::digest::BlobDigest;
 
 use crate::error::CoordinatorError;
 pub use crate::scheduler::{AttemptId, JobId, WorkerId};
 
-/// A job's id as users (and the wire) spell it: `job-7`.
+/// A job's id as users (and the wire) spell it: `job-7-` and 32 hex digits, a 128-bit tag keyed
+/// by a secret this process drew at random, so that an id cannot be guessed from another.
 pub fn job_id_string(id: JobId) -> String {
-    format!("job-{id}")
+    format!("job-{id}-{}", hex::encode(job_id_tag(id)))
+}
+
+/// The job a wire id names, if the id is one this process handed out (its tag checks, compared
+/// in constant time); `None` for anything else.
+pub fn job_id_from_string(s: &str) -> Option<JobId> {
+    let (number, tag) = s.strip_prefix("job-")?.split_once('-')?;
+    let id: JobId = number.parse().ok()?;
+    let mut presented = [0u8; 16];
+    hex::decode_to_slice(tag, &mut presented).ok()?;
+    let expected = job_id_tag(id);
+    let diff = presented
+        .iter()
+        .zip(&expected)
+        .fold(0u8, |acc, (a, b)| acc | (a ^ b));
+    (std::hint::black_box(diff) == 0).then_some(id)
+}
+
+/// The first 128 bits of SHA-256(key ‖ id) under this process's job-id key.
+fn job_id_tag(id: JobId) -> [u8; 16] {
+    static KEY: std::sync::OnceLock<[u8; 32]> = std::sync::OnceLock::new();
+    let key = KEY.get_or_init(|| {
+        let mut key = [0u8; 32];
+        // Without the OS random source no id would be unguessable: nothing sensible to go on with.
+        getrandom::fill(&mut key).expect("the operating system's random source is unavailable");
+        key
+    });
+    let digest = sha2::Sha256::new()
+        .chain_update(key)
+        .chain_update(id.to_le_bytes())
+        .finalize();
+    let mut tag = [0u8; 16];
+    tag.copy_from_slice(&digest[..16]);
+    tag
 }
 
 /// A worker's id as users (and the wire) spell it: `worker-3`.
@@ -39,6 +74,9 @@ pub struct Asset {
 pub struct JobSpec {
     /// A label for listings; may be empty.
     pub name: String,
+    /// The name of the token that submitted it (empty in open mode): only it and admins may
+    /// see, fetch or cancel the job.
+    pub owner: String,
     /// The scene TOML (UTF-8).
     pub scene: BlobDigest,
     /// The files the scene refers to.
@@ -225,6 +263,8 @@ pub struct JobStatus {
     pub job: JobId,
     /// The label given at submission.
     pub name: String,
+    /// The name of the token that submitted it (empty in open mode).
+    pub owner: String,
     /// Where it is.
     pub state: JobState,
     /// Its counters.

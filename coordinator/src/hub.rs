@@ -84,8 +84,9 @@ impl Hub {
     /// Validates and accepts a job; its first tasks go out at once.
     pub fn submit(&self, spec: JobSpec) -> Result<SubmittedJob, CoordinatorError> {
         // Parsing and validating the scene happens before the lock.
-        let valid = ValidJob::check(spec, &self.blobs)?;
+        let valid = ValidJob::check(spec, &self.blobs, &self.config.admission)?;
         let mut ledger = self.lock();
+        ledger.jobs.admit(&valid, &self.config.admission)?;
         let record = ledger.jobs.new_record(valid, &self.blobs);
         let id = ledger.sched.add_job(record.task_dependencies());
         let submitted = SubmittedJob {
@@ -105,6 +106,11 @@ impl Hub {
             "job submitted"
         );
         Ok(submitted)
+    }
+
+    /// Who submitted job `id` (a token name; empty in open mode).
+    pub fn job_owner(&self, id: JobId) -> Result<String, CoordinatorError> {
+        Ok(self.lock().jobs.find(id)?.owner.clone())
     }
 
     /// The state and progress of job `id`.

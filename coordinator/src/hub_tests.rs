@@ -49,6 +49,7 @@ fn submit(hub: &Hub, lighting: &str) -> SubmittedJob {
         .unwrap();
     hub.submit(JobSpec {
         name: "test".into(),
+        owner: String::new(),
         scene,
         assets: Vec::new(),
     })
@@ -411,6 +412,7 @@ fn a_submission_with_a_missing_scene_or_mesh_asset_is_rejected() {
     let hub = hub();
     let missing = hub.submit(JobSpec {
         name: String::new(),
+        owner: String::new(),
         scene: sylva_proto::digest::BlobDigest::of(b"never uploaded"),
         assets: Vec::new(),
     });
@@ -426,10 +428,79 @@ fn a_submission_with_a_missing_scene_or_mesh_asset_is_rejected() {
     let e = hub
         .submit(JobSpec {
             name: String::new(),
+            owner: String::new(),
             scene,
             assets: Vec::new(),
         })
         .unwrap_err();
     assert!(matches!(e, CoordinatorError::InvalidArgument(ref m) if m.contains("tree.obj")));
     assert!(hub.overview().0.is_empty());
+}
+
+/// Submits an ambient-lit `width × height` frame in tiles of `tile` pixels as `owner`.
+fn submit_sized(
+    hub: &Hub,
+    owner: &str,
+    width: u32,
+    height: u32,
+    tile: u32,
+) -> Result<SubmittedJob, CoordinatorError> {
+    let text = scene_toml("model = \"ambient\"")
+        .replace("width = 8", &format!("width = {width}"))
+        .replace("height = 4", &format!("height = {height}"))
+        .replace("tile_size = 4", &format!("tile_size = {tile}"));
+    let scene = hub.blobs().insert(text.into_bytes()).unwrap();
+    hub.submit(JobSpec {
+        name: String::new(),
+        owner: owner.into(),
+        scene,
+        assets: Vec::new(),
+    })
+}
+
+#[test]
+fn oversized_frames_and_task_counts_are_refused_before_allocation_naming_the_limit() {
+    let hub = hub();
+    // 16384² would need about 13.3 GiB of framebuffer; tile_size = 1 on 16384² 268 M tasks.
+    let frame = submit_sized(&hub, "", 16_384, 16_384, 256).unwrap_err();
+    assert!(matches!(frame, CoordinatorError::TooLarge(_)), "{frame}");
+    assert!(frame.to_string().contains("MiB per job"), "{frame}");
+    let tasks = submit_sized(&hub, "", 4096, 4096, 4).unwrap_err();
+    assert!(tasks.to_string().contains("tasks per job"), "{tasks}");
+    let tiny = submit_sized(&hub, "", 64, 64, 1).unwrap_err();
+    assert!(tiny.to_string().contains("minimum tile size"), "{tiny}");
+    assert_eq!(
+        tonic::Status::from(frame).code(),
+        tonic::Code::ResourceExhausted
+    );
+    // Nothing was kept of the refused jobs; a reasonable one goes on.
+    assert!(hub.overview().0.is_empty());
+    submit_sized(&hub, "", 64, 64, 16).unwrap();
+    // A one-tile frame may have any tile size.
+    submit_sized(&hub, "", 2, 2, 2).unwrap();
+}
+
+#[test]
+fn running_jobs_share_a_framebuffer_budget_and_a_per_owner_job_limit() {
+    let hub = Hub::new(CoordinatorConfig {
+        admission: crate::config::AdmissionLimits {
+            max_framebuffer_bytes: 3 * sylva_core::output::Framebuffer::bytes_for(100, 100),
+            max_running_jobs_per_owner: 2,
+            ..Default::default()
+        },
+        ..CoordinatorConfig::default()
+    });
+    submit_sized(&hub, "alice", 100, 100, 50).unwrap();
+    submit_sized(&hub, "alice", 100, 100, 50).unwrap();
+    let e = submit_sized(&hub, "alice", 10, 10, 10).unwrap_err();
+    assert!(
+        e.to_string().contains("2 jobs of \"alice\" are running"),
+        "{e}"
+    );
+    let bob = submit_sized(&hub, "bob", 100, 100, 50).unwrap();
+    let e = submit_sized(&hub, "carol", 100, 100, 50).unwrap_err();
+    assert!(e.to_string().contains("budget"), "{e}");
+    // A job that ends frees its share.
+    hub.cancel(bob.job).unwrap();
+    submit_sized(&hub, "carol", 100, 100, 50).unwrap();
 }

@@ -17,6 +17,7 @@ use sylva_proto::digest::BlobDigest;
 use tokio::sync::broadcast;
 
 use crate::blob_store::BlobStore;
+use crate::config::AdmissionLimits;
 use crate::domain::{
     job_id_string, Asset, Assignment, JobEvent, JobId, JobSpec, JobState, JobStatus, Outputs,
     Progress, TaskKind, TaskSpec, TilePreview, WorkerId,
@@ -34,6 +35,7 @@ const PROGRESS_INTERVAL: Duration = Duration::from_millis(100);
 /// A submission whose scene parsed and whose blobs are all in the store; not yet a job.
 pub(crate) struct ValidJob {
     name: String,
+    owner: String,
     scene: Scene,
     scene_digest: BlobDigest,
     assets: Vec<Asset>,
@@ -43,7 +45,11 @@ pub(crate) struct ValidJob {
 impl ValidJob {
     /// Checks a submission against the blob store: the scene blob is present, UTF-8 and a valid
     /// scene, every asset is present and every mesh species has its asset.
-    pub(crate) fn check(spec: JobSpec, blobs: &BlobStore) -> Result<Self, CoordinatorError> {
+    pub(crate) fn check(
+        spec: JobSpec,
+        blobs: &BlobStore,
+        limits: &AdmissionLimits,
+    ) -> Result<Self, CoordinatorError> {
         let scene_bytes = blobs.get(&spec.scene).map_err(|e| match e {
             CoordinatorError::MissingBlob { digest, .. } => CoordinatorError::MissingBlob {
                 what: "scene".into(),
@@ -74,16 +80,15 @@ impl ValidJob {
                 }
             }
         }
+        price(&scene, limits)?;
         let tiles = split_frame(
             scene.camera.width,
             scene.camera.height,
             scene.render.tile_size,
         );
-        u32::try_from(tiles.len()).map_err(|_| {
-            CoordinatorError::TooLarge(format!("{} tiles is too many", tiles.len()))
-        })?;
         Ok(Self {
             name: spec.name,
+            owner: spec.owner,
             scene,
             scene_digest: spec.scene,
             assets: spec.assets,
@@ -92,10 +97,47 @@ impl ValidJob {
     }
 }
 
+/// Checks what a valid scene would cost against the per-job limits, before anything is
+/// allocated for it.
+fn price(scene: &Scene, limits: &AdmissionLimits) -> Result<(), CoordinatorError> {
+    let (w, h, tile) = (
+        scene.camera.width,
+        scene.camera.height,
+        scene.render.tile_size,
+    );
+    let tiles = u64::from(w.div_ceil(tile)) * u64::from(h.div_ceil(tile));
+    if tiles > 1 && tile < limits.min_tile_size_px {
+        return Err(CoordinatorError::TooLarge(format!(
+            "render.tile_size = {tile} is below this coordinator's minimum tile size of {} pixels",
+            limits.min_tile_size_px
+        )));
+    }
+    let tasks = tiles + scene.species.len() as u64;
+    if tasks > limits.max_tasks_per_job {
+        return Err(CoordinatorError::TooLarge(format!(
+            "the job would have {tasks} tasks ({tiles} tiles of {tile} px), above this \
+             coordinator's limit of {} tasks per job; use larger tiles",
+            limits.max_tasks_per_job
+        )));
+    }
+    let bytes = Framebuffer::bytes_for(w, h);
+    if bytes > limits.max_job_framebuffer_bytes {
+        return Err(CoordinatorError::TooLarge(format!(
+            "a {w}×{h} frame needs {} MiB of framebuffer, above this coordinator's limit of {} \
+             MiB per job",
+            bytes >> 20,
+            limits.max_job_framebuffer_bytes >> 20
+        )));
+    }
+    Ok(())
+}
+
 /// What the coordinator knows about one job.
 pub(crate) struct JobRecord {
     /// The label given at submission.
     name: String,
+    /// Who submitted it (a token name; empty in open mode).
+    pub(crate) owner: String,
     /// The parsed scene (for its camera and render settings).
     pub(crate) scene: Scene,
     /// The scene blob, sent with every assignment.
@@ -161,6 +203,38 @@ impl JobStore {
             .ok_or_else(|| CoordinatorError::UnknownJob(job_id_string(id)))
     }
 
+    /// Checks that `job` fits beside the running jobs: the framebuffer memory of all running jobs
+    /// together, and the running jobs of its owner.
+    pub(crate) fn admit(
+        &self,
+        job: &ValidJob,
+        limits: &AdmissionLimits,
+    ) -> Result<(), CoordinatorError> {
+        let running = || self.jobs.values().filter(|j| !j.state.ended());
+        let in_use: u64 = running()
+            .map(|j| Framebuffer::bytes_for(j.scene.camera.width, j.scene.camera.height))
+            .sum();
+        let wanted = Framebuffer::bytes_for(job.scene.camera.width, job.scene.camera.height);
+        if in_use + wanted > limits.max_framebuffer_bytes {
+            return Err(CoordinatorError::TooLarge(format!(
+                "the running jobs hold {} MiB of framebuffers and this one needs {} MiB, above this \
+                 coordinator's budget of {} MiB; submit again when a job has finished",
+                in_use >> 20,
+                wanted >> 20,
+                limits.max_framebuffer_bytes >> 20
+            )));
+        }
+        let own = running().filter(|j| j.owner == job.owner).count();
+        if own >= limits.max_running_jobs_per_owner {
+            return Err(CoordinatorError::TooLarge(format!(
+                "{own} jobs of {:?} are running, the most one token may have at a time on this \
+                 coordinator",
+                job.owner
+            )));
+        }
+        Ok(())
+    }
+
     /// Every job, newest first.
     pub(crate) fn newest_first(&self) -> impl Iterator<Item = (JobId, &JobRecord)> {
         self.jobs.iter().rev().map(|(&id, j)| (id, j))
@@ -191,6 +265,7 @@ impl JobStore {
         let (width, height) = (job.scene.camera.width, job.scene.camera.height);
         JobRecord {
             name: job.name,
+            owner: job.owner,
             scene: job.scene,
             scene_digest: job.scene_digest,
             assets: job.assets,
@@ -425,6 +500,7 @@ impl JobRecord {
         JobStatus {
             job: id,
             name: self.name.clone(),
+            owner: self.owner.clone(),
             state: self.state.clone(),
             progress: Progress {
                 tiles_done: self.tiles_done,

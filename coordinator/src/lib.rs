@@ -7,10 +7,11 @@
 //! (`results`). Species lighting solves as tasks and their reuse across jobs are in [`lighting`],
 //! the content-addressed blob store in [`blob_store`], the configuration in [`config`].
 //!
-//! At the edge, the three gRPC services and their server ([`service`]) convert wire messages with
-//! [`convert`]; errors map to gRPC status codes once, in [`error`]. The clients of those services
+//! At the edge, the three gRPC services and their server ([`service`]), each behind the token
+//! and role gate of [`auth`], convert wire messages with [`convert`]; errors map to gRPC status codes once, in [`error`]. The clients of those services
 //! used by `sylva submit`, `sylva status` and the embedded `sylva render` are in [`client`].
 
+pub mod auth;
 pub mod blob_store;
 pub mod client;
 pub mod config;
@@ -25,6 +26,6 @@ pub mod scheduler;
 pub mod service;
 mod workers;
 
-pub use config::CoordinatorConfig;
+pub use config::{AdmissionLimits, CoordinatorConfig};
 pub use service::{start, Coordinator, CoordinatorHandle, ServeError};
 pub use workers::Downlink;

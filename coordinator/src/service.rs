@@ -19,12 +19,14 @@ use tokio::sync::{broadcast, mpsc, oneshot, watch};
 use tokio::task::JoinHandle;
 use tokio_stream::wrappers::{ReceiverStream, TcpListenerStream, UnboundedReceiverStream};
 use tokio_stream::{Stream, StreamExt as _};
+use tonic::service::interceptor::InterceptedService;
 use tonic::{Request, Response, Status, Streaming};
 use tracing::Instrument as _;
 
+use crate::auth::{Caller, Gate, Role};
 use crate::config::CoordinatorConfig;
 use crate::convert;
-use crate::domain::{worker_id_string, AttemptId, JobEvent, WorkerEvent, WorkerId};
+use crate::domain::{worker_id_string, AttemptId, JobEvent, JobId, WorkerEvent, WorkerId};
 use crate::error::CoordinatorError;
 use crate::hub::{Hub, JobWatch};
 
@@ -89,23 +91,30 @@ impl Coordinator {
                 hub.close_all_workers();
             }
         };
+        // Every service behind a gate: the caller's token and role are checked before a handler
+        // runs; the handlers check job ownership and blob writes.
+        let tokens = Arc::clone(&hub.config().tokens);
+        let gate = |service, roles| Gate::new(Arc::clone(&tokens), service, roles);
         let result = tonic::transport::Server::builder()
             .http2_keepalive_interval(Some(Duration::from_secs(10)))
-            .add_service(
+            .add_service(InterceptedService::new(
                 render_service_server::RenderServiceServer::new(render)
                     .max_decoding_message_size(MAX_MESSAGE_BYTES)
                     .max_encoding_message_size(MAX_MESSAGE_BYTES),
-            )
-            .add_service(
+                gate("RenderService", &[Role::Submit, Role::Admin]),
+            ))
+            .add_service(InterceptedService::new(
                 worker_service_server::WorkerServiceServer::new(workers)
                     .max_decoding_message_size(MAX_MESSAGE_BYTES)
                     .max_encoding_message_size(MAX_MESSAGE_BYTES),
-            )
-            .add_service(
+                gate("WorkerService", &[Role::Worker, Role::Admin]),
+            ))
+            .add_service(InterceptedService::new(
                 blob_service_server::BlobServiceServer::new(blobs)
                     .max_decoding_message_size(MAX_MESSAGE_BYTES)
                     .max_encoding_message_size(MAX_MESSAGE_BYTES),
-            )
+                gate("BlobService", &[Role::Submit, Role::Worker, Role::Admin]),
+            ))
             .serve_with_incoming_shutdown(TcpListenerStream::new(listener), closing)
             .await;
         ticker.abort();
@@ -182,6 +191,24 @@ struct RenderApi {
     stop: watch::Receiver<bool>,
 }
 
+impl RenderApi {
+    /// The job a request names, if its caller may act on it: NOT_FOUND for an id this
+    /// coordinator never handed out, PERMISSION_DENIED for another user's job (admins excepted).
+    fn own_job<T>(&self, req: &Request<T>, job_id: &str) -> Result<JobId, Status> {
+        let id = convert::job_id_from_proto(job_id)?;
+        let caller = Caller::of(req);
+        if caller.role != Role::Admin && !caller.may_access(&self.hub.job_owner(id)?) {
+            return Err(Status::permission_denied(format!(
+                "job {job_id} belongs to another user; the {} token {:?} may act only on its own \
+                 jobs",
+                caller.role.as_str(),
+                caller.name
+            )));
+        }
+        Ok(id)
+    }
+}
+
 #[tonic::async_trait]
 impl render_service_server::RenderService for RenderApi {
     async fn submit_job(
@@ -189,7 +216,9 @@ impl render_service_server::RenderService for RenderApi {
         req: Request<v1::SubmitJobRequest>,
     ) -> Result<Response<v1::SubmitJobResponse>, Status> {
         let hub = Arc::clone(&self.hub);
-        let spec = convert::job_spec_from_proto(req.into_inner())?;
+        let caller = Caller::of(&req);
+        let mut spec = convert::job_spec_from_proto(req.into_inner())?;
+        spec.owner = caller.name;
         let span = tracing::info_span!("submit", name = %spec.name);
         // Parsing and validating a large scene is CPU work; keep it off the reactor.
         let submitted = tokio::task::spawn_blocking(move || span.in_scope(|| hub.submit(spec)))
@@ -202,18 +231,24 @@ impl render_service_server::RenderService for RenderApi {
         &self,
         req: Request<v1::GetJobRequest>,
     ) -> Result<Response<v1::JobStatus>, Status> {
-        let id = convert::job_id_from_proto(&req.get_ref().job_id)?;
+        let id = self.own_job(&req, &req.get_ref().job_id)?;
         let status = self.hub.job_status(id)?;
         Ok(Response::new(convert::job_status_to_proto(&status)))
     }
 
     async fn list_jobs(
         &self,
-        _req: Request<v1::ListJobsRequest>,
+        req: Request<v1::ListJobsRequest>,
     ) -> Result<Response<v1::ListJobsResponse>, Status> {
+        let caller = Caller::of(&req);
         let (jobs, workers) = self.hub.overview();
         Ok(Response::new(v1::ListJobsResponse {
-            jobs: jobs.iter().map(convert::job_status_to_proto).collect(),
+            // A submitter lists its own jobs; an admin every job.
+            jobs: jobs
+                .iter()
+                .filter(|j| caller.may_access(&j.owner))
+                .map(convert::job_status_to_proto)
+                .collect(),
             workers: workers
                 .iter()
                 .map(convert::worker_status_to_proto)
@@ -225,7 +260,7 @@ impl render_service_server::RenderService for RenderApi {
         &self,
         req: Request<v1::CancelJobRequest>,
     ) -> Result<Response<v1::JobStatus>, Status> {
-        let id = convert::job_id_from_proto(&req.get_ref().job_id)?;
+        let id = self.own_job(&req, &req.get_ref().job_id)?;
         let status = tracing::info_span!("job", job = id).in_scope(|| self.hub.cancel(id))?;
         Ok(Response::new(convert::job_status_to_proto(&status)))
     }
@@ -236,8 +271,8 @@ impl render_service_server::RenderService for RenderApi {
         &self,
         req: Request<v1::WatchJobRequest>,
     ) -> Result<Response<Self::WatchJobStream>, Status> {
+        let id = self.own_job(&req, &req.get_ref().job_id)?;
         let req = req.into_inner();
-        let id = convert::job_id_from_proto(&req.job_id)?;
         let JobWatch { first, events } = self.hub.watch(id)?;
         let (tx, rx) = mpsc::channel::<Result<v1::JobEvent, Status>>(256);
         let forward = forward_job_events(first, events, req.include_tiles, self.stop.clone(), tx);
@@ -251,8 +286,8 @@ impl render_service_server::RenderService for RenderApi {
         &self,
         req: Request<v1::FetchResultRequest>,
     ) -> Result<Response<Self::FetchResultStream>, Status> {
+        let id = self.own_job(&req, &req.get_ref().job_id)?;
         let req = req.into_inner();
-        let id = convert::job_id_from_proto(&req.job_id)?;
         let outputs = self.hub.outputs(id)?;
         let (name, data) = match req.format.as_str() {
             "exr" => ("image.exr", outputs.exr),
@@ -341,6 +376,7 @@ impl blob_service_server::BlobService for BlobApi {
         &self,
         req: Request<v1::FindMissingRequest>,
     ) -> Result<Response<v1::FindMissingResponse>, Status> {
+        Caller::of(&req).require(&[Role::Submit, Role::Admin], "look up blobs")?;
         let req = req.into_inner();
         if req.digests.len() > 10_000 {
             return Err(CoordinatorError::TooLarge(format!(
@@ -367,6 +403,7 @@ impl blob_service_server::BlobService for BlobApi {
         &self,
         req: Request<Streaming<v1::WriteRequest>>,
     ) -> Result<Response<v1::WriteResponse>, Status> {
+        Caller::of(&req).require(&[Role::Submit, Role::Admin], "upload blobs")?;
         let mut stream = req.into_inner();
         let first = stream.message().await?.ok_or_else(|| {
             CoordinatorError::InvalidArgument("an empty Write stream names no blob".into())
@@ -415,6 +452,7 @@ impl blob_service_server::BlobService for BlobApi {
         &self,
         req: Request<v1::ReadRequest>,
     ) -> Result<Response<Self::ReadStream>, Status> {
+        Caller::of(&req).require(&[Role::Worker, Role::Admin], "read blobs")?;
         let digest =
             BlobDigest::from_proto_opt(req.get_ref().digest.as_ref()).map_err(|source| {
                 CoordinatorError::BadDigest {

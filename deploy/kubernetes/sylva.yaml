@@ -1,4 +1,8 @@
 # sylva on Kubernetes: one coordinator (Deployment + Service) and a scalable worker Deployment.
+#   kubectl create namespace sylva
+#   kubectl -n sylva create secret generic sylva-tokens \
+#     --from-literal=coordinator="submit:me:$(openssl rand -hex 16),worker:nodes:$WORKER_TOKEN" \
+#     --from-literal=worker="$WORKER_TOKEN"
 #   kubectl apply -f deploy/kubernetes/sylva.yaml
 #   kubectl -n sylva port-forward svc/sylva-coordinator 7400:7400
 #   sylva submit scene.toml --coordinator http://127.0.0.1:7400 -o out.exr
@@ -25,6 +29,9 @@ spec:
         - name: coordinator
           image: sylva:latest
           args: ["coordinator", "--listen", "0.0.0.0:7400"]
+          env:
+            - name: SYLVA_COORDINATOR_TOKENS
+              valueFrom: {secretKeyRef: {name: sylva-tokens, key: coordinator}}
           ports:
             - {name: grpc, containerPort: 7400}
           readinessProbe:
@@ -62,6 +69,9 @@ spec:
           image: sylva:latest
           args: ["worker", "--coordinator", "http://sylva-coordinator.sylva.svc:7400",
                  "--backend", "auto", "--cache-dir", "/cache"]
+          env:
+            - name: SYLVA_TOKEN
+              valueFrom: {secretKeyRef: {name: sylva-tokens, key: worker}}
           volumeMounts:
             - {name: blob-cache, mountPath: /cache}
           resources:

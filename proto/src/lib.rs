@@ -1,8 +1,8 @@
 //! sylva-proto: the gRPC protocol of sylva, generated from `proto/sylva/v1/*.proto`.
 //!
-//! Owns the generated code, the protocol constants, content digests ([`digest`]) and the wire
-//! form of `sylva_core`'s tiles and tile pixels ([`convert`]). The generated types stop at the
-//! edges: the coordinator converts them to its domain types in its `convert` module, called only
+//! Owns the generated code, the protocol constants, content digests ([`digest`]), bearer tokens
+//! on the wire ([`auth`]) and the wire form of `sylva_core`'s tiles and tile pixels
+//! ([`convert`]). The generated types stop at the edges: the coordinator converts them to its domain types in its `convert` module, called only
 //! by its services; the worker crate converts them on its side.
 
 /// Version 1 of the protocol: messages, clients (`*_client`) and servers (`*_server`).
@@ -21,5 +21,6 @@ pub const MAX_CHUNK_BYTES: usize = 1 << 20;
 /// The largest message the services accept, bytes: a chunk plus generous framing.
 pub const MAX_MESSAGE_BYTES: usize = 4 << 20;
 
+pub mod auth;
 pub mod convert;
 pub mod digest;

@@ -75,6 +75,26 @@ pub struct Framebuffer {
 }
 
 impl Framebuffer {
+    /// Bytes of memory one pixel takes in a framebuffer (every layer and the coverage count).
+    pub const BYTES_PER_PIXEL: u64 = 4 * 12 + 4 + 1;
+
+    /// Bytes of memory a `width × height` framebuffer takes, without allocating it: what the
+    /// coordinator prices a job's frame at before accepting it.
+    pub fn bytes_for(width: u32, height: u32) -> u64 {
+        u64::from(width) * u64::from(height) * Self::BYTES_PER_PIXEL
+    }
+
+    /// Bytes of memory this framebuffer's layers take.
+    pub fn heap_bytes(&self) -> u64 {
+        let bytes = std::mem::size_of_val(self.combined.as_slice())
+            + std::mem::size_of_val(self.direct.as_slice())
+            + std::mem::size_of_val(self.indirect.as_slice())
+            + std::mem::size_of_val(self.depth.as_slice())
+            + std::mem::size_of_val(self.normal.as_slice())
+            + std::mem::size_of_val(self.coverage.as_slice());
+        bytes as u64
+    }
+
     /// An empty (black, uncovered) frame.
     pub fn new(width: u32, height: u32) -> Self {
         let n = width as usize * height as usize;
@@ -237,6 +257,16 @@ pub fn encode_png_rgb8(width: u32, height: u32, rgb: &[u8]) -> Result<Vec<u8>, O
 mod tests {
     use super::*;
     use crate::tile::{split_frame, Tile};
+
+    #[test]
+    fn framebuffer_price_equals_the_memory_of_an_allocated_framebuffer() {
+        for (w, h) in [(1, 1), (3, 2), (64, 48)] {
+            assert_eq!(
+                Framebuffer::new(w, h).heap_bytes(),
+                Framebuffer::bytes_for(w, h)
+            );
+        }
+    }
 
     fn gradient_tile(tile: Tile, frame_w: u32) -> TileImage {
         let mut t = TileImage::zeroed(tile);

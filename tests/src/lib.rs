@@ -18,10 +18,11 @@ use sylva_core::output::Framebuffer;
 use sylva_core::render::{render_tile, PreparedScene};
 use sylva_core::scene::Scene;
 use sylva_core::tile::split_frame;
+use sylva_proto::auth::BearerToken;
 use sylva_proto::v1;
 use sylva_worker::backend::cpu::CpuBackend;
 use sylva_worker::backend::Backend;
-use sylva_worker::local_farm::{scene_cache_in, LocalFarm, LocalWorker};
+use sylva_worker::local_farm::{link_with_token, scene_cache_in, LocalFarm, LocalWorker};
 use sylva_worker::runner::WorkerConfig;
 
 /// A coordinator and its workers on loopback: a [`LocalFarm`] with a scratch folder, the
@@ -72,6 +73,32 @@ impl Farm {
         let live = self.local.workers.iter().filter(|w| w.is_running()).count();
         self.wait_for_connected(live).await?;
         Ok(index)
+    }
+
+    /// Starts a worker over `backend` whose requests carry `token`, without waiting for it to
+    /// connect (the coordinator may refuse it); returns its index.
+    pub fn spawn_worker_with_token(
+        &mut self,
+        backend: Arc<dyn Backend>,
+        token: BearerToken,
+    ) -> anyhow::Result<usize> {
+        let index = self.local.workers.len();
+        let scenes = scene_cache_in(&self.dir.path().join(format!("worker-{index}")), 1 << 30, 4)?;
+        let config = WorkerConfig {
+            name: format!("test-worker-{index}"),
+            max_connect_attempts: Some(3),
+            ..WorkerConfig::default()
+        };
+        let link = link_with_token(&self.url, token)?;
+        self.local
+            .workers
+            .push(LocalWorker::spawn(link, config, backend, scenes));
+        Ok(index)
+    }
+
+    /// A client of the coordinator whose requests carry `token`.
+    pub async fn client_with_token(&self, token: BearerToken) -> anyhow::Result<GrpcClient> {
+        Ok(GrpcClient::connect_with_token(&self.url, token).await?)
     }
 
     /// Number of workers connected to the coordinator now.

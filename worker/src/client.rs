@@ -5,6 +5,7 @@
 use std::future::Future;
 use std::pin::Pin;
 
+use sylva_proto::auth::BearerToken;
 use sylva_proto::digest::BlobDigest;
 use sylva_proto::v1::{
     self, blob_service_client::BlobServiceClient, worker_service_client::WorkerServiceClient,
@@ -59,20 +60,27 @@ pub trait CoordinatorLink: Send + Sync + 'static {
 #[derive(Clone)]
 pub struct GrpcCoordinator {
     channel: Channel,
+    token: BearerToken,
 }
 
 impl GrpcCoordinator {
-    /// Clients over an established (or lazily connecting) channel.
+    /// Clients over an established (or lazily connecting) channel, without a token.
     pub fn new(channel: Channel) -> Self {
-        Self { channel }
+        Self::with_token(channel, BearerToken::none())
+    }
+
+    /// Clients over `channel` whose requests carry `token` (a `worker` or `admin` token).
+    pub fn with_token(channel: Channel, token: BearerToken) -> Self {
+        Self { channel, token }
     }
 }
 
 impl BlobSource for GrpcCoordinator {
     async fn read(&self, digest: BlobDigest) -> Result<Vec<u8>, FetchError> {
         let rpc = |status| FetchError::Rpc { digest, status };
-        let mut client = BlobServiceClient::new(self.channel.clone())
-            .max_decoding_message_size(MAX_MESSAGE_BYTES);
+        let mut client =
+            BlobServiceClient::with_interceptor(self.channel.clone(), self.token.clone())
+                .max_decoding_message_size(MAX_MESSAGE_BYTES);
         let mut stream = client
             .read(v1::ReadRequest {
                 digest: Some(digest.to_proto()),
@@ -104,9 +112,10 @@ impl CoordinatorLink for GrpcCoordinator {
         &self,
         uplink: mpsc::Receiver<v1::WorkerMessage>,
     ) -> Result<Downlink, tonic::Status> {
-        let mut client = WorkerServiceClient::new(self.channel.clone())
-            .max_decoding_message_size(MAX_MESSAGE_BYTES)
-            .max_encoding_message_size(MAX_MESSAGE_BYTES);
+        let mut client =
+            WorkerServiceClient::with_interceptor(self.channel.clone(), self.token.clone())
+                .max_decoding_message_size(MAX_MESSAGE_BYTES)
+                .max_encoding_message_size(MAX_MESSAGE_BYTES);
         let down = client
             .connect(ReceiverStream::new(uplink))
             .await?

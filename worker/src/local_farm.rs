@@ -15,6 +15,7 @@ use std::time::{Duration, Instant};
 
 use sylva_coordinator::client::{GrpcClient, RenderApi};
 use sylva_coordinator::{Coordinator, CoordinatorConfig};
+use sylva_proto::auth::BearerToken;
 use tokio::sync::{oneshot, watch};
 use tokio::task::JoinHandle;
 
@@ -93,15 +94,20 @@ pub fn scene_cache_in(dir: &Path, max_bytes: u64, scenes: usize) -> Result<Arc<S
 }
 
 /// A gRPC link to the coordinator at `url`, connected on first use (so a worker may start
-/// before its coordinator listens).
+/// before its coordinator listens), without a token (a loopback farm in open mode).
 pub fn link_to(url: &str) -> Result<Arc<GrpcCoordinator>> {
+    link_with_token(url, BearerToken::none())
+}
+
+/// [`link_to`] with every request carrying `token`.
+pub fn link_with_token(url: &str, token: BearerToken) -> Result<Arc<GrpcCoordinator>> {
     let channel = tonic::transport::Endpoint::from_shared(url.to_string())
         .map_err(|source| LocalFarmError::Url {
             url: url.to_string(),
             source,
         })?
         .connect_lazy();
-    Ok(Arc::new(GrpcCoordinator::new(channel)))
+    Ok(Arc::new(GrpcCoordinator::with_token(channel, token)))
 }
 
 /// One worker loop running in this process.

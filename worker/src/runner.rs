@@ -52,6 +52,15 @@ impl Default for WorkerConfig {
 /// Why a worker loop ended.
 #[derive(Debug, thiserror::Error)]
 pub enum WorkerError {
+    /// The coordinator refused the worker's token (missing, unknown, or not a worker token).
+    #[error(
+        "the coordinator refused this worker: {message} (give a worker token with --token-file \
+         or SYLVA_TOKEN)"
+    )]
+    Refused {
+        /// The coordinator's reason.
+        message: String,
+    },
     /// The coordinator could not be reached within the allowed attempts.
     #[error("cannot reach the coordinator after {attempts} attempts: {last}")]
     Unreachable {
@@ -83,6 +92,8 @@ enum SessionEnd {
     Lost(String),
     /// The stream never got going.
     Failed(String),
+    /// The coordinator refused this worker's token or role: retrying cannot help.
+    Refused(tonic::Status),
 }
 
 /// Runs one worker loop until `shutdown` flips to true (then drains) or the coordinator stays
@@ -116,6 +127,11 @@ async fn reconnect_loop<L: CoordinatorLink + BlobSource>(
         }
         match session(&config, &link, &backend, &scenes, &mut shutdown).await {
             SessionEnd::Drained => return Ok(()),
+            SessionEnd::Refused(status) => {
+                return Err(WorkerError::Refused {
+                    message: status.message().to_string(),
+                })
+            }
             SessionEnd::Lost(e) => {
                 tracing::warn!("lost the coordinator: {e}; reconnecting");
                 backoff = config.initial_backoff;
@@ -195,6 +211,14 @@ async fn session<L: CoordinatorLink + BlobSource>(
     let _ = up.send(msg(worker_message::Kind::Hello(hello))).await;
     let mut down = match link.connect(up_rx).await {
         Ok(d) => d,
+        Err(status)
+            if matches!(
+                status.code(),
+                tonic::Code::Unauthenticated | tonic::Code::PermissionDenied
+            ) =>
+        {
+            return SessionEnd::Refused(status)
+        }
         Err(status) => return SessionEnd::Failed(status.to_string()),
     };
     let welcome = match tokio_stream::StreamExt::next(&mut down).await {

@@ -18,6 +18,7 @@ use sylva_worker::backend::cpu::CpuBackend;
 use sylva_worker::backend::Backend;
 
 use super::worker::BackendChoice;
+use sylva_proto::auth::BearerToken;
 use sylva_worker::blob_cache::BlobCache;
 use sylva_worker::local_farm::LocalFarm;
 use sylva_worker::runner::WorkerConfig;
@@ -174,9 +175,14 @@ async fn embedded(
         };
         farm.add_worker(config, backend, scenes);
     }
-    let result =
-        crate::cmd::submit::submit_and_fetch(&farm.url(), blobs, "sylva render", &args.outputs)
-            .await;
+    let result = crate::cmd::submit::submit_and_fetch(
+        &farm.url(),
+        blobs,
+        "sylva render",
+        &args.outputs,
+        BearerToken::none(),
+    )
+    .await;
     farm.shutdown().await?;
     let status = result?;
     let p = status.progress.unwrap_or_default();

@@ -8,6 +8,7 @@ use anyhow::Context;
 use clap::Args;
 use sylva_coordinator::client::{self, GrpcClient, RenderApi, SceneBlobs};
 use sylva_core::output::ImageFormat;
+use sylva_proto::auth::BearerToken;
 use sylva_proto::v1;
 
 /// Arguments of `sylva submit`.
@@ -25,6 +26,10 @@ pub struct SubmitArgs {
     /// A label for `sylva status`.
     #[arg(long)]
     pub name: Option<String>,
+    /// File whose first line is the bearer token to present (a `submit` or `admin` token); default: the
+    /// `SYLVA_TOKEN` environment variable; neither: no token (a coordinator in open mode).
+    #[arg(long)]
+    pub token_file: Option<PathBuf>,
 }
 
 /// Submits `blobs` to the coordinator at `url`, follows it with a progress bar, and writes each of
@@ -34,12 +39,13 @@ pub async fn submit_and_fetch(
     blobs: &SceneBlobs,
     name: &str,
     outputs: &[PathBuf],
+    token: BearerToken,
 ) -> anyhow::Result<v1::JobStatus> {
     let formats = outputs
         .iter()
         .map(|p| ImageFormat::from_path(p).map_err(anyhow::Error::msg))
         .collect::<anyhow::Result<Vec<_>>>()?;
-    let mut c = GrpcClient::connect(url).await?;
+    let mut c = GrpcClient::connect_with_token(url, token).await?;
     let sent = client::upload_missing(&mut c, blobs).await?;
     tracing::debug!("uploaded {sent} bytes of blobs");
     let job = c
@@ -115,6 +121,7 @@ pub fn run(args: SubmitArgs) -> anyhow::Result<()> {
         &blobs,
         &name,
         &args.outputs,
+        BearerToken::from_file_or_env(args.token_file.as_deref())?,
     ))?;
     let p = status.progress.unwrap_or_default();
     println!(

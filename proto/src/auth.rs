@@ -1,0 +1,120 @@
+//! Bearer tokens on the wire, the side both ends share: the metadata key, the client-side
+//! interceptor that adds `authorization: Bearer TOKEN` to every call, and where a client finds
+//! its token (`--token-file` or `SYLVA_TOKEN`). The coordinator checks tokens and roles in its own
+//! `auth` module.
+
+use std::path::Path;
+
+use tonic::metadata::{Ascii, MetadataValue};
+
+/// The metadata key that carries the token.
+pub const AUTHORIZATION: &str = "authorization";
+
+/// The environment variable a client reads its token from when no `--token-file` is given.
+pub const TOKEN_ENV: &str = "SYLVA_TOKEN";
+
+/// Why a client has no usable token.
+#[derive(Debug, thiserror::Error)]
+pub enum TokenError {
+    /// The token file could not be read.
+    #[error("token file {path}: {source}")]
+    Io {
+        /// The file.
+        path: String,
+        /// The cause.
+        source: std::io::Error,
+    },
+    /// The token has characters that cannot travel in gRPC metadata, or is empty.
+    #[error("{from}: a token must be non-empty printable ASCII without spaces")]
+    Invalid {
+        /// Where it came from (the file or the environment variable).
+        from: String,
+    },
+}
+
+/// A client interceptor that adds `authorization: Bearer TOKEN` to every request (nothing when
+/// the client has no token, as on a loopback farm without authentication).
+#[derive(Clone, Debug, Default)]
+pub struct BearerToken(Option<MetadataValue<Ascii>>);
+
+impl BearerToken {
+    /// No token: requests go out as they are.
+    pub fn none() -> Self {
+        Self(None)
+    }
+
+    /// `token` as a bearer token; `from` names where it came from, for the error.
+    pub fn new(token: &str, from: &str) -> Result<Self, TokenError> {
+        let invalid = || TokenError::Invalid { from: from.into() };
+        if token.is_empty() || !token.bytes().all(|b| b.is_ascii_graphic()) {
+            return Err(invalid());
+        }
+        let value = format!("Bearer {token}").parse().map_err(|_| invalid())?;
+        Ok(Self(Some(value)))
+    }
+
+    /// The token of a client: the first line of `token_file` if given, else `SYLVA_TOKEN` if
+    /// set and non-empty, else none.
+    pub fn from_file_or_env(token_file: Option<&Path>) -> Result<Self, TokenError> {
+        if let Some(path) = token_file {
+            let text = std::fs::read_to_string(path).map_err(|source| TokenError::Io {
+                path: path.display().to_string(),
+                source,
+            })?;
+            let token = text.lines().next().unwrap_or_default().trim();
+            return Self::new(token, &path.display().to_string());
+        }
+        match std::env::var(TOKEN_ENV) {
+            Ok(token) if !token.trim().is_empty() => Self::new(token.trim(), TOKEN_ENV),
+            _ => Ok(Self::none()),
+        }
+    }
+
+    /// Whether it carries a token.
+    pub fn is_some(&self) -> bool {
+        self.0.is_some()
+    }
+}
+
+impl tonic::service::Interceptor for BearerToken {
+    fn call(&mut self, mut req: tonic::Request<()>) -> Result<tonic::Request<()>, tonic::Status> {
+        if let Some(value) = &self.0 {
+            req.metadata_mut().insert(AUTHORIZATION, value.clone());
+        }
+        Ok(req)
+    }
+}
+
+/// The token a request presents: the value after `Bearer ` in its `authorization` metadata.
+pub fn presented_token(metadata: &tonic::metadata::MetadataMap) -> Option<&str> {
+    let value = metadata.get(AUTHORIZATION)?.to_str().ok()?;
+    value
+        .strip_prefix("Bearer ")
+        .or_else(|| value.strip_prefix("bearer "))
+        .map(str::trim)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use tonic::service::Interceptor;
+
+    #[test]
+    fn bearer_token_is_added_to_requests_and_read_back() {
+        let mut token = BearerToken::new("s3cret-token_0123", "test").expect("valid");
+        let req = token.call(tonic::Request::new(())).expect("passes");
+        assert_eq!(presented_token(req.metadata()), Some("s3cret-token_0123"));
+        let req = BearerToken::none()
+            .call(tonic::Request::new(()))
+            .expect("passes");
+        assert_eq!(presented_token(req.metadata()), None);
+    }
+
+    #[test]
+    fn tokens_with_spaces_or_control_characters_are_refused_naming_their_source() {
+        for bad in ["", "two words", "tab\there", "é"] {
+            let e = BearerToken::new(bad, "tokens.txt").expect_err("invalid");
+            assert!(e.to_string().contains("tokens.txt"), "{e}");
+        }
+    }
+}
