@@ -31,14 +31,17 @@
 //! first-collision source: the uncollided beam E·exp(−τ) is traced exactly along `sun_dir`
 //! through the voxels (Amanatides–Woo), each cell removes I_u(centre)·2 sinh(κλ/2) (exact for an
 //! axis-aligned beam crossing the cell), and ω of that is injected into the lattice with the HG
-//! lobe around the true direction (lb-model §4.3). The output φ = ∫ L dω at the cell centres is
-//! the lattice fluence Σ |e_m| f_m plus, for (c), the uncollided sun fluence at the centre.
+//! lobe around the true direction (lb-model §4.3); the rest is absorbed (`sink`) or, in
+//! `reemit`, injected isotropically with the weights w_m, as the rest slot would re-emit it. The
+//! output φ = ∫ L dω at the cell centres is the lattice fluence Σ |e_m| f_m plus, for (c), the
+//! uncollided sun fluence at the centre.
 
 use std::time::Instant;
 
 use rayon::prelude::*;
 
 use super::boundary::{self, SkyMode};
+use super::lattice::{self, Q};
 use super::optics::{self, AbsorptionMode, ScatterParams};
 use super::solver::{
     ChannelOptics, Dims, EnergyBalance, Extinction, Medium, SolveReport, Solver, SolverConfig,
@@ -113,7 +116,7 @@ pub struct ChannelResult {
     pub report: SolveReport,
     /// Energy per unit time in the units of irradiance × (cube face area): lattice inflow
     /// (sky, plus the sun's first-collision removal), outflow and absorption (including the
-    /// first-collision absorption).
+    /// first-collision absorption in sink mode; reemit mode absorbs nothing).
     pub energy: EnergyBalance,
     /// Wall time, seconds.
     pub wall_s: f64,
@@ -275,20 +278,12 @@ pub fn solve_volume(p: &VolumeProblem) -> Result<VolumeSolution, VolumeError> {
             ground_albedo: 0.0,
             volume: Vec::new(),
         };
-        let mut first_absorbed = 0.0;
-        let mut first_removed = 0.0;
-        if let Some(removed) = &removed {
-            let sites: Vec<(usize, f64)> = removed
-                .iter()
-                .enumerate()
-                .filter(|(_, r)| **r > 0.0)
-                .map(|(i, r)| (i, albedo * r))
-                .collect();
-            first_removed = removed.iter().sum::<f64>();
-            first_absorbed = (1.0 - albedo) * first_removed;
-            if albedo > 0.0 {
-                sources.volume.push(VolumeSource { sites, weights: q });
-            }
+        let first = removed
+            .as_ref()
+            .map(|r| first_collision_sources(r, albedo, q, p.mode));
+        let first_absorbed = first.as_ref().map_or(0.0, |f| f.absorbed);
+        if let Some(f) = first {
+            sources.volume.extend(f.sources);
         }
         let mut solver =
             Solver::<f32>::new(&medium, &ChannelOptics::single(params), &sources, &config)
@@ -307,7 +302,6 @@ pub fn solve_volume(p: &VolumeProblem) -> Result<VolumeSolution, VolumeError> {
             outflow_faces: e.outflow_faces.map(|v| v * area),
             absorbed: (e.absorbed + first_absorbed) * area,
         };
-        let _ = first_removed;
         channels.push(ChannelResult {
             report,
             energy,
@@ -323,6 +317,59 @@ pub fn solve_volume(p: &VolumeProblem) -> Result<VolumeSolution, VolumeError> {
         sun_first_collision_power,
         wall_s: start.elapsed().as_secs_f64(),
     })
+}
+
+/// The lattice side of a first collision: what enters the lattice, and what is absorbed outside it.
+struct FirstCollision {
+    /// Volume sources: the scattered share with the HG lobe, and in reemit mode the absorbed
+    /// share with the isotropic weights w_m.
+    sources: Vec<VolumeSource>,
+    /// Absorbed per step outside the lattice (sink mode: (1 − ω) of the removal; reemit: 0).
+    absorbed: f64,
+}
+
+/// Splits each cell's first-collision removal `removed` (per step, population units) into the
+/// scattered share ω·removed, injected with the lobe `lobe` around the sun direction, and the
+/// absorbed share (1 − ω)·removed. In sink mode the absorbed share leaves the system; in reemit
+/// mode the lattice would park it in f_0 and re-emit it isotropically (Ω_i0 = w_i, lb-model §2.6),
+/// so it is injected with the weights w_m: in steady state the same light as parking it, without
+/// the wait for f_0 to fill at thin sites.
+fn first_collision_sources(
+    removed: &[f64],
+    albedo: f64,
+    lobe: [f64; Q],
+    mode: AbsorptionMode,
+) -> FirstCollision {
+    let share = |fraction: f64| -> Vec<(usize, f64)> {
+        removed
+            .iter()
+            .enumerate()
+            .filter(|(_, r)| **r > 0.0)
+            .map(|(i, r)| (i, fraction * r))
+            .collect()
+    };
+    let total: f64 = removed.iter().sum();
+    let mut sources = Vec::new();
+    if albedo > 0.0 {
+        sources.push(VolumeSource {
+            sites: share(albedo),
+            weights: lobe,
+        });
+    }
+    let absorbed_share = 1.0 - albedo;
+    let absorbed = match mode {
+        AbsorptionMode::Sink => absorbed_share * total,
+        AbsorptionMode::Reemit => {
+            if absorbed_share > 0.0 {
+                sources.push(VolumeSource {
+                    sites: share(absorbed_share),
+                    weights: lattice::W,
+                });
+            }
+            0.0
+        }
+    };
+    FirstCollision { sources, absorbed }
 }
 
 /// Optical depth from every cell centre to the cube boundary along −travel, exact for voxels of
@@ -526,6 +573,166 @@ mod tests {
         for (p, needle) in cases {
             let e = p.validate().expect_err("invalid").to_string();
             assert!(e.contains(needle), "{e:?} should mention {needle:?}");
+        }
+    }
+
+    /// A 12³ patchy medium under a vertical first-collision sun, no sky: vertical so that the
+    /// first-collision removal of a column telescopes to exactly E(1 − e^{−τ}) and
+    /// `sun_first_collision_power` is exactly what the beam loses.
+    fn patchy_first_collision_problem(mode: AbsorptionMode, g: f64) -> VolumeProblem {
+        let n = 12;
+        let density: Vec<f64> = (0..n * n * n)
+            .map(|i| ((i * 37) % 11) as f64 / 10.0)
+            .collect();
+        let mut p = VolumeProblem::new(n, density);
+        p.sigma_t_max = 6.0;
+        p.albedo = [0.9, 0.5, 0.1];
+        p.g = g;
+        p.sun_dir = [0.0, 0.0, -1.0];
+        p.sky_radiance = 0.0;
+        p.mode = mode;
+        p
+    }
+
+    #[test]
+    fn reemit_first_collision_sun_absorbs_nothing_and_all_sun_power_leaves() {
+        let p = patchy_first_collision_problem(AbsorptionMode::Reemit, 0.4);
+        let s = solve_volume(&p).expect("valid");
+        let removed = s.sun_first_collision_power;
+        assert!(removed > 0.1 * s.sun_power_in, "removed {removed}");
+        for (c, ch) in s.channels.iter().enumerate() {
+            assert!(ch.report.converged, "channel {c}: {:?}", ch.report);
+            // Reemit conserves mass: the whole first-collision removal enters the lattice, none of
+            // it is absorbed, and it all leaves through the faces (energy tolerance 1e-4 at
+            // convergence; 1e-3 allows for the f32 populations).
+            assert_eq!(ch.energy.absorbed, 0.0, "channel {c}: {:?}", ch.energy);
+            assert!(
+                (ch.energy.inflow - removed).abs() < 1e-6 * removed,
+                "channel {c}: inflow {} vs removal {removed}",
+                ch.energy.inflow
+            );
+            assert!(
+                (ch.energy.outflow() - ch.energy.inflow).abs() < 1e-3 * ch.energy.inflow,
+                "channel {c}: outflow {} vs inflow {}",
+                ch.energy.outflow(),
+                ch.energy.inflow
+            );
+            // With the uncollided beam that leaves the bottom, the cube returns the sun's power.
+            let leaving = ch.energy.outflow() + (s.sun_power_in - removed);
+            assert!(
+                (leaving - s.sun_power_in).abs() < 1e-3 * s.sun_power_in,
+                "channel {c}: {leaving} leaves, {} enters",
+                s.sun_power_in
+            );
+        }
+    }
+
+    #[test]
+    fn reemit_first_collision_field_does_not_depend_on_albedo_for_isotropic_scattering() {
+        // lb-model §2.6, §10 T14: in reemit mode with g = 0 at σ_t = 1 the steady state does not
+        // depend on σ_a; the first-collision source must not break that (the re-emitted share of
+        // the first collision enters with w_m, the scattered share with the g = 0 lobe = w_m).
+        let p = patchy_first_collision_problem(AbsorptionMode::Reemit, 0.0);
+        let s = solve_volume(&p).expect("valid");
+        let total = |c: usize| s.phi[c].iter().sum::<f64>();
+        for c in 1..3 {
+            let worst = s.phi[0]
+                .iter()
+                .zip(&s.phi[c])
+                .map(|(a, b)| (a - b).abs() / a.max(1e-12))
+                .fold(0.0, f64::max);
+            assert!(
+                worst < 2e-3,
+                "channel {c} (albedo {}) differs from channel 0 (albedo {}) by {worst} at worst; \
+                 totals {} vs {}",
+                p.albedo[c],
+                p.albedo[0],
+                total(c),
+                total(0)
+            );
+        }
+    }
+
+    #[test]
+    fn sink_first_collision_injects_the_scattered_share_and_books_the_rest_absorbed() {
+        let p = patchy_first_collision_problem(AbsorptionMode::Sink, 0.4);
+        let s = solve_volume(&p).expect("valid");
+        // The same lattice solve set up by hand: ω·removed per cell with the HG lobe around the
+        // sun, nothing else; (1 − ω)·removed is absorbed outside the lattice.
+        let n = p.n;
+        let lambda = 1.0 / n as f64;
+        let kappa: Vec<f64> = p
+            .density
+            .iter()
+            .map(|d| p.sigma_t_max * d * lambda)
+            .collect();
+        let travel = [0.0, 0.0, -1.0];
+        let tau = optical_depth_to_sun(n, &kappa, travel);
+        let removed: Vec<f64> = tau
+            .iter()
+            .zip(&kappa)
+            .map(|(t, k)| p.sun_irradiance * (-t).exp() * 2.0 * (0.5 * k).sinh())
+            .collect();
+        let medium = Medium {
+            dims: Dims::cube(n),
+            green: kappa.iter().map(|k| (1.0 - (-k).exp()) as f32).collect(),
+            brown: Vec::new(),
+        };
+        let config = SolverConfig {
+            mode: AbsorptionMode::Sink,
+            extinction: Extinction::PerDirection,
+            energy_tolerance: 1e-4,
+            ..SolverConfig::default()
+        };
+        let area = lambda * lambda;
+        let removed_total: f64 = removed.iter().sum();
+        for c in 0..3 {
+            let albedo = p.albedo[c];
+            let sources = Sources {
+                inflow: [0.0; Q],
+                ground_albedo: 0.0,
+                volume: vec![VolumeSource {
+                    sites: removed
+                        .iter()
+                        .enumerate()
+                        .map(|(i, r)| (i, albedo * r))
+                        .collect(),
+                    weights: optics::phase_for_direction(p.g, travel),
+                }],
+            };
+            let params = ScatterParams {
+                sigma_a: 1.0 - albedo,
+                sigma_s: albedo,
+                g: p.g,
+            };
+            let mut solver =
+                Solver::<f32>::new(&medium, &ChannelOptics::single(params), &sources, &config)
+                    .expect("valid");
+            let report = solver.run();
+            assert!(report.converged);
+            let unc: Vec<f64> = tau.iter().map(|t| p.sun_irradiance * (-t).exp()).collect();
+            for (i, (&got, (&lat, &u))) in s.phi[c]
+                .iter()
+                .zip(solver.phi().iter().zip(&unc))
+                .enumerate()
+            {
+                let want = lat + u;
+                assert!(
+                    (got - want).abs() < 1e-4 * want.max(1e-3),
+                    "channel {c} cell {i}: φ = {got}, want {want}"
+                );
+            }
+            let e = s.channels[c].energy;
+            let first_absorbed = (1.0 - albedo) * removed_total * area;
+            assert!((e.inflow - removed_total * area).abs() < 1e-6 * e.inflow);
+            assert!(
+                (e.absorbed - (report.energy.absorbed * area + first_absorbed)).abs()
+                    < 1e-4 * e.absorbed,
+                "channel {c}: absorbed {} vs {}",
+                e.absorbed,
+                report.energy.absorbed * area + first_absorbed
+            );
+            assert!(e.residual() < 1e-3, "channel {c}: {e:?}");
         }
     }
 }
