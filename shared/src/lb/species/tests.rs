@@ -255,3 +255,113 @@ fn basis_covers_every_azimuth() {
         vec![6]
     );
 }
+
+/// The largest value of any channel at any node of a field.
+fn field_max(field: &crate::lb::field::LbField) -> f32 {
+    field.max().into_iter().fold(0f32, f32::max)
+}
+
+#[test]
+fn sun_basis_solve_of_an_empty_medium_is_zero_for_every_direction() {
+    // A unit beam flux along any lattice direction through vacuum is all uncollided light:
+    // after the subtraction nothing may be left (the direct sun is added by the renderer).
+    let dims = Dims {
+        nx: 9,
+        ny: 7,
+        nz: 8,
+    };
+    let medium = Medium::empty(dims);
+    let optics = settings().channel_optics().expect("valid optics");
+    for extinction in [
+        crate::lb::solver::Extinction::PerStep,
+        crate::lb::solver::Extinction::PerDirection,
+    ] {
+        let config = SolverConfig {
+            extinction,
+            ..SolverConfig::default()
+        };
+        for m in 1..crate::lb::lattice::Q {
+            let mut inflow = [0.0; crate::lb::lattice::Q];
+            inflow[m] = 1.0 / crate::lb::lattice::length(m);
+            let sources = Sources {
+                inflow,
+                ground_albedo: 0.0,
+                volume: Vec::new(),
+            };
+            for (c, o) in optics.iter().enumerate() {
+                let (phi, report) = CpuChannelSolver
+                    .solve_channel(&medium, o, &sources, &config, true)
+                    .expect("solves");
+                assert!(report.converged, "e{m} channel {c}: {report:?}");
+                let worst = phi.iter().copied().fold(0.0, f64::max);
+                assert!(
+                    worst <= 1e-6,
+                    "{extinction:?} e{m} channel {c}: φ up to {worst} of a unit beam"
+                );
+            }
+        }
+    }
+}
+
+#[test]
+fn sun_basis_fields_of_a_purely_absorbing_crown_are_zero() {
+    // σ_s = 0 for leaves (R = T = 0, k = 1) and bark (bark absorbs like leaves), sink mode, a
+    // black ground: nothing scatters, so the sun basis holds no light once the uncollided beam
+    // is subtracted, in every channel, at every node, for both sun forms.
+    let mut l = lights(135.0);
+    l.ground_albedo = [0.0; 3];
+    l.sky_radiance = [0.0; 3];
+    let black = LightingSettings {
+        leaf_reflectance: [0.0; 3],
+        leaf_transmittance: [0.0; 3],
+        absorptance_scale: 1.0,
+        bark_albedo: None,
+        ..settings()
+    };
+    for form in [SunForm::Nearest, SunForm::Split] {
+        let s = LightingSettings {
+            sun_form: form,
+            ..black.clone()
+        };
+        let (light, stats) =
+            LbSpeciesLight::solve(&toy_tree(), &s, &l, &mut |_| {}).expect("solves");
+        assert!(stats.solves.iter().all(|s| s.report.converged));
+        let (_, basis) = light.fields();
+        assert!(!basis.is_empty());
+        for b in basis {
+            let worst = field_max(&b.field);
+            assert!(
+                worst <= 1e-6,
+                "{form:?} e{}: φ up to {worst} of a unit beam",
+                b.direction
+            );
+        }
+        // What the renderer reads: no sky, so only the sun basis, weighted by E_sun.
+        for p in [
+            Vec3::new(0.0, 0.0, 2.2),
+            Vec3::new(0.5, -0.3, 2.0),
+            Vec3::new(0.0, 0.0, 0.5),
+        ] {
+            for theta in [0f32, 70f32.to_radians()] {
+                let v = light.sample(p, theta);
+                for c in 0..3 {
+                    assert!(
+                        v[c].abs() <= 1e-6 * l.sun_irradiance[c],
+                        "{form:?} at {p} θ {theta}: {v:?}"
+                    );
+                }
+            }
+        }
+    }
+    // The same crown with the default, scattering leaves does hold scattered sun light: the
+    // bound above separates the cases.
+    let (light, _) =
+        LbSpeciesLight::solve(&toy_tree(), &settings(), &l, &mut |_| {}).expect("solves");
+    let most = light
+        .fields()
+        .1
+        .iter()
+        .map(|b| field_max(&b.field))
+        .fold(0f32, f32::max);
+    assert!(most > 1e-3, "scattering crown: φ up to {most}");
+}
