@@ -71,7 +71,7 @@ fn solved(az: f32) -> LbSpeciesLight {
 }
 
 #[test]
-fn species_light_is_darker_inside_the_crown_and_rotation_matches_a_rotated_sun() {
+fn species_light_is_darker_inside_the_crown_than_above_it() {
     let light = solved(135.0);
     let frame = *light.frame();
     let top = frame.node_position_m(10, 10, 19);
@@ -81,7 +81,15 @@ fn species_light_is_darker_inside_the_crown_and_rotation_matches_a_rotated_sun()
         assert!(a[c].is_finite() && b[c].is_finite() && b[c] >= 0.0);
         assert!(b[c] < a[c], "channel {c}: inside {} vs top {}", b[c], a[c]);
     }
-    // An instance rotated by θ sees the sun of azimuth α as an unrotated one sees α − θ.
+}
+
+#[test]
+fn instance_rotation_equals_relighting_with_the_sun_azimuth_turned_back() {
+    // The relighting API and the instance rotation agree: an instance rotated by θ sees the sun
+    // of azimuth α as an unrotated one relit with α − θ (the same solve; whether that is the
+    // right light for a turned tree is checked against solves of turned meshes below).
+    let light = solved(135.0);
+    let inside = Vec3::new(0.0, 0.0, 2.2);
     let mut other = light.clone();
     other.set_lights(lights(135.0 - 70.0));
     for p in [inside, Vec3::new(0.5, -0.3, 2.0), Vec3::new(-0.8, 0.6, 1.6)] {
@@ -364,4 +372,174 @@ fn sun_basis_fields_of_a_purely_absorbing_crown_are_zero() {
         .map(|b| field_max(&b.field))
         .fold(0f32, f32::max);
     assert!(most > 1e-3, "scattering crown: φ up to {most}");
+}
+
+/// The mesh turned by `theta_rad` about the z axis (vertices and normals); a quarter turn is
+/// done exactly, (x, y) → (−y, x), so that the rotated lattice frame is the rotated frame.
+fn rotated_about_z(mesh: &Mesh, theta_rad: f32) -> Mesh {
+    let quarter = (theta_rad - std::f32::consts::FRAC_PI_2).abs() < 1e-7;
+    let (s, c) = theta_rad.sin_cos();
+    let turn = |v: Vec3| {
+        if quarter {
+            Vec3::new(-v.y, v.x, v.z)
+        } else {
+            Vec3::new(c * v.x - s * v.y, s * v.x + c * v.y, v.z)
+        }
+    };
+    let mut out = mesh.clone();
+    out.positions.iter_mut().for_each(|p| *p = turn(*p));
+    out.normals.iter_mut().for_each(|n| *n = turn(*n));
+    out
+}
+
+/// World points in and around the toy crown and trunk: a 7 × 7 × 6 grid.
+fn crown_points() -> Vec<Vec3> {
+    let mut out = Vec::new();
+    for i in 0..7 {
+        for j in 0..7 {
+            for k in 0..6 {
+                out.push(Vec3::new(
+                    -0.9 + 0.3 * i as f32,
+                    -0.9 + 0.3 * j as f32,
+                    0.4 + 0.5 * k as f32,
+                ));
+            }
+        }
+    }
+    out
+}
+
+/// World position → the species frame of an instance turned by `theta_rad` about z (the inverse
+/// turn); a quarter turn exactly, (x, y) → (y, −x).
+fn world_to_instance(p: Vec3, theta_rad: f32) -> Vec3 {
+    if (theta_rad - std::f32::consts::FRAC_PI_2).abs() < 1e-7 {
+        return Vec3::new(p.y, -p.x, p.z);
+    }
+    let (s, c) = (-theta_rad).sin_cos();
+    Vec3::new(c * p.x - s * p.y, s * p.x + c * p.y, p.z)
+}
+
+#[test]
+fn quarter_turned_instance_matches_a_solve_of_the_quarter_turned_mesh() {
+    // A quarter turn about z maps the D3Q19 lattice onto itself, and the turned mesh (exact
+    // coordinate swaps) voxelises into the same densities permuted: the solve of the turned mesh
+    // is the turned solve. So an instance of the original turned by 90° must see, at every world
+    // point, what the turned mesh sees unturned, up to the f32 summation order of the solver
+    // (measured ≤ 3e-7 relative; bound 1e-5). Sun azimuth 100° keeps the nearest direction away
+    // from ties in both frames. The fields are stored in f32 so that f16 rounding does not enter.
+    let tree = toy_tree();
+    let theta = std::f32::consts::FRAC_PI_2;
+    let turned = rotated_about_z(&tree, theta);
+    let l = lights(100.0);
+    for form in [SunForm::Nearest, SunForm::Split] {
+        let s = LightingSettings {
+            sun_form: form,
+            precision: crate::lb::field::Precision::F32,
+            ..settings()
+        };
+        let (a, _) = LbSpeciesLight::solve(&tree, &s, &l, &mut |_| {}).expect("solves");
+        let (b, _) = LbSpeciesLight::solve(&turned, &s, &l, &mut |_| {}).expect("solves");
+        let (mut worst, mut wrong_way) = (0f32, 0f32);
+        let rel = |x: f32, y: f32| (x - y).abs() / x.abs().max(y.abs()).max(1e-3);
+        for p in crown_points() {
+            let local = world_to_instance(p, theta);
+            let (x, y) = (a.sample(local, theta), b.sample(p, 0.0));
+            let w = a.sample(local, -theta);
+            for c in 0..3 {
+                assert!(
+                    rel(x[c], y[c]) <= 1e-5,
+                    "{form:?} at world {p}, channel {c}: turned instance {} vs turned mesh {}",
+                    x[c],
+                    y[c]
+                );
+                worst = worst.max(rel(x[c], y[c]));
+                wrong_way = wrong_way.max(rel(w[c], y[c]));
+            }
+        }
+        // Turning the sun the wrong way is caught by far (measured ≥ 0.29).
+        assert!(
+            wrong_way > 1e-2,
+            "{form:?}: a wrong turning direction differs by only {wrong_way} (worst {worst})"
+        );
+    }
+}
+
+#[test]
+fn thirty_degree_turned_instance_matches_a_solve_of_the_turned_mesh_per_sector() {
+    // 30° is not a lattice symmetry: the turned mesh voxelises into other sites (λ ≈ 0.17 m here)
+    // and the split sun form interpolates the sun between basis directions in each frame, so
+    // point values differ by up to ~20 %. Compared instead: the mean scattered sun light (no sky,
+    // which does not depend on azimuth) over eight 45° sectors of the crown around the trunk, at
+    // a low sun (elevation 20°) where the sunlit side is clearly brighter. Measured agreement
+    // 2.5 %; bound 5 %. Turning the sun the wrong way misses by about 10 %, which the bound
+    // catches. (The nearest form snaps the sun to a lattice direction of each frame, up to 22.5°
+    // of azimuth apart, and is not expected to match at such an angle.)
+    let tree = toy_tree();
+    let theta = 30f32.to_radians();
+    let (el, az) = (20f32.to_radians(), 100f32.to_radians());
+    let l = SceneLights {
+        direction_to_sun: [el.cos() * az.cos(), el.cos() * az.sin(), el.sin()],
+        sun_irradiance: [3.0, 2.85, 2.6],
+        sky_radiance: [0.0; 3],
+        ground_albedo: [0.16, 0.13, 0.08],
+    };
+    let s = LightingSettings {
+        sun_form: SunForm::Split,
+        precision: crate::lb::field::Precision::F32,
+        ..settings()
+    };
+    let (a, _) = LbSpeciesLight::solve(&tree, &s, &l, &mut |_| {}).expect("solves");
+    let (b, _) =
+        LbSpeciesLight::solve(&rotated_about_z(&tree, theta), &s, &l, &mut |_| {}).expect("solves");
+    // Per sector and channel: (turned instance, turned mesh, instance turned the wrong way).
+    let mut sums = [[[0f64; 3]; 3]; 8];
+    for i in 0..25 {
+        for j in 0..25 {
+            for k in 0..6 {
+                let p = Vec3::new(
+                    -1.2 + 0.1 * i as f32,
+                    -1.2 + 0.1 * j as f32,
+                    1.6 + 0.25 * k as f32,
+                );
+                let r = p.x.hypot(p.y);
+                if !(0.3..=1.1).contains(&r) {
+                    continue;
+                }
+                let azimuth = p.y.atan2(p.x).rem_euclid(std::f32::consts::TAU);
+                let sector = ((azimuth / std::f32::consts::FRAC_PI_4) as usize).min(7);
+                let local = world_to_instance(p, theta);
+                let values = [
+                    a.sample(local, theta),
+                    b.sample(p, 0.0),
+                    a.sample(local, -theta),
+                ];
+                for (sum, v) in sums[sector].iter_mut().zip(values) {
+                    for c in 0..3 {
+                        sum[c] += f64::from(v[c]);
+                    }
+                }
+            }
+        }
+    }
+    let mut wrong_way = 0f64;
+    for (k, [turned_instance, turned_mesh, wrong]) in sums.iter().enumerate() {
+        for c in 0..3 {
+            assert!(
+                turned_mesh[c] > 0.0,
+                "sector {k} channel {c} holds no light"
+            );
+            let ratio = turned_instance[c] / turned_mesh[c];
+            assert!(
+                (ratio - 1.0).abs() <= 0.05,
+                "sector {k} ({}°–{}°) channel {c}: turned instance / turned mesh = {ratio}",
+                45 * k,
+                45 * (k + 1)
+            );
+            wrong_way = wrong_way.max((wrong[c] / turned_mesh[c] - 1.0).abs());
+        }
+    }
+    assert!(
+        wrong_way > 0.05,
+        "a wrong turning direction differs by only {wrong_way} per sector"
+    );
 }
