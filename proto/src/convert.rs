@@ -93,6 +93,7 @@ pub fn pixels_to_proto(image: &TileImage) -> v1::TilePixels {
         combined: pack3(&image.combined),
         direct: pack3(&image.direct),
         indirect: pack3(&image.indirect),
+        ambient: pack3(&image.ambient),
         depth: pack1(&image.depth),
         normal: pack3(&image.normal),
         rays_cast: image.rays_cast,
@@ -108,6 +109,7 @@ pub fn pixels_from_proto(p: &v1::TilePixels) -> Result<TileImage, PixelsError> {
         combined: unpack3("combined", &p.combined, tile)?,
         direct: unpack3("direct", &p.direct, tile)?,
         indirect: unpack3("indirect", &p.indirect, tile)?,
+        ambient: unpack3("ambient", &p.ambient, tile)?,
         depth: floats(&p.depth).collect(),
         normal: unpack3("normal", &p.normal, tile)?,
         rays_cast: p.rays_cast,
@@ -130,6 +132,7 @@ mod tests {
         let mut image = TileImage::zeroed(tile);
         image.combined[4] = [1.5, -0.0, f32::MIN_POSITIVE];
         image.depth[1] = 7.25;
+        image.ambient[2] = [0.25, 0.5, 2.0];
         image.rays_cast = 42;
         assert_eq!(pixels_from_proto(&pixels_to_proto(&image)), Ok(image));
     }

@@ -11,8 +11,9 @@ pub mod v1 {
     tonic::include_proto!("sylva.v1");
 }
 
-/// The protocol revision of `proto/sylva/v1`, sent in a worker's hello.
-pub const PROTOCOL_VERSION: u32 = 2;
+/// The protocol revision of `proto/sylva/v1`, sent in a worker's hello. 3: `TilePixels` carries
+/// the `ambient` AOV (a revision-2 worker's tiles would lack it).
+pub const PROTOCOL_VERSION: u32 = 3;
 
 /// The largest payload of any chunked message (blob chunks, result chunks, output chunks): 1 MiB,
 /// well under gRPC's 4 MiB default message limit.

@@ -1,8 +1,9 @@
 //! Frame assembly and image files: the [`Framebuffer`] that tiles are inserted into, and its
 //! encodings: PNG (8-bit sRGB after exposure and tone mapping) and OpenEXR (linear 32-bit float,
-//! one part with the layers `combined`, `direct`, the indirect layer (`ambient` or `lb`),
-//! `depth.Z` and `normal.XYZ`; the bare `R,G,B` channels repeat `combined` so any viewer shows the
-//! beauty image). The format follows the output file's extension.
+//! one part with the layers `combined`, `direct`, `lb` (the lattice-Boltzmann light only; LB
+//! scenes), `ambient` (the ambient sky term and the sky background), `depth.Z` and `normal.XYZ`;
+//! `combined = direct + lb + ambient`; the bare `R,G,B` channels repeat `combined` so any viewer
+//! shows the beauty image). The format follows the output file's extension.
 
 use std::fmt;
 use std::io::Cursor;
@@ -62,8 +63,11 @@ pub struct Framebuffer {
     pub combined: Vec<[f32; 3]>,
     /// Local illumination only.
     pub direct: Vec<[f32; 3]>,
-    /// The ambient or lattice-Boltzmann term only.
+    /// The indirect term only: lattice-Boltzmann light plus `ambient`.
     pub indirect: Vec<[f32; 3]>,
+    /// The ambient part of `indirect`: the uniform-sky term and the sky background
+    /// ([`TileImage::ambient`]).
+    pub ambient: Vec<[f32; 3]>,
     /// Primary hit distance, metres (infinite for sky).
     pub depth: Vec<f32>,
     /// World-space normal of the primary hit.
@@ -84,6 +88,7 @@ impl Framebuffer {
             combined: vec![[0.0; 3]; n],
             direct: vec![[0.0; 3]; n],
             indirect: vec![[0.0; 3]; n],
+            ambient: vec![[0.0; 3]; n],
             depth: vec![f32::INFINITY; n],
             normal: vec![[0.0; 3]; n],
             coverage: vec![0; n],
@@ -116,6 +121,7 @@ impl Framebuffer {
             t.combined.len(),
             t.direct.len(),
             t.indirect.len(),
+            t.ambient.len(),
             t.depth.len(),
             t.normal.len(),
         ]
@@ -133,6 +139,7 @@ impl Framebuffer {
             self.combined[dst..dst + w].copy_from_slice(&t.combined[src..src + w]);
             self.direct[dst..dst + w].copy_from_slice(&t.direct[src..src + w]);
             self.indirect[dst..dst + w].copy_from_slice(&t.indirect[src..src + w]);
+            self.ambient[dst..dst + w].copy_from_slice(&t.ambient[src..src + w]);
             self.depth[dst..dst + w].copy_from_slice(&t.depth[src..src + w]);
             self.normal[dst..dst + w].copy_from_slice(&t.normal[src..src + w]);
             for c in &mut self.coverage[dst..dst + w] {
@@ -161,10 +168,31 @@ impl Framebuffer {
         encode_png_rgb8(self.width, self.height, &self.to_srgb8(exposure_ev, mapper))
     }
 
-    /// OpenEXR file bytes with every layer; `indirect_layer` names the indirect term
-    /// (`ambient` or `lb`).
+    /// The lattice-Boltzmann light alone per pixel: `indirect − ambient` (0 where only the
+    /// ambient term or the sky was seen; up to f32 rounding where both were).
+    pub fn lb_only(&self) -> Vec<[f32; 3]> {
+        self.indirect
+            .iter()
+            .zip(&self.ambient)
+            .map(|(i, a)| [i[0] - a[0], i[1] - a[1], i[2] - a[2]])
+            .collect()
+    }
+
+    /// OpenEXR file bytes with every layer. `indirect_layer` names the scene's indirect model
+    /// ([`crate::render::indirect_layer_name`]): `lb` writes the layer `lb` ([`Self::lb_only`])
+    /// and the layer `ambient` (the ambient term and the sky background); `ambient` writes the
+    /// whole indirect term as `ambient`. Any other name is refused.
     pub fn encode_exr(&self, indirect_layer: &str) -> Result<Vec<u8>, OutputError> {
         use exr::prelude::*;
+        let lb = match indirect_layer {
+            "lb" => Some(self.lb_only()),
+            "ambient" => None,
+            other => {
+                return Err(OutputError(format!(
+                    "EXR indirect layer {other:?}: expected \"lb\" or \"ambient\""
+                )))
+            }
+        };
         let size = Vec2(self.width as usize, self.height as usize);
         let rgb =
             |prefix: &str, data: &[[f32; 3]], names: [&str; 3]| -> Vec<AnyChannel<FlatSamples>> {
@@ -186,7 +214,13 @@ impl Framebuffer {
         channels.extend(rgb("", &self.combined, ["R", "G", "B"]));
         channels.extend(rgb("combined", &self.combined, ["R", "G", "B"]));
         channels.extend(rgb("direct", &self.direct, ["R", "G", "B"]));
-        channels.extend(rgb(indirect_layer, &self.indirect, ["R", "G", "B"]));
+        match &lb {
+            Some(lb) => {
+                channels.extend(rgb("lb", lb, ["R", "G", "B"]));
+                channels.extend(rgb("ambient", &self.ambient, ["R", "G", "B"]));
+            }
+            None => channels.extend(rgb("ambient", &self.indirect, ["R", "G", "B"])),
+        }
         channels.extend(rgb("normal", &self.normal, ["X", "Y", "Z"]));
         channels.push(AnyChannel::new(
             "depth.Z",
@@ -247,6 +281,8 @@ mod tests {
                 let v = (y * frame_w + x) as f32;
                 t.combined[i] = [v, v * 0.5, 1.0];
                 t.direct[i] = [v, 0.0, 0.0];
+                t.indirect[i] = [0.0, v * 0.5, 1.0];
+                t.ambient[i] = [0.0, v * 0.25, 1.0];
                 t.depth[i] = v;
             }
         }
@@ -301,6 +337,7 @@ mod tests {
             "combined.R",
             "direct.R",
             "lb.G",
+            "ambient.B",
             "depth.Z",
             "normal.X",
         ] {
@@ -319,6 +356,48 @@ mod tests {
             exr::prelude::FlatSamples::F32(v) => assert_eq!(*v, fb.depth),
             other => panic!("depth stored as {other:?}"),
         }
+        let channel = |name: &str| -> Vec<f32> {
+            let c = layer
+                .channel_data
+                .list
+                .iter()
+                .find(|c| c.name.to_string() == name)
+                .unwrap_or_else(|| panic!("channel {name}"));
+            match &c.sample_data {
+                exr::prelude::FlatSamples::F32(v) => v.clone(),
+                other => panic!("{name} stored as {other:?}"),
+            }
+        };
+        // `lb` is the indirect light less its ambient part; `ambient` is that part.
+        let want_lb: Vec<f32> = fb.lb_only().iter().map(|p| p[1]).collect();
+        assert_eq!(channel("lb.G"), want_lb);
+        assert_eq!(channel("lb.B"), vec![0.0; fb.combined.len()]);
+        let want_ambient: Vec<f32> = fb.ambient.iter().map(|p| p[1]).collect();
+        assert_eq!(channel("ambient.G"), want_ambient);
+        assert!(want_lb.iter().any(|&v| v > 0.0));
+    }
+
+    #[test]
+    fn exr_of_an_ambient_scene_has_no_lb_layer_and_unknown_models_are_refused() {
+        let mut fb = Framebuffer::new(2, 1);
+        fb.indirect = vec![[0.5, 0.25, 1.0], [0.0, 2.0, 3.0]];
+        fb.ambient = fb.indirect.clone();
+        let bytes = fb.encode_exr("ambient").expect("encodes");
+        let path =
+            std::env::temp_dir().join(format!("sylva-exr-ambient-{}.exr", std::process::id()));
+        std::fs::write(&path, bytes).expect("temp file");
+        let image = exr::prelude::read_all_flat_layers_from_file(&path).expect("decodes");
+        std::fs::remove_file(&path).ok();
+        let names: Vec<String> = image.layer_data[0]
+            .channel_data
+            .list
+            .iter()
+            .map(|c| c.name.to_string())
+            .collect();
+        assert!(names.iter().any(|n| n == "ambient.G"), "{names:?}");
+        assert!(!names.iter().any(|n| n.starts_with("lb.")), "{names:?}");
+        let e = fb.encode_exr("indirect").expect_err("unknown model");
+        assert!(e.to_string().contains("\"indirect\""), "{e}");
     }
 
     #[test]

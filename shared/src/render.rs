@@ -18,6 +18,10 @@
 //!   the ambient sky in both models (the ground lies outside the species lattices).
 //! - **Sky:** rays that miss everything see the uniform sky radiance (counted as `indirect`).
 //!
+//! AOVs: `direct` is the sun term; `indirect` everything else, and of it `ambient` the part that
+//! is the uniform sky (the ambient term wherever it lights a surface, and the sky background),
+//! so that the EXR's `lb` layer, `indirect − ambient`, holds the lattice-Boltzmann light only.
+//!
 //! Every sample's sub-pixel position comes from [`crate::trace::stratified_offset`], a pure
 //! function of (seed, pixel, sample), and samples are box-filtered, so a pixel's value does not
 //! depend on which tile or worker computed it.
@@ -73,7 +77,9 @@ pub enum IndirectLight {
     Lb(Vec<LbSpeciesLight>),
 }
 
-/// The EXR layer name of a scene's indirect term: `lb` or `ambient`.
+/// The name of a scene's indirect model for [`crate::output::Framebuffer::encode_exr`]: `lb`
+/// (EXR layers `lb`, the lattice-Boltzmann light only, and `ambient`, the ambient term and sky
+/// background) or `ambient` (all indirect light in the layer `ambient`).
 pub fn indirect_layer_name(scene: &Scene) -> &'static str {
     match scene.lighting.model {
         LightingModel::Lb => "lb",
@@ -82,7 +88,8 @@ pub fn indirect_layer_name(scene: &Scene) -> &'static str {
 }
 
 impl IndirectLight {
-    /// The EXR layer name of the indirect term: `lb` or `ambient`.
+    /// The name of the indirect model for [`crate::output::Framebuffer::encode_exr`]: `lb` or
+    /// `ambient` (see [`indirect_layer_name`]).
     pub fn layer_name(&self) -> &'static str {
         match self {
             IndirectLight::Ambient => "ambient",
@@ -301,7 +308,10 @@ impl PreparedScene {
 #[derive(Clone, Copy, Debug, Default)]
 struct Sample {
     direct: Vec3,
+    /// All indirect light, `ambient` included.
     indirect: Vec3,
+    /// The uniform-sky part of `indirect` (ambient term, sky background).
+    ambient: Vec3,
     depth: Option<f32>,
     normal: Vec3,
     rays: u64,
@@ -380,7 +390,10 @@ fn trace_primary(ps: &PreparedScene, lb: Option<&[InstanceLight<'_>]>, ray: Ray)
                     };
                     albedo * sides * phi * (0.25 / std::f32::consts::PI)
                 }
-                None => albedo * sky_l,
+                None => {
+                    out.ambient = albedo * sky_l;
+                    out.ambient
+                }
             };
             out.depth = Some(h.t);
             out.normal = n;
@@ -399,11 +412,13 @@ fn trace_primary(ps: &PreparedScene, lb: Option<&[InstanceLight<'_>]>, ray: Ray)
                     out.direct = albedo * sun_e * (cos / std::f32::consts::PI);
                 }
             }
-            out.indirect = albedo * sky_l;
+            out.ambient = albedo * sky_l;
+            out.indirect = out.ambient;
             out.depth = Some(ground_t);
             out.normal = Vec3::Z;
         }
         None => {
+            out.ambient = sky_l;
             out.indirect = sky_l;
         }
     }
@@ -459,6 +474,7 @@ pub fn render_tile(ps: &PreparedScene, tile: Tile) -> TileImage {
                 let x = tile.x0 + col;
                 let pixel = y * width + x;
                 let (mut d_sum, mut i_sum, mut n_sum) = (Vec3::ZERO, Vec3::ZERO, Vec3::ZERO);
+                let mut a_sum = Vec3::ZERO;
                 let (mut depth_sum, mut depth_hits) = (0.0f32, 0u32);
                 for s in 0..spp {
                     let off = trace::stratified_offset(seed, pixel, s, spp);
@@ -466,6 +482,7 @@ pub fn render_tile(ps: &PreparedScene, tile: Tile) -> TileImage {
                         trace_primary(ps, lb, ps.camera.ray(x as f32 + off.x, y as f32 + off.y));
                     d_sum += sample.direct;
                     i_sum += sample.indirect;
+                    a_sum += sample.ambient;
                     n_sum += sample.normal;
                     if let Some(t) = sample.depth {
                         depth_sum += t;
@@ -477,6 +494,7 @@ pub fn render_tile(ps: &PreparedScene, tile: Tile) -> TileImage {
                 let c = col as usize;
                 out.direct[c] = (d_sum * inv).into();
                 out.indirect[c] = (i_sum * inv).into();
+                out.ambient[c] = (a_sum * inv).into();
                 out.combined[c] = ((d_sum + i_sum) * inv).into();
                 out.normal[c] = n_sum.normalize_or_zero().into();
                 if depth_hits > 0 {
@@ -492,6 +510,7 @@ pub fn render_tile(ps: &PreparedScene, tile: Tile) -> TileImage {
         img.combined[range.clone()].copy_from_slice(&r.combined);
         img.direct[range.clone()].copy_from_slice(&r.direct);
         img.indirect[range.clone()].copy_from_slice(&r.indirect);
+        img.ambient[range.clone()].copy_from_slice(&r.ambient);
         img.depth[range.clone()].copy_from_slice(&r.depth);
         img.normal[range].copy_from_slice(&r.normal);
         img.rays_cast += r.rays_cast;

@@ -50,8 +50,13 @@ pub struct TileImage {
     pub combined: Vec<[f32; 3]>,
     /// Local illumination only: sun with shadows.
     pub direct: Vec<[f32; 3]>,
-    /// The ambient (uniform sky) or lattice-Boltzmann term only.
+    /// The indirect term only: the lattice-Boltzmann light of tree hits plus the ambient part
+    /// below (so `combined = direct + indirect`).
     pub indirect: Vec<[f32; 3]>,
+    /// The ambient part of `indirect`: the uniform-sky term `albedo · L_sky` of surfaces the
+    /// lattice does not light (the ground in both models, trees under the ambient model) and the
+    /// sky background. `indirect − ambient` is the lattice-Boltzmann light alone.
+    pub ambient: Vec<[f32; 3]>,
     /// Distance along the primary ray to the first hit, metres, averaged over samples that hit;
     /// `f32::INFINITY` where every sample saw the sky.
     pub depth: Vec<f32>,
@@ -70,6 +75,7 @@ impl TileImage {
             combined: vec![[0.0; 3]; n],
             direct: vec![[0.0; 3]; n],
             indirect: vec![[0.0; 3]; n],
+            ambient: vec![[0.0; 3]; n],
             depth: vec![f32::INFINITY; n],
             normal: vec![[0.0; 3]; n],
             rays_cast: 0,

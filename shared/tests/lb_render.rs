@@ -198,3 +198,101 @@ fn cache_entry_holding_another_species_solution_is_solved_again() {
     assert_eq!(again, CacheOutcome::Hit);
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// Decodes an EXR file's single part: channel name → samples.
+fn exr_channels(bytes: &[u8], label: &str) -> std::collections::HashMap<String, Vec<f32>> {
+    let path = std::env::temp_dir().join(format!(
+        "sylva-lb-layers-{label}-{}.exr",
+        std::process::id()
+    ));
+    std::fs::write(&path, bytes).expect("temp file");
+    let image = exr::prelude::read_all_flat_layers_from_file(&path).expect("decodes");
+    std::fs::remove_file(&path).ok();
+    image.layer_data[0]
+        .channel_data
+        .list
+        .iter()
+        .map(|c| {
+            let v = match &c.sample_data {
+                exr::prelude::FlatSamples::F32(v) => v.clone(),
+                other => panic!("channel {} stored as {other:?}", c.name),
+            };
+            (c.name.to_string(), v)
+        })
+        .collect()
+}
+
+#[test]
+fn exr_lb_layer_holds_only_lattice_light_and_the_ambient_layer_holds_ground_and_sky() {
+    let scene = scene();
+    let lb = PreparedScene::prepare(&scene).expect("prepares with LB");
+    let fb = render_frame(&lb, 16, |_| {});
+    let ch = exr_channels(
+        &fb.encode_exr(lb.indirect.layer_name()).expect("encodes"),
+        "lb",
+    );
+    let rgb = ["R", "G", "B"];
+    let layer = |name: &str, c: usize| &ch[&format!("{name}.{}", rgb[c])];
+    let sky = scene.sky.radiance;
+    let (mut sky_px, mut ambient_px, mut tree_px) = (0, 0, 0);
+    let mut tree_lb = 0f64;
+    for i in 0..fb.combined.len() {
+        // No sample hit a tree: the sky (infinite depth) or the ground (normal +z; a pixel that
+        // mixes ground and sky keeps +z as the averaged normal, sky normals being zero).
+        let sky_only = fb.depth[i].is_infinite();
+        let no_tree = sky_only || fb.normal[i] == [0.0, 0.0, 1.0];
+        for c in 0..3 {
+            let (l, a) = (layer("lb", c)[i], layer("ambient", c)[i]);
+            let (d, all) = (layer("direct", c)[i], layer("combined", c)[i]);
+            assert!(
+                (d + l + a - all).abs() <= 1e-6 * all.abs().max(1.0),
+                "pixel {i} channel {c}: direct {d} + lb {l} + ambient {a} ≠ combined {all}"
+            );
+            if no_tree {
+                assert_eq!(l, 0.0, "pixel {i} channel {c}: lb layer on sky or ground");
+                assert_eq!(
+                    a, fb.indirect[i][c],
+                    "pixel {i}: ambient holds the indirect"
+                );
+            }
+            if sky_only {
+                assert_eq!(a, sky[c], "pixel {i}: the sky background is ambient");
+            }
+            if !no_tree {
+                assert!(l >= -1e-6 * all.abs().max(1.0), "pixel {i}: lb {l} < 0");
+                tree_lb += f64::from(l);
+            }
+        }
+        if sky_only {
+            sky_px += 1;
+        } else if no_tree {
+            ambient_px += 1;
+        } else {
+            tree_px += 1;
+        }
+    }
+    assert!(
+        sky_px > 20 && ambient_px > 100 && tree_px > 100,
+        "sky {sky_px}, ground {ambient_px}, tree {tree_px} pixels"
+    );
+    assert!(tree_lb > 0.0, "the trees carry lattice light");
+
+    // Under the ambient model all indirect light is ambient and there is no lb layer.
+    let mut ambient_scene = scene.clone();
+    ambient_scene.lighting.model = LightingModel::Ambient;
+    let amb = PreparedScene::prepare(&ambient_scene).expect("prepares with ambient");
+    let fa = render_frame(&amb, 16, |_| {});
+    let ca = exr_channels(
+        &fa.encode_exr(amb.indirect.layer_name()).expect("encodes"),
+        "ambient",
+    );
+    assert!(!ca.keys().any(|k| k.starts_with("lb.")), "{:?}", ca.keys());
+    for c in 0..3 {
+        let a = &ca[&format!("ambient.{}", rgb[c])];
+        assert!(a.iter().zip(&fa.indirect).all(|(v, p)| *v == p[c]));
+    }
+    assert!(
+        fa.encode_exr("indirect").is_err(),
+        "unknown model names are refused"
+    );
+}

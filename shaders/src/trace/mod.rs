@@ -30,8 +30,9 @@ pub const SHADE_ENTRY_POINT: &str = "shade_tile_main";
 pub const WORKGROUP_SIDE_PX: u32 = 8;
 /// Output words per primary sample: t (f32 bits), instance, triangle (`NO_HIT` on a miss), 0.
 pub const WORDS_PER_HIT: u32 = 4;
-/// Output words per shaded pixel: combined, direct, indirect (3 each), depth, normal (3), rays.
-pub const WORDS_PER_PIXEL: u32 = 14;
+/// Output words per shaded pixel: combined, direct, indirect (3 each), depth, normal (3), rays,
+/// ambient (3).
+pub const WORDS_PER_PIXEL: u32 = 17;
 /// Triangle index of a miss.
 pub const NO_HIT: u32 = u32::MAX;
 /// Traversal stack depth per level (matches `sylva_core::trace::STACK_DEPTH`).

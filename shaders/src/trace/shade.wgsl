@@ -7,11 +7,14 @@
 // sylva_core::lb::field::LbField::sample_lattice.
 
 const PI: f32 = 3.14159265358979;
-const WORDS_PER_PIXEL: u32 = 14u;
+const WORDS_PER_PIXEL: u32 = 17u;
 
 struct Sample {
     direct: vec3<f32>,
+    // All indirect light, `ambient` included.
     indirect: vec3<f32>,
+    // The uniform-sky part of `indirect`: the ambient term and the sky background.
+    ambient: vec3<f32>,
     depth: f32,
     normal: vec3<f32>,
     rays: u32,
@@ -152,7 +155,7 @@ fn texel_linear(t: u32) -> vec3<f32> {
 }
 
 fn shade_primary(ray: Ray) -> Sample {
-    var out = Sample(vec3<f32>(0.0), vec3<f32>(0.0), -1.0, vec3<f32>(0.0), 1u);
+    var out = Sample(vec3<f32>(0.0), vec3<f32>(0.0), vec3<f32>(0.0), -1.0, vec3<f32>(0.0), 1u);
     let sun_e = params.sun_irradiance;
     let sky_l = params.sky_radiance;
     let sun = params.sun_dir;
@@ -208,7 +211,8 @@ fn shade_primary(ray: Ray) -> Sample {
             }
             out.indirect = albedo * sides * phi * (0.25 / PI);
         } else {
-            out.indirect = albedo * sky_l;
+            out.ambient = albedo * sky_l;
+            out.indirect = out.ambient;
         }
         out.depth = hit.t;
         out.normal = n;
@@ -223,10 +227,12 @@ fn shade_primary(ray: Ray) -> Sample {
                 out.direct = albedo * sun_e * (cos / PI);
             }
         }
-        out.indirect = albedo * sky_l;
+        out.ambient = albedo * sky_l;
+        out.indirect = out.ambient;
         out.depth = ground_t;
         out.normal = vec3<f32>(0.0, 0.0, 1.0);
     } else {
+        out.ambient = sky_l;
         out.indirect = sky_l;
     }
     return out;
@@ -238,7 +244,8 @@ fn store3(base: u32, v: vec3<f32>) {
     output[base + 2u] = bitcast<u32>(v.z);
 }
 
-// Per tile pixel, 14 words: combined, direct, indirect (3 each), depth, normal (3), rays.
+// Per tile pixel, 17 words: combined, direct, indirect (3 each), depth, normal (3), rays,
+// ambient (3).
 @compute @workgroup_size(8, 8, 1)
 fn shade_tile_main(@builtin(global_invocation_id) id: vec3<u32>) {
     if id.x >= params.tile_width_px || id.y >= params.tile_height_px {
@@ -250,6 +257,7 @@ fn shade_tile_main(@builtin(global_invocation_id) id: vec3<u32>) {
     let spp = params.samples_per_pixel;
     var d_sum = vec3<f32>(0.0);
     var i_sum = vec3<f32>(0.0);
+    var a_sum = vec3<f32>(0.0);
     var n_sum = vec3<f32>(0.0);
     var depth_sum = 0.0;
     var depth_hits = 0u;
@@ -259,6 +267,7 @@ fn shade_tile_main(@builtin(global_invocation_id) id: vec3<u32>) {
         let sample = shade_primary(camera_ray(f32(x) + off.x, f32(y) + off.y));
         d_sum += sample.direct;
         i_sum += sample.indirect;
+        a_sum += sample.ambient;
         n_sum += sample.normal;
         if sample.depth >= 0.0 {
             depth_sum += sample.depth;
@@ -278,4 +287,5 @@ fn shade_tile_main(@builtin(global_invocation_id) id: vec3<u32>) {
     output[base + 9u] = bitcast<u32>(depth);
     store3(base + 10u, normalize_or_zero(n_sum));
     output[base + 13u] = rays;
+    store3(base + 14u, a_sum * inv);
 }

@@ -286,6 +286,7 @@ impl GpuTracer {
                     };
                     img.normal[i] = [f(px[10]), f(px[11]), f(px[12])];
                     img.rays_cast += u64::from(px[13]);
+                    img.ambient[i] = [f(px[14]), f(px[15]), f(px[16])];
                 }
                 img
             })
