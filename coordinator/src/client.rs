@@ -7,7 +7,7 @@ use std::future::Future;
 use std::path::Path;
 
 use sylva_core::scene::Scene;
-use sylva_proto::auth::BearerToken;
+use sylva_proto::auth::{BearerToken, Credentials};
 use sylva_proto::digest::{chunks, BlobDigest};
 use sylva_proto::v1::{
     self, blob_service_client::BlobServiceClient, render_service_client::RenderServiceClient,
@@ -127,13 +127,16 @@ impl GrpcClient {
 
     /// Connects to a coordinator URL such as `http://127.0.0.1:7400`, without a token.
     pub async fn connect(url: &str) -> Result<Self, ClientError> {
-        Self::connect_with_token(url, BearerToken::none()).await
+        Self::connect_with(url, &Credentials::none()).await
     }
 
-    /// Connects to a coordinator URL; every request carries `token`.
-    pub async fn connect_with_token(url: &str, token: BearerToken) -> Result<Self, ClientError> {
-        let endpoint = tonic::transport::Endpoint::from_shared(url.to_string())
-            .map_err(|e| ClientError::Protocol(format!("bad coordinator URL {url:?}: {e}")))?;
+    /// Connects to a coordinator URL (`https://` with TLS); every request carries the token.
+    pub async fn connect_with(url: &str, credentials: &Credentials) -> Result<Self, ClientError> {
+        let token = credentials.token.clone();
+        let endpoint = credentials
+            .tls
+            .endpoint(url)
+            .map_err(|e| ClientError::Protocol(e.to_string()))?;
         let channel = endpoint.connect().await.map_err(|e| {
             ClientError::Protocol(format!("cannot connect to the coordinator at {url}: {e}"))
         })?;

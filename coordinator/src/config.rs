@@ -24,6 +24,8 @@ pub struct CoordinatorConfig {
     pub keep_finished_jobs: usize,
     /// What one job, and all running jobs together, may cost.
     pub admission: AdmissionLimits,
+    /// TLS for every connection (and mutual TLS when it names a client CA); default none.
+    pub tls: Option<ServerTls>,
     /// The tokens callers must present; default none (open mode: every caller is an anonymous
     /// admin, for loopback farms).
     pub tokens: Arc<TokenTable>,
@@ -40,6 +42,41 @@ impl Default for CoordinatorConfig {
             keep_finished_jobs: 64,
             tokens: Arc::new(TokenTable::open()),
             admission: AdmissionLimits::default(),
+            tls: None,
+        }
+    }
+}
+
+/// The coordinator's TLS: its certificate chain and key, and optionally the CA whose client
+/// certificates it requires (mutual TLS: a client without one is refused at the handshake).
+#[derive(Clone)]
+pub struct ServerTls {
+    /// PEM certificate chain.
+    pub cert_pem: Vec<u8>,
+    /// PEM private key.
+    pub key_pem: Vec<u8>,
+    /// PEM CA certificate(s) that client certificates must chain to.
+    pub client_ca_pem: Option<Vec<u8>>,
+}
+
+impl std::fmt::Debug for ServerTls {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        // Never the key.
+        f.debug_struct("ServerTls")
+            .field("mutual", &self.client_ca_pem.is_some())
+            .finish()
+    }
+}
+
+impl ServerTls {
+    /// The tonic server configuration.
+    pub fn server_config(&self) -> tonic::transport::ServerTlsConfig {
+        use tonic::transport::{Certificate, Identity, ServerTlsConfig};
+        let config =
+            ServerTlsConfig::new().identity(Identity::from_pem(&self.cert_pem, &self.key_pem));
+        match &self.client_ca_pem {
+            Some(ca) => config.client_ca_root(Certificate::from_pem(ca)),
+            None => config,
         }
     }
 }
@@ -49,8 +86,8 @@ impl Default for CoordinatorConfig {
 /// on.
 #[derive(Clone, Debug)]
 pub struct AdmissionLimits {
-    /// The most framebuffer memory one job may take, bytes (53 bytes a pixel). Default 4 GiB
-    /// (about 81 megapixels, e.g. 9000 × 9000).
+    /// The most framebuffer memory one job may take, bytes (65 bytes a pixel). Default 4 GiB
+    /// (about 66 megapixels, e.g. 8000 × 8000).
     pub max_job_framebuffer_bytes: u64,
     /// The most framebuffer memory all running jobs may take together, bytes. Default 8 GiB.
     pub max_framebuffer_bytes: u64,

@@ -26,6 +26,6 @@ pub mod scheduler;
 pub mod service;
 mod workers;
 
-pub use config::{AdmissionLimits, CoordinatorConfig};
+pub use config::{AdmissionLimits, CoordinatorConfig, ServerTls};
 pub use service::{start, Coordinator, CoordinatorHandle, ServeError};
 pub use workers::Downlink;

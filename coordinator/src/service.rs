@@ -95,7 +95,11 @@ impl Coordinator {
         // runs; the handlers check job ownership and blob writes.
         let tokens = Arc::clone(&hub.config().tokens);
         let gate = |service, roles| Gate::new(Arc::clone(&tokens), service, roles);
-        let result = tonic::transport::Server::builder()
+        let mut server = tonic::transport::Server::builder();
+        if let Some(tls) = &hub.config().tls {
+            server = server.tls_config(tls.server_config())?;
+        }
+        let result = server
             .http2_keepalive_interval(Some(Duration::from_secs(10)))
             .add_service(InterceptedService::new(
                 render_service_server::RenderServiceServer::new(render)

@@ -85,6 +85,22 @@ impl tonic::service::Interceptor for BearerToken {
     }
 }
 
+/// What a client connects with: its bearer token and its TLS settings.
+#[derive(Clone, Debug, Default)]
+pub struct Credentials {
+    /// The token every request carries.
+    pub token: BearerToken,
+    /// The CA it trusts and the certificate it presents.
+    pub tls: crate::tls::ClientTls,
+}
+
+impl Credentials {
+    /// No token, no TLS: a loopback farm in open mode.
+    pub fn none() -> Self {
+        Self::default()
+    }
+}
+
 /// The token a request presents: the value after `Bearer ` in its `authorization` metadata.
 pub fn presented_token(metadata: &tonic::metadata::MetadataMap) -> Option<&str> {
     let value = metadata.get(AUTHORIZATION)?.to_str().ok()?;

@@ -1,7 +1,7 @@
 //! sylva-proto: the gRPC protocol of sylva, generated from `proto/sylva/v1/*.proto`.
 //!
 //! Owns the generated code, the protocol constants, content digests ([`digest`]), bearer tokens
-//! on the wire ([`auth`]) and the wire form of `sylva_core`'s tiles and tile pixels
+//! on the wire ([`auth`]), clients' TLS settings ([`tls`]) and the wire form of `sylva_core`'s tiles and tile pixels
 //! ([`convert`]). The generated types stop at the edges: the coordinator converts them to its domain types in its `convert` module, called only
 //! by its services; the worker crate converts them on its side.
 
@@ -25,3 +25,4 @@ pub const MAX_MESSAGE_BYTES: usize = 4 << 20;
 pub mod auth;
 pub mod convert;
 pub mod digest;
+pub mod tls;

@@ -80,7 +80,7 @@ pub struct Framebuffer {
 
 impl Framebuffer {
     /// Bytes of memory one pixel takes in a framebuffer (every layer and the coverage count).
-    pub const BYTES_PER_PIXEL: u64 = 4 * 12 + 4 + 1;
+    pub const BYTES_PER_PIXEL: u64 = 5 * 12 + 4 + 1;
 
     /// Bytes of memory a `width × height` framebuffer takes, without allocating it: what the
     /// coordinator prices a job's frame at before accepting it.
@@ -93,6 +93,7 @@ impl Framebuffer {
         let bytes = std::mem::size_of_val(self.combined.as_slice())
             + std::mem::size_of_val(self.direct.as_slice())
             + std::mem::size_of_val(self.indirect.as_slice())
+            + std::mem::size_of_val(self.ambient.as_slice())
             + std::mem::size_of_val(self.depth.as_slice())
             + std::mem::size_of_val(self.normal.as_slice())
             + std::mem::size_of_val(self.coverage.as_slice());

@@ -18,11 +18,11 @@ use sylva_core::output::Framebuffer;
 use sylva_core::render::{render_tile, PreparedScene};
 use sylva_core::scene::Scene;
 use sylva_core::tile::split_frame;
-use sylva_proto::auth::BearerToken;
+use sylva_proto::auth::Credentials;
 use sylva_proto::v1;
 use sylva_worker::backend::cpu::CpuBackend;
 use sylva_worker::backend::Backend;
-use sylva_worker::local_farm::{link_with_token, scene_cache_in, LocalFarm, LocalWorker};
+use sylva_worker::local_farm::{link_with, scene_cache_in, LocalFarm, LocalWorker};
 use sylva_worker::runner::WorkerConfig;
 
 /// A coordinator and its workers on loopback: a [`LocalFarm`] with a scratch folder, the
@@ -39,7 +39,16 @@ pub struct Farm {
 impl Farm {
     /// Starts a coordinator with `config` on an ephemeral port.
     pub async fn start(config: CoordinatorConfig) -> anyhow::Result<Farm> {
-        let local = LocalFarm::start(config).await?;
+        Self::start_with(config, Credentials::none()).await
+    }
+
+    /// [`Self::start`] for a coordinator with tokens or TLS: [`Self::add_worker_with`] workers and
+    /// the connection checks use `credentials`.
+    pub async fn start_with(
+        config: CoordinatorConfig,
+        credentials: Credentials,
+    ) -> anyhow::Result<Farm> {
+        let local = LocalFarm::start_with(config, credentials).await?;
         Ok(Farm {
             url: local.url(),
             addr: local.addr(),
@@ -75,12 +84,12 @@ impl Farm {
         Ok(index)
     }
 
-    /// Starts a worker over `backend` whose requests carry `token`, without waiting for it to
-    /// connect (the coordinator may refuse it); returns its index.
-    pub fn spawn_worker_with_token(
+    /// Starts a worker over `backend` that connects with `credentials` (token, TLS), without
+    /// waiting for it to connect (the coordinator may refuse it); returns its index.
+    pub fn spawn_worker_with(
         &mut self,
         backend: Arc<dyn Backend>,
-        token: BearerToken,
+        credentials: &Credentials,
     ) -> anyhow::Result<usize> {
         let index = self.local.workers.len();
         let scenes = scene_cache_in(&self.dir.path().join(format!("worker-{index}")), 1 << 30, 4)?;
@@ -89,16 +98,16 @@ impl Farm {
             max_connect_attempts: Some(3),
             ..WorkerConfig::default()
         };
-        let link = link_with_token(&self.url, token)?;
+        let link = link_with(&self.url, credentials)?;
         self.local
             .workers
             .push(LocalWorker::spawn(link, config, backend, scenes));
         Ok(index)
     }
 
-    /// A client of the coordinator whose requests carry `token`.
-    pub async fn client_with_token(&self, token: BearerToken) -> anyhow::Result<GrpcClient> {
-        Ok(GrpcClient::connect_with_token(&self.url, token).await?)
+    /// A client of the coordinator that connects with `credentials` (token, TLS).
+    pub async fn client_with(&self, credentials: &Credentials) -> anyhow::Result<GrpcClient> {
+        Ok(GrpcClient::connect_with(&self.url, credentials).await?)
     }
 
     /// Number of workers connected to the coordinator now.
@@ -114,9 +123,9 @@ impl Farm {
             .await?)
     }
 
-    /// A client of the coordinator.
+    /// A client of the coordinator, with the farm's credentials.
     pub async fn client(&self) -> anyhow::Result<GrpcClient> {
-        Ok(GrpcClient::connect(&self.url).await?)
+        Ok(GrpcClient::connect_with(&self.url, self.local.credentials()).await?)
     }
 
     /// Uploads and submits the scene file at `path`; returns the job id.

@@ -11,7 +11,7 @@ use std::time::Duration;
 use sylva_coordinator::auth::TokenTable;
 use sylva_coordinator::client::{self, GrpcClient, RenderApi};
 use sylva_coordinator::CoordinatorConfig;
-use sylva_proto::auth::BearerToken;
+use sylva_proto::auth::{BearerToken, Credentials};
 use sylva_proto::v1::{self, blob_service_client::BlobServiceClient};
 use sylva_tests::{reference_render, tiny_tree_scene, within, Farm};
 use sylva_worker::backend::cpu::CpuBackend;
@@ -22,8 +22,11 @@ const BOB: &str = "bob-submit-token-000002";
 const WORKER: &str = "farm-worker-token-00003";
 const ADMIN: &str = "root-admin-token-000004";
 
-fn token(t: &str) -> BearerToken {
-    BearerToken::new(t, "test").unwrap()
+fn token(t: &str) -> Credentials {
+    Credentials {
+        token: BearerToken::new(t, "test").unwrap(),
+        tls: Default::default(),
+    }
 }
 
 fn config() -> CoordinatorConfig {
@@ -41,7 +44,7 @@ fn cpu() -> Arc<dyn Backend> {
 
 /// Waits until the admin's listing shows `n` workers.
 async fn wait_for_workers(farm: &Farm, n: usize) {
-    let mut admin = farm.client_with_token(token(ADMIN)).await.unwrap();
+    let mut admin = farm.client_with(&token(ADMIN)).await.unwrap();
     for _ in 0..3000 {
         if admin.list_jobs().await.unwrap().workers.len() >= n {
             return;
@@ -65,7 +68,7 @@ async fn each_role_is_allowed_its_calls_and_refused_the_others() {
     let dir = tempfile::tempdir().unwrap();
     let scene = tiny_tree_scene(dir.path(), 32, 32, 16, 1).unwrap();
     let mut farm = Farm::start(config()).await.unwrap();
-    farm.spawn_worker_with_token(cpu(), token(WORKER)).unwrap();
+    farm.spawn_worker_with(cpu(), &token(WORKER)).unwrap();
     within(wait_for_workers(&farm, 1)).await;
 
     // No token, or an unknown one: UNAUTHENTICATED, and the token is not echoed.
@@ -73,7 +76,7 @@ async fn each_role_is_allowed_its_calls_and_refused_the_others() {
     let e = anonymous.list_jobs().await.unwrap_err();
     assert_eq!(e.code(), tonic::Code::Unauthenticated, "{e:?}");
     let mut stranger = farm
-        .client_with_token(token("not-a-token-of-this-farm"))
+        .client_with(&token("not-a-token-of-this-farm"))
         .await
         .unwrap();
     let e = stranger.list_jobs().await.unwrap_err();
@@ -81,12 +84,12 @@ async fn each_role_is_allowed_its_calls_and_refused_the_others() {
     assert!(!e.message().contains("not-a-token"), "{}", e.message());
 
     // A worker token may not use RenderService.
-    let mut as_worker = farm.client_with_token(token(WORKER)).await.unwrap();
+    let mut as_worker = farm.client_with(&token(WORKER)).await.unwrap();
     let e = as_worker.list_jobs().await.unwrap_err();
     assert_eq!(e.code(), tonic::Code::PermissionDenied, "{e:?}");
 
     // Alice submits and gets her image, rendered by the worker with the worker token.
-    let mut alice = farm.client_with_token(token(ALICE)).await.unwrap();
+    let mut alice = farm.client_with(&token(ALICE)).await.unwrap();
     let job = within(submit_as(&mut alice, &scene)).await;
     let status = within(client::watch_until_done(&mut alice, &job, false, |_| {}))
         .await
@@ -98,7 +101,7 @@ async fn each_role_is_allowed_its_calls_and_refused_the_others() {
     assert_eq!(png, reference_render(&scene).unwrap().1);
 
     // Bob neither sees nor touches Alice's job; the admin does.
-    let mut bob = farm.client_with_token(token(BOB)).await.unwrap();
+    let mut bob = farm.client_with(&token(BOB)).await.unwrap();
     for e in [
         bob.get_job(&job).await.unwrap_err(),
         bob.cancel_job(&job).await.unwrap_err(),
@@ -110,7 +113,7 @@ async fn each_role_is_allowed_its_calls_and_refused_the_others() {
     }
     assert!(bob.list_jobs().await.unwrap().jobs.is_empty());
     assert_eq!(alice.list_jobs().await.unwrap().jobs.len(), 1);
-    let mut admin = farm.client_with_token(token(ADMIN)).await.unwrap();
+    let mut admin = farm.client_with(&token(ADMIN)).await.unwrap();
     assert_eq!(admin.get_job(&job).await.unwrap().job_id, job);
     assert_eq!(admin.list_jobs().await.unwrap().jobs.len(), 1);
 
@@ -120,7 +123,7 @@ async fn each_role_is_allowed_its_calls_and_refused_the_others() {
         let channel = tonic::transport::Endpoint::from_shared(farm.url.clone())
             .unwrap()
             .connect_lazy();
-        let mut c = BlobServiceClient::with_interceptor(channel, token(t));
+        let mut c = BlobServiceClient::with_interceptor(channel, token(t).token);
         let digest = blobs.scene.to_proto();
         async move {
             c.read(v1::ReadRequest {
@@ -145,17 +148,15 @@ async fn each_role_is_allowed_its_calls_and_refused_the_others() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn a_worker_without_a_worker_token_cannot_connect_and_says_why() {
     let mut farm = Farm::start(config()).await.unwrap();
-    let none = farm
-        .spawn_worker_with_token(cpu(), BearerToken::none())
-        .unwrap();
-    let submitter = farm.spawn_worker_with_token(cpu(), token(ALICE)).unwrap();
+    let none = farm.spawn_worker_with(cpu(), &Credentials::none()).unwrap();
+    let submitter = farm.spawn_worker_with(cpu(), &token(ALICE)).unwrap();
     for index in [none, submitter] {
         let e = within(farm.worker(index).join()).await.unwrap_err();
         let message = e.to_string();
         assert!(message.contains("refused this worker"), "{message}");
         assert!(message.contains("token"), "{message}");
     }
-    let mut admin = farm.client_with_token(token(ADMIN)).await.unwrap();
+    let mut admin = farm.client_with(&token(ADMIN)).await.unwrap();
     assert!(admin.list_jobs().await.unwrap().workers.is_empty());
     farm.shutdown().await.unwrap();
 }
@@ -165,7 +166,7 @@ async fn job_ids_carry_128_unguessable_bits_and_a_forged_id_is_not_found() {
     let dir = tempfile::tempdir().unwrap();
     let scene = tiny_tree_scene(dir.path(), 16, 16, 16, 1).unwrap();
     let farm = Farm::start(config()).await.unwrap();
-    let mut alice = farm.client_with_token(token(ALICE)).await.unwrap();
+    let mut alice = farm.client_with(&token(ALICE)).await.unwrap();
     let first = within(submit_as(&mut alice, &scene)).await;
     let second = within(submit_as(&mut alice, &scene)).await;
     for id in [&first, &second] {

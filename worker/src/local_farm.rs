@@ -15,7 +15,7 @@ use std::time::{Duration, Instant};
 
 use sylva_coordinator::client::{GrpcClient, RenderApi};
 use sylva_coordinator::{Coordinator, CoordinatorConfig};
-use sylva_proto::auth::BearerToken;
+use sylva_proto::auth::Credentials;
 use tokio::sync::{oneshot, watch};
 use tokio::task::JoinHandle;
 
@@ -36,13 +36,13 @@ pub enum LocalFarmError {
         /// The I/O error.
         source: std::io::Error,
     },
-    /// The coordinator URL is not a valid endpoint.
-    #[error("bad coordinator URL {url:?}: {source}")]
+    /// The coordinator URL, or the TLS settings for it, are not usable.
+    #[error("coordinator {url}: {source}")]
     Url {
         /// The URL given.
         url: String,
-        /// Why it is not valid.
-        source: tonic::transport::Error,
+        /// Why it is not usable.
+        source: sylva_proto::tls::TlsError,
     },
     /// The worker's blob cache could not be opened.
     #[error(transparent)]
@@ -96,18 +96,23 @@ pub fn scene_cache_in(dir: &Path, max_bytes: u64, scenes: usize) -> Result<Arc<S
 /// A gRPC link to the coordinator at `url`, connected on first use (so a worker may start
 /// before its coordinator listens), without a token (a loopback farm in open mode).
 pub fn link_to(url: &str) -> Result<Arc<GrpcCoordinator>> {
-    link_with_token(url, BearerToken::none())
+    link_with(url, &Credentials::none())
 }
 
-/// [`link_to`] with every request carrying `token`.
-pub fn link_with_token(url: &str, token: BearerToken) -> Result<Arc<GrpcCoordinator>> {
-    let channel = tonic::transport::Endpoint::from_shared(url.to_string())
+/// [`link_to`] over TLS for `https://` URLs, every request carrying the token.
+pub fn link_with(url: &str, credentials: &Credentials) -> Result<Arc<GrpcCoordinator>> {
+    let channel = credentials
+        .tls
+        .endpoint(url)
         .map_err(|source| LocalFarmError::Url {
             url: url.to_string(),
             source,
         })?
         .connect_lazy();
-    Ok(Arc::new(GrpcCoordinator::with_token(channel, token)))
+    Ok(Arc::new(GrpcCoordinator::with_token(
+        channel,
+        credentials.token.clone(),
+    )))
 }
 
 /// One worker loop running in this process.
@@ -204,6 +209,7 @@ impl Drop for LocalWorker {
 /// A coordinator serving on a loopback port in this process.
 pub struct LocalCoordinator {
     addr: SocketAddr,
+    tls: bool,
     stop: Option<oneshot::Sender<()>>,
     server: Option<JoinHandle<Result<(), tonic::transport::Error>>>,
 }
@@ -227,6 +233,7 @@ impl LocalCoordinator {
             what: "reading the bound address".into(),
             source,
         })?;
+        let tls = config.tls.is_some();
         let (stop, stopped) = oneshot::channel::<()>();
         let server = tokio::spawn(Coordinator::new(config).serve(listener, async {
             let _ = stopped.await;
@@ -234,6 +241,7 @@ impl LocalCoordinator {
         tracing::debug!(%addr, "local coordinator listening");
         Ok(Self {
             addr,
+            tls,
             stop: Some(stop),
             server: Some(server),
         })
@@ -244,9 +252,10 @@ impl LocalCoordinator {
         self.addr
     }
 
-    /// Its URL, `http://127.0.0.1:PORT`.
+    /// Its URL: `http://127.0.0.1:PORT`, or `https://…` when it serves TLS.
     pub fn url(&self) -> String {
-        format!("http://{}", self.addr)
+        let scheme = if self.tls { "https" } else { "http" };
+        format!("{scheme}://{}", self.addr)
     }
 
     /// Stops it (closing every worker stream and watcher) and waits until it has.
@@ -279,6 +288,7 @@ impl Drop for LocalCoordinator {
 pub struct LocalFarm {
     coordinator: LocalCoordinator,
     link: Arc<GrpcCoordinator>,
+    credentials: Credentials,
     /// The workers started so far, in order.
     pub workers: Vec<LocalWorker>,
 }
@@ -286,11 +296,18 @@ pub struct LocalFarm {
 impl LocalFarm {
     /// Starts a coordinator with `config` on an ephemeral loopback port, with no workers yet.
     pub async fn start(config: CoordinatorConfig) -> Result<Self> {
+        Self::start_with(config, Credentials::none()).await
+    }
+
+    /// [`Self::start`] for a coordinator with tokens or TLS: its workers and its listings connect
+    /// with `credentials`.
+    pub async fn start_with(config: CoordinatorConfig, credentials: Credentials) -> Result<Self> {
         let coordinator = LocalCoordinator::start(config).await?;
-        let link = link_to(&coordinator.url())?;
+        let link = link_with(&coordinator.url(), &credentials)?;
         Ok(Self {
             coordinator,
             link,
+            credentials,
             workers: Vec::new(),
         })
     }
@@ -298,6 +315,11 @@ impl LocalFarm {
     /// The coordinator's URL.
     pub fn url(&self) -> String {
         self.coordinator.url()
+    }
+
+    /// What its workers and listings connect with.
+    pub fn credentials(&self) -> &Credentials {
+        &self.credentials
     }
 
     /// The coordinator's address.
@@ -323,7 +345,7 @@ impl LocalFarm {
 
     /// Number of workers the coordinator lists as connected now.
     pub async fn connected(&self) -> Result<usize> {
-        let mut client = GrpcClient::connect(&self.url())
+        let mut client = GrpcClient::connect_with(&self.url(), &self.credentials)
             .await
             .map_err(|e| LocalFarmError::Listing(e.to_string()))?;
         let listing = client

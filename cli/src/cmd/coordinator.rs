@@ -14,7 +14,7 @@ use anyhow::Context;
 use clap::Args;
 use sylva_coordinator::auth::{TokenTable, TOKENS_ENV};
 use sylva_coordinator::scheduler::SchedulerConfig;
-use sylva_coordinator::{AdmissionLimits, Coordinator, CoordinatorConfig};
+use sylva_coordinator::{AdmissionLimits, Coordinator, CoordinatorConfig, ServerTls};
 
 /// The longest lease timeout accepted, seconds (one day).
 const MAX_LEASE_TIMEOUT_S: f64 = 86_400.0;
@@ -37,7 +37,7 @@ pub struct CoordinatorArgs {
     /// neither: open mode (no authentication).
     #[arg(long)]
     pub tokens: Option<PathBuf>,
-    /// The most framebuffer memory one job may take, bytes (53 bytes a pixel); larger frames are
+    /// The most framebuffer memory one job may take, bytes (65 bytes a pixel); larger frames are
     /// refused with RESOURCE_EXHAUSTED.
     #[arg(long, default_value_t = AdmissionLimits::default().max_job_framebuffer_bytes)]
     pub max_job_framebuffer_bytes: u64,
@@ -53,6 +53,17 @@ pub struct CoordinatorArgs {
     /// The most running jobs one token may have at a time.
     #[arg(long, default_value_t = AdmissionLimits::default().max_running_jobs_per_owner)]
     pub max_running_jobs_per_token: usize,
+    /// PEM certificate chain to serve TLS with (clients then use `https://` and `--ca`); goes
+    /// with `--tls-key`.
+    #[arg(long)]
+    pub tls_cert: Option<PathBuf>,
+    /// PEM private key of `--tls-cert`.
+    #[arg(long)]
+    pub tls_key: Option<PathBuf>,
+    /// PEM CA certificate whose client certificates are required (mutual TLS): a client or
+    /// worker without a certificate signed by it is refused at the handshake.
+    #[arg(long)]
+    pub client_ca: Option<PathBuf>,
     /// Allow open mode (no tokens) on a non-loopback address: anyone who can reach the port can
     /// submit, cancel and fetch any job and pose as a worker. Only for trusted networks.
     #[arg(long)]
@@ -70,6 +81,32 @@ fn token_table(args: &CoordinatorArgs) -> anyhow::Result<TokenTable> {
     }
 }
 
+/// The TLS settings of `args`, or none.
+fn server_tls(args: &CoordinatorArgs) -> anyhow::Result<Option<ServerTls>> {
+    let read = |what, path: &PathBuf| -> anyhow::Result<Vec<u8>> {
+        Ok(sylva_proto::tls::read_pem(what, path)?)
+    };
+    match (&args.tls_cert, &args.tls_key) {
+        (Some(cert), Some(key)) => Ok(Some(ServerTls {
+            cert_pem: read("certificate", cert)?,
+            key_pem: read("key", key)?,
+            client_ca_pem: args
+                .client_ca
+                .as_ref()
+                .map(|ca| read("client CA certificate", ca))
+                .transpose()?,
+        })),
+        (None, None) => {
+            anyhow::ensure!(
+                args.client_ca.is_none(),
+                "--client-ca needs TLS: give --tls-cert and --tls-key too"
+            );
+            Ok(None)
+        }
+        _ => anyhow::bail!("--tls-cert and --tls-key go together"),
+    }
+}
+
 /// The lease timeout of `args`, or an error naming the flag.
 fn lease_timeout(args: &CoordinatorArgs) -> anyhow::Result<Duration> {
     let s = args.lease_timeout_s;
@@ -80,19 +117,25 @@ fn lease_timeout(args: &CoordinatorArgs) -> anyhow::Result<Duration> {
     Ok(Duration::from_secs_f64(s))
 }
 
-/// Refuses open mode on an address other hosts can reach, unless `insecure`.
-fn check_exposure(addrs: &[SocketAddr], tokens: &TokenTable, insecure: bool) -> anyhow::Result<()> {
+/// Refuses a coordinator with neither tokens nor TLS on an address other hosts can reach, unless
+/// `insecure`.
+fn check_exposure(
+    addrs: &[SocketAddr],
+    tokens: &TokenTable,
+    tls: bool,
+    insecure: bool,
+) -> anyhow::Result<()> {
     let exposed: Vec<String> = addrs
         .iter()
         .filter(|a| !a.ip().is_loopback())
         .map(ToString::to_string)
         .collect();
-    if tokens.is_open() && !exposed.is_empty() && !insecure {
+    if tokens.is_open() && !tls && !exposed.is_empty() && !insecure {
         anyhow::bail!(
-            "refusing to listen on {} without authentication: anyone who can reach it could \
+            "refusing to listen on {} with neither tokens nor TLS: anyone who can reach it could \
              submit, cancel and fetch jobs or pose as a worker. Give tokens (--tokens FILE or \
-             {TOKENS_ENV}), listen on loopback (--listen 127.0.0.1:7400), or pass --insecure on a \
-             trusted network",
+             {TOKENS_ENV}) and TLS (--tls-cert, --tls-key), listen on loopback (--listen \
+             127.0.0.1:7400), or pass --insecure on a trusted network",
             exposed.join(", ")
         );
     }
@@ -127,13 +170,19 @@ pub fn run(args: CoordinatorArgs) -> anyhow::Result<()> {
     // Every check before anything listens.
     let lease_timeout = lease_timeout(&args)?;
     let tokens = token_table(&args)?;
+    let tls = server_tls(&args)?;
     let runtime = tokio::runtime::Runtime::new().context("starting the async runtime")?;
     runtime.block_on(async {
         let addrs: Vec<SocketAddr> = tokio::net::lookup_host(&args.listen)
             .await
             .with_context(|| format!("cannot resolve --listen {}", args.listen))?
             .collect();
-        check_exposure(&addrs, &tokens, args.insecure)?;
+        check_exposure(&addrs, &tokens, tls.is_some(), args.insecure)?;
+        if !tokens.is_open() && tls.is_none() && addrs.iter().any(|a| !a.ip().is_loopback()) {
+            tracing::warn!(
+                "tokens without TLS: they travel in clear text; give --tls-cert and --tls-key"
+            );
+        }
         let listener = tokio::net::TcpListener::bind(&args.listen)
             .await
             .with_context(|| format!("cannot listen on {}", args.listen))?;
@@ -150,6 +199,7 @@ pub fn run(args: CoordinatorArgs) -> anyhow::Result<()> {
             },
             max_blob_store_bytes: args.max_blob_store_bytes,
             tokens: Arc::new(tokens),
+            tls,
             admission: AdmissionLimits {
                 max_job_framebuffer_bytes: args.max_job_framebuffer_bytes,
                 max_framebuffer_bytes: args.max_framebuffer_bytes,
@@ -183,6 +233,9 @@ mod tests {
             min_tile_size_px: 4,
             max_running_jobs_per_token: 4,
             tokens: None,
+            tls_cert: None,
+            tls_key: None,
+            client_ca: None,
             insecure: false,
         }
     }
@@ -200,19 +253,46 @@ mod tests {
     }
 
     #[test]
+    fn tls_flags_that_do_not_go_together_are_errors_naming_them() {
+        let mut a = args("127.0.0.1:0", 10.0);
+        a.tls_cert = Some("cert.pem".into());
+        let e = server_tls(&a).expect_err("cert without key");
+        assert!(e.to_string().contains("--tls-key"), "{e}");
+        let mut a = args("127.0.0.1:0", 10.0);
+        a.client_ca = Some("ca.pem".into());
+        let e = server_tls(&a).expect_err("client CA without TLS");
+        assert!(e.to_string().contains("--client-ca"), "{e}");
+        let mut a = args("127.0.0.1:0", 10.0);
+        a.tls_cert = Some("/nonexistent/cert.pem".into());
+        a.tls_key = Some("/nonexistent/key.pem".into());
+        let e = server_tls(&a).expect_err("missing files");
+        assert!(e.to_string().contains("/nonexistent/cert.pem"), "{e}");
+        assert!(server_tls(&args("127.0.0.1:0", 10.0))
+            .expect("no TLS")
+            .is_none());
+    }
+
+    #[test]
     fn open_mode_is_refused_on_non_loopback_addresses_unless_insecure() {
         let open = TokenTable::open();
         let any: SocketAddr = "0.0.0.0:7400".parse().expect("address");
         let lan: SocketAddr = "192.0.2.7:7400".parse().expect("address");
         let local: SocketAddr = "127.0.0.1:7400".parse().expect("address");
         let local6: SocketAddr = "[::1]:7400".parse().expect("address");
-        let e = check_exposure(&[any], &open, false).expect_err("exposed, open");
+        let e = check_exposure(&[any], &open, false, false).expect_err("exposed, open");
         assert!(e.to_string().contains("0.0.0.0:7400"), "{e}");
         assert!(e.to_string().contains("--insecure"), "{e}");
-        assert!(check_exposure(&[local, lan], &open, false).is_err());
-        assert!(check_exposure(&[local, local6], &open, false).is_ok());
-        assert!(check_exposure(&[any], &open, true).is_ok());
+        assert!(check_exposure(&[local, lan], &open, false, false).is_err());
+        assert!(check_exposure(&[local, local6], &open, false, false).is_ok());
+        assert!(check_exposure(&[any], &open, false, true).is_ok());
+        assert!(
+            check_exposure(&[any], &open, true, false).is_ok(),
+            "TLS alone"
+        );
         let tokens = TokenTable::from_list("admin:root:0123456789abcdef0", "test").expect("valid");
-        assert!(check_exposure(&[any], &tokens, false).is_ok());
+        assert!(
+            check_exposure(&[any], &tokens, false, false).is_ok(),
+            "tokens alone"
+        );
     }
 }

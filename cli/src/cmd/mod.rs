@@ -4,6 +4,7 @@ pub mod bench;
 pub mod bench_dispatch;
 pub mod bench_lb;
 pub mod coordinator;
+pub mod credentials;
 pub mod lb;
 pub mod render;
 pub mod scene;

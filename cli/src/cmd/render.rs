@@ -18,7 +18,7 @@ use sylva_worker::backend::cpu::CpuBackend;
 use sylva_worker::backend::Backend;
 
 use super::worker::BackendChoice;
-use sylva_proto::auth::BearerToken;
+use sylva_proto::auth::Credentials;
 use sylva_worker::blob_cache::BlobCache;
 use sylva_worker::local_farm::LocalFarm;
 use sylva_worker::runner::WorkerConfig;
@@ -180,7 +180,7 @@ async fn embedded(
         blobs,
         "sylva render",
         &args.outputs,
-        BearerToken::none(),
+        &Credentials::none(),
     )
     .await;
     farm.shutdown().await?;

@@ -1,11 +1,9 @@
 //! `sylva status`: the coordinator's jobs, workers and throughput.
 
-use std::path::PathBuf;
-
+use super::credentials::CredentialArgs;
 use anyhow::Context;
 use clap::Args;
 use sylva_coordinator::client::{GrpcClient, RenderApi};
-use sylva_proto::auth::BearerToken;
 use sylva_proto::v1;
 
 /// Arguments of `sylva status`.
@@ -14,10 +12,9 @@ pub struct StatusArgs {
     /// The coordinator's URL, e.g. `http://render-head:7400`.
     #[arg(long)]
     pub coordinator: String,
-    /// File whose first line is the bearer token to present (a `submit` token lists its own jobs, an `admin` token every job token); default: the
-    /// `SYLVA_TOKEN` environment variable; neither: no token (a coordinator in open mode).
-    #[arg(long)]
-    pub token_file: Option<PathBuf>,
+    /// Token and TLS settings.
+    #[command(flatten)]
+    pub credentials: CredentialArgs,
 }
 
 fn state_name(state: i32) -> &'static str {
@@ -34,8 +31,7 @@ fn state_name(state: i32) -> &'static str {
 pub fn run(args: StatusArgs) -> anyhow::Result<()> {
     let runtime = tokio::runtime::Runtime::new().context("starting the async runtime")?;
     let list = runtime.block_on(async {
-        let token = BearerToken::from_file_or_env(args.token_file.as_deref())?;
-        let mut c = GrpcClient::connect_with_token(&args.coordinator, token).await?;
+        let mut c = GrpcClient::connect_with(&args.coordinator, &args.credentials.load()?).await?;
         c.list_jobs()
             .await
             .map_err(|s| anyhow::anyhow!("ListJobs: {} ({:?})", s.message(), s.code()))

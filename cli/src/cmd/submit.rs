@@ -4,11 +4,12 @@
 
 use std::path::{Path, PathBuf};
 
+use super::credentials::CredentialArgs;
 use anyhow::Context;
 use clap::Args;
 use sylva_coordinator::client::{self, GrpcClient, RenderApi, SceneBlobs};
 use sylva_core::output::ImageFormat;
-use sylva_proto::auth::BearerToken;
+use sylva_proto::auth::Credentials;
 use sylva_proto::v1;
 
 /// Arguments of `sylva submit`.
@@ -26,10 +27,9 @@ pub struct SubmitArgs {
     /// A label for `sylva status`.
     #[arg(long)]
     pub name: Option<String>,
-    /// File whose first line is the bearer token to present (a `submit` or `admin` token); default: the
-    /// `SYLVA_TOKEN` environment variable; neither: no token (a coordinator in open mode).
-    #[arg(long)]
-    pub token_file: Option<PathBuf>,
+    /// Token and TLS settings.
+    #[command(flatten)]
+    pub credentials: CredentialArgs,
 }
 
 /// Submits `blobs` to the coordinator at `url`, follows it with a progress bar, and writes each of
@@ -39,13 +39,13 @@ pub async fn submit_and_fetch(
     blobs: &SceneBlobs,
     name: &str,
     outputs: &[PathBuf],
-    token: BearerToken,
+    credentials: &Credentials,
 ) -> anyhow::Result<v1::JobStatus> {
     let formats = outputs
         .iter()
         .map(|p| ImageFormat::from_path(p).map_err(anyhow::Error::msg))
         .collect::<anyhow::Result<Vec<_>>>()?;
-    let mut c = GrpcClient::connect_with_token(url, token).await?;
+    let mut c = GrpcClient::connect_with(url, credentials).await?;
     let sent = client::upload_missing(&mut c, blobs).await?;
     tracing::debug!("uploaded {sent} bytes of blobs");
     let job = c
@@ -121,7 +121,7 @@ pub fn run(args: SubmitArgs) -> anyhow::Result<()> {
         &blobs,
         &name,
         &args.outputs,
-        BearerToken::from_file_or_env(args.token_file.as_deref())?,
+        &args.credentials.load()?,
     ))?;
     let p = status.progress.unwrap_or_default();
     println!(

@@ -4,13 +4,13 @@
 use std::path::PathBuf;
 use std::sync::Arc;
 
+use super::credentials::CredentialArgs;
 use anyhow::Context;
 use clap::{Args, ValueEnum};
-use sylva_proto::auth::BearerToken;
 use sylva_worker::backend::cpu::CpuBackend;
 use sylva_worker::backend::Backend;
 use sylva_worker::blob_cache::BlobCache;
-use sylva_worker::local_farm::{link_with_token, LocalWorker};
+use sylva_worker::local_farm::{link_with, LocalWorker};
 use sylva_worker::runner::WorkerConfig;
 use sylva_worker::scenes::SceneCache;
 
@@ -57,10 +57,9 @@ pub struct WorkerArgs {
     /// Name shown by `sylva status` (default: host name and backend).
     #[arg(long)]
     pub name: Option<String>,
-    /// File whose first line is the bearer token to present (a `worker` or `admin` token); default: the
-    /// `SYLVA_TOKEN` environment variable; neither: no token (a coordinator in open mode).
-    #[arg(long)]
-    pub token_file: Option<PathBuf>,
+    /// Token and TLS settings.
+    #[command(flatten)]
+    pub credentials: CredentialArgs,
 }
 
 /// The backends (one per adapter) for a choice: `cpu` is what `cpu` builds (the CPU reference);
@@ -108,8 +107,7 @@ pub fn run(args: WorkerArgs) -> anyhow::Result<()> {
     let blobs = Arc::new(BlobCache::open(&cache_dir, args.cache_max_bytes)?);
     let runtime = tokio::runtime::Runtime::new().context("starting the async runtime")?;
     runtime.block_on(async {
-        let token = BearerToken::from_file_or_env(args.token_file.as_deref())?;
-        let link = link_with_token(&args.coordinator, token)?;
+        let link = link_with(&args.coordinator, &args.credentials.load()?)?;
         let mut workers = Vec::new();
         for (i, backend) in backends.into_iter().enumerate() {
             let info = backend.describe();
