@@ -311,6 +311,39 @@ fn pixels_for_another_tile_are_a_failed_attempt_retried_on_another_worker() {
 }
 
 #[test]
+fn nan_or_negative_pixels_are_a_failed_attempt_retried_on_another_worker() {
+    for (layer, bad) in [
+        ("combined", f32::NAN),
+        ("direct", -1.0),
+        ("ambient", f32::INFINITY),
+    ] {
+        let hub = hub();
+        let job = submit_ambient(&hub).job;
+        let mut a = FakeWorker::connect(&hub, "a");
+        let mut b = FakeWorker::connect(&hub, "b");
+        a.credit(&hub, 1);
+        let first = a.assignments().remove(0);
+        let mut image = TileImage::zeroed(tile_of(&first));
+        let pixel = match layer {
+            "combined" => &mut image.combined[3],
+            "direct" => &mut image.direct[3],
+            _ => &mut image.ambient[3],
+        };
+        pixel[1] = bad;
+        finish(&hub, &a, first.attempt, TaskResult::Tile(image));
+        let status = hub.job_status(job).unwrap();
+        assert_eq!(status.progress.failed_attempts, 1, "{layer}");
+        assert_eq!(
+            status.progress.tiles_done, 0,
+            "{layer}: nothing entered the frame"
+        );
+        assert_eq!(status.state, JobState::Running, "{layer}: the job goes on");
+        b.credit(&hub, 1);
+        assert_eq!(tile_of(&b.assignments()[0]), tile_of(&first), "{layer}");
+    }
+}
+
+#[test]
 fn a_tile_failing_on_three_workers_fails_its_job_with_the_last_error() {
     let hub = hub();
     let job = submit_ambient(&hub).job;
@@ -461,7 +494,7 @@ fn submit_sized(
 #[test]
 fn oversized_frames_and_task_counts_are_refused_before_allocation_naming_the_limit() {
     let hub = hub();
-    // 16384² would need about 13.3 GiB of framebuffer; tile_size = 1 on 16384² 268 M tasks.
+    // 16384² would need about 16.3 GiB of framebuffer; tile_size = 1 on 16384² 268 M tasks.
     let frame = submit_sized(&hub, "", 16_384, 16_384, 256).unwrap_err();
     assert!(matches!(frame, CoordinatorError::TooLarge(_)), "{frame}");
     assert!(frame.to_string().contains("MiB per job"), "{frame}");

@@ -35,7 +35,15 @@ impl Hub {
         };
         match (kind, result) {
             (TaskKind::Tile(tile), TaskResult::Tile(image)) if tile == image.tile => {
-                self.complete_tile(worker, attempt, image)
+                // Untrusted: a NaN or negative pixel fails this attempt, never the frame.
+                match image.check_plausible() {
+                    Ok(()) => self.complete_tile(worker, attempt, image),
+                    Err(e) => {
+                        let error = format!("the worker returned implausible pixels: {e}");
+                        self.fail_task(worker, attempt, &error);
+                        Ok(())
+                    }
+                }
             }
             (TaskKind::Tile(_), TaskResult::Tile(_)) => {
                 self.fail_task(

@@ -67,6 +67,60 @@ pub struct TileImage {
 }
 
 impl TileImage {
+    /// Checks what a renderer can produce: radiance layers finite and ≥ 0, depth ≥ 0 (infinite
+    /// for sky), normals finite, every layer one value per pixel. The error names the layer and
+    /// the first bad pixel (in frame coordinates). Results from workers are untrusted input.
+    pub fn check_plausible(&self) -> Result<(), String> {
+        let n = self.tile.pixel_count();
+        let at = |i: usize| {
+            let w = self.tile.width as usize;
+            (self.tile.x0 as usize + i % w, self.tile.y0 as usize + i / w)
+        };
+        let layers = [
+            ("combined", &self.combined),
+            ("direct", &self.direct),
+            ("indirect", &self.indirect),
+            ("ambient", &self.ambient),
+        ];
+        for (name, layer) in layers {
+            if layer.len() != n {
+                return Err(format!("{name} has {} pixels for {n}", layer.len()));
+            }
+            if let Some(i) = layer
+                .iter()
+                .position(|p| p.iter().any(|v| !v.is_finite() || *v < 0.0))
+            {
+                return Err(format!(
+                    "{name} radiance {:?} at pixel {:?} is not finite and non-negative",
+                    layer[i],
+                    at(i)
+                ));
+            }
+        }
+        if self.depth.len() != n || self.normal.len() != n {
+            return Err(format!("depth or normal does not have {n} pixels"));
+        }
+        if let Some(i) = self.depth.iter().position(|d| d.is_nan() || *d < 0.0) {
+            return Err(format!(
+                "depth {} at pixel {:?} is negative or NaN",
+                self.depth[i],
+                at(i)
+            ));
+        }
+        if let Some(i) = self
+            .normal
+            .iter()
+            .position(|p| p.iter().any(|v| !v.is_finite()))
+        {
+            return Err(format!(
+                "normal {:?} at pixel {:?} is not finite",
+                self.normal[i],
+                at(i)
+            ));
+        }
+        Ok(())
+    }
+
     /// An all-zero image for `tile`.
     pub fn zeroed(tile: Tile) -> Self {
         let n = tile.pixel_count();
