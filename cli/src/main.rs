@@ -37,6 +37,20 @@ enum Command {
     Lb(cmd::lb::LbArgs),
 }
 
+/// An error and its causes on one line, each cause once: many errors already name their cause
+/// in their own message, and `{:#}` would repeat it.
+fn report(e: &anyhow::Error) -> String {
+    let mut out = e.to_string();
+    for cause in e.chain().skip(1) {
+        let text = cause.to_string();
+        if !out.contains(&text) {
+            out.push_str(": ");
+            out.push_str(&text);
+        }
+    }
+    out
+}
+
 /// Whether log lines get ANSI colours: only when stderr (where they go) is a terminal and
 /// `NO_COLOR` is unset or empty.
 fn log_colours() -> bool {
@@ -67,8 +81,24 @@ fn main() -> std::process::ExitCode {
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("error: {e:#}");
+            eprintln!("error: {}", report(&e));
             std::process::ExitCode::FAILURE
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::report;
+
+    #[test]
+    fn error_report_names_each_cause_once() {
+        let io = std::io::Error::new(std::io::ErrorKind::NotFound, "no such file");
+        // A message that already names its cause, with context on top.
+        let e = anyhow::Error::new(std::io::Error::other(format!("farm.toml: {io}")))
+            .context("reading the config");
+        assert_eq!(report(&e), "reading the config: farm.toml: no such file");
+        let plain = anyhow::anyhow!("inner").context("outer");
+        assert_eq!(report(&plain), "outer: inner");
     }
 }

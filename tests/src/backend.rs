@@ -1,7 +1,7 @@
 //! [`TestBackend`]: a real backend (the CPU reference or wgpu) with the hooks farm tests need — a
-//! delay before each render call, a chosen tile batch, simulated device failures — and counters of
-//! what it was asked to do ([`BackendStats`]), so tests can act while tasks are in flight and
-//! check how work reached the backend.
+//! delay before each render call, a chosen tile batch, simulated device failures, NaN pixels —
+//! and counters of what it was asked to do ([`BackendStats`]), so tests can act while tasks are
+//! in flight and check how work reached the backend.
 
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex, PoisonError};
@@ -70,6 +70,7 @@ pub struct TestBackend {
     fail_tiles: bool,
     fail_batches: bool,
     fail_solves_after: Option<Duration>,
+    nan_tiles: bool,
     stats: Arc<BackendStats>,
 }
 
@@ -88,6 +89,7 @@ impl TestBackend {
             fail_tiles: false,
             fail_batches: false,
             fail_solves_after: None,
+            nan_tiles: false,
             stats: Arc::default(),
         }
     }
@@ -119,6 +121,14 @@ impl TestBackend {
     #[must_use]
     pub fn failing_batches(mut self) -> Self {
         self.fail_batches = true;
+        self
+    }
+
+    /// Every tile renders, then has a NaN written into one pixel: a worker that returns
+    /// implausible results without reporting an error.
+    #[must_use]
+    pub fn nan_tiles(mut self) -> Self {
+        self.nan_tiles = true;
         self
     }
 
@@ -164,7 +174,14 @@ impl Backend for TestBackend {
         }
         std::thread::sleep(self.tile_delay);
         let started = Instant::now();
-        let images = self.inner.render_tiles(scene, tiles);
+        let mut images = self.inner.render_tiles(scene, tiles);
+        if self.nan_tiles {
+            if let Ok(images) = &mut images {
+                for image in images {
+                    image.combined[0][0] = f32::NAN;
+                }
+            }
+        }
         self.stats
             .render_times
             .lock()

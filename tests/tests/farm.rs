@@ -647,3 +647,25 @@ async fn lattice_boltzmann_lit_scene_renders_identically_on_two_workers() {
     );
     assert!(png == ref_png);
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_worker_returning_nan_tiles_costs_attempts_not_the_job_and_the_image_is_right() {
+    let dir = tempfile::tempdir().unwrap();
+    let scene = tiny_tree_scene(dir.path(), 64, 32, 16, 1).unwrap();
+    let (_, ref_png) = reference_render(&scene).unwrap();
+    let mut farm = Farm::start(CoordinatorConfig::default()).await.unwrap();
+    let (liar, liar_stats) = TestBackend::cpu().unwrap().nan_tiles().build();
+    farm.add_worker_with(liar).await.unwrap();
+    farm.add_cpu_worker(1).await.unwrap();
+    let (status, _, png) = within(farm.render(&scene)).await.unwrap();
+    assert_eq!(png, ref_png, "no NaN pixel entered the frame");
+    let p = status.progress.as_ref().unwrap();
+    assert_eq!(p.tiles_done, p.tiles_total);
+    // The lying worker rendered and was refused at least once (it is then blocklisted).
+    assert!(
+        liar_stats.tiles_started() > 0,
+        "the lying worker got no tile"
+    );
+    assert!(p.failed_attempts > 0, "{p:?}");
+    farm.shutdown().await.unwrap();
+}

@@ -1,58 +1,41 @@
 //! `sylva coordinator`: runs the coordinator's gRPC services on an address until Ctrl-C or
 //! SIGTERM.
 //!
-//! Callers authenticate with bearer tokens from `--tokens FILE` or `SYLVA_COORDINATOR_TOKENS`
-//! (see `sylva_coordinator::auth`). Without tokens the coordinator is open to anyone who can
-//! reach it, so it refuses to listen on anything but loopback unless given `--insecure`.
+//! Settings come from flags, `--config FILE` (every setting; see `deploy/farm.example.toml`)
+//! and defaults, in that order ([`super::farm_config`]). Callers authenticate with bearer tokens
+//! from `--tokens FILE` or `SYLVA_COORDINATOR_TOKENS` (see `sylva_coordinator::auth`); `--tls-*`
+//! serve TLS. With neither the coordinator is open to anyone who can reach it, so it refuses to
+//! listen on anything but loopback unless given `--insecure`.
 
 use std::net::SocketAddr;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::sync::Arc;
+#[cfg(test)]
 use std::time::Duration;
 
 use anyhow::Context;
 use clap::Args;
 use sylva_coordinator::auth::{TokenTable, TOKENS_ENV};
-use sylva_coordinator::scheduler::SchedulerConfig;
-use sylva_coordinator::{AdmissionLimits, Coordinator, CoordinatorConfig, ServerTls};
+use sylva_coordinator::{Coordinator, CoordinatorConfig, ServerTls};
 
-/// The longest lease timeout accepted, seconds (one day).
-const MAX_LEASE_TIMEOUT_S: f64 = 86_400.0;
+use super::farm_config::{resolve, FarmFile, Overrides};
 
-/// Arguments of `sylva coordinator`.
-#[derive(Args)]
+/// Arguments of `sylva coordinator`. Every setting may also come from `--config FILE` (see
+/// `deploy/farm.example.toml`); a flag wins over the file, the file over the default.
+#[derive(Args, Default)]
 pub struct CoordinatorArgs {
-    /// Address to listen on.
-    #[arg(long, default_value = "0.0.0.0:7400")]
-    pub listen: String,
-    /// Seconds of silence after which a worker is lost and its tasks requeued (0 < s ≤ 86400).
-    #[arg(long, default_value_t = 10.0)]
-    pub lease_timeout_s: f64,
-    /// Most bytes the in-memory blob store holds.
-    #[arg(long, default_value_t = 8 << 30)]
-    pub max_blob_store_bytes: u64,
+    /// TOML file with every coordinator setting (`deploy/farm.example.toml` lists them all).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Address to listen on. Default 0.0.0.0:7400.
+    #[arg(long)]
+    pub listen: Option<String>,
     /// TOML file of the tokens callers present: `[[tokens]]` tables with `name`, `role`
     /// (`submit`, `worker` or `admin`) and `token` (at least 16 characters). Default: the
     /// `SYLVA_COORDINATOR_TOKENS` environment variable (`role:name:token`, comma-separated);
     /// neither: open mode (no authentication).
     #[arg(long)]
     pub tokens: Option<PathBuf>,
-    /// The most framebuffer memory one job may take, bytes (65 bytes a pixel); larger frames are
-    /// refused with RESOURCE_EXHAUSTED.
-    #[arg(long, default_value_t = AdmissionLimits::default().max_job_framebuffer_bytes)]
-    pub max_job_framebuffer_bytes: u64,
-    /// The most framebuffer memory all running jobs may take together, bytes.
-    #[arg(long, default_value_t = AdmissionLimits::default().max_framebuffer_bytes)]
-    pub max_framebuffer_bytes: u64,
-    /// The most tasks (tiles and lighting solves) one job may have.
-    #[arg(long, default_value_t = AdmissionLimits::default().max_tasks_per_job)]
-    pub max_tasks_per_job: u64,
-    /// The smallest `render.tile_size` accepted, pixels.
-    #[arg(long, default_value_t = AdmissionLimits::default().min_tile_size_px)]
-    pub min_tile_size_px: u32,
-    /// The most running jobs one token may have at a time.
-    #[arg(long, default_value_t = AdmissionLimits::default().max_running_jobs_per_owner)]
-    pub max_running_jobs_per_token: usize,
     /// PEM certificate chain to serve TLS with (clients then use `https://` and `--ca`); goes
     /// with `--tls-key`.
     #[arg(long)]
@@ -64,15 +47,81 @@ pub struct CoordinatorArgs {
     /// worker without a certificate signed by it is refused at the handshake.
     #[arg(long)]
     pub client_ca: Option<PathBuf>,
-    /// Allow open mode (no tokens) on a non-loopback address: anyone who can reach the port can
+    /// Allow neither tokens nor TLS on a non-loopback address: anyone who can reach the port can
     /// submit, cancel and fetch any job and pose as a worker. Only for trusted networks.
     #[arg(long)]
     pub insecure: bool,
+    /// Seconds of silence after which a worker is lost and its tasks requeued (0 < s ≤ 86400).
+    /// Default 10.
+    #[arg(long)]
+    pub lease_timeout_s: Option<f64>,
+    /// Seconds between a worker's heartbeats, shorter than the lease timeout. Default 1.
+    #[arg(long)]
+    pub heartbeat_interval_s: Option<f64>,
+    /// Distinct workers a task may fail on before its job fails. Default 3.
+    #[arg(long)]
+    pub max_task_failures: Option<usize>,
+    /// Failed tasks of one job after which a worker gets no more of its tasks. Default 3.
+    #[arg(long)]
+    pub blocklist_after_failures: Option<u32>,
+    /// Most credits (tasks in flight) a worker may hold. Default 64.
+    #[arg(long)]
+    pub max_credits: Option<u32>,
+    /// Most bytes the in-memory blob store holds. Default 8 GiB.
+    #[arg(long)]
+    pub max_blob_store_bytes: Option<u64>,
+    /// Largest blob accepted, bytes. Default 1 GiB.
+    #[arg(long)]
+    pub max_blob_bytes: Option<u64>,
+    /// Largest encoded task result accepted from a worker, bytes. Default 1 GiB.
+    #[arg(long)]
+    pub max_result_bytes: Option<u64>,
+    /// Ended jobs kept for status and fetching. Default 64.
+    #[arg(long)]
+    pub keep_finished_jobs: Option<usize>,
+    /// The most framebuffer memory one job may take, bytes (65 bytes a pixel); larger frames are
+    /// refused with RESOURCE_EXHAUSTED. Default 4 GiB.
+    #[arg(long)]
+    pub max_job_framebuffer_bytes: Option<u64>,
+    /// The most framebuffer memory all running jobs may take together, bytes. Default 8 GiB.
+    #[arg(long)]
+    pub max_framebuffer_bytes: Option<u64>,
+    /// The most tasks (tiles and lighting solves) one job may have. Default 1,048,576.
+    #[arg(long)]
+    pub max_tasks_per_job: Option<u64>,
+    /// The smallest `render.tile_size` accepted, pixels. Default 4.
+    #[arg(long)]
+    pub min_tile_size_px: Option<u32>,
+    /// The most running jobs one token may have at a time. Default 16.
+    #[arg(long)]
+    pub max_running_jobs_per_token: Option<usize>,
 }
 
-/// The token table of `args`: from `--tokens`, else from `SYLVA_COORDINATOR_TOKENS`, else open.
-fn token_table(args: &CoordinatorArgs) -> anyhow::Result<TokenTable> {
-    if let Some(path) = &args.tokens {
+impl CoordinatorArgs {
+    fn overrides(&self) -> Overrides {
+        Overrides {
+            lease_timeout_s: self.lease_timeout_s,
+            heartbeat_interval_s: self.heartbeat_interval_s,
+            max_task_failures: self.max_task_failures,
+            blocklist_after_failures: self.blocklist_after_failures,
+            max_credits: self.max_credits,
+            max_blob_store_bytes: self.max_blob_store_bytes,
+            max_blob_bytes: self.max_blob_bytes,
+            max_result_bytes: self.max_result_bytes,
+            keep_finished_jobs: self.keep_finished_jobs,
+            max_job_framebuffer_bytes: self.max_job_framebuffer_bytes,
+            max_framebuffer_bytes: self.max_framebuffer_bytes,
+            max_tasks_per_job: self.max_tasks_per_job,
+            min_tile_size_px: self.min_tile_size_px,
+            max_running_jobs_per_token: self.max_running_jobs_per_token,
+        }
+    }
+}
+
+/// The token table: from `--tokens` or the file's `tokens`, else from
+/// `SYLVA_COORDINATOR_TOKENS`, else open.
+fn token_table(path: Option<&Path>) -> anyhow::Result<TokenTable> {
+    if let Some(path) = path {
         return Ok(TokenTable::from_file(path)?);
     }
     match std::env::var(TOKENS_ENV) {
@@ -81,24 +130,26 @@ fn token_table(args: &CoordinatorArgs) -> anyhow::Result<TokenTable> {
     }
 }
 
-/// The TLS settings of `args`, or none.
-fn server_tls(args: &CoordinatorArgs) -> anyhow::Result<Option<ServerTls>> {
-    let read = |what, path: &PathBuf| -> anyhow::Result<Vec<u8>> {
+/// The TLS settings from the certificate, key and client CA files, or none.
+fn server_tls(
+    cert: Option<&Path>,
+    key: Option<&Path>,
+    client_ca: Option<&Path>,
+) -> anyhow::Result<Option<ServerTls>> {
+    let read = |what, path: &Path| -> anyhow::Result<Vec<u8>> {
         Ok(sylva_proto::tls::read_pem(what, path)?)
     };
-    match (&args.tls_cert, &args.tls_key) {
+    match (cert, key) {
         (Some(cert), Some(key)) => Ok(Some(ServerTls {
             cert_pem: read("certificate", cert)?,
             key_pem: read("key", key)?,
-            client_ca_pem: args
-                .client_ca
-                .as_ref()
+            client_ca_pem: client_ca
                 .map(|ca| read("client CA certificate", ca))
                 .transpose()?,
         })),
         (None, None) => {
             anyhow::ensure!(
-                args.client_ca.is_none(),
+                client_ca.is_none(),
                 "--client-ca needs TLS: give --tls-cert and --tls-key too"
             );
             Ok(None)
@@ -107,14 +158,36 @@ fn server_tls(args: &CoordinatorArgs) -> anyhow::Result<Option<ServerTls>> {
     }
 }
 
-/// The lease timeout of `args`, or an error naming the flag.
-fn lease_timeout(args: &CoordinatorArgs) -> anyhow::Result<Duration> {
-    let s = args.lease_timeout_s;
-    anyhow::ensure!(
-        s.is_finite() && s > 0.0 && s <= MAX_LEASE_TIMEOUT_S,
-        "--lease-timeout-s must be a number of seconds in (0, {MAX_LEASE_TIMEOUT_S}], got {s}"
-    );
-    Ok(Duration::from_secs_f64(s))
+/// Everything `sylva coordinator` runs with, from the flags, the config file and the defaults.
+struct Settings {
+    listen: String,
+    insecure: bool,
+    config: CoordinatorConfig,
+}
+
+fn settings(args: &CoordinatorArgs) -> anyhow::Result<Settings> {
+    let file = match &args.config {
+        Some(path) => FarmFile::load(path)?,
+        None => FarmFile::default(),
+    };
+    let mut config = resolve(&args.overrides(), &file)?;
+    let either = |flag: &Option<PathBuf>, key: &Option<PathBuf>| flag.clone().or(key.clone());
+    let tokens = token_table(either(&args.tokens, &file.tokens).as_deref())?;
+    config.tls = server_tls(
+        either(&args.tls_cert, &file.tls.cert).as_deref(),
+        either(&args.tls_key, &file.tls.key).as_deref(),
+        either(&args.client_ca, &file.tls.client_ca).as_deref(),
+    )?;
+    config.tokens = Arc::new(tokens);
+    Ok(Settings {
+        listen: args
+            .listen
+            .clone()
+            .or(file.listen)
+            .unwrap_or_else(|| "0.0.0.0:7400".into()),
+        insecure: args.insecure || file.insecure.unwrap_or(false),
+        config,
+    })
 }
 
 /// Refuses a coordinator with neither tokens nor TLS on an address other hosts can reach, unless
@@ -168,47 +241,33 @@ pub async fn shutdown_signal() {
 /// Runs `sylva coordinator`.
 pub fn run(args: CoordinatorArgs) -> anyhow::Result<()> {
     // Every check before anything listens.
-    let lease_timeout = lease_timeout(&args)?;
-    let tokens = token_table(&args)?;
-    let tls = server_tls(&args)?;
+    let Settings {
+        listen,
+        insecure,
+        config,
+    } = settings(&args)?;
     let runtime = tokio::runtime::Runtime::new().context("starting the async runtime")?;
     runtime.block_on(async {
-        let addrs: Vec<SocketAddr> = tokio::net::lookup_host(&args.listen)
+        let addrs: Vec<SocketAddr> = tokio::net::lookup_host(&listen)
             .await
-            .with_context(|| format!("cannot resolve --listen {}", args.listen))?
+            .with_context(|| format!("cannot resolve the listen address {listen}"))?
             .collect();
-        check_exposure(&addrs, &tokens, tls.is_some(), args.insecure)?;
-        if !tokens.is_open() && tls.is_none() && addrs.iter().any(|a| !a.ip().is_loopback()) {
+        let (tokens, tls) = (&config.tokens, config.tls.is_some());
+        check_exposure(&addrs, tokens, tls, insecure)?;
+        if !tokens.is_open() && !tls && addrs.iter().any(|a| !a.ip().is_loopback()) {
             tracing::warn!(
                 "tokens without TLS: they travel in clear text; give --tls-cert and --tls-key"
             );
         }
-        let listener = tokio::net::TcpListener::bind(&args.listen)
+        let listener = tokio::net::TcpListener::bind(&listen)
             .await
-            .with_context(|| format!("cannot listen on {}", args.listen))?;
+            .with_context(|| format!("cannot listen on {listen}"))?;
         let addr = listener.local_addr()?;
         if tokens.is_open() {
             tracing::warn!("no tokens: every caller is allowed everything (open mode)");
         } else {
             tracing::info!("{} tokens: {tokens:?}", tokens.len());
         }
-        let config = CoordinatorConfig {
-            scheduler: SchedulerConfig {
-                lease_timeout,
-                ..SchedulerConfig::default()
-            },
-            max_blob_store_bytes: args.max_blob_store_bytes,
-            tokens: Arc::new(tokens),
-            tls,
-            admission: AdmissionLimits {
-                max_job_framebuffer_bytes: args.max_job_framebuffer_bytes,
-                max_framebuffer_bytes: args.max_framebuffer_bytes,
-                max_tasks_per_job: args.max_tasks_per_job,
-                min_tile_size_px: args.min_tile_size_px,
-                max_running_jobs_per_owner: args.max_running_jobs_per_token,
-            },
-            ..CoordinatorConfig::default()
-        };
         tracing::info!("coordinator listening on {addr}");
         Coordinator::new(config)
             .serve(listener, shutdown_signal())
@@ -222,54 +281,69 @@ pub fn run(args: CoordinatorArgs) -> anyhow::Result<()> {
 mod tests {
     use super::*;
 
-    fn args(listen: &str, lease_timeout_s: f64) -> CoordinatorArgs {
-        CoordinatorArgs {
-            listen: listen.into(),
-            lease_timeout_s,
-            max_blob_store_bytes: 1 << 20,
-            max_job_framebuffer_bytes: 1 << 30,
-            max_framebuffer_bytes: 1 << 30,
-            max_tasks_per_job: 1 << 20,
-            min_tile_size_px: 4,
-            max_running_jobs_per_token: 4,
-            tokens: None,
-            tls_cert: None,
-            tls_key: None,
-            client_ca: None,
-            insecure: false,
-        }
-    }
-
     #[test]
     fn absurd_lease_timeouts_are_errors_naming_the_flag_not_panics() {
         for s in [1e30, f64::INFINITY, f64::NAN, 0.0, -1.0, 86_401.0] {
-            let e = lease_timeout(&args("127.0.0.1:0", s)).expect_err("out of range");
+            let args = CoordinatorArgs {
+                lease_timeout_s: Some(s),
+                ..CoordinatorArgs::default()
+            };
+            let e = settings(&args).err().expect("out of range");
             assert!(e.to_string().contains("--lease-timeout-s"), "{e}");
         }
+        let args = CoordinatorArgs {
+            lease_timeout_s: Some(2.5),
+            ..CoordinatorArgs::default()
+        };
+        let s = settings(&args).expect("valid");
         assert_eq!(
-            lease_timeout(&args("127.0.0.1:0", 2.5)).expect("valid"),
+            s.config.scheduler.lease_timeout,
             Duration::from_millis(2500)
         );
+        assert_eq!(s.listen, "0.0.0.0:7400");
     }
 
     #[test]
     fn tls_flags_that_do_not_go_together_are_errors_naming_them() {
-        let mut a = args("127.0.0.1:0", 10.0);
-        a.tls_cert = Some("cert.pem".into());
-        let e = server_tls(&a).expect_err("cert without key");
+        let e = server_tls(Some(Path::new("cert.pem")), None, None).expect_err("cert without key");
         assert!(e.to_string().contains("--tls-key"), "{e}");
-        let mut a = args("127.0.0.1:0", 10.0);
-        a.client_ca = Some("ca.pem".into());
-        let e = server_tls(&a).expect_err("client CA without TLS");
+        let e = server_tls(None, None, Some(Path::new("ca.pem"))).expect_err("CA without TLS");
         assert!(e.to_string().contains("--client-ca"), "{e}");
-        let mut a = args("127.0.0.1:0", 10.0);
-        a.tls_cert = Some("/nonexistent/cert.pem".into());
-        a.tls_key = Some("/nonexistent/key.pem".into());
-        let e = server_tls(&a).expect_err("missing files");
+        let e = server_tls(
+            Some(Path::new("/nonexistent/cert.pem")),
+            Some(Path::new("/nonexistent/key.pem")),
+            None,
+        )
+        .expect_err("missing files");
         assert!(e.to_string().contains("/nonexistent/cert.pem"), "{e}");
-        assert!(server_tls(&args("127.0.0.1:0", 10.0))
-            .expect("no TLS")
-            .is_none());
+        assert!(server_tls(None, None, None).expect("no TLS").is_none());
+    }
+
+    #[test]
+    fn a_config_file_sets_what_no_flag_overrides_and_its_errors_name_the_file() {
+        let dir = tempfile::tempdir().expect("scratch dir");
+        let path = dir.path().join("farm.toml");
+        std::fs::write(
+            &path,
+            "listen = \"127.0.0.1:7401\"\n[scheduler]\nlease_timeout_s = 20\n",
+        )
+        .expect("write");
+        let args = CoordinatorArgs {
+            config: Some(path.clone()),
+            max_credits: Some(7),
+            ..CoordinatorArgs::default()
+        };
+        let s = settings(&args).expect("valid");
+        assert_eq!(s.listen, "127.0.0.1:7401");
+        assert_eq!(s.config.scheduler.lease_timeout, Duration::from_secs(20));
+        assert_eq!(s.config.scheduler.max_credits, 7);
+        std::fs::write(&path, "[tls]\ncert = \"head.pem\"\nkey = \"head.key\"\n").expect("write");
+        let e = settings(&args).err().expect("missing PEM files");
+        assert!(
+            e.to_string()
+                .contains(&dir.path().join("head.pem").display().to_string()),
+            "relative to the file: {e}"
+        );
     }
 
     #[test]

@@ -5,6 +5,7 @@ pub mod bench_dispatch;
 pub mod bench_lb;
 pub mod coordinator;
 pub mod credentials;
+pub mod farm_config;
 pub mod lb;
 pub mod render;
 pub mod scene;

@@ -1,0 +1,423 @@
+//! `sylva coordinator --config farm.toml`: every coordinator setting in one file, each one
+//! overridable by its flag. A flag wins over the file, the file over the built-in default.
+//! Unknown keys are errors with the file, line and key; out-of-range values are errors naming
+//! the key (or the flag) and the range, never panics. Paths in the file are relative to the file.
+//! `deploy/farm.example.toml` lists every key with its default.
+
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+use serde::Deserialize;
+use sylva_coordinator::scheduler::SchedulerConfig;
+use sylva_coordinator::{AdmissionLimits, CoordinatorConfig};
+
+/// The longest lease timeout and heartbeat interval accepted, seconds (one day).
+pub const MAX_INTERVAL_S: f64 = 86_400.0;
+
+/// The file, as written; every key optional.
+#[derive(Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FarmFile {
+    /// Address to listen on.
+    pub listen: Option<String>,
+    /// Allow neither tokens nor TLS on a non-loopback address.
+    pub insecure: Option<bool>,
+    /// The token file.
+    pub tokens: Option<PathBuf>,
+    /// TLS files.
+    #[serde(default)]
+    pub tls: TlsSection,
+    /// Scheduling.
+    #[serde(default)]
+    pub scheduler: SchedulerSection,
+    /// Sizes and budgets.
+    #[serde(default)]
+    pub limits: LimitsSection,
+}
+
+/// `[tls]`.
+#[derive(Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TlsSection {
+    /// PEM certificate chain.
+    pub cert: Option<PathBuf>,
+    /// PEM private key.
+    pub key: Option<PathBuf>,
+    /// PEM CA of the client certificates required (mutual TLS).
+    pub client_ca: Option<PathBuf>,
+}
+
+/// `[scheduler]`.
+#[derive(Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SchedulerSection {
+    /// Seconds of silence after which a worker is lost.
+    pub lease_timeout_s: Option<f64>,
+    /// Seconds between a worker's heartbeats.
+    pub heartbeat_interval_s: Option<f64>,
+    /// Distinct workers a task may fail on before its job fails.
+    pub max_task_failures: Option<usize>,
+    /// Failed tasks of one job after which a worker is blocklisted for it.
+    pub blocklist_after_failures: Option<u32>,
+    /// Most credits a worker may hold.
+    pub max_credits: Option<u32>,
+}
+
+/// `[limits]`.
+#[derive(Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LimitsSection {
+    /// Most bytes the blob store holds.
+    pub max_blob_store_bytes: Option<u64>,
+    /// Largest blob accepted.
+    pub max_blob_bytes: Option<u64>,
+    /// Largest task result accepted from a worker.
+    pub max_result_bytes: Option<u64>,
+    /// Ended jobs kept for status and fetching.
+    pub keep_finished_jobs: Option<usize>,
+    /// Most framebuffer memory of one job.
+    pub max_job_framebuffer_bytes: Option<u64>,
+    /// Most framebuffer memory of all running jobs.
+    pub max_framebuffer_bytes: Option<u64>,
+    /// Most tasks of one job.
+    pub max_tasks_per_job: Option<u64>,
+    /// Smallest tile edge, pixels.
+    pub min_tile_size_px: Option<u32>,
+    /// Most running jobs of one token.
+    pub max_running_jobs_per_token: Option<usize>,
+}
+
+impl FarmFile {
+    /// Parses `text`; `path` names the file in errors and anchors its relative paths.
+    pub fn parse(text: &str, path: &Path) -> anyhow::Result<Self> {
+        let mut file: FarmFile = toml::from_str(text)
+            .map_err(|e| anyhow::anyhow!("{}: {}", path.display(), e.to_string().trim_end()))?;
+        let dir = path.parent().unwrap_or(Path::new("."));
+        for p in [
+            &mut file.tokens,
+            &mut file.tls.cert,
+            &mut file.tls.key,
+            &mut file.tls.client_ca,
+        ]
+        .into_iter()
+        .flatten()
+        {
+            if p.is_relative() {
+                *p = dir.join(&*p);
+            }
+        }
+        Ok(file)
+    }
+
+    /// Reads and parses a file.
+    pub fn load(path: &Path) -> anyhow::Result<Self> {
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+        Self::parse(&text, path)
+    }
+}
+
+/// Where a setting came from, for its error: a flag or a key of the file.
+fn source(flag: &str, key: &str, from_flag: bool) -> String {
+    if from_flag {
+        format!("--{flag}")
+    } else {
+        format!("{key} (config file)")
+    }
+}
+
+/// A flag's value, else the file's, else `default`; with the name to blame if it is out of range.
+fn pick<T: Copy>(flag: Option<T>, file: Option<T>, default: T, names: (&str, &str)) -> (T, String) {
+    let name = source(names.0, names.1, flag.is_some());
+    (flag.or(file).unwrap_or(default), name)
+}
+
+fn seconds(value: f64, name: &str) -> anyhow::Result<Duration> {
+    anyhow::ensure!(
+        value.is_finite() && value > 0.0 && value <= MAX_INTERVAL_S,
+        "{name} must be a number of seconds in (0, {MAX_INTERVAL_S}], got {value}"
+    );
+    Ok(Duration::from_secs_f64(value))
+}
+
+fn at_least<T: PartialOrd + Copy + std::fmt::Display>(
+    (value, name): (T, String),
+    min: T,
+) -> anyhow::Result<T> {
+    anyhow::ensure!(value >= min, "{name} must be at least {min}, got {value}");
+    Ok(value)
+}
+
+/// The flags that override the file (each `None` when not given).
+#[derive(Debug, Default, Clone)]
+pub struct Overrides {
+    /// `--lease-timeout-s`.
+    pub lease_timeout_s: Option<f64>,
+    /// `--heartbeat-interval-s`.
+    pub heartbeat_interval_s: Option<f64>,
+    /// `--max-task-failures`.
+    pub max_task_failures: Option<usize>,
+    /// `--blocklist-after-failures`.
+    pub blocklist_after_failures: Option<u32>,
+    /// `--max-credits`.
+    pub max_credits: Option<u32>,
+    /// `--max-blob-store-bytes`.
+    pub max_blob_store_bytes: Option<u64>,
+    /// `--max-blob-bytes`.
+    pub max_blob_bytes: Option<u64>,
+    /// `--max-result-bytes`.
+    pub max_result_bytes: Option<u64>,
+    /// `--keep-finished-jobs`.
+    pub keep_finished_jobs: Option<usize>,
+    /// `--max-job-framebuffer-bytes`.
+    pub max_job_framebuffer_bytes: Option<u64>,
+    /// `--max-framebuffer-bytes`.
+    pub max_framebuffer_bytes: Option<u64>,
+    /// `--max-tasks-per-job`.
+    pub max_tasks_per_job: Option<u64>,
+    /// `--min-tile-size-px`.
+    pub min_tile_size_px: Option<u32>,
+    /// `--max-running-jobs-per-token`.
+    pub max_running_jobs_per_token: Option<usize>,
+}
+
+/// The scheduling, size and budget settings of a coordinator from the flags, the file and the
+/// defaults (tokens and TLS are read by the caller), every value checked.
+pub fn resolve(flags: &Overrides, file: &FarmFile) -> anyhow::Result<CoordinatorConfig> {
+    let defaults = CoordinatorConfig::default();
+    let (s, l) = (&file.scheduler, &file.limits);
+    let (sd, ad) = (SchedulerConfig::default(), AdmissionLimits::default());
+    let (lease, lease_name) = pick(
+        flags.lease_timeout_s,
+        s.lease_timeout_s,
+        sd.lease_timeout.as_secs_f64(),
+        ("lease-timeout-s", "scheduler.lease_timeout_s"),
+    );
+    let (beat, beat_name) = pick(
+        flags.heartbeat_interval_s,
+        s.heartbeat_interval_s,
+        defaults.heartbeat_interval.as_secs_f64(),
+        ("heartbeat-interval-s", "scheduler.heartbeat_interval_s"),
+    );
+    let lease_timeout = seconds(lease, &lease_name)?;
+    let heartbeat_interval = seconds(beat, &beat_name)?;
+    anyhow::ensure!(
+        heartbeat_interval < lease_timeout,
+        "the heartbeat interval ({beat} s, {beat_name}) must be shorter than the lease timeout \
+         ({lease} s, {lease_name}), or every worker would be lost between two heartbeats"
+    );
+    let scheduler = SchedulerConfig {
+        lease_timeout,
+        max_task_failures: at_least(
+            pick(
+                flags.max_task_failures,
+                s.max_task_failures,
+                sd.max_task_failures,
+                ("max-task-failures", "scheduler.max_task_failures"),
+            ),
+            1,
+        )?,
+        blocklist_after_failures: at_least(
+            pick(
+                flags.blocklist_after_failures,
+                s.blocklist_after_failures,
+                sd.blocklist_after_failures,
+                (
+                    "blocklist-after-failures",
+                    "scheduler.blocklist_after_failures",
+                ),
+            ),
+            1,
+        )?,
+        max_credits: at_least(
+            pick(
+                flags.max_credits,
+                s.max_credits,
+                sd.max_credits,
+                ("max-credits", "scheduler.max_credits"),
+            ),
+            1,
+        )?,
+    };
+    let bytes = |flag, key, default, names| at_least(pick(flag, key, default, names), 1u64);
+    let admission = AdmissionLimits {
+        max_job_framebuffer_bytes: bytes(
+            flags.max_job_framebuffer_bytes,
+            l.max_job_framebuffer_bytes,
+            ad.max_job_framebuffer_bytes,
+            (
+                "max-job-framebuffer-bytes",
+                "limits.max_job_framebuffer_bytes",
+            ),
+        )?,
+        max_framebuffer_bytes: bytes(
+            flags.max_framebuffer_bytes,
+            l.max_framebuffer_bytes,
+            ad.max_framebuffer_bytes,
+            ("max-framebuffer-bytes", "limits.max_framebuffer_bytes"),
+        )?,
+        max_tasks_per_job: bytes(
+            flags.max_tasks_per_job,
+            l.max_tasks_per_job,
+            ad.max_tasks_per_job,
+            ("max-tasks-per-job", "limits.max_tasks_per_job"),
+        )?,
+        min_tile_size_px: at_least(
+            pick(
+                flags.min_tile_size_px,
+                l.min_tile_size_px,
+                ad.min_tile_size_px,
+                ("min-tile-size-px", "limits.min_tile_size_px"),
+            ),
+            1,
+        )?,
+        max_running_jobs_per_owner: at_least(
+            pick(
+                flags.max_running_jobs_per_token,
+                l.max_running_jobs_per_token,
+                ad.max_running_jobs_per_owner,
+                (
+                    "max-running-jobs-per-token",
+                    "limits.max_running_jobs_per_token",
+                ),
+            ),
+            1,
+        )?,
+    };
+    Ok(CoordinatorConfig {
+        scheduler,
+        heartbeat_interval,
+        max_blob_store_bytes: bytes(
+            flags.max_blob_store_bytes,
+            l.max_blob_store_bytes,
+            defaults.max_blob_store_bytes,
+            ("max-blob-store-bytes", "limits.max_blob_store_bytes"),
+        )?,
+        max_blob_bytes: bytes(
+            flags.max_blob_bytes,
+            l.max_blob_bytes,
+            defaults.max_blob_bytes,
+            ("max-blob-bytes", "limits.max_blob_bytes"),
+        )?,
+        max_result_bytes: bytes(
+            flags.max_result_bytes,
+            l.max_result_bytes,
+            defaults.max_result_bytes,
+            ("max-result-bytes", "limits.max_result_bytes"),
+        )?,
+        keep_finished_jobs: at_least(
+            pick(
+                flags.keep_finished_jobs,
+                l.keep_finished_jobs,
+                defaults.keep_finished_jobs,
+                ("keep-finished-jobs", "limits.keep_finished_jobs"),
+            ),
+            1,
+        )?,
+        admission,
+        ..defaults
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const EXAMPLE: &str = include_str!("../../../deploy/farm.example.toml");
+
+    #[test]
+    fn the_example_file_sets_every_key_to_its_default() {
+        let path = Path::new("/etc/sylva/farm.toml");
+        let file = FarmFile::parse(EXAMPLE, path).expect("the example parses");
+        // Every key is written out (Debug shows a None for a missing one).
+        let shown = format!("{file:?}");
+        assert!(
+            !shown.contains("None"),
+            "a key is missing from the example: {shown}"
+        );
+        let config = resolve(&Overrides::default(), &file).expect("valid");
+        let defaults = CoordinatorConfig::default();
+        assert_eq!(
+            format!("{:?}", config.scheduler),
+            format!("{:?}", defaults.scheduler)
+        );
+        assert_eq!(
+            format!("{:?}", config.admission),
+            format!("{:?}", defaults.admission)
+        );
+        assert_eq!(config.heartbeat_interval, defaults.heartbeat_interval);
+        assert_eq!(config.max_blob_store_bytes, defaults.max_blob_store_bytes);
+        assert_eq!(config.max_blob_bytes, defaults.max_blob_bytes);
+        assert_eq!(config.max_result_bytes, defaults.max_result_bytes);
+        assert_eq!(config.keep_finished_jobs, defaults.keep_finished_jobs);
+        // Relative paths are taken from the file's folder.
+        assert_eq!(
+            file.tokens.as_deref(),
+            Some(Path::new("/etc/sylva/farm-tokens.toml"))
+        );
+    }
+
+    #[test]
+    fn flags_override_the_file_and_the_file_overrides_the_defaults() {
+        let file = FarmFile::parse(
+            "[scheduler]\nlease_timeout_s = 30\nmax_credits = 8\n[limits]\nmin_tile_size_px = 16\n",
+            Path::new("farm.toml"),
+        )
+        .expect("valid");
+        let flags = Overrides {
+            lease_timeout_s: Some(5.0),
+            ..Overrides::default()
+        };
+        let config = resolve(&flags, &file).expect("valid");
+        assert_eq!(config.scheduler.lease_timeout, Duration::from_secs(5));
+        assert_eq!(config.scheduler.max_credits, 8);
+        assert_eq!(config.admission.min_tile_size_px, 16);
+        assert_eq!(config.keep_finished_jobs, 64);
+    }
+
+    #[test]
+    fn unknown_keys_and_out_of_range_values_are_errors_naming_file_line_and_key() {
+        let e = FarmFile::parse(
+            "listen = \"0.0.0.0:7400\"\n[limits]\nmax_jobs = 3\n",
+            Path::new("farm.toml"),
+        )
+        .expect_err("unknown key");
+        let message = e.to_string();
+        assert!(message.starts_with("farm.toml"), "{message}");
+        assert!(message.contains("line 3"), "{message}");
+        assert!(message.contains("max_jobs"), "{message}");
+        let cases = [
+            (
+                "[scheduler]\nlease_timeout_s = 1e30\n",
+                "scheduler.lease_timeout_s",
+            ),
+            (
+                "[scheduler]\nlease_timeout_s = 2\nheartbeat_interval_s = 3\n",
+                "shorter than the lease",
+            ),
+            ("[scheduler]\nmax_credits = 0\n", "scheduler.max_credits"),
+            (
+                "[limits]\nmin_tile_size_px = 0\n",
+                "limits.min_tile_size_px",
+            ),
+            ("[limits]\nmax_blob_bytes = 0\n", "limits.max_blob_bytes"),
+        ];
+        for (text, wanted) in cases {
+            let file = FarmFile::parse(text, Path::new("farm.toml")).expect(text);
+            let e = resolve(&Overrides::default(), &file).expect_err(text);
+            assert!(e.to_string().contains(wanted), "{text}: {e}");
+        }
+        let e = FarmFile::parse(
+            "[scheduler]\nlease_timeout_s = \"ten\"\n",
+            Path::new("farm.toml"),
+        )
+        .expect_err("a string for a number");
+        assert!(e.to_string().contains("lease_timeout_s"), "{e}");
+        let flags = Overrides {
+            lease_timeout_s: Some(f64::NAN),
+            ..Overrides::default()
+        };
+        let e = resolve(&flags, &FarmFile::default()).expect_err("NaN");
+        assert!(e.to_string().contains("--lease-timeout-s"), "{e}");
+    }
+}
