@@ -18,8 +18,12 @@ pub struct CoordinatorConfig {
     pub max_blob_store_bytes: u64,
     /// The largest blob accepted. Default 1 GiB.
     pub max_blob_bytes: u64,
-    /// The largest encoded task result accepted from a worker. Default 1 GiB.
+    /// The largest encoded task result accepted from a worker, and the most bytes of unfinished
+    /// results one worker may hold. Default 1 GiB.
     pub max_result_bytes: u64,
+    /// The most bytes all uploads in progress may buffer together; a blob that does not fit is
+    /// refused with RESOURCE_EXHAUSTED. Default 2 GiB.
+    pub max_upload_bytes_in_flight: u64,
     /// Ended jobs kept for GetJob/FetchResult before the oldest are forgotten. Default 64.
     pub keep_finished_jobs: usize,
     /// What one job, and all running jobs together, may cost.
@@ -39,6 +43,7 @@ impl Default for CoordinatorConfig {
             max_blob_store_bytes: 8 << 30,
             max_blob_bytes: 1 << 30,
             max_result_bytes: 1 << 30,
+            max_upload_bytes_in_flight: 2 << 30,
             keep_finished_jobs: 64,
             tokens: Arc::new(TokenTable::open()),
             admission: AdmissionLimits::default(),

@@ -80,6 +80,9 @@ impl Coordinator {
             stop: stop_rx.clone(),
         };
         let blobs = BlobApi {
+            uploads: Arc::new(tokio::sync::Semaphore::new(mib_permits(
+                hub.config().max_upload_bytes_in_flight,
+            ))),
             hub: Arc::clone(&hub),
         };
         let closing = {
@@ -372,6 +375,15 @@ async fn forward_job_events(
 /// `BlobService` over the blob store.
 struct BlobApi {
     hub: Arc<Hub>,
+    /// Bytes that uploads in progress may buffer together, in MiB permits.
+    uploads: Arc<tokio::sync::Semaphore>,
+}
+
+/// `bytes` as whole MiB permits (rounded up), within what a semaphore holds.
+fn mib_permits(bytes: u64) -> usize {
+    usize::try_from(bytes.div_ceil(1 << 20))
+        .unwrap_or(usize::MAX)
+        .min(tokio::sync::Semaphore::MAX_PERMITS)
 }
 
 #[tonic::async_trait]
@@ -419,6 +431,19 @@ impl blob_service_server::BlobService for BlobApi {
             }
         })?;
         self.hub.blobs().check_size(declared.size_bytes)?;
+        // Concurrent uploads together buffer at most the configured bytes: a blob is refused,
+        // not queued, when its declared size does not fit beside the uploads in progress.
+        let permits = u32::try_from(mib_permits(declared.size_bytes)).unwrap_or(u32::MAX);
+        let _budget = Arc::clone(&self.uploads)
+            .try_acquire_many_owned(permits)
+            .map_err(|_| {
+                CoordinatorError::TooLarge(format!(
+                    "uploads in progress leave no room for a blob of {} MiB (at most {} MiB of \
+                     uploads are buffered at once); try again when they have finished",
+                    declared.size_bytes.div_ceil(1 << 20),
+                    self.hub.config().max_upload_bytes_in_flight >> 20
+                ))
+            })?;
         let capacity = usize::try_from(declared.size_bytes)
             .unwrap_or(usize::MAX)
             .min(64 << 20);
@@ -530,6 +555,7 @@ impl worker_service_server::WorkerService for WorkerApi {
             hub: Arc::clone(&self.hub),
             worker,
             partial: HashMap::new(),
+            partial_bytes: 0,
         };
         tokio::spawn(
             uplink
@@ -552,6 +578,8 @@ struct Uplink {
     worker: WorkerId,
     /// Result bytes received so far, by attempt.
     partial: HashMap<AttemptId, Vec<u8>>,
+    /// Their sum: at most `max_result_bytes` (one largest result) per worker.
+    partial_bytes: u64,
 }
 
 impl Uplink {
@@ -605,7 +633,7 @@ impl Uplink {
             Some(Kind::Credit(c)) => WorkerEvent::Credit(c.tasks),
             Some(Kind::Drain(_)) => WorkerEvent::Drain,
             Some(Kind::Failed(f)) => {
-                self.partial.remove(&f.task_id);
+                self.drop_partial(f.task_id);
                 WorkerEvent::Failed {
                     attempt: f.task_id,
                     error: f.error,
@@ -617,6 +645,13 @@ impl Uplink {
             },
         };
         self.hub.handle(self.worker, event)
+    }
+
+    /// Forgets attempt `attempt`'s partial result; returns its bytes.
+    fn drop_partial(&mut self, attempt: AttemptId) -> Vec<u8> {
+        let bytes = self.partial.remove(&attempt).unwrap_or_default();
+        self.partial_bytes -= bytes.len() as u64;
+        bytes
     }
 
     /// Adds one result chunk; after the last, the decoded result (or the failure a malformed one
@@ -640,9 +675,17 @@ impl Uplink {
             )));
         }
         if self.hub.leased_task(self.worker, attempt)?.is_none() {
-            self.partial.remove(&attempt);
+            self.drop_partial(attempt);
             return Ok(None);
         }
+        let held = self.partial_bytes + chunk.data.len() as u64;
+        if held > max_result_bytes {
+            return Err(CoordinatorError::Protocol(format!(
+                "{held} bytes of unfinished results, above the limit of {max_result_bytes} per \
+                 worker: finish a result before starting the next"
+            )));
+        }
+        self.partial_bytes = held;
         let buf = self.partial.entry(attempt).or_default();
         if chunk.offset_bytes != buf.len() as u64 {
             return Err(CoordinatorError::Protocol(format!(
@@ -661,7 +704,7 @@ impl Uplink {
         if (buf.len() as u64) < chunk.total_size_bytes {
             return Ok(None);
         }
-        let bytes = self.partial.remove(&attempt).unwrap_or_default();
+        let bytes = self.drop_partial(attempt);
         let Some(kind) = self.hub.leased_task(self.worker, attempt)? else {
             return Ok(None);
         };

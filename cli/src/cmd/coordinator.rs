@@ -76,6 +76,9 @@ pub struct CoordinatorArgs {
     /// Largest encoded task result accepted from a worker, bytes. Default 1 GiB.
     #[arg(long)]
     pub max_result_bytes: Option<u64>,
+    /// Most bytes all uploads in progress may buffer together. Default 2 GiB.
+    #[arg(long)]
+    pub max_upload_bytes_in_flight: Option<u64>,
     /// Ended jobs kept for status and fetching. Default 64.
     #[arg(long)]
     pub keep_finished_jobs: Option<usize>,
@@ -108,6 +111,7 @@ impl CoordinatorArgs {
             max_blob_store_bytes: self.max_blob_store_bytes,
             max_blob_bytes: self.max_blob_bytes,
             max_result_bytes: self.max_result_bytes,
+            max_upload_bytes_in_flight: self.max_upload_bytes_in_flight,
             keep_finished_jobs: self.keep_finished_jobs,
             max_job_framebuffer_bytes: self.max_job_framebuffer_bytes,
             max_framebuffer_bytes: self.max_framebuffer_bytes,

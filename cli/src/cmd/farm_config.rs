@@ -73,6 +73,8 @@ pub struct LimitsSection {
     pub max_blob_bytes: Option<u64>,
     /// Largest task result accepted from a worker.
     pub max_result_bytes: Option<u64>,
+    /// Most bytes all uploads in progress may buffer.
+    pub max_upload_bytes_in_flight: Option<u64>,
     /// Ended jobs kept for status and fetching.
     pub keep_finished_jobs: Option<usize>,
     /// Most framebuffer memory of one job.
@@ -167,6 +169,8 @@ pub struct Overrides {
     pub max_blob_bytes: Option<u64>,
     /// `--max-result-bytes`.
     pub max_result_bytes: Option<u64>,
+    /// `--max-upload-bytes-in-flight`.
+    pub max_upload_bytes_in_flight: Option<u64>,
     /// `--keep-finished-jobs`.
     pub keep_finished_jobs: Option<usize>,
     /// `--max-job-framebuffer-bytes`.
@@ -305,6 +309,15 @@ pub fn resolve(flags: &Overrides, file: &FarmFile) -> anyhow::Result<Coordinator
             defaults.max_result_bytes,
             ("max-result-bytes", "limits.max_result_bytes"),
         )?,
+        max_upload_bytes_in_flight: bytes(
+            flags.max_upload_bytes_in_flight,
+            l.max_upload_bytes_in_flight,
+            defaults.max_upload_bytes_in_flight,
+            (
+                "max-upload-bytes-in-flight",
+                "limits.max_upload_bytes_in_flight",
+            ),
+        )?,
         keep_finished_jobs: at_least(
             pick(
                 flags.keep_finished_jobs,
@@ -349,6 +362,10 @@ mod tests {
         assert_eq!(config.max_blob_store_bytes, defaults.max_blob_store_bytes);
         assert_eq!(config.max_blob_bytes, defaults.max_blob_bytes);
         assert_eq!(config.max_result_bytes, defaults.max_result_bytes);
+        assert_eq!(
+            config.max_upload_bytes_in_flight,
+            defaults.max_upload_bytes_in_flight
+        );
         assert_eq!(config.keep_finished_jobs, defaults.keep_finished_jobs);
         // Relative paths are taken from the file's folder.
         assert_eq!(

@@ -1,0 +1,168 @@
+//! Per-connection resource bounds over real sockets: uploads in progress share one byte budget
+//! (a blob that does not fit beside them is refused with RESOURCE_EXHAUSTED), and a worker may
+//! not hold more unfinished result bytes than one largest result.
+
+#![allow(clippy::unwrap_used)]
+
+use std::time::Duration;
+
+use sylva_coordinator::client::{self, RenderApi};
+use sylva_coordinator::CoordinatorConfig;
+use sylva_proto::digest::BlobDigest;
+use sylva_proto::v1::{
+    self, blob_service_client::BlobServiceClient, worker_message,
+    worker_service_client::WorkerServiceClient,
+};
+use sylva_tests::{tiny_tree_scene, within, Farm};
+use tokio_stream::wrappers::ReceiverStream;
+
+async fn channel(farm: &Farm) -> tonic::transport::Channel {
+    tonic::transport::Endpoint::from_shared(farm.url.clone())
+        .unwrap()
+        .connect()
+        .await
+        .unwrap()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn concurrent_uploads_share_a_byte_budget_and_a_blob_that_does_not_fit_is_refused() {
+    let farm = Farm::start(CoordinatorConfig {
+        max_upload_bytes_in_flight: 2 << 20,
+        ..CoordinatorConfig::default()
+    })
+    .await
+    .unwrap();
+    let mut blobs = BlobServiceClient::new(channel(&farm).await);
+    // A 2 MiB upload that stalls after its first chunk holds the whole budget.
+    let big: Vec<u8> = (0..2u32 << 20).map(|i| (i % 251) as u8).collect();
+    let big_digest = BlobDigest::of(&big);
+    let (tx, rx) = tokio::sync::mpsc::channel(4);
+    tx.send(v1::WriteRequest {
+        digest: Some(big_digest.to_proto()),
+        data: big[..1 << 20].to_vec(),
+    })
+    .await
+    .unwrap();
+    let mut stalled_client = blobs.clone();
+    let stalled = tokio::spawn(async move { stalled_client.write(ReceiverStream::new(rx)).await });
+    let small = b"a small blob".to_vec();
+    let small_digest = BlobDigest::of(&small);
+    let write_small = |mut c: BlobServiceClient<tonic::transport::Channel>| {
+        let req = v1::WriteRequest {
+            digest: Some(small_digest.to_proto()),
+            data: small.clone(),
+        };
+        async move { c.write(tokio_stream::iter(vec![req])).await }
+    };
+    let refusal = within(async {
+        loop {
+            match write_small(blobs.clone()).await {
+                Err(e) => break e,
+                // The stalled upload has not reached the server yet.
+                Ok(_) => tokio::time::sleep(Duration::from_millis(10)).await,
+            }
+        }
+    })
+    .await;
+    assert_eq!(
+        refusal.code(),
+        tonic::Code::ResourceExhausted,
+        "{refusal:?}"
+    );
+    assert!(
+        refusal.message().contains("uploads in progress"),
+        "{}",
+        refusal.message()
+    );
+    // Once the big upload finishes, the budget is free again.
+    tx.send(v1::WriteRequest {
+        digest: None,
+        data: big[1 << 20..].to_vec(),
+    })
+    .await
+    .unwrap();
+    drop(tx);
+    let done = within(stalled).await.unwrap().unwrap().into_inner();
+    assert_eq!(done.committed_size_bytes, 2 << 20);
+    write_small(blobs.clone()).await.unwrap();
+    let missing = blobs
+        .find_missing(v1::FindMissingRequest {
+            digests: vec![big_digest.to_proto(), small_digest.to_proto()],
+        })
+        .await
+        .unwrap()
+        .into_inner()
+        .missing;
+    assert!(missing.is_empty(), "{missing:?}");
+    farm.shutdown().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_worker_holding_more_unfinished_results_than_the_limit_is_disconnected() {
+    let dir = tempfile::tempdir().unwrap();
+    let scene = tiny_tree_scene(dir.path(), 32, 16, 16, 1).unwrap();
+    let farm = Farm::start(CoordinatorConfig {
+        max_result_bytes: 1500,
+        ..CoordinatorConfig::default()
+    })
+    .await
+    .unwrap();
+    let mut c = farm.client().await.unwrap();
+    let blobs = client::read_scene_blobs(&scene).unwrap();
+    client::upload_missing(&mut c, &blobs).await.unwrap();
+    c.submit_job(client::submit_request(&blobs, "limits"))
+        .await
+        .unwrap();
+    let send = |kind| v1::WorkerMessage { kind: Some(kind) };
+    let (tx, rx) = tokio::sync::mpsc::channel(8);
+    tx.send(send(worker_message::Kind::Hello(v1::Hello {
+        name: "hoarder".into(),
+        capabilities: None,
+        protocol_version: sylva_proto::PROTOCOL_VERSION,
+    })))
+    .await
+    .unwrap();
+    let mut down = WorkerServiceClient::new(channel(&farm).await)
+        .connect(ReceiverStream::new(rx))
+        .await
+        .unwrap()
+        .into_inner();
+    down.message().await.unwrap().unwrap(); // welcome
+    tx.send(send(worker_message::Kind::Credit(v1::Credit { tasks: 2 })))
+        .await
+        .unwrap();
+    let mut tasks = Vec::new();
+    while tasks.len() < 2 {
+        let m = within(down.message()).await.unwrap().unwrap();
+        if let Some(v1::coordinator_message::Kind::Assignment(a)) = m.kind {
+            tasks.push(a.task_id);
+        }
+    }
+    // 800 bytes of each of two 1000-byte results: 1600 held, above the 1500 allowed.
+    for task_id in tasks {
+        let chunk = v1::ResultChunk {
+            task_id,
+            offset_bytes: 0,
+            data: vec![0; 800],
+            total_size_bytes: 1000,
+        };
+        let _ = tx.send(send(worker_message::Kind::Result(chunk))).await;
+    }
+    let e = within(async {
+        loop {
+            match down.message().await {
+                Ok(Some(_)) => continue,
+                Ok(None) => panic!("stream closed without a status"),
+                Err(e) => break e,
+            }
+        }
+    })
+    .await;
+    assert_eq!(e.code(), tonic::Code::FailedPrecondition, "{e:?}");
+    assert!(
+        e.message().contains("unfinished results"),
+        "{}",
+        e.message()
+    );
+    farm.shutdown().await.unwrap();
+}
