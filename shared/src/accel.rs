@@ -252,7 +252,43 @@ fn build_blas(mesh: &Mesh) -> Option<obvhs::bvh2::Bvh2> {
     Some(build_bvh2(&aabbs, build_params(), &mut Duration::default()))
 }
 
+/// Levels from `root` to the deepest leaf of a flattened BVH (a lone leaf is 1). Traversal keeps
+/// at most one deferred sibling per level, so a tree of depth `d` needs a stack of `d − 1`.
+pub fn bvh_depth(nodes: &[BvhNode], root: u32) -> usize {
+    let mut deepest = 0;
+    let mut pending = vec![(root, 1usize)];
+    while let Some((id, depth)) = pending.pop() {
+        let Some(node) = nodes.get(id as usize) else {
+            continue;
+        };
+        if node.prim_count > 0 {
+            deepest = deepest.max(depth);
+        } else {
+            pending.push((node.first_index, depth + 1));
+            pending.push((node.first_index + 1, depth + 1));
+        }
+    }
+    deepest
+}
+
 impl SceneAccel {
+    /// The depth of every species' bottom-level BVH, in species order.
+    pub fn blas_depths(&self) -> Vec<usize> {
+        self.species
+            .iter()
+            .map(|s| bvh_depth(&self.blas_nodes, s.root_node))
+            .collect()
+    }
+
+    /// The depth of the top-level BVH (0 for a scene without instances).
+    pub fn tlas_depth(&self) -> usize {
+        if self.tlas_nodes.is_empty() {
+            0
+        } else {
+            bvh_depth(&self.tlas_nodes, 0)
+        }
+    }
+
     /// Builds both levels for `species` placed by `placements`.
     pub fn build(species: &[SpeciesModel], placements: &[Placement]) -> SceneAccel {
         let mut accel = SceneAccel::default();

@@ -39,6 +39,29 @@ use crate::species::SpeciesModel;
 use crate::tile::{Tile, TileImage};
 use crate::trace::{self, CameraFrame, Ray, RAY_EPSILON_M};
 
+/// Refuses BVHs deeper than the tracers' traversal stacks (CPU and GPU alike), which would
+/// otherwise drop subtrees without a word.
+fn check_traversal_depth(accel: &SceneAccel, scene: &Scene) -> Result<(), PrepareError> {
+    let limit = crate::trace::STACK_DEPTH + 1;
+    for (def, depth) in scene.species.iter().zip(accel.blas_depths()) {
+        if depth > limit {
+            return Err(PrepareError(format!(
+                "species {:?}: its BVH is {depth} levels deep, more than the {limit} the \
+                 traversal stack holds; simplify or split the mesh",
+                def.name
+            )));
+        }
+    }
+    let depth = accel.tlas_depth();
+    if depth > limit {
+        return Err(PrepareError(format!(
+            "the instance BVH is {depth} levels deep, more than the {limit} the traversal stack \
+             holds"
+        )));
+    }
+    Ok(())
+}
+
 /// Why a scene could not be prepared.
 #[derive(Debug)]
 pub struct PrepareError(pub String);
@@ -142,6 +165,7 @@ impl PreparedScene {
             })
             .collect();
         let accel = SceneAccel::build(&species, &placements);
+        check_traversal_depth(&accel, scene)?;
         Ok(PreparedScene {
             scene: scene.clone(),
             species,

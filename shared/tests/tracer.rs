@@ -379,3 +379,71 @@ fn direct_plus_indirect_is_combined_and_shadows_darken_the_ground() {
         "trees should cast shadows on the ground"
     );
 }
+
+#[test]
+fn bvh_depth_counts_levels_and_real_bvhs_fit_the_traversal_stack() {
+    use sylva_core::accel::{bvh_depth, BvhNode};
+    let leaf = BvhNode {
+        min: [0.0; 3],
+        prim_count: 1,
+        max: [1.0; 3],
+        first_index: 0,
+    };
+    let inner = |first_index| BvhNode {
+        prim_count: 0,
+        first_index,
+        ..leaf
+    };
+    // 0 → (1 leaf, 2 inner → (3 leaf, 4 leaf)): three levels.
+    let nodes = [inner(1), leaf, inner(3), leaf, leaf];
+    assert_eq!(bvh_depth(&nodes, 0), 3);
+    assert_eq!(bvh_depth(&nodes, 1), 1);
+    let mut rng = Rng(7);
+    let species = vec![model("soup", random_soup(&mut rng, 5000))];
+    let placements: Vec<Placement> = (0..200)
+        .map(|i| place(0, Vec3::new(i as f32, 0.0, 0.0), 0.0, 1.0, i))
+        .collect();
+    let accel = SceneAccel::build(&species, &placements);
+    let blas = accel.blas_depths()[0];
+    assert!(
+        blas > 5 && blas <= sylva_core::trace::STACK_DEPTH + 1,
+        "{blas}"
+    );
+    let tlas = accel.tlas_depth();
+    assert!(
+        tlas > 3 && tlas <= sylva_core::trace::STACK_DEPTH + 1,
+        "{tlas}"
+    );
+}
+
+#[test]
+fn a_mesh_whose_bvh_is_deeper_than_the_traversal_stack_is_refused_at_preparation() {
+    // Triangles nested at halving scales around one corner: every SAH split peels off the
+    // largest, so the tree is about one level per triangle.
+    let mut mesh = Mesh::default();
+    for k in 0..120 {
+        let s = 0.5f32.powi(k);
+        let a = mesh.push_vertex(Vec3::ZERO, Vec3::Z, Vec2::ZERO);
+        let b = mesh.push_vertex(Vec3::new(s, 0.0, 0.0), Vec3::Z, Vec2::X);
+        let c = mesh.push_vertex(Vec3::new(0.0, s, s), Vec3::Z, Vec2::Y);
+        mesh.push_triangle([a, b, c], Surface::Bark);
+    }
+    let species = vec![model("spiral", mesh)];
+    let accel = SceneAccel::build(&species, &[place(0, Vec3::ZERO, 0.0, 1.0, 0)]);
+    let depth = accel.blas_depths()[0];
+    assert!(
+        depth > sylva_core::trace::STACK_DEPTH + 1,
+        "the test mesh should be deeper than the stack, got {depth}"
+    );
+    let (mut scene, _) = small_scene(1);
+    scene.species.truncate(1);
+    scene.species[0].name = "spiral".into();
+    scene.instances.truncate(1);
+    scene.instances[0].species = "spiral".into();
+    let models = vec![model("spiral", species[0].mesh.clone())];
+    let e = PreparedScene::from_models(&scene, models)
+        .err()
+        .expect("a BVH deeper than the stack is refused");
+    assert!(e.to_string().contains("levels deep"), "{e}");
+    assert!(e.to_string().contains("spiral"), "{e}");
+}
