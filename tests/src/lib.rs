@@ -186,6 +186,18 @@ pub async fn within<T>(f: impl std::future::Future<Output = T>) -> T {
         .expect("test step timed out")
 }
 
+/// Reads a server stream until it ends with an error status, and returns that status; panics
+/// if the stream ends cleanly (a refusal must say why).
+pub async fn stream_error<T>(stream: &mut tonic::Streaming<T>) -> tonic::Status {
+    loop {
+        match stream.message().await {
+            Ok(Some(_)) => continue,
+            Ok(None) => panic!("stream closed without a status"),
+            Err(e) => break e,
+        }
+    }
+}
+
 /// Renders a scene file directly (no farm): prepare, every tile, then the same encoders the
 /// coordinator uses. Returns `(exr bytes, png bytes)`.
 pub fn reference_render(path: &Path) -> anyhow::Result<(Vec<u8>, Vec<u8>)> {

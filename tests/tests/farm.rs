@@ -12,7 +12,7 @@ use sylva_coordinator::CoordinatorConfig;
 use sylva_proto::digest::BlobDigest;
 use sylva_proto::v1;
 use sylva_tests::backend::{BackendStats, TestBackend};
-use sylva_tests::{reference_render, tiny_tree_scene, within, Farm};
+use sylva_tests::{reference_render, stream_error, tiny_tree_scene, within, Farm};
 use sylva_worker::backend::Backend;
 
 /// A one-thread CPU backend that sleeps `delay_ms` before each tile, so tests can act while
@@ -427,16 +427,7 @@ async fn bad_requests_get_clear_status_codes_and_the_coordinator_keeps_serving()
     })
     .await
     .unwrap();
-    let e = within(async {
-        loop {
-            match down.message().await {
-                Ok(Some(_)) => continue,
-                Ok(None) => panic!("stream closed without a status"),
-                Err(e) => break e,
-            }
-        }
-    })
-    .await;
+    let e = within(stream_error(&mut down)).await;
     assert_eq!(e.code(), tonic::Code::FailedPrecondition);
     assert!(e.message().contains("never leased"), "{}", e.message());
     // Unknown output format and a running/unknown job's result.

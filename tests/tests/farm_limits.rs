@@ -13,7 +13,7 @@ use sylva_proto::v1::{
     self, blob_service_client::BlobServiceClient, worker_message,
     worker_service_client::WorkerServiceClient,
 };
-use sylva_tests::{tiny_tree_scene, within, Farm};
+use sylva_tests::{stream_error, tiny_tree_scene, within, Farm};
 use tokio_stream::wrappers::ReceiverStream;
 
 async fn channel(farm: &Farm) -> tonic::transport::Channel {
@@ -148,16 +148,7 @@ async fn a_worker_holding_more_unfinished_results_than_the_limit_is_disconnected
         };
         let _ = tx.send(send(worker_message::Kind::Result(chunk))).await;
     }
-    let e = within(async {
-        loop {
-            match down.message().await {
-                Ok(Some(_)) => continue,
-                Ok(None) => panic!("stream closed without a status"),
-                Err(e) => break e,
-            }
-        }
-    })
-    .await;
+    let e = within(stream_error(&mut down)).await;
     assert_eq!(e.code(), tonic::Code::FailedPrecondition, "{e:?}");
     assert!(
         e.message().contains("unfinished results"),

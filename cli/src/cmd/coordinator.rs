@@ -18,7 +18,7 @@ use clap::Args;
 use sylva_coordinator::auth::{TokenTable, TOKENS_ENV};
 use sylva_coordinator::{Coordinator, CoordinatorConfig, ServerTls};
 
-use super::farm_config::{resolve, FarmFile, Overrides};
+use super::farm_config::{resolve, FarmFile, Tunables};
 
 /// Arguments of `sylva coordinator`. Every setting may also come from `--config FILE` (see
 /// `deploy/farm.example.toml`); a flag wins over the file, the file over the default.
@@ -51,75 +51,9 @@ pub struct CoordinatorArgs {
     /// submit, cancel and fetch any job and pose as a worker. Only for trusted networks.
     #[arg(long)]
     pub insecure: bool,
-    /// Seconds of silence after which a worker is lost and its tasks requeued (0 < s ≤ 86400).
-    /// Default 10.
-    #[arg(long)]
-    pub lease_timeout_s: Option<f64>,
-    /// Seconds between a worker's heartbeats, shorter than the lease timeout. Default 1.
-    #[arg(long)]
-    pub heartbeat_interval_s: Option<f64>,
-    /// Distinct workers a task may fail on before its job fails. Default 3.
-    #[arg(long)]
-    pub max_task_failures: Option<usize>,
-    /// Failed tasks of one job after which a worker gets no more of its tasks. Default 3.
-    #[arg(long)]
-    pub blocklist_after_failures: Option<u32>,
-    /// Most credits (tasks in flight) a worker may hold. Default 64.
-    #[arg(long)]
-    pub max_credits: Option<u32>,
-    /// Most bytes the in-memory blob store holds. Default 8 GiB.
-    #[arg(long)]
-    pub max_blob_store_bytes: Option<u64>,
-    /// Largest blob accepted, bytes. Default 1 GiB.
-    #[arg(long)]
-    pub max_blob_bytes: Option<u64>,
-    /// Largest encoded task result accepted from a worker, bytes. Default 1 GiB.
-    #[arg(long)]
-    pub max_result_bytes: Option<u64>,
-    /// Most bytes all uploads in progress may buffer together. Default 2 GiB.
-    #[arg(long)]
-    pub max_upload_bytes_in_flight: Option<u64>,
-    /// Ended jobs kept for status and fetching. Default 64.
-    #[arg(long)]
-    pub keep_finished_jobs: Option<usize>,
-    /// The most framebuffer memory one job may take, bytes (65 bytes a pixel); larger frames are
-    /// refused with RESOURCE_EXHAUSTED. Default 4 GiB.
-    #[arg(long)]
-    pub max_job_framebuffer_bytes: Option<u64>,
-    /// The most framebuffer memory all running jobs may take together, bytes. Default 8 GiB.
-    #[arg(long)]
-    pub max_framebuffer_bytes: Option<u64>,
-    /// The most tasks (tiles and lighting solves) one job may have. Default 1,048,576.
-    #[arg(long)]
-    pub max_tasks_per_job: Option<u64>,
-    /// The smallest `render.tile_size` accepted, pixels. Default 4.
-    #[arg(long)]
-    pub min_tile_size_px: Option<u32>,
-    /// The most running jobs one token may have at a time. Default 16.
-    #[arg(long)]
-    pub max_running_jobs_per_token: Option<usize>,
-}
-
-impl CoordinatorArgs {
-    fn overrides(&self) -> Overrides {
-        Overrides {
-            lease_timeout_s: self.lease_timeout_s,
-            heartbeat_interval_s: self.heartbeat_interval_s,
-            max_task_failures: self.max_task_failures,
-            blocklist_after_failures: self.blocklist_after_failures,
-            max_credits: self.max_credits,
-            max_blob_store_bytes: self.max_blob_store_bytes,
-            max_blob_bytes: self.max_blob_bytes,
-            max_result_bytes: self.max_result_bytes,
-            max_upload_bytes_in_flight: self.max_upload_bytes_in_flight,
-            keep_finished_jobs: self.keep_finished_jobs,
-            max_job_framebuffer_bytes: self.max_job_framebuffer_bytes,
-            max_framebuffer_bytes: self.max_framebuffer_bytes,
-            max_tasks_per_job: self.max_tasks_per_job,
-            min_tile_size_px: self.min_tile_size_px,
-            max_running_jobs_per_token: self.max_running_jobs_per_token,
-        }
-    }
+    /// Scheduling and size settings (`[scheduler]` and `[limits]` of the config file).
+    #[command(flatten)]
+    pub tunables: Tunables,
 }
 
 /// The token table: from `--tokens` or the file's `tokens`, else from
@@ -174,7 +108,7 @@ fn settings(args: &CoordinatorArgs) -> anyhow::Result<Settings> {
         Some(path) => FarmFile::load(path)?,
         None => FarmFile::default(),
     };
-    let mut config = resolve(&args.overrides(), &file)?;
+    let mut config = resolve(&args.tunables, &file)?;
     let either = |flag: &Option<PathBuf>, key: &Option<PathBuf>| flag.clone().or(key.clone());
     let tokens = token_table(either(&args.tokens, &file.tokens).as_deref())?;
     config.tls = server_tls(
@@ -285,20 +219,20 @@ pub fn run(args: CoordinatorArgs) -> anyhow::Result<()> {
 mod tests {
     use super::*;
 
+    fn with_lease_timeout(s: f64) -> CoordinatorArgs {
+        let mut args = CoordinatorArgs::default();
+        args.tunables.scheduler.lease_timeout_s = Some(s);
+        args
+    }
+
     #[test]
     fn absurd_lease_timeouts_are_errors_naming_the_flag_not_panics() {
         for s in [1e30, f64::INFINITY, f64::NAN, 0.0, -1.0, 86_401.0] {
-            let args = CoordinatorArgs {
-                lease_timeout_s: Some(s),
-                ..CoordinatorArgs::default()
-            };
+            let args = with_lease_timeout(s);
             let e = settings(&args).err().expect("out of range");
             assert!(e.to_string().contains("--lease-timeout-s"), "{e}");
         }
-        let args = CoordinatorArgs {
-            lease_timeout_s: Some(2.5),
-            ..CoordinatorArgs::default()
-        };
+        let args = with_lease_timeout(2.5);
         let s = settings(&args).expect("valid");
         assert_eq!(
             s.config.scheduler.lease_timeout,
@@ -332,11 +266,11 @@ mod tests {
             "listen = \"127.0.0.1:7401\"\n[scheduler]\nlease_timeout_s = 20\n",
         )
         .expect("write");
-        let args = CoordinatorArgs {
+        let mut args = CoordinatorArgs {
             config: Some(path.clone()),
-            max_credits: Some(7),
             ..CoordinatorArgs::default()
         };
+        args.tunables.scheduler.max_credits = Some(7);
         let s = settings(&args).expect("valid");
         assert_eq!(s.listen, "127.0.0.1:7401");
         assert_eq!(s.config.scheduler.lease_timeout, Duration::from_secs(20));

@@ -7,6 +7,7 @@
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
+use clap::Args;
 use serde::Deserialize;
 use sylva_coordinator::scheduler::SchedulerConfig;
 use sylva_coordinator::{AdmissionLimits, CoordinatorConfig};
@@ -47,46 +48,76 @@ pub struct TlsSection {
     pub client_ca: Option<PathBuf>,
 }
 
-/// `[scheduler]`.
-#[derive(Debug, Default, Deserialize)]
+/// `[scheduler]` of the file, and the flags of the same names.
+#[derive(Args, Clone, Debug, Default, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct SchedulerSection {
-    /// Seconds of silence after which a worker is lost.
+    /// Seconds of silence after which a worker is lost and its tasks requeued (0 < s ≤ 86400).
+    /// Default 10.
+    #[arg(long)]
     pub lease_timeout_s: Option<f64>,
-    /// Seconds between a worker's heartbeats.
+    /// Seconds between a worker's heartbeats, shorter than the lease timeout. Default 1.
+    #[arg(long)]
     pub heartbeat_interval_s: Option<f64>,
-    /// Distinct workers a task may fail on before its job fails.
+    /// Distinct workers a task may fail on before its job fails. Default 3.
+    #[arg(long)]
     pub max_task_failures: Option<usize>,
-    /// Failed tasks of one job after which a worker is blocklisted for it.
+    /// Failed tasks of one job after which a worker gets no more of its tasks. Default 3.
+    #[arg(long)]
     pub blocklist_after_failures: Option<u32>,
-    /// Most credits a worker may hold.
+    /// Most credits (tasks in flight) a worker may hold. Default 64.
+    #[arg(long)]
     pub max_credits: Option<u32>,
 }
 
-/// `[limits]`.
-#[derive(Debug, Default, Deserialize)]
+/// `[limits]` of the file, and the flags of the same names.
+#[derive(Args, Clone, Debug, Default, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct LimitsSection {
-    /// Most bytes the blob store holds.
+    /// Most bytes the in-memory blob store holds. Default 8 GiB.
+    #[arg(long)]
     pub max_blob_store_bytes: Option<u64>,
-    /// Largest blob accepted.
+    /// Largest blob accepted, bytes. Default 1 GiB.
+    #[arg(long)]
     pub max_blob_bytes: Option<u64>,
-    /// Largest task result accepted from a worker.
+    /// Largest encoded task result accepted from a worker, and the most bytes of unfinished
+    /// results one worker may hold. Default 1 GiB.
+    #[arg(long)]
     pub max_result_bytes: Option<u64>,
-    /// Most bytes all uploads in progress may buffer.
+    /// Most bytes all uploads in progress may buffer together. Default 2 GiB.
+    #[arg(long)]
     pub max_upload_bytes_in_flight: Option<u64>,
-    /// Ended jobs kept for status and fetching.
+    /// Ended jobs kept for status and fetching. Default 64.
+    #[arg(long)]
     pub keep_finished_jobs: Option<usize>,
-    /// Most framebuffer memory of one job.
+    /// Most framebuffer memory one job may take, bytes (65 bytes a pixel); larger frames are
+    /// refused with RESOURCE_EXHAUSTED. Default 4 GiB.
+    #[arg(long)]
     pub max_job_framebuffer_bytes: Option<u64>,
-    /// Most framebuffer memory of all running jobs.
+    /// Most framebuffer memory all running jobs may take together, bytes. Default 8 GiB.
+    #[arg(long)]
     pub max_framebuffer_bytes: Option<u64>,
-    /// Most tasks of one job.
+    /// Most tasks (tiles and lighting solves) one job may have. Default 1,048,576.
+    #[arg(long)]
     pub max_tasks_per_job: Option<u64>,
-    /// Smallest tile edge, pixels.
+    /// Smallest `render.tile_size` accepted for frames of more than one tile, pixels. Default 4.
+    #[arg(long)]
     pub min_tile_size_px: Option<u32>,
-    /// Most running jobs of one token.
+    /// Most running jobs one token may have at a time. Default 16.
+    #[arg(long)]
     pub max_running_jobs_per_token: Option<usize>,
+}
+
+/// The scheduling and size settings given as flags (each `None` when not given); the same
+/// sections as the file's.
+#[derive(Args, Clone, Debug, Default)]
+pub struct Tunables {
+    /// `[scheduler]`.
+    #[command(flatten)]
+    pub scheduler: SchedulerSection,
+    /// `[limits]`.
+    #[command(flatten)]
+    pub limits: LimitsSection,
 }
 
 impl FarmFile {
@@ -150,55 +181,21 @@ fn at_least<T: PartialOrd + Copy + std::fmt::Display>(
     Ok(value)
 }
 
-/// The flags that override the file (each `None` when not given).
-#[derive(Debug, Default, Clone)]
-pub struct Overrides {
-    /// `--lease-timeout-s`.
-    pub lease_timeout_s: Option<f64>,
-    /// `--heartbeat-interval-s`.
-    pub heartbeat_interval_s: Option<f64>,
-    /// `--max-task-failures`.
-    pub max_task_failures: Option<usize>,
-    /// `--blocklist-after-failures`.
-    pub blocklist_after_failures: Option<u32>,
-    /// `--max-credits`.
-    pub max_credits: Option<u32>,
-    /// `--max-blob-store-bytes`.
-    pub max_blob_store_bytes: Option<u64>,
-    /// `--max-blob-bytes`.
-    pub max_blob_bytes: Option<u64>,
-    /// `--max-result-bytes`.
-    pub max_result_bytes: Option<u64>,
-    /// `--max-upload-bytes-in-flight`.
-    pub max_upload_bytes_in_flight: Option<u64>,
-    /// `--keep-finished-jobs`.
-    pub keep_finished_jobs: Option<usize>,
-    /// `--max-job-framebuffer-bytes`.
-    pub max_job_framebuffer_bytes: Option<u64>,
-    /// `--max-framebuffer-bytes`.
-    pub max_framebuffer_bytes: Option<u64>,
-    /// `--max-tasks-per-job`.
-    pub max_tasks_per_job: Option<u64>,
-    /// `--min-tile-size-px`.
-    pub min_tile_size_px: Option<u32>,
-    /// `--max-running-jobs-per-token`.
-    pub max_running_jobs_per_token: Option<usize>,
-}
-
 /// The scheduling, size and budget settings of a coordinator from the flags, the file and the
 /// defaults (tokens and TLS are read by the caller), every value checked.
-pub fn resolve(flags: &Overrides, file: &FarmFile) -> anyhow::Result<CoordinatorConfig> {
+pub fn resolve(flags: &Tunables, file: &FarmFile) -> anyhow::Result<CoordinatorConfig> {
     let defaults = CoordinatorConfig::default();
     let (s, l) = (&file.scheduler, &file.limits);
+    let (fs, fl) = (&flags.scheduler, &flags.limits);
     let (sd, ad) = (SchedulerConfig::default(), AdmissionLimits::default());
     let (lease, lease_name) = pick(
-        flags.lease_timeout_s,
+        fs.lease_timeout_s,
         s.lease_timeout_s,
         sd.lease_timeout.as_secs_f64(),
         ("lease-timeout-s", "scheduler.lease_timeout_s"),
     );
     let (beat, beat_name) = pick(
-        flags.heartbeat_interval_s,
+        fs.heartbeat_interval_s,
         s.heartbeat_interval_s,
         defaults.heartbeat_interval.as_secs_f64(),
         ("heartbeat-interval-s", "scheduler.heartbeat_interval_s"),
@@ -214,7 +211,7 @@ pub fn resolve(flags: &Overrides, file: &FarmFile) -> anyhow::Result<Coordinator
         lease_timeout,
         max_task_failures: at_least(
             pick(
-                flags.max_task_failures,
+                fs.max_task_failures,
                 s.max_task_failures,
                 sd.max_task_failures,
                 ("max-task-failures", "scheduler.max_task_failures"),
@@ -223,7 +220,7 @@ pub fn resolve(flags: &Overrides, file: &FarmFile) -> anyhow::Result<Coordinator
         )?,
         blocklist_after_failures: at_least(
             pick(
-                flags.blocklist_after_failures,
+                fs.blocklist_after_failures,
                 s.blocklist_after_failures,
                 sd.blocklist_after_failures,
                 (
@@ -235,7 +232,7 @@ pub fn resolve(flags: &Overrides, file: &FarmFile) -> anyhow::Result<Coordinator
         )?,
         max_credits: at_least(
             pick(
-                flags.max_credits,
+                fs.max_credits,
                 s.max_credits,
                 sd.max_credits,
                 ("max-credits", "scheduler.max_credits"),
@@ -246,7 +243,7 @@ pub fn resolve(flags: &Overrides, file: &FarmFile) -> anyhow::Result<Coordinator
     let bytes = |flag, key, default, names| at_least(pick(flag, key, default, names), 1u64);
     let admission = AdmissionLimits {
         max_job_framebuffer_bytes: bytes(
-            flags.max_job_framebuffer_bytes,
+            fl.max_job_framebuffer_bytes,
             l.max_job_framebuffer_bytes,
             ad.max_job_framebuffer_bytes,
             (
@@ -255,20 +252,20 @@ pub fn resolve(flags: &Overrides, file: &FarmFile) -> anyhow::Result<Coordinator
             ),
         )?,
         max_framebuffer_bytes: bytes(
-            flags.max_framebuffer_bytes,
+            fl.max_framebuffer_bytes,
             l.max_framebuffer_bytes,
             ad.max_framebuffer_bytes,
             ("max-framebuffer-bytes", "limits.max_framebuffer_bytes"),
         )?,
         max_tasks_per_job: bytes(
-            flags.max_tasks_per_job,
+            fl.max_tasks_per_job,
             l.max_tasks_per_job,
             ad.max_tasks_per_job,
             ("max-tasks-per-job", "limits.max_tasks_per_job"),
         )?,
         min_tile_size_px: at_least(
             pick(
-                flags.min_tile_size_px,
+                fl.min_tile_size_px,
                 l.min_tile_size_px,
                 ad.min_tile_size_px,
                 ("min-tile-size-px", "limits.min_tile_size_px"),
@@ -277,7 +274,7 @@ pub fn resolve(flags: &Overrides, file: &FarmFile) -> anyhow::Result<Coordinator
         )?,
         max_running_jobs_per_owner: at_least(
             pick(
-                flags.max_running_jobs_per_token,
+                fl.max_running_jobs_per_token,
                 l.max_running_jobs_per_token,
                 ad.max_running_jobs_per_owner,
                 (
@@ -292,25 +289,25 @@ pub fn resolve(flags: &Overrides, file: &FarmFile) -> anyhow::Result<Coordinator
         scheduler,
         heartbeat_interval,
         max_blob_store_bytes: bytes(
-            flags.max_blob_store_bytes,
+            fl.max_blob_store_bytes,
             l.max_blob_store_bytes,
             defaults.max_blob_store_bytes,
             ("max-blob-store-bytes", "limits.max_blob_store_bytes"),
         )?,
         max_blob_bytes: bytes(
-            flags.max_blob_bytes,
+            fl.max_blob_bytes,
             l.max_blob_bytes,
             defaults.max_blob_bytes,
             ("max-blob-bytes", "limits.max_blob_bytes"),
         )?,
         max_result_bytes: bytes(
-            flags.max_result_bytes,
+            fl.max_result_bytes,
             l.max_result_bytes,
             defaults.max_result_bytes,
             ("max-result-bytes", "limits.max_result_bytes"),
         )?,
         max_upload_bytes_in_flight: bytes(
-            flags.max_upload_bytes_in_flight,
+            fl.max_upload_bytes_in_flight,
             l.max_upload_bytes_in_flight,
             defaults.max_upload_bytes_in_flight,
             (
@@ -320,7 +317,7 @@ pub fn resolve(flags: &Overrides, file: &FarmFile) -> anyhow::Result<Coordinator
         )?,
         keep_finished_jobs: at_least(
             pick(
-                flags.keep_finished_jobs,
+                fl.keep_finished_jobs,
                 l.keep_finished_jobs,
                 defaults.keep_finished_jobs,
                 ("keep-finished-jobs", "limits.keep_finished_jobs"),
@@ -348,7 +345,7 @@ mod tests {
             !shown.contains("None"),
             "a key is missing from the example: {shown}"
         );
-        let config = resolve(&Overrides::default(), &file).expect("valid");
+        let config = resolve(&Tunables::default(), &file).expect("valid");
         let defaults = CoordinatorConfig::default();
         assert_eq!(
             format!("{:?}", config.scheduler),
@@ -381,9 +378,12 @@ mod tests {
             Path::new("farm.toml"),
         )
         .expect("valid");
-        let flags = Overrides {
-            lease_timeout_s: Some(5.0),
-            ..Overrides::default()
+        let flags = Tunables {
+            scheduler: SchedulerSection {
+                lease_timeout_s: Some(5.0),
+                ..SchedulerSection::default()
+            },
+            ..Tunables::default()
         };
         let config = resolve(&flags, &file).expect("valid");
         assert_eq!(config.scheduler.lease_timeout, Duration::from_secs(5));
@@ -421,7 +421,7 @@ mod tests {
         ];
         for (text, wanted) in cases {
             let file = FarmFile::parse(text, Path::new("farm.toml")).expect(text);
-            let e = resolve(&Overrides::default(), &file).expect_err(text);
+            let e = resolve(&Tunables::default(), &file).expect_err(text);
             assert!(e.to_string().contains(wanted), "{text}: {e}");
         }
         let e = FarmFile::parse(
@@ -430,9 +430,12 @@ mod tests {
         )
         .expect_err("a string for a number");
         assert!(e.to_string().contains("lease_timeout_s"), "{e}");
-        let flags = Overrides {
-            lease_timeout_s: Some(f64::NAN),
-            ..Overrides::default()
+        let flags = Tunables {
+            scheduler: SchedulerSection {
+                lease_timeout_s: Some(f64::NAN),
+                ..SchedulerSection::default()
+            },
+            ..Tunables::default()
         };
         let e = resolve(&flags, &FarmFile::default()).expect_err("NaN");
         assert!(e.to_string().contains("--lease-timeout-s"), "{e}");
