@@ -296,10 +296,11 @@ impl TokenTable {
     }
 }
 
-/// Equality of two digests whose time does not depend on where they differ.
-fn constant_time_eq(a: &[u8; 32], b: &[u8; 32]) -> bool {
+/// Equality of two secrets (or their digests) whose time does not depend on where they differ;
+/// slices of different lengths are unequal.
+pub(crate) fn constant_time_eq(a: &[u8], b: &[u8]) -> bool {
     let diff = a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y));
-    std::hint::black_box(diff) == 0
+    a.len() == b.len() && std::hint::black_box(diff) == 0
 }
 
 /// The interceptor in front of one service: authenticates the caller, checks that its role may

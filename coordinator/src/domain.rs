@@ -29,12 +29,7 @@ pub fn job_id_from_string(s: &str) -> Option<JobId> {
     let id: JobId = number.parse().ok()?;
     let mut presented = [0u8; 16];
     hex::decode_to_slice(tag, &mut presented).ok()?;
-    let expected = job_id_tag(id);
-    let diff = presented
-        .iter()
-        .zip(&expected)
-        .fold(0u8, |acc, (a, b)| acc | (a ^ b));
-    (std::hint::black_box(diff) == 0).then_some(id)
+    crate::auth::constant_time_eq(&presented, &job_id_tag(id)).then_some(id)
 }
 
 /// The first 128 bits of SHA-256(key ‖ id) under this process's job-id key.

@@ -204,7 +204,7 @@ impl RenderApi {
     fn own_job<T>(&self, req: &Request<T>, job_id: &str) -> Result<JobId, Status> {
         let id = convert::job_id_from_proto(job_id)?;
         let caller = Caller::of(req);
-        if caller.role != Role::Admin && !caller.may_access(&self.hub.job_owner(id)?) {
+        if !caller.may_access(&self.hub.job_owner(id)?) {
             return Err(Status::permission_denied(format!(
                 "job {job_id} belongs to another user; the {} token {:?} may act only on its own \
                  jobs",

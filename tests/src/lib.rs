@@ -1,7 +1,7 @@
 //! sylva-tests: the end-to-end harness. [`Farm`] starts a coordinator on `127.0.0.1:0` and any
 //! number of in-process workers (a [`LocalFarm`], each worker with its own blob cache and scene
-//! cache, as separate processes would have), talks to them through the real gRPC clients, and can kill a worker by
-//! aborting its task. [`reference_render`] renders a scene directly, without the farm, for
+//! cache, as separate processes would have), talks to them through the real gRPC clients, and
+//! can kill a worker by aborting its task. [`reference_render`] renders a scene directly, without the farm, for
 //! comparisons; [`tiny_tree_scene`] is a small scene that keeps the suite fast on two cores;
 //! [`backend::TestBackend`] wraps a real backend with delays, batches, failures and counters.
 
@@ -24,6 +24,7 @@ use sylva_worker::backend::cpu::CpuBackend;
 use sylva_worker::backend::Backend;
 use sylva_worker::local_farm::{link_with, scene_cache_in, LocalFarm, LocalWorker};
 use sylva_worker::runner::WorkerConfig;
+use sylva_worker::scenes::SceneCache;
 
 /// A coordinator and its workers on loopback: a [`LocalFarm`] with a scratch folder, the
 /// workers' caches in it, and the gRPC helpers the tests use.
@@ -68,16 +69,21 @@ impl Farm {
         self.add_worker_with(backend).await
     }
 
-    /// Adds a worker over any backend (its own blob and scene caches, as a separate process
-    /// would have) and waits until it is connected; returns its index.
-    pub async fn add_worker_with(&mut self, backend: Arc<dyn Backend>) -> anyhow::Result<usize> {
+    /// The index, configuration and caches (its own folder) of the next worker.
+    fn next_worker(&self) -> anyhow::Result<(usize, WorkerConfig, Arc<SceneCache>)> {
         let index = self.local.workers.len();
-        let cache_dir = self.dir.path().join(format!("worker-{index}"));
-        let scenes = scene_cache_in(&cache_dir, 1 << 30, 4)?;
+        let scenes = scene_cache_in(&self.dir.path().join(format!("worker-{index}")), 1 << 30, 4)?;
         let config = WorkerConfig {
             name: format!("test-worker-{index}"),
             ..WorkerConfig::default()
         };
+        Ok((index, config, scenes))
+    }
+
+    /// Adds a worker over any backend (its own blob and scene caches, as a separate process
+    /// would have) and waits until it is connected; returns its index.
+    pub async fn add_worker_with(&mut self, backend: Arc<dyn Backend>) -> anyhow::Result<usize> {
+        let (index, config, scenes) = self.next_worker()?;
         self.local.add_worker(config, backend, scenes);
         let live = self.local.workers.iter().filter(|w| w.is_running()).count();
         self.wait_for_connected(live).await?;
@@ -91,13 +97,8 @@ impl Farm {
         backend: Arc<dyn Backend>,
         credentials: &Credentials,
     ) -> anyhow::Result<usize> {
-        let index = self.local.workers.len();
-        let scenes = scene_cache_in(&self.dir.path().join(format!("worker-{index}")), 1 << 30, 4)?;
-        let config = WorkerConfig {
-            name: format!("test-worker-{index}"),
-            max_connect_attempts: Some(3),
-            ..WorkerConfig::default()
-        };
+        let (index, mut config, scenes) = self.next_worker()?;
+        config.max_connect_attempts = Some(3);
         let link = link_with(&self.url, credentials)?;
         self.local
             .workers

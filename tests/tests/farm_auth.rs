@@ -6,7 +6,6 @@
 #![allow(clippy::unwrap_used)]
 
 use std::sync::Arc;
-use std::time::Duration;
 
 use sylva_coordinator::auth::TokenTable;
 use sylva_coordinator::client::{self, GrpcClient, RenderApi};
@@ -42,18 +41,6 @@ fn cpu() -> Arc<dyn Backend> {
     Arc::new(CpuBackend::new(Some(1)).unwrap())
 }
 
-/// Waits until the admin's listing shows `n` workers.
-async fn wait_for_workers(farm: &Farm, n: usize) {
-    let mut admin = farm.client_with(&token(ADMIN)).await.unwrap();
-    for _ in 0..3000 {
-        if admin.list_jobs().await.unwrap().workers.len() >= n {
-            return;
-        }
-        tokio::time::sleep(Duration::from_millis(10)).await;
-    }
-    panic!("{n} workers did not connect");
-}
-
 async fn submit_as(c: &mut GrpcClient, scene: &std::path::Path) -> String {
     let blobs = client::read_scene_blobs(scene).unwrap();
     client::upload_missing(c, &blobs).await.unwrap();
@@ -67,12 +54,13 @@ async fn submit_as(c: &mut GrpcClient, scene: &std::path::Path) -> String {
 async fn each_role_is_allowed_its_calls_and_refused_the_others() {
     let dir = tempfile::tempdir().unwrap();
     let scene = tiny_tree_scene(dir.path(), 32, 32, 16, 1).unwrap();
-    let mut farm = Farm::start(config()).await.unwrap();
+    // The farm's own listings (its connection checks) use the admin token.
+    let mut farm = Farm::start_with(config(), token(ADMIN)).await.unwrap();
     farm.spawn_worker_with(cpu(), &token(WORKER)).unwrap();
-    within(wait_for_workers(&farm, 1)).await;
+    within(farm.wait_for_connected(1)).await.unwrap();
 
     // No token, or an unknown one: UNAUTHENTICATED, and the token is not echoed.
-    let mut anonymous = farm.client().await.unwrap();
+    let mut anonymous = GrpcClient::connect(&farm.url).await.unwrap();
     let e = anonymous.list_jobs().await.unwrap_err();
     assert_eq!(e.code(), tonic::Code::Unauthenticated, "{e:?}");
     let mut stranger = farm

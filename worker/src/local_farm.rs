@@ -14,9 +14,9 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use sylva_coordinator::client::{GrpcClient, RenderApi};
-use sylva_coordinator::{Coordinator, CoordinatorConfig};
+use sylva_coordinator::{CoordinatorConfig, CoordinatorHandle, ServeError};
 use sylva_proto::auth::Credentials;
-use tokio::sync::{oneshot, watch};
+use tokio::sync::watch;
 use tokio::task::JoinHandle;
 
 use crate::backend::Backend;
@@ -47,9 +47,9 @@ pub enum LocalFarmError {
     /// The worker's blob cache could not be opened.
     #[error(transparent)]
     Cache(#[from] crate::blob_cache::CacheError),
-    /// The coordinator's server failed.
-    #[error("coordinator server: {0}")]
-    Server(#[from] tonic::transport::Error),
+    /// The coordinator's server failed or its task ended abnormally.
+    #[error(transparent)]
+    Server(#[from] ServeError),
     /// A worker loop gave up.
     #[error("worker {name}: {source}")]
     Worker {
@@ -206,12 +206,13 @@ impl Drop for LocalWorker {
     }
 }
 
-/// A coordinator serving on a loopback port in this process.
+/// A coordinator serving on a loopback port in this process: `sylva_coordinator::start`'s
+/// handle, stoppable in place and aware of whether it serves TLS.
 pub struct LocalCoordinator {
     addr: SocketAddr,
     tls: bool,
-    stop: Option<oneshot::Sender<()>>,
-    server: Option<JoinHandle<Result<(), tonic::transport::Error>>>,
+    /// Dropping it stops the coordinator without waiting.
+    handle: Option<CoordinatorHandle>,
 }
 
 impl LocalCoordinator {
@@ -223,27 +224,19 @@ impl LocalCoordinator {
     /// Starts a coordinator with `config` listening on `addr` (e.g. the port of a coordinator
     /// that was stopped, to restart it in place).
     pub async fn start_on(addr: SocketAddr, config: CoordinatorConfig) -> Result<Self> {
+        let io = |what: String| move |source| LocalFarmError::Io { what, source };
         let listener = tokio::net::TcpListener::bind(addr)
             .await
-            .map_err(|source| LocalFarmError::Io {
-                what: format!("binding {addr}"),
-                source,
-            })?;
-        let addr = listener.local_addr().map_err(|source| LocalFarmError::Io {
-            what: "reading the bound address".into(),
-            source,
-        })?;
+            .map_err(io(format!("binding {addr}")))?;
         let tls = config.tls.is_some();
-        let (stop, stopped) = oneshot::channel::<()>();
-        let server = tokio::spawn(Coordinator::new(config).serve(listener, async {
-            let _ = stopped.await;
-        }));
+        let handle = sylva_coordinator::start(listener, config)
+            .map_err(io("reading the bound address".into()))?;
+        let addr = handle.local_addr();
         tracing::debug!(%addr, "local coordinator listening");
         Ok(Self {
             addr,
             tls,
-            stop: Some(stop),
-            server: Some(server),
+            handle: Some(handle),
         })
     }
 
@@ -260,28 +253,35 @@ impl LocalCoordinator {
 
     /// Stops it (closing every worker stream and watcher) and waits until it has.
     pub async fn stop(&mut self) -> Result<()> {
-        if let Some(s) = self.stop.take() {
-            let _ = s.send(());
-        }
-        match self.server.take() {
+        match self.handle.take() {
             None => Ok(()),
-            Some(server) => server
-                .await
-                .map_err(|source| LocalFarmError::Panicked {
-                    what: "coordinator".into(),
-                    source,
-                })?
-                .map_err(LocalFarmError::Server),
+            Some(handle) => Ok(handle.shutdown().await?),
         }
     }
 }
 
-impl Drop for LocalCoordinator {
-    fn drop(&mut self) {
-        if let Some(s) = self.stop.take() {
-            let _ = s.send(());
+/// Drains every running worker of `workers` at once (they finish their tasks in flight and take
+/// no new ones) and waits for them all; returns the first error after every worker has ended.
+pub async fn drain_all(workers: &mut [LocalWorker]) -> Result<()> {
+    for w in workers.iter() {
+        w.request_drain();
+    }
+    let mut first_error = None;
+    for w in workers.iter_mut() {
+        if let Err(e) = w.join().await {
+            first_error.get_or_insert(e);
         }
     }
+    first_error.map_or(Ok(()), Err)
+}
+
+/// Number of workers the coordinator behind `client` lists as connected.
+async fn connected_workers(client: &mut GrpcClient) -> Result<usize> {
+    let listing = client
+        .list_jobs()
+        .await
+        .map_err(|e| LocalFarmError::Listing(e.to_string()))?;
+    Ok(listing.workers.len())
 }
 
 /// A coordinator and its local workers.
@@ -345,21 +345,22 @@ impl LocalFarm {
 
     /// Number of workers the coordinator lists as connected now.
     pub async fn connected(&self) -> Result<usize> {
-        let mut client = GrpcClient::connect_with(&self.url(), &self.credentials)
+        connected_workers(&mut self.listing_client().await?).await
+    }
+
+    async fn listing_client(&self) -> Result<GrpcClient> {
+        GrpcClient::connect_with(&self.url(), &self.credentials)
             .await
-            .map_err(|e| LocalFarmError::Listing(e.to_string()))?;
-        let listing = client
-            .list_jobs()
-            .await
-            .map_err(|e| LocalFarmError::Listing(e.to_string()))?;
-        Ok(listing.workers.len())
+            .map_err(|e| LocalFarmError::Listing(e.to_string()))
     }
 
     /// Waits until at least `n` workers are connected, for at most `timeout`.
     pub async fn wait_for_connected(&self, n: usize, timeout: Duration) -> Result<()> {
         let deadline = Instant::now() + timeout;
+        // One client for the whole wait: polls are listings, not new connections.
+        let mut client = self.listing_client().await?;
         loop {
-            let connected = self.connected().await?;
+            let connected = connected_workers(&mut client).await?;
             if connected >= n {
                 return Ok(());
             }
@@ -386,16 +387,7 @@ impl LocalFarm {
     /// Drains every running worker (they finish their tasks in flight) and waits for them all;
     /// returns the first error after every worker has ended.
     pub async fn drain_workers(&mut self) -> Result<()> {
-        for w in &self.workers {
-            w.request_drain();
-        }
-        let mut first_error = None;
-        for w in &mut self.workers {
-            if let Err(e) = w.join().await {
-                first_error.get_or_insert(e);
-            }
-        }
-        first_error.map_or(Ok(()), Err)
+        drain_all(&mut self.workers).await
     }
 
     /// Drains the workers, then stops the coordinator and waits for it.

@@ -10,7 +10,7 @@ use clap::{Args, ValueEnum};
 use sylva_worker::backend::cpu::CpuBackend;
 use sylva_worker::backend::Backend;
 use sylva_worker::blob_cache::BlobCache;
-use sylva_worker::local_farm::{link_with, LocalWorker};
+use sylva_worker::local_farm::{drain_all, link_with, LocalWorker};
 use sylva_worker::runner::WorkerConfig;
 use sylva_worker::scenes::SceneCache;
 
@@ -151,9 +151,7 @@ pub fn run(args: WorkerArgs) -> anyhow::Result<()> {
                 tracing::info!("signal received: draining");
             }
         }
-        for w in &mut workers {
-            w.drain().await?;
-        }
-        Ok(())
+        // Every loop stops taking tasks at once, then each finishes what it holds.
+        Ok(drain_all(&mut workers).await?)
     })
 }
