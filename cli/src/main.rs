@@ -23,7 +23,8 @@ enum Command {
     #[command(subcommand)]
     Bench(cmd::bench::BenchCommand),
     /// Run a coordinator: the gRPC services that workers and clients talk to.
-    Coordinator(cmd::coordinator::CoordinatorArgs),
+    // Boxed: its settings make it by far the largest variant.
+    Coordinator(Box<cmd::coordinator::CoordinatorArgs>),
     /// Run a worker (one loop per adapter) for a coordinator.
     Worker(cmd::worker::WorkerArgs),
     /// Submit a scene to a coordinator, follow it and write the outputs.
@@ -73,7 +74,7 @@ fn main() -> std::process::ExitCode {
         Command::Bench(c) => cmd::bench::run(c),
         Command::Scene(c) => cmd::scene::run(c),
         Command::Lb(a) => cmd::lb::run(a),
-        Command::Coordinator(a) => cmd::coordinator::run(a),
+        Command::Coordinator(a) => cmd::coordinator::run(*a),
         Command::Worker(a) => cmd::worker::run(a),
         Command::Submit(a) => cmd::submit::run(a),
         Command::Status(a) => cmd::status::run(a),

@@ -7,9 +7,9 @@ use sylva_proto::digest::BlobDigest;
 use sylva_proto::v1;
 
 use crate::domain::{
-    job_id_string, worker_id_string, Asset, Assignment, Capabilities, JobEvent, JobId, JobSpec,
-    JobState, JobStatus, SubmittedJob, TaskKind, TaskResult, TaskSpec, TilePreview, WorkerCommand,
-    WorkerHello, WorkerStatus,
+    job_id_string, worker_id_string, Asset, Assignment, Capabilities, FailureKind, JobEvent, JobId,
+    JobSpec, JobState, JobStatus, SubmittedJob, TaskKind, TaskResult, TaskSpec, TilePreview,
+    WorkerCommand, WorkerHello, WorkerStatus,
 };
 use crate::error::CoordinatorError;
 
@@ -181,6 +181,20 @@ pub fn assignment_to_proto(a: Assignment) -> v1::Assignment {
         assets: a.assets.iter().map(asset_to_proto).collect(),
         task: Some(task),
         lb_lighting: a.lighting.iter().map(BlobDigest::to_proto).collect(),
+        deadline_ms: u64::try_from(a.deadline.as_millis()).unwrap_or(u64::MAX),
+    }
+}
+
+/// A worker's failure report's kind in domain terms; an unspecified (or unknown) kind is
+/// transient, the cautious reading.
+pub fn failure_kind_from_proto(f: &v1::TaskFailed) -> FailureKind {
+    match v1::FailureKind::try_from(f.kind).unwrap_or(v1::FailureKind::Unspecified) {
+        v1::FailureKind::Unspecified | v1::FailureKind::Transient => FailureKind::Transient,
+        v1::FailureKind::Unsupported => FailureKind::Unsupported,
+        v1::FailureKind::Fatal => FailureKind::Fatal,
+        v1::FailureKind::LightingUnusable => FailureKind::LightingUnusable {
+            species: usize::try_from(f.species_index).unwrap_or(usize::MAX),
+        },
     }
 }
 

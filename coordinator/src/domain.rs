@@ -128,6 +128,8 @@ pub struct Assignment {
     /// For a tile of a scene lit by lattice-Boltzmann: every species' solved lighting, in scene
     /// order. Empty for lighting tasks and ambient lighting.
     pub lighting: Vec<BlobDigest>,
+    /// How long the lease lasts before the attempt is abandoned and the task retried elsewhere.
+    pub deadline: std::time::Duration,
 }
 
 /// What the coordinator sends down a worker's downlink.
@@ -170,8 +172,26 @@ pub enum WorkerEvent {
     Failed {
         /// The attempt, as in its assignment.
         attempt: AttemptId,
+        /// What kind of failure, which decides the retry.
+        kind: FailureKind,
         /// What went wrong, with context.
         error: String,
+    },
+}
+
+/// What kind of failure a worker reported (proto `FailureKind`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum FailureKind {
+    /// Might work on another try (also what a result that fails the coordinator's checks is).
+    Transient,
+    /// The worker's backend cannot run the task.
+    Unsupported,
+    /// No worker can: the scene or its assets are bad.
+    Fatal,
+    /// The lighting of species `species` (its index in the scene) could not be attached.
+    LightingUnusable {
+        /// The species' index in the scene's `[[species]]` list.
+        species: usize,
     },
 }
 

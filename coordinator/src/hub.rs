@@ -16,12 +16,12 @@ use tokio::sync::broadcast;
 use crate::blob_store::BlobStore;
 use crate::config::CoordinatorConfig;
 use crate::domain::{
-    AttemptId, JobEvent, JobId, JobSpec, JobState, JobStatus, Outputs, SubmittedJob, TaskKind,
-    WorkerEvent, WorkerHello, WorkerId, WorkerStatus,
+    AttemptId, FailureKind, JobEvent, JobId, JobSpec, JobState, JobStatus, Outputs, SubmittedJob,
+    TaskKind, WorkerEvent, WorkerHello, WorkerId, WorkerStatus,
 };
 use crate::error::CoordinatorError;
 use crate::jobs::{JobStore, ValidJob};
-use crate::scheduler::{AttemptError, AttemptRef, Scheduler};
+use crate::scheduler::{AttemptError, AttemptRef, Failure, Scheduler};
 use crate::workers::{Downlink, WorkerRegistry};
 
 /// Everything the hub knows, behind its lock: the three must change together.
@@ -88,7 +88,9 @@ impl Hub {
         let mut ledger = self.lock();
         ledger.jobs.admit(&valid, &self.config.admission)?;
         let record = ledger.jobs.new_record(valid, &self.blobs);
-        let id = ledger.sched.add_job(record.task_dependencies());
+        let id = ledger
+            .sched
+            .add_job(record.task_dependencies(), record.task_costs());
         let submitted = SubmittedJob {
             job: id,
             tiles_total: record.tiles_total(),
@@ -233,9 +235,26 @@ impl Hub {
                 ledger.workers.set_draining(worker);
                 tracing::info!(worker, "worker draining");
             }
-            WorkerEvent::Failed { attempt, error } => {
+            WorkerEvent::Failed {
+                attempt,
+                kind,
+                error,
+            } => {
                 if self.leased_task(worker, attempt)?.is_some() {
-                    self.fail_task(worker, attempt, &error);
+                    match kind {
+                        FailureKind::Transient => {
+                            self.fail_task(worker, attempt, Failure::Transient, &error);
+                        }
+                        FailureKind::Unsupported => {
+                            self.fail_task(worker, attempt, Failure::Unsupported, &error);
+                        }
+                        FailureKind::Fatal => {
+                            self.fail_task(worker, attempt, Failure::Fatal, &error);
+                        }
+                        FailureKind::LightingUnusable { species } => {
+                            self.lighting_unusable(worker, attempt, species, &error);
+                        }
+                    }
                 }
             }
             WorkerEvent::Finished { attempt, result } => {
@@ -248,14 +267,22 @@ impl Hub {
         Ok(())
     }
 
-    /// Expires workers silent since before `now` minus the lease timeout: ends their streams and
-    /// requeues their tasks.
+    /// The periodic pass: expires workers silent since before `now` minus the lease timeout
+    /// (ends their streams and requeues their tasks), abandons attempts past their deadline
+    /// (cancelled on their worker, failed as transient), and hands out tasks whose retry backoff
+    /// has passed.
     pub fn expire(&self, now: Instant) {
+        let overdue = self.lock().sched.overdue(now);
+        for o in overdue {
+            self.lock().workers.cancel(&[(o.worker, o.attempt)]);
+            let error = format!(
+                "abandoned: no result within its deadline of {:.1} s",
+                o.deadline.as_secs_f64()
+            );
+            self.fail_task(o.worker, o.attempt, Failure::Transient, &error);
+        }
         let mut ledger = self.lock();
         let lost = ledger.sched.expire(now);
-        if lost.is_empty() {
-            return;
-        }
         for l in lost {
             tracing::warn!(
                 worker = l.worker,
@@ -298,8 +325,10 @@ impl Ledger {
                 let span = job.task_span(d.job, d.task, d.attempt);
                 tracing::debug!(parent: &span, worker = d.worker, "task assigned");
             }
-            self.workers
-                .assign(d.worker, job.assignment(d.job, d.task, d.attempt));
+            self.workers.assign(
+                d.worker,
+                job.assignment(d.job, d.task, d.attempt, d.deadline),
+            );
         }
     }
 

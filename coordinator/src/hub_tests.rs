@@ -9,7 +9,7 @@ use sylva_core::tile::{Tile, TileImage};
 use tokio::sync::mpsc;
 
 use super::*;
-use crate::domain::{Assignment, Capabilities, TaskResult, TaskSpec, WorkerCommand};
+use crate::domain::{Assignment, Capabilities, FailureKind, TaskResult, TaskSpec, WorkerCommand};
 
 /// An 8×4 frame in two 4×4 tiles, lit by `lighting` (a `[lighting]` body).
 fn scene_toml(lighting: &str) -> String {
@@ -122,15 +122,45 @@ fn finish(hub: &Arc<Hub>, worker: &FakeWorker, attempt: AttemptId, result: TaskR
 }
 
 fn fail(hub: &Arc<Hub>, worker: &FakeWorker, attempt: AttemptId, error: &str) {
+    fail_as(hub, worker, attempt, FailureKind::Transient, error);
+}
+
+fn fail_as(
+    hub: &Arc<Hub>,
+    worker: &FakeWorker,
+    attempt: AttemptId,
+    kind: FailureKind,
+    error: &str,
+) {
     hub.handle(
         worker.id,
         WorkerEvent::Failed {
             attempt,
+            kind,
             error: error.into(),
         },
     )
     .unwrap();
 }
+
+/// A well-formed sylva-lb blob solved for a lone leaf triangle, not for the scene's maple: it
+/// passes the coordinator's format checks but no worker can attach it to the maple.
+fn lighting_of_another_species() -> Vec<u8> {
+    use sylva_core::lb::species::{LbSpeciesLight, SceneLights};
+    use sylva_core::mesh::{Mesh, Surface};
+    let scene = sylva_core::scene::Scene::from_toml_str(&scene_toml(LB)).unwrap();
+    let mut mesh = Mesh::default();
+    let n = glam::Vec3::Z;
+    let a = mesh.push_vertex(glam::Vec3::new(0.0, 0.0, 1.0), n, glam::Vec2::ZERO);
+    let b = mesh.push_vertex(glam::Vec3::new(1.0, 0.0, 1.0), n, glam::Vec2::X);
+    let c = mesh.push_vertex(glam::Vec3::new(0.0, 1.0, 1.0), n, glam::Vec2::Y);
+    mesh.push_triangle([a, b, c], Surface::Leaf);
+    let lights = SceneLights::from_scene(&scene);
+    let (light, _) = LbSpeciesLight::solve_sky_only(&mesh, &scene.lighting, &lights).unwrap();
+    light.to_bytes()
+}
+
+const LB: &str = "model = \"lb\"\nlattice_size = 16";
 
 #[test]
 fn a_submitted_job_is_split_into_tiles_that_go_out_only_against_credits() {
@@ -377,7 +407,7 @@ fn a_tile_failing_on_three_workers_fails_its_job_with_the_last_error() {
 #[test]
 fn lighting_solves_go_out_before_tiles_and_a_malformed_solve_is_retried() {
     let hub = hub();
-    let job = submit(&hub, "model = \"lb\"\nlattice_size = 16");
+    let job = submit(&hub, LB);
     assert_eq!((job.tiles_total, job.lighting_tasks), (2, 1));
     let mut a = FakeWorker::connect(&hub, "a");
     let mut b = FakeWorker::connect(&hub, "b");
@@ -402,7 +432,7 @@ fn lighting_solves_go_out_before_tiles_and_a_malformed_solve_is_retried() {
     assert_eq!(status.progress.lighting_done, 0);
     assert!(
         a.assignments().is_empty(),
-        "not retried on the worker it failed on"
+        "not retried on the worker it failed on while another may take it"
     );
     b.credit(&hub, 1);
     assert!(matches!(
@@ -536,4 +566,238 @@ fn running_jobs_share_a_framebuffer_budget_and_a_per_owner_job_limit() {
     // A job that ends frees its share.
     hub.cancel(bob.job).unwrap();
     submit_sized(&hub, "carol", 100, 100, 50).unwrap();
+}
+
+#[tokio::test]
+async fn an_attempt_past_its_deadline_is_cancelled_on_its_worker_and_retried_elsewhere() {
+    let mut config = CoordinatorConfig::default();
+    config.scheduler.task_deadline_first = Duration::from_millis(50);
+    let hub = Hub::new(config);
+    let job = submit_ambient(&hub).job;
+    let mut hung = FakeWorker::connect(&hub, "hung");
+    let mut honest = FakeWorker::connect(&hub, "honest");
+    hung.credit(&hub, 1);
+    let stuck = hung.assignments().remove(0);
+    assert_eq!(stuck.deadline, Duration::from_millis(50));
+    // The hung worker keeps heartbeating: only the deadline can take the task back.
+    hub.handle(hung.id, WorkerEvent::Heartbeat).unwrap();
+    hub.expire(Instant::now());
+    assert!(
+        hung.drain().is_empty(),
+        "within its deadline nothing happens"
+    );
+    std::thread::sleep(Duration::from_millis(60));
+    hub.expire(Instant::now());
+    let cancelled: Vec<_> = hung
+        .drain()
+        .into_iter()
+        .filter_map(|c| match c {
+            WorkerCommand::Cancel(ids) => Some(ids),
+            _ => None,
+        })
+        .collect();
+    assert_eq!(cancelled, vec![vec![stuck.attempt]]);
+    honest.credit(&hub, 2);
+    let retried = honest.assignments();
+    assert!(
+        retried.iter().any(|a| tile_of(a) == tile_of(&stuck)),
+        "the abandoned tile goes to the other worker"
+    );
+    for a in &retried {
+        finish(&hub, &honest, a.attempt, pixels(a, 0.5, 1));
+    }
+    let status = hub.job_status(job).unwrap();
+    assert_eq!(status.progress.failed_attempts, 1);
+    assert_eq!(status.progress.tiles_done, 2);
+    // The hung worker's late result is stale: dropped, not counted twice.
+    finish(&hub, &hung, stuck.attempt, pixels(&stuck, 9.0, 1));
+    assert_eq!(hub.job_status(job).unwrap().progress.tiles_done, 2);
+}
+
+#[test]
+fn a_fatal_failure_fails_the_job_at_once_naming_the_task() {
+    let hub = hub();
+    let job = submit_ambient(&hub).job;
+    let mut a = FakeWorker::connect(&hub, "a");
+    let _idle = FakeWorker::connect(&hub, "b");
+    a.credit(&hub, 1);
+    let t = a.assignments().remove(0);
+    fail_as(
+        &hub,
+        &a,
+        t.attempt,
+        FailureKind::Fatal,
+        "mesh line 3: bad face",
+    );
+    match hub.job_status(job).unwrap().state {
+        JobState::Failed(e) => {
+            assert!(
+                e.contains("tile 0") && e.contains("mesh line 3: bad face"),
+                "{e}"
+            );
+        }
+        other => panic!("expected a failed job, got {other:?}"),
+    }
+}
+
+#[tokio::test]
+async fn a_transient_failure_on_the_only_worker_is_retried_on_it_after_the_backoff() {
+    let mut config = CoordinatorConfig::default();
+    config.scheduler.retry_backoff = Duration::from_millis(30);
+    let hub = Hub::new(config);
+    let job = submit_ambient(&hub).job;
+    let mut only = FakeWorker::connect(&hub, "only");
+    only.credit(&hub, 1);
+    let first = only.assignments().remove(0);
+    fail(&hub, &only, first.attempt, "device lost");
+    only.credit(&hub, 1);
+    let next = only.assignments();
+    assert!(
+        next.iter().all(|a| tile_of(a) != tile_of(&first)),
+        "not before the backoff"
+    );
+    for a in &next {
+        finish(&hub, &only, a.attempt, pixels(a, 0.5, 1));
+    }
+    std::thread::sleep(Duration::from_millis(40));
+    hub.expire(Instant::now());
+    only.credit(&hub, 1);
+    let again = only.assignments();
+    assert_eq!(again.len(), 1);
+    assert_eq!(
+        tile_of(&again[0]),
+        tile_of(&first),
+        "retried on the same worker"
+    );
+    finish(&hub, &only, again[0].attempt, pixels(&again[0], 0.5, 1));
+    assert_eq!(hub.job_status(job).unwrap().progress.tiles_done, 2);
+}
+
+#[tokio::test]
+async fn lighting_no_worker_can_attach_is_forgotten_and_solved_again_before_the_tiles() {
+    let hub = hub();
+    let job = submit(&hub, LB).job;
+    let mut a = FakeWorker::connect(&hub, "a");
+    a.credit(&hub, 1);
+    let solve = a.assignments().remove(0);
+    // A well-formed blob, solved for another mesh: accepted, then unusable on every worker.
+    let wrong = lighting_of_another_species();
+    finish(&hub, &a, solve.attempt, TaskResult::Lighting(wrong.clone()));
+    a.credit(&hub, 2);
+    let tiles = a.assignments();
+    assert_eq!(tiles.len(), 2);
+    let wrong_digest = tiles[0].lighting[0];
+    fail_as(
+        &hub,
+        &a,
+        tiles[0].attempt,
+        FailureKind::LightingUnusable { species: 0 },
+        "species \"maple\": LB result was solved for another species",
+    );
+    // A later job of the same scene must not reuse the unusable solution.
+    let second = submit(&hub, LB);
+    assert_eq!(second.lighting_tasks, 1, "the bad solution was forgotten");
+    let status = hub.job_status(job).unwrap();
+    assert_eq!(
+        status.progress.failed_attempts, 0,
+        "not the reporter's fault"
+    );
+    assert_eq!(
+        status.progress.lighting_total, 2,
+        "a second solve of the maple"
+    );
+    // The other tile still holds the old lighting; it fails the same way.
+    fail_as(
+        &hub,
+        &a,
+        tiles[1].attempt,
+        FailureKind::LightingUnusable { species: 0 },
+        "unusable",
+    );
+    a.credit(&hub, 4);
+    let next = a.assignments();
+    assert!(
+        next.iter().all(|x| matches!(
+            x.task,
+            TaskSpec::Lighting {
+                species_index: 0,
+                ..
+            }
+        )),
+        "only lighting solves go out until the maple is lit again: {next:?}"
+    );
+    let redo = next
+        .iter()
+        .find(|x| x.job == job)
+        .expect("the job's redo")
+        .clone();
+    let good = lighting_of_another_species_but_distinct();
+    finish(&hub, &a, redo.attempt, TaskResult::Lighting(good.clone()));
+    a.credit(&hub, 2);
+    let tiles: Vec<_> = a
+        .assignments()
+        .into_iter()
+        .filter(|x| x.job == job)
+        .collect();
+    assert_eq!(tiles.len(), 2, "both tiles go out again");
+    for t in &tiles {
+        assert_ne!(t.lighting[0], wrong_digest, "with the new lighting");
+        finish(&hub, &a, t.attempt, pixels(t, 0.5, 1));
+    }
+    let status = hub.job_status(job).unwrap();
+    assert_eq!(status.progress.tiles_done, 2);
+    assert_eq!(status.progress.lighting_done, 2);
+}
+
+/// Another well-formed blob than [`lighting_of_another_species`] (a triangle elsewhere).
+fn lighting_of_another_species_but_distinct() -> Vec<u8> {
+    use sylva_core::lb::species::{LbSpeciesLight, SceneLights};
+    use sylva_core::mesh::{Mesh, Surface};
+    let scene = sylva_core::scene::Scene::from_toml_str(&scene_toml(LB)).unwrap();
+    let mut mesh = Mesh::default();
+    let n = glam::Vec3::Z;
+    let a = mesh.push_vertex(glam::Vec3::new(0.0, 0.0, 2.0), n, glam::Vec2::ZERO);
+    let b = mesh.push_vertex(glam::Vec3::new(2.0, 0.0, 2.0), n, glam::Vec2::X);
+    let c = mesh.push_vertex(glam::Vec3::new(0.0, 2.0, 2.0), n, glam::Vec2::Y);
+    mesh.push_triangle([a, b, c], Surface::Leaf);
+    let lights = SceneLights::from_scene(&scene);
+    let (light, _) = LbSpeciesLight::solve_sky_only(&mesh, &scene.lighting, &lights).unwrap();
+    light.to_bytes()
+}
+
+#[test]
+fn a_species_solved_again_too_often_in_one_job_is_an_ordinary_failure_of_the_reporter() {
+    let hub = hub();
+    let job = submit(&hub, LB).job;
+    let mut a = FakeWorker::connect(&hub, "a");
+    let mut b = FakeWorker::connect(&hub, "b");
+    let blob = lighting_of_another_species();
+    for round in 0..=crate::jobs::MAX_LIGHTING_REDOS {
+        a.credit(&hub, 1);
+        let solve = a.assignments().remove(0);
+        assert!(
+            matches!(solve.task, TaskSpec::Lighting { .. }),
+            "round {round}"
+        );
+        finish(&hub, &a, solve.attempt, TaskResult::Lighting(blob.clone()));
+        b.credit(&hub, 1);
+        let tile = b.assignments().remove(0);
+        fail_as(
+            &hub,
+            &b,
+            tile.attempt,
+            FailureKind::LightingUnusable { species: 0 },
+            "unusable",
+        );
+    }
+    let status = hub.job_status(job).unwrap();
+    assert_eq!(
+        status.progress.lighting_total,
+        1 + crate::jobs::MAX_LIGHTING_REDOS,
+        "no solve beyond the limit"
+    );
+    assert_eq!(
+        status.progress.failed_attempts, 1,
+        "the last report counts against b"
+    );
 }

@@ -24,6 +24,7 @@ use crate::domain::{
 };
 use crate::error::CoordinatorError;
 use crate::lighting::{solve_keys, LightingTask, SolveKey};
+use crate::scheduler::{CostClass, TaskCost};
 
 /// How many events a watcher may fall behind before it misses some (previews and progress only:
 /// the final event is always the last one sent).
@@ -31,6 +32,23 @@ const WATCH_BUFFER_EVENTS: usize = 1024;
 
 /// The shortest gap between two progress broadcasts of one job.
 const PROGRESS_INTERVAL: Duration = Duration::from_millis(100);
+
+/// How many times one species' lighting may be solved again within one job because workers could
+/// not attach it.
+pub(crate) const MAX_LIGHTING_REDOS: u32 = 2;
+
+/// What a report that a species' lighting could not be attached leads to.
+#[derive(Debug, PartialEq, Eq)]
+pub(crate) enum LightingRedo {
+    /// Solve it again: forget the stored solution, add a lighting task.
+    Plan,
+    /// It is being solved again already: the tile just waits for that.
+    Pending,
+    /// Not solved again, for this reason (the species has no lighting here, or was solved again
+    /// [`MAX_LIGHTING_REDOS`] times in this job, when the reports are more likely the reporting
+    /// worker's fault than the lighting's): the report is an ordinary failure.
+    Refused(String),
+}
 
 /// A submission whose scene parsed and whose blobs are all in the store; not yet a job.
 pub(crate) struct ValidJob {
@@ -144,14 +162,21 @@ pub(crate) struct JobRecord {
     scene_digest: BlobDigest,
     /// The scene's files, sent with every assignment.
     assets: Vec<Asset>,
-    /// Species lighting solves: lighting task `i` is scheduler task `i`.
+    /// Species lighting solves. The first `first_lighting_tasks` are scheduler tasks `0..` (before
+    /// the tiles); the rest were added while the job ran, to solve again a species whose lighting
+    /// no worker could attach ([`JobRecord::redo_lighting`]), and are scheduler tasks after the
+    /// tiles.
     lighting_tasks: Vec<LightingTask>,
+    /// Lighting tasks planned at submission.
+    first_lighting_tasks: usize,
+    /// Per species, how many times its lighting was solved again in this job.
+    lighting_redone: Vec<u32>,
     /// The solved lighting blob of every species (in scene order) once known; filled from the
     /// stored solutions at submission and by the lighting tasks. Empty for ambient lighting.
     lighting: Vec<Option<BlobDigest>>,
     /// Lighting tasks finished.
     lighting_done: u32,
-    /// Tile `i` is scheduler task `lighting_tasks.len() + i`; every tile depends on every
+    /// Tile `i` is scheduler task `first_lighting_tasks + i`; every tile depends on every
     /// lighting task.
     tiles: Vec<Tile>,
     /// Where tile pixels are assembled; taken out when the outputs are encoded.
@@ -263,7 +288,10 @@ impl JobStore {
             }
         }
         let (width, height) = (job.scene.camera.width, job.scene.camera.height);
+        let species = job.scene.species.len();
         JobRecord {
+            first_lighting_tasks: lighting_tasks.len(),
+            lighting_redone: vec![0; species],
             name: job.name,
             owner: job.owner,
             scene: job.scene,
@@ -311,6 +339,14 @@ impl JobStore {
         *job.tasks_per_worker.entry(worker).or_insert(0) += 1;
     }
 
+    /// Forgets the stored solution `digest` of solve key `key` (its lighting could not be
+    /// attached), so no later job reuses it.
+    pub(crate) fn forget_solution(&mut self, key: &SolveKey, digest: BlobDigest) {
+        if self.solutions.get(key) == Some(&digest) {
+            self.solutions.remove(key);
+        }
+    }
+
     /// Forgets the oldest ended jobs beyond `keep`; returns their ids.
     pub(crate) fn forget_old(&mut self, keep: usize) -> Vec<JobId> {
         let ended: Vec<JobId> = self
@@ -328,16 +364,92 @@ impl JobStore {
 }
 
 impl JobRecord {
-    /// The scheduler's dependency lists of this job's tasks: lighting tasks first, with none, then
-    /// every tile, waiting for every lighting task.
+    /// The scheduler's dependency lists of this job's tasks at submission: lighting tasks first,
+    /// with none, then every tile, waiting for every lighting task.
     pub(crate) fn task_dependencies(&self) -> Vec<Vec<usize>> {
-        let n_lighting = self.lighting_tasks.len();
+        let n_lighting = self.first_lighting_tasks;
         let mut deps = vec![Vec::new(); n_lighting];
         deps.extend(std::iter::repeat_n(
             (0..n_lighting).collect::<Vec<_>>(),
             self.tiles.len(),
         ));
         deps
+    }
+
+    /// The estimated cost of each task of [`Self::task_dependencies`], from which the scheduler
+    /// derives deadlines: a tile costs its pixel samples, a lighting solve its lattice sites.
+    pub(crate) fn task_costs(&self) -> Vec<TaskCost> {
+        let spp = f64::from(self.scene.render.samples_per_pixel);
+        let mut costs = vec![self.lighting_cost(); self.first_lighting_tasks];
+        costs.extend(self.tiles.iter().map(|t| TaskCost {
+            class: CostClass::Tile,
+            units: f64::from(t.width) * f64::from(t.height) * spp,
+        }));
+        costs
+    }
+
+    /// The estimated cost of one lighting solve of this job.
+    pub(crate) fn lighting_cost(&self) -> TaskCost {
+        TaskCost {
+            class: CostClass::Lighting,
+            units: f64::from(self.scene.lighting.lattice_size).powi(3),
+        }
+    }
+
+    /// The scheduler indices of every tile task.
+    pub(crate) fn tile_tasks(&self) -> std::ops::Range<usize> {
+        self.first_lighting_tasks..self.first_lighting_tasks + self.tiles.len()
+    }
+
+    /// Whether species `species` may be solved again because a worker could not attach its
+    /// lighting: see [`LightingRedo`].
+    pub(crate) fn check_redo_lighting(&self, species: usize) -> LightingRedo {
+        let Some(def) = self.scene.species.get(species) else {
+            return LightingRedo::Refused(format!(
+                "the worker named species {species}, which the scene lacks"
+            ));
+        };
+        let pending = self.lighting_tasks[self.first_lighting_tasks..]
+            .iter()
+            .any(|t| t.species == species);
+        match self.lighting.get(species).copied().flatten() {
+            None if pending => LightingRedo::Pending,
+            None => {
+                LightingRedo::Refused(format!("species {:?} has no lighting to replace", def.name))
+            }
+            Some(_) if self.lighting_redone[species] >= MAX_LIGHTING_REDOS => {
+                LightingRedo::Refused(format!(
+                    "the lighting of species {:?} was already solved again {MAX_LIGHTING_REDOS} \
+                     times in this job",
+                    def.name
+                ))
+            }
+            Some(_) => LightingRedo::Plan,
+        }
+    }
+
+    /// Plans solving species `species` again (checked by [`Self::check_redo_lighting`]): the
+    /// species loses its lighting and gets a new lighting task, which is scheduler task
+    /// `scheduler_index` (what [`crate::scheduler::Scheduler::add_prerequisite`] returned).
+    /// Returns the solve key and the dropped lighting, whose stored solution must be forgotten.
+    pub(crate) fn redo_lighting(
+        &mut self,
+        species: usize,
+        scheduler_index: usize,
+    ) -> (SolveKey, Option<BlobDigest>) {
+        debug_assert_eq!(
+            scheduler_index,
+            self.tiles.len() + self.lighting_tasks.len(),
+            "redo tasks follow the tiles in order"
+        );
+        let key = solve_keys(&self.scene, &self.assets)[species];
+        self.lighting_redone[species] += 1;
+        self.lighting_tasks.push(LightingTask {
+            species,
+            species_name: self.scene.species[species].name.clone(),
+            key,
+        });
+        (key, self.lighting[species].take())
     }
 
     /// Tiles in the job.
@@ -352,9 +464,11 @@ impl JobRecord {
 
     /// What scheduler task `task` of this job is.
     pub(crate) fn task_kind(&self, task: usize) -> TaskKind {
-        match task.checked_sub(self.lighting_tasks.len()) {
+        let first = self.first_lighting_tasks;
+        match task.checked_sub(first) {
             None => TaskKind::Lighting(task),
-            Some(t) => TaskKind::Tile(self.tiles[t]),
+            Some(t) if t < self.tiles.len() => TaskKind::Tile(self.tiles[t]),
+            Some(_) => TaskKind::Lighting(task - self.tiles.len()),
         }
     }
 
@@ -368,7 +482,7 @@ impl JobRecord {
             ),
             TaskKind::Tile(t) => format!(
                 "tile {} (at {}, {}, {}×{})",
-                task - self.lighting_tasks.len(),
+                task - self.first_lighting_tasks,
                 t.x0,
                 t.y0,
                 t.width,
@@ -395,8 +509,14 @@ impl JobRecord {
         }
     }
 
-    /// The assignment of scheduler task `task` as attempt `attempt`.
-    pub(crate) fn assignment(&self, id: JobId, task: usize, attempt: u64) -> Assignment {
+    /// The assignment of scheduler task `task` as attempt `attempt`, leased for `deadline`.
+    pub(crate) fn assignment(
+        &self,
+        id: JobId,
+        task: usize,
+        attempt: u64,
+        deadline: Duration,
+    ) -> Assignment {
         let (task, lighting) = match self.task_kind(task) {
             TaskKind::Lighting(i) => {
                 let t = &self.lighting_tasks[i];
@@ -424,6 +544,7 @@ impl JobRecord {
             assets: self.assets.clone(),
             task,
             lighting,
+            deadline,
         }
     }
 

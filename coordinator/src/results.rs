@@ -15,8 +15,8 @@ use sylva_core::tile::TileImage;
 
 use crate::domain::{AttemptId, JobId, JobState, TaskKind, TaskResult, WorkerId};
 use crate::hub::Hub;
-use crate::jobs::encode_outputs;
-use crate::scheduler::{AttemptError, JobPhase};
+use crate::jobs::{encode_outputs, LightingRedo};
+use crate::scheduler::{AttemptError, Failure, JobFailure, JobPhase};
 
 impl Hub {
     /// Accepts the result of `worker`'s attempt `attempt`. A result that does not fit its task (a
@@ -40,7 +40,7 @@ impl Hub {
                     Ok(()) => self.complete_tile(worker, attempt, image),
                     Err(e) => {
                         let error = format!("the worker returned implausible pixels: {e}");
-                        self.fail_task(worker, attempt, &error);
+                        self.fail_task(worker, attempt, Failure::Transient, &error);
                         Ok(())
                     }
                 }
@@ -49,6 +49,7 @@ impl Hub {
                 self.fail_task(
                     worker,
                     attempt,
+                    Failure::Transient,
                     "the worker returned pixels for a different tile than assigned",
                 );
                 Ok(())
@@ -60,7 +61,7 @@ impl Hub {
                     Ok(_) => self.complete_lighting(worker, attempt, index, blob),
                     Err(e) => {
                         let error = format!("malformed species lighting result: {e}");
-                        self.fail_task(worker, attempt, &error);
+                        self.fail_task(worker, attempt, Failure::Transient, &error);
                         Ok(())
                     }
                 }
@@ -69,6 +70,7 @@ impl Hub {
                 self.fail_task(
                     worker,
                     attempt,
+                    Failure::Transient,
                     "the worker returned lighting for a tile task",
                 );
                 Ok(())
@@ -77,6 +79,7 @@ impl Hub {
                 self.fail_task(
                     worker,
                     attempt,
+                    Failure::Transient,
                     "the worker returned pixels for a lighting task",
                 );
                 Ok(())
@@ -135,7 +138,7 @@ impl Hub {
             Ok(d) => d,
             Err(e) => {
                 let error = format!("cannot store the species lighting: {e}");
-                self.fail_task(worker, attempt, &error);
+                self.fail_task(worker, attempt, Failure::Transient, &error);
                 return Ok(());
             }
         };
@@ -172,12 +175,18 @@ impl Hub {
         ledger.sched.remove_job(id);
     }
 
-    /// Records a failed attempt and its consequences (retry, blocklist, job failure). A report
-    /// the scheduler does not accept (stale, or not this worker's) is ignored.
-    pub(crate) fn fail_task(&self, worker: WorkerId, attempt: AttemptId, error: &str) {
+    /// Records a failed attempt of kind `failure` and its consequences (retry, blocklist, job
+    /// failure). A report the scheduler does not accept (stale, or not this worker's) is ignored.
+    pub(crate) fn fail_task(
+        &self,
+        worker: WorkerId,
+        attempt: AttemptId,
+        failure: Failure,
+        error: &str,
+    ) {
         let now = Instant::now();
         let mut ledger = self.lock();
-        let outcome = match ledger.sched.fail(worker, attempt, error, now) {
+        let outcome = match ledger.sched.fail(worker, attempt, failure, error, now) {
             Ok(o) => o,
             Err(e) => {
                 tracing::debug!(worker, attempt, "ignored failure report: {e}");
@@ -200,17 +209,106 @@ impl Hub {
                 "worker blocklisted for the job after repeated failures"
             );
         }
-        tracing::warn!(worker, "task failed: {error}");
-        if let Some(revoked) = outcome.job_failed {
-            let message = if outcome.no_eligible_worker {
-                format!(
-                    "{label} failed on every connected worker that may run it; last error: {error}"
-                )
-            } else {
-                let n = ledger.sched.config().max_task_failures;
-                format!("{label} failed on {n} workers; last error: {error}")
+        match outcome.retry_after {
+            Some(wait) => tracing::warn!(
+                worker,
+                kind = ?failure,
+                "task failed: {error}; it may return to this worker after {wait:?} if no other can \
+                 take it"
+            ),
+            None => tracing::warn!(worker, kind = ?failure, "task failed: {error}"),
+        }
+        if let Some((reason, revoked)) = outcome.job_failed {
+            let message = match reason {
+                JobFailure::Fatal => format!("{label} failed: {error}"),
+                JobFailure::NoEligibleWorker => format!(
+                    "{label} failed, and no connected worker may run it any more (all are \
+                     blocklisted for this job, draining, or cannot run it); last error: {error}"
+                ),
+                JobFailure::TooManyFailures { workers } => {
+                    let n = ledger.sched.config().max_task_failures;
+                    let on = if workers == 1 {
+                        "on its only worker".to_string()
+                    } else {
+                        format!("on {workers} workers")
+                    };
+                    format!("{label} failed {n} times {on}; last error: {error}")
+                }
             };
             ledger.end_job(job_id, JobState::Failed(message), &revoked, now);
+        }
+        ledger.dispatch_ready(now);
+    }
+
+    /// A worker could not attach the lighting of species `species` to its tile task (corrupt, or
+    /// solved for another species or settings): unless the job already solved that species again
+    /// too often, the stored solution is forgotten, the species gets a new lighting task that
+    /// every unfinished tile waits for, and the tile goes back in line without counting against
+    /// the worker. Otherwise the report is an ordinary transient failure.
+    pub(crate) fn lighting_unusable(
+        &self,
+        worker: WorkerId,
+        attempt: AttemptId,
+        species: usize,
+        error: &str,
+    ) {
+        let now = Instant::now();
+        let mut ledger = self.lock();
+        let Ok(at) = ledger.sched.check_lease(worker, attempt) else {
+            return;
+        };
+        let redo = match ledger.task_kind(at) {
+            TaskKind::Tile(_) => ledger
+                .jobs
+                .get(at.job)
+                .expect("a leased task's job is in the store")
+                .check_redo_lighting(species),
+            TaskKind::Lighting(_) => {
+                LightingRedo::Refused("the report came from a lighting task".into())
+            }
+        };
+        match redo {
+            LightingRedo::Plan => {}
+            LightingRedo::Pending => {
+                if let Err(e) = ledger.sched.requeue(worker, attempt, now) {
+                    tracing::debug!(worker, attempt, "requeue after unusable lighting: {e}");
+                }
+                ledger.dispatch_ready(now);
+                return;
+            }
+            LightingRedo::Refused(why) => {
+                drop(ledger);
+                let error = format!("{error} (not solved again: {why})");
+                self.fail_task(worker, attempt, Failure::Transient, &error);
+                return;
+            }
+        }
+        let job = ledger
+            .jobs
+            .get(at.job)
+            .expect("a leased task's job is in the store");
+        let (cost, tiles) = (job.lighting_cost(), job.tile_tasks().collect::<Vec<_>>());
+        let Some(index) = ledger.sched.add_prerequisite(at.job, cost, &tiles) else {
+            return;
+        };
+        let job = ledger
+            .jobs
+            .get_mut(at.job)
+            .expect("a leased task's job is in the store");
+        let (key, dropped) = job.redo_lighting(species, index);
+        let name = job.scene.species[species].name.clone();
+        if let Some(digest) = dropped {
+            ledger.jobs.forget_solution(&key, digest);
+            tracing::warn!(
+                job = at.job,
+                worker,
+                blob = %digest,
+                "species {name:?}: a worker could not attach its lighting ({error}); solving it \
+                 again"
+            );
+        }
+        if let Err(e) = ledger.sched.requeue(worker, attempt, now) {
+            tracing::debug!(worker, attempt, "requeue after unusable lighting: {e}");
         }
         ledger.dispatch_ready(now);
     }

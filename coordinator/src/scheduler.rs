@@ -12,9 +12,23 @@
 //!   no longer leased (cancelled, expired, already done) is ignored, so nothing is counted twice;
 //! - a worker silent for longer than the lease timeout is lost, and its leased tasks go back to the
 //!   front of their job's queue without counting as failures;
-//! - a task that fails on [`SchedulerConfig::max_task_failures`] distinct workers fails its job;
+//! - every lease has a deadline derived from its task's estimated cost ([`TaskCost`]): at first
+//!   [`SchedulerConfig::task_deadline_first`], then [`SchedulerConfig::task_deadline_factor`]
+//!   times what the slowest finished task of the same class in the job took per unit of cost, at
+//!   least [`SchedulerConfig::task_deadline_min`]; an attempt past its deadline is abandoned
+//!   ([`Scheduler::overdue`]) and counts as a transient failure;
+//! - a failure has a kind ([`Failure`]): a *fatal* one fails the job at once; an *unsupported*
+//!   one never returns the task to that worker and counts against nobody; a *transient* one is
+//!   retried on another worker, or, when no other may run it, on the same worker after a backoff
+//!   that doubles from [`SchedulerConfig::retry_backoff`] up to
+//!   [`SchedulerConfig::retry_backoff_max`];
+//! - a task that failed transiently [`SchedulerConfig::max_task_failures`] times fails its job, and
+//!   so does a task that no connected worker may run any more;
 //! - a worker that fails [`SchedulerConfig::blocklist_after_failures`] tasks of a job is
-//!   blocklisted for that job, and a task is never retried on a worker it already failed on.
+//!   blocklisted for that job;
+//! - a running job can gain a prerequisite ([`Scheduler::add_prerequisite`]: a lighting solve
+//!   redone because its first result could not be used), which the tasks not yet done then wait
+//!   for.
 
 use std::collections::{BTreeMap, BTreeSet, HashMap, HashSet, VecDeque};
 use std::time::{Duration, Instant};
@@ -31,12 +45,25 @@ pub type AttemptId = u64;
 pub struct SchedulerConfig {
     /// A worker silent for longer than this is lost. Default 10 s.
     pub lease_timeout: Duration,
-    /// A task failing on this many distinct workers fails its job. Default 3.
+    /// A task failing transiently this many times (on any workers) fails its job. Default 3.
     pub max_task_failures: usize,
     /// A worker failing this many tasks of one job is blocklisted for that job. Default 3.
     pub blocklist_after_failures: u32,
     /// The most credits a worker may hold at once; larger grants are clamped. Default 64.
     pub max_credits: u32,
+    /// The wait before a task that failed transiently is retried on a worker it failed on (only
+    /// when no other worker may run it); doubles with each failure of the task. Default 1 s.
+    pub retry_backoff: Duration,
+    /// The longest such wait. Default 30 s.
+    pub retry_backoff_max: Duration,
+    /// The deadline of a task before any task of its class (tiles, lighting solves) in its job
+    /// has finished, so nothing is known of its cost. Default 30 min.
+    pub task_deadline_first: Duration,
+    /// The shortest deadline once the cost is known. Default 60 s.
+    pub task_deadline_min: Duration,
+    /// A task's deadline, once the cost of its class is known, is this many times its estimated
+    /// duration (its cost units times the slowest rate seen in the job). Default 10.
+    pub task_deadline_factor: f64,
 }
 
 impl Default for SchedulerConfig {
@@ -46,8 +73,66 @@ impl Default for SchedulerConfig {
             max_task_failures: 3,
             blocklist_after_failures: 3,
             max_credits: 64,
+            retry_backoff: Duration::from_secs(1),
+            retry_backoff_max: Duration::from_secs(30),
+            task_deadline_first: Duration::from_secs(30 * 60),
+            task_deadline_min: Duration::from_secs(60),
+            task_deadline_factor: 10.0,
         }
     }
+}
+
+/// Which tasks share a learned rate of seconds per cost unit.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum CostClass {
+    /// Tile renders; units are pixel samples.
+    Tile,
+    /// Species lighting solves; units are lattice site-steps times solves.
+    Lighting,
+}
+
+impl CostClass {
+    fn index(self) -> usize {
+        match self {
+            CostClass::Tile => 0,
+            CostClass::Lighting => 1,
+        }
+    }
+}
+
+/// A task's estimated cost, from which its deadline follows.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct TaskCost {
+    /// The class whose rate applies.
+    pub class: CostClass,
+    /// Units of work (> 0).
+    pub units: f64,
+}
+
+/// What kind of failure an attempt met (see the module docs for what each does).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Failure {
+    /// Might work on another try.
+    Transient,
+    /// The worker's backend cannot run the task.
+    Unsupported,
+    /// No worker can run it: the job fails.
+    Fatal,
+}
+
+/// Why a failure ended its job.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum JobFailure {
+    /// The task failed transiently `max_task_failures` times, on this many distinct workers.
+    TooManyFailures {
+        /// Distinct workers it failed on.
+        workers: usize,
+    },
+    /// No connected worker may run the task any more (all are blocklisted, draining, or cannot run
+    /// it).
+    NoEligibleWorker,
+    /// The failure was fatal.
+    Fatal,
 }
 
 /// Where a job is, as far as scheduling goes.
@@ -74,6 +159,8 @@ pub struct Dispatch {
     pub job: JobId,
     /// The task's index in its job.
     pub task: usize,
+    /// How long the lease lasts before the attempt is abandoned.
+    pub deadline: Duration,
 }
 
 /// What a result or failure referred to, when it was accepted.
@@ -109,11 +196,22 @@ pub struct FailureOutcome {
     pub attempt: AttemptRef,
     /// The worker is now blocklisted for the job.
     pub worker_blocklisted: bool,
-    /// The job failed; these leases of it were revoked and should be cancelled on their workers.
-    pub job_failed: Option<Vec<(WorkerId, AttemptId)>>,
-    /// The job failed because no connected worker may retry the task (all failed it, are
-    /// blocklisted or are draining), before `max_task_failures` was reached.
-    pub no_eligible_worker: bool,
+    /// The job failed, and why; these leases of it were revoked and should be cancelled on their
+    /// workers.
+    pub job_failed: Option<(JobFailure, Vec<(WorkerId, AttemptId)>)>,
+    /// The wait before the task may go back to a worker it failed on.
+    pub retry_after: Option<Duration>,
+}
+
+/// An attempt past its deadline, found by [`Scheduler::overdue`]; the caller fails it.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Overdue {
+    /// Who holds it.
+    pub worker: WorkerId,
+    /// The attempt.
+    pub attempt: AttemptId,
+    /// The deadline it was given.
+    pub deadline: Duration,
 }
 
 /// Something that needs a downstream message after lease expiry.
@@ -137,10 +235,37 @@ enum TaskState {
 #[derive(Debug)]
 struct TaskSched {
     state: TaskState,
-    /// Workers this task failed on; it is never retried on them.
+    /// Workers this task failed on transiently; it goes back to them only when no other worker
+    /// may run it, and not before `retry_at`.
     failed_on: BTreeSet<WorkerId>,
+    /// Workers whose backend cannot run it; it never goes back to them.
+    unsupported_on: BTreeSet<WorkerId>,
+    /// Transient failures so far.
+    failures: u32,
+    /// When the task may go back to a worker in `failed_on`.
+    retry_at: Option<Instant>,
+    /// Prerequisites added while the task was leased: if that attempt does not finish, the task
+    /// waits for them instead of becoming ready.
+    pending_prerequisites: usize,
     /// Tasks of the same job that wait for this one.
     dependents: Vec<usize>,
+    /// What it costs, for its deadline.
+    cost: TaskCost,
+}
+
+impl TaskSched {
+    fn new(waiting_for: usize, cost: TaskCost) -> Self {
+        TaskSched {
+            state: TaskState::Waiting(waiting_for),
+            failed_on: BTreeSet::new(),
+            unsupported_on: BTreeSet::new(),
+            failures: 0,
+            retry_at: None,
+            pending_prerequisites: 0,
+            dependents: Vec::new(),
+            cost,
+        }
+    }
 }
 
 #[derive(Debug)]
@@ -152,6 +277,23 @@ struct JobSched {
     done: usize,
     failures_by_worker: HashMap<WorkerId, u32>,
     blocklist: HashSet<WorkerId>,
+    /// Per [`CostClass`], the most seconds per cost unit a finished task of the class took.
+    seconds_per_unit: [Option<f64>; 2],
+}
+
+impl JobSched {
+    /// Puts task `task`, whose attempt ended without a result, back in line: at the front of the
+    /// queue, or waiting for the prerequisites added while it was leased.
+    fn release(&mut self, task: usize) {
+        let t = &mut self.tasks[task];
+        if t.pending_prerequisites > 0 {
+            t.state = TaskState::Waiting(t.pending_prerequisites);
+            t.pending_prerequisites = 0;
+        } else {
+            t.state = TaskState::Ready;
+            self.ready.push_front(task);
+        }
+    }
 }
 
 #[derive(Debug)]
@@ -167,6 +309,10 @@ struct Lease {
     worker: WorkerId,
     job: JobId,
     task: usize,
+    /// When it was handed out.
+    started: Instant,
+    /// How long it lasts.
+    deadline: Duration,
 }
 
 /// The scheduler state machine; see the module docs for its rules.
@@ -200,20 +346,18 @@ impl Scheduler {
         &self.config
     }
 
-    /// Adds a job whose task `i` depends on the tasks listed in `deps[i]` (indices into the same
-    /// list, in any order, forming no cycle). Tasks with no
-    /// dependencies are ready at once. A job with no tasks is done immediately.
-    pub fn add_job(&mut self, deps: Vec<Vec<usize>>) -> JobId {
+    /// Adds a job whose task `i` costs `costs[i]` and depends on the tasks listed in `deps[i]`
+    /// (indices into the same list, in any order, forming no cycle). Tasks with no dependencies
+    /// are ready at once. A job with no tasks is done immediately.
+    pub fn add_job(&mut self, deps: Vec<Vec<usize>>, costs: Vec<TaskCost>) -> JobId {
+        debug_assert_eq!(deps.len(), costs.len(), "one cost per task");
         let id = self.next_job;
         self.next_job += 1;
         let n = deps.len();
         let mut tasks: Vec<TaskSched> = deps
             .iter()
-            .map(|d| TaskSched {
-                state: TaskState::Waiting(d.len()),
-                failed_on: BTreeSet::new(),
-                dependents: Vec::new(),
-            })
+            .zip(costs)
+            .map(|(d, cost)| TaskSched::new(d.len(), cost))
             .collect();
         for (i, d) in deps.iter().enumerate() {
             for &dep in d {
@@ -245,9 +389,51 @@ impl Scheduler {
                 done: 0,
                 failures_by_worker: HashMap::new(),
                 blocklist: HashSet::new(),
+                seconds_per_unit: [None; 2],
             },
         );
         id
+    }
+
+    /// Adds to running job `job` a new task costing `cost` that the tasks `dependents` (not done
+    /// ones; done ones are skipped) must wait for, and returns its index (the job's task count
+    /// before the call). A dependent that is leased keeps its lease: if that attempt finishes, the
+    /// new task no longer holds it back; if not, it waits for it. `None` if the job is not running.
+    pub fn add_prerequisite(
+        &mut self,
+        job: JobId,
+        cost: TaskCost,
+        dependents: &[usize],
+    ) -> Option<usize> {
+        let j = self.jobs.get_mut(&job)?;
+        if j.phase != JobPhase::Running {
+            return None;
+        }
+        let index = j.tasks.len();
+        let mut waiting = Vec::new();
+        let mut unready = HashSet::new();
+        for &d in dependents {
+            let Some(t) = j.tasks.get_mut(d) else {
+                continue;
+            };
+            match &mut t.state {
+                TaskState::Done => continue,
+                TaskState::Waiting(n) => *n += 1,
+                TaskState::Ready => {
+                    t.state = TaskState::Waiting(1);
+                    unready.insert(d);
+                }
+                TaskState::Leased(_) => t.pending_prerequisites += 1,
+            }
+            waiting.push(d);
+        }
+        j.ready.retain(|t| !unready.contains(t));
+        let mut task = TaskSched::new(0, cost);
+        task.state = TaskState::Ready;
+        task.dependents = waiting;
+        j.tasks.push(task);
+        j.ready.push_front(index);
+        Some(index)
     }
 
     /// Forgets a job that has ended (its outputs were written); returns false if it was unknown or
@@ -338,10 +524,8 @@ impl Scheduler {
         for attempt in w.leases.into_iter().rev() {
             if let Some(lease) = self.leases.remove(&attempt) {
                 if let Some(job) = self.jobs.get_mut(&lease.job) {
-                    let t = &mut job.tasks[lease.task];
-                    if t.state == TaskState::Leased(attempt) {
-                        t.state = TaskState::Ready;
-                        job.ready.push_front(lease.task);
+                    if job.tasks[lease.task].state == TaskState::Leased(attempt) {
+                        job.release(lease.task);
                         requeued.push(AttemptRef {
                             job: lease.job,
                             task: lease.task,
@@ -371,9 +555,45 @@ impl Scheduler {
             .collect()
     }
 
+    /// Every attempt whose deadline has passed at `now`, oldest lease first. The leases stay in
+    /// place: the caller reports each as a transient failure ([`Scheduler::fail`]) and cancels it
+    /// on its worker.
+    pub fn overdue(&self, now: Instant) -> Vec<Overdue> {
+        let mut out: Vec<(Instant, Overdue)> = self
+            .leases
+            .iter()
+            .filter(|(_, l)| now.saturating_duration_since(l.started) > l.deadline)
+            .map(|(&attempt, l)| {
+                (
+                    l.started,
+                    Overdue {
+                        worker: l.worker,
+                        attempt,
+                        deadline: l.deadline,
+                    },
+                )
+            })
+            .collect();
+        out.sort_by_key(|(started, o)| (*started, o.attempt));
+        out.into_iter().map(|(_, o)| o).collect()
+    }
+
+    /// The deadline of a task of `job` costing `cost`.
+    fn deadline_for(&self, job: &JobSched, cost: TaskCost) -> Duration {
+        match job.seconds_per_unit[cost.class.index()] {
+            None => self.config.task_deadline_first,
+            Some(rate) => {
+                let estimate_s = self.config.task_deadline_factor * rate * cost.units;
+                let estimate = Duration::try_from_secs_f64(estimate_s)
+                    .unwrap_or(self.config.task_deadline_first);
+                estimate.max(self.config.task_deadline_min)
+            }
+        }
+    }
+
     /// Hands ready tasks to workers with credits, oldest job first, spreading them over workers in
-    /// turn. Each dispatch consumes one credit and creates a lease.
-    pub fn dispatch(&mut self, _now: Instant) -> Vec<Dispatch> {
+    /// turn. Each dispatch consumes one credit and creates a lease with a deadline.
+    pub fn dispatch(&mut self, now: Instant) -> Vec<Dispatch> {
         let mut out = Vec::new();
         if !self
             .jobs
@@ -394,11 +614,16 @@ impl Scheduler {
                 break;
             }
             for worker in hungry {
-                let Some((job_id, task)) = self.take_ready_for(worker) else {
+                let Some((job_id, task)) = self.take_ready_for(worker, now) else {
                     continue;
                 };
                 let attempt = self.next_attempt;
                 self.next_attempt += 1;
+                let job = self
+                    .jobs
+                    .get(&job_id)
+                    .expect("take_ready_for returned a known job");
+                let deadline = self.deadline_for(job, job.tasks[task].cost);
                 let job = self
                     .jobs
                     .get_mut(&job_id)
@@ -416,6 +641,8 @@ impl Scheduler {
                         worker,
                         job: job_id,
                         task,
+                        started: now,
+                        deadline,
                     },
                 );
                 out.push(Dispatch {
@@ -423,6 +650,7 @@ impl Scheduler {
                     attempt,
                     job: job_id,
                     task,
+                    deadline,
                 });
                 progressed = true;
             }
@@ -433,16 +661,32 @@ impl Scheduler {
         out
     }
 
-    /// Pops the first ready task (oldest job first) that `worker` may run.
-    fn take_ready_for(&mut self, worker: WorkerId) -> Option<(JobId, usize)> {
+    /// Pops the first ready task (oldest job first) that `worker` may run at `now`: one it never
+    /// failed on, or, once its backoff has passed, one that no other connected worker may run.
+    fn take_ready_for(&mut self, worker: WorkerId, now: Instant) -> Option<(JobId, usize)> {
+        let workers = &self.workers;
         for (&job_id, job) in self.jobs.iter_mut() {
             if job.phase != JobPhase::Running || job.blocklist.contains(&worker) {
                 continue;
             }
-            let pos = job
-                .ready
-                .iter()
-                .position(|&t| !job.tasks[t].failed_on.contains(&worker));
+            let may_run = |t: &TaskSched| {
+                if t.unsupported_on.contains(&worker) {
+                    return false;
+                }
+                if !t.failed_on.contains(&worker) {
+                    return true;
+                }
+                let backed_off = t.retry_at.is_none_or(|at| now >= at);
+                let someone_else = workers.iter().any(|(id, w)| {
+                    *id != worker
+                        && !w.draining
+                        && !job.blocklist.contains(id)
+                        && !t.unsupported_on.contains(id)
+                        && !t.failed_on.contains(id)
+                });
+                backed_off && !someone_else
+            };
+            let pos = job.ready.iter().position(|&t| may_run(&job.tasks[t]));
             if let Some(pos) = pos {
                 let task = job.ready.remove(pos).expect("position is in range");
                 return Some((job_id, task));
@@ -499,16 +743,31 @@ impl Scheduler {
             .jobs
             .get_mut(&lease.job)
             .expect("a lease's job exists while the lease does");
-        job.tasks[lease.task].state = TaskState::Done;
+        let t = &mut job.tasks[lease.task];
+        t.state = TaskState::Done;
+        t.pending_prerequisites = 0;
+        let cost = t.cost;
+        if cost.units > 0.0 {
+            let rate = now.saturating_duration_since(lease.started).as_secs_f64() / cost.units;
+            let learned = &mut job.seconds_per_unit[cost.class.index()];
+            *learned = Some(learned.map_or(rate, |r| r.max(rate)));
+        }
         job.done += 1;
         let dependents = std::mem::take(&mut job.tasks[lease.task].dependents);
         for d in dependents {
-            if let TaskState::Waiting(n) = &mut job.tasks[d].state {
-                *n -= 1;
-                if *n == 0 {
-                    job.tasks[d].state = TaskState::Ready;
-                    job.ready.push_back(d);
+            let t = &mut job.tasks[d];
+            match &mut t.state {
+                TaskState::Waiting(n) => {
+                    *n -= 1;
+                    if *n == 0 {
+                        t.state = TaskState::Ready;
+                        job.ready.push_back(d);
+                    }
                 }
+                TaskState::Leased(_) if t.pending_prerequisites > 0 => {
+                    t.pending_prerequisites -= 1;
+                }
+                _ => {}
             }
         }
         if job.done == job.tasks.len() {
@@ -520,64 +779,100 @@ impl Scheduler {
         })
     }
 
-    /// Records a failed attempt: the task goes back to the queue (never again to this worker), or
-    /// fails its job once it has failed on `max_task_failures` distinct workers.
+    /// Records a failed attempt of kind `failure` (see the module docs): the task goes back to
+    /// the queue, or the job fails.
     pub fn fail(
         &mut self,
         worker: WorkerId,
         attempt: AttemptId,
+        failure: Failure,
         error: &str,
         now: Instant,
     ) -> Result<FailureOutcome, AttemptError> {
+        let lease = self.take_lease(worker, attempt)?;
+        self.heartbeat(worker, now);
+        let attempt_ref = AttemptRef {
+            job: lease.job,
+            task: lease.task,
+        };
+        let mut outcome = FailureOutcome {
+            attempt: attempt_ref,
+            worker_blocklisted: false,
+            job_failed: None,
+            retry_after: None,
+        };
+        let (backoff, backoff_max, max_failures, blocklist_after) = (
+            self.config.retry_backoff,
+            self.config.retry_backoff_max,
+            self.config.max_task_failures,
+            self.config.blocklist_after_failures,
+        );
+        let job = self
+            .jobs
+            .get_mut(&lease.job)
+            .expect("a lease's job exists while the lease does");
+        let task = &mut job.tasks[lease.task];
+        let reason = match failure {
+            Failure::Fatal => Some(JobFailure::Fatal),
+            Failure::Unsupported => {
+                task.unsupported_on.insert(worker);
+                None
+            }
+            Failure::Transient => {
+                task.failed_on.insert(worker);
+                task.failures += 1;
+                let doublings = task.failures.saturating_sub(1).min(16);
+                let wait = backoff.saturating_mul(1 << doublings).min(backoff_max);
+                task.retry_at = Some(now + wait);
+                outcome.retry_after = Some(wait);
+                let failures = job.failures_by_worker.entry(worker).or_insert(0);
+                *failures += 1;
+                outcome.worker_blocklisted =
+                    *failures >= blocklist_after && job.blocklist.insert(worker);
+                let t = &job.tasks[lease.task];
+                (t.failures as usize >= max_failures).then_some(JobFailure::TooManyFailures {
+                    workers: t.failed_on.len(),
+                })
+            }
+        };
+        if let Some(reason) = reason {
+            job.tasks[lease.task].state = TaskState::Ready;
+            let revoked = self.end_job(lease.job, JobPhase::Failed(error.to_string()));
+            outcome.job_failed = Some((reason, revoked));
+            return Ok(outcome);
+        }
+        job.release(lease.task);
+        // A task that no connected worker may run any more would wait forever: fail the job now.
+        let (t, blocklist) = (&job.tasks[lease.task], &job.blocklist);
+        let eligible = self.workers.iter().any(|(id, w)| {
+            !w.draining && !blocklist.contains(id) && !t.unsupported_on.contains(id)
+        });
+        if !eligible {
+            let revoked = self.end_job(lease.job, JobPhase::Failed(error.to_string()));
+            outcome.job_failed = Some((JobFailure::NoEligibleWorker, revoked));
+        }
+        Ok(outcome)
+    }
+
+    /// Takes back `worker`'s attempt `attempt` without counting it against anyone (its task could
+    /// not run for a reason outside the worker, such as a prerequisite's result that turned out
+    /// unusable): the task goes back in line, or waits for the prerequisites added meanwhile.
+    pub fn requeue(
+        &mut self,
+        worker: WorkerId,
+        attempt: AttemptId,
+        now: Instant,
+    ) -> Result<AttemptRef, AttemptError> {
         let lease = self.take_lease(worker, attempt)?;
         self.heartbeat(worker, now);
         let job = self
             .jobs
             .get_mut(&lease.job)
             .expect("a lease's job exists while the lease does");
-        let task = &mut job.tasks[lease.task];
-        task.failed_on.insert(worker);
-        let failures = job.failures_by_worker.entry(worker).or_insert(0);
-        *failures += 1;
-        let worker_blocklisted =
-            *failures >= self.config.blocklist_after_failures && job.blocklist.insert(worker);
-        let attempt_ref = AttemptRef {
+        job.release(lease.task);
+        Ok(AttemptRef {
             job: lease.job,
             task: lease.task,
-        };
-        if task.failed_on.len() >= self.config.max_task_failures {
-            task.state = TaskState::Ready;
-            let revoked = self.end_job(lease.job, JobPhase::Failed(error.to_string()));
-            return Ok(FailureOutcome {
-                attempt: attempt_ref,
-                worker_blocklisted,
-                job_failed: Some(revoked),
-                no_eligible_worker: false,
-            });
-        }
-        task.state = TaskState::Ready;
-        job.ready.push_front(lease.task);
-        // With fewer workers than `max_task_failures`, a task that failed on every one of them
-        // would wait forever: fail the job now instead.
-        let (failed_on, blocklist) = (&job.tasks[lease.task].failed_on, &job.blocklist);
-        let eligible = self
-            .workers
-            .iter()
-            .any(|(id, w)| !w.draining && !blocklist.contains(id) && !failed_on.contains(id));
-        if !eligible {
-            let revoked = self.end_job(lease.job, JobPhase::Failed(error.to_string()));
-            return Ok(FailureOutcome {
-                attempt: attempt_ref,
-                worker_blocklisted,
-                job_failed: Some(revoked),
-                no_eligible_worker: true,
-            });
-        }
-        Ok(FailureOutcome {
-            attempt: attempt_ref,
-            worker_blocklisted,
-            job_failed: None,
-            no_eligible_worker: false,
         })
     }
 
@@ -628,10 +923,21 @@ mod tests {
         vec![Vec::new(); n]
     }
 
+    const TILE: TaskCost = TaskCost {
+        class: CostClass::Tile,
+        units: 1.0,
+    };
+
+    /// Adds a job of tiles costing one unit each.
+    fn add(s: &mut Scheduler, deps: Vec<Vec<usize>>) -> JobId {
+        let n = deps.len();
+        s.add_job(deps, vec![TILE; n])
+    }
+
     #[test]
     fn worker_gets_no_more_tasks_than_its_credits() {
         let (mut s, t0) = sched();
-        s.add_job(independent(10));
+        add(&mut s, independent(10));
         let w = s.add_worker(t0);
         assert!(s.dispatch(t0).is_empty(), "no credits, no tasks");
         s.grant_credits(w, 2, t0);
@@ -651,7 +957,7 @@ mod tests {
     #[test]
     fn tasks_are_spread_over_workers_in_turn() {
         let (mut s, t0) = sched();
-        s.add_job(independent(4));
+        add(&mut s, independent(4));
         let a = s.add_worker(t0);
         let b = s.add_worker(t0);
         s.grant_credits(a, 2, t0);
@@ -674,7 +980,7 @@ mod tests {
     #[test]
     fn job_completes_when_every_task_is_done_exactly_once() {
         let (mut s, t0) = sched();
-        let job = s.add_job(independent(3));
+        let job = add(&mut s, independent(3));
         let w = s.add_worker(t0);
         s.grant_credits(w, 3, t0);
         let d = s.dispatch(t0);
@@ -695,7 +1001,7 @@ mod tests {
     #[test]
     fn empty_job_is_done_at_once() {
         let (mut s, _) = sched();
-        let job = s.add_job(Vec::new());
+        let job = add(&mut s, Vec::new());
         assert_eq!(s.job_phase(job), Some(&JobPhase::AllTasksDone));
     }
 
@@ -703,7 +1009,7 @@ mod tests {
     fn dependent_tasks_become_ready_only_after_their_dependencies() {
         let (mut s, t0) = sched();
         // Task 0 is a prerequisite (an LB solve, say) of tasks 1 and 2.
-        s.add_job(vec![vec![], vec![0], vec![0]]);
+        add(&mut s, vec![vec![], vec![0], vec![0]]);
         let w = s.add_worker(t0);
         s.grant_credits(w, 3, t0);
         let d = s.dispatch(t0);
@@ -717,7 +1023,7 @@ mod tests {
     #[test]
     fn worker_lost_mid_tile_requeues_its_tasks() {
         let (mut s, t0) = sched();
-        let job = s.add_job(independent(3));
+        let job = add(&mut s, independent(3));
         let a = s.add_worker(t0);
         s.grant_credits(a, 2, t0);
         let d = s.dispatch(t0);
@@ -747,7 +1053,7 @@ mod tests {
     #[test]
     fn silent_worker_is_expired_after_the_lease_timeout_and_its_tasks_requeued() {
         let (mut s, t0) = sched();
-        s.add_job(independent(2));
+        add(&mut s, independent(2));
         let quiet = s.add_worker(t0);
         let chatty = s.add_worker(t0);
         s.grant_credits(quiet, 1, t0);
@@ -769,14 +1075,16 @@ mod tests {
     }
 
     #[test]
-    fn failed_task_is_retried_on_another_worker_never_the_same() {
+    fn failed_task_is_retried_on_another_worker_not_the_same() {
         let (mut s, t0) = sched();
-        s.add_job(independent(1));
+        add(&mut s, independent(1));
         let a = s.add_worker(t0);
         let b = s.add_worker(t0);
         s.grant_credits(a, 1, t0);
         let d = s.dispatch(t0);
-        let out = s.fail(a, d[0].attempt, "boom", t0).unwrap();
+        let out = s
+            .fail(a, d[0].attempt, Failure::Transient, "boom", t0)
+            .unwrap();
         assert_eq!(out.job_failed, None);
         s.grant_credits(a, 1, t0);
         assert!(
@@ -790,25 +1098,299 @@ mod tests {
     }
 
     #[test]
-    fn task_that_failed_on_every_connected_worker_fails_the_job_at_once() {
+    fn task_failing_on_the_only_worker_is_retried_on_it_after_a_doubling_backoff() {
         let (mut s, t0) = sched();
-        let job = s.add_job(independent(2));
+        let job = add(&mut s, independent(1));
         let only = s.add_worker(t0);
-        s.grant_credits(only, 1, t0);
+        s.grant_credits(only, 8, t0);
         let d = s.dispatch(t0);
-        let out = s.fail(only, d[0].attempt, "cannot load mesh", t0).unwrap();
-        assert!(out.no_eligible_worker);
-        assert_eq!(out.job_failed, Some(vec![]));
+        let out = s
+            .fail(only, d[0].attempt, Failure::Transient, "device lost", t0)
+            .unwrap();
+        assert_eq!(
+            out.job_failed, None,
+            "one transient failure does not fail the job"
+        );
+        assert_eq!(out.retry_after, Some(Duration::from_secs(1)));
+        assert!(
+            s.dispatch(t0).is_empty(),
+            "not before the backoff has passed"
+        );
+        let t1 = t0 + Duration::from_millis(1001);
+        let d = s.dispatch(t1);
+        assert_eq!(
+            d.len(),
+            1,
+            "after the backoff the only worker gets it again"
+        );
+        let out = s
+            .fail(only, d[0].attempt, Failure::Transient, "device lost", t1)
+            .unwrap();
+        assert_eq!(
+            out.retry_after,
+            Some(Duration::from_secs(2)),
+            "the backoff doubles"
+        );
+        assert!(s.dispatch(t1 + Duration::from_millis(1500)).is_empty());
+        let t2 = t1 + Duration::from_millis(2001);
+        let d = s.dispatch(t2);
+        assert_eq!(d.len(), 1);
+        let out = s
+            .fail(only, d[0].attempt, Failure::Transient, "device lost", t2)
+            .unwrap();
+        assert!(
+            matches!(
+                out.job_failed,
+                Some((JobFailure::TooManyFailures { workers: 1 }, _))
+            ),
+            "the third failure fails the job: {out:?}"
+        );
         assert_eq!(
             s.job_phase(job),
-            Some(&JobPhase::Failed("cannot load mesh".into()))
+            Some(&JobPhase::Failed("device lost".into()))
         );
+    }
+
+    #[test]
+    fn task_failed_on_one_worker_goes_to_another_at_once_not_back_after_its_backoff() {
+        let (mut s, t0) = sched();
+        add(&mut s, independent(1));
+        let a = s.add_worker(t0);
+        let b = s.add_worker(t0);
+        s.grant_credits(a, 1, t0);
+        let d = s.dispatch(t0);
+        s.fail(a, d[0].attempt, Failure::Transient, "boom", t0)
+            .unwrap();
+        s.grant_credits(a, 1, t0);
+        let later = t0 + Duration::from_secs(60);
+        assert!(
+            s.dispatch(later).is_empty(),
+            "while b may run it, a does not get the task back, even after the backoff"
+        );
+        s.grant_credits(b, 1, t0);
+        assert_eq!(s.dispatch(t0)[0].worker, b, "b gets it without waiting");
+    }
+
+    #[test]
+    fn unsupported_task_never_returns_to_that_worker_and_counts_against_nobody() {
+        let (mut s, t0) = sched();
+        let job = add(&mut s, independent(4));
+        let gpu = s.add_worker(t0);
+        let _cpu = s.add_worker(t0);
+        for _ in 0..4 {
+            s.grant_credits(gpu, 1, t0);
+            let d = s.dispatch(t0);
+            let out = s
+                .fail(
+                    gpu,
+                    d[0].attempt,
+                    Failure::Unsupported,
+                    "no path tracing on wgpu",
+                    t0,
+                )
+                .unwrap();
+            assert_eq!(out.job_failed, None);
+            assert!(!out.worker_blocklisted, "unsupported is not misbehaviour");
+        }
+        s.grant_credits(gpu, 4, t0 + Duration::from_secs(3600));
+        assert!(s.dispatch(t0 + Duration::from_secs(3600)).is_empty());
+        assert!(!s.is_blocklisted(job, gpu));
+        assert_eq!(s.job_phase(job), Some(&JobPhase::Running));
+    }
+
+    #[test]
+    fn unsupported_task_with_no_other_worker_fails_the_job_saying_so() {
+        let (mut s, t0) = sched();
+        let job = add(&mut s, independent(2));
+        let gpu = s.add_worker(t0);
+        s.grant_credits(gpu, 1, t0);
+        let d = s.dispatch(t0);
+        let out = s
+            .fail(
+                gpu,
+                d[0].attempt,
+                Failure::Unsupported,
+                "no path tracing",
+                t0,
+            )
+            .unwrap();
+        assert_eq!(out.job_failed, Some((JobFailure::NoEligibleWorker, vec![])));
+        assert_eq!(
+            s.job_phase(job),
+            Some(&JobPhase::Failed("no path tracing".into()))
+        );
+    }
+
+    #[test]
+    fn fatal_failure_fails_the_job_at_once_and_revokes_its_other_leases() {
+        let (mut s, t0) = sched();
+        let job = add(&mut s, independent(3));
+        let a = s.add_worker(t0);
+        let b = s.add_worker(t0);
+        s.grant_credits(a, 1, t0);
+        s.grant_credits(b, 1, t0);
+        let d = s.dispatch(t0);
+        let out = s
+            .fail(a, d[0].attempt, Failure::Fatal, "mesh does not parse", t0)
+            .unwrap();
+        assert_eq!(
+            out.job_failed,
+            Some((JobFailure::Fatal, vec![(b, d[1].attempt)]))
+        );
+        assert_eq!(
+            s.job_phase(job),
+            Some(&JobPhase::Failed("mesh does not parse".into()))
+        );
+    }
+
+    #[test]
+    fn deadline_is_the_first_one_until_a_task_of_the_class_finishes_then_scales_with_cost() {
+        let config = SchedulerConfig {
+            task_deadline_first: Duration::from_secs(100),
+            task_deadline_min: Duration::from_secs(5),
+            task_deadline_factor: 10.0,
+            ..SchedulerConfig::default()
+        };
+        let mut s = Scheduler::new(config);
+        let t0 = Instant::now();
+        let tile = |units| TaskCost {
+            class: CostClass::Tile,
+            units,
+        };
+        let lighting = TaskCost {
+            class: CostClass::Lighting,
+            units: 1e6,
+        };
+        s.add_job(
+            independent(4),
+            vec![tile(100.0), tile(100.0), tile(400.0), lighting],
+        );
+        let w = s.add_worker(t0);
+        s.grant_credits(w, 1, t0);
+        let d = s.dispatch(t0);
+        assert_eq!(d[0].deadline, Duration::from_secs(100), "nothing known yet");
+        // 100 units in 2 s: 0.02 s per unit.
+        s.complete(w, d[0].attempt, t0 + Duration::from_secs(2))
+            .unwrap();
+        let t1 = t0 + Duration::from_secs(2);
+        s.grant_credits(w, 3, t1);
+        let d: Vec<_> = s.dispatch(t1);
+        let deadlines: Vec<_> = d.iter().map(|d| d.deadline.as_secs_f64()).collect();
+        assert!(
+            (deadlines[0] - 20.0).abs() < 1e-6,
+            "10 × 100 × 0.02 s: {deadlines:?}"
+        );
+        assert!(
+            (deadlines[1] - 80.0).abs() < 1e-6,
+            "10 × 400 × 0.02 s: {deadlines:?}"
+        );
+        assert_eq!(
+            deadlines[2], 100.0,
+            "lighting has its own, still unknown, rate"
+        );
+        assert!(s.overdue(t1 + Duration::from_secs(20)).is_empty());
+        let late = s.overdue(t1 + Duration::from_secs(21));
+        assert_eq!(
+            late,
+            vec![Overdue {
+                worker: w,
+                attempt: d[0].attempt,
+                deadline: d[0].deadline
+            }]
+        );
+    }
+
+    #[test]
+    fn deadline_never_falls_below_the_minimum() {
+        let config = SchedulerConfig {
+            task_deadline_min: Duration::from_secs(5),
+            ..SchedulerConfig::default()
+        };
+        let mut s = Scheduler::new(config);
+        let t0 = Instant::now();
+        add(&mut s, independent(2));
+        let w = s.add_worker(t0);
+        s.grant_credits(w, 1, t0);
+        let d = s.dispatch(t0);
+        s.complete(w, d[0].attempt, t0 + Duration::from_millis(1))
+            .unwrap();
+        s.grant_credits(w, 1, t0);
+        assert_eq!(s.dispatch(t0)[0].deadline, Duration::from_secs(5));
+    }
+
+    #[test]
+    fn a_prerequisite_added_to_a_running_job_holds_back_every_unfinished_dependent() {
+        let (mut s, t0) = sched();
+        // Task 0 is a lighting solve; tiles 1..=4 depend on it.
+        let job = add(&mut s, vec![vec![], vec![0], vec![0], vec![0], vec![0]]);
+        let w = s.add_worker(t0);
+        s.grant_credits(w, 1, t0);
+        let solve = s.dispatch(t0);
+        s.complete(w, solve[0].attempt, t0).unwrap();
+        s.grant_credits(w, 2, t0);
+        let tiles = s.dispatch(t0);
+        assert_eq!(tiles.iter().map(|d| d.task).collect::<Vec<_>>(), vec![1, 2]);
+        s.complete(w, tiles[0].attempt, t0).unwrap();
+        // Tile 2 is leased, 3 and 4 are ready, 1 is done: the lighting must be solved again.
+        let redo = s
+            .add_prerequisite(
+                job,
+                TaskCost {
+                    class: CostClass::Lighting,
+                    units: 1.0,
+                },
+                &[1, 2, 3, 4],
+            )
+            .unwrap();
+        assert_eq!(redo, 5);
+        assert_eq!(s.job_counts(job), Some((2, 6)));
+        // The leased tile's worker could not use the old lighting: it waits for the new solve.
+        assert_eq!(s.requeue(w, tiles[1].attempt, t0).unwrap().task, 2);
+        s.grant_credits(w, 4, t0);
+        let d = s.dispatch(t0);
+        assert_eq!(
+            d.iter().map(|d| d.task).collect::<Vec<_>>(),
+            vec![5],
+            "only the new solve is ready"
+        );
+        s.complete(w, d[0].attempt, t0).unwrap();
+        let d = s.dispatch(t0);
+        let mut tasks: Vec<_> = d.iter().map(|d| d.task).collect();
+        tasks.sort_unstable();
+        assert_eq!(
+            tasks,
+            vec![2, 3, 4],
+            "the unfinished tiles, and not the done one"
+        );
+        for x in d {
+            s.complete(w, x.attempt, t0).unwrap();
+        }
+        assert_eq!(s.job_phase(job), Some(&JobPhase::AllTasksDone));
+    }
+
+    #[test]
+    fn a_leased_dependent_that_finishes_is_not_held_back_by_a_later_prerequisite() {
+        let (mut s, t0) = sched();
+        let job = add(&mut s, vec![vec![], vec![0]]);
+        let w = s.add_worker(t0);
+        s.grant_credits(w, 1, t0);
+        let d = s.dispatch(t0);
+        s.complete(w, d[0].attempt, t0).unwrap();
+        s.grant_credits(w, 1, t0);
+        let tile = s.dispatch(t0);
+        s.add_prerequisite(job, TILE, &[1]).unwrap();
+        s.complete(w, tile[0].attempt, t0).unwrap();
+        s.grant_credits(w, 1, t0);
+        let d = s.dispatch(t0);
+        s.complete(w, d[0].attempt, t0).unwrap();
+        assert_eq!(s.job_phase(job), Some(&JobPhase::AllTasksDone));
+        assert_eq!(s.job_counts(job), Some((3, 3)));
     }
 
     #[test]
     fn task_failing_on_three_workers_fails_the_job_and_revokes_its_leases() {
         let (mut s, t0) = sched();
-        let job = s.add_job(independent(2));
+        let job = add(&mut s, independent(2));
         let ws: Vec<_> = (0..4).map(|_| s.add_worker(t0)).collect();
         // The last worker holds task 0 throughout; task 1 fails on the three others.
         s.grant_credits(ws[3], 1, t0);
@@ -819,11 +1401,25 @@ mod tests {
             let d = s.dispatch(t0);
             assert_eq!(d.len(), 1);
             assert_eq!(d[0].task, 1);
-            let out = s.fail(w, d[0].attempt, &format!("error {i}"), t0).unwrap();
+            let out = s
+                .fail(
+                    w,
+                    d[0].attempt,
+                    Failure::Transient,
+                    &format!("error {i}"),
+                    t0,
+                )
+                .unwrap();
             if i < 2 {
                 assert_eq!(out.job_failed, None);
             } else {
-                assert_eq!(out.job_failed, Some(vec![(ws[3], held[0].attempt)]));
+                assert_eq!(
+                    out.job_failed,
+                    Some((
+                        JobFailure::TooManyFailures { workers: 3 },
+                        vec![(ws[3], held[0].attempt)]
+                    ))
+                );
             }
         }
         assert_eq!(s.job_phase(job), Some(&JobPhase::Failed("error 2".into())));
@@ -838,14 +1434,16 @@ mod tests {
     #[test]
     fn worker_failing_three_tasks_of_a_job_is_blocklisted_for_that_job_only() {
         let (mut s, t0) = sched();
-        let job1 = s.add_job(independent(5));
+        let job1 = add(&mut s, independent(5));
         let bad = s.add_worker(t0);
         // Connected but without credits: keeps the failed tasks eligible for a retry.
         let _spare = s.add_worker(t0);
         for _ in 0..3 {
             s.grant_credits(bad, 1, t0);
             let d = s.dispatch(t0);
-            let out = s.fail(bad, d[0].attempt, "bad", t0).unwrap();
+            let out = s
+                .fail(bad, d[0].attempt, Failure::Transient, "bad", t0)
+                .unwrap();
             assert_eq!(out.job_failed, None, "one worker alone never fails the job");
         }
         assert!(s.is_blocklisted(job1, bad));
@@ -854,7 +1452,7 @@ mod tests {
             s.dispatch(t0).is_empty(),
             "blocklisted: job 1 has tasks but bad gets none"
         );
-        let job2 = s.add_job(independent(1));
+        let job2 = add(&mut s, independent(1));
         let d = s.dispatch(t0);
         assert_eq!(d.len(), 1);
         assert_eq!(d[0].job, job2);
@@ -871,7 +1469,7 @@ mod tests {
     #[test]
     fn cancel_revokes_leases_and_drops_the_queue() {
         let (mut s, t0) = sched();
-        let job = s.add_job(independent(10));
+        let job = add(&mut s, independent(10));
         let w = s.add_worker(t0);
         s.grant_credits(w, 2, t0);
         let d = s.dispatch(t0);
@@ -892,7 +1490,7 @@ mod tests {
     #[test]
     fn reports_for_attempts_never_leased_to_the_worker_are_rejected() {
         let (mut s, t0) = sched();
-        s.add_job(independent(1));
+        add(&mut s, independent(1));
         let a = s.add_worker(t0);
         let b = s.add_worker(t0);
         s.grant_credits(a, 1, t0);
@@ -920,7 +1518,7 @@ mod tests {
     #[test]
     fn draining_worker_keeps_its_leases_but_gets_nothing_new() {
         let (mut s, t0) = sched();
-        s.add_job(independent(4));
+        add(&mut s, independent(4));
         let w = s.add_worker(t0);
         s.grant_credits(w, 1, t0);
         let d = s.dispatch(t0);

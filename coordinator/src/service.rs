@@ -26,7 +26,9 @@ use tracing::Instrument as _;
 use crate::auth::{Caller, Gate, Role};
 use crate::config::CoordinatorConfig;
 use crate::convert;
-use crate::domain::{worker_id_string, AttemptId, JobEvent, JobId, WorkerEvent, WorkerId};
+use crate::domain::{
+    worker_id_string, AttemptId, FailureKind, JobEvent, JobId, WorkerEvent, WorkerId,
+};
 use crate::error::CoordinatorError;
 use crate::hub::{Hub, JobWatch};
 
@@ -60,7 +62,12 @@ impl Coordinator {
     ) -> Result<(), tonic::transport::Error> {
         let hub = self.hub;
         let (stop_tx, stop_rx) = watch::channel(false);
-        let tick = (hub.config().scheduler.lease_timeout / 4).max(Duration::from_millis(20));
+        // Often enough to notice a lost worker, an attempt past its deadline, or a retry whose
+        // backoff has passed, soon after it happens.
+        let scheduler = &hub.config().scheduler;
+        let tick = (scheduler.lease_timeout / 4)
+            .min(scheduler.retry_backoff)
+            .max(Duration::from_millis(20));
         let ticker = {
             let hub = Arc::clone(&hub);
             tokio::spawn(async move {
@@ -636,6 +643,7 @@ impl Uplink {
                 self.drop_partial(f.task_id);
                 WorkerEvent::Failed {
                     attempt: f.task_id,
+                    kind: convert::failure_kind_from_proto(&f),
                     error: f.error,
                 }
             }
@@ -710,7 +718,11 @@ impl Uplink {
         };
         Ok(Some(match convert::task_result_from_bytes(&kind, bytes) {
             Ok(result) => WorkerEvent::Finished { attempt, result },
-            Err(error) => WorkerEvent::Failed { attempt, error },
+            Err(error) => WorkerEvent::Failed {
+                attempt,
+                kind: FailureKind::Transient,
+                error,
+            },
         }))
     }
 }

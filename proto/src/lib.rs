@@ -12,8 +12,9 @@ pub mod v1 {
 }
 
 /// The protocol revision of `proto/sylva/v1`, sent in a worker's hello. 3: `TilePixels` carries
-/// the `ambient` AOV (a revision-2 worker's tiles would lack it).
-pub const PROTOCOL_VERSION: u32 = 3;
+/// the `ambient` AOV (a revision-2 worker's tiles would lack it). 4: `TaskFailed` carries a
+/// failure kind and assignments a deadline.
+pub const PROTOCOL_VERSION: u32 = 4;
 
 /// The largest payload of any chunked message (blob chunks, result chunks, output chunks): 1 MiB,
 /// well under gRPC's 4 MiB default message limit.

@@ -147,7 +147,16 @@ pub struct GpuContext {
     pub adapter: AdapterSummary,
     /// The limits granted (the adapter's own, so large GPUs are not held to WebGPU defaults).
     pub limits: wgpu::Limits,
+    /// The longest [`GpuContext::wait`] for submitted work before it gives up with
+    /// [`GpuError::Poll`] (a hung device must not hang its worker). Default
+    /// [`DEFAULT_WAIT_TIMEOUT`].
+    pub wait_timeout: std::time::Duration,
 }
+
+/// How long [`GpuContext::wait`] waits for one submission by default: far longer than any one
+/// submission of the passes here takes (they are split into bounded batches), far shorter than
+/// for ever.
+pub const DEFAULT_WAIT_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(300);
 
 impl fmt::Debug for GpuContext {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
@@ -199,6 +208,7 @@ impl GpuContext {
             queue,
             adapter: summary,
             limits,
+            wait_timeout: DEFAULT_WAIT_TIMEOUT,
         })
     }
 
@@ -221,14 +231,24 @@ impl GpuContext {
         }
     }
 
-    /// Blocks until all submitted work has finished.
+    /// Blocks until all submitted work has finished, at most [`GpuContext::wait_timeout`].
     pub fn wait(&self, what: &str) -> Result<()> {
+        let timeout = self.wait_timeout;
         self.device
-            .poll(wgpu::PollType::wait_indefinitely())
+            .poll(wgpu::PollType::Wait {
+                submission_index: None,
+                timeout: Some(timeout),
+            })
             .map(|_| ())
             .map_err(|e| GpuError::Poll {
                 what: what.to_string(),
-                message: e.to_string(),
+                message: match e {
+                    wgpu::PollError::Timeout => format!(
+                        "the device did not finish within {:.0} s; abandoned",
+                        timeout.as_secs_f64()
+                    ),
+                    other => other.to_string(),
+                },
             })
     }
 }

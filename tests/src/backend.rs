@@ -71,6 +71,12 @@ pub struct TestBackend {
     fail_batches: bool,
     fail_solves_after: Option<Duration>,
     nan_tiles: bool,
+    /// The first this many render calls fail with a simulated device loss.
+    fail_first_renders: usize,
+    /// The first render call hangs this long before it renders.
+    hang_first_render: Option<Duration>,
+    /// Every render call fails as unsupported by this backend.
+    unsupported_tiles: bool,
     stats: Arc<BackendStats>,
 }
 
@@ -90,6 +96,9 @@ impl TestBackend {
             fail_batches: false,
             fail_solves_after: None,
             nan_tiles: false,
+            fail_first_renders: 0,
+            hang_first_render: None,
+            unsupported_tiles: false,
             stats: Arc::default(),
         }
     }
@@ -132,6 +141,28 @@ impl TestBackend {
         self
     }
 
+    /// The first `calls` render calls fail with a simulated device loss; later ones render.
+    #[must_use]
+    pub fn failing_first_renders(mut self, calls: usize) -> Self {
+        self.fail_first_renders = calls;
+        self
+    }
+
+    /// The first render call hangs for `hang` (a device wait that does not return) before it
+    /// renders; later calls render at once.
+    #[must_use]
+    pub fn hanging_first_render(mut self, hang: Duration) -> Self {
+        self.hang_first_render = Some(hang);
+        self
+    }
+
+    /// Every render call fails as not supported by this backend.
+    #[must_use]
+    pub fn unsupported_tiles(mut self) -> Self {
+        self.unsupported_tiles = true;
+        self
+    }
+
     /// Every solve waits `delay`, then fails with a simulated device loss.
     #[must_use]
     pub fn failing_solves_after(mut self, delay: Duration) -> Self {
@@ -164,13 +195,28 @@ impl Backend for TestBackend {
         scene: &WorkerScene,
         tiles: &[Tile],
     ) -> Result<Vec<TileImage>, BackendError> {
-        self.stats
-            .render_calls
-            .lock()
-            .unwrap_or_else(PoisonError::into_inner)
-            .push(tiles.len());
-        if self.fail_tiles || (self.fail_batches && tiles.len() > 1) {
+        let call = {
+            let mut calls = self
+                .stats
+                .render_calls
+                .lock()
+                .unwrap_or_else(PoisonError::into_inner);
+            calls.push(tiles.len());
+            calls.len()
+        };
+        if self.unsupported_tiles {
+            return Err(BackendError::Unsupported(
+                "this test backend renders no tiles".into(),
+            ));
+        }
+        if self.fail_tiles
+            || (self.fail_batches && tiles.len() > 1)
+            || call <= self.fail_first_renders
+        {
             return Err(device_loss());
+        }
+        if let (1, Some(hang)) = (call, self.hang_first_render) {
+            std::thread::sleep(hang);
         }
         std::thread::sleep(self.tile_delay);
         let started = Instant::now();

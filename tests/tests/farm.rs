@@ -575,9 +575,10 @@ async fn scene_that_cannot_be_prepared_fails_the_job_instead_of_hanging() {
         .await
         .unwrap();
     assert_eq!(status.state, v1::JobState::Failed as i32);
-    assert!(
-        status.error.contains("every connected worker"),
-        "{}",
+    assert_eq!(
+        status.progress.as_ref().unwrap().failed_attempts,
+        1,
+        "a mesh that does not parse is fatal: no retries ({})",
         status.error
     );
     assert!(

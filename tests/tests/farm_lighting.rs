@@ -174,36 +174,46 @@ async fn a_worker_returning_garbage_for_a_lighting_task_fails_that_attempt_with_
         .unwrap()
         .into_inner();
     let job = farm.submit(&scene).await.unwrap();
-    let assignment = within(async {
-        loop {
-            match down.message().await.unwrap().unwrap().kind {
-                Some(v1::coordinator_message::Kind::Assignment(a)) => break a,
-                _ => continue,
+    // As the only worker, it gets the solve back after each failure (after a backoff), until the
+    // task has failed `max_task_failures` (3) times.
+    for attempt in 0..3 {
+        let assignment = within(async {
+            loop {
+                match down.message().await.unwrap().unwrap().kind {
+                    Some(v1::coordinator_message::Kind::Assignment(a)) => break a,
+                    _ => continue,
+                }
             }
-        }
-    })
-    .await;
-    let Some(v1::assignment::Task::Lb(lb)) = &assignment.task else {
-        panic!("the first task of an LB-lit job is its lighting solve");
-    };
-    assert_eq!((lb.species_index, lb.species_name.as_str()), (0, "tiny"));
-    assert!(assignment.lb_lighting.is_empty());
-    let garbage = b"not a lighting blob".to_vec();
-    tx.send(send(v1::worker_message::Kind::Result(v1::ResultChunk {
-        task_id: assignment.task_id,
-        offset_bytes: 0,
-        total_size_bytes: garbage.len() as u64,
-        data: garbage,
-    })))
-    .await
-    .unwrap();
+        })
+        .await;
+        let Some(v1::assignment::Task::Lb(lb)) = &assignment.task else {
+            panic!("the first task of an LB-lit job is its lighting solve");
+        };
+        assert_eq!((lb.species_index, lb.species_name.as_str()), (0, "tiny"));
+        assert!(assignment.lb_lighting.is_empty());
+        let garbage = format!("not a lighting blob ({attempt})").into_bytes();
+        tx.send(send(v1::worker_message::Kind::Result(v1::ResultChunk {
+            task_id: assignment.task_id,
+            offset_bytes: 0,
+            total_size_bytes: garbage.len() as u64,
+            data: garbage,
+        })))
+        .await
+        .unwrap();
+        tx.send(send(v1::worker_message::Kind::Credit(v1::Credit {
+            tasks: 1,
+        })))
+        .await
+        .unwrap();
+    }
     let mut c = farm.client().await.unwrap();
     let status = within(client::watch_until_done(&mut c, &job, false, |_| {}))
         .await
         .unwrap();
     assert_eq!(status.state, v1::JobState::Failed as i32);
     assert!(
-        status.error.contains("malformed species lighting result"),
+        status.error.contains("malformed species lighting result")
+            && status.error.contains("3 times on its only worker"),
         "{}",
         status.error
     );

@@ -9,6 +9,7 @@
 pub mod backend;
 pub mod blob_cache;
 pub mod client;
+pub mod failure;
 pub mod local_farm;
 pub mod runner;
 pub mod scenes;

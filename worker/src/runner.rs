@@ -18,6 +18,7 @@ use tracing::Instrument;
 
 use crate::backend::{Backend, WorkerScene};
 use crate::client::{BlobSource, CoordinatorLink, Downlink};
+use crate::failure::TaskFailure;
 use crate::scenes::SceneCache;
 
 /// How a worker loop behaves.
@@ -159,6 +160,8 @@ async fn reconnect_loop<L: CoordinatorLink + BlobSource>(
 /// What the session's main loop and its executor share.
 struct Queue {
     tasks: Mutex<VecDeque<v1::Assignment>>,
+    /// When each queued or running task arrived, by task id: its deadline counts from then.
+    arrived: Mutex<std::collections::HashMap<u64, std::time::Instant>>,
     cancelled: Mutex<HashSet<u64>>,
     /// Wakes the executor when a task arrives or the queue closes.
     wake: Notify,
@@ -179,6 +182,37 @@ impl Queue {
     }
     fn is_closing(&self) -> bool {
         self.closing.load(std::sync::atomic::Ordering::SeqCst)
+    }
+    fn lock_arrived(
+        &self,
+    ) -> std::sync::MutexGuard<'_, std::collections::HashMap<u64, std::time::Instant>> {
+        self.arrived
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner)
+    }
+
+    /// Forgets when the tasks of `batch` arrived (they are done with).
+    fn forget_arrivals(&self, batch: &[v1::Assignment]) {
+        let mut arrived = self.lock_arrived();
+        for t in batch {
+            arrived.remove(&t.task_id);
+        }
+    }
+
+    /// How long the worker may still wait for `batch`: the shortest remaining deadline of its
+    /// tasks (`None`: no deadline).
+    fn time_left(&self, batch: &[v1::Assignment]) -> Option<Duration> {
+        let arrived = self.lock_arrived();
+        batch
+            .iter()
+            .filter(|t| t.deadline_ms > 0)
+            .map(|t| {
+                let waited = arrived
+                    .get(&t.task_id)
+                    .map_or(Duration::ZERO, |at| at.elapsed());
+                Duration::from_millis(t.deadline_ms).saturating_sub(waited)
+            })
+            .min()
     }
 }
 
@@ -263,11 +297,14 @@ async fn serve_session<L: CoordinatorLink + BlobSource>(
         .await;
     let queue = Arc::new(Queue {
         tasks: Mutex::new(VecDeque::new()),
+        arrived: Mutex::default(),
         cancelled: Mutex::new(HashSet::new()),
         wake: Notify::new(),
         closing: std::sync::atomic::AtomicBool::new(false),
     });
-    let mut executor = tokio::spawn(
+    // Aborted with the session, however it ends (even when the worker loop itself is dropped or
+    // aborted): an executor outliving its session would keep the uplink open and take tasks.
+    let mut executor = AbortOnDrop(tokio::spawn(
         execute(
             Arc::clone(&queue),
             up.clone(),
@@ -276,7 +313,7 @@ async fn serve_session<L: CoordinatorLink + BlobSource>(
             Arc::clone(scenes),
         )
         .in_current_span(),
-    );
+    ));
     let beat = Duration::from_millis(u64::from(welcome.heartbeat_interval_ms.max(50)));
     let mut heartbeat = tokio::time::interval(beat);
     let mut draining = *shutdown.borrow();
@@ -287,6 +324,7 @@ async fn serve_session<L: CoordinatorLink + BlobSource>(
         tokio::select! {
             m = tokio_stream::StreamExt::next(&mut down) => match m {
                 Some(Ok(v1::CoordinatorMessage { kind: Some(coordinator_message::Kind::Assignment(a)) })) => {
+                    queue.lock_arrived().insert(a.task_id, std::time::Instant::now());
                     queue.lock_tasks().push_back(a);
                     queue.wake.notify_one();
                 }
@@ -307,7 +345,7 @@ async fn serve_session<L: CoordinatorLink + BlobSource>(
                 draining = true;
                 begin_drain(&queue, &up).await;
             }
-            r = &mut executor, if draining => {
+            r = &mut executor.0, if draining => {
                 if let Err(e) = r {
                     tracing::error!("task executor ended abnormally: {e}");
                 }
@@ -315,8 +353,17 @@ async fn serve_session<L: CoordinatorLink + BlobSource>(
             }
         }
     };
-    executor.abort();
+    drop(executor);
     end
+}
+
+/// A task handle that aborts its task when dropped.
+struct AbortOnDrop<T>(tokio::task::JoinHandle<T>);
+
+impl<T> Drop for AbortOnDrop<T> {
+    fn drop(&mut self) {
+        self.0.abort();
+    }
 }
 
 /// How long a drained worker waits for the coordinator to take its last results.
@@ -410,7 +457,13 @@ async fn execute<L: BlobSource>(
         // Tasks cancelled before they started are dropped unreported.
         let live: Vec<v1::Assignment> = batch
             .into_iter()
-            .filter(|t| !queue.lock_cancelled().remove(&t.task_id))
+            .filter(|t| {
+                let cancelled = queue.lock_cancelled().remove(&t.task_id);
+                if cancelled {
+                    queue.lock_arrived().remove(&t.task_id);
+                }
+                !cancelled
+            })
             .collect();
         let span = match live.as_slice() {
             [first, _, ..] => {
@@ -418,9 +471,61 @@ async fn execute<L: BlobSource>(
             }
             _ => tracing::Span::none(),
         };
-        let outcomes = run_batch(&live, &*link, &backend, &scenes)
-            .instrument(span)
-            .await;
+        if queue.time_left(&live) == Some(Duration::ZERO) {
+            // Expired while queued (behind a task that hung): the coordinator has abandoned it
+            // or is about to; running it would only be thrown away.
+            queue.forget_arrivals(&live);
+            for t in &live {
+                let failure = TaskFailure::transient(
+                    "abandoned: its deadline passed while it waited in the worker's queue",
+                );
+                if up
+                    .send(msg(worker_message::Kind::Failed(
+                        failure.to_proto(t.task_id),
+                    )))
+                    .await
+                    .is_err()
+                {
+                    return;
+                }
+            }
+            if !queue.is_closing()
+                && up
+                    .send(msg(worker_message::Kind::Credit(v1::Credit {
+                        tasks: taken,
+                    })))
+                    .await
+                    .is_err()
+            {
+                return;
+            }
+            continue;
+        }
+        let run = run_batch(&live, &*link, &backend, &scenes).instrument(span);
+        // The coordinator abandons a task after its deadline; so does the worker, rather than
+        // wait for ever on a backend that hangs (the blocking call is left to finish on its own).
+        let outcomes = match queue.time_left(&live) {
+            Some(left) => match tokio::time::timeout(left, run).await {
+                Ok(outcomes) => outcomes,
+                Err(_) => {
+                    tracing::warn!(
+                        tasks = live.len(),
+                        "the backend did not return within the tasks' deadline; abandoning them"
+                    );
+                    live.iter()
+                        .map(|t| {
+                            Err(TaskFailure::transient(format!(
+                                "abandoned: the backend did not return within the task's \
+                                 deadline of {:.1} s",
+                                t.deadline_ms as f64 / 1000.0
+                            )))
+                        })
+                        .collect()
+                }
+            },
+            None => run.await,
+        };
+        queue.forget_arrivals(&live);
         for (task, outcome) in live.iter().zip(outcomes) {
             let id = task.task_id;
             // A task cancelled while it ran is not reported.
@@ -429,14 +534,16 @@ async fn execute<L: BlobSource>(
             }
             let sent = match outcome {
                 Ok(bytes) => send_result(&up, id, &bytes).await,
-                Err(error) => {
-                    tracing::warn!(job = %task.job_id, task = id, "task failed: {error}");
-                    up.send(msg(worker_message::Kind::Failed(v1::TaskFailed {
-                        task_id: id,
-                        error,
-                    })))
-                    .await
-                    .is_ok()
+                Err(failure) => {
+                    tracing::warn!(
+                        job = %task.job_id,
+                        task = id,
+                        kind = ?failure.kind,
+                        "task failed: {failure}"
+                    );
+                    up.send(msg(worker_message::Kind::Failed(failure.to_proto(id))))
+                        .await
+                        .is_ok()
                 }
             };
             if !sent {
@@ -475,7 +582,7 @@ async fn run_batch<L: BlobSource>(
     link: &L,
     backend: &Arc<dyn Backend>,
     scenes: &SceneCache,
-) -> Vec<Result<Vec<u8>, String>> {
+) -> Vec<Result<Vec<u8>, TaskFailure>> {
     if batch.len() <= 1 {
         return run_one_by_one(batch, link, backend, scenes).await;
     }
@@ -484,11 +591,11 @@ async fn run_batch<L: BlobSource>(
         .iter()
         .map(|task| match &task.task {
             Some(v1::assignment::Task::Tile(t)) => tile_from_proto(t.tile.as_ref())
-                .map_err(|e| format!("assignment {}: {e}", task.task_id)),
-            _ => Err(format!(
+                .map_err(|e| TaskFailure::transient(format!("assignment {}: {e}", task.task_id))),
+            _ => Err(TaskFailure::transient(format!(
                 "assignment {} is not a tile task in a tile batch",
                 task.task_id
-            )),
+            ))),
         })
         .collect::<Vec<_>>();
     let valid: Vec<Tile> = tiles
@@ -506,7 +613,7 @@ async fn run_batch<L: BlobSource>(
         .await
     {
         Ok(scene) => scene,
-        Err(e) => return batch.iter().map(|_| Err(e.to_string())).collect(),
+        Err(e) => return batch.iter().map(|_| Err(e.clone())).collect(),
     };
     let rendered = render_on_backend(backend, &scene, valid.clone()).await;
     let mut images = match rendered {
@@ -527,7 +634,7 @@ async fn run_batch<L: BlobSource>(
             let _tile = t?;
             let image = images
                 .next()
-                .ok_or_else(|| "the backend returned too few images".to_string())?;
+                .ok_or_else(|| TaskFailure::transient("the backend returned too few images"))?;
             Ok(prost::Message::encode_to_vec(&pixels_to_proto(&image)))
         })
         .collect()
@@ -539,7 +646,7 @@ async fn run_one_by_one<L: BlobSource>(
     link: &L,
     backend: &Arc<dyn Backend>,
     scenes: &SceneCache,
-) -> Vec<Result<Vec<u8>, String>> {
+) -> Vec<Result<Vec<u8>, TaskFailure>> {
     let mut out = Vec::with_capacity(batch.len());
     for task in batch {
         let span = tracing::info_span!("task", job = %task.job_id, task = task.task_id, what = %task_label(task));
@@ -553,7 +660,7 @@ async fn render_on_backend(
     backend: &Arc<dyn Backend>,
     scene: &WorkerScene,
     tiles: Vec<Tile>,
-) -> Result<Vec<TileImage>, String> {
+) -> Result<Vec<TileImage>, TaskFailure> {
     let backend = Arc::clone(backend);
     let scene = scene.clone();
     let count = tiles.len();
@@ -563,13 +670,13 @@ async fn render_on_backend(
     };
     let images = tokio::task::spawn_blocking(move || backend.render_tiles(&scene, &tiles))
         .await
-        .map_err(|e| format!("render task panicked: {e}"))?
-        .map_err(|e| format!("{what}: {e}"))?;
+        .map_err(|e| TaskFailure::transient(format!("render task panicked: {e}")))?
+        .map_err(|e| TaskFailure::from(e).context(what))?;
     if images.len() != count {
-        return Err(format!(
+        return Err(TaskFailure::transient(format!(
             "the backend returned {} images for {count} tiles",
             images.len()
-        ));
+        )));
     }
     Ok(images)
 }
@@ -604,13 +711,14 @@ async fn run_task<L: BlobSource>(
     link: &L,
     backend: &Arc<dyn Backend>,
     scenes: &SceneCache,
-) -> Result<Vec<u8>, String> {
+) -> Result<Vec<u8>, TaskFailure> {
     let tile = match &task.task {
         Some(v1::assignment::Task::Tile(t)) => tile_from_proto(t.tile.as_ref())
-            .map_err(|e| format!("assignment {}: {e}", task.task_id))?,
+            .map_err(|e| TaskFailure::transient(format!("assignment {}: {e}", task.task_id)))?,
         Some(v1::assignment::Task::Lb(lb)) => {
-            let species = usize::try_from(lb.species_index)
-                .map_err(|e| format!("assignment {}: species index: {e}", task.task_id))?;
+            let species = usize::try_from(lb.species_index).map_err(|e| {
+                TaskFailure::transient(format!("assignment {}: species index: {e}", task.task_id))
+            })?;
             tracing::info!(task = task.task_id, species = %lb.species_name, "solving species lighting");
             return scenes
                 .solve_lighting(
@@ -620,24 +728,22 @@ async fn run_task<L: BlobSource>(
                     species,
                     Arc::clone(backend),
                 )
-                .await
-                .map_err(|e| e.to_string());
+                .await;
         }
         None => {
-            return Err(format!(
+            return Err(TaskFailure::transient(format!(
                 "assignment {} carries no task this worker knows",
                 task.task_id
-            ))
+            )))
         }
     };
     let scene = scenes
         .get_or_prepare(link, task.scene.as_ref(), &task.assets, &task.lb_lighting)
-        .await
-        .map_err(|e| e.to_string())?;
+        .await?;
     let images = render_on_backend(backend, &scene, vec![tile]).await?;
     let image = images
         .into_iter()
         .next()
-        .ok_or_else(|| "the backend returned no image".to_string())?;
+        .ok_or_else(|| TaskFailure::transient("the backend returned no image"))?;
     Ok(prost::Message::encode_to_vec(&pixels_to_proto(&image)))
 }

@@ -18,15 +18,12 @@ use tokio::sync::Mutex as AsyncMutex;
 use crate::backend::{Backend, WorkerScene};
 use crate::blob_cache::BlobCache;
 use crate::client::BlobSource;
+use crate::failure::{FailureKind, TaskFailure};
 
-/// Why a scene could not be prepared; reported as the task's failure.
-#[derive(Debug, thiserror::Error)]
-#[error("preparing scene {digest}: {message}")]
-pub struct PrepareFailure {
-    /// The scene blob.
-    pub digest: String,
-    /// What failed, with context.
-    pub message: String,
+/// Why a scene could not be prepared or a species lit: a [`TaskFailure`] whose message names the
+/// scene blob.
+fn failure(digest: &str, kind: FailureKind, message: impl std::fmt::Display) -> TaskFailure {
+    TaskFailure::new(kind, format!("preparing scene {digest}: {message}"))
 }
 
 /// Prepared scenes by digest, the most recently used first, at most `capacity`.
@@ -121,17 +118,20 @@ impl SceneCache {
         source: &S,
         scene: Option<&v1::Digest>,
         assets: &[v1::WorkerAsset],
-    ) -> Result<(BlobDigest, Scene), PrepareFailure> {
-        let digest = BlobDigest::from_proto_opt(scene).map_err(|e| PrepareFailure {
-            digest: "?".into(),
-            message: format!("assignment's scene digest: {e}"),
+    ) -> Result<(BlobDigest, Scene), TaskFailure> {
+        let digest = BlobDigest::from_proto_opt(scene).map_err(|e| {
+            failure(
+                "?",
+                FailureKind::Transient,
+                format!("assignment's scene digest: {e}"),
+            )
         })?;
         let hex = digest.hex();
-        let fail = |message: String| PrepareFailure {
-            digest: hex.clone(),
-            message,
-        };
-        let text = self.fetch(source, digest).await.map_err(&fail)?;
+        // A blob that cannot be fetched may be fetched later; a scene that does not parse never
+        // will.
+        let transient = |message: String| failure(&hex, FailureKind::Transient, message);
+        let fail = |message: String| failure(&hex, FailureKind::Fatal, message);
+        let text = self.fetch(source, digest).await.map_err(transient)?;
         let text = String::from_utf8(text).map_err(|e| fail(format!("scene is not UTF-8: {e}")))?;
         let mut scene =
             Scene::from_toml_str(&text).map_err(|e| fail(format!("invalid scene: {e}")))?;
@@ -147,7 +147,7 @@ impl SceneCache {
                 })?;
                 let d = BlobDigest::from_proto_opt(asset.digest.as_ref())
                     .map_err(|e| fail(format!("asset {written:?}: {e}")))?;
-                self.fetch(source, d).await.map_err(&fail)?;
+                self.fetch(source, d).await.map_err(transient)?;
                 *mesh = self.blobs.path_of(&d);
             }
         }
@@ -163,21 +163,22 @@ impl SceneCache {
         scene: Option<&v1::Digest>,
         assets: &[v1::WorkerAsset],
         lighting: &[v1::Digest],
-    ) -> Result<WorkerScene, PrepareFailure> {
-        let scene_digest = BlobDigest::from_proto_opt(scene).map_err(|e| PrepareFailure {
-            digest: "?".into(),
-            message: format!("assignment's scene digest: {e}"),
+    ) -> Result<WorkerScene, TaskFailure> {
+        let scene_digest = BlobDigest::from_proto_opt(scene).map_err(|e| {
+            failure(
+                "?",
+                FailureKind::Transient,
+                format!("assignment's scene digest: {e}"),
+            )
         })?;
-        let fail = |message: String| PrepareFailure {
-            digest: scene_digest.hex(),
-            message,
-        };
+        let hex = scene_digest.hex();
+        let fail = |kind: FailureKind, message: String| failure(&hex, kind, message);
         let lighting = lighting
             .iter()
             .enumerate()
             .map(|(i, d)| {
                 BlobDigest::from_proto_opt(Some(d))
-                    .map_err(|e| fail(format!("species lighting {i}: {e}")))
+                    .map_err(|e| fail(FailureKind::Transient, format!("species lighting {i}: {e}")))
             })
             .collect::<Result<Vec<_>, _>>()?;
         let key = preparation_key(&scene_digest, &lighting);
@@ -192,48 +193,54 @@ impl SceneCache {
         let started = std::time::Instant::now();
         let prepared = if scene.lighting.model == sylva_core::lb::settings::LightingModel::Lb {
             if lighting.len() != scene.species.len() {
-                return Err(fail(format!(
-                    "the tile task carries {} species lighting blobs for {} species",
-                    lighting.len(),
-                    scene.species.len()
-                )));
+                return Err(fail(
+                    FailureKind::Transient,
+                    format!(
+                        "the tile task carries {} species lighting blobs for {} species",
+                        lighting.len(),
+                        scene.species.len()
+                    ),
+                ));
             }
             let mut blobs = Vec::with_capacity(lighting.len());
             for (d, def) in lighting.iter().zip(&scene.species) {
-                let bytes = self
-                    .fetch(source, *d)
-                    .await
-                    .map_err(|e| fail(format!("species {:?} lighting: {e}", def.name)))?;
+                let bytes = self.fetch(source, *d).await.map_err(|e| {
+                    fail(
+                        FailureKind::Transient,
+                        format!("species {:?} lighting: {e}", def.name),
+                    )
+                })?;
                 blobs.push(bytes);
             }
-            tokio::task::spawn_blocking(move || -> Result<PreparedScene, String> {
-                let lights = scene
-                    .species
-                    .iter()
-                    .zip(&blobs)
-                    .map(|(def, b)| {
-                        LbSpeciesLight::from_bytes(b)
-                            .map_err(|e| format!("species {:?} lighting blob: {e}", def.name))
-                    })
-                    .collect::<Result<Vec<_>, _>>()?;
-                let mut ps = PreparedScene::prepare_geometry(&scene).map_err(|e| e.to_string())?;
-                ps.attach_lb(lights).map_err(|e| e.to_string())?;
-                Ok(ps)
-            })
-            .await
-            .map_err(|e| fail(format!("preparation task failed: {e}")))?
-            .map_err(&fail)?
+            let hex = hex.clone();
+            tokio::task::spawn_blocking(move || prepare_lit(&scene, &blobs, &hex))
+                .await
+                .map_err(|e| {
+                    fail(
+                        FailureKind::Transient,
+                        format!("preparation task failed: {e}"),
+                    )
+                })??
         } else {
             if !lighting.is_empty() {
-                return Err(fail(format!(
-                    "the tile task carries {} species lighting blobs for a scene with ambient lighting",
-                    lighting.len()
-                )));
+                return Err(fail(
+                    FailureKind::Transient,
+                    format!(
+                        "the tile task carries {} species lighting blobs for a scene with ambient \
+                         lighting",
+                        lighting.len()
+                    ),
+                ));
             }
             tokio::task::spawn_blocking(move || PreparedScene::prepare_geometry(&scene))
                 .await
-                .map_err(|e| fail(format!("preparation task failed: {e}")))?
-                .map_err(|e| fail(e.to_string()))?
+                .map_err(|e| {
+                    fail(
+                        FailureKind::Transient,
+                        format!("preparation task failed: {e}"),
+                    )
+                })?
+                .map_err(|e| fail(FailureKind::Fatal, e.to_string()))?
         };
         *self
             .last_prepare_s
@@ -265,29 +272,31 @@ impl SceneCache {
         assets: &[v1::WorkerAsset],
         species_index: usize,
         backend: Arc<dyn Backend>,
-    ) -> Result<Vec<u8>, PrepareFailure> {
+    ) -> Result<Vec<u8>, TaskFailure> {
         let (digest, scene) = self.load_scene(source, scene, assets).await?;
-        let fail = |message: String| PrepareFailure {
-            digest: digest.hex(),
-            message,
-        };
+        let hex = digest.hex();
+        let fail = |kind: FailureKind, message: String| failure(&hex, kind, message);
         let def = scene.species.get(species_index).cloned().ok_or_else(|| {
-            fail(format!(
-                "the LB task names species {species_index}, but the scene has {}",
-                scene.species.len()
-            ))
+            fail(
+                FailureKind::Transient,
+                format!(
+                    "the LB task names species {species_index}, but the scene has {}",
+                    scene.species.len()
+                ),
+            )
         })?;
         if scene.lighting.model != sylva_core::lb::settings::LightingModel::Lb {
             return Err(fail(
+                FailureKind::Transient,
                 "an LB task for a scene with ambient lighting".to_string(),
             ));
         }
         let lb_cache = self.lb_cache.clone();
         let started = std::time::Instant::now();
-        let bytes = tokio::task::spawn_blocking(move || -> Result<Vec<u8>, String> {
+        let bytes = tokio::task::spawn_blocking(move || -> Result<Vec<u8>, TaskFailure> {
             let name = &def.name;
-            let model =
-                sylva_core::species::load(&def).map_err(|e| format!("species {name:?}: {e}"))?;
+            let model = sylva_core::species::load(&def)
+                .map_err(|e| TaskFailure::fatal(format!("species {name:?}: {e}")))?;
             let lights = SceneLights::from_scene(&scene);
             let (light, outcome) = sylva_core::lb::cache::load_or_solve_with(
                 lb_cache.as_deref(),
@@ -296,7 +305,7 @@ impl SceneCache {
                 &lights,
                 &mut || backend.solve_lb(&model.mesh, &scene.lighting, &lights, &mut |_| {}),
             )
-            .map_err(|e| format!("species {name:?}: {e}"))?;
+            .map_err(|e| TaskFailure::from(e).context(format!("species {name:?}")))?;
             tracing::info!(
                 "species {name:?}: LB lighting {outcome:?} (key {})",
                 light.key()
@@ -304,8 +313,8 @@ impl SceneCache {
             Ok(light.to_bytes())
         })
         .await
-        .map_err(|e| fail(format!("lighting task failed: {e}")))?
-        .map_err(&fail)?;
+        .map_err(|e| fail(FailureKind::Transient, format!("lighting task failed: {e}")))?
+        .map_err(|e| e.context(format!("preparing scene {hex}")))?;
         *self
             .lighting_s
             .lock()
@@ -318,6 +327,9 @@ impl SceneCache {
     }
 
     /// A blob's bytes from the cache, or from the coordinator into the cache.
+    ///
+    /// (Errors are strings: every caller reports them as transient, since a fetch may succeed
+    /// later or elsewhere.)
     async fn fetch<S: BlobSource>(
         &self,
         source: &S,
@@ -352,6 +364,42 @@ fn preparation_key(scene: &BlobDigest, lighting: &[BlobDigest]) -> String {
         h.update(d.hex().as_bytes());
     }
     hex::encode(h.finalize())
+}
+
+/// Prepares an LB-lit scene with its species lighting `blobs` (one per species, in order). A blob
+/// that does not decode, or was solved for another species or settings than the species it is
+/// given for, is [`FailureKind::LightingUnusable`] naming that species, so that the coordinator
+/// solves it again instead of failing every tile that carries it.
+fn prepare_lit(scene: &Scene, blobs: &[Vec<u8>], hex: &str) -> Result<PreparedScene, TaskFailure> {
+    let unusable = |species: usize, message: String| {
+        failure(hex, FailureKind::LightingUnusable { species }, message)
+    };
+    let lights = scene
+        .species
+        .iter()
+        .zip(blobs)
+        .enumerate()
+        .map(|(i, (def, b))| {
+            LbSpeciesLight::from_bytes(b)
+                .map_err(|e| unusable(i, format!("species {:?} lighting blob: {e}", def.name)))
+        })
+        .collect::<Result<Vec<_>, _>>()?;
+    let mut ps = PreparedScene::prepare_geometry(scene)
+        .map_err(|e| failure(hex, FailureKind::Fatal, e.to_string()))?;
+    let given: Vec<_> = lights.iter().map(LbSpeciesLight::key).collect();
+    if let Err(e) = ps.attach_lb(lights) {
+        // Which species? Only on this path is every mesh hashed a second time.
+        let wrong = ps
+            .lb_keys()
+            .iter()
+            .zip(&given)
+            .position(|(want, got)| want != got);
+        return Err(match wrong {
+            Some(i) => unusable(i, e.to_string()),
+            None => failure(hex, FailureKind::Transient, e.to_string()),
+        });
+    }
+    Ok(ps)
 }
 
 #[cfg(test)]

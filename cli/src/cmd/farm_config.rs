@@ -59,9 +59,27 @@ pub struct SchedulerSection {
     /// Seconds between a worker's heartbeats, shorter than the lease timeout. Default 1.
     #[arg(long)]
     pub heartbeat_interval_s: Option<f64>,
-    /// Distinct workers a task may fail on before its job fails. Default 3.
+    /// Transient failures of one task (on any workers) after which its job fails. Default 3.
     #[arg(long)]
     pub max_task_failures: Option<usize>,
+    /// Seconds before a task that failed transiently goes back to a worker it failed on (only when
+    /// no other worker may run it); doubles with each failure (0 < s ≤ 86400). Default 1.
+    #[arg(long)]
+    pub retry_backoff_s: Option<f64>,
+    /// The longest such wait, seconds, at least the first. Default 30.
+    #[arg(long)]
+    pub retry_backoff_max_s: Option<f64>,
+    /// Seconds a task may take before any task of its kind (tiles, lighting solves) in its job
+    /// has finished; a task past its deadline is abandoned and retried elsewhere. Default 1800.
+    #[arg(long)]
+    pub task_deadline_first_s: Option<f64>,
+    /// The shortest deadline once a task kind's cost is known, seconds. Default 60.
+    #[arg(long)]
+    pub task_deadline_min_s: Option<f64>,
+    /// A task's deadline is this many times its estimated duration (its cost times the slowest
+    /// rate seen in its job), at least the minimum (1 ≤ factor ≤ 1000). Default 10.
+    #[arg(long)]
+    pub task_deadline_factor: Option<f64>,
     /// Failed tasks of one job after which a worker gets no more of its tasks. Default 3.
     #[arg(long)]
     pub blocklist_after_failures: Option<u32>,
@@ -173,6 +191,18 @@ fn seconds(value: f64, name: &str) -> anyhow::Result<Duration> {
     Ok(Duration::from_secs_f64(value))
 }
 
+/// A duration setting in seconds: the flag, else the file, else `default`, checked by
+/// [`seconds`].
+fn seconds_setting(
+    flag: Option<f64>,
+    file: Option<f64>,
+    default: Duration,
+    names: (&str, &str),
+) -> anyhow::Result<Duration> {
+    let (value, name) = pick(flag, file, default.as_secs_f64(), names);
+    seconds(value, &name)
+}
+
 fn at_least<T: PartialOrd + Copy + std::fmt::Display>(
     (value, name): (T, String),
     min: T,
@@ -207,6 +237,24 @@ pub fn resolve(flags: &Tunables, file: &FarmFile) -> anyhow::Result<CoordinatorC
         "the heartbeat interval ({beat} s, {beat_name}) must be shorter than the lease timeout \
          ({lease} s, {lease_name}), or every worker would be lost between two heartbeats"
     );
+    let retry_backoff = seconds_setting(
+        fs.retry_backoff_s,
+        s.retry_backoff_s,
+        sd.retry_backoff,
+        ("retry-backoff-s", "scheduler.retry_backoff_s"),
+    )?;
+    let retry_backoff_max = seconds_setting(
+        fs.retry_backoff_max_s,
+        s.retry_backoff_max_s,
+        sd.retry_backoff_max,
+        ("retry-backoff-max-s", "scheduler.retry_backoff_max_s"),
+    )?;
+    anyhow::ensure!(
+        retry_backoff <= retry_backoff_max,
+        "the longest retry backoff ({} s) must be at least the first ({} s)",
+        retry_backoff_max.as_secs_f64(),
+        retry_backoff.as_secs_f64()
+    );
     let scheduler = SchedulerConfig {
         lease_timeout,
         max_task_failures: at_least(
@@ -239,6 +287,33 @@ pub fn resolve(flags: &Tunables, file: &FarmFile) -> anyhow::Result<CoordinatorC
             ),
             1,
         )?,
+        retry_backoff,
+        retry_backoff_max,
+        task_deadline_first: seconds_setting(
+            fs.task_deadline_first_s,
+            s.task_deadline_first_s,
+            sd.task_deadline_first,
+            ("task-deadline-first-s", "scheduler.task_deadline_first_s"),
+        )?,
+        task_deadline_min: seconds_setting(
+            fs.task_deadline_min_s,
+            s.task_deadline_min_s,
+            sd.task_deadline_min,
+            ("task-deadline-min-s", "scheduler.task_deadline_min_s"),
+        )?,
+        task_deadline_factor: {
+            let (factor, name) = pick(
+                fs.task_deadline_factor,
+                s.task_deadline_factor,
+                sd.task_deadline_factor,
+                ("task-deadline-factor", "scheduler.task_deadline_factor"),
+            );
+            anyhow::ensure!(
+                factor.is_finite() && (1.0..=1000.0).contains(&factor),
+                "{name} must be a number in [1, 1000], got {factor}"
+            );
+            factor
+        },
     };
     let bytes = |flag, key, default, names| at_least(pick(flag, key, default, names), 1u64);
     let admission = AdmissionLimits {

@@ -111,8 +111,13 @@ pub enum BackendError {
 }
 
 impl From<sylva_core::lb::species::LbError> for BackendError {
+    /// A failed channel solve of a non-CPU solver is the device's failure; anything else (bad
+    /// settings, a mesh that cannot be voxelised, no convergence) the solve's.
     fn from(e: sylva_core::lb::species::LbError) -> Self {
-        BackendError::Solve(e.to_string())
+        match e {
+            sylva_core::lb::species::LbError::Channel { .. } => BackendError::Device(e.to_string()),
+            other => BackendError::Solve(other.to_string()),
+        }
     }
 }
 
