@@ -2,8 +2,10 @@
 //! encodings: PNG (8-bit sRGB after exposure and tone mapping) and OpenEXR (linear 32-bit float,
 //! one part with the layers `combined`, `direct`, `lb` (the lattice-Boltzmann light only; LB
 //! scenes), `ambient` (the ambient sky term and the sky background), `depth.Z` and `normal.XYZ`;
-//! `combined = direct + lb + ambient`; the bare `R,G,B` channels repeat `combined` so any viewer
-//! shows the beauty image). The format follows the output file's extension.
+//! `combined = direct + lb + ambient`; path-traced scenes write `indirect` (every bounce's light)
+//! in place of `lb` and only the sky background as `ambient`; the bare `R,G,B` channels repeat
+//! `combined` so any viewer shows the beauty image). The format follows the output file's
+//! extension.
 
 use std::fmt;
 use std::io::Cursor;
@@ -190,7 +192,8 @@ impl Framebuffer {
     }
 
     /// The lattice-Boltzmann light alone per pixel: `indirect − ambient` (0 where only the
-    /// ambient term or the sky was seen; up to f32 rounding where both were).
+    /// ambient term or the sky was seen; up to f32 rounding where both were). For a path-traced
+    /// frame the same difference is the light of every bounce but the sky background.
     pub fn lb_only(&self) -> Vec<[f32; 3]> {
         self.indirect
             .iter()
@@ -202,15 +205,19 @@ impl Framebuffer {
     /// OpenEXR file bytes with every layer. `indirect_layer` names the scene's indirect model
     /// ([`crate::render::indirect_layer_name`]): `lb` writes the layer `lb` ([`Self::lb_only`])
     /// and the layer `ambient` (the ambient term and the sky background); `ambient` writes the
-    /// whole indirect term as `ambient`. Any other name is refused.
+    /// whole indirect term as `ambient`; `path` (the path integrator) writes `indirect`, the
+    /// indirect term less its `ambient` part (the sky background), and `ambient`. Any other name
+    /// is refused.
     pub fn encode_exr(&self, indirect_layer: &str) -> Result<Vec<u8>, OutputError> {
         use exr::prelude::*;
-        let lb = match indirect_layer {
-            "lb" => Some(self.lb_only()),
+        // The layer that holds the indirect term less its ambient part, when it is split.
+        let split = match indirect_layer {
+            "lb" => Some(("lb", self.lb_only())),
+            "path" => Some(("indirect", self.lb_only())),
             "ambient" => None,
             other => {
                 return Err(OutputError(format!(
-                    "EXR indirect layer {other:?}: expected \"lb\" or \"ambient\""
+                    "EXR indirect layer {other:?}: expected \"lb\", \"ambient\" or \"path\""
                 )))
             }
         };
@@ -235,9 +242,9 @@ impl Framebuffer {
         channels.extend(rgb("", &self.combined, ["R", "G", "B"]));
         channels.extend(rgb("combined", &self.combined, ["R", "G", "B"]));
         channels.extend(rgb("direct", &self.direct, ["R", "G", "B"]));
-        match &lb {
-            Some(lb) => {
-                channels.extend(rgb("lb", lb, ["R", "G", "B"]));
+        match &split {
+            Some((name, rest)) => {
+                channels.extend(rgb(name, rest, ["R", "G", "B"]));
                 channels.extend(rgb("ambient", &self.ambient, ["R", "G", "B"]));
             }
             None => channels.extend(rgb("ambient", &self.indirect, ["R", "G", "B"])),
@@ -429,6 +436,33 @@ mod tests {
         assert!(!names.iter().any(|n| n.starts_with("lb.")), "{names:?}");
         let e = fb.encode_exr("indirect").expect_err("unknown model");
         assert!(e.to_string().contains("\"indirect\""), "{e}");
+    }
+
+    #[test]
+    fn exr_of_a_path_traced_scene_writes_indirect_and_sky_background_layers() {
+        let mut fb = Framebuffer::new(2, 1);
+        fb.indirect = vec![[0.5, 0.25, 1.0], [0.25, 2.0, 3.0]];
+        fb.ambient = vec![[0.5, 0.25, 1.0], [0.0, 0.0, 0.0]];
+        let bytes = fb.encode_exr("path").expect("encodes");
+        let path = std::env::temp_dir().join(format!("sylva-exr-path-{}.exr", std::process::id()));
+        std::fs::write(&path, bytes).expect("temp file");
+        let image = exr::prelude::read_all_flat_layers_from_file(&path).expect("decodes");
+        std::fs::remove_file(&path).ok();
+        let list = &image.layer_data[0].channel_data.list;
+        let channel = |name: &str| -> Option<Vec<f32>> {
+            list.iter()
+                .find(|c| c.name.to_string() == name)
+                .map(|c| match &c.sample_data {
+                    exr::prelude::FlatSamples::F32(v) => v.clone(),
+                    other => panic!("{name} stored as {other:?}"),
+                })
+        };
+        assert_eq!(channel("indirect.G"), Some(vec![0.0, 2.0]));
+        assert_eq!(channel("ambient.R"), Some(vec![0.5, 0.0]));
+        assert!(
+            channel("lb.G").is_none(),
+            "a path-traced frame has no lb layer"
+        );
     }
 
     #[test]

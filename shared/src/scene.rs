@@ -22,6 +22,8 @@ pub const MAX_TILE_SIZE_PX: u32 = 4_096;
 pub const MAX_INSTANCES: usize = 1_000_000;
 /// Largest accepted number of species in one scene.
 pub const MAX_SPECIES: usize = 1_024;
+/// Largest accepted `render.max_bounces` of the path integrator.
+pub const MAX_BOUNCES: u32 = 1_024;
 
 /// A whole scene: the top level of `scene.toml`.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -159,6 +161,50 @@ pub enum ToneMapper {
     Clamp,
 }
 
+/// How a tile's pixels are lit ([`crate::render`]).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Integrator {
+    /// The lighting model of the seed (default): the sun's local illumination with a shadow ray
+    /// plus the indirect term of `lighting.model` (lattice-Boltzmann or ambient).
+    #[default]
+    Shade,
+    /// The reference: unbiased Monte Carlo path tracing on the same geometry and materials
+    /// (docs/path-tracer.md). Needs no lattice-Boltzmann solve; CPU backend only.
+    Path,
+}
+
+impl Integrator {
+    /// The name used in `scene.toml` and on the command line: `shade` or `path`.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Integrator::Shade => "shade",
+            Integrator::Path => "path",
+        }
+    }
+}
+
+impl fmt::Display for Integrator {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+impl std::str::FromStr for Integrator {
+    type Err = String;
+
+    /// Parses `shade` or `path` (what `--integrator` takes).
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s {
+            "shade" => Ok(Integrator::Shade),
+            "path" => Ok(Integrator::Path),
+            other => Err(format!(
+                "unknown integrator {other:?}; expected \"shade\" or \"path\""
+            )),
+        }
+    }
+}
+
 /// Sampling, tiling and output settings.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -178,6 +224,21 @@ pub struct RenderSettings {
     /// Tone mapper: `aces` (default), `reinhard` or `clamp`.
     #[serde(default = "default_tone_mapper")]
     pub tone_mapper: ToneMapper,
+    /// `shade` (default: the sun plus the `lighting.model` indirect term) or `path` (the
+    /// path-traced reference, which needs no lattice-Boltzmann solve). Omitted from written TOML
+    /// when it is the default, so scenes written before it existed keep their digest.
+    #[serde(default, skip_serializing_if = "is_default")]
+    pub integrator: Integrator,
+    /// Path integrator only: the most times a path scatters before it ends, 0..=1024; light
+    /// reaching the camera has then been scattered at most `max_bounces + 1` times (0: the sun
+    /// at the first hit and the sky seen directly). Russian roulette ends most paths long
+    /// before (docs/path-tracer.md). Default 64. Omitted from written TOML when it is the
+    /// default.
+    #[serde(
+        default = "default_max_bounces",
+        skip_serializing_if = "is_default_max_bounces"
+    )]
+    pub max_bounces: u32,
 }
 
 fn default_seed() -> u64 {
@@ -219,6 +280,15 @@ fn default_tile() -> u32 {
 fn default_tone_mapper() -> ToneMapper {
     ToneMapper::Aces
 }
+fn default_max_bounces() -> u32 {
+    64
+}
+fn is_default<T: Default + PartialEq>(v: &T) -> bool {
+    *v == T::default()
+}
+fn is_default_max_bounces(v: &u32) -> bool {
+    *v == default_max_bounces()
+}
 
 impl Default for Sun {
     fn default() -> Self {
@@ -251,6 +321,8 @@ impl Default for RenderSettings {
             seed: default_seed(),
             exposure_ev: 0.0,
             tone_mapper: default_tone_mapper(),
+            integrator: Integrator::Shade,
+            max_bounces: default_max_bounces(),
         }
     }
 }
@@ -497,10 +569,19 @@ impl Scene {
                 "must be within ±32 stops",
             ));
         }
+        in_range("render.max_bounces", r.max_bounces, 0, MAX_BOUNCES)?;
         self.lighting
             .validate()
             .map_err(|e| SceneError::field(format!("lighting.{}", e.field), e.message))?;
         Ok(())
+    }
+
+    /// Whether rendering this scene needs the species' lattice-Boltzmann lighting solved first:
+    /// the `shade` integrator with `lighting.model = "lb"`. The path integrator computes all
+    /// light itself, and the ambient model needs none, so neither schedules a solve.
+    pub fn wants_lb(&self) -> bool {
+        self.render.integrator == Integrator::Shade
+            && self.lighting.model == crate::lb::settings::LightingModel::Lb
     }
 
     /// Looks a species up by name.

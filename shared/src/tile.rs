@@ -46,23 +46,28 @@ pub fn split_frame(width: u32, height: u32, tile_size: u32) -> Vec<Tile> {
 pub struct TileImage {
     /// Where the pixels belong.
     pub tile: Tile,
-    /// Final linear RGB (local illumination plus the ambient or lattice-Boltzmann term).
+    /// Final linear RGB (local illumination plus the ambient or lattice-Boltzmann term; for the
+    /// path integrator, all light the paths found).
     pub combined: Vec<[f32; 3]>,
-    /// Local illumination only: sun with shadows.
+    /// Local illumination only: sun with shadows (path integrator: the sun's next-event term at
+    /// the first hit, the same value).
     pub direct: Vec<[f32; 3]>,
     /// The indirect term only: the lattice-Boltzmann light of tree hits plus the ambient part
-    /// below (so `combined = direct + indirect`).
+    /// below (so `combined = direct + indirect`); for the path integrator every other path
+    /// contribution (sky and sun after bounces, and the sky background).
     pub indirect: Vec<[f32; 3]>,
     /// The ambient part of `indirect`: the uniform-sky term `albedo · L_sky` of surfaces the
     /// lattice does not light (the ground in both models, trees under the ambient model) and the
-    /// sky background. `indirect − ambient` is the lattice-Boltzmann light alone.
+    /// sky background. `indirect − ambient` is the lattice-Boltzmann light alone. For the path
+    /// integrator only the sky background seen directly by the camera ray.
     pub ambient: Vec<[f32; 3]>,
     /// Distance along the primary ray to the first hit, metres, averaged over samples that hit;
     /// `f32::INFINITY` where every sample saw the sky.
     pub depth: Vec<f32>,
     /// World-space shading normal of the first hit, averaged over samples (zero for sky).
     pub normal: Vec<[f32; 3]>,
-    /// Rays traced for this tile (primary and shadow).
+    /// Rays traced for this tile (primary and shadow; for the path integrator also bounce
+    /// rays).
     pub rays_cast: u64,
 }
 

@@ -1,7 +1,7 @@
 //! Scene validation: every bad input named in the scene model's contract gives an error that
 //! names the field (and the line where the parser or the span lookup can tell).
 
-use sylva_core::scene::{Scene, MAX_RESOLUTION_PX, MAX_SAMPLES_PER_PIXEL};
+use sylva_core::scene::{Integrator, Scene, MAX_BOUNCES, MAX_RESOLUTION_PX, MAX_SAMPLES_PER_PIXEL};
 
 const GOOD: &str = r#"
 [[species]]
@@ -89,6 +89,47 @@ fn resolution_and_sample_count_above_limits_are_rejected() {
     assert!(e.contains("render.samples_per_pixel"), "{e}");
     let e = error_for(&format!("{GOOD}height = -5\n"));
     assert!(e.contains("height = -5") && e.contains("line 19"), "{e}");
+}
+
+#[test]
+fn integrator_defaults_to_shade_and_is_written_only_when_it_is_path() {
+    let s = Scene::from_toml_str(GOOD).expect("valid");
+    assert_eq!(s.render.integrator, Integrator::Shade);
+    assert_eq!(s.render.max_bounces, 64);
+    assert!(s.wants_lb(), "the default scene is lit by the LB model");
+    // Scenes written before the integrator existed keep their TOML, hence their digest.
+    let text = s.to_toml_string();
+    assert!(
+        !text.contains("integrator") && !text.contains("max_bounces"),
+        "{text}"
+    );
+
+    let path = Scene::from_toml_str(&format!(
+        "{GOOD}\n[render]\nintegrator = \"path\"\nmax_bounces = 8\n"
+    ))
+    .expect("valid");
+    assert_eq!(path.render.integrator, Integrator::Path);
+    assert_eq!(path.render.max_bounces, 8);
+    assert!(!path.wants_lb(), "the path integrator needs no LB solve");
+    let round_trip = Scene::from_toml_str(&path.to_toml_string()).expect("round trip");
+    assert_eq!(round_trip, path);
+    assert_eq!("path".parse::<Integrator>(), Ok(Integrator::Path));
+    assert_eq!(Integrator::Shade.to_string(), "shade");
+    assert!("lb".parse::<Integrator>().is_err());
+}
+
+#[test]
+fn unknown_integrator_and_max_bounces_above_the_limit_are_rejected() {
+    let e = error_for(&format!("{GOOD}\n[render]\nintegrator = \"photon\"\n"));
+    assert!(e.contains("photon") && e.contains("line 21"), "{e}");
+    let e = error_for(&format!(
+        "{GOOD}\n[render]\nintegrator = \"path\"\nmax_bounces = {}\n",
+        MAX_BOUNCES + 1
+    ));
+    assert!(
+        e.contains("render.max_bounces") && e.contains("0..=1024") && e.contains("line 22"),
+        "{e}"
+    );
 }
 
 #[test]

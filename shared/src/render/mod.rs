@@ -1,43 +1,36 @@
-//! Rendering a tile on the CPU: the prepared scene (species, BVHs, camera, lights) and
-//! [`render_tile`], the unit of work that workers run. Shading lives here too:
+//! Rendering a tile on the CPU: the prepared scene (species, BVHs, camera, lights, solved
+//! species lighting) and [`render_tile`], the unit of work that workers run, which renders a
+//! tile with the scene's integrator (`render.integrator`):
 //!
-//! - **Sun (local illumination):** Lambert with a shadow ray. Leaves are two-sided: the normal is
-//!   flipped towards the viewer; when the sun is on the far side of a leaf, the leaf transmits
-//!   (the texture colour times T/R of the scene's leaf optics, `lighting.leaf_transmittance` over
-//!   `lighting.leaf_reflectance`), so back-lit leaves glow.
-//! - **Indirect, lattice-Boltzmann** (`lighting.model = "lb"`, lb-model §6): at a tree hit the
-//!   point goes to the instance's species frame, the species' solved fluence φ (sky, ground and
-//!   scattered sun; the direct beam is excluded, so the sun is not counted twice) is interpolated
-//!   trilinearly for the instance's rotation, and modulated by the texture. An isotropic field of
-//!   fluence φ gives each side of a surface the irradiance φ/4, so a leaf sends
-//!   `tex ⊙ (1 + T/R) ⊙ φ / 4π` to the viewer (reflection from its near side plus transmission
-//!   from its far side) and bark `tex ⊙ φ / 4π`.
-//! - **Indirect, ambient** (`lighting.model = "ambient"`, the seed's "local plus ambient"): the
-//!   uniform sky seen by an unoccluded surface, `albedo · L_sky`.
-//! - **Ground:** the plane z = 0 with its albedo, shadowed by the trees; its indirect term is
-//!   the ambient sky in both models (the ground lies outside the species lattices).
-//! - **Sky:** rays that miss everything see the uniform sky radiance (counted as `indirect`).
+//! - `shade` (`shade.rs`): the seed's lighting model, the sun's local illumination plus the
+//!   lattice-Boltzmann (or ambient) indirect term; the default.
+//! - [`path`]: the reference, an unbiased path tracer on the same geometry and materials
+//!   (docs/path-tracer.md); it needs no lattice-Boltzmann solve ([`PreparedScene::wants_lb`]).
 //!
-//! AOVs: `direct` is the sun term; `indirect` everything else, and of it `ambient` the part that
-//! is the uniform sky (the ambient term wherever it lights a surface, and the sky background),
-//! so that the EXR's `lb` layer, `indirect − ambient`, holds the lattice-Boltzmann light only.
-//!
-//! Every sample's sub-pixel position comes from [`crate::trace::stratified_offset`], a pure
-//! function of (seed, pixel, sample), and samples are box-filtered, so a pixel's value does not
-//! depend on which tile or worker computed it.
+//! Both share `surface.rs` (what a ray hits, its material, the sun's shadow-ray term) and this
+//! module's per-pixel loop: every sample's camera ray goes through the sub-pixel position of
+//! [`crate::trace::stratified_offset`], a pure function of (seed, pixel, sample), so both
+//! integrators trace the same primary rays, and samples are box-filtered, so a pixel's value
+//! does not depend on which tile or worker computed it. The path integrator's further random
+//! numbers come from `sampler.rs`, pure functions of (seed, pixel, sample, bounce, dimension).
 
 use std::fmt;
 
 use glam::{Affine3A, Quat, Vec3};
 use rayon::prelude::*;
 
-use crate::accel::{cols_to_affine, Placement, SceneAccel};
+use crate::accel::{Placement, SceneAccel};
 use crate::lb::settings::LightingModel;
-use crate::lb::species::{InstanceLight, LbKey, LbSpeciesLight};
-use crate::scene::Scene;
+use crate::lb::species::{LbKey, LbSpeciesLight};
+use crate::scene::{Integrator, Scene};
 use crate::species::SpeciesModel;
 use crate::tile::{Tile, TileImage};
-use crate::trace::{self, CameraFrame, Ray, RAY_EPSILON_M};
+use crate::trace::{self, CameraFrame, Ray};
+
+pub mod path;
+mod sampler;
+mod shade;
+mod surface;
 
 /// Refuses BVHs deeper than the tracers' traversal stacks (CPU and GPU alike), which would
 /// otherwise drop subtrees without a word.
@@ -92,7 +85,8 @@ pub struct PreparedScene {
     pub leaf_t_over_r: Vec3,
 }
 
-/// The source of the indirect term.
+/// The source of the `shade` integrator's indirect term (the path integrator computes its own
+/// and ignores this).
 pub enum IndirectLight {
     /// `albedo · L_sky` everywhere (also used before the LB results are attached).
     Ambient,
@@ -102,11 +96,14 @@ pub enum IndirectLight {
 
 /// The name of a scene's indirect model for [`crate::output::Framebuffer::encode_exr`]: `lb`
 /// (EXR layers `lb`, the lattice-Boltzmann light only, and `ambient`, the ambient term and sky
-/// background) or `ambient` (all indirect light in the layer `ambient`).
+/// background), `ambient` (all indirect light in the layer `ambient`) or, for the path
+/// integrator, `path` (layers `indirect`, the path-traced light but the sky background, and
+/// `ambient`, the sky background).
 pub fn indirect_layer_name(scene: &Scene) -> &'static str {
-    match scene.lighting.model {
-        LightingModel::Lb => "lb",
-        LightingModel::Ambient => "ambient",
+    match (scene.render.integrator, scene.lighting.model) {
+        (Integrator::Path, _) => "path",
+        (Integrator::Shade, LightingModel::Lb) => "lb",
+        (Integrator::Shade, LightingModel::Ambient) => "ambient",
     }
 }
 
@@ -190,9 +187,11 @@ impl PreparedScene {
     }
 
     /// Whether the scene asks for lattice-Boltzmann lighting (then [`Self::attach_lb`] must be
-    /// given one solved light per species before rendering).
+    /// given one solved light per species before rendering): the `shade` integrator under
+    /// `lighting.model = "lb"` ([`Scene::wants_lb`]). False for path-traced scenes, which
+    /// need no solve.
     pub fn wants_lb(&self) -> bool {
-        self.scene.lighting.model == LightingModel::Lb
+        self.scene.wants_lb()
     }
 
     /// The key digest of every species' LB solve, in species order (what a render farm caches).
@@ -328,158 +327,41 @@ impl PreparedScene {
     }
 }
 
-/// The radiance a primary ray brings back, split as the AOVs want it.
+/// The radiance one sample brings back, split as the AOVs want it.
 #[derive(Clone, Copy, Debug, Default)]
 struct Sample {
     direct: Vec3,
     /// All indirect light, `ambient` included.
     indirect: Vec3,
-    /// The uniform-sky part of `indirect` (ambient term, sky background).
+    /// The uniform-sky part of `indirect` (`shade`: ambient term and sky background; `path`:
+    /// the sky background only).
     ambient: Vec3,
     depth: Option<f32>,
     normal: Vec3,
+    /// Rays traced for this sample (camera, shadow and bounce rays).
     rays: u64,
 }
 
-/// Shades one primary ray.
-fn trace_primary(ps: &PreparedScene, lb: Option<&[InstanceLight<'_>]>, ray: Ray) -> Sample {
-    let accel = &ps.accel;
-    let scene = &ps.scene;
-    let sun_e = Vec3::from(scene.sun.irradiance);
-    let sky_l = Vec3::from(scene.sky.radiance);
-    let mut out = Sample {
-        rays: 1,
-        ..Sample::default()
-    };
-    let ground_t = trace::ground_hit(ray).unwrap_or(f32::INFINITY);
-    let hit = trace::closest_hit(accel, ray, RAY_EPSILON_M, ground_t);
-    let sun = ps.sun_dir;
-    match hit {
-        Some(h) => {
-            let g = &accel.triangles[h.triangle as usize];
-            let inst = &accel.instances[h.instance as usize];
-            let world_from_object = cols_to_affine(&inst.world_from_object);
-            let s = &accel.shading[h.triangle as usize];
-            let (u, v) = (h.u, h.v);
-            let n_obj = Vec3::from(s.normals[0]) * (1.0 - u - v)
-                + Vec3::from(s.normals[1]) * u
-                + Vec3::from(s.normals[2]) * v;
-            // Uniform scale and rotation only: the normal transforms like a vector.
-            let mut n = world_from_object
-                .transform_vector3(n_obj)
-                .normalize_or_zero();
-            let geo_n = world_from_object
-                .transform_vector3(Vec3::from(g.e1).cross(Vec3::from(g.e2)))
-                .normalize_or_zero();
-            if n == Vec3::ZERO {
-                n = geo_n;
-            }
-            if n.dot(ray.dir) > 0.0 {
-                n = -n;
-            }
-            let p = ray.origin + ray.dir * h.t;
-            let uv = trace::interpolate_uv(accel, h.triangle, u, v);
-            let albedo = texel_linear(accel.texel(g.texture, uv.into()));
-            let cos_sun = n.dot(sun);
-            let (side_factor, cos) = if cos_sun >= 0.0 {
-                (Vec3::ONE, cos_sun)
-            } else if g.is_leaf != 0 {
-                (ps.leaf_t_over_r, -cos_sun)
-            } else {
-                (Vec3::ZERO, 0.0)
-            };
-            if cos > 0.0 {
-                // Offset towards the side the sun is on.
-                let offset_n = if cos_sun >= 0.0 { n } else { -n };
-                let shadow = Ray {
-                    origin: p + offset_n * (RAY_EPSILON_M * (1.0 + h.t)),
-                    dir: sun,
-                };
-                out.rays += 1;
-                if !trace::occluded(accel, shadow, 0.0, f32::INFINITY) {
-                    out.direct = albedo * side_factor * sun_e * (cos / std::f32::consts::PI);
-                }
-            }
-            out.indirect = match lb {
-                Some(lights) => {
-                    let object_from_world = cols_to_affine(&inst.object_from_world);
-                    let phi = Vec3::from(
-                        lights[inst.scene_index as usize]
-                            .sample(object_from_world.transform_point3(p)),
-                    );
-                    let sides = if g.is_leaf != 0 {
-                        Vec3::ONE + ps.leaf_t_over_r
-                    } else {
-                        Vec3::ONE
-                    };
-                    albedo * sides * phi * (0.25 / std::f32::consts::PI)
-                }
-                None => {
-                    out.ambient = albedo * sky_l;
-                    out.ambient
-                }
-            };
-            out.depth = Some(h.t);
-            out.normal = n;
-        }
-        None if ground_t.is_finite() => {
-            let albedo = Vec3::from(scene.ground.albedo);
-            let p = ray.origin + ray.dir * ground_t;
-            let cos = sun.z;
-            if cos > 0.0 {
-                let shadow = Ray {
-                    origin: p + Vec3::Z * RAY_EPSILON_M * (1.0 + ground_t),
-                    dir: sun,
-                };
-                out.rays += 1;
-                if !trace::occluded(accel, shadow, 0.0, f32::INFINITY) {
-                    out.direct = albedo * sun_e * (cos / std::f32::consts::PI);
-                }
-            }
-            out.ambient = albedo * sky_l;
-            out.indirect = out.ambient;
-            out.depth = Some(ground_t);
-            out.normal = Vec3::Z;
-        }
-        None => {
-            out.ambient = sky_l;
-            out.indirect = sky_l;
-        }
-    }
-    out
-}
-
-#[inline]
-fn texel_linear(t: [u8; 4]) -> Vec3 {
-    Vec3::new(
-        crate::texture::srgb_to_linear(t[0]),
-        crate::texture::srgb_to_linear(t[1]),
-        crate::texture::srgb_to_linear(t[2]),
-    )
-}
-
-/// Renders every pixel of `tile` with all its samples. Deterministic: the result depends only
-/// on the prepared scene and the pixel coordinates, never on the tile's size or neighbours.
+/// Renders every pixel of `tile` with all its samples, with the scene's integrator
+/// (`render.integrator`). Deterministic: the result depends only on the prepared scene and the
+/// pixel coordinates, never on the tile's size or neighbours. `rays_cast` counts every ray
+/// traced: camera rays, shadow rays and (path integrator) bounce rays.
 pub fn render_tile(ps: &PreparedScene, tile: Tile) -> TileImage {
+    match ps.scene.render.integrator {
+        Integrator::Shade => shade::render_tile(ps, tile),
+        Integrator::Path => path::render_tile(ps, tile),
+    }
+}
+
+/// The per-pixel loop of both integrators: for each pixel of `tile` and each of its samples,
+/// `trace(camera ray, pixel index, sample index)`, box-filtered into the AOVs. Rows render in
+/// parallel.
+fn render_samples(
+    ps: &PreparedScene,
+    tile: Tile,
+    trace: impl Fn(Ray, u32, u32) -> Sample + Sync,
+) -> TileImage {
     let mut img = TileImage::zeroed(tile);
-    // Per scene instance, the LB basis weights for its rotation (cheap; once per tile).
-    let instance_lights: Option<Vec<InstanceLight<'_>>> = match &ps.indirect {
-        IndirectLight::Lb(lights) => Some(
-            ps.scene
-                .instances
-                .iter()
-                .map(|inst| {
-                    let s = ps
-                        .scene
-                        .species_index(&inst.species)
-                        .expect("validated: instances name species");
-                    lights[s].instance(inst.rotation_deg.to_radians())
-                })
-                .collect(),
-        ),
-        IndirectLight::Ambient => None,
-    };
-    let lb = instance_lights.as_deref();
     let spp = ps.scene.render.samples_per_pixel;
     let seed = ps.scene.render.seed;
     let width = ps.camera.width;
@@ -502,8 +384,7 @@ pub fn render_tile(ps: &PreparedScene, tile: Tile) -> TileImage {
                 let (mut depth_sum, mut depth_hits) = (0.0f32, 0u32);
                 for s in 0..spp {
                     let off = trace::stratified_offset(seed, pixel, s, spp);
-                    let sample =
-                        trace_primary(ps, lb, ps.camera.ray(x as f32 + off.x, y as f32 + off.y));
+                    let sample = trace(ps.camera.ray(x as f32 + off.x, y as f32 + off.y), pixel, s);
                     d_sum += sample.direct;
                     i_sum += sample.indirect;
                     a_sum += sample.ambient;
