@@ -9,7 +9,6 @@ use std::collections::{BTreeMap, HashMap};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use sylva_core::lb::settings::LightingModel;
 use sylva_core::output::Framebuffer;
 use sylva_core::scene::Scene;
 use sylva_core::tile::{split_frame, Tile, TileImage};
@@ -245,7 +244,7 @@ impl JobStore {
     pub(crate) fn new_record(&self, job: ValidJob, blobs: &BlobStore) -> JobRecord {
         let mut lighting = Vec::new();
         let mut lighting_tasks = Vec::new();
-        if job.scene.lighting.model == LightingModel::Lb {
+        if job.scene.wants_lb() {
             for (i, key) in solve_keys(&job.scene, &job.assets).into_iter().enumerate() {
                 let stored = self
                     .solutions

@@ -190,7 +190,7 @@ impl SceneCache {
         }
         let (_, scene) = self.load_scene(source, scene, assets).await?;
         let started = std::time::Instant::now();
-        let prepared = if scene.lighting.model == sylva_core::lb::settings::LightingModel::Lb {
+        let prepared = if scene.wants_lb() {
             if lighting.len() != scene.species.len() {
                 return Err(fail(format!(
                     "the tile task carries {} species lighting blobs for {} species",
@@ -226,7 +226,7 @@ impl SceneCache {
         } else {
             if !lighting.is_empty() {
                 return Err(fail(format!(
-                    "the tile task carries {} species lighting blobs for a scene with ambient lighting",
+                    "the tile task carries {} species lighting blobs for a scene that needs none",
                     lighting.len()
                 )));
             }
@@ -277,9 +277,10 @@ impl SceneCache {
                 scene.species.len()
             ))
         })?;
-        if scene.lighting.model != sylva_core::lb::settings::LightingModel::Lb {
+        if !scene.wants_lb() {
             return Err(fail(
-                "an LB task for a scene with ambient lighting".to_string(),
+                "an LB task for a scene that needs no LB lighting (ambient model or path integrator)"
+                    .to_string(),
             ));
         }
         let lb_cache = self.lb_cache.clone();

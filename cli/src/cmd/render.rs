@@ -57,6 +57,10 @@ pub struct RenderArgs {
     /// plus ambient" image), whatever the scene says.
     #[arg(long)]
     pub ambient: bool,
+    /// Override the scene's `render.integrator`: `shade` (sun plus LB or ambient light) or
+    /// `path` (the path-traced reference; no LB solve; CPU workers only).
+    #[arg(long, value_name = "shade|path")]
+    pub integrator: Option<sylva_core::scene::Integrator>,
     /// Override the LB lattice size N (the lattice is N³; default from the scene, 128).
     #[arg(long)]
     pub lattice_size: Option<u32>,
@@ -123,6 +127,9 @@ pub fn run(args: RenderArgs) -> anyhow::Result<()> {
     apply_overrides(&mut scene, args.spp, args.width, args.height)?;
     if args.ambient {
         scene.lighting.model = sylva_core::lb::settings::LightingModel::Ambient;
+    }
+    if let Some(integrator) = args.integrator {
+        scene.render.integrator = integrator;
     }
     if let Some(n) = args.lattice_size {
         scene.lighting.lattice_size = n;

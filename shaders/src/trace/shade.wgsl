@@ -2,7 +2,7 @@
 // with a shadow ray (two-sided leaves transmit when back-lit), the indirect term (the ambient sky,
 // or at tree hits the lattice-Boltzmann fluence of the instance's species, lb-model §6), the
 // ground plane and the sky, box-filtered over the samples into the AOVs of
-// sylva_core::tile::TileImage. It mirrors sylva_core::render::trace_primary and render_tile, and
+// sylva_core::tile::TileImage. It mirrors sylva_core::render::shade::trace_primary and render_tile, and
 // the LB lookup mirrors sylva_core::lb::species::InstanceLight::sample and
 // sylva_core::lb::field::LbField::sample_lattice.
 

@@ -6,7 +6,8 @@
 //! A scene is uploaded once per scene digest and kept while tiles of that digest arrive (the
 //! last [`SCENE_CACHE_ENTRIES`] digests stay resident); each `render_tiles` call renders its tiles
 //! in one submission, so the coordinator's batch keeps the device busy. Scenes with
-//! lattice-Boltzmann lighting shade with the LB term on the device. Species LB solves
+//! lattice-Boltzmann lighting shade with the LB term on the device; path-traced scenes
+//! (`render.integrator = "path"`) are refused as unsupported. Species LB solves
 //! ([`Backend::solve_lb`]) run the LB kernels through `sylva_shaders::lb::GpuChannelSolver`, with
 //! the passes compiled on first use for the largest lattice seen so far.
 
@@ -177,6 +178,13 @@ impl Backend for WgpuBackend {
         scene: &WorkerScene,
         tiles: &[Tile],
     ) -> Result<Vec<TileImage>, BackendError> {
+        let integrator = scene.prepared.scene.render.integrator;
+        if integrator != sylva_core::scene::Integrator::Shade {
+            return Err(BackendError::Unsupported(format!(
+                "render.integrator = \"{integrator}\": the wgpu backend implements only the \
+                 \"shade\" integrator; render path-traced scenes on CPU workers"
+            )));
+        }
         let gpu = self.scene(scene)?;
         self.tracer
             .render_tiles(&self.ctx, &gpu, tiles)
