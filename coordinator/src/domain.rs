@@ -126,7 +126,8 @@ pub struct Assignment {
     /// What to do.
     pub task: TaskSpec,
     /// For a tile of a scene lit by lattice-Boltzmann: every species' solved lighting, in scene
-    /// order. Empty for lighting tasks and ambient lighting.
+    /// order. Empty for lighting tasks and for scenes that need
+    /// no LB lighting (ambient model, path integrator).
     pub lighting: Vec<BlobDigest>,
     /// How long the lease lasts before the attempt is abandoned and the task retried elsewhere.
     pub deadline: std::time::Duration,

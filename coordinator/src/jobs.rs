@@ -9,7 +9,6 @@ use std::collections::{BTreeMap, HashMap};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use sylva_core::lb::settings::LightingModel;
 use sylva_core::output::Framebuffer;
 use sylva_core::scene::Scene;
 use sylva_core::tile::{split_frame, Tile, TileImage};
@@ -172,7 +171,8 @@ pub(crate) struct JobRecord {
     /// Per species, how many times its lighting was solved again in this job.
     lighting_redone: Vec<u32>,
     /// The solved lighting blob of every species (in scene order) once known; filled from the
-    /// stored solutions at submission and by the lighting tasks. Empty for ambient lighting.
+    /// stored solutions at submission and by the lighting tasks. Empty for scenes that need no LB lighting
+    /// (ambient model, path integrator).
     lighting: Vec<Option<BlobDigest>>,
     /// Lighting tasks finished.
     lighting_done: u32,
@@ -270,7 +270,7 @@ impl JobStore {
     pub(crate) fn new_record(&self, job: ValidJob, blobs: &BlobStore) -> JobRecord {
         let mut lighting = Vec::new();
         let mut lighting_tasks = Vec::new();
-        if job.scene.lighting.model == LightingModel::Lb {
+        if job.scene.wants_lb() {
             for (i, key) in solve_keys(&job.scene, &job.assets).into_iter().enumerate() {
                 let stored = self
                     .solutions

@@ -156,7 +156,8 @@ impl SceneCache {
 
     /// The prepared scene of a tile assignment, preparing it (and fetching its blobs) on first
     /// use. `lighting` is the assignment's species lighting: one sylva-lb blob per species for a
-    /// scene lit by the lattice-Boltzmann model, none for ambient lighting.
+    /// scene lit by the lattice-Boltzmann model, none for scenes that need none
+    /// (ambient model, path integrator).
     pub async fn get_or_prepare<S: BlobSource>(
         &self,
         source: &S,
@@ -191,7 +192,7 @@ impl SceneCache {
         }
         let (_, scene) = self.load_scene(source, scene, assets).await?;
         let started = std::time::Instant::now();
-        let prepared = if scene.lighting.model == sylva_core::lb::settings::LightingModel::Lb {
+        let prepared = if scene.wants_lb() {
             if lighting.len() != scene.species.len() {
                 return Err(fail(
                     FailureKind::Transient,
@@ -226,8 +227,8 @@ impl SceneCache {
                 return Err(fail(
                     FailureKind::Transient,
                     format!(
-                        "the tile task carries {} species lighting blobs for a scene with ambient \
-                         lighting",
+                        "the tile task carries {} species lighting blobs for a scene that needs \
+                         none",
                         lighting.len()
                     ),
                 ));
@@ -285,10 +286,12 @@ impl SceneCache {
                 ),
             )
         })?;
-        if scene.lighting.model != sylva_core::lb::settings::LightingModel::Lb {
+        if !scene.wants_lb() {
             return Err(fail(
                 FailureKind::Transient,
-                "an LB task for a scene with ambient lighting".to_string(),
+                "an LB task for a scene that needs no LB lighting (ambient model or path \
+                 integrator)"
+                    .to_string(),
             ));
         }
         let lb_cache = self.lb_cache.clone();

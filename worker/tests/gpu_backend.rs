@@ -223,3 +223,41 @@ height = 16
         ctx.adapter.name
     );
 }
+
+#[test]
+fn wgpu_backend_refuses_path_traced_tiles_as_unsupported_naming_the_integrator() {
+    let Some(ctx) =
+        gpu_or_skip("wgpu_backend_refuses_path_traced_tiles_as_unsupported_naming_the_integrator")
+    else {
+        return;
+    };
+    let gpu = WgpuBackend::open(Some(ctx.adapter.index)).expect("wgpu backend");
+    let mut prepared = prepared_patch();
+    prepared.scene.render.integrator = sylva_core::scene::Integrator::Path;
+    let scene = WorkerScene {
+        digest_hex: "cd".repeat(32),
+        prepared: Arc::new(prepared),
+    };
+    let tile = Tile {
+        x0: 0,
+        y0: 0,
+        width: 8,
+        height: 8,
+    };
+    match gpu.render_tiles(&scene, &[tile]) {
+        Err(e @ sylva_worker::backend::BackendError::Unsupported(_)) => {
+            assert!(e.to_string().contains("path"), "{e}");
+            // The kind the coordinator acts on: keep the task off this worker, count it
+            // against nobody.
+            let failure = sylva_worker::failure::TaskFailure::from(e);
+            assert_eq!(
+                failure.kind,
+                sylva_worker::failure::FailureKind::Unsupported
+            );
+        }
+        other => panic!(
+            "expected an unsupported error, got {:?}",
+            other.map(|v| v.len())
+        ),
+    }
+}
