@@ -3,12 +3,13 @@
 //! Owns the scene model and its validation ([`scene`]), meshes and textures ([`mesh`],
 //! [`texture`]), procedural species ([`species`]), the demo scenes ([`demo`]), glTF export
 //! ([`gltf`]), the acceleration structures ([`accel`]), the CPU ray tracer ([`trace`]), tile
-//! rendering and shading ([`render`]), tiles ([`tile`]), tone mapping ([`tonemap`]), image
+//! rendering and shading ([`render`]), comparison with a reference render ([`fidelity`]), tiles ([`tile`]), tone mapping ([`tonemap`]), image
 //! output ([`output`]), the lattice-Boltzmann lighting solver ([`lb`]) and NumPy
 //! files ([`npy`]). Everything here is pure computation with no network or process concerns.
 
 pub mod accel;
 pub mod demo;
+pub mod fidelity;
 pub mod gltf;
 pub mod lb;
 pub mod mesh;

@@ -20,6 +20,9 @@ pub enum BenchCommand {
     Lb(super::bench_lb::LbBenchArgs),
     /// Coordinator dispatch capacity with 64 simulated workers, and 1 → 2 CPU worker scaling.
     Dispatch(crate::cmd::bench_dispatch::DispatchBenchArgs),
+    /// Lighting fidelity: the LB and ambient models against the path-traced reference on a
+    /// forest patch and a single tree, per surface class, with wall times.
+    Fidelity(crate::cmd::bench_fidelity::FidelityBenchArgs),
 }
 
 /// Arguments of `sylva bench trace`.
@@ -38,6 +41,7 @@ pub fn run(command: BenchCommand) -> anyhow::Result<()> {
         BenchCommand::Trace(args) => trace_bench(args),
         BenchCommand::Lb(args) => super::bench_lb::run_lb_bench(args),
         BenchCommand::Dispatch(args) => crate::cmd::bench_dispatch::run(args),
+        BenchCommand::Fidelity(args) => crate::cmd::bench_fidelity::run(args),
     }
 }
 

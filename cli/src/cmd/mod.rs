@@ -2,6 +2,7 @@
 
 pub mod bench;
 pub mod bench_dispatch;
+pub mod bench_fidelity;
 pub mod bench_lb;
 pub mod coordinator;
 pub mod credentials;
