@@ -200,7 +200,7 @@ impl PreparedScene {
         let lights = crate::lb::species::SceneLights::from_scene(&self.scene);
         self.species
             .iter()
-            .map(|m| crate::lb::species::species_key(&m.mesh, &self.scene.lighting, &lights))
+            .map(|m| crate::lb::species::species_key(m, &self.scene.lighting, &lights))
             .collect()
     }
 
@@ -285,7 +285,7 @@ impl PreparedScene {
                 .map(|(m, def)| {
                     let (light, outcome) = crate::lb::cache::load_or_solve(
                         lb_cache,
-                        &m.mesh,
+                        m,
                         &scene.lighting,
                         &lights,
                         &mut |_| {},

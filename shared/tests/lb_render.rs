@@ -107,49 +107,25 @@ fn cache_returns_the_solved_lighting_and_replaces_corrupt_entries() {
     let lights = SceneLights::from_scene(&scene);
     let dir = std::env::temp_dir().join(format!("sylva-lb-cache-test-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
-    let (solved, o1) = load_or_solve(
-        Some(&dir),
-        &model.mesh,
-        &scene.lighting,
-        &lights,
-        &mut |_| {},
-    )
-    .expect("solves");
+    let (solved, o1) =
+        load_or_solve(Some(&dir), &model, &scene.lighting, &lights, &mut |_| {}).expect("solves");
     assert_eq!(o1, CacheOutcome::Solved);
-    let (cached, o2) = load_or_solve(
-        Some(&dir),
-        &model.mesh,
-        &scene.lighting,
-        &lights,
-        &mut |_| {},
-    )
-    .expect("reads");
+    let (cached, o2) =
+        load_or_solve(Some(&dir), &model, &scene.lighting, &lights, &mut |_| {}).expect("reads");
     assert_eq!(o2, CacheOutcome::Hit);
     assert_eq!(cached, solved);
     // Corrupt the entry: it is solved again and rewritten.
-    let path = sylva_core::lb::cache::cache_path(&dir, &model.mesh, &scene.lighting, &lights);
+    let path = sylva_core::lb::cache::cache_path(&dir, &model, &scene.lighting, &lights);
     let mut bytes = std::fs::read(&path).expect("entry exists");
     let mid = bytes.len() / 2;
     bytes[mid] ^= 0xff;
     std::fs::write(&path, &bytes).expect("rewrite");
-    let (again, o3) = load_or_solve(
-        Some(&dir),
-        &model.mesh,
-        &scene.lighting,
-        &lights,
-        &mut |_| {},
-    )
-    .expect("re-solves");
+    let (again, o3) = load_or_solve(Some(&dir), &model, &scene.lighting, &lights, &mut |_| {})
+        .expect("re-solves");
     assert_eq!(o3, CacheOutcome::Solved);
     assert_eq!(again, solved);
-    let (_, o4) = load_or_solve(
-        Some(&dir),
-        &model.mesh,
-        &scene.lighting,
-        &lights,
-        &mut |_| {},
-    )
-    .expect("reads");
+    let (_, o4) =
+        load_or_solve(Some(&dir), &model, &scene.lighting, &lights, &mut |_| {}).expect("reads");
     assert_eq!(o4, CacheOutcome::Hit);
     let _ = std::fs::remove_dir_all(&dir);
 }
@@ -162,39 +138,23 @@ fn cache_entry_holding_another_species_solution_is_solved_again() {
     let lights = SceneLights::from_scene(&scene);
     let dir = std::env::temp_dir().join(format!("sylva-lb-cache-swap-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
-    let (buckeye_light, _) = load_or_solve(
-        Some(&dir),
-        &buckeye.mesh,
-        &scene.lighting,
-        &lights,
-        &mut |_| {},
-    )
-    .expect("solves the buckeye");
+    let (buckeye_light, _) =
+        load_or_solve(Some(&dir), &buckeye, &scene.lighting, &lights, &mut |_| {})
+            .expect("solves the buckeye");
     // Put the buckeye's blob where the maple's entry belongs.
-    let maple_path = sylva_core::lb::cache::cache_path(&dir, &maple.mesh, &scene.lighting, &lights);
+    let maple_path = sylva_core::lb::cache::cache_path(&dir, &maple, &scene.lighting, &lights);
     std::fs::write(&maple_path, buckeye_light.to_bytes()).expect("plant the wrong entry");
-    let (maple_light, outcome) = load_or_solve(
-        Some(&dir),
-        &maple.mesh,
-        &scene.lighting,
-        &lights,
-        &mut |_| {},
-    )
-    .expect("solves the maple");
+    let (maple_light, outcome) =
+        load_or_solve(Some(&dir), &maple, &scene.lighting, &lights, &mut |_| {})
+            .expect("solves the maple");
     assert_eq!(
         outcome,
         CacheOutcome::Solved,
         "a wrong-key entry is not a hit"
     );
     assert_ne!(maple_light.key(), buckeye_light.key());
-    let (_, again) = load_or_solve(
-        Some(&dir),
-        &maple.mesh,
-        &scene.lighting,
-        &lights,
-        &mut |_| {},
-    )
-    .expect("reads the replaced entry");
+    let (_, again) = load_or_solve(Some(&dir), &maple, &scene.lighting, &lights, &mut |_| {})
+        .expect("reads the replaced entry");
     assert_eq!(again, CacheOutcome::Hit);
     let _ = std::fs::remove_dir_all(&dir);
 }
@@ -295,4 +255,33 @@ fn exr_lb_layer_holds_only_lattice_light_and_the_ambient_layer_holds_ground_and_
         fa.encode_exr("indirect").is_err(),
         "unknown model names are refused"
     );
+}
+
+#[test]
+fn shading_and_the_lb_medium_use_one_leaf_transmission_ratio() {
+    // The shading transmits `tex ⊙ T/R`; the medium's texture-derived leaves transmit
+    // `R_tex ⊙ T/R` with the same ratio (lb-model §5.1), including a channel with R = 0.
+    let mut scene = scene();
+    scene.lighting.leaf_reflectance = [0.05, 0.0, 0.2];
+    scene.lighting.leaf_transmittance = [0.04, 0.1, 0.05];
+    let ps = PreparedScene::prepare_geometry(&scene).expect("prepares");
+    let medium = sylva_core::lb::material::transmittance_over_reflectance(&scene.lighting);
+    for c in 0..3 {
+        assert!(
+            (f64::from(ps.leaf_t_over_r[c]) - medium[c]).abs() <= 1e-7,
+            "channel {c}: shading {} vs medium {}",
+            ps.leaf_t_over_r[c],
+            medium[c]
+        );
+    }
+    assert_eq!(medium[1], 0.0);
+    let model = &ps.species[0];
+    let optics = sylva_core::lb::SpeciesMaterial::of(model)
+        .optics(&scene.lighting)
+        .expect("valid optics");
+    for c in [0, 2] {
+        let ratio = optics.leaf_transmittance[c] / optics.leaf_reflectance[c];
+        assert!((ratio - medium[c]).abs() <= 1e-12, "channel {c}: {ratio}");
+    }
+    assert_eq!(optics.leaf_transmittance[1], 0.0);
 }

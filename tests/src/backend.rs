@@ -9,7 +9,7 @@ use std::time::{Duration, Instant};
 
 use sylva_core::lb::settings::LightingSettings;
 use sylva_core::lb::species::{LbSpeciesLight, Progress, SceneLights};
-use sylva_core::mesh::Mesh;
+use sylva_core::species::SpeciesModel;
 use sylva_core::tile::{Tile, TileImage};
 use sylva_worker::backend::cpu::CpuBackend;
 use sylva_worker::backend::{AdapterInfo, Backend, BackendError, WorkerScene};
@@ -192,7 +192,7 @@ impl Backend for TestBackend {
 
     fn solve_lb(
         &self,
-        mesh: &Mesh,
+        species: &SpeciesModel,
         settings: &LightingSettings,
         lights: &SceneLights,
         progress: &mut (dyn FnMut(Progress) + Send),
@@ -202,6 +202,6 @@ impl Backend for TestBackend {
             std::thread::sleep(delay);
             return Err(device_loss());
         }
-        self.inner.solve_lb(mesh, settings, lights, progress)
+        self.inner.solve_lb(species, settings, lights, progress)
     }
 }

@@ -215,14 +215,8 @@ pub fn reference_render(path: &Path) -> anyhow::Result<(Vec<u8>, Vec<u8>)> {
             .species
             .iter()
             .map(|m| {
-                sylva_core::lb::cache::load_or_solve(
-                    None,
-                    &m.mesh,
-                    &scene.lighting,
-                    &lights,
-                    &mut |_| {},
-                )
-                .map(|(light, _)| light)
+                sylva_core::lb::cache::load_or_solve(None, m, &scene.lighting, &lights, &mut |_| {})
+                    .map(|(light, _)| light)
             })
             .collect::<Result<Vec<_>, _>>()?;
         prepared.attach_lb(solved)?;

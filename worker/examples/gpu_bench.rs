@@ -33,6 +33,7 @@ use sylva_core::lb::boundary::{sky_inflow, SkyMode};
 use sylva_core::lb::settings::LightingSettings;
 use sylva_core::lb::{
     lattice, voxel, ChannelOptics, Dims, Medium, ScatterParams, Solver, SolverConfig, Sources,
+    SpeciesMaterial,
 };
 use sylva_core::render::PreparedScene;
 use sylva_core::tile::Tile;
@@ -161,8 +162,7 @@ fn species_bench(
         lattice_size,
         ..LightingSettings::default()
     };
-    let optics = settings.channel_optics()?;
-    let models: Vec<_> = scene
+    let models: Vec<sylva_core::species::SpeciesModel> = scene
         .species
         .par_iter()
         .map(sylva_core::species::load)
@@ -179,9 +179,16 @@ fn species_bench(
         check_interval: 10,
         ..SolverConfig::default()
     };
+    // Each species' medium and optics (from its textures, lb-model §5.1).
     let mut voxelized = Vec::new();
+    let mut optics = Vec::new();
     for m in &models {
-        voxelized.push(voxel::voxelize(&m.mesh, &settings.voxel_settings())?);
+        voxelized.push(voxel::voxelize(
+            &m.mesh,
+            &m.leaf_texture,
+            &settings.voxel_settings(),
+        )?);
+        optics.push(SpeciesMaterial::of(m).optics(&settings)?.channels);
     }
     let max_sites = voxelized
         .iter()
@@ -208,8 +215,8 @@ fn species_bench(
         ground_albedo: 0.1,
         ..Sources::default()
     };
-    for v in &voxelized {
-        for channel in &optics {
+    for (v, optics) in voxelized.iter().zip(&optics) {
+        for channel in optics {
             solver.solve(ctx, &v.medium, channel, &sources0, &warm)?;
         }
     }
@@ -223,7 +230,7 @@ fn species_bench(
         };
         let start = Instant::now();
         let (mut solves, mut sweeps, mut steps, mut site_steps) = (0u32, 0u64, 0u64, 0f64);
-        for v in &voxelized {
+        for (v, optics) in voxelized.iter().zip(&optics) {
             for inflow in &inflows {
                 for (c, channel) in optics.iter().enumerate() {
                     let sources = Sources {
@@ -251,13 +258,7 @@ fn species_bench(
     let backend = sylva_worker::backend::wgpu::WgpuBackend::open(Some(ctx.adapter.index))?;
     let start = Instant::now();
     for m in &models {
-        sylva_worker::backend::Backend::solve_lb(
-            &backend,
-            &m.mesh,
-            &settings,
-            &lights,
-            &mut |_| {},
-        )?;
+        sylva_worker::backend::Backend::solve_lb(&backend, m, &settings, &lights, &mut |_| {})?;
     }
     let end_to_end_s = start.elapsed().as_secs_f64();
     let metric = format!(
@@ -276,7 +277,7 @@ fn species_bench(
         for m in &models {
             sylva_worker::backend::Backend::solve_lb(
                 &cpu_backend,
-                &m.mesh,
+                m,
                 &settings,
                 &lights,
                 &mut |_| {},

@@ -291,10 +291,10 @@ impl SceneCache {
             let lights = SceneLights::from_scene(&scene);
             let (light, outcome) = sylva_core::lb::cache::load_or_solve_with(
                 lb_cache.as_deref(),
-                &model.mesh,
+                &model,
                 &scene.lighting,
                 &lights,
-                &mut || backend.solve_lb(&model.mesh, &scene.lighting, &lights, &mut |_| {}),
+                &mut || backend.solve_lb(&model, &scene.lighting, &lights, &mut |_| {}),
             )
             .map_err(|e| format!("species {name:?}: {e}"))?;
             tracing::info!(

@@ -158,9 +158,7 @@ height = 16
 "#,
     )
     .expect("scene parses");
-    let mesh = sylva_core::species::load(&scene.species[0])
-        .expect("species")
-        .mesh;
+    let model = sylva_core::species::load(&scene.species[0]).expect("species");
     let settings = LightingSettings {
         lattice_size: 16,
         precision: Precision::F32,
@@ -171,7 +169,7 @@ height = 16
     let lights = SceneLights::from_scene(&scene);
     let t0 = std::time::Instant::now();
     let (cpu, stats) =
-        LbSpeciesLight::solve(&mesh, &settings, &lights, &mut |_| {}).expect("CPU solve");
+        LbSpeciesLight::solve(&model, &settings, &lights, &mut |_| {}).expect("CPU solve");
     let cpu_s = t0.elapsed().as_secs_f64();
     assert!(
         stats.solves.iter().all(|s| s.report.converged),
@@ -181,7 +179,7 @@ height = 16
     let t0 = std::time::Instant::now();
     let mut calls = 0;
     let gpu = backend
-        .solve_lb(&mesh, &settings, &lights, &mut |_| calls += 1)
+        .solve_lb(&model, &settings, &lights, &mut |_| calls += 1)
         .expect("GPU solve");
     let gpu_s = t0.elapsed().as_secs_f64();
     assert_eq!(

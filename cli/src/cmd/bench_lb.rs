@@ -98,9 +98,9 @@ pub fn run_lb_bench(args: LbBenchArgs) -> anyhow::Result<()> {
         let start = Instant::now();
         let cpu_before = super::bench_dispatch::process_cpu_s();
         let (_, stats) = if args.sky_only {
-            LbSpeciesLight::solve_sky_only(&model.mesh, &settings, &lights)
+            LbSpeciesLight::solve_sky_only(&model, &settings, &lights)
         } else {
-            LbSpeciesLight::solve(&model.mesh, &settings, &lights, &mut |_| {})
+            LbSpeciesLight::solve(&model, &settings, &lights, &mut |_| {})
         }
         .map_err(|e| anyhow::anyhow!("species {}: {e}", def.name))?;
         let wall = start.elapsed().as_secs_f64();

@@ -345,7 +345,7 @@ fn run_species(args: &LbArgs, name: String) -> anyhow::Result<()> {
         t0.elapsed().as_secs_f64()
     );
     let mut bar: Option<crate::progress::Progress> = None;
-    let (light, stats) = LbSpeciesLight::solve(&model.mesh, &settings, &lights, &mut |p| {
+    let (light, stats) = LbSpeciesLight::solve(&model, &settings, &lights, &mut |p| {
         bar.get_or_insert_with(|| {
             crate::progress::Progress::new(p.total as u64, "LB channel solves")
         })

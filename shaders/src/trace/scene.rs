@@ -385,7 +385,7 @@ precision = "{precision}"
             .species
             .iter()
             .map(|m| {
-                LbSpeciesLight::solve(&m.mesh, &scene.lighting, &lights, &mut |_| {})
+                LbSpeciesLight::solve(m, &scene.lighting, &lights, &mut |_| {})
                     .expect("solves")
                     .0
             })

@@ -68,7 +68,7 @@ pub fn prepared_patch_lb() -> PreparedScene {
         .species
         .iter()
         .map(|m| {
-            LbSpeciesLight::solve(&m.mesh, &ps.scene.lighting, &lights, &mut |_| {})
+            LbSpeciesLight::solve(m, &ps.scene.lighting, &lights, &mut |_| {})
                 .expect("LB solve")
                 .0
         })

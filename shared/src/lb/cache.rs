@@ -6,16 +6,16 @@ use std::path::{Path, PathBuf};
 
 use super::settings::LightingSettings;
 use super::species::{species_key, LbError, LbKey, LbSpeciesLight, Progress, SceneLights};
-use crate::mesh::Mesh;
+use crate::species::SpeciesModel;
 
 /// Where a species' lighting is cached: `<dir>/<key hex>.sylva-lb`.
 pub fn cache_path(
     dir: &Path,
-    mesh: &Mesh,
+    species: &SpeciesModel,
     settings: &LightingSettings,
     lights: &SceneLights,
 ) -> PathBuf {
-    path_for_key(dir, species_key(mesh, settings, lights))
+    path_for_key(dir, species_key(species, settings, lights))
 }
 
 fn path_for_key(dir: &Path, key: LbKey) -> PathBuf {
@@ -35,31 +35,31 @@ pub enum CacheOutcome {
 /// cache entry, or one holding another key's solution, is solved again and replaced (with a
 /// warning); a cache that cannot be written only costs a warning. Entries are written to a
 /// temporary file and renamed, so a reader never sees half a blob. The returned lighting's key is
-/// always `species_key(mesh, settings, lights)`.
+/// always `species_key(species, settings, lights)`.
 pub fn load_or_solve(
     dir: Option<&Path>,
-    mesh: &Mesh,
+    species: &SpeciesModel,
     settings: &LightingSettings,
     lights: &SceneLights,
     progress: &mut dyn FnMut(Progress),
 ) -> Result<(LbSpeciesLight, CacheOutcome), LbError> {
-    load_or_solve_with(dir, mesh, settings, lights, &mut || {
-        LbSpeciesLight::solve(mesh, settings, lights, progress).map(|(light, _stats)| light)
+    load_or_solve_with(dir, species, settings, lights, &mut || {
+        LbSpeciesLight::solve(species, settings, lights, progress).map(|(light, _stats)| light)
     })
 }
 
 /// [`load_or_solve`] with the solve supplied by the caller (a worker's backend, which may run it
-/// on a GPU). `solve` must return the lighting of exactly `mesh`, `settings` and `lights`; its
+/// on a GPU). `solve` must return the lighting of exactly `species`, `settings` and `lights`; its
 /// key is checked before the result is cached, and a mismatch is an error.
 pub fn load_or_solve_with<E: From<LbError>>(
     dir: Option<&Path>,
-    mesh: &Mesh,
+    species: &SpeciesModel,
     settings: &LightingSettings,
     lights: &SceneLights,
     solve: &mut dyn FnMut() -> Result<LbSpeciesLight, E>,
 ) -> Result<(LbSpeciesLight, CacheOutcome), E> {
-    // Hashing the mesh is the cost of a cache hit: do it once.
-    let key = species_key(mesh, settings, lights);
+    // Hashing the mesh and textures is the cost of a cache hit: do it once.
+    let key = species_key(species, settings, lights);
     let path = dir.map(|d| path_for_key(d, key));
     if let Some(path) = &path {
         if let Some(light) = read_entry(path, key, lights) {

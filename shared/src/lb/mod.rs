@@ -4,6 +4,8 @@
 //! - [`lattice`]: the D3Q19 directions, weights and symmetries (§1).
 //! - [`optics`]: scattering parameters from leaf optics, the HG kernel and Ω (§2).
 //! - [`sun`]: the sun on the lattice, nearest-direction and split forms (§4.3).
+//! - [`material`]: what the medium takes from a species' textures: leaf and bark optics, alpha
+//!   coverage (§5.1, the one material model).
 //! - [`voxel`]: species mesh → lattice frame and green/brown densities (§1.4, §5).
 //! - [`field`]: a solved φ field per channel and its trilinear lookup (§6).
 //! - [`settings`]: the `[lighting]` scene table.
@@ -21,6 +23,7 @@ pub mod boundary;
 pub mod cache;
 pub mod field;
 pub mod lattice;
+pub mod material;
 pub mod optics;
 pub mod settings;
 pub mod solver;
@@ -33,6 +36,7 @@ pub mod voxel;
 #[cfg(test)]
 mod tests;
 
+pub use material::{LeafOptics, SpeciesMaterial, SpeciesOptics};
 pub use optics::{AbsorptionMode, ScatterParams};
 pub use solver::{
     validate_inputs, ChannelOptics, Dims, EnergyBalance, Extinction, Medium, SolveReport, Solver,

@@ -1,12 +1,14 @@
 //! The `[lighting]` table of `scene.toml`: which lighting model the renderer uses and every
 //! setting of the lattice-Boltzmann solve, with documented defaults (lb-model §7 for the leaf
-//! optics) and validation that names the offending field.
+//! optics, §5.1 for how they combine with each species' textures) and validation that names the
+//! offending field.
 
 use serde::{Deserialize, Serialize};
 
 use super::field::Precision;
-use super::optics::{AbsorptionMode, ScatterParams};
-use super::solver::{ChannelOptics, Extinction};
+use super::material::LeafOptics;
+use super::optics::AbsorptionMode;
+use super::solver::Extinction;
 use super::sun::SunForm;
 use super::voxel::{BarkModel, DensityModel, VoxelSettings};
 
@@ -34,18 +36,26 @@ pub struct LightingSettings {
     /// `sink` (default, physical) or `reemit` (the faithful, mass-conserving form), lb-model §2.6.
     #[serde(default)]
     pub absorption: AbsorptionMode,
+    /// Where the LB medium's leaf optics come from: `texture` (default: each species' leaf
+    /// texture, averaged over its opaque texels, with the T/R of `leaf_transmittance` over
+    /// `leaf_reflectance`, as the shading uses them) or `scene` (`leaf_reflectance` and
+    /// `leaf_transmittance` as they are, for every species). lb-model §5.1.
+    #[serde(default)]
+    pub leaf_optics: LeafOptics,
     /// Leaf reflectance R per channel (R, G, B), each in [0, 1]. Default [0.055, 0.114, 0.042],
-    /// the PROSPECT-D stand-in of lb-model §7.
+    /// the PROSPECT-D stand-in of lb-model §7. The shading and, with `leaf_optics = "texture"`,
+    /// the LB medium use only the ratio T/R; with `leaf_optics = "scene"` the medium uses R.
     #[serde(default = "default_leaf_reflectance")]
     pub leaf_reflectance: [f32; 3],
     /// Leaf transmittance T per channel, R + T ≤ 1. Default [0.038, 0.107, 0.004] (lb-model §7).
     #[serde(default = "default_leaf_transmittance")]
     pub leaf_transmittance: [f32; 3],
-    /// Scale k of absorptance: σ_a = k(1 − R − T), at most 1 (lb-model §9 #6). Default 1.
+    /// Scale k of leaf absorptance: σ_a = k(1 − R − T), at most 1 (lb-model §9 #6). Default 1.
     #[serde(default = "one")]
     pub absorptance_scale: f32,
-    /// Scattering albedo of bark (brown sites, g = −1) per channel. Default: absent, meaning
-    /// bark absorbs like leaves, σ_a^bark = σ_a^leaf (lb-model §9 #8).
+    /// Scattering albedo of bark (brown sites, g = −1) per channel, in [0, 1]. Default: absent,
+    /// meaning each species' bark texture's mean linear albedo, the colour the shading gives its
+    /// bark (lb-model §5.1, §9 #8).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub bark_albedo: Option<[f32; 3]>,
     /// How the sun enters the lattice: `nearest` (default, faithful; the fewest basis solves),
@@ -111,6 +121,7 @@ impl Default for LightingSettings {
             model: LightingModel::Lb,
             lattice_size: default_lattice_size(),
             absorption: AbsorptionMode::Sink,
+            leaf_optics: LeafOptics::Texture,
             leaf_reflectance: default_leaf_reflectance(),
             leaf_transmittance: default_leaf_transmittance(),
             absorptance_scale: 1.0,
@@ -128,7 +139,8 @@ impl Default for LightingSettings {
 }
 
 /// A settings problem: the field (relative to `lighting.`) and what is wrong.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("lighting.{field}: {message}")]
 pub struct SettingsError {
     /// Field name, e.g. `leaf_transmittance`.
     pub field: &'static str,
@@ -204,28 +216,6 @@ impl LightingSettings {
         Ok(())
     }
 
-    /// Green and brown parameters per channel (lb-model §2.5).
-    pub fn channel_optics(&self) -> Result<[ChannelOptics; 3], super::optics::ParamsError> {
-        let mut out = [ChannelOptics::single(ScatterParams {
-            sigma_a: 1.0,
-            sigma_s: 0.0,
-            g: 0.0,
-        }); 3];
-        for (c, o) in out.iter_mut().enumerate() {
-            let green = ScatterParams::from_leaf(
-                f64::from(self.leaf_reflectance[c]),
-                f64::from(self.leaf_transmittance[c]),
-                f64::from(self.absorptance_scale),
-            )?;
-            let brown = match self.bark_albedo {
-                Some(b) => ScatterParams::brown(f64::from(b[c])),
-                None => ScatterParams::brown(green.sigma_s),
-            };
-            *o = ChannelOptics { green, brown };
-        }
-        Ok(out)
-    }
-
     /// Voxelisation settings implied by these settings.
     pub fn voxel_settings(&self) -> VoxelSettings {
         VoxelSettings {
@@ -242,14 +232,26 @@ mod tests {
     use super::*;
 
     #[test]
-    fn defaults_are_the_prospect_stand_in_and_validate() {
+    fn defaults_are_the_prospect_stand_in_with_texture_optics_and_validate() {
         let s = LightingSettings::default();
         s.validate().expect("defaults are valid");
-        let optics = s.channel_optics().expect("valid optics");
+        assert_eq!(s.leaf_optics, LeafOptics::Texture);
+        assert_eq!(s.bark_albedo, None);
+        // With the scene's optics the stand-in's σ and g come out (lb-model §7); the textures
+        // only supply the bark albedo then (here a black bark).
+        let scene = LightingSettings {
+            leaf_optics: LeafOptics::Scene,
+            ..s
+        };
+        let plain = crate::texture::Texture::solid([0, 0, 0, 255]);
+        let optics = crate::lb::material::SpeciesMaterial::from_textures(&plain, &plain)
+            .optics(&scene)
+            .expect("valid optics")
+            .channels;
         assert!((optics[0].green.g - (-0.183)).abs() < 1e-3);
         assert!((optics[1].green.sigma_a - 0.779).abs() < 1e-6);
         assert_eq!(optics[2].brown.g, -1.0);
-        assert!((optics[2].brown.sigma_a - optics[2].green.sigma_a).abs() < 1e-12);
+        assert_eq!(optics[2].brown.sigma_s, 0.0);
     }
 
     #[test]
@@ -321,5 +323,12 @@ mod tests {
         assert_eq!(s.lattice_size, 64);
         assert_eq!(s.absorption, AbsorptionMode::Reemit);
         assert_eq!(s.sun_form, SunForm::Split);
+        assert_eq!(s.leaf_optics, LeafOptics::Texture);
+        let s: LightingSettings = toml::from_str("leaf_optics = \"scene\"\n").expect("valid");
+        assert_eq!(s.leaf_optics, LeafOptics::Scene);
+        let e = toml::from_str::<LightingSettings>("leaf_optics = \"measured\"\n")
+            .expect_err("unknown leaf optics source")
+            .to_string();
+        assert!(e.contains("texture") && e.contains("scene"), "{e}");
     }
 }

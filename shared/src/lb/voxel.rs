@@ -4,16 +4,23 @@
 //!
 //! Each triangle is cut into k² equal sub-triangles on a barycentric grid, k chosen so that a
 //! sub-triangle edge is at most half a lattice spacing, and each sub-triangle's area goes to the
-//! site nearest its centroid. Triangles are processed in parallel in fixed chunks whose
+//! site nearest its centroid. A leaf sub-triangle contributes only its opaque part: its area
+//! times the share of its UV footprint over leaf texels that pass the alpha cut-out
+//! ([`opaque_coverage`], exact clipping against the texel squares), the same cut-out the tracer
+//! applies (lb-model §5.1). Triangles are processed in parallel in fixed chunks whose
 //! contributions are summed in chunk order, so the result is bit-identical whatever the thread
 //! count.
 
-use glam::Vec3;
+use std::collections::HashMap;
+
+use glam::{Vec2, Vec3};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
+use super::material::opaque_coverage;
 use super::solver::{Dims, Medium};
 use crate::mesh::{Mesh, Surface};
+use crate::texture::Texture;
 
 /// Where lattice node (0, 0, 0) is and how far apart nodes are, in the species frame.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
@@ -122,7 +129,8 @@ pub struct Voxelized {
     pub frame: LatticeFrame,
     /// Green and brown densities.
     pub medium: Medium,
-    /// One-sided leaf area per site, m².
+    /// One-sided opaque leaf area per site, m²: each leaf triangle's area times its alpha
+    /// coverage.
     pub leaf_area_m2: Vec<f32>,
     /// Bark area per site, m².
     pub bark_area_m2: Vec<f32>,
@@ -136,8 +144,13 @@ pub struct VoxelError(pub String);
 const CHUNK_TRIANGLES: usize = 4096;
 const MAX_SUBDIVISION: usize = 256;
 
-/// Voxelises a species mesh.
-pub fn voxelize(mesh: &Mesh, settings: &VoxelSettings) -> Result<Voxelized, VoxelError> {
+/// Voxelises a species mesh whose leaf triangles are cut out by `leaf_texture` (the species'
+/// leaf texture, sampled at the mesh's UVs as the tracer samples it).
+pub fn voxelize(
+    mesh: &Mesh,
+    leaf_texture: &Texture,
+    settings: &VoxelSettings,
+) -> Result<Voxelized, VoxelError> {
     mesh.check()
         .map_err(|e| VoxelError(format!("invalid mesh: {e}")))?;
     let (lo, hi) = mesh
@@ -163,7 +176,16 @@ pub fn voxelize(mesh: &Mesh, settings: &VoxelSettings) -> Result<Voxelized, Voxe
         .enumerate()
         .map(|(c, tris)| {
             let mut out = Vec::with_capacity(tris.len());
-            for (k, _) in tris.iter().enumerate() {
+            // Leaf cards repeat the same texture coordinates, so most (sub-)triangles of a chunk
+            // share a handful of UV footprints; the coverage depends on nothing else.
+            let mut coverage_cache: HashMap<[u32; 6], f32> = HashMap::new();
+            let mut coverage = |uv: [Vec2; 3]| -> f32 {
+                let key = [uv[0].x, uv[0].y, uv[1].x, uv[1].y, uv[2].x, uv[2].y].map(f32::to_bits);
+                *coverage_cache
+                    .entry(key)
+                    .or_insert_with(|| opaque_coverage(leaf_texture, uv) as f32)
+            };
+            for (k, tri) in tris.iter().enumerate() {
                 let t = c * CHUNK_TRIANGLES + k;
                 let [a, b, cc] = mesh.triangle_positions(t);
                 let bark = mesh.surfaces[t] == Surface::Bark;
@@ -171,23 +193,36 @@ pub fn voxelize(mesh: &Mesh, settings: &VoxelSettings) -> Result<Voxelized, Voxe
                 if area.is_nan() || area <= 0.0 {
                     continue;
                 }
+                let [ua, ub, uc] = tri.map(|i| mesh.uvs[i as usize]);
                 let longest = (b - a)
                     .length()
                     .max((cc - b).length())
                     .max((a - cc).length());
                 let k = ((longest / half_spacing).ceil() as usize).clamp(1, MAX_SUBDIVISION);
+                let mut push = |centroid: Vec3, area: f32, uv: [Vec2; 3]| {
+                    let area = if bark { area } else { area * coverage(uv) };
+                    if area > 0.0 {
+                        out.push((site_of(centroid), area, bark));
+                    }
+                };
                 if k == 1 {
-                    out.push((site_of((a + b + cc) / 3.0), area, bark));
+                    push((a + b + cc) / 3.0, area, [ua, ub, uc]);
                     continue;
                 }
                 let sub = area / (k * k) as f32;
                 let (eu, ev) = ((b - a) / k as f32, (cc - a) / k as f32);
+                let (du, dv) = ((ub - ua) / k as f32, (uc - ua) / k as f32);
                 for i in 0..k {
                     for j in 0..k - i {
                         let base = a + eu * i as f32 + ev * j as f32;
-                        out.push((site_of(base + (eu + ev) / 3.0), sub, bark));
+                        let uv = ua + du * i as f32 + dv * j as f32;
+                        push(base + (eu + ev) / 3.0, sub, [uv, uv + du, uv + dv]);
                         if i + j + 1 < k {
-                            out.push((site_of(base + (eu + ev) * (2.0 / 3.0)), sub, bark));
+                            push(
+                                base + (eu + ev) * (2.0 / 3.0),
+                                sub,
+                                [uv + du, uv + du + dv, uv + dv],
+                            );
                         }
                     }
                 }
@@ -244,7 +279,11 @@ pub fn voxelize(mesh: &Mesh, settings: &VoxelSettings) -> Result<Voxelized, Voxe
 #[cfg(test)]
 mod tests {
     use super::*;
-    use glam::Vec2;
+
+    /// A leaf texture with no holes: every leaf triangle counts whole.
+    fn opaque() -> Texture {
+        Texture::solid([60, 110, 40, 255])
+    }
 
     fn quad(mesh: &mut Mesh, corner: Vec3, u: Vec3, v: Vec3, surface: Surface) {
         let n = u.cross(v).normalize();
@@ -275,7 +314,7 @@ mod tests {
             n: 32,
             ..VoxelSettings::default()
         };
-        let v = voxelize(&mesh, &settings).expect("valid mesh");
+        let v = voxelize(&mesh, &opaque(), &settings).expect("valid mesh");
         let leaf: f64 = v.leaf_area_m2.iter().map(|&a| f64::from(a)).sum();
         let bark: f64 = v.bark_area_m2.iter().map(|&a| f64::from(a)).sum();
         assert!((leaf - 4.0 * 13f64.sqrt()).abs() < 1e-3, "leaf area {leaf}");
@@ -318,6 +357,7 @@ mod tests {
         mesh.push_triangle(j, Surface::Leaf);
         let v = voxelize(
             &mesh,
+            &opaque(),
             &VoxelSettings {
                 n: 16,
                 ..VoxelSettings::default()
@@ -365,8 +405,8 @@ mod tests {
             bark: BarkModel::Label,
             ..VoxelSettings::default()
         };
-        let a = voxelize(&mesh, &settings).expect("valid");
-        let b = voxelize(&mesh, &settings).expect("valid");
+        let a = voxelize(&mesh, &opaque(), &settings).expect("valid");
+        let b = voxelize(&mesh, &opaque(), &settings).expect("valid");
         assert_eq!(a, b);
         for i in 0..a.leaf_area_m2.len() {
             if a.bark_area_m2[i] > a.leaf_area_m2[i] {
@@ -379,8 +419,178 @@ mod tests {
         assert!(a.medium.brown.iter().any(|&v| v > 0.0) && a.medium.green.iter().any(|&v| v > 0.0));
     }
 
+    /// A leaf card as the tree generator builds it: corners (0, 1), (1, 1), (1, 0), (0, 0) in
+    /// texture space, scaled by `uv_scale` (more than 1 repeats the texture).
+    fn card(mesh: &mut Mesh, corner: Vec3, u: Vec3, v: Vec3, uv_scale: Vec2, surface: Surface) {
+        let n = u.cross(v).normalize();
+        let corners = [
+            (corner, Vec2::new(0.0, 1.0)),
+            (corner + u, Vec2::new(1.0, 1.0)),
+            (corner + u + v, Vec2::new(1.0, 0.0)),
+            (corner + v, Vec2::new(0.0, 0.0)),
+        ];
+        let i = corners.map(|(p, uv)| mesh.push_vertex(p, n, uv * uv_scale));
+        mesh.push_triangle([i[0], i[1], i[2]], surface);
+        mesh.push_triangle([i[0], i[2], i[3]], surface);
+    }
+
+    /// A 16 × 10 texture with exactly 64 of its 160 texels (40 %) opaque, scattered irregularly
+    /// (a fixed shuffle), the rest fully transparent.
+    fn forty_percent_texture() -> Texture {
+        let mut order: Vec<usize> = (0..160).collect();
+        let mut h: u64 = 0x9E37_79B9_7F4A_7C15;
+        for i in (1..order.len()).rev() {
+            h ^= h << 13;
+            h ^= h >> 7;
+            h ^= h << 17;
+            order.swap(i, (h % (i as u64 + 1)) as usize);
+        }
+        let mut texels = vec![[90, 130, 50, 0]; 160];
+        for &i in &order[..64] {
+            texels[i][3] = 255;
+        }
+        Texture {
+            width: 16,
+            height: 10,
+            texels,
+        }
+    }
+
+    fn total(area_m2: &[f32]) -> f64 {
+        area_m2.iter().map(|&a| f64::from(a)).sum()
+    }
+
+    #[test]
+    fn leaf_card_with_a_forty_percent_opaque_texture_deposits_forty_percent_of_its_area() {
+        // The two triangles of a card cover the texture square exactly once (or twice, with the
+        // texture repeated twice along u), so their opaque parts add up to exactly 40 % of the
+        // card in exact arithmetic: opaque_coverage clips each (sub-)triangle against the texel
+        // squares. What is left is f32 rounding of the sub-triangles' corners and areas and of
+        // the per-site sums, ~1e-6 relative (measured: 3e-8 for the large cards, 2e-6 for the
+        // small one); the bound is 1e-4. A whole-card count would give 100 %, 150 % too much.
+        let texture = forty_percent_texture();
+        for uv_scale in [Vec2::ONE, Vec2::new(2.0, 1.0)] {
+            // A 2 m × 1.5 m card: on 16³ nodes λ ≈ 0.18 m, so each triangle is cut into
+            // hundreds of sub-triangles with their own UV footprints.
+            let mut mesh = Mesh::default();
+            card(
+                &mut mesh,
+                Vec3::ZERO,
+                Vec3::new(2.0, 0.0, 0.0),
+                Vec3::new(0.0, 0.9, 1.2),
+                uv_scale,
+                Surface::Leaf,
+            );
+            // Bark is never cut out: the same card as bark keeps all its area.
+            card(
+                &mut mesh,
+                Vec3::new(0.0, 0.5, 0.0),
+                Vec3::new(2.0, 0.0, 0.0),
+                Vec3::new(0.0, 0.0, 1.5),
+                uv_scale,
+                Surface::Bark,
+            );
+            let settings = VoxelSettings {
+                n: 16,
+                ..VoxelSettings::default()
+            };
+            let v = voxelize(&mesh, &texture, &settings).expect("valid mesh");
+            let (leaf, bark) = (total(&v.leaf_area_m2), total(&v.bark_area_m2));
+            assert!(
+                (leaf / 3.0 - 0.4).abs() <= 0.4e-4,
+                "uv scale {uv_scale}: opaque share {}",
+                leaf / 3.0
+            );
+            assert!(
+                (bark / 3.0 - 1.0).abs() <= 1e-4,
+                "bark share {}",
+                bark / 3.0
+            );
+        }
+        // A card far smaller than a site (one sub-triangle per triangle) does the same.
+        let mut mesh = Mesh::default();
+        card(
+            &mut mesh,
+            Vec3::new(1.0, 1.0, 1.0),
+            Vec3::new(0.01, 0.0, 0.0),
+            Vec3::new(0.0, 0.01, 0.0),
+            Vec2::ONE,
+            Surface::Leaf,
+        );
+        card(
+            &mut mesh,
+            Vec3::ZERO,
+            Vec3::new(0.01, 0.0, 0.0),
+            Vec3::new(0.0, 0.0, 3.0),
+            Vec2::ONE,
+            Surface::Bark,
+        );
+        let v = voxelize(
+            &mesh,
+            &texture,
+            &VoxelSettings {
+                n: 16,
+                ..VoxelSettings::default()
+            },
+        )
+        .expect("valid mesh");
+        let leaf = total(&v.leaf_area_m2);
+        assert!(
+            (leaf / 1e-4 - 0.4).abs() <= 0.4e-4,
+            "small card: opaque share {}",
+            leaf / 1e-4
+        );
+        // The densities follow the opaque area, not the card area.
+        let (site, &area) = v
+            .leaf_area_m2
+            .iter()
+            .enumerate()
+            .max_by(|a, b| a.1.total_cmp(b.1))
+            .expect("sites");
+        let lambda2 = v.frame.spacing_m * v.frame.spacing_m;
+        let want = 1.0 - (-0.5 * area / lambda2).exp();
+        assert!((v.medium.green[site] - want).abs() < 1e-6);
+    }
+
+    #[test]
+    fn leaf_cards_over_transparent_texels_deposit_nothing() {
+        let mut mesh = Mesh::default();
+        card(
+            &mut mesh,
+            Vec3::ZERO,
+            Vec3::new(1.0, 0.0, 0.0),
+            Vec3::new(0.0, 1.0, 0.0),
+            Vec2::ONE,
+            Surface::Leaf,
+        );
+        card(
+            &mut mesh,
+            Vec3::new(0.0, 0.0, 1.0),
+            Vec3::new(0.1, 0.0, 0.0),
+            Vec3::new(0.0, 0.1, 0.0),
+            Vec2::ONE,
+            Surface::Bark,
+        );
+        let hole = Texture::solid([90, 130, 50, ALPHA_JUST_BELOW_CUTOFF]);
+        let settings = VoxelSettings {
+            n: 16,
+            ..VoxelSettings::default()
+        };
+        let v = voxelize(&mesh, &hole, &settings).expect("valid mesh");
+        assert_eq!(total(&v.leaf_area_m2), 0.0);
+        assert!(v.medium.green.iter().all(|&g| g == 0.0));
+        assert!((total(&v.bark_area_m2) - 0.01).abs() < 1e-6);
+        // One step up, at the cut-out, the same leaf counts whole.
+        let solid = Texture::solid([90, 130, 50, crate::texture::ALPHA_CUTOFF]);
+        let v = voxelize(&mesh, &solid, &settings).expect("valid mesh");
+        assert!((total(&v.leaf_area_m2) - 1.0).abs() < 1e-5);
+    }
+
+    /// The largest alpha that the cut-out treats as a hole.
+    const ALPHA_JUST_BELOW_CUTOFF: u8 = crate::texture::ALPHA_CUTOFF - 1;
+
     #[test]
     fn empty_mesh_is_an_error() {
-        assert!(voxelize(&Mesh::default(), &VoxelSettings::default()).is_err());
+        assert!(voxelize(&Mesh::default(), &opaque(), &VoxelSettings::default()).is_err());
     }
 }

@@ -4,7 +4,7 @@
 use rayon::prelude::*;
 use sylva_core::lb::settings::LightingSettings;
 use sylva_core::lb::species::{LbSpeciesLight, Progress, SceneLights};
-use sylva_core::mesh::Mesh;
+use sylva_core::species::SpeciesModel;
 use sylva_core::tile::{Tile, TileImage};
 
 use super::{AdapterInfo, AdapterType, Backend, BackendError, BackendKind, WorkerScene};
@@ -62,13 +62,13 @@ impl Backend for CpuBackend {
 
     fn solve_lb(
         &self,
-        mesh: &Mesh,
+        species: &SpeciesModel,
         settings: &LightingSettings,
         lights: &SceneLights,
         progress: &mut (dyn FnMut(Progress) + Send),
     ) -> Result<LbSpeciesLight, BackendError> {
         self.pool
-            .install(|| LbSpeciesLight::solve(mesh, settings, lights, progress))
+            .install(|| LbSpeciesLight::solve(species, settings, lights, progress))
             .map(|(light, _stats)| light)
             .map_err(BackendError::from)
     }

@@ -16,8 +16,8 @@ use std::sync::Arc;
 
 use sylva_core::lb::settings::LightingSettings;
 use sylva_core::lb::species::{LbSpeciesLight, Progress, SceneLights};
-use sylva_core::mesh::Mesh;
 use sylva_core::render::PreparedScene;
+use sylva_core::species::SpeciesModel;
 use sylva_core::tile::{Tile, TileImage};
 
 /// Which implementation a backend is; reported to the coordinator in the worker's hello.
@@ -138,12 +138,12 @@ pub trait Backend: Send + Sync + 'static {
         1
     }
 
-    /// Voxelises `mesh` and solves its lattice-Boltzmann lighting (sky and sun basis, three
-    /// channels) for `settings` and `lights`, calling `progress` as channel solves finish. The
-    /// result's key is `species_key(mesh, settings, lights)`.
+    /// Voxelises `species` and solves its lattice-Boltzmann lighting (sky and sun basis, three
+    /// channels, optics from its textures) for `settings` and `lights`, calling `progress` as
+    /// channel solves finish. The result's key is `species_key(species, settings, lights)`.
     fn solve_lb(
         &self,
-        mesh: &Mesh,
+        species: &SpeciesModel,
         settings: &LightingSettings,
         lights: &SceneLights,
         progress: &mut (dyn FnMut(Progress) + Send),

@@ -15,7 +15,7 @@ use std::sync::{Arc, Mutex};
 
 use sylva_core::lb::settings::LightingSettings;
 use sylva_core::lb::species::{LbError, LbSpeciesLight, Progress, SceneLights};
-use sylva_core::mesh::Mesh;
+use sylva_core::species::SpeciesModel;
 use sylva_core::tile::{Tile, TileImage};
 use sylva_shaders::lb::{GpuChannelSolver, GpuLbSolver};
 use sylva_shaders::trace::{GpuScene, GpuTracer};
@@ -185,7 +185,7 @@ impl Backend for WgpuBackend {
 
     fn solve_lb(
         &self,
-        mesh: &Mesh,
+        species: &SpeciesModel,
         settings: &LightingSettings,
         lights: &SceneLights,
         progress: &mut (dyn FnMut(Progress) + Send),
@@ -197,7 +197,7 @@ impl Backend for WgpuBackend {
             ctx: &self.ctx,
             solver: &solver,
         };
-        LbSpeciesLight::solve_with_solver(mesh, settings, lights, progress, &channel)
+        LbSpeciesLight::solve_with_solver(species, settings, lights, progress, &channel)
             .map(|(light, _)| light)
             .map_err(|e| match e {
                 // The device failed: the coordinator retries the task on another worker.

@@ -158,7 +158,7 @@ impl Medium {
 }
 
 /// The scattering of one colour channel: green and brown materials.
-#[derive(Clone, Copy, Debug, PartialEq)]
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize)]
 pub struct ChannelOptics {
     /// Leaf material.
     pub green: ScatterParams,

@@ -6,7 +6,8 @@ use super::SOLVER_VERSION;
 use crate::lb::lattice::{self, Q};
 use crate::lb::settings::LightingSettings;
 use crate::lb::sun::{self, SunForm};
-use crate::mesh::Mesh;
+use crate::species::SpeciesModel;
+use crate::texture::Texture;
 
 /// The sun, sky and ground a species is lit by (world frame, z up).
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -66,15 +67,28 @@ pub fn basis_directions(form: SunForm, travel_z: f64) -> Vec<usize> {
 }
 
 /// Everything that decides a species solution, hashed: solver version, geometry (positions,
-/// triangles, surface kinds), the lighting settings (optics, lattice size, modes, tolerances),
-/// the ground albedo and the sun basis directions (which the sun elevation decides).
-pub fn species_key(mesh: &Mesh, settings: &LightingSettings, lights: &SceneLights) -> LbKey {
+/// texture coordinates, triangles, surface kinds), the leaf and bark textures (which give the
+/// medium its optics and the leaves their alpha coverage, lb-model §5.1), the lighting settings
+/// (optics, lattice size, modes, tolerances), the ground albedo and the sun basis directions
+/// (which the sun elevation decides).
+pub fn species_key(
+    species: &SpeciesModel,
+    settings: &LightingSettings,
+    lights: &SceneLights,
+) -> LbKey {
     let basis = basis_directions(settings.sun_form, lights.travel()[2]);
+    let mesh = &species.mesh;
     let mut h = Sha256::new();
     h.update(SOLVER_VERSION.as_bytes());
     h.update((mesh.positions.len() as u64).to_le_bytes());
     for p in &mesh.positions {
         for v in p.to_array() {
+            h.update(v.to_le_bytes());
+        }
+    }
+    h.update((mesh.uvs.len() as u64).to_le_bytes());
+    for uv in &mesh.uvs {
+        for v in uv.to_array() {
             h.update(v.to_le_bytes());
         }
     }
@@ -85,10 +99,20 @@ pub fn species_key(mesh: &Mesh, settings: &LightingSettings, lights: &SceneLight
         }
     }
     h.update(mesh.surfaces.iter().map(|s| *s as u8).collect::<Vec<u8>>());
+    hash_texture(&mut h, &species.leaf_texture);
+    hash_texture(&mut h, &species.bark_texture);
     h.update(serde_json::to_vec(settings).expect("lighting settings serialise to JSON"));
     for v in lights.ground_albedo {
         h.update(v.to_le_bytes());
     }
     h.update(basis.iter().map(|&m| m as u8).collect::<Vec<u8>>());
     LbKey(h.finalize().into())
+}
+
+/// Feeds a texture's size and every texel (RGBA) to the hash.
+fn hash_texture(h: &mut Sha256, texture: &Texture) {
+    h.update(texture.width.to_le_bytes());
+    h.update(texture.height.to_le_bytes());
+    h.update((texture.texels.len() as u64).to_le_bytes());
+    h.update(texture.texels.concat());
 }

@@ -1,6 +1,7 @@
-//! Lighting of one species: voxelise its mesh, solve the lattice for the sky and for a linear
-//! basis of sun directions, and answer the renderer's lookups for any instance rotation; plus the
-//! key digest that names a solution and its versioned binary blob.
+//! Lighting of one species: voxelise its mesh (leaf area cut out by its leaf texture's alpha),
+//! derive its medium's optics from its textures (lb-model §5.1), solve the lattice for the sky
+//! and for a linear basis of sun directions, and answer the renderer's lookups for any instance
+//! rotation; plus the key digest that names a solution and its versioned binary blob.
 //!
 //! Instance rotation (lb-model §4.7, §9 #17): the model is linear in the inflow, so the species is
 //! solved once for the uniform sky (with the ground) at unit radiance, and once per lattice
@@ -55,7 +56,9 @@ use super::voxel::{LatticeFrame, VoxelError};
 
 /// Version of the solver and of its output; part of every key. `/2`: sink-mode solves start from
 /// transport sweeps and so stop closer to the steady state than the stepped warm start of `/1`.
-pub const SOLVER_VERSION: &str = "sylva-lb-cpu/2";
+/// `/3`: the one material model (lb-model §5.1): leaf optics and bark albedo from the species'
+/// textures, leaf area counted by alpha coverage.
+pub const SOLVER_VERSION: &str = "sylva-lb-cpu/3";
 
 /// Errors of a species solve.
 #[derive(Debug, thiserror::Error)]
@@ -85,7 +88,7 @@ pub enum LbError {
     /// A solve returned the lighting of another species or other settings.
     #[error("the solve returned lighting with key {actual}, expected {expected}")]
     KeyMismatch {
-        /// The key of the requested mesh and settings.
+        /// The key of the requested species and settings.
         expected: String,
         /// The key of what came back.
         actual: String,

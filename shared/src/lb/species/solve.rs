@@ -1,5 +1,6 @@
-//! The species solve: voxelise, crop to the active box, solve the sky and every sun basis
-//! direction per colour channel, assemble the fields.
+//! The species solve: derive the medium's optics from the species' textures (lb-model §5.1),
+//! voxelise (leaf area cut out by alpha), crop to the active box, solve the sky and every sun
+//! basis direction per colour channel, assemble the fields.
 
 use std::time::Instant;
 
@@ -12,10 +13,11 @@ use super::{
 use crate::lb::boundary::{self, SkyMode};
 use crate::lb::field::LbField;
 use crate::lb::lattice::{self, Q};
-use crate::lb::settings::LightingSettings;
-use crate::lb::solver::{SolverConfig, SolverError, Sources};
+use crate::lb::material::SpeciesMaterial;
+use crate::lb::settings::{LightingSettings, SettingsError};
+use crate::lb::solver::{SolverConfig, Sources};
 use crate::lb::voxel;
-use crate::mesh::Mesh;
+use crate::species::SpeciesModel;
 
 /// Statistics of a species solve.
 #[derive(Clone, Debug, Default, serde::Serialize)]
@@ -38,37 +40,38 @@ pub struct Progress {
 }
 
 impl LbSpeciesLight {
-    /// Voxelises and solves a species: 3 channels × (1 sky + one per sun basis direction).
+    /// Voxelises and solves a species: 3 channels × (1 sky + one per sun basis direction), with
+    /// the optics its textures give under `settings` ([`SpeciesMaterial::optics`]).
     pub fn solve(
-        mesh: &Mesh,
+        species: &SpeciesModel,
         settings: &LightingSettings,
         lights: &SceneLights,
         progress: &mut dyn FnMut(Progress),
     ) -> Result<(Self, SpeciesSolveStats), LbError> {
-        Self::solve_with(mesh, settings, lights, progress, true, &CpuChannelSolver)
+        Self::solve_with(species, settings, lights, progress, true, &CpuChannelSolver)
     }
 
     /// [`Self::solve`] with every channel solve done by `solver` (e.g. on a GPU). The
     /// voxelisation, active box, basis, key and field assembly are the same.
     pub fn solve_with_solver(
-        mesh: &Mesh,
+        species: &SpeciesModel,
         settings: &LightingSettings,
         lights: &SceneLights,
         progress: &mut dyn FnMut(Progress),
         solver: &dyn ChannelSolver,
     ) -> Result<(Self, SpeciesSolveStats), LbError> {
-        Self::solve_with(mesh, settings, lights, progress, true, solver)
+        Self::solve_with(species, settings, lights, progress, true, solver)
     }
 
     /// Like [`Self::solve`] but without the sun basis (one RGB lattice): for benchmarks and for
     /// sky-only lighting.
     pub fn solve_sky_only(
-        mesh: &Mesh,
+        species: &SpeciesModel,
         settings: &LightingSettings,
         lights: &SceneLights,
     ) -> Result<(Self, SpeciesSolveStats), LbError> {
         Self::solve_with(
-            mesh,
+            species,
             settings,
             lights,
             &mut |_| {},
@@ -78,30 +81,38 @@ impl LbSpeciesLight {
     }
 
     fn solve_with(
-        mesh: &Mesh,
+        species: &SpeciesModel,
         settings: &LightingSettings,
         lights: &SceneLights,
         progress: &mut dyn FnMut(Progress),
         with_sun: bool,
         channel_solver: &dyn ChannelSolver,
     ) -> Result<(Self, SpeciesSolveStats), LbError> {
-        settings.validate().map_err(|e| LbError::Settings {
+        let settings_error = |e: SettingsError| LbError::Settings {
             field: e.field,
             message: e.message,
-        })?;
+        };
+        settings.validate().map_err(settings_error)?;
+        let optics = SpeciesMaterial::of(species)
+            .optics(settings)
+            .map_err(settings_error)?
+            .channels;
         let start = Instant::now();
         let key = if with_sun {
-            species_key(mesh, settings, lights)
+            species_key(species, settings, lights)
         } else {
-            let full = species_key(mesh, settings, lights);
+            let full = species_key(species, settings, lights);
             LbKey(Sha256::digest([&full.0[..], b"sky-only"].concat()).into())
         };
-        let vox = voxel::voxelize(mesh, &settings.voxel_settings())?;
+        let vox = voxel::voxelize(
+            &species.mesh,
+            &species.leaf_texture,
+            &settings.voxel_settings(),
+        )?;
         let mut stats = SpeciesSolveStats {
             voxelize_s: start.elapsed().as_secs_f64(),
             ..Default::default()
         };
-        let optics = settings.channel_optics().map_err(SolverError::from)?;
         let basis = if with_sun {
             basis_directions(settings.sun_form, lights.travel()[2])
         } else {

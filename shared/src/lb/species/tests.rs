@@ -1,10 +1,13 @@
 //! Tests of the species solve, its key, its blob and its lookups.
 
 use super::*;
+use crate::lb::material::{LeafOptics, SpeciesMaterial};
 use crate::lb::settings::LightingSettings;
 use crate::lb::solver::{ChannelOptics, Dims, Medium, SolveReport, SolverConfig, Sources};
 use crate::lb::sun;
 use crate::mesh::{Mesh, Surface};
+use crate::species::SpeciesModel;
+use crate::texture::Texture;
 use glam::{Vec2, Vec3};
 use sha2::{Digest, Sha256};
 
@@ -41,6 +44,31 @@ pub(crate) fn toy_tree() -> Mesh {
     mesh
 }
 
+/// Leaf colour of the toy species, sRGB: linear (0.054, 0.114, 0.042), close to the stand-in
+/// reflectance of lb-model §7, so that with the scene's T/R the texture-derived leaf optics are
+/// close to the stand-in's.
+const TOY_LEAF_SRGB: [u8; 3] = [66, 95, 58];
+/// Bark colour of the toy species, sRGB: linear (0.147, 0.102, 0.061).
+const TOY_BARK_SRGB: [u8; 3] = [107, 90, 70];
+
+/// The toy tree with plain, opaque textures (its UVs are all 0, so a cut-out texture would hide
+/// every leaf).
+pub(crate) fn toy_species() -> SpeciesModel {
+    species_of(toy_tree())
+}
+
+/// `mesh` with the toy species' plain textures.
+fn species_of(mesh: Mesh) -> SpeciesModel {
+    let [r, g, b] = TOY_LEAF_SRGB;
+    let [br, bg, bb] = TOY_BARK_SRGB;
+    SpeciesModel {
+        name: "toy".into(),
+        mesh,
+        bark_texture: Texture::solid([br, bg, bb, 255]),
+        leaf_texture: Texture::solid([r, g, b, 255]),
+    }
+}
+
 fn lights(azimuth_deg: f32) -> SceneLights {
     let (el, az) = (50f32.to_radians(), azimuth_deg.to_radians());
     SceneLights {
@@ -61,8 +89,10 @@ fn settings() -> LightingSettings {
 fn solved(az: f32) -> LbSpeciesLight {
     let mut calls = 0;
     let (light, stats) =
-        LbSpeciesLight::solve(&toy_tree(), &settings(), &lights(az), &mut |_| calls += 1)
-            .expect("solves");
+        LbSpeciesLight::solve(&toy_species(), &settings(), &lights(az), &mut |_| {
+            calls += 1
+        })
+        .expect("solves");
     assert_eq!(calls, stats.solves.len() + 1);
     for s in &stats.solves {
         assert!(s.report.converged, "{s:?}");
@@ -140,10 +170,11 @@ impl ChannelSolver for Failing {
 
 #[test]
 fn solve_with_solver_runs_every_channel_through_the_given_solver() {
-    let (mesh, s, l) = (toy_tree(), settings(), lights(135.0));
+    let (species, s, l) = (toy_species(), settings(), lights(135.0));
     let recording = Recording(Default::default());
     let (light, stats) =
-        LbSpeciesLight::solve_with_solver(&mesh, &s, &l, &mut |_| {}, &recording).expect("solves");
+        LbSpeciesLight::solve_with_solver(&species, &s, &l, &mut |_| {}, &recording)
+            .expect("solves");
     let calls = recording.0.into_inner();
     let basis = light.fields().1.len();
     assert!(basis > 0);
@@ -153,29 +184,135 @@ fn solve_with_solver_runs_every_channel_through_the_given_solver() {
     assert_eq!(calls[..3], [false; 3]);
     assert!(calls[3..].iter().all(|&subtract| subtract));
     assert_eq!(light, solved(135.0));
-    let err = LbSpeciesLight::solve_with_solver(&mesh, &s, &l, &mut |_| {}, &Failing)
+    let err = LbSpeciesLight::solve_with_solver(&species, &s, &l, &mut |_| {}, &Failing)
         .expect_err("a failing channel solver fails the species solve");
     assert_eq!(err.to_string(), "test device channel solve: lost");
 }
 
 #[test]
 fn key_follows_geometry_optics_and_elevation_but_not_azimuth() {
-    let mesh = toy_tree();
+    let species = toy_species();
     let s = settings();
-    let k = species_key(&mesh, &s, &lights(10.0));
-    assert_eq!(k, species_key(&mesh, &s, &lights(200.0)));
+    let k = species_key(&species, &s, &lights(10.0));
+    assert_eq!(k, species_key(&species, &s, &lights(200.0)));
     let s2 = LightingSettings {
         leaf_reflectance: [0.06, 0.114, 0.042],
         ..s.clone()
     };
-    assert_ne!(k, species_key(&mesh, &s2, &lights(10.0)));
+    assert_ne!(k, species_key(&species, &s2, &lights(10.0)));
+    let scene_optics = LightingSettings {
+        leaf_optics: LeafOptics::Scene,
+        ..s.clone()
+    };
+    assert_ne!(k, species_key(&species, &scene_optics, &lights(10.0)));
     let mut high = lights(10.0);
     high.direction_to_sun = [0.0, 0.1, 0.995];
-    assert_ne!(k, species_key(&mesh, &s, &high));
-    let mut moved = mesh.clone();
-    moved.positions[3].x += 0.01;
+    assert_ne!(k, species_key(&species, &s, &high));
+    let mut moved = species.clone();
+    moved.mesh.positions[3].x += 0.01;
     assert_ne!(k, species_key(&moved, &s, &lights(10.0)));
     assert_eq!(k.to_string().len(), 64);
+}
+
+#[test]
+fn key_changes_with_the_leaf_texture_the_bark_texture_and_the_uvs() {
+    // The textures decide the medium's optics and the leaves' alpha coverage (lb-model §5.1), so
+    // a species whose textures or texture coordinates change needs a new solve.
+    let species = toy_species();
+    let (s, l) = (settings(), lights(10.0));
+    let k = species_key(&species, &s, &l);
+    let mut one_texel = species.clone();
+    one_texel.leaf_texture.texels[0][1] ^= 1;
+    assert_ne!(k, species_key(&one_texel, &s, &l), "leaf colour");
+    let mut cut_out = species.clone();
+    cut_out.leaf_texture.texels[0][3] = 0;
+    assert_ne!(k, species_key(&cut_out, &s, &l), "leaf alpha");
+    let mut resized = species.clone();
+    resized.leaf_texture = Texture {
+        width: 2,
+        height: 1,
+        texels: vec![species.leaf_texture.texels[0]; 2],
+    };
+    assert_ne!(k, species_key(&resized, &s, &l), "leaf texture size");
+    let mut bark = species.clone();
+    bark.bark_texture.texels[0][0] ^= 1;
+    assert_ne!(k, species_key(&bark, &s, &l), "bark colour");
+    let mut uvs = species.clone();
+    uvs.mesh.uvs[40].x += 0.25;
+    assert_ne!(k, species_key(&uvs, &s, &l), "texture coordinates");
+    // The same textures in a fresh model give the same key.
+    assert_eq!(k, species_key(&toy_species(), &s, &l));
+}
+
+#[test]
+fn species_solve_hands_the_solver_the_texture_optics_and_the_cut_out_leaf_area() {
+    // What reaches the channel solver (the CPU reference here, the GPU solver in the worker) is
+    // the texture-derived optics of `SpeciesMaterial::optics`, and the medium of the cut-out
+    // leaves: a leaf texture with holes (the same colour) puts less leaf density on the lattice.
+    struct Capture(std::cell::RefCell<Vec<(ChannelOptics, f64)>>);
+    impl ChannelSolver for Capture {
+        fn solve_channel(
+            &self,
+            medium: &Medium,
+            optics: &ChannelOptics,
+            sources: &Sources,
+            config: &SolverConfig,
+            subtract_uncollided: bool,
+        ) -> Result<(Vec<f64>, SolveReport), LbError> {
+            let green: f64 = medium.green.iter().map(|&g| f64::from(g)).sum();
+            self.0.borrow_mut().push((*optics, green));
+            CpuChannelSolver.solve_channel(medium, optics, sources, config, subtract_uncollided)
+        }
+    }
+    let (s, l) = (settings(), lights(135.0));
+    let mut species = toy_species();
+    // Leaf texture coordinates spanning the texture, and a leaf texture whose left half is a hole.
+    for (i, uv) in species.mesh.uvs.iter_mut().enumerate() {
+        *uv = [Vec2::ZERO, Vec2::X, Vec2::ONE, Vec2::Y][i % 4];
+    }
+    let [r, g, b] = TOY_LEAF_SRGB;
+    let holed = Texture {
+        width: 2,
+        height: 1,
+        texels: vec![[r, g, b, 0], [r, g, b, 255]],
+    };
+    let mut cut = species.clone();
+    cut.leaf_texture = holed;
+    let mut green_sums = Vec::new();
+    for model in [&species, &cut] {
+        let capture = Capture(Default::default());
+        LbSpeciesLight::solve_with_solver(model, &s, &l, &mut |_| {}, &capture).expect("solves");
+        let calls = capture.0.into_inner();
+        let want = SpeciesMaterial::of(model)
+            .optics(&s)
+            .expect("valid optics")
+            .channels;
+        for (k, (optics, _)) in calls.iter().enumerate() {
+            assert_eq!(*optics, want[k % 3], "solve {k}");
+        }
+        green_sums.push(calls[0].1);
+    }
+    // Same opaque colour, so the same optics; half the leaf area.
+    assert_eq!(
+        SpeciesMaterial::of(&species).optics(&s).expect("valid"),
+        SpeciesMaterial::of(&cut).optics(&s).expect("valid")
+    );
+    assert!(
+        green_sums[1] < 0.7 * green_sums[0],
+        "cut-out leaves: Σ d_green {} vs whole cards {}",
+        green_sums[1],
+        green_sums[0]
+    );
+    // And the leaf optics follow the texture colour: a brighter leaf scatters more.
+    let mut bright = species.clone();
+    bright.leaf_texture = Texture::solid([r + 40, g + 40, b + 40, 255]);
+    let (dim, lit) = (
+        SpeciesMaterial::of(&species).optics(&s).expect("valid"),
+        SpeciesMaterial::of(&bright).optics(&s).expect("valid"),
+    );
+    for c in 0..3 {
+        assert!(lit.channels[c].green.sigma_s > dim.channels[c].green.sigma_s);
+    }
 }
 
 #[test]
@@ -279,7 +416,10 @@ fn sun_basis_solve_of_an_empty_medium_is_zero_for_every_direction() {
         nz: 8,
     };
     let medium = Medium::empty(dims);
-    let optics = settings().channel_optics().expect("valid optics");
+    let optics = SpeciesMaterial::of(&toy_species())
+        .optics(&settings())
+        .expect("valid optics")
+        .channels;
     for extinction in [
         crate::lb::solver::Extinction::PerStep,
         crate::lb::solver::Extinction::PerDirection,
@@ -313,26 +453,27 @@ fn sun_basis_solve_of_an_empty_medium_is_zero_for_every_direction() {
 
 #[test]
 fn sun_basis_fields_of_a_purely_absorbing_crown_are_zero() {
-    // σ_s = 0 for leaves (R = T = 0, k = 1) and bark (bark absorbs like leaves), sink mode, a
-    // black ground: nothing scatters, so the sun basis holds no light once the uncollided beam
-    // is subtracted, in every channel, at every node, for both sun forms.
+    // σ_s = 0 for leaves (black leaf texture, so R = T = 0, k = 1) and bark (black bark
+    // texture), sink mode, a black ground: nothing scatters, so the sun basis holds no light once
+    // the uncollided beam is subtracted, in every channel, at every node, for both sun forms.
     let mut l = lights(135.0);
     l.ground_albedo = [0.0; 3];
     l.sky_radiance = [0.0; 3];
     let black = LightingSettings {
-        leaf_reflectance: [0.0; 3],
-        leaf_transmittance: [0.0; 3],
         absorptance_scale: 1.0,
         bark_albedo: None,
         ..settings()
     };
+    let mut black_tree = toy_species();
+    black_tree.leaf_texture = Texture::solid([0, 0, 0, 255]);
+    black_tree.bark_texture = Texture::solid([0, 0, 0, 255]);
     for form in [SunForm::Nearest, SunForm::Split] {
         let s = LightingSettings {
             sun_form: form,
             ..black.clone()
         };
         let (light, stats) =
-            LbSpeciesLight::solve(&toy_tree(), &s, &l, &mut |_| {}).expect("solves");
+            LbSpeciesLight::solve(&black_tree, &s, &l, &mut |_| {}).expect("solves");
         assert!(stats.solves.iter().all(|s| s.report.converged));
         let (_, basis) = light.fields();
         assert!(!basis.is_empty());
@@ -364,7 +505,7 @@ fn sun_basis_fields_of_a_purely_absorbing_crown_are_zero() {
     // The same crown with the default, scattering leaves does hold scattered sun light: the
     // bound above separates the cases.
     let (light, _) =
-        LbSpeciesLight::solve(&toy_tree(), &settings(), &l, &mut |_| {}).expect("solves");
+        LbSpeciesLight::solve(&toy_species(), &settings(), &l, &mut |_| {}).expect("solves");
     let most = light
         .fields()
         .1
@@ -427,9 +568,9 @@ fn quarter_turned_instance_matches_a_solve_of_the_quarter_turned_mesh() {
     // point, what the turned mesh sees unturned, up to the f32 summation order of the solver
     // (measured ≤ 3e-7 relative; bound 1e-5). Sun azimuth 100° keeps the nearest direction away
     // from ties in both frames. The fields are stored in f32 so that f16 rounding does not enter.
-    let tree = toy_tree();
+    let tree = toy_species();
     let theta = std::f32::consts::FRAC_PI_2;
-    let turned = rotated_about_z(&tree, theta);
+    let turned = species_of(rotated_about_z(&tree.mesh, theta));
     let l = lights(100.0);
     for form in [SunForm::Nearest, SunForm::Split] {
         let s = LightingSettings {
@@ -474,7 +615,7 @@ fn thirty_degree_turned_instance_matches_a_solve_of_the_turned_mesh_per_sector()
     // 2.5 %; bound 5 %. Turning the sun the wrong way misses by about 10 %, which the bound
     // catches. (The nearest form snaps the sun to a lattice direction of each frame, up to 22.5°
     // of azimuth apart, and is not expected to match at such an angle.)
-    let tree = toy_tree();
+    let tree = toy_species();
     let theta = 30f32.to_radians();
     let (el, az) = (20f32.to_radians(), 100f32.to_radians());
     let l = SceneLights {
@@ -489,8 +630,13 @@ fn thirty_degree_turned_instance_matches_a_solve_of_the_turned_mesh_per_sector()
         ..settings()
     };
     let (a, _) = LbSpeciesLight::solve(&tree, &s, &l, &mut |_| {}).expect("solves");
-    let (b, _) =
-        LbSpeciesLight::solve(&rotated_about_z(&tree, theta), &s, &l, &mut |_| {}).expect("solves");
+    let (b, _) = LbSpeciesLight::solve(
+        &species_of(rotated_about_z(&tree.mesh, theta)),
+        &s,
+        &l,
+        &mut |_| {},
+    )
+    .expect("solves");
     // Per sector and channel: (turned instance, turned mesh, instance turned the wrong way).
     let mut sums = [[[0f64; 3]; 3]; 8];
     for i in 0..25 {
