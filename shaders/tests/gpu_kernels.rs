@@ -699,3 +699,103 @@ fn lb_kernel_refuses_volume_sources() {
         .expect_err("volume sources are not supported on the GPU");
     assert!(err.to_string().contains("volume sources"), "{err}");
 }
+
+/// The one material model on the device (lb-model §5.1): a paper birch, whose bark texture is
+/// nearly white and whose leaves are cut out of their cards, solved species-wide through
+/// `GpuChannelSolver` matches the CPU species solve field by field (sky and every sun basis
+/// direction, per channel) within a relative L2 of 1e-4. Both receive the optics that
+/// `SpeciesMaterial::optics` derives from the textures, so the brown sites carry the bark's
+/// albedo, not the leaves'. 16³ lattice, f32 fields, tolerance 1e-7 (as the worker's species
+/// parity test); set on lavapipe, measured values are printed.
+#[test]
+fn gpu_species_solve_with_texture_optics_matches_the_cpu_species_solve() {
+    use sylva_core::lb::field::Precision;
+    use sylva_core::lb::settings::LightingSettings;
+    use sylva_core::lb::species::{LbSpeciesLight, SceneLights};
+    use sylva_core::lb::SpeciesMaterial;
+    use sylva_shaders::lb::GpuChannelSolver;
+
+    let test = "gpu_species_solve_with_texture_optics_matches_the_cpu_species_solve";
+    let Some(ctx) = gpu_or_skip(test) else {
+        return;
+    };
+    let def = sylva_core::scene::SpeciesDef {
+        name: "birch".into(),
+        procedural: Some(sylva_core::scene::ProceduralRecipe {
+            preset: "paper_birch".into(),
+            seed: 3,
+        }),
+        mesh: None,
+    };
+    let model = sylva_core::species::load(&def).expect("species");
+    let settings = LightingSettings {
+        lattice_size: 16,
+        precision: Precision::F32,
+        tolerance: 1e-7,
+        max_steps: 20_000,
+        ..LightingSettings::default()
+    };
+    let optics = SpeciesMaterial::of(&model)
+        .optics(&settings)
+        .expect("texture optics");
+    for c in 0..3 {
+        let o = optics.channels[c];
+        assert_eq!(o.brown.g, -1.0);
+        assert!(
+            o.brown.sigma_s > o.green.sigma_s + 0.1,
+            "channel {c}: birch bark scatters {} against its leaves' {}",
+            o.brown.sigma_s,
+            o.green.sigma_s
+        );
+    }
+    let (el, az) = (45f32.to_radians(), 30f32.to_radians());
+    let lights = SceneLights {
+        direction_to_sun: [el.cos() * az.cos(), el.cos() * az.sin(), el.sin()],
+        sun_irradiance: [3.0, 2.85, 2.6],
+        sky_radiance: [0.35, 0.45, 0.65],
+        ground_albedo: [0.16, 0.13, 0.08],
+    };
+    let (cpu, stats) =
+        LbSpeciesLight::solve(&model, &settings, &lights, &mut |_| {}).expect("CPU solve");
+    assert!(stats.solves.iter().all(|s| s.report.converged));
+    let solver =
+        GpuLbSolver::new(ctx, u64::from(settings.lattice_size).pow(3), None).expect("lb pipeline");
+    let channel = GpuChannelSolver {
+        ctx,
+        solver: &solver,
+    };
+    let (gpu, _) =
+        LbSpeciesLight::solve_with_solver(&model, &settings, &lights, &mut |_| {}, &channel)
+            .expect("GPU solve");
+    assert_eq!(gpu.key(), cpu.key());
+    let ((cpu_sky, cpu_basis), (gpu_sky, gpu_basis)) = (cpu.fields(), gpu.fields());
+    assert_eq!(cpu_basis.len(), gpu_basis.len());
+    assert!(!cpu_basis.is_empty());
+    let mut worst = 0.0f64;
+    let pairs = std::iter::once((cpu_sky, gpu_sky)).chain(
+        cpu_basis
+            .iter()
+            .zip(gpu_basis)
+            .map(|(c, g)| (&c.field, &g.field)),
+    );
+    for (k, (c, g)) in pairs.enumerate() {
+        for channel in 0..3 {
+            let cpu_values: Vec<f64> = c.channel(channel).iter().map(|&v| f64::from(v)).collect();
+            assert!(
+                cpu_values.iter().any(|&v| v > 0.0),
+                "field {k} channel {channel} is empty"
+            );
+            let err = relative_l2(&g.channel(channel), &cpu_values);
+            worst = worst.max(err);
+            assert!(
+                err <= 1e-4,
+                "field {k} channel {channel}: relative L2 {err:.3e}"
+            );
+        }
+    }
+    eprintln!(
+        "{test}: {} fields × 3 channels, worst relative L2 {worst:.3e}, on {}",
+        1 + cpu_basis.len(),
+        ctx.adapter.name
+    );
+}
