@@ -732,7 +732,7 @@ fn gpu_species_solve_with_texture_optics_matches_the_cpu_species_solve() {
         lattice_size: 16,
         precision: Precision::F32,
         tolerance: 1e-7,
-        max_steps: 20_000,
+        max_steps: Some(20_000),
         ..LightingSettings::default()
     };
     let optics = SpeciesMaterial::of(&model)

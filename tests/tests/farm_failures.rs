@@ -256,7 +256,13 @@ fn lighting_of_a_triangle(scene_path: &std::path::Path) -> Vec<u8> {
     let c = mesh.push_vertex(glam::Vec3::new(0.0, 1.0, 1.0), n, glam::Vec2::Y);
     mesh.push_triangle([a, b, c], Surface::Leaf);
     let lights = SceneLights::from_scene(&scene);
-    let (light, _) = LbSpeciesLight::solve_sky_only(&mesh, &scene.lighting, &lights).unwrap();
+    let model = sylva_core::species::SpeciesModel {
+        name: "triangle".into(),
+        mesh,
+        bark_texture: sylva_core::texture::Texture::solid([90, 70, 50, 255]),
+        leaf_texture: sylva_core::texture::Texture::solid([60, 140, 40, 255]),
+    };
+    let (light, _) = LbSpeciesLight::solve_sky_only(&model, &scene.lighting, &lights).unwrap();
     light.to_bytes()
 }
 

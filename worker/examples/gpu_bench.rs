@@ -174,7 +174,7 @@ fn species_bench(
     let config = SolverConfig {
         mode: settings.absorption,
         extinction: settings.extinction,
-        max_steps: settings.max_steps,
+        max_steps: settings.step_budget(),
         tolerance: settings.tolerance,
         check_interval: 10,
         ..SolverConfig::default()

@@ -163,7 +163,7 @@ height = 16
         lattice_size: 16,
         precision: Precision::F32,
         tolerance: 1e-7,
-        max_steps: 20_000,
+        max_steps: Some(20_000),
         ..LightingSettings::default()
     };
     let lights = SceneLights::from_scene(&scene);

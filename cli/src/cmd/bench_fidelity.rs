@@ -94,14 +94,8 @@ fn run_with(scene: &Scene, models: &[SpeciesModel]) -> anyhow::Result<(PreparedS
             .species
             .iter()
             .map(|m| {
-                sylva_core::lb::cache::load_or_solve(
-                    None,
-                    &m.mesh,
-                    &scene.lighting,
-                    &lights,
-                    &mut |_| {},
-                )
-                .map(|(light, _)| light)
+                sylva_core::lb::cache::load_or_solve(None, m, &scene.lighting, &lights, &mut |_| {})
+                    .map(|(light, _)| light)
             })
             .collect::<Result<Vec<_>, _>>()?;
         ps.attach_lb(solved)?;

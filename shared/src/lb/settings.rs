@@ -72,9 +72,12 @@ pub struct LightingSettings {
     /// `mixture` (default) or `label` for bark and leaves sharing a site (lb-model §5).
     #[serde(default)]
     pub bark_model: BarkModel,
-    /// Step cap per solve, ≥ 1. Default 2000.
-    #[serde(default = "default_max_steps")]
-    pub max_steps: u32,
+    /// Step cap per solve, ≥ 1. Default ([`LightingSettings::step_budget`]): 2000 for `sink`;
+    /// for `reemit`, which converges diffusively (about 3·10⁴ steps for a dense 64³ slab,
+    /// LB-SPEC §10 T17), 10·N² for an N³ lattice and at least 2000. A solve that reaches the cap
+    /// without converging is an error.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub max_steps: Option<u32>,
     /// Steady state: relative change of φ per step below this, in (0, 1). Default 1e-6
     /// (lb-model §4.6).
     #[serde(default = "default_tolerance")]
@@ -102,9 +105,8 @@ fn one() -> f32 {
 fn default_sun_form() -> SunForm {
     SunForm::Nearest
 }
-fn default_max_steps() -> u32 {
-    2000
-}
+/// The step cap of a `sink` solve when `max_steps` is not given.
+pub const SINK_STEP_BUDGET: u32 = 2000;
 fn default_tolerance() -> f64 {
     1e-6
 }
@@ -130,7 +132,7 @@ impl Default for LightingSettings {
             extinction: Extinction::PerStep,
             density: DensityModel::LeafArea,
             bark_model: BarkModel::Mixture,
-            max_steps: default_max_steps(),
+            max_steps: None,
             tolerance: default_tolerance(),
             energy_tolerance: default_energy_tolerance(),
             precision: default_precision(),
@@ -149,6 +151,19 @@ pub struct SettingsError {
 }
 
 impl LightingSettings {
+    /// The step cap of each solve: `max_steps` when given, else [`SINK_STEP_BUDGET`] for the
+    /// `sink` form and, for `reemit`, 10·N² (at least the sink budget), enough for its diffusive
+    /// convergence (LB-SPEC §10 T17: about 3·10⁴ steps for a dense 64³ slab).
+    pub fn step_budget(&self) -> u32 {
+        self.max_steps.unwrap_or(match self.absorption {
+            AbsorptionMode::Sink => SINK_STEP_BUDGET,
+            AbsorptionMode::Reemit => {
+                let n = self.lattice_size.min(512);
+                (10 * n * n).max(SINK_STEP_BUDGET)
+            }
+        })
+    }
+
     /// Checks every documented constraint.
     pub fn validate(&self) -> Result<(), SettingsError> {
         let err = |field: &'static str, message: String| Err(SettingsError { field, message });
@@ -198,7 +213,7 @@ impl LightingSettings {
         if self.sun_form == SunForm::FirstCollision {
             return err("sun_form", "first-collision is only available for density volumes (`sylva lb --density`); use nearest or split".into());
         }
-        if self.max_steps == 0 {
+        if self.max_steps == Some(0) {
             return err("max_steps", "must be at least 1".into());
         }
         if !(self.tolerance.is_finite() && self.tolerance > 0.0 && self.tolerance < 1.0) {
@@ -295,7 +310,7 @@ mod tests {
             ),
             (
                 LightingSettings {
-                    max_steps: 0,
+                    max_steps: Some(0),
                     ..Default::default()
                 },
                 "max_steps",
@@ -330,5 +345,32 @@ mod tests {
             .expect_err("unknown leaf optics source")
             .to_string();
         assert!(e.contains("texture") && e.contains("scene"), "{e}");
+    }
+
+    #[test]
+    fn step_budget_is_the_sink_budget_grows_with_the_lattice_for_reemit_and_yields_to_max_steps() {
+        let sink = LightingSettings::default();
+        assert_eq!(sink.step_budget(), SINK_STEP_BUDGET);
+        let reemit = |n| LightingSettings {
+            lattice_size: n,
+            absorption: AbsorptionMode::Reemit,
+            ..LightingSettings::default()
+        };
+        assert_eq!(
+            reemit(64).step_budget(),
+            40_960,
+            "10 N², above T17's ~3·10⁴ at 64³"
+        );
+        assert_eq!(reemit(128).step_budget(), 163_840);
+        assert_eq!(
+            reemit(8).step_budget(),
+            SINK_STEP_BUDGET,
+            "never below the sink budget"
+        );
+        let explicit = LightingSettings {
+            max_steps: Some(123),
+            ..reemit(64)
+        };
+        assert_eq!(explicit.step_budget(), 123);
     }
 }

@@ -85,6 +85,29 @@ pub enum LbError {
         /// What is wrong.
         message: String,
     },
+    /// A solve reached its step cap without converging: its light would be wrong.
+    #[error(
+        "the {solve} solve of channel {channel} did not converge in {steps} steps (relative \
+         change {relative_change:.1e} per step, tolerance {tolerance:.0e}; energy residual \
+         {residual:.1e}, tolerance {energy_tolerance:.0e}); raise lighting.max_steps or loosen \
+         lighting.tolerance"
+    )]
+    NotConverged {
+        /// Which solve: `sky` or `sun e<m>`.
+        solve: String,
+        /// The colour channel, 0..3.
+        channel: usize,
+        /// Steps taken (the cap).
+        steps: u32,
+        /// The last relative change of φ per step.
+        relative_change: f64,
+        /// The last energy-balance residual.
+        residual: f64,
+        /// `lighting.tolerance`.
+        tolerance: f64,
+        /// `lighting.energy_tolerance`.
+        energy_tolerance: f64,
+    },
     /// A solve returned the lighting of another species or other settings.
     #[error("the solve returned lighting with key {actual}, expected {expected}")]
     KeyMismatch {

@@ -122,7 +122,7 @@ impl LbSpeciesLight {
             mode: settings.absorption,
             extinction: settings.extinction,
             periodic: [false; 3],
-            max_steps: settings.max_steps,
+            max_steps: settings.step_budget(),
             tolerance: settings.tolerance,
             energy_tolerance: settings.energy_tolerance,
             check_interval: 10,
@@ -161,6 +161,17 @@ impl LbSpeciesLight {
                     &config,
                     subtract_uncollided,
                 )?;
+                if !report.converged {
+                    return Err(LbError::NotConverged {
+                        solve: label.clone(),
+                        channel: c,
+                        steps: report.steps,
+                        relative_change: report.relative_change,
+                        residual: report.energy.residual(),
+                        tolerance: settings.tolerance,
+                        energy_tolerance: settings.energy_tolerance,
+                    });
+                }
                 let phi = active.embed(&phi, vox.medium.dims, outside);
                 debug_assert_eq!(phi.len(), n);
                 *ch = phi;

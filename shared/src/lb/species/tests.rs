@@ -689,3 +689,61 @@ fn thirty_degree_turned_instance_matches_a_solve_of_the_turned_mesh_per_sector()
         "a wrong turning direction differs by only {wrong_way} per sector"
     );
 }
+
+#[test]
+fn a_species_solve_that_reaches_its_step_cap_is_an_error_that_says_so() {
+    // The reemit form converges diffusively (no transport-sweep warm start shortcuts it):
+    // twenty steps are far from steady state.
+    let capped = LightingSettings {
+        max_steps: Some(20),
+        absorption: crate::lb::optics::AbsorptionMode::Reemit,
+        ..settings()
+    };
+    let err = LbSpeciesLight::solve(&toy_species(), &capped, &lights(135.0), &mut |_| {})
+        .expect_err("twenty steps cannot reach steady state");
+    match &err {
+        LbError::NotConverged {
+            relative_change,
+            tolerance,
+            ..
+        } => assert!(relative_change > tolerance, "{err:?}"),
+        other => panic!("expected NotConverged, got {other:?}"),
+    }
+    let message = err.to_string();
+    assert!(
+        message.contains("did not converge") && message.contains("lighting.max_steps"),
+        "{message}"
+    );
+}
+
+#[test]
+fn a_reemit_species_solve_converges_within_its_default_step_budget() {
+    let reemit = LightingSettings {
+        lattice_size: 16,
+        absorption: crate::lb::optics::AbsorptionMode::Reemit,
+        ..LightingSettings::default()
+    };
+    assert!(reemit.max_steps.is_none());
+    assert!(
+        reemit.step_budget() > crate::lb::settings::SINK_STEP_BUDGET,
+        "reemit gets a larger budget than sink"
+    );
+    let (_, stats) = LbSpeciesLight::solve(&toy_species(), &reemit, &lights(135.0), &mut |_| {})
+        .expect("a reemit solve converges within its default budget");
+    let most = stats
+        .solves
+        .iter()
+        .map(|s| s.report.steps)
+        .max()
+        .unwrap_or(0);
+    assert!(
+        stats.solves.iter().all(|s| s.report.converged),
+        "{:?}",
+        stats.solves
+    );
+    assert!(
+        most <= reemit.step_budget(),
+        "{most} steps within the budget of {}",
+        reemit.step_budget()
+    );
+}
