@@ -4,11 +4,12 @@
 //! [`texture`]), procedural species ([`species`]), the demo scenes ([`demo`]), glTF export
 //! ([`gltf`]), the acceleration structures ([`accel`]), the CPU ray tracer ([`trace`]), tile
 //! rendering and shading ([`render`]), tiles ([`tile`]), tone mapping ([`tonemap`]), image
-//! output ([`output`]), the lattice-Boltzmann lighting solver ([`lb`]) and NumPy
+//! output ([`output`]) and frames assembled in scratch files ([`disk_frame`]), the lattice-Boltzmann lighting solver ([`lb`]) and NumPy
 //! files ([`npy`]). Everything here is pure computation with no network or process concerns.
 
 pub mod accel;
 pub mod demo;
+pub mod disk_frame;
 pub mod gltf;
 pub mod lb;
 pub mod mesh;

@@ -4,9 +4,13 @@
 //! scenes), `ambient` (the ambient sky term and the sky background), `depth.Z` and `normal.XYZ`;
 //! `combined = direct + lb + ambient`; the bare `R,G,B` channels repeat `combined` so any viewer
 //! shows the beauty image). The format follows the output file's extension.
+//!
+//! Both encoders stream: they read any [`FrameRows`] (a [`Framebuffer`] in memory, or a
+//! [`crate::disk_frame::DiskFramebuffer`] in a scratch file) a block of rows at a time and write
+//! as they go, so encoding a frame takes a few row blocks of memory, not the frame.
 
 use std::fmt;
-use std::io::Cursor;
+use std::io::{Cursor, Seek, Write};
 use std::path::Path;
 
 use crate::scene::ToneMapper;
@@ -120,39 +124,8 @@ impl Framebuffer {
     /// Copies a tile's pixels in. Errors if the tile does not lie inside the frame or its
     /// arrays have the wrong length.
     pub fn insert(&mut self, t: &TileImage) -> Result<(), OutputError> {
+        check_tile_fits(t, self.width, self.height)?;
         let tile = t.tile;
-        if tile.width == 0
-            || tile.height == 0
-            || tile
-                .x0
-                .checked_add(tile.width)
-                .is_none_or(|x1| x1 > self.width)
-            || tile
-                .y0
-                .checked_add(tile.height)
-                .is_none_or(|y1| y1 > self.height)
-        {
-            return Err(OutputError(format!(
-                "tile {tile:?} lies outside the {}x{} frame",
-                self.width, self.height
-            )));
-        }
-        let n = tile.pixel_count();
-        if [
-            t.combined.len(),
-            t.direct.len(),
-            t.indirect.len(),
-            t.ambient.len(),
-            t.depth.len(),
-            t.normal.len(),
-        ]
-        .iter()
-        .any(|&l| l != n)
-        {
-            return Err(OutputError(format!(
-                "tile {tile:?} carries arrays of the wrong length for {n} pixels"
-            )));
-        }
         for row in 0..tile.height as usize {
             let src = row * tile.width as usize;
             let dst = (tile.y0 as usize + row) * self.width as usize + tile.x0 as usize;
@@ -186,7 +159,9 @@ impl Framebuffer {
 
     /// PNG file bytes of the tone-mapped beauty image.
     pub fn encode_png(&self, exposure_ev: f32, mapper: ToneMapper) -> Result<Vec<u8>, OutputError> {
-        encode_png_rgb8(self.width, self.height, &self.to_srgb8(exposure_ev, mapper))
+        let mut out = Vec::new();
+        encode_png_to(&mut &*self, exposure_ev, mapper, &mut out)?;
+        Ok(out)
     }
 
     /// The lattice-Boltzmann light alone per pixel: `indirect − ambient` (0 where only the
@@ -199,69 +174,18 @@ impl Framebuffer {
             .collect()
     }
 
-    /// OpenEXR file bytes with every layer. `indirect_layer` names the scene's indirect model
-    /// ([`crate::render::indirect_layer_name`]): `lb` writes the layer `lb` ([`Self::lb_only`])
-    /// and the layer `ambient` (the ambient term and the sky background); `ambient` writes the
-    /// whole indirect term as `ambient`. Any other name is refused.
+    /// OpenEXR file bytes with every layer ([`encode_exr_to`] into memory). `indirect_layer`
+    /// names the scene's indirect model ([`crate::render::indirect_layer_name`]): `lb` writes the
+    /// layer `lb` ([`Self::lb_only`]) and the layer `ambient` (the ambient term and the sky
+    /// background); `ambient` writes the whole indirect term as `ambient`. Any other name is
+    /// refused.
     pub fn encode_exr(&self, indirect_layer: &str) -> Result<Vec<u8>, OutputError> {
-        use exr::prelude::*;
-        let lb = match indirect_layer {
-            "lb" => Some(self.lb_only()),
-            "ambient" => None,
-            other => {
-                return Err(OutputError(format!(
-                    "EXR indirect layer {other:?}: expected \"lb\" or \"ambient\""
-                )))
-            }
-        };
-        let size = Vec2(self.width as usize, self.height as usize);
-        let rgb =
-            |prefix: &str, data: &[[f32; 3]], names: [&str; 3]| -> Vec<AnyChannel<FlatSamples>> {
-                (0..3)
-                    .map(|c| {
-                        let name = if prefix.is_empty() {
-                            names[c].to_string()
-                        } else {
-                            format!("{prefix}.{}", names[c])
-                        };
-                        AnyChannel::new(
-                            name.as_str(),
-                            FlatSamples::F32(data.iter().map(|p| p[c]).collect()),
-                        )
-                    })
-                    .collect()
-            };
-        let mut channels = Vec::new();
-        channels.extend(rgb("", &self.combined, ["R", "G", "B"]));
-        channels.extend(rgb("combined", &self.combined, ["R", "G", "B"]));
-        channels.extend(rgb("direct", &self.direct, ["R", "G", "B"]));
-        match &lb {
-            Some(lb) => {
-                channels.extend(rgb("lb", lb, ["R", "G", "B"]));
-                channels.extend(rgb("ambient", &self.ambient, ["R", "G", "B"]));
-            }
-            None => channels.extend(rgb("ambient", &self.indirect, ["R", "G", "B"])),
-        }
-        channels.extend(rgb("normal", &self.normal, ["X", "Y", "Z"]));
-        channels.push(AnyChannel::new(
-            "depth.Z",
-            FlatSamples::F32(self.depth.clone()),
-        ));
-        let layer = Layer::new(
-            size,
-            LayerAttributes::named("sylva"),
-            Encoding::FAST_LOSSLESS,
-            AnyChannels::sort(SmallVec::from_vec(channels)),
-        );
         let mut bytes = Cursor::new(Vec::new());
-        Image::from_layer(layer)
-            .write()
-            .to_buffered(&mut bytes)
-            .map_err(|e| OutputError(format!("cannot encode EXR: {e}")))?;
+        encode_exr_to(&mut &*self, indirect_layer, &mut bytes)?;
         Ok(bytes.into_inner())
     }
 
-    /// Writes the frame to `path` in the format its extension names.
+    /// Writes the frame to `path` in the format its extension names, streaming it row by row.
     pub fn write(
         &self,
         path: &Path,
@@ -269,23 +193,421 @@ impl Framebuffer {
         mapper: ToneMapper,
         indirect_layer: &str,
     ) -> Result<(), OutputError> {
-        let bytes = match ImageFormat::from_path(path)? {
-            ImageFormat::Png => self.encode_png(exposure_ev, mapper)?,
-            ImageFormat::Exr => self.encode_exr(indirect_layer)?,
-        };
-        std::fs::write(path, bytes)
+        let format = ImageFormat::from_path(path)?;
+        let file = std::fs::File::create(path)
+            .map_err(|e| OutputError(format!("cannot create {}: {e}", path.display())))?;
+        let mut out = std::io::BufWriter::new(file);
+        match format {
+            ImageFormat::Png => encode_png_to(&mut &*self, exposure_ev, mapper, &mut out)?,
+            ImageFormat::Exr => encode_exr_to(&mut &*self, indirect_layer, &mut out)?,
+        }
+        out.flush()
             .map_err(|e| OutputError(format!("cannot write {}: {e}", path.display())))
     }
 }
 
-/// PNG bytes of an 8-bit RGB image.
-pub fn encode_png_rgb8(width: u32, height: u32, rgb: &[u8]) -> Result<Vec<u8>, OutputError> {
-    use image::ImageEncoder;
-    let mut out = Vec::new();
-    image::codecs::png::PngEncoder::new(&mut out)
-        .write_image(rgb, width, height, image::ExtendedColorType::Rgb8)
-        .map_err(|e| OutputError(format!("cannot encode PNG: {e}")))?;
-    Ok(out)
+/// Checks that tile image `t` lies inside a `width × height` frame and carries one value a pixel
+/// in every layer.
+pub(crate) fn check_tile_fits(t: &TileImage, width: u32, height: u32) -> Result<(), OutputError> {
+    let tile = t.tile;
+    if tile.width == 0
+        || tile.height == 0
+        || tile.x0.checked_add(tile.width).is_none_or(|x1| x1 > width)
+        || tile
+            .y0
+            .checked_add(tile.height)
+            .is_none_or(|y1| y1 > height)
+    {
+        return Err(OutputError(format!(
+            "tile {tile:?} lies outside the {width}x{height} frame"
+        )));
+    }
+    let n = tile.pixel_count();
+    if [
+        t.combined.len(),
+        t.direct.len(),
+        t.indirect.len(),
+        t.ambient.len(),
+        t.depth.len(),
+        t.normal.len(),
+    ]
+    .iter()
+    .any(|&l| l != n)
+    {
+        return Err(OutputError(format!(
+            "tile {tile:?} carries arrays of the wrong length for {n} pixels"
+        )));
+    }
+    Ok(())
+}
+
+/// Whole rows of a frame's layers, row-major, as [`FrameRows::rows`] lends them.
+#[derive(Clone, Copy, Debug)]
+pub struct Rows<'a> {
+    /// Beauty, linear RGB.
+    pub combined: &'a [[f32; 3]],
+    /// Local illumination only.
+    pub direct: &'a [[f32; 3]],
+    /// The indirect term (lattice-Boltzmann light plus `ambient`).
+    pub indirect: &'a [[f32; 3]],
+    /// The ambient part of `indirect`.
+    pub ambient: &'a [[f32; 3]],
+    /// Primary hit distance, metres.
+    pub depth: &'a [f32],
+    /// World-space normal of the primary hit.
+    pub normal: &'a [[f32; 3]],
+}
+
+/// A frame that the streaming encoders ([`encode_exr_to`], [`encode_png_to`]) read a block of
+/// rows at a time, so that a frame kept on disk ([`crate::disk_frame::DiskFramebuffer`]) is
+/// encoded without ever being in memory whole.
+pub trait FrameRows {
+    /// Width in pixels.
+    fn width(&self) -> u32;
+    /// Height in pixels.
+    fn height(&self) -> u32;
+    /// Rows `y0 .. y0 + count` of every layer (`y0 + count ≤ height`).
+    fn rows(&mut self, y0: u32, count: u32) -> Result<Rows<'_>, OutputError>;
+}
+
+impl FrameRows for &Framebuffer {
+    fn width(&self) -> u32 {
+        self.width
+    }
+
+    fn height(&self) -> u32 {
+        self.height
+    }
+
+    fn rows(&mut self, y0: u32, count: u32) -> Result<Rows<'_>, OutputError> {
+        if y0.checked_add(count).is_none_or(|y1| y1 > self.height) {
+            return Err(OutputError(format!(
+                "rows {y0}..{} lie outside the {}x{} frame",
+                u64::from(y0) + u64::from(count),
+                self.width,
+                self.height
+            )));
+        }
+        let w = self.width as usize;
+        let range = y0 as usize * w..(y0 + count) as usize * w;
+        Ok(Rows {
+            combined: &self.combined[range.clone()],
+            direct: &self.direct[range.clone()],
+            indirect: &self.indirect[range.clone()],
+            ambient: &self.ambient[range.clone()],
+            depth: &self.depth[range.clone()],
+            normal: &self.normal[range],
+        })
+    }
+}
+
+/// About how many bytes of frame rows the streaming encoders ask for at once (at least one
+/// row): with 64 bytes a pixel, 64 rows of a 1024-pixel-wide frame, 4 rows of a 16384-wide one.
+pub const ROW_BLOCK_BYTES: u64 = 4 << 20;
+
+/// How many rows of a `width`-pixel frame make one read of about [`ROW_BLOCK_BYTES`], rounded
+/// down to a multiple of `multiple` (at least `multiple`).
+fn rows_per_read(width: u32, multiple: u32) -> u32 {
+    let row_bytes = u64::from(width.max(1)) * 64;
+    let rows = u32::try_from(ROW_BLOCK_BYTES / row_bytes).unwrap_or(u32::MAX);
+    (rows / multiple).max(1) * multiple
+}
+
+/// Where an EXR channel's samples come from.
+#[derive(Clone, Copy, Debug)]
+enum ExrSource {
+    /// A component of `combined`.
+    Combined(usize),
+    /// A component of `direct`.
+    Direct(usize),
+    /// A component of `indirect − ambient` (the lattice-Boltzmann light alone).
+    LbOnly(usize),
+    /// A component of `ambient`.
+    Ambient(usize),
+    /// A component of the whole `indirect` term (written as `ambient` by the ambient model).
+    Indirect(usize),
+    /// A component of `normal`.
+    Normal(usize),
+    /// `depth`.
+    Depth,
+}
+
+/// The EXR channels of a frame, sorted by name as the format requires: the bare `R,G,B` repeat
+/// `combined`; `indirect_layer` (`lb` or `ambient`) decides how the indirect term is written.
+fn exr_channels(indirect_layer: &str) -> Result<Vec<(String, ExrSource)>, OutputError> {
+    let rgb = ["R", "G", "B"];
+    let xyz = ["X", "Y", "Z"];
+    let mut channels = Vec::new();
+    let mut layer = |prefix: &str, names: [&str; 3], source: fn(usize) -> ExrSource| {
+        for (c, name) in names.iter().enumerate() {
+            let name = if prefix.is_empty() {
+                (*name).to_string()
+            } else {
+                format!("{prefix}.{name}")
+            };
+            channels.push((name, source(c)));
+        }
+    };
+    layer("", rgb, ExrSource::Combined);
+    layer("combined", rgb, ExrSource::Combined);
+    layer("direct", rgb, ExrSource::Direct);
+    match indirect_layer {
+        "lb" => {
+            layer("lb", rgb, ExrSource::LbOnly);
+            layer("ambient", rgb, ExrSource::Ambient);
+        }
+        "ambient" => layer("ambient", rgb, ExrSource::Indirect),
+        other => {
+            return Err(OutputError(format!(
+                "EXR indirect layer {other:?}: expected \"lb\" or \"ambient\""
+            )))
+        }
+    }
+    layer("normal", xyz, ExrSource::Normal);
+    channels.push(("depth.Z".to_string(), ExrSource::Depth));
+    channels.sort_by(|a, b| a.0.as_bytes().cmp(b.0.as_bytes()));
+    Ok(channels)
+}
+
+/// Appends row `row` of `rows` (`width` pixels) for channel `source`, native-endian as the
+/// exr crate's uncompressed blocks hold them.
+fn push_exr_row(out: &mut Vec<u8>, rows: &Rows<'_>, row: usize, width: usize, source: ExrSource) {
+    let range = row * width..(row + 1) * width;
+    let mut put = |v: f32| out.extend_from_slice(&v.to_ne_bytes());
+    match source {
+        ExrSource::Combined(c) => rows.combined[range].iter().for_each(|p| put(p[c])),
+        ExrSource::Direct(c) => rows.direct[range].iter().for_each(|p| put(p[c])),
+        ExrSource::LbOnly(c) => rows.indirect[range.clone()]
+            .iter()
+            .zip(&rows.ambient[range])
+            .for_each(|(i, a)| put(i[c] - a[c])),
+        ExrSource::Ambient(c) => rows.ambient[range].iter().for_each(|p| put(p[c])),
+        ExrSource::Indirect(c) => rows.indirect[range].iter().for_each(|p| put(p[c])),
+        ExrSource::Normal(c) => rows.normal[range].iter().for_each(|p| put(p[c])),
+        ExrSource::Depth => rows.depth[range].iter().for_each(|&d| put(d)),
+    }
+}
+
+/// Encodes `frame` as OpenEXR into `out`: one part named `sylva`, linear 32-bit float, RLE
+/// compressed scan lines in increasing order, with the layers of the module documentation
+/// (`indirect_layer` as in [`Framebuffer::encode_exr`]). The frame is read a block of about
+/// [`ROW_BLOCK_BYTES`] at a time and each scan line is compressed and written as it is made, so
+/// memory stays a few row blocks whatever the frame's size. `out` should be buffered.
+pub fn encode_exr_to<W: Write + Seek>(
+    frame: &mut impl FrameRows,
+    indirect_layer: &str,
+    out: W,
+) -> Result<(), OutputError> {
+    use exr::block::writer::ChunksWriter as _;
+    use exr::block::UncompressedBlock;
+    use exr::meta::attribute::{ChannelDescription, LineOrder, SampleType};
+    use exr::meta::header::Header;
+    use exr::meta::BlockDescription;
+    use exr::prelude::{Compression, SmallVec, Vec2};
+
+    let channels = exr_channels(indirect_layer)?;
+    let (width, height) = (frame.width(), frame.height());
+    let descriptions = channels
+        .iter()
+        .map(|(name, _)| ChannelDescription::named(name.as_str(), SampleType::F32))
+        .collect();
+    let header = Header::new(
+        "sylva".into(),
+        Vec2(width as usize, height as usize),
+        descriptions,
+    )
+    .with_encoding(
+        Compression::RLE,
+        BlockDescription::ScanLines,
+        LineOrder::Increasing,
+    );
+    let lines_per_block = u32::try_from(header.max_block_pixel_size().height())
+        .expect("an EXR block has at most 32 lines");
+    let mut source_error = None;
+    let written = exr::block::write(
+        out,
+        SmallVec::from_vec(vec![header]),
+        true,
+        |meta, chunk_writer| {
+            let mut blocks =
+                exr::block::enumerate_ordered_header_block_indices(&meta.headers).peekable();
+            let mut compressor = chunk_writer.sequential_blocks_compressor(&meta);
+            let step = rows_per_read(width, lines_per_block);
+            let mut y0 = 0;
+            while y0 < height {
+                let count = step.min(height - y0);
+                let rows = match frame.rows(y0, count) {
+                    Ok(rows) => rows,
+                    Err(e) => {
+                        source_error = Some(e);
+                        return Err(exr::error::Error::Aborted);
+                    }
+                };
+                let end = (y0 + count) as usize;
+                while let Some((index, block)) = blocks.next_if(|(_, b)| b.pixel_position.y() < end)
+                {
+                    let first = block.pixel_position.y() - y0 as usize;
+                    let mut data = Vec::with_capacity(
+                        meta.headers[0].channels.bytes_per_pixel * block.pixel_size.area(),
+                    );
+                    for row in first..first + block.pixel_size.height() {
+                        for &(_, source) in &channels {
+                            push_exr_row(&mut data, &rows, row, width as usize, source);
+                        }
+                    }
+                    compressor.compress_block(index, UncompressedBlock { index: block, data })?;
+                }
+                y0 += count;
+            }
+            Ok(())
+        },
+    );
+    match (written, source_error) {
+        (_, Some(e)) => Err(e),
+        (Err(e), None) => Err(OutputError(format!("cannot encode EXR: {e}"))),
+        (Ok(()), None) => Ok(()),
+    }
+}
+
+/// Encodes the tone-mapped beauty image of `frame` as an 8-bit sRGB PNG into `out`, a block of
+/// rows at a time (memory stays a few row blocks whatever the frame's size).
+pub fn encode_png_to<W: Write>(
+    frame: &mut impl FrameRows,
+    exposure_ev: f32,
+    mapper: ToneMapper,
+    out: W,
+) -> Result<(), OutputError> {
+    let (width, height) = (frame.width(), frame.height());
+    let png_error = |e: png::EncodingError| OutputError(format!("cannot encode PNG: {e}"));
+    let mut writer = png_encoder(out, width, height)
+        .write_header()
+        .map_err(png_error)?;
+    let mut stream = writer.stream_writer().map_err(png_error)?;
+    let step = rows_per_read(width, 1);
+    let mut rgb8 = Vec::new();
+    let mut y0 = 0;
+    while y0 < height {
+        let count = step.min(height - y0);
+        let rows = frame.rows(y0, count)?;
+        rgb8.clear();
+        rgb8.extend(
+            rows.combined
+                .iter()
+                .flat_map(|&p| to_display_srgb8(p, exposure_ev, mapper)),
+        );
+        stream
+            .write_all(&rgb8)
+            .map_err(|e| OutputError(format!("cannot encode PNG: {e}")))?;
+        y0 += count;
+    }
+    stream.finish().map_err(png_error)?;
+    writer.finish().map_err(png_error)
+}
+
+/// Encodes `frame` as both outputs in one pass over its rows: the EXR of [`encode_exr_to`] into
+/// `exr_out` and the PNG of [`encode_png_to`] into `png_out`, each row block read once and fed
+/// to both (what a frame kept on disk is encoded with, so its scratch file is read once).
+pub fn encode_exr_and_png_to<E: Write + Seek, P: Write>(
+    frame: &mut impl FrameRows,
+    indirect_layer: &str,
+    exr_out: E,
+    exposure_ev: f32,
+    mapper: ToneMapper,
+    png_out: P,
+) -> Result<(), OutputError> {
+    let (width, height) = (frame.width(), frame.height());
+    let png_error = |e: png::EncodingError| OutputError(format!("cannot encode PNG: {e}"));
+    let mut writer = png_encoder(png_out, width, height)
+        .write_header()
+        .map_err(png_error)?;
+    {
+        let png = writer.stream_writer().map_err(png_error)?;
+        let mut tee = PngTee {
+            frame,
+            png,
+            exposure_ev,
+            mapper,
+            next_row: 0,
+            rgb8: Vec::new(),
+        };
+        encode_exr_to(&mut tee, indirect_layer, exr_out)?;
+        if tee.next_row != height {
+            return Err(OutputError(format!(
+                "the PNG got {} of {height} rows",
+                tee.next_row
+            )));
+        }
+        tee.png.finish().map_err(png_error)?;
+    }
+    writer.finish().map_err(png_error)
+}
+
+/// The PNG encoder both paths use: 8-bit RGB, fast deflate, adaptive filters.
+fn png_encoder<'a, W: Write>(out: W, width: u32, height: u32) -> png::Encoder<'a, W> {
+    let mut encoder = png::Encoder::new(out, width, height);
+    encoder.set_color(png::ColorType::Rgb);
+    encoder.set_depth(png::BitDepth::Eight);
+    encoder.set_compression(png::Compression::Fast);
+    encoder.set_filter(png::Filter::Adaptive);
+    encoder
+}
+
+/// A [`FrameRows`] that lends `frame`'s rows and writes each block's tone-mapped beauty to a PNG
+/// stream on the way (rows must be asked for in order, each once, as [`encode_exr_to`] does).
+struct PngTee<'f, 'w, F, P: Write> {
+    frame: &'f mut F,
+    png: png::StreamWriter<'w, P>,
+    exposure_ev: f32,
+    mapper: ToneMapper,
+    /// The next row the PNG expects.
+    next_row: u32,
+    /// Tone-mapped bytes of the block; reused.
+    rgb8: Vec<u8>,
+}
+
+impl<F: FrameRows, P: Write> FrameRows for PngTee<'_, '_, F, P> {
+    fn width(&self) -> u32 {
+        self.frame.width()
+    }
+
+    fn height(&self) -> u32 {
+        self.frame.height()
+    }
+
+    fn rows(&mut self, y0: u32, count: u32) -> Result<Rows<'_>, OutputError> {
+        if y0 != self.next_row {
+            return Err(OutputError(format!(
+                "rows read out of order for the PNG: {y0}, expected {}",
+                self.next_row
+            )));
+        }
+        let rows = self.frame.rows(y0, count)?;
+        self.rgb8.clear();
+        let (exposure_ev, mapper) = (self.exposure_ev, self.mapper);
+        self.rgb8.extend(
+            rows.combined
+                .iter()
+                .flat_map(|&p| to_display_srgb8(p, exposure_ev, mapper)),
+        );
+        self.png
+            .write_all(&self.rgb8)
+            .map_err(|e| OutputError(format!("cannot encode PNG: {e}")))?;
+        self.next_row = y0 + count;
+        Ok(rows)
+    }
+}
+
+/// An upper bound on the bytes of a `width × height` frame's two outputs together: the EXR of
+/// [`encode_exr_to`] (RLE falls back to raw samples where it would grow them: at most 19
+/// channels of 4 bytes, plus 16 bytes of offset and chunk header a scan line and 64 KiB of
+/// header) and the PNG of [`encode_png_to`] (3 bytes a pixel and a filter byte a row, plus 1 %
+/// and 64 KiB for incompressible data). What the coordinator reserves for a job's outputs.
+pub fn encoded_bytes_bound(width: u32, height: u32) -> u64 {
+    let (w, h) = (u64::from(width), u64::from(height));
+    let exr = 19 * 4 * w * h + 16 * h + (64 << 10);
+    let png_raw = (3 * w + 1) * h;
+    let png = png_raw + png_raw / 100 + (64 << 10);
+    exr + png
 }
 
 #[cfg(test)]
@@ -441,6 +763,134 @@ mod tests {
         assert_eq!(img.get_pixel(0, 0).0, [0, 0, 0]);
         assert_eq!(img.get_pixel(1, 0).0, [255, 255, 255]);
         assert_eq!(img.get_pixel(2, 0).0, [255, 255, 255]);
+    }
+
+    /// A frame of pseudo-random values (no run for RLE or deflate to shorten).
+    fn noise_frame(w: u32, h: u32) -> Framebuffer {
+        let mut fb = Framebuffer::new(w, h);
+        let mut state = 0x9e37_79b9_u32;
+        let mut next = || {
+            state ^= state << 13;
+            state ^= state >> 17;
+            state ^= state << 5;
+            (state >> 8) as f32 / (1 << 20) as f32
+        };
+        for i in 0..(w * h) as usize {
+            fb.combined[i] = [next(), next(), next()];
+            fb.direct[i] = [next(), next(), next()];
+            fb.indirect[i] = [next(), next(), next()];
+            fb.ambient[i] = [next(), next(), next()];
+            fb.normal[i] = [next(), next(), next()];
+            fb.depth[i] = next();
+        }
+        fb
+    }
+
+    /// Every channel of the first layer of an EXR file, by name.
+    fn exr_channels_of(bytes: &[u8]) -> Vec<(String, Vec<f32>)> {
+        use exr::prelude::*;
+        let image = read()
+            .no_deep_data()
+            .largest_resolution_level()
+            .all_channels()
+            .first_valid_layer()
+            .all_attributes()
+            .from_buffered(Cursor::new(bytes))
+            .expect("decodes");
+        image
+            .layer_data
+            .channel_data
+            .list
+            .iter()
+            .map(|c| match &c.sample_data {
+                FlatSamples::F32(v) => (c.name.to_string(), v.clone()),
+                other => panic!("{} stored as {other:?}", c.name),
+            })
+            .collect()
+    }
+
+    #[test]
+    fn streamed_exr_holds_every_channel_of_the_exr_crates_own_image_writer() {
+        use exr::prelude::*;
+        // Taller than one row block, so the encoder reads the frame in several blocks.
+        let fb = noise_frame(1024, 150);
+        let streamed = fb.encode_exr("lb").expect("encodes");
+        // The reference: the crate's high-level writer over whole-frame channel vectors.
+        let lb = fb.lb_only();
+        let split = |prefix: &str, data: &[[f32; 3]], names: [&str; 3]| {
+            (0..3)
+                .map(|c| {
+                    let name = if prefix.is_empty() {
+                        names[c].to_string()
+                    } else {
+                        format!("{prefix}.{}", names[c])
+                    };
+                    AnyChannel::new(
+                        name.as_str(),
+                        FlatSamples::F32(data.iter().map(|p| p[c]).collect()),
+                    )
+                })
+                .collect::<Vec<_>>()
+        };
+        let mut channels = Vec::new();
+        channels.extend(split("", &fb.combined, ["R", "G", "B"]));
+        channels.extend(split("combined", &fb.combined, ["R", "G", "B"]));
+        channels.extend(split("direct", &fb.direct, ["R", "G", "B"]));
+        channels.extend(split("lb", &lb, ["R", "G", "B"]));
+        channels.extend(split("ambient", &fb.ambient, ["R", "G", "B"]));
+        channels.extend(split("normal", &fb.normal, ["X", "Y", "Z"]));
+        channels.push(AnyChannel::new(
+            "depth.Z",
+            FlatSamples::F32(fb.depth.clone()),
+        ));
+        let layer = Layer::new(
+            Vec2(1024, 150),
+            LayerAttributes::named("sylva"),
+            Encoding::FAST_LOSSLESS,
+            AnyChannels::sort(SmallVec::from_vec(channels)),
+        );
+        let mut reference = Cursor::new(Vec::new());
+        Image::from_layer(layer)
+            .write()
+            .to_buffered(&mut reference)
+            .expect("encodes");
+        let ours = exr_channels_of(&streamed);
+        assert_eq!(ours.len(), 19);
+        assert!(
+            ours == exr_channels_of(&reference.into_inner()),
+            "the streamed EXR's channels differ from the crate writer's"
+        );
+    }
+
+    #[test]
+    fn png_streamed_in_row_blocks_decodes_to_the_tone_mapped_frame() {
+        let fb = noise_frame(1024, 150);
+        let png = fb.encode_png(1.0, ToneMapper::Reinhard).expect("encodes");
+        let img = image::load_from_memory(&png).expect("decodes").to_rgb8();
+        assert_eq!(img.dimensions(), (1024, 150));
+        assert!(img.into_raw() == fb.to_srgb8(1.0, ToneMapper::Reinhard));
+    }
+
+    #[test]
+    fn outputs_of_incompressible_frames_stay_within_their_size_bound() {
+        for (w, h) in [(1, 1), (61, 17), (1024, 70)] {
+            let fb = noise_frame(w, h);
+            let exr = fb.encode_exr("lb").expect("encodes").len() as u64;
+            // Exposure −4 EV keeps the noise (0 to 16) inside the clamp's range.
+            let png = fb
+                .encode_png(-4.0, ToneMapper::Clamp)
+                .expect("encodes")
+                .len() as u64;
+            let bound = encoded_bytes_bound(w, h);
+            assert!(exr + png <= bound, "{w}x{h}: {exr} + {png} > {bound}");
+            if w * h > 10_000 {
+                // Not a loose bound: noise fills most of it.
+                assert!(
+                    exr + png > bound * 3 / 4,
+                    "{w}x{h}: {exr} + {png} ≪ {bound}"
+                );
+            }
+        }
     }
 
     #[test]
