@@ -1,7 +1,8 @@
 //! Clients of the coordinator's `RenderService` and `BlobService`, used by `sylva submit`,
 //! `sylva status`, the embedded `sylva render` and the tests. Each RPC client sits behind a trait
 //! ([`RenderApi`], [`BlobApi`]) so a test can intercept it; the helpers ([`read_scene_blobs`],
-//! [`upload_missing`], [`watch_until_done`], [`fetch_output`]) are written against the traits.
+//! [`upload_missing`], [`watch_until_done`], [`fetch_output`], [`fetch_output_to`]) are written
+//! against the traits.
 
 use std::future::Future;
 use std::path::Path;
@@ -363,18 +364,36 @@ pub async fn watch_until_done<R: RenderApi>(
     )))
 }
 
-/// Downloads one output of a finished job (`format` is `exr` or `png`), verifying its sha256.
+/// Downloads one output of a finished job (`format` is `exr` or `png`) into memory, verifying
+/// its sha256; [`fetch_output_to`] streams it to a writer instead.
 pub async fn fetch_output<R: RenderApi>(
     client: &mut R,
     job_id: &str,
     format: &str,
 ) -> Result<Vec<u8>, ClientError> {
+    let mut data = Vec::new();
+    fetch_output_to(client, job_id, format, &mut data).await?;
+    Ok(data)
+}
+
+/// Downloads one output of a finished job (`format` is `exr` or `png`) chunk by chunk into
+/// `out`, hashing as it goes; returns its digest once it verified against the header (on an
+/// error, what was written to `out` is not the output). Memory stays one chunk whatever the
+/// output's size.
+pub async fn fetch_output_to<R: RenderApi>(
+    client: &mut R,
+    job_id: &str,
+    format: &str,
+    out: &mut (impl std::io::Write + Send),
+) -> Result<BlobDigest, ClientError> {
+    use sha2::Digest as _;
     let mut stream = client
         .fetch_result(job_id, format)
         .await
         .map_err(rpc("RenderService.FetchResult"))?;
     let mut header = None;
-    let mut data = Vec::new();
+    let mut hasher = sha2::Sha256::new();
+    let mut size_bytes = 0u64;
     while let Some(m) = stream
         .message()
         .await
@@ -382,13 +401,23 @@ pub async fn fetch_output<R: RenderApi>(
     {
         match m.part {
             Some(v1::fetch_result_response::Part::Header(h)) => header = Some(h),
-            Some(v1::fetch_result_response::Part::Data(d)) => data.extend_from_slice(&d),
+            Some(v1::fetch_result_response::Part::Data(d)) => {
+                hasher.update(&d);
+                size_bytes += d.len() as u64;
+                out.write_all(&d).map_err(|e| ClientError::Local {
+                    path: format!("the {format} output of {job_id}"),
+                    message: format!("cannot write: {e}"),
+                })?;
+            }
             None => {}
         }
     }
     let header =
         header.ok_or_else(|| ClientError::Protocol("FetchResult sent no header".into()))?;
-    let actual = BlobDigest::of(&data);
+    let actual = BlobDigest {
+        sha256: hasher.finalize().into(),
+        size_bytes,
+    };
     if actual.hex() != header.sha256_hex || actual.size_bytes != header.size_bytes {
         return Err(ClientError::Protocol(format!(
             "{} arrived corrupt: {} bytes hashing to {}, expected {} bytes hashing to {}",
@@ -399,5 +428,5 @@ pub async fn fetch_output<R: RenderApi>(
             header.sha256_hex
         )));
     }
-    Ok(data)
+    Ok(actual)
 }

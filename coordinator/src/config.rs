@@ -1,5 +1,7 @@
-//! How a coordinator runs: its scheduling rules, timing and size limits.
+//! How a coordinator runs: its scheduling rules, timing and size limits, and where it keeps its
+//! files.
 
+use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Duration;
 
@@ -14,15 +16,21 @@ pub struct CoordinatorConfig {
     pub scheduler: SchedulerConfig,
     /// How often workers are told to send heartbeats. Default 1 s.
     pub heartbeat_interval: Duration,
-    /// The most bytes the blob store holds. Default 8 GiB.
+    /// Where the coordinator keeps its files: the blob store in `blobs/` (kept across restarts)
+    /// and the jobs' scratch frames and outputs in `frames/` (emptied at start). Default `None`:
+    /// a fresh temporary folder, removed when the coordinator is dropped (tests, `sylva render`).
+    pub data_dir: Option<PathBuf>,
+    /// The most bytes the blob store holds on disk, uploads in progress included; blobs no
+    /// running job uses are evicted, least recently used first, to make room. Default 8 GiB.
     pub max_blob_store_bytes: u64,
     /// The largest blob accepted. Default 1 GiB.
     pub max_blob_bytes: u64,
     /// The largest encoded task result accepted from a worker, and the most bytes of unfinished
     /// results one worker may hold. Default 1 GiB.
     pub max_result_bytes: u64,
-    /// The most bytes all uploads in progress may buffer together; a blob that does not fit is
-    /// refused with RESOURCE_EXHAUSTED. Default 2 GiB.
+    /// The most bytes all uploads in progress may hold together (in temporary files, within the
+    /// blob store's cap); a blob that does not fit is refused with RESOURCE_EXHAUSTED.
+    /// Default 2 GiB.
     pub max_upload_bytes_in_flight: u64,
     /// Ended jobs kept for GetJob/FetchResult before the oldest are forgotten. Default 64.
     pub keep_finished_jobs: usize,
@@ -40,6 +48,7 @@ impl Default for CoordinatorConfig {
         Self {
             scheduler: SchedulerConfig::default(),
             heartbeat_interval: Duration::from_secs(1),
+            data_dir: None,
             max_blob_store_bytes: 8 << 30,
             max_blob_bytes: 1 << 30,
             max_result_bytes: 1 << 30,
@@ -89,13 +98,27 @@ impl ServerTls {
 /// The price limits a submission is checked against before anything is allocated for it. A job
 /// over a limit is refused with `RESOURCE_EXHAUSTED` and a message naming the limit; other jobs go
 /// on.
+///
+/// A frame is assembled in memory when it fits the memory budget (per job and for all running
+/// jobs together), else in a scratch file within the disk budget; only a frame that fits neither
+/// is refused.
 #[derive(Clone, Debug)]
 pub struct AdmissionLimits {
-    /// The most framebuffer memory one job may take, bytes (65 bytes a pixel). Default 4 GiB
-    /// (about 66 megapixels, e.g. 8000 × 8000).
+    /// The most framebuffer memory one job may take, bytes (65 bytes a pixel); a larger frame is
+    /// assembled on disk. Default 4 GiB (about 66 megapixels, e.g. 8000 × 8000).
     pub max_job_framebuffer_bytes: u64,
-    /// The most framebuffer memory all running jobs may take together, bytes. Default 8 GiB.
+    /// The most framebuffer memory all running jobs may take together, bytes; a frame that does
+    /// not fit beside them is assembled on disk. Default 8 GiB.
     pub max_framebuffer_bytes: u64,
+    /// The most disk the jobs' frames may take together, bytes: the scratch files of frames on
+    /// disk (64 bytes a pixel) and the outputs of every job (priced at their upper bound, about
+    /// 79 bytes a pixel, until they are written; then at their size). The outputs of finished
+    /// jobs are forgotten, oldest first, to make room for a new job. Default 64 GiB (a
+    /// 16384 × 16384 frame on disk takes at most 36 GiB).
+    pub max_frame_disk_bytes: u64,
+    /// The most pixels one job's frame may have. Default 268,435,456 (16384 × 16384, the largest
+    /// frame a scene may ask for).
+    pub max_frame_pixels: u64,
     /// The most tasks (tiles plus lighting solves) one job may have. Default 1,048,576.
     pub max_tasks_per_job: u64,
     /// The smallest tile edge accepted, pixels (for frames of more than one tile). Default 4.
@@ -109,6 +132,8 @@ impl Default for AdmissionLimits {
         Self {
             max_job_framebuffer_bytes: 4 << 30,
             max_framebuffer_bytes: 8 << 30,
+            max_frame_disk_bytes: 64 << 30,
+            max_frame_pixels: 16_384 * 16_384,
             max_tasks_per_job: 1 << 20,
             min_tile_size_px: 4,
             max_running_jobs_per_owner: 16,

@@ -7,7 +7,6 @@
 //! services convert them to and from the wire in [`crate::convert`].
 
 use std::collections::BTreeMap;
-use std::sync::Arc;
 
 use sha2::Digest as _;
 use sylva_core::tile::{Tile, TileImage};
@@ -309,11 +308,28 @@ pub struct WorkerStatus {
     pub draining: bool,
 }
 
-/// The encoded outputs of a finished job.
-#[derive(Clone, Debug)]
+/// The encoded outputs of a finished job: files in the coordinator's data folder, kept until the
+/// job is forgotten and streamed to clients in chunks.
+#[derive(Clone, Debug, PartialEq, Eq)]
 pub struct Outputs {
     /// Linear OpenEXR with AOV layers.
-    pub exr: Arc<Vec<u8>>,
+    pub exr: OutputFile,
     /// Tone-mapped 8-bit sRGB PNG.
-    pub png: Arc<Vec<u8>>,
+    pub png: OutputFile,
+}
+
+impl Outputs {
+    /// Bytes of both files together.
+    pub fn size_bytes(&self) -> u64 {
+        self.exr.digest.size_bytes + self.png.digest.size_bytes
+    }
+}
+
+/// One encoded output on disk.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct OutputFile {
+    /// Where it is.
+    pub path: std::path::PathBuf,
+    /// Its sha256 and size, sent ahead of its bytes and checked as they are read.
+    pub digest: BlobDigest,
 }

@@ -58,6 +58,15 @@ pub enum CoordinatorError {
     /// An output could not be produced.
     #[error("{0}")]
     Internal(String),
+    /// The coordinator's own files (blob store, scratch frames, outputs) could not be read or
+    /// written.
+    #[error("{what}: {source}")]
+    Storage {
+        /// What was being done, with the path.
+        what: String,
+        /// The I/O error.
+        source: std::io::Error,
+    },
 }
 
 impl From<CoordinatorError> for tonic::Status {
@@ -76,7 +85,7 @@ impl From<CoordinatorError> for tonic::Status {
             E::TooLarge(_) => tonic::Status::resource_exhausted(message),
             E::UnknownJob(_) => tonic::Status::not_found(message),
             E::Unavailable(_) => tonic::Status::unavailable(message),
-            E::Internal(_) => tonic::Status::internal(message),
+            E::Internal(_) | E::Storage { .. } => tonic::Status::internal(message),
         }
     }
 }

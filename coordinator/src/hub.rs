@@ -7,6 +7,9 @@
 //! go straight onto the downlinks. Nothing awaits while holding the lock; output encoding runs on
 //! a blocking thread. How results change a job is in `results.rs`; the unit tests below drive a
 //! hub with channel downlinks and no sockets.
+//!
+//! The hub owns the coordinator's data folder: the blob store (`blobs/`, its own lock) and the
+//! jobs' frames and outputs (`frames/`, see [`crate::frame_store`]).
 
 use std::sync::{Arc, Mutex, MutexGuard, PoisonError};
 use std::time::Instant;
@@ -20,7 +23,8 @@ use crate::domain::{
     WorkerEvent, WorkerHello, WorkerId, WorkerStatus,
 };
 use crate::error::CoordinatorError;
-use crate::jobs::{JobStore, ValidJob};
+use crate::frame_store::FrameStore;
+use crate::jobs::{JobStorage, JobStore, ValidJob};
 use crate::scheduler::{AttemptError, AttemptRef, Scheduler};
 use crate::workers::{Downlink, WorkerRegistry};
 
@@ -46,23 +50,52 @@ pub struct JobWatch {
 pub struct Hub {
     ledger: Mutex<Ledger>,
     /// The blob store (its own lock).
-    blobs: BlobStore,
+    blobs: Arc<BlobStore>,
+    /// The jobs' folders.
+    frames: FrameStore,
     /// The configuration.
     config: CoordinatorConfig,
+    /// The data folder when the configuration names none: removed when the hub is dropped,
+    /// after everything in it (declared last, so dropped last).
+    _temporary_data_dir: Option<tempfile::TempDir>,
 }
 
 impl Hub {
-    /// A hub with no jobs and no workers.
-    pub fn new(config: CoordinatorConfig) -> Arc<Self> {
-        Arc::new(Self {
+    /// A hub with no jobs and no workers, keeping its files in `config.data_dir` (or a temporary
+    /// folder). Fails if the folder cannot be made ready.
+    pub fn new(config: CoordinatorConfig) -> Result<Arc<Self>, CoordinatorError> {
+        let (temporary, data_dir) = match &config.data_dir {
+            Some(dir) => (None, dir.clone()),
+            None => {
+                let temp = tempfile::Builder::new()
+                    .prefix("sylva-coordinator-")
+                    .tempdir()
+                    .map_err(|source| CoordinatorError::Storage {
+                        what: "creating a temporary data folder".into(),
+                        source,
+                    })?;
+                let path = temp.path().to_path_buf();
+                (Some(temp), path)
+            }
+        };
+        let blobs = BlobStore::open(
+            &data_dir.join("blobs"),
+            config.max_blob_store_bytes,
+            config.max_blob_bytes,
+        )?;
+        let frames = FrameStore::open(&data_dir.join("frames"))?;
+        tracing::debug!(data_dir = %data_dir.display(), "coordinator data folder ready");
+        Ok(Arc::new(Self {
             ledger: Mutex::new(Ledger {
                 sched: Scheduler::new(config.scheduler.clone()),
                 jobs: JobStore::default(),
                 workers: WorkerRegistry::default(),
             }),
-            blobs: BlobStore::new(config.max_blob_store_bytes, config.max_blob_bytes),
+            blobs,
+            frames,
             config,
-        })
+            _temporary_data_dir: temporary,
+        }))
     }
 
     /// The configuration.
@@ -71,7 +104,7 @@ impl Hub {
     }
 
     /// The blob store.
-    pub fn blobs(&self) -> &BlobStore {
+    pub fn blobs(&self) -> &Arc<BlobStore> {
         &self.blobs
     }
 
@@ -83,11 +116,31 @@ impl Hub {
 
     /// Validates and accepts a job; its first tasks go out at once.
     pub fn submit(&self, spec: JobSpec) -> Result<SubmittedJob, CoordinatorError> {
+        // Pinned first, so that no upload evicts the job's blobs between the checks and the job.
+        let mut wanted = vec![("scene".to_string(), spec.scene)];
+        wanted.extend(
+            spec.assets
+                .iter()
+                .map(|a| (format!("asset {:?}", a.path), a.digest)),
+        );
+        let pins = self.blobs.pin(&wanted)?;
         // Parsing and validating the scene happens before the lock.
         let valid = ValidJob::check(spec, &self.blobs, &self.config.admission)?;
         let mut ledger = self.lock();
-        ledger.jobs.admit(&valid, &self.config.admission)?;
-        let record = ledger.jobs.new_record(valid, &self.blobs);
+        let admitted = ledger.jobs.admit(&valid, &self.config.admission)?;
+        for forgotten in admitted.forgotten {
+            ledger.sched.remove_job(forgotten);
+        }
+        let files = self.frames.new_job();
+        let (width, height) = valid.frame_size();
+        let frame = files.frame(admitted.placement, width, height)?;
+        let storage = JobStorage {
+            pins,
+            files,
+            frame,
+            disk_bytes: admitted.disk_bytes,
+        };
+        let record = ledger.jobs.new_record(valid, storage);
         let id = ledger.sched.add_job(record.task_dependencies());
         let submitted = SubmittedJob {
             job: id,
@@ -103,6 +156,7 @@ impl Hub {
             job = id,
             tiles = submitted.tiles_total,
             lighting_tasks = submitted.lighting_tasks,
+            frame = ?admitted.placement,
             "job submitted"
         );
         Ok(submitted)

@@ -39,14 +39,11 @@ tile_size = 4
 }
 
 fn hub() -> Arc<Hub> {
-    Hub::new(CoordinatorConfig::default())
+    Hub::new(CoordinatorConfig::default()).unwrap()
 }
 
 fn submit(hub: &Hub, lighting: &str) -> SubmittedJob {
-    let scene = hub
-        .blobs()
-        .insert(scene_toml(lighting).into_bytes())
-        .unwrap();
+    let scene = hub.blobs().insert(scene_toml(lighting).as_bytes()).unwrap();
     hub.submit(JobSpec {
         name: "test".into(),
         owner: String::new(),
@@ -204,8 +201,13 @@ async fn finished_tiles_fill_the_frame_and_the_job_succeeds_with_its_outputs() {
     );
     assert_eq!(previews[1].rgb8.len(), 16 * 3);
     let outputs = hub.outputs(job).unwrap();
-    assert!(outputs.png.starts_with(b"\x89PNG"));
-    assert!(!outputs.exr.is_empty());
+    assert!(std::fs::read(&outputs.png.path)
+        .unwrap()
+        .starts_with(b"\x89PNG"));
+    assert_eq!(
+        std::fs::read(&outputs.exr.path).unwrap().len() as u64,
+        outputs.exr.digest.size_bytes
+    );
     assert_eq!(hub.job_status(job).unwrap().state, JobState::Succeeded);
 }
 
@@ -457,7 +459,7 @@ fn a_submission_with_a_missing_scene_or_mesh_asset_is_rejected() {
         "procedural = { preset = \"red_maple\", seed = 1 }",
         "mesh = \"tree.obj\"",
     );
-    let scene = hub.blobs().insert(with_mesh.into_bytes()).unwrap();
+    let scene = hub.blobs().insert(with_mesh.as_bytes()).unwrap();
     let e = hub
         .submit(JobSpec {
             name: String::new(),
@@ -482,7 +484,7 @@ fn submit_sized(
         .replace("width = 8", &format!("width = {width}"))
         .replace("height = 4", &format!("height = {height}"))
         .replace("tile_size = 4", &format!("tile_size = {tile}"));
-    let scene = hub.blobs().insert(text.into_bytes()).unwrap();
+    let scene = hub.blobs().insert(text.as_bytes()).unwrap();
     hub.submit(JobSpec {
         name: String::new(),
         owner: owner.into(),
@@ -491,14 +493,28 @@ fn submit_sized(
     })
 }
 
+/// Whether job `id`'s frame is assembled on disk, and the folder of its files.
+fn frame_of(hub: &Hub, id: JobId) -> (bool, std::path::PathBuf) {
+    let ledger = hub.lock();
+    let job = ledger.jobs.get(id).unwrap();
+    (job.frame_on_disk(), job.files_dir().to_path_buf())
+}
+
 #[test]
 fn oversized_frames_and_task_counts_are_refused_before_allocation_naming_the_limit() {
-    let hub = hub();
-    // 16384² would need about 16.3 GiB of framebuffer; tile_size = 1 on 16384² 268 M tasks.
-    let frame = submit_sized(&hub, "", 16_384, 16_384, 256).unwrap_err();
+    let hub = Hub::new(CoordinatorConfig {
+        admission: crate::config::AdmissionLimits {
+            max_frame_pixels: 1_000_000,
+            max_tasks_per_job: 10_000,
+            ..Default::default()
+        },
+        ..CoordinatorConfig::default()
+    })
+    .unwrap();
+    let frame = submit_sized(&hub, "", 2000, 501, 256).unwrap_err();
     assert!(matches!(frame, CoordinatorError::TooLarge(_)), "{frame}");
-    assert!(frame.to_string().contains("MiB per job"), "{frame}");
-    let tasks = submit_sized(&hub, "", 4096, 4096, 4).unwrap_err();
+    assert!(frame.to_string().contains("max_frame_pixels"), "{frame}");
+    let tasks = submit_sized(&hub, "", 1000, 1000, 4).unwrap_err();
     assert!(tasks.to_string().contains("tasks per job"), "{tasks}");
     let tiny = submit_sized(&hub, "", 64, 64, 1).unwrap_err();
     assert!(tiny.to_string().contains("minimum tile size"), "{tiny}");
@@ -514,15 +530,38 @@ fn oversized_frames_and_task_counts_are_refused_before_allocation_naming_the_lim
 }
 
 #[test]
-fn running_jobs_share_a_framebuffer_budget_and_a_per_owner_job_limit() {
+fn a_16k_frame_beyond_the_memory_budget_is_admitted_on_disk_and_its_scratch_goes_when_cancelled() {
+    let hub = hub();
+    // 16384² takes about 16.3 GiB as a framebuffer, above the default 4 GiB per job.
+    let job = submit_sized(&hub, "", 16_384, 16_384, 256).unwrap().job;
+    let (on_disk, dir) = frame_of(&hub, job);
+    assert!(on_disk);
+    let scratch = dir.join("frame.scratch");
+    assert_eq!(
+        std::fs::metadata(&scratch).unwrap().len(),
+        16_384 * 16_384 * 64,
+        "a sparse scratch file of the frame's size"
+    );
+    hub.cancel(job).unwrap();
+    assert!(!scratch.exists() && !dir.exists());
+}
+
+#[test]
+fn running_jobs_share_a_memory_budget_beyond_which_frames_go_to_disk_within_a_disk_budget() {
+    use crate::frame_store::{disk_bytes_for, Placement};
+    let fb = sylva_core::output::Framebuffer::bytes_for(100, 100);
     let hub = Hub::new(CoordinatorConfig {
         admission: crate::config::AdmissionLimits {
-            max_framebuffer_bytes: 3 * sylva_core::output::Framebuffer::bytes_for(100, 100),
+            max_framebuffer_bytes: 3 * fb,
+            // Three frames' outputs and one frame on disk.
+            max_frame_disk_bytes: 3 * disk_bytes_for(Placement::Memory, 100, 100)
+                + disk_bytes_for(Placement::Disk, 100, 100),
             max_running_jobs_per_owner: 2,
             ..Default::default()
         },
         ..CoordinatorConfig::default()
-    });
+    })
+    .unwrap();
     submit_sized(&hub, "alice", 100, 100, 50).unwrap();
     submit_sized(&hub, "alice", 100, 100, 50).unwrap();
     let e = submit_sized(&hub, "alice", 10, 10, 10).unwrap_err();
@@ -531,9 +570,126 @@ fn running_jobs_share_a_framebuffer_budget_and_a_per_owner_job_limit() {
         "{e}"
     );
     let bob = submit_sized(&hub, "bob", 100, 100, 50).unwrap();
-    let e = submit_sized(&hub, "carol", 100, 100, 50).unwrap_err();
-    assert!(e.to_string().contains("budget"), "{e}");
+    assert!(!frame_of(&hub, bob.job).0, "three frames fit in memory");
+    // The memory budget is full: the next frame is assembled on disk...
+    let carol = submit_sized(&hub, "carol", 100, 100, 50).unwrap();
+    assert!(frame_of(&hub, carol.job).0);
+    // ... and the one after fits neither.
+    let e = submit_sized(&hub, "dave", 100, 100, 50).unwrap_err();
+    assert!(matches!(e, CoordinatorError::TooLarge(_)), "{e}");
+    assert!(e.to_string().contains("max_frame_disk_bytes"), "{e}");
     // A job that ends frees its share.
     hub.cancel(bob.job).unwrap();
-    submit_sized(&hub, "carol", 100, 100, 50).unwrap();
+    let dave = submit_sized(&hub, "dave", 100, 100, 50).unwrap();
+    assert!(!frame_of(&hub, dave.job).0, "memory was freed first");
+}
+
+/// Runs the ambient 8×4 job of [`scene_toml`] to its end on a fake worker; returns its id.
+async fn run_to_end(hub: &Arc<Hub>) -> JobId {
+    let job = submit_ambient(hub).job;
+    let mut events = hub.watch(job).unwrap().events.unwrap();
+    let mut w = FakeWorker::connect(hub, "w");
+    w.credit(hub, 2);
+    for (i, a) in w.assignments().iter().enumerate() {
+        finish(hub, &w, a.attempt, pixels(a, 0.25 * (i + 1) as f32, 1));
+    }
+    loop {
+        let event = tokio::time::timeout(Duration::from_secs(30), events.recv())
+            .await
+            .expect("the job finishes")
+            .unwrap();
+        if let JobEvent::Finished(s) = event {
+            assert_eq!(s.state, JobState::Succeeded);
+            return job;
+        }
+    }
+}
+
+#[tokio::test]
+async fn a_frame_on_disk_has_the_outputs_of_the_same_frame_in_memory() {
+    let memory = hub();
+    let disk = Hub::new(CoordinatorConfig {
+        admission: crate::config::AdmissionLimits {
+            max_job_framebuffer_bytes: 1,
+            ..Default::default()
+        },
+        ..CoordinatorConfig::default()
+    })
+    .unwrap();
+    let (in_memory, on_disk) = (run_to_end(&memory).await, run_to_end(&disk).await);
+    let read = |hub: &Hub, job| {
+        let o = hub.outputs(job).unwrap();
+        (
+            std::fs::read(o.exr.path).unwrap(),
+            std::fs::read(o.png.path).unwrap(),
+        )
+    };
+    let (exr, png) = read(&disk, on_disk);
+    assert!(exr.starts_with(&[0x76, 0x2f, 0x31, 0x01]), "an EXR");
+    assert!((exr, png) == read(&memory, in_memory));
+}
+
+#[tokio::test]
+async fn ended_jobs_outputs_are_forgotten_oldest_first_to_make_room_on_disk() {
+    use crate::frame_store::{disk_bytes_for, Placement};
+    // What the outputs of the 8×4 job take (every run writes the same files).
+    let probe = hub();
+    let job = run_to_end(&probe).await;
+    let outputs_bytes = probe.outputs(job).unwrap().size_bytes();
+    // Room for two running 8×4 jobs and one finished job's outputs.
+    let bound = disk_bytes_for(Placement::Memory, 8, 4);
+    let hub = Hub::new(CoordinatorConfig {
+        admission: crate::config::AdmissionLimits {
+            max_frame_disk_bytes: 2 * bound + outputs_bytes,
+            ..Default::default()
+        },
+        ..CoordinatorConfig::default()
+    })
+    .unwrap();
+    let first = run_to_end(&hub).await;
+    let second = run_to_end(&hub).await;
+    let first_dir = frame_of(&hub, first).1;
+    assert!(first_dir.join("image.exr").exists());
+    // The first running job fits beside both finished ones; the second only beside one: the
+    // oldest finished job is forgotten, with its files.
+    submit_ambient(&hub);
+    assert_eq!(hub.job_status(first).unwrap().state, JobState::Succeeded);
+    submit_ambient(&hub);
+    assert!(matches!(
+        hub.job_status(first),
+        Err(CoordinatorError::UnknownJob(_))
+    ));
+    assert!(!first_dir.exists(), "its files went with it");
+    assert_eq!(hub.job_status(second).unwrap().state, JobState::Succeeded);
+    // Running jobs are never forgotten for room: a third does not fit.
+    let e = submit_ambient_err(&hub);
+    assert!(e.to_string().contains("max_frame_disk_bytes"), "{e}");
+    assert_eq!(hub.job_status(second).unwrap().state, JobState::Succeeded);
+}
+
+/// [`submit_ambient`], expecting a refusal.
+fn submit_ambient_err(hub: &Hub) -> CoordinatorError {
+    let scene = hub
+        .blobs()
+        .insert(scene_toml("model = \"ambient\"").as_bytes())
+        .unwrap();
+    hub.submit(JobSpec {
+        name: String::new(),
+        owner: String::new(),
+        scene,
+        assets: Vec::new(),
+    })
+    .unwrap_err()
+}
+
+#[test]
+fn a_running_jobs_blobs_are_pinned_until_it_ends() {
+    let hub = hub();
+    let scene_text = scene_toml("model = \"ambient\"");
+    let job = submit_ambient(&hub).job;
+    let scene = sylva_proto::digest::BlobDigest::of(scene_text.as_bytes());
+    assert!(hub.blobs().is_pinned(&scene));
+    hub.cancel(job).unwrap();
+    assert!(!hub.blobs().is_pinned(&scene));
+    assert!(hub.blobs().contains(&scene), "unpinned, not removed");
 }

@@ -1,12 +1,14 @@
-//! The job store: every job the coordinator knows (its scene, tasks, framebuffer, progress
-//! counters, watchers and outputs) and the species lighting solves kept for reuse across jobs.
+//! The job store: every job the coordinator knows (its scene, tasks, frame, progress counters,
+//! watchers, outputs, and the blobs and files it holds) and the species lighting solves kept for
+//! reuse across jobs. Admission decides where a job's frame is assembled (memory or disk, see
+//! [`crate::frame_store`]) within the budgets.
 //!
 //! It speaks only domain types: a [`JobSpec`] comes in, [`Assignment`]s, [`JobStatus`]es and
 //! [`JobEvent`]s go out. It knows nothing of the scheduler's leases or of workers' streams; the
 //! hub ties the three together.
 
 use std::collections::{BTreeMap, HashMap};
-use std::sync::Arc;
+use std::path::Path;
 use std::time::{Duration, Instant};
 
 use sylva_core::lb::settings::LightingModel;
@@ -16,13 +18,14 @@ use sylva_core::tile::{split_frame, Tile, TileImage};
 use sylva_proto::digest::BlobDigest;
 use tokio::sync::broadcast;
 
-use crate::blob_store::BlobStore;
+use crate::blob_store::{BlobPins, BlobStore};
 use crate::config::AdmissionLimits;
 use crate::domain::{
     job_id_string, Asset, Assignment, JobEvent, JobId, JobSpec, JobState, JobStatus, Outputs,
     Progress, TaskKind, TaskSpec, TilePreview, WorkerId,
 };
 use crate::error::CoordinatorError;
+use crate::frame_store::{disk_bytes_for, FrameTarget, JobFiles, Placement};
 use crate::lighting::{solve_keys, LightingTask, SolveKey};
 
 /// How many events a watcher may fall behind before it misses some (previews and progress only:
@@ -97,6 +100,13 @@ impl ValidJob {
     }
 }
 
+impl ValidJob {
+    /// The frame's width and height, pixels.
+    pub(crate) fn frame_size(&self) -> (u32, u32) {
+        (self.scene.camera.width, self.scene.camera.height)
+    }
+}
+
 /// Checks what a valid scene would cost against the per-job limits, before anything is
 /// allocated for it.
 fn price(scene: &Scene, limits: &AdmissionLimits) -> Result<(), CoordinatorError> {
@@ -120,16 +130,37 @@ fn price(scene: &Scene, limits: &AdmissionLimits) -> Result<(), CoordinatorError
             limits.max_tasks_per_job
         )));
     }
-    let bytes = Framebuffer::bytes_for(w, h);
-    if bytes > limits.max_job_framebuffer_bytes {
+    let pixels = u64::from(w) * u64::from(h);
+    if pixels > limits.max_frame_pixels {
         return Err(CoordinatorError::TooLarge(format!(
-            "a {w}×{h} frame needs {} MiB of framebuffer, above this coordinator's limit of {} \
-             MiB per job",
-            bytes >> 20,
-            limits.max_job_framebuffer_bytes >> 20
+            "a {w}×{h} frame has {pixels} pixels, above this coordinator's limit of {} pixels \
+             per job (max_frame_pixels)",
+            limits.max_frame_pixels
         )));
     }
     Ok(())
+}
+
+/// Where an admitted job's frame goes and what it may take on disk.
+pub(crate) struct Admitted {
+    /// Memory or disk.
+    pub(crate) placement: Placement,
+    /// Its share of the disk budget ([`disk_bytes_for`]).
+    pub(crate) disk_bytes: u64,
+    /// Ended jobs forgotten to make room on disk (to be dropped from the scheduler too).
+    pub(crate) forgotten: Vec<JobId>,
+}
+
+/// What a new job holds besides its scene: its blobs (pinned), its folder and its frame.
+pub(crate) struct JobStorage {
+    /// The scene and asset blobs, pinned while the job is live.
+    pub(crate) pins: BlobPins,
+    /// Its folder.
+    pub(crate) files: JobFiles,
+    /// Its frame, of its placement.
+    pub(crate) frame: FrameTarget,
+    /// Its share of the disk budget.
+    pub(crate) disk_bytes: u64,
 }
 
 /// What the coordinator knows about one job.
@@ -154,8 +185,18 @@ pub(crate) struct JobRecord {
     /// Tile `i` is scheduler task `lighting_tasks.len() + i`; every tile depends on every
     /// lighting task.
     tiles: Vec<Tile>,
-    /// Where tile pixels are assembled; taken out when the outputs are encoded.
-    framebuffer: Option<Framebuffer>,
+    /// Where tile pixels are assembled (memory or a scratch file); taken out when the outputs
+    /// are encoded, dropped when the job fails or is cancelled.
+    frame: Option<FrameTarget>,
+    /// Where the frame was assembled.
+    placement: Placement,
+    /// The folder of its scratch frame and outputs, removed with the job.
+    files: JobFiles,
+    /// The blobs it uses (scene, assets, species lighting), pinned in the store until it ends.
+    blobs: Option<BlobPins>,
+    /// Its share of the disk budget: the bound on its scratch frame and outputs while it is live,
+    /// its outputs' size once it succeeded, nothing once it failed or was cancelled.
+    disk_bytes: u64,
     /// Where the job is.
     pub(crate) state: JobState,
     /// When it was submitted.
@@ -203,28 +244,20 @@ impl JobStore {
             .ok_or_else(|| CoordinatorError::UnknownJob(job_id_string(id)))
     }
 
-    /// Checks that `job` fits beside the running jobs: the framebuffer memory of all running jobs
-    /// together, and the running jobs of its owner.
+    /// Checks that `job` fits beside the running jobs and decides where its frame goes: in memory
+    /// if it fits the memory budget (per job and for all running jobs), else on disk if it fits
+    /// the disk budget, forgetting the outputs of ended jobs, oldest first, where they are in the
+    /// way. Also checks the running jobs of its owner.
     pub(crate) fn admit(
-        &self,
+        &mut self,
         job: &ValidJob,
         limits: &AdmissionLimits,
-    ) -> Result<(), CoordinatorError> {
-        let running = || self.jobs.values().filter(|j| !j.state.ended());
-        let in_use: u64 = running()
-            .map(|j| Framebuffer::bytes_for(j.scene.camera.width, j.scene.camera.height))
-            .sum();
-        let wanted = Framebuffer::bytes_for(job.scene.camera.width, job.scene.camera.height);
-        if in_use + wanted > limits.max_framebuffer_bytes {
-            return Err(CoordinatorError::TooLarge(format!(
-                "the running jobs hold {} MiB of framebuffers and this one needs {} MiB, above this \
-                 coordinator's budget of {} MiB; submit again when a job has finished",
-                in_use >> 20,
-                wanted >> 20,
-                limits.max_framebuffer_bytes >> 20
-            )));
-        }
-        let own = running().filter(|j| j.owner == job.owner).count();
+    ) -> Result<Admitted, CoordinatorError> {
+        let own = self
+            .jobs
+            .values()
+            .filter(|j| !j.state.ended() && j.owner == job.owner)
+            .count();
         if own >= limits.max_running_jobs_per_owner {
             return Err(CoordinatorError::TooLarge(format!(
                 "{own} jobs of {:?} are running, the most one token may have at a time on this \
@@ -232,7 +265,83 @@ impl JobStore {
                 job.owner
             )));
         }
-        Ok(())
+        let (w, h) = (job.scene.camera.width, job.scene.camera.height);
+        let memory_in_use: u64 = self
+            .jobs
+            .values()
+            .filter(|j| !j.state.ended() && j.placement == Placement::Memory)
+            .map(|j| Framebuffer::bytes_for(j.scene.camera.width, j.scene.camera.height))
+            .sum();
+        let memory_wanted = Framebuffer::bytes_for(w, h);
+        let placement = if memory_wanted <= limits.max_job_framebuffer_bytes
+            && memory_in_use + memory_wanted <= limits.max_framebuffer_bytes
+        {
+            Placement::Memory
+        } else {
+            Placement::Disk
+        };
+        let disk_wanted = disk_bytes_for(placement, w, h);
+        let disk_live: u64 = self
+            .jobs
+            .values()
+            .filter(|j| !j.state.ended())
+            .map(|j| j.disk_bytes)
+            .sum();
+        let budget = limits.max_frame_disk_bytes;
+        if disk_live.saturating_add(disk_wanted) > budget {
+            let left = budget.saturating_sub(disk_live) >> 20;
+            return Err(CoordinatorError::TooLarge(match placement {
+                Placement::Memory => format!(
+                    "the outputs of a {w}×{h} frame need up to {} MiB of disk, and running jobs \
+                     leave {left} MiB of this coordinator's frame disk budget of {} MiB \
+                     (max_frame_disk_bytes); submit again when a job has finished",
+                    disk_wanted >> 20,
+                    budget >> 20
+                ),
+                Placement::Disk => format!(
+                    "a {w}×{h} frame needs {} MiB of framebuffer, more than this coordinator's \
+                     memory budget allows ({} MiB per job, {} of {} MiB held by running jobs), \
+                     and up to {} MiB on disk (scratch frame and outputs), more than the {left} \
+                     MiB that running jobs leave of its frame disk budget of {} MiB \
+                     (max_frame_disk_bytes); submit again when a job has finished",
+                    memory_wanted >> 20,
+                    limits.max_job_framebuffer_bytes >> 20,
+                    memory_in_use >> 20,
+                    limits.max_framebuffer_bytes >> 20,
+                    disk_wanted >> 20,
+                    budget >> 20
+                ),
+            }));
+        }
+        // Ended jobs' outputs make way, oldest first.
+        let mut disk_in_use: u64 = self.jobs.values().map(|j| j.disk_bytes).sum();
+        let mut forgotten = Vec::new();
+        let oldest_ended: Vec<JobId> = self
+            .jobs
+            .iter()
+            .filter(|(_, j)| j.state.ended() && j.disk_bytes > 0)
+            .map(|(&id, _)| id)
+            .collect();
+        for id in oldest_ended {
+            if disk_in_use + disk_wanted <= budget {
+                break;
+            }
+            if let Some(j) = self.jobs.remove(&id) {
+                disk_in_use -= j.disk_bytes;
+                forgotten.push(id);
+            }
+        }
+        if !forgotten.is_empty() {
+            tracing::info!(
+                jobs = forgotten.len(),
+                "outputs of ended jobs forgotten to make room on disk"
+            );
+        }
+        Ok(Admitted {
+            placement,
+            disk_bytes: disk_wanted,
+            forgotten,
+        })
     }
 
     /// Every job, newest first.
@@ -240,9 +349,16 @@ impl JobStore {
         self.jobs.iter().rev().map(|(&id, j)| (id, j))
     }
 
-    /// A record for `job` whose species lighting comes from the stored solutions where their blob
-    /// is still in `blobs`; the other species get lighting tasks.
-    pub(crate) fn new_record(&self, job: ValidJob, blobs: &BlobStore) -> JobRecord {
+    /// A record for `job` holding `storage`, whose species lighting comes from the stored
+    /// solutions where their blob is still in the store (it is pinned with the job's blobs); the
+    /// other species get lighting tasks.
+    pub(crate) fn new_record(&self, job: ValidJob, storage: JobStorage) -> JobRecord {
+        let JobStorage {
+            mut pins,
+            files,
+            frame,
+            disk_bytes,
+        } = storage;
         let mut lighting = Vec::new();
         let mut lighting_tasks = Vec::new();
         if job.scene.lighting.model == LightingModel::Lb {
@@ -251,7 +367,7 @@ impl JobStore {
                     .solutions
                     .get(&key)
                     .copied()
-                    .filter(|d| blobs.contains(d));
+                    .filter(|d| pins.try_add(d));
                 if stored.is_none() {
                     lighting_tasks.push(LightingTask {
                         species: i,
@@ -262,7 +378,10 @@ impl JobStore {
                 lighting.push(stored);
             }
         }
-        let (width, height) = (job.scene.camera.width, job.scene.camera.height);
+        let placement = match frame {
+            FrameTarget::Memory(_) => Placement::Memory,
+            FrameTarget::Disk(_) => Placement::Disk,
+        };
         JobRecord {
             name: job.name,
             owner: job.owner,
@@ -273,7 +392,11 @@ impl JobStore {
             lighting,
             lighting_done: 0,
             tiles: job.tiles,
-            framebuffer: Some(Framebuffer::new(width, height)),
+            frame: Some(frame),
+            placement,
+            files,
+            blobs: Some(pins),
+            disk_bytes,
             state: JobState::Running,
             submitted_at: Instant::now(),
             ended_at: None,
@@ -427,14 +550,19 @@ impl JobRecord {
         }
     }
 
-    /// Puts a finished tile into the framebuffer, counts it for `worker` and shows watchers its
-    /// preview.
-    pub(crate) fn record_tile(&mut self, id: JobId, worker: WorkerId, image: &TileImage) {
-        if let Some(fb) = self.framebuffer.as_mut() {
-            if let Err(e) = fb.insert(image) {
-                // Cannot happen for a tile that matches its assignment and passed the length
-                // checks of the wire conversion; logged rather than trusted.
-                tracing::error!(job = id, "tile rejected by the framebuffer: {e}");
+    /// Puts a finished tile into the frame, counts it for `worker` and shows watchers its
+    /// preview. An error (a scratch frame that cannot be written) means the frame cannot be
+    /// assembled.
+    pub(crate) fn record_tile(
+        &mut self,
+        id: JobId,
+        worker: WorkerId,
+        image: &TileImage,
+    ) -> Result<(), String> {
+        if let Some(frame) = self.frame.as_mut() {
+            if let Err(e) = frame.insert(image) {
+                tracing::error!(job = id, "tile not assembled: {e}");
+                return Err(format!("cannot assemble the frame: {e}"));
             }
         }
         self.tiles_done += 1;
@@ -443,6 +571,25 @@ impl JobRecord {
         if self.events.receiver_count() > 0 {
             let _ = self.events.send(JobEvent::Tile(self.preview(image)));
         }
+        Ok(())
+    }
+
+    /// Holds `pins` (a species lighting blob) with the job's other blobs while it is live.
+    pub(crate) fn keep_blobs(&mut self, pins: BlobPins) {
+        if let Some(held) = self.blobs.as_mut() {
+            held.absorb(pins);
+        }
+    }
+
+    /// The folder of the job's scratch frame and outputs.
+    pub(crate) fn files_dir(&self) -> &Path {
+        self.files.dir()
+    }
+
+    /// Whether the job's frame is assembled on disk.
+    #[cfg(test)]
+    pub(crate) fn frame_on_disk(&self) -> bool {
+        self.placement == Placement::Disk
     }
 
     /// Counts one failed attempt.
@@ -450,12 +597,12 @@ impl JobRecord {
         self.failed_attempts += 1;
     }
 
-    /// Marks the job finalizing (its last tile arrived at `now`) and hands out its framebuffer for
+    /// Marks the job finalizing (its last tile arrived at `now`) and hands out its frame for
     /// encoding.
-    pub(crate) fn start_finalizing(&mut self, now: Instant) -> Option<Framebuffer> {
+    pub(crate) fn start_finalizing(&mut self, now: Instant) -> Option<FrameTarget> {
         self.state = JobState::Finalizing;
         self.ended_at = Some(now);
-        self.framebuffer.take()
+        self.frame.take()
     }
 
     /// Stores the outcome of encoding: the outputs, or why they could not be made; tells
@@ -463,11 +610,18 @@ impl JobRecord {
     pub(crate) fn finish(&mut self, id: JobId, outcome: Result<Outputs, String>) {
         match outcome {
             Ok(outputs) => {
+                self.disk_bytes = outputs.size_bytes();
                 self.outputs = Some(outputs);
                 self.state = JobState::Succeeded;
             }
-            Err(e) => self.state = JobState::Failed(e),
+            Err(e) => {
+                self.files.remove();
+                self.disk_bytes = 0;
+                self.state = JobState::Failed(e);
+            }
         }
+        // No longer live: its blobs may be evicted.
+        self.blobs = None;
         let _ = self.events.send(JobEvent::Finished(self.status(id)));
     }
 
@@ -475,7 +629,10 @@ impl JobRecord {
     pub(crate) fn end(&mut self, id: JobId, state: JobState, now: Instant) {
         self.state = state;
         self.ended_at = Some(now);
-        self.framebuffer = None;
+        self.frame = None;
+        self.files.remove();
+        self.disk_bytes = 0;
+        self.blobs = None;
         let _ = self.events.send(JobEvent::Finished(self.status(id)));
     }
 
@@ -558,20 +715,4 @@ impl JobRecord {
             rgb8,
         }
     }
-}
-
-/// The outputs of a framebuffer, encoded with `scene`'s settings: the EXR and the PNG, or why one
-/// could not be made.
-pub(crate) fn encode_outputs(scene: &Scene, fb: &Framebuffer) -> Result<Outputs, String> {
-    let settings = &scene.render;
-    let exr = fb
-        .encode_exr(sylva_core::render::indirect_layer_name(scene))
-        .map_err(|e| format!("cannot encode the EXR output: {e}"))?;
-    let png = fb
-        .encode_png(settings.exposure_ev, settings.tone_mapper)
-        .map_err(|e| format!("cannot encode the PNG output: {e}"))?;
-    Ok(Outputs {
-        exr: Arc::new(exr),
-        png: Arc::new(png),
-    })
 }

@@ -5,7 +5,8 @@
 //! machine ([`scheduler`]), the job store with framebuffer assembly and progress (`jobs`), the
 //! connected workers and their downlinks (`workers`) and what results and failures do to a job
 //! (`results`). Species lighting solves as tasks and their reuse across jobs are in [`lighting`],
-//! the content-addressed blob store in [`blob_store`], the configuration in [`config`].
+//! the content-addressed blob store on disk in [`blob_store`], where frames are assembled (memory
+//! or a scratch file) and outputs kept in `frame_store`, the configuration in [`config`].
 //!
 //! At the edge, the three gRPC services and their server ([`service`]), each behind the token
 //! and role gate of [`auth`], convert wire messages with [`convert`]; errors map to gRPC status codes once, in [`error`]. The clients of those services
@@ -18,6 +19,7 @@ pub mod config;
 pub mod convert;
 pub mod domain;
 pub mod error;
+mod frame_store;
 pub mod hub;
 mod jobs;
 pub mod lighting;

@@ -10,12 +10,11 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use sylva_core::lb::species::LbSpeciesLight;
-use sylva_core::output::Framebuffer;
 use sylva_core::tile::TileImage;
 
 use crate::domain::{AttemptId, JobId, JobState, TaskKind, TaskResult, WorkerId};
+use crate::frame_store::{encode_outputs, FrameTarget};
 use crate::hub::Hub;
-use crate::jobs::encode_outputs;
 use crate::scheduler::{AttemptError, JobPhase};
 
 impl Hub {
@@ -103,7 +102,14 @@ impl Hub {
             .expect("a leased task's job is in the store");
         let span = job.task_span(at.job, at.task, attempt);
         let _entered = span.enter();
-        job.record_tile(at.job, worker, &image);
+        if let Err(error) = job.record_tile(at.job, worker, &image) {
+            // The frame cannot be assembled (its scratch file cannot be written): the job fails.
+            let revoked = ledger.sched.cancel_job(at.job);
+            ledger.end_job(at.job, JobState::Failed(error), &revoked, now);
+            ledger.sched.remove_job(at.job);
+            ledger.dispatch_ready(now);
+            return Ok(());
+        }
         tracing::debug!(worker, rays = image.rays_cast, "tile done");
         let framebuffer = if all_done {
             job.start_finalizing(now)
@@ -113,10 +119,10 @@ impl Hub {
         job.maybe_send_progress(at.job, now, all_done);
         ledger.dispatch_ready(now);
         drop(ledger);
-        if let Some(fb) = framebuffer {
+        if let Some(frame) = framebuffer {
             let hub = Arc::clone(self);
             let job_span = tracing::info_span!("job", job = at.job);
-            tokio::task::spawn_blocking(move || job_span.in_scope(|| hub.finalize(at.job, fb)));
+            tokio::task::spawn_blocking(move || job_span.in_scope(|| hub.finalize(at.job, frame)));
         }
         Ok(())
     }
@@ -131,18 +137,23 @@ impl Hub {
         index: usize,
         blob: Vec<u8>,
     ) -> Result<(), AttemptError> {
-        let digest = match self.blobs().insert(blob) {
-            Ok(d) => d,
+        // Pinned at once: no upload may evict it before the job holds it.
+        let pin = match self.blobs().insert_pinned(&blob) {
+            Ok(pin) => pin,
             Err(e) => {
                 let error = format!("cannot store the species lighting: {e}");
                 self.fail_task(worker, attempt, &error);
                 return Ok(());
             }
         };
+        let digest = pin.digests()[0];
         let now = Instant::now();
         let mut ledger = self.lock();
         let at = ledger.sched.complete(worker, attempt, now)?;
         ledger.workers.count_done(worker);
+        if let Some(job) = ledger.jobs.get_mut(at.job) {
+            job.keep_blobs(pin);
+        }
         let span = ledger
             .jobs
             .get(at.job)
@@ -157,12 +168,18 @@ impl Hub {
         Ok(())
     }
 
-    /// Encodes the outputs of a job whose tiles are all in, then marks it succeeded (or failed).
-    fn finalize(&self, id: JobId, fb: Framebuffer) {
-        let Some(scene) = self.lock().jobs.get(id).map(|j| j.scene.clone()) else {
+    /// Encodes the outputs of a job whose tiles are all in into its folder, then marks it
+    /// succeeded (or failed).
+    fn finalize(&self, id: JobId, frame: FrameTarget) {
+        let Some((scene, dir)) = self
+            .lock()
+            .jobs
+            .get(id)
+            .map(|j| (j.scene.clone(), j.files_dir().to_path_buf()))
+        else {
             return;
         };
-        let outcome = encode_outputs(&scene, &fb);
+        let outcome = encode_outputs(&scene, frame, &dir);
         let mut ledger = self.lock();
         let Some(job) = ledger.jobs.get_mut(id) else {
             return;

@@ -11,7 +11,7 @@ use std::pin::Pin;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use sylva_proto::digest::{chunks, BlobDigest};
+use sylva_proto::digest::BlobDigest;
 use sylva_proto::v1::{self, blob_service_server, render_service_server, worker_service_server};
 use sylva_proto::{MAX_CHUNK_BYTES, MAX_MESSAGE_BYTES, PROTOCOL_VERSION};
 use tokio::net::TcpListener;
@@ -24,6 +24,7 @@ use tonic::{Request, Response, Status, Streaming};
 use tracing::Instrument as _;
 
 use crate::auth::{Caller, Gate, Role};
+use crate::blob_store::{ReadError, VerifiedChunks};
 use crate::config::CoordinatorConfig;
 use crate::convert;
 use crate::domain::{worker_id_string, AttemptId, JobEvent, JobId, WorkerEvent, WorkerId};
@@ -39,11 +40,12 @@ pub struct Coordinator {
 }
 
 impl Coordinator {
-    /// A coordinator with no jobs and no workers.
-    pub fn new(config: CoordinatorConfig) -> Self {
-        Self {
-            hub: Hub::new(config),
-        }
+    /// A coordinator with no jobs and no workers, its files in `config.data_dir` (or a temporary
+    /// folder); fails if that folder cannot be made ready.
+    pub fn new(config: CoordinatorConfig) -> Result<Self, CoordinatorError> {
+        Ok(Self {
+            hub: Hub::new(config)?,
+        })
     }
 
     /// The hub the services run over.
@@ -173,14 +175,21 @@ impl CoordinatorHandle {
 }
 
 /// Starts a coordinator with `config` serving on `listener` in a new tokio task (call it inside a
-/// tokio runtime). Fails only if the listener has no local address.
+/// tokio runtime). Fails if the listener has no local address or the data folder cannot be made
+/// ready.
 pub fn start(
     listener: TcpListener,
     config: CoordinatorConfig,
 ) -> std::io::Result<CoordinatorHandle> {
     let addr = listener.local_addr()?;
+    let coordinator = Coordinator::new(config).map_err(|e| match e {
+        CoordinatorError::Storage { what, source } => {
+            std::io::Error::new(source.kind(), format!("{what}: {source}"))
+        }
+        other => std::io::Error::other(other.to_string()),
+    })?;
     let (stop, stopped) = oneshot::channel::<()>();
-    let server = tokio::spawn(Coordinator::new(config).serve(listener, async {
+    let server = tokio::spawn(coordinator.serve(listener, async {
         // Sent or dropped: either way the coordinator stops.
         let _ = stopped.await;
     }));
@@ -296,7 +305,7 @@ impl render_service_server::RenderService for RenderApi {
         let id = self.own_job(&req, &req.get_ref().job_id)?;
         let req = req.into_inner();
         let outputs = self.hub.outputs(id)?;
-        let (name, data) = match req.format.as_str() {
+        let (name, output) = match req.format.as_str() {
             "exr" => ("image.exr", outputs.exr),
             "png" => ("image.png", outputs.png),
             other => {
@@ -306,27 +315,94 @@ impl render_service_server::RenderService for RenderApi {
                 .into())
             }
         };
-        let digest = BlobDigest::of(&data);
+        let file = std::fs::File::open(&output.path).map_err(|source| {
+            if source.kind() == std::io::ErrorKind::NotFound {
+                CoordinatorError::UnknownJob(format!(
+                    "{} (its outputs were forgotten just now)",
+                    req.job_id
+                ))
+            } else {
+                CoordinatorError::Storage {
+                    what: format!("opening {}", output.path.display()),
+                    source,
+                }
+            }
+        })?;
+        let digest = output.digest;
         tracing::debug!(
             job = id,
             file = name,
             size_bytes = digest.size_bytes,
             "sending output"
         );
-        let mut messages = vec![Ok(v1::FetchResultResponse {
+        let header = v1::FetchResultResponse {
             part: Some(v1::fetch_result_response::Part::Header(v1::FileHeader {
                 name: name.to_string(),
                 size_bytes: digest.size_bytes,
                 sha256_hex: digest.hex(),
             })),
-        })];
-        messages.extend(chunks(&data).map(|c| {
-            Ok(v1::FetchResultResponse {
-                part: Some(v1::fetch_result_response::Part::Data(c.to_vec())),
-            })
-        }));
-        Ok(Response::new(Box::pin(tokio_stream::iter(messages))))
+        };
+        let data = stream_verified(
+            file,
+            digest,
+            |c| v1::FetchResultResponse {
+                part: Some(v1::fetch_result_response::Part::Data(c)),
+            },
+            move || tracing::error!(job = id, file = name, "an output file is corrupt"),
+        );
+        Ok(Response::new(Box::pin(
+            tokio_stream::once(Ok(header)).chain(data),
+        )))
     }
+}
+
+/// Chunks of a file in flight between the thread that reads it and a client, at most.
+const STREAM_CHUNKS_IN_FLIGHT: usize = 4;
+
+/// Streams `file`, which should hold `digest`, in chunks of at most [`MAX_CHUNK_BYTES`] from a
+/// blocking thread (at most [`STREAM_CHUNKS_IN_FLIGHT`] chunks in memory), each wrapped by `wrap`.
+/// The bytes are verified as they are read: a file that does not hash to `digest` ends the stream
+/// with DATA_LOSS instead of its last chunk, after `on_corrupt`.
+fn stream_verified<T: Send + 'static>(
+    file: std::fs::File,
+    digest: BlobDigest,
+    wrap: fn(Vec<u8>) -> T,
+    on_corrupt: impl FnOnce() + Send + 'static,
+) -> BoxStream<T> {
+    let (tx, rx) = mpsc::channel::<Result<T, Status>>(STREAM_CHUNKS_IN_FLIGHT);
+    tokio::task::spawn_blocking(move || {
+        let mut chunks = VerifiedChunks::new(file, digest, MAX_CHUNK_BYTES);
+        let mut on_corrupt = Some(on_corrupt);
+        loop {
+            let message = match chunks.next_chunk() {
+                Ok(Some(chunk)) => Ok(wrap(chunk)),
+                Ok(None) => return,
+                Err(ReadError::Corrupt) => {
+                    if let Some(f) = on_corrupt.take() {
+                        f();
+                    }
+                    Err(CoordinatorError::CorruptBlob(digest).into())
+                }
+                Err(ReadError::Io(e)) => Err(Status::internal(format!("reading {digest}: {e}"))),
+            };
+            let last = message.is_err();
+            // A client that hung up ends the read.
+            if tx.blocking_send(message).is_err() || last {
+                return;
+            }
+        }
+    });
+    Box::pin(ReceiverStream::new(rx))
+}
+
+/// Runs blocking store work (file I/O, hashing) off the reactor.
+async fn blocking<T: Send + 'static>(
+    f: impl FnOnce() -> Result<T, CoordinatorError> + Send + 'static,
+) -> Result<T, Status> {
+    tokio::task::spawn_blocking(f)
+        .await
+        .map_err(|e| Status::internal(format!("blob store task failed: {e}")))?
+        .map_err(Status::from)
 }
 
 /// Sends a watcher `first`, then every later event (previews only with `include_tiles`) until the
@@ -430,24 +506,24 @@ impl blob_service_server::BlobService for BlobApi {
                 source,
             }
         })?;
-        self.hub.blobs().check_size(declared.size_bytes)?;
-        // Concurrent uploads together buffer at most the configured bytes: a blob is refused,
-        // not queued, when its declared size does not fit beside the uploads in progress.
+        self.hub.blobs().check_blob_size(declared.size_bytes)?;
+        // Concurrent uploads together hold at most the configured bytes: a blob is refused, not
+        // queued, when its declared size does not fit beside the uploads in progress.
         let permits = u32::try_from(mib_permits(declared.size_bytes)).unwrap_or(u32::MAX);
         let _budget = Arc::clone(&self.uploads)
             .try_acquire_many_owned(permits)
             .map_err(|_| {
                 CoordinatorError::TooLarge(format!(
                     "uploads in progress leave no room for a blob of {} MiB (at most {} MiB of \
-                     uploads are buffered at once); try again when they have finished",
+                     uploads are in progress at once); try again when they have finished",
                     declared.size_bytes.div_ceil(1 << 20),
                     self.hub.config().max_upload_bytes_in_flight >> 20
                 ))
             })?;
-        let capacity = usize::try_from(declared.size_bytes)
-            .unwrap_or(usize::MAX)
-            .min(64 << 20);
-        let mut data = Vec::with_capacity(capacity);
+        // Reserves the declared size within the store's cap before any byte is written, so an
+        // upload that cannot fit is refused while the client is still streaming it.
+        let store = Arc::clone(self.hub.blobs());
+        let mut upload = blocking(move || store.begin_upload(declared)).await?;
         let mut next = Some(first);
         while let Some(msg) = next {
             if msg.data.len() > MAX_CHUNK_BYTES {
@@ -457,18 +533,22 @@ impl blob_service_server::BlobService for BlobApi {
                 ))
                 .into());
             }
-            if (data.len() + msg.data.len()) as u64 > declared.size_bytes {
+            if upload.received_bytes() + msg.data.len() as u64 > declared.size_bytes {
                 return Err(CoordinatorError::InvalidArgument(format!(
                     "more bytes than the declared {} for blob {declared}",
                     declared.size_bytes
                 ))
                 .into());
             }
-            data.extend_from_slice(&msg.data);
+            upload = blocking(move || {
+                let mut upload = upload;
+                upload.append(&msg.data).map(|()| upload)
+            })
+            .await?;
             next = stream.message().await?;
         }
-        let committed_size_bytes = data.len() as u64;
-        self.hub.blobs().put(declared, data)?;
+        let committed_size_bytes = upload.received_bytes();
+        blocking(move || upload.commit()).await?;
         Ok(Response::new(v1::WriteResponse {
             digest: Some(declared.to_proto()),
             committed_size_bytes,
@@ -489,11 +569,14 @@ impl blob_service_server::BlobService for BlobApi {
                     source,
                 }
             })?;
-        let data = self.hub.blobs().get(&digest)?;
-        let messages: Vec<_> = chunks(&data)
-            .map(|c| Ok(v1::ReadResponse { data: c.to_vec() }))
-            .collect();
-        Ok(Response::new(Box::pin(tokio_stream::iter(messages))))
+        let (file, digest) = self.hub.blobs().open_blob(&digest)?;
+        let store = Arc::clone(self.hub.blobs());
+        Ok(Response::new(stream_verified(
+            file,
+            digest,
+            |data| v1::ReadResponse { data },
+            move || store.report_corrupt(&digest),
+        )))
     }
 }
 

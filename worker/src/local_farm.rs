@@ -230,7 +230,7 @@ impl LocalCoordinator {
             .map_err(io(format!("binding {addr}")))?;
         let tls = config.tls.is_some();
         let handle = sylva_coordinator::start(listener, config)
-            .map_err(io("reading the bound address".into()))?;
+            .map_err(io("starting the coordinator".into()))?;
         let addr = handle.local_addr();
         tracing::debug!(%addr, "local coordinator listening");
         Ok(Self {

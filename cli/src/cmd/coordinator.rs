@@ -47,6 +47,11 @@ pub struct CoordinatorArgs {
     /// worker without a certificate signed by it is refused at the handshake.
     #[arg(long)]
     pub client_ca: Option<PathBuf>,
+    /// Folder of the coordinator's files: the blob store (`blobs/`, kept across restarts) and the
+    /// jobs' scratch frames and outputs (`frames/`, emptied at start). Default: a temporary
+    /// folder removed at exit (give a folder on a disk: a temporary folder may be in memory).
+    #[arg(long)]
+    pub data_dir: Option<PathBuf>,
     /// Allow neither tokens nor TLS on a non-loopback address: anyone who can reach the port can
     /// submit, cancel and fetch any job and pose as a worker. Only for trusted networks.
     #[arg(long)]
@@ -117,6 +122,7 @@ fn settings(args: &CoordinatorArgs) -> anyhow::Result<Settings> {
         either(&args.client_ca, &file.tls.client_ca).as_deref(),
     )?;
     config.tokens = Arc::new(tokens);
+    config.data_dir = either(&args.data_dir, &file.data_dir);
     Ok(Settings {
         listen: args
             .listen
@@ -190,13 +196,20 @@ pub fn run(args: CoordinatorArgs) -> anyhow::Result<()> {
             .await
             .with_context(|| format!("cannot resolve the listen address {listen}"))?
             .collect();
-        let (tokens, tls) = (&config.tokens, config.tls.is_some());
-        check_exposure(&addrs, tokens, tls, insecure)?;
+        let (tokens, tls) = (Arc::clone(&config.tokens), config.tls.is_some());
+        check_exposure(&addrs, &tokens, tls, insecure)?;
         if !tokens.is_open() && !tls && addrs.iter().any(|a| !a.ip().is_loopback()) {
             tracing::warn!(
                 "tokens without TLS: they travel in clear text; give --tls-cert and --tls-key"
             );
         }
+        match &config.data_dir {
+            Some(dir) => tracing::info!(data_dir = %dir.display(), "coordinator files"),
+            None => tracing::warn!(
+                "no --data-dir: blobs, frames and outputs go to a temporary folder removed at exit"
+            ),
+        }
+        let coordinator = Coordinator::new(config).context("preparing the data folder")?;
         let listener = tokio::net::TcpListener::bind(&listen)
             .await
             .with_context(|| format!("cannot listen on {listen}"))?;
@@ -207,7 +220,7 @@ pub fn run(args: CoordinatorArgs) -> anyhow::Result<()> {
             tracing::info!("{} tokens: {tokens:?}", tokens.len());
         }
         tracing::info!("coordinator listening on {addr}");
-        Coordinator::new(config)
+        coordinator
             .serve(listener, shutdown_signal())
             .await
             .context("serving")?;

@@ -25,6 +25,8 @@ pub struct FarmFile {
     pub insecure: Option<bool>,
     /// The token file.
     pub tokens: Option<PathBuf>,
+    /// Where the blob store and the jobs' frames and outputs live.
+    pub data_dir: Option<PathBuf>,
     /// TLS files.
     #[serde(default)]
     pub tls: TlsSection,
@@ -74,7 +76,8 @@ pub struct SchedulerSection {
 #[derive(Args, Clone, Debug, Default, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct LimitsSection {
-    /// Most bytes the in-memory blob store holds. Default 8 GiB.
+    /// Most bytes the blob store holds on disk (uploads in progress included); blobs no running
+    /// job uses are evicted, least recently used first, to make room. Default 8 GiB.
     #[arg(long)]
     pub max_blob_store_bytes: Option<u64>,
     /// Largest blob accepted, bytes. Default 1 GiB.
@@ -84,19 +87,28 @@ pub struct LimitsSection {
     /// results one worker may hold. Default 1 GiB.
     #[arg(long)]
     pub max_result_bytes: Option<u64>,
-    /// Most bytes all uploads in progress may buffer together. Default 2 GiB.
+    /// Most bytes all uploads in progress may hold together. Default 2 GiB.
     #[arg(long)]
     pub max_upload_bytes_in_flight: Option<u64>,
     /// Ended jobs kept for status and fetching. Default 64.
     #[arg(long)]
     pub keep_finished_jobs: Option<usize>,
-    /// Most framebuffer memory one job may take, bytes (65 bytes a pixel); larger frames are
-    /// refused with RESOURCE_EXHAUSTED. Default 4 GiB.
+    /// Most framebuffer memory one job may take, bytes (65 bytes a pixel); a larger frame is
+    /// assembled on disk. Default 4 GiB.
     #[arg(long)]
     pub max_job_framebuffer_bytes: Option<u64>,
-    /// Most framebuffer memory all running jobs may take together, bytes. Default 8 GiB.
+    /// Most framebuffer memory all running jobs may take together, bytes; a frame that does not
+    /// fit beside them is assembled on disk. Default 8 GiB.
     #[arg(long)]
     pub max_framebuffer_bytes: Option<u64>,
+    /// Most disk the jobs' frames may take together, bytes: scratch frames (64 bytes a pixel)
+    /// and outputs (up to 79 bytes a pixel); finished jobs' outputs are forgotten, oldest first,
+    /// to make room. A frame that fits neither budget is refused. Default 64 GiB.
+    #[arg(long)]
+    pub max_frame_disk_bytes: Option<u64>,
+    /// Most pixels one job's frame may have. Default 268435456 (16384 × 16384).
+    #[arg(long)]
+    pub max_frame_pixels: Option<u64>,
     /// Most tasks (tiles and lighting solves) one job may have. Default 1,048,576.
     #[arg(long)]
     pub max_tasks_per_job: Option<u64>,
@@ -128,6 +140,7 @@ impl FarmFile {
         let dir = path.parent().unwrap_or(Path::new("."));
         for p in [
             &mut file.tokens,
+            &mut file.data_dir,
             &mut file.tls.cert,
             &mut file.tls.key,
             &mut file.tls.client_ca,
@@ -257,6 +270,18 @@ pub fn resolve(flags: &Tunables, file: &FarmFile) -> anyhow::Result<CoordinatorC
             ad.max_framebuffer_bytes,
             ("max-framebuffer-bytes", "limits.max_framebuffer_bytes"),
         )?,
+        max_frame_disk_bytes: bytes(
+            fl.max_frame_disk_bytes,
+            l.max_frame_disk_bytes,
+            ad.max_frame_disk_bytes,
+            ("max-frame-disk-bytes", "limits.max_frame_disk_bytes"),
+        )?,
+        max_frame_pixels: bytes(
+            fl.max_frame_pixels,
+            l.max_frame_pixels,
+            ad.max_frame_pixels,
+            ("max-frame-pixels", "limits.max_frame_pixels"),
+        )?,
         max_tasks_per_job: bytes(
             fl.max_tasks_per_job,
             l.max_tasks_per_job,
@@ -364,10 +389,16 @@ mod tests {
             defaults.max_upload_bytes_in_flight
         );
         assert_eq!(config.keep_finished_jobs, defaults.keep_finished_jobs);
-        // Relative paths are taken from the file's folder.
+        // Relative paths are taken from the file's folder; absolute ones are kept.
         assert_eq!(
             file.tokens.as_deref(),
             Some(Path::new("/etc/sylva/farm-tokens.toml"))
+        );
+        assert_eq!(file.data_dir.as_deref(), Some(Path::new("/var/lib/sylva")));
+        let relative = FarmFile::parse("data_dir = \"data\"\n", path).expect("valid");
+        assert_eq!(
+            relative.data_dir.as_deref(),
+            Some(Path::new("/etc/sylva/data"))
         );
     }
 
@@ -418,6 +449,14 @@ mod tests {
                 "limits.min_tile_size_px",
             ),
             ("[limits]\nmax_blob_bytes = 0\n", "limits.max_blob_bytes"),
+            (
+                "[limits]\nmax_frame_pixels = 0\n",
+                "limits.max_frame_pixels",
+            ),
+            (
+                "[limits]\nmax_frame_disk_bytes = 0\n",
+                "limits.max_frame_disk_bytes",
+            ),
         ];
         for (text, wanted) in cases {
             let file = FarmFile::parse(text, Path::new("farm.toml")).expect(text);

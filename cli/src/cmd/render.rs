@@ -154,7 +154,16 @@ async fn embedded(
     args: &RenderArgs,
 ) -> anyhow::Result<()> {
     let start = Instant::now();
-    let mut farm = LocalFarm::start(CoordinatorConfig::default()).await?;
+    // The coordinator's blobs, scratch frames and outputs: removed when this returns.
+    let data_dir = tempfile::Builder::new()
+        .prefix("sylva-render-")
+        .tempdir()
+        .context("creating the coordinator's data folder")?;
+    let mut farm = LocalFarm::start(CoordinatorConfig {
+        data_dir: Some(data_dir.path().to_path_buf()),
+        ..CoordinatorConfig::default()
+    })
+    .await?;
     let cache_dir = tempfile::tempdir().context("creating the blob cache folder")?;
     let blob_cache = Arc::new(BlobCache::open(cache_dir.path(), u64::MAX)?);
     let backends = local_backends(args)?;

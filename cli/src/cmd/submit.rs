@@ -97,15 +97,35 @@ pub async fn submit_and_fetch(
             ImageFormat::Png => "png",
             ImageFormat::Exr => "exr",
         };
-        let data = client::fetch_output(&mut c, &job.job_id, ext).await?;
-        write_file(path, &data)?;
+        fetch_to_file(&mut c, &job.job_id, ext, path).await?;
         println!("wrote {}", path.display());
     }
     Ok(status)
 }
 
-fn write_file(path: &Path, data: &[u8]) -> anyhow::Result<()> {
-    std::fs::write(path, data).with_context(|| format!("cannot write {}", path.display()))
+/// Streams one output of job `job_id` into the file `path` (never whole in memory); a failed or
+/// corrupt download leaves no file behind.
+async fn fetch_to_file(
+    c: &mut GrpcClient,
+    job_id: &str,
+    format: &str,
+    path: &Path,
+) -> anyhow::Result<()> {
+    let file =
+        std::fs::File::create(path).with_context(|| format!("cannot create {}", path.display()))?;
+    let mut out = std::io::BufWriter::new(file);
+    let fetched = client::fetch_output_to(c, job_id, format, &mut out)
+        .await
+        .map_err(anyhow::Error::from)
+        .and_then(|_| {
+            out.into_inner()
+                .map_err(|e| anyhow::anyhow!("{}", e.error()))
+                .with_context(|| format!("cannot write {}", path.display()))
+        });
+    if fetched.is_err() {
+        let _ = std::fs::remove_file(path);
+    }
+    fetched.map(|_| ())
 }
 
 /// Runs `sylva submit`.

@@ -1,0 +1,319 @@
+//! Where jobs' frames are assembled and their outputs kept: one folder per job under the
+//! coordinator's data folder (`DATA/frames/`), removed when the job fails, is cancelled or is
+//! forgotten.
+//!
+//! A job's frame is a [`FrameTarget`]: a [`Framebuffer`] in memory when it fits the memory
+//! budget, else a [`DiskFramebuffer`] (a scratch file in the job's folder that finished tiles are
+//! written into at their offsets). Either way its outputs are encoded in one streaming pass
+//! ([`encode_outputs`]) into `image.exr` and `image.png` in the job's folder, and served from
+//! there in chunks; no output is ever held in memory whole. What a frame costs on disk is priced
+//! by [`disk_bytes_for`] before the job is admitted.
+//!
+//! At start the folder is emptied: no job survives a restart, so neither do its files.
+
+use std::fs::File;
+use std::io::{BufWriter, Read as _};
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicU64, Ordering};
+
+use sha2::{Digest as _, Sha256};
+use sylva_core::disk_frame::DiskFramebuffer;
+use sylva_core::output::{encoded_bytes_bound, Framebuffer, OutputError};
+use sylva_core::scene::Scene;
+use sylva_core::tile::TileImage;
+use sylva_proto::digest::BlobDigest;
+
+use crate::domain::{OutputFile, Outputs};
+use crate::error::CoordinatorError;
+
+/// Where a job's frame is assembled.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(crate) enum Placement {
+    /// In memory, within the framebuffer memory budget.
+    Memory,
+    /// In a scratch file, within the disk budget.
+    Disk,
+}
+
+/// The bytes of disk a `width × height` job may take: its outputs (at most
+/// [`encoded_bytes_bound`]) and, for a frame on disk, its scratch file.
+pub(crate) fn disk_bytes_for(placement: Placement, width: u32, height: u32) -> u64 {
+    let scratch = match placement {
+        Placement::Memory => 0,
+        Placement::Disk => DiskFramebuffer::bytes_for(width, height),
+    };
+    scratch + encoded_bytes_bound(width, height)
+}
+
+/// A job's frame while its tiles come in.
+#[derive(Debug)]
+pub(crate) enum FrameTarget {
+    /// The whole frame in memory.
+    Memory(Framebuffer),
+    /// The frame in a scratch file (removed when this is dropped).
+    Disk(DiskFramebuffer),
+}
+
+impl FrameTarget {
+    /// Puts a finished tile's pixels into the frame.
+    pub(crate) fn insert(&mut self, tile: &TileImage) -> Result<(), OutputError> {
+        match self {
+            FrameTarget::Memory(fb) => fb.insert(tile),
+            FrameTarget::Disk(fb) => fb.insert(tile),
+        }
+    }
+}
+
+/// The `frames` folder of the data folder.
+#[derive(Debug)]
+pub(crate) struct FrameStore {
+    dir: PathBuf,
+    /// Names the job folders (independent of job ids, which the scheduler hands out later).
+    next: AtomicU64,
+}
+
+impl FrameStore {
+    /// Empties (or creates) `dir`: the frames and outputs of a previous run belong to jobs that
+    /// are gone.
+    pub(crate) fn open(dir: &Path) -> Result<Self, CoordinatorError> {
+        match std::fs::remove_dir_all(dir) {
+            Err(e) if e.kind() != std::io::ErrorKind::NotFound => {
+                return Err(CoordinatorError::Storage {
+                    what: format!("emptying {}", dir.display()),
+                    source: e,
+                })
+            }
+            _ => {}
+        }
+        std::fs::create_dir_all(dir).map_err(|source| CoordinatorError::Storage {
+            what: format!("creating {}", dir.display()),
+            source,
+        })?;
+        Ok(Self {
+            dir: dir.to_path_buf(),
+            next: AtomicU64::new(0),
+        })
+    }
+
+    /// The folder of a new job (created when the job's frame is).
+    pub(crate) fn new_job(&self) -> JobFiles {
+        let n = self.next.fetch_add(1, Ordering::Relaxed);
+        JobFiles {
+            dir: self.dir.join(format!("frame-{n}")),
+        }
+    }
+}
+
+/// One job's folder: its scratch frame while it runs, its outputs once it succeeded. Removed when
+/// this is dropped (the job forgotten) or on [`JobFiles::remove`].
+#[derive(Debug)]
+pub(crate) struct JobFiles {
+    dir: PathBuf,
+}
+
+impl JobFiles {
+    /// The job's folder.
+    pub(crate) fn dir(&self) -> &Path {
+        &self.dir
+    }
+
+    /// Creates the folder and the frame for a `width × height` job with `placement`.
+    pub(crate) fn frame(
+        &self,
+        placement: Placement,
+        width: u32,
+        height: u32,
+    ) -> Result<FrameTarget, CoordinatorError> {
+        std::fs::create_dir_all(&self.dir).map_err(|source| CoordinatorError::Storage {
+            what: format!("creating {}", self.dir.display()),
+            source,
+        })?;
+        Ok(match placement {
+            Placement::Memory => FrameTarget::Memory(Framebuffer::new(width, height)),
+            Placement::Disk => FrameTarget::Disk(
+                DiskFramebuffer::create(&self.dir.join("frame.scratch"), width, height)
+                    .map_err(|e| CoordinatorError::Internal(e.0))?,
+            ),
+        })
+    }
+
+    /// Removes the folder and everything in it.
+    pub(crate) fn remove(&self) {
+        match std::fs::remove_dir_all(&self.dir) {
+            Err(e) if e.kind() != std::io::ErrorKind::NotFound => {
+                tracing::warn!(path = %self.dir.display(), "cannot remove a job's files: {e}");
+            }
+            _ => {}
+        }
+    }
+}
+
+impl Drop for JobFiles {
+    fn drop(&mut self) {
+        self.remove();
+    }
+}
+
+/// Encodes `frame` with `scene`'s settings into `dir/image.exr` and `dir/image.png` (one pass
+/// over the frame's rows), then hashes both files; the frame (and a scratch file) is dropped.
+/// On error the files are removed and the error says which output failed.
+pub(crate) fn encode_outputs(
+    scene: &Scene,
+    frame: FrameTarget,
+    dir: &Path,
+) -> Result<Outputs, String> {
+    let (exr_path, png_path) = (dir.join("image.exr"), dir.join("image.png"));
+    let outcome = write_outputs(scene, frame, &exr_path, &png_path).and_then(|()| {
+        Ok(Outputs {
+            exr: output_file(exr_path.clone())?,
+            png: output_file(png_path.clone())?,
+        })
+    });
+    if outcome.is_err() {
+        for p in [&exr_path, &png_path] {
+            let _ = std::fs::remove_file(p);
+        }
+    }
+    outcome
+}
+
+fn write_outputs(
+    scene: &Scene,
+    mut frame: FrameTarget,
+    exr_path: &Path,
+    png_path: &Path,
+) -> Result<(), String> {
+    let create = |path: &Path| {
+        File::create(path)
+            .map(BufWriter::new)
+            .map_err(|e| format!("cannot create {}: {e}", path.display()))
+    };
+    let (mut exr, mut png) = (create(exr_path)?, create(png_path)?);
+    let r = &scene.render;
+    let layer = sylva_core::render::indirect_layer_name(scene);
+    let encoded = match &mut frame {
+        FrameTarget::Memory(fb) => sylva_core::output::encode_exr_and_png_to(
+            &mut &*fb,
+            layer,
+            &mut exr,
+            r.exposure_ev,
+            r.tone_mapper,
+            &mut png,
+        ),
+        FrameTarget::Disk(fb) => sylva_core::output::encode_exr_and_png_to(
+            fb,
+            layer,
+            &mut exr,
+            r.exposure_ev,
+            r.tone_mapper,
+            &mut png,
+        ),
+    };
+    encoded.map_err(|e| format!("cannot encode the outputs: {e}"))?;
+    // The frame (and its scratch file) goes before the files are flushed and hashed.
+    drop(frame);
+    for (out, path) in [(exr, exr_path), (png, png_path)] {
+        out.into_inner()
+            .map_err(|e| format!("cannot write {}: {}", path.display(), e.error()))?;
+    }
+    Ok(())
+}
+
+/// An output file and its digest (read back once to hash it).
+fn output_file(path: PathBuf) -> Result<OutputFile, String> {
+    let digest = digest_file(&path).map_err(|e| format!("cannot read {}: {e}", path.display()))?;
+    Ok(OutputFile { path, digest })
+}
+
+/// The digest of a file's bytes, read in 1 MiB chunks.
+fn digest_file(path: &Path) -> std::io::Result<BlobDigest> {
+    let mut file = File::open(path)?;
+    let mut hasher = Sha256::new();
+    let mut buf = vec![0; 1 << 20];
+    let mut size_bytes = 0u64;
+    loop {
+        match file.read(&mut buf)? {
+            0 => break,
+            n => {
+                hasher.update(&buf[..n]);
+                size_bytes += n as u64;
+            }
+        }
+    }
+    Ok(BlobDigest {
+        sha256: hasher.finalize().into(),
+        size_bytes,
+    })
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used)]
+mod tests {
+    use super::*;
+    use sylva_core::tile::split_frame;
+
+    fn scene(width: u32, height: u32) -> Scene {
+        Scene::from_toml_str(&format!(
+            "[[species]]\nname = \"m\"\nprocedural = {{ preset = \"red_maple\", seed = 1 }}\n\
+             [[instances]]\nspecies = \"m\"\nposition = [0.0, 0.0, 0.0]\n\
+             [camera]\nposition = [0.0, -10.0, 2.0]\nlook_at = [0.0, 0.0, 2.0]\n\
+             width = {width}\nheight = {height}\n[lighting]\nmodel = \"ambient\"\n"
+        ))
+        .unwrap()
+    }
+
+    fn tile_image(t: sylva_core::tile::Tile) -> TileImage {
+        let mut image = TileImage::zeroed(t);
+        for (i, c) in image.combined.iter_mut().enumerate() {
+            *c = [i as f32 * 0.01, t.x0 as f32 * 0.1, t.y0 as f32 * 0.1];
+        }
+        image
+    }
+
+    #[test]
+    fn a_frame_on_disk_gives_the_same_output_files_as_in_memory_and_its_folder_goes_with_it() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = FrameStore::open(&dir.path().join("frames")).unwrap();
+        let (w, h) = (70, 33);
+        let scene = scene(w, h);
+        let mut outputs = Vec::new();
+        let mut folders = Vec::new();
+        for placement in [Placement::Memory, Placement::Disk] {
+            let files = store.new_job();
+            let mut frame = files.frame(placement, w, h).unwrap();
+            for t in split_frame(w, h, 16) {
+                frame.insert(&tile_image(t)).unwrap();
+            }
+            let scratch = files.dir().join("frame.scratch");
+            assert_eq!(scratch.exists(), placement == Placement::Disk);
+            outputs.push(encode_outputs(&scene, frame, files.dir()).unwrap());
+            assert!(!scratch.exists(), "the scratch file goes once encoded");
+            folders.push(files);
+        }
+        let read = |f: &OutputFile| std::fs::read(&f.path).unwrap();
+        assert_eq!(read(&outputs[0].exr), read(&outputs[1].exr));
+        assert_eq!(read(&outputs[0].png), read(&outputs[1].png));
+        assert_eq!(
+            outputs[0].exr.digest,
+            BlobDigest::of(&read(&outputs[1].exr))
+        );
+        assert!(read(&outputs[1].png).starts_with(b"\x89PNG"));
+        assert!(outputs[1].size_bytes() <= disk_bytes_for(Placement::Memory, w, h));
+        let dirs: Vec<PathBuf> = folders.iter().map(|f| f.dir().to_path_buf()).collect();
+        drop(folders);
+        assert!(
+            dirs.iter().all(|d| !d.exists()),
+            "forgotten jobs leave no files"
+        );
+    }
+
+    #[test]
+    fn opening_empties_the_folder_of_a_previous_run() {
+        let dir = tempfile::tempdir().unwrap();
+        let frames = dir.path().join("frames");
+        std::fs::create_dir_all(frames.join("frame-3")).unwrap();
+        std::fs::write(frames.join("frame-3/frame.scratch"), b"old").unwrap();
+        let _store = FrameStore::open(&frames).unwrap();
+        assert_eq!(std::fs::read_dir(&frames).unwrap().count(), 0);
+    }
+}
