@@ -17,4 +17,4 @@ WORKDIR /var/lib/sylva
 EXPOSE 7400
 ENTRYPOINT ["/usr/local/bin/sylva"]
 # The coordinator needs its tokens in SYLVA_COORDINATOR_TOKENS (or --insecure on a trusted network).
-CMD ["coordinator", "--listen", "0.0.0.0:7400"]
+CMD ["coordinator", "--listen", "0.0.0.0:7400", "--data-dir", "/var/lib/sylva/data"]

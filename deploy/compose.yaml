@@ -10,7 +10,11 @@ services:
       context: ..
       dockerfile: deploy/Dockerfile
     image: sylva
-    command: ["coordinator", "--listen", "0.0.0.0:7400"]
+    # Blobs, scratch frames and outputs on a volume (room for the blob store's and the frames'
+    # caps: 8 + 64 GiB by default).
+    command: ["coordinator", "--listen", "0.0.0.0:7400", "--data-dir", "/var/lib/sylva/data"]
+    volumes:
+      - coordinator-data:/var/lib/sylva/data
     environment:
       SYLVA_COORDINATOR_TOKENS: ${SYLVA_COORDINATOR_TOKENS:?set the coordinator's tokens in deploy/.env}
     ports:
@@ -28,3 +32,5 @@ services:
     stop_grace_period: 60s
     deploy:
       replicas: 2
+volumes:
+  coordinator-data:

@@ -17,7 +17,8 @@ metadata:
   name: sylva-coordinator
   namespace: sylva
 spec:
-  # One coordinator: job state and the blob store live in its memory.
+  # One coordinator: job state lives in its memory; blobs, scratch frames and outputs on its
+  # data volume (room for the blob store's and the frames' caps: 8 + 64 GiB by default).
   replicas: 1
   selector:
     matchLabels: {app: sylva-coordinator}
@@ -28,7 +29,7 @@ spec:
       containers:
         - name: coordinator
           image: sylva:latest
-          args: ["coordinator", "--listen", "0.0.0.0:7400"]
+          args: ["coordinator", "--listen", "0.0.0.0:7400", "--data-dir", "/data"]
           env:
             - name: SYLVA_COORDINATOR_TOKENS
               valueFrom: {secretKeyRef: {name: sylva-tokens, key: coordinator}}
@@ -36,8 +37,13 @@ spec:
             - {name: grpc, containerPort: 7400}
           readinessProbe:
             tcpSocket: {port: grpc}
+          volumeMounts:
+            - {name: data, mountPath: /data}
           resources:
             requests: {cpu: "1", memory: 2Gi}
+      volumes:
+        - name: data
+          emptyDir: {sizeLimit: 80Gi}
 ---
 apiVersion: v1
 kind: Service

@@ -5,9 +5,9 @@
 //!
 //! The test run by `cargo test` renders a 2048 × 2048 frame against a memory budget scaled down
 //! with it, so that the frame-to-budget ratio is that of a 16384 × 16384 frame against the
-//! default 4 GiB budget. The 16384 × 16384 frame itself takes far longer than a test should on a
-//! two-core machine; it is the ignored test below, run by hand (its figures are in
-//! `BENCHMARKS.md`):
+//! default 4 GiB budget. The 16384 × 16384 frame itself took 8 minutes and 27 GiB of disk on the
+//! two-core dev VM, far more than a test should; it is the ignored test below, run by hand (its
+//! figures are in `BENCHMARKS.md`, "Frames on disk"):
 //!
 //! ```sh
 //! cargo test -p sylva-tests --test farm_big_frame -- --ignored --nocapture
@@ -198,7 +198,7 @@ async fn a_frame_over_the_memory_budget_is_assembled_on_disk_in_bounded_memory()
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-#[ignore = "a 16384² frame: many minutes and about 30 GiB of disk; run by hand"]
+#[ignore = "a 16384² frame: about 8 minutes and 27 GiB of disk on two cores; run by hand"]
 async fn a_16k_frame_is_assembled_on_disk_in_bounded_memory() {
     let (w, h) = (16_384, 16_384);
     // The default budget: 4 GiB per job, far below the frame's 16.3 GiB.
