@@ -197,12 +197,19 @@ impl Framebuffer {
         let file = std::fs::File::create(path)
             .map_err(|e| OutputError(format!("cannot create {}: {e}", path.display())))?;
         let mut out = std::io::BufWriter::new(file);
-        match format {
-            ImageFormat::Png => encode_png_to(&mut &*self, exposure_ev, mapper, &mut out)?,
-            ImageFormat::Exr => encode_exr_to(&mut &*self, indirect_layer, &mut out)?,
+        let written = match format {
+            ImageFormat::Png => encode_png_to(&mut &*self, exposure_ev, mapper, &mut out),
+            ImageFormat::Exr => encode_exr_to(&mut &*self, indirect_layer, &mut out),
         }
-        out.flush()
-            .map_err(|e| OutputError(format!("cannot write {}: {e}", path.display())))
+        .and_then(|()| {
+            out.flush()
+                .map_err(|e| OutputError(format!("cannot write {}: {e}", path.display())))
+        });
+        if written.is_err() {
+            // No half-written image is left behind.
+            let _ = std::fs::remove_file(path);
+        }
+        written
     }
 }
 
