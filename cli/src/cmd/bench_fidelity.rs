@@ -219,23 +219,21 @@ fn write_images(
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     let (w, h) = (scene.camera.width as usize, scene.camera.height as usize);
     let (ev, mapper) = (scene.render.exposure_ev, scene.render.tone_mapper);
-    let mut side = vec![0u8; 3 * w * 3 * h];
+    let mut side = Framebuffer::new(3 * w as u32, h as u32);
     for (k, (frame, name)) in frames
         .iter()
         .zip(["lb", "reference", "ambient"])
         .enumerate()
     {
-        let rgb = frame.to_srgb8(ev, mapper);
-        let png = sylva_core::output::encode_png_rgb8(w as u32, h as u32, &rgb)?;
+        let png = frame.encode_png(ev, mapper)?;
         let path = dir.join(format!("{case}_{name}.png"));
         std::fs::write(&path, png).with_context(|| format!("writing {}", path.display()))?;
         for y in 0..h {
-            let src = &rgb[3 * y * w..3 * (y + 1) * w];
-            let at = 3 * (y * 3 * w + k * w);
-            side[at..at + 3 * w].copy_from_slice(src);
+            let at = y * 3 * w + k * w;
+            side.combined[at..at + w].copy_from_slice(&frame.combined[y * w..(y + 1) * w]);
         }
     }
-    let png = sylva_core::output::encode_png_rgb8(3 * w as u32, h as u32, &side)?;
+    let png = side.encode_png(ev, mapper)?;
     let path = dir.join(format!("{case}.png"));
     std::fs::write(&path, png).with_context(|| format!("writing {}", path.display()))?;
     println!("  pictures in {}", dir.display());
