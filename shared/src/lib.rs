@@ -5,11 +5,14 @@
 //! ([`gltf`]), the acceleration structures ([`accel`]), the CPU ray tracer ([`trace`]), tile
 //! rendering and shading ([`render`]), tiles ([`tile`]), tone mapping ([`tonemap`]), image
 //! output ([`output`]), the lattice-Boltzmann lighting solver ([`lb`]) and NumPy
-//! files ([`npy`]). Everything here is pure computation with no network or process concerns.
+//! files ([`npy`]), and the hostile-input checks of its readers that the fuzz targets and
+//! property tests share ([`hostile`]). Everything here is pure computation with no network or
+//! process concerns.
 
 pub mod accel;
 pub mod demo;
 pub mod gltf;
+pub mod hostile;
 pub mod lb;
 pub mod mesh;
 pub mod npy;

@@ -1,7 +1,7 @@
 //! NumPy `.npy` files (format versions 1, 2 and 3): reading float32 and float64 arrays of any
 //! rank in C or Fortran order (returned in C order as f64), and writing float32 arrays in C
-//! order. Errors say what is wrong: bad magic, an unsupported dtype, a malformed header, or a
-//! payload shorter than the shape needs.
+//! order. Errors say what is wrong: bad magic, an unsupported dtype, a malformed header (or one
+//! with more than [`MAX_DIMS`] axes), or a payload shorter than the shape needs.
 
 use std::path::Path;
 
@@ -52,6 +52,11 @@ pub enum NpyError {
 }
 
 const MAGIC: &[u8; 6] = b"\x93NUMPY";
+
+/// Most axes accepted in a shape (NumPy's own limit, `NPY_MAXDIMS`, is 64). Reordering a
+/// Fortran-order array costs its rank for every value, so an unbounded rank would let a small
+/// file of unit axes cost quadratic time.
+pub const MAX_DIMS: usize = 64;
 
 /// Parses `.npy` bytes.
 pub fn read(bytes: &[u8]) -> Result<NpyArray, NpyError> {
@@ -105,6 +110,12 @@ pub fn read(bytes: &[u8]) -> Result<NpyArray, NpyError> {
                 .map_err(|_| NpyError::Header(format!("shape entry {s:?} is not a size")))
         })
         .collect::<Result<Vec<_>, _>>()?;
+    if shape.len() > MAX_DIMS {
+        return Err(NpyError::Header(format!(
+            "shape has {} axes, above the limit of {MAX_DIMS}",
+            shape.len()
+        )));
+    }
     let (size, big_endian) = match descr.as_str() {
         "<f4" | "=f4" => (4, false),
         ">f4" => (4, true),

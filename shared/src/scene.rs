@@ -467,6 +467,12 @@ impl Scene {
             ));
         }
         let forward = (Vec3::from(c.look_at) - Vec3::from(c.position)).normalize();
+        if !forward.is_finite() {
+            return Err(SceneError::field(
+                "camera.look_at",
+                "is too far from camera.position for a finite view direction",
+            ));
+        }
         if forward.cross(Vec3::Z).length() < 1e-6 {
             return Err(SceneError::field(
                 "camera.look_at",

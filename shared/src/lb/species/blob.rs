@@ -37,6 +37,10 @@ impl LbSpeciesLight {
 
     /// Reads a blob: magic `SYLVA-LB`, format version (u32 LE), header length (u32 LE), JSON
     /// header, (1 + basis) fields of N³ × 3 values (f16 or f32, LE), sha256 of everything before.
+    /// Refused: a bad checksum, a lattice outside 2..=1024 nodes a side or with a non-finite
+    /// frame, basis directions out of range or repeated, a payload of another size than the
+    /// header's lattice needs (checked before anything is allocated for it), NaN or infinite
+    /// values.
     pub fn from_bytes(bytes: &[u8]) -> Result<Self, BlobError> {
         let fixed = BLOB_MAGIC.len() + 8;
         if bytes.len() < fixed + 32 {
@@ -81,15 +85,25 @@ impl LbSpeciesLight {
         }
         let n = header.frame.n as usize;
         let spacing_ok = header.frame.spacing_m.is_finite() && header.frame.spacing_m > 0.0;
-        if !(2..=1024).contains(&n) || !spacing_ok {
+        let origin_ok = header.frame.origin_m.iter().all(|v| v.is_finite());
+        if !(2..=1024).contains(&n) || !spacing_ok || !origin_ok {
             return Err(BlobError::Header(format!(
-                "implausible lattice: n = {n}, spacing {} m",
-                header.frame.spacing_m
+                "implausible lattice: n = {n}, spacing {} m, origin {:?} m",
+                header.frame.spacing_m, header.frame.origin_m
             )));
         }
         if header.basis.iter().any(|&m| m == 0 || m >= Q) {
             return Err(BlobError::Header(format!(
                 "basis directions {:?} out of range",
+                header.basis
+            )));
+        }
+        if let Some(m) = (1..header.basis.len())
+            .find(|&k| header.basis[..k].contains(&header.basis[k]))
+            .map(|k| header.basis[k])
+        {
+            return Err(BlobError::Header(format!(
+                "basis direction {m} is repeated in {:?}",
                 header.basis
             )));
         }
@@ -109,6 +123,21 @@ impl LbSpeciesLight {
             return Err(BlobError::Truncated {
                 len: payload.len(),
                 need,
+            });
+        }
+        // A solve never writes NaN or infinity; such a field would fail every tile that reads it.
+        let value_finite = |c: &[u8]| match header.precision {
+            Precision::F16 => u16::from_le_bytes([c[0], c[1]]) & 0x7c00 != 0x7c00,
+            Precision::F32 => f32::from_le_bytes([c[0], c[1], c[2], c[3]]).is_finite(),
+        };
+        if let Some(i) = payload
+            .chunks_exact(value_bytes)
+            .position(|c| !value_finite(c))
+        {
+            let per_field = field_bytes / value_bytes;
+            return Err(BlobError::NonFinite {
+                field: i / per_field,
+                node: (i % per_field) / 3,
             });
         }
         let read_field = |k: usize| -> LbField {
@@ -191,4 +220,14 @@ pub enum BlobError {
     /// The header is malformed.
     #[error("LB blob header: {0}")]
     Header(String),
+    /// A field holds NaN or infinity.
+    #[error(
+        "LB blob field {field} (0 is the sky) holds a value that is not finite at node {node}"
+    )]
+    NonFinite {
+        /// Which field: 0 the sky, k the k-th sun basis field.
+        field: usize,
+        /// The node, in the field's order (x fastest).
+        node: usize,
+    },
 }

@@ -113,6 +113,33 @@ pub struct LbSpeciesLight {
 }
 
 impl LbSpeciesLight {
+    /// Lighting assembled from fields the caller made (every field of `frame`, the basis
+    /// directions distinct and in 1..19), for seeds and fakes that need a well-formed blob
+    /// without a solve ([`crate::hostile::lb_blob`]).
+    pub(crate) fn from_parts(
+        key: LbKey,
+        frame: LatticeFrame,
+        sun_form: SunForm,
+        sky: LbField,
+        sun_basis: Vec<SunBasisField>,
+        lights: SceneLights,
+    ) -> Self {
+        debug_assert!(
+            std::iter::once(&sky)
+                .chain(sun_basis.iter().map(|b| &b.field))
+                .all(|f| *f.frame() == frame),
+            "every field is on the lighting's lattice"
+        );
+        Self {
+            key,
+            frame,
+            sun_form,
+            sky,
+            sun_basis,
+            lights,
+        }
+    }
+
     /// The key digest of this solution.
     pub fn key(&self) -> LbKey {
         self.key
