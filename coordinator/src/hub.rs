@@ -322,3 +322,7 @@ impl Ledger {
 #[cfg(test)]
 #[path = "hub_tests.rs"]
 mod tests;
+
+#[cfg(test)]
+#[path = "hub_fuzz_tests.rs"]
+mod fuzz_tests;

@@ -10,6 +10,10 @@
 //! At the edge, the three gRPC services and their server ([`service`]), each behind the token
 //! and role gate of [`auth`], convert wire messages with [`convert`]; errors map to gRPC status codes once, in [`error`]. The clients of those services
 //! used by `sylva submit`, `sylva status` and the embedded `sylva render` are in [`client`].
+//!
+//! With the `fuzzing` feature (and in its tests) `hostile` drives a hub with scripts of hostile
+//! worker messages and checks its invariants: the `worker_messages` fuzz target and the hub's
+//! property tests share it.
 
 pub mod auth;
 pub mod blob_store;
@@ -18,6 +22,8 @@ pub mod config;
 pub mod convert;
 pub mod domain;
 pub mod error;
+#[cfg(any(test, feature = "fuzzing"))]
+pub mod hostile;
 pub mod hub;
 mod jobs;
 pub mod lighting;

@@ -615,6 +615,10 @@ impl Scheduler {
     }
 }
 
+#[cfg(any(test, feature = "fuzzing"))]
+#[path = "scheduler_invariants.rs"]
+mod invariants;
+
 #[cfg(test)]
 #[allow(clippy::unwrap_used)]
 mod tests {

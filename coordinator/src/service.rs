@@ -551,12 +551,7 @@ impl worker_service_server::WorkerService for WorkerApi {
             lease_timeout_ms: u32::try_from(config.scheduler.lease_timeout.as_millis())
                 .unwrap_or(u32::MAX),
         };
-        let uplink = Uplink {
-            hub: Arc::clone(&self.hub),
-            worker,
-            partial: HashMap::new(),
-            partial_bytes: 0,
-        };
+        let uplink = Uplink::new(Arc::clone(&self.hub), worker);
         tokio::spawn(
             uplink
                 .run(messages, downlink, self.stop.clone())
@@ -573,7 +568,7 @@ impl worker_service_server::WorkerService for WorkerApi {
 }
 
 /// One worker stream's uplink: its id and its partly received results.
-struct Uplink {
+pub(crate) struct Uplink {
     hub: Arc<Hub>,
     worker: WorkerId,
     /// Result bytes received so far, by attempt.
@@ -583,6 +578,16 @@ struct Uplink {
 }
 
 impl Uplink {
+    /// The uplink of connected worker `worker`, with nothing received yet.
+    pub(crate) fn new(hub: Arc<Hub>, worker: WorkerId) -> Self {
+        Self {
+            hub,
+            worker,
+            partial: HashMap::new(),
+            partial_bytes: 0,
+        }
+    }
+
     /// Handles the worker's messages until its stream ends, it breaks the protocol, its lease
     /// expires or the coordinator stops; then disconnects it, which requeues its tasks.
     async fn run(
@@ -620,7 +625,7 @@ impl Uplink {
     }
 
     /// Handles one uplink message; an error ends the stream with that status.
-    fn handle(&mut self, msg: v1::WorkerMessage) -> Result<(), CoordinatorError> {
+    pub(crate) fn handle(&mut self, msg: v1::WorkerMessage) -> Result<(), CoordinatorError> {
         use v1::worker_message::Kind;
         let event = match msg.kind {
             None => return Err(CoordinatorError::Protocol("an empty WorkerMessage".into())),

@@ -11,6 +11,14 @@ pub enum PixelsError {
     /// The tile field was absent or empty.
     #[error("tile is missing or has zero size")]
     BadTile,
+    /// The tile is too large for its pixels to fit in memory at all.
+    #[error("a {width}x{height} tile is too large to hold")]
+    TooLarge {
+        /// Tile width.
+        width: u32,
+        /// Tile height.
+        height: u32,
+    },
     /// An AOV has the wrong number of bytes for the tile.
     #[error("AOV {aov} has {got} bytes, expected {expected} for a {width}x{height} tile")]
     BadLength {
@@ -72,7 +80,14 @@ fn unpack3(aov: &'static str, bytes: &[u8], tile: Tile) -> Result<Vec<[f32; 3]>,
 }
 
 fn check(aov: &'static str, bytes: &[u8], tile: Tile, per_pixel: usize) -> Result<(), PixelsError> {
-    let expected = tile.pixel_count() * per_pixel;
+    // A tile's size comes off the wire: its byte count may not fit in a usize.
+    let expected = tile
+        .pixel_count()
+        .checked_mul(per_pixel)
+        .ok_or(PixelsError::TooLarge {
+            width: tile.width,
+            height: tile.height,
+        })?;
     if bytes.len() == expected {
         Ok(())
     } else {
