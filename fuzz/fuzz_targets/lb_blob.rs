@@ -1,0 +1,14 @@
+//! Fuzz target: the sylva-lb blob decoder (`LbSpeciesLight::from_bytes`), on the bytes as they are
+//! and resealed with a valid checksum.
+//! It runs the checks the stable property tests run too (`sylva_core::hostile::check_lb_blob`): a
+//! broken promise is a panic, as is a panic in the reader.
+
+#![no_main]
+
+use libfuzzer_sys::fuzz_target;
+
+fuzz_target!(|data: &[u8]| {
+    if let Err(violation) = sylva_core::hostile::check_lb_blob(data) {
+        panic!("{violation}");
+    }
+});
