@@ -405,3 +405,7 @@ impl Ledger {
 #[cfg(test)]
 #[path = "hub_tests.rs"]
 mod tests;
+
+#[cfg(test)]
+#[path = "hub_fuzz_tests.rs"]
+mod fuzz_tests;

@@ -6,13 +6,16 @@
 //! rendering and shading ([`render`]), comparison with a reference render ([`fidelity`]), tiles
 //! ([`tile`]), tone mapping ([`tonemap`]), image output ([`output`]) and frames assembled in
 //! scratch files ([`disk_frame`]), the lattice-Boltzmann lighting solver ([`lb`]) and NumPy
-//! files ([`npy`]). Everything here is pure computation with no network or process concerns.
+//! files ([`npy`]), and the hostile-input checks of its readers that the fuzz targets and
+//! property tests share ([`hostile`]). Everything here is pure computation with no network or
+//! process concerns.
 
 pub mod accel;
 pub mod demo;
 pub mod disk_frame;
 pub mod fidelity;
 pub mod gltf;
+pub mod hostile;
 pub mod lb;
 pub mod mesh;
 pub mod npy;
