@@ -140,27 +140,33 @@ fn fail_as(
     .unwrap();
 }
 
-/// A well-formed sylva-lb blob solved for a lone leaf triangle, not for the scene's maple: it
-/// passes the coordinator's format checks but no worker can attach it to the maple.
-fn lighting_of_another_species() -> Vec<u8> {
+/// A well-formed sylva-lb blob solved for a lone leaf triangle of edge `edge_m` at height
+/// `height_m`, not for the scene's maple: it passes the coordinator's format checks but no worker
+/// can attach it to the maple. Other sizes give other blobs.
+fn lighting_of_a_triangle(edge_m: f32, height_m: f32) -> Vec<u8> {
     use sylva_core::lb::species::{LbSpeciesLight, SceneLights};
     use sylva_core::mesh::{Mesh, Surface};
     let scene = sylva_core::scene::Scene::from_toml_str(&scene_toml(LB)).unwrap();
     let mut mesh = Mesh::default();
     let n = glam::Vec3::Z;
-    let a = mesh.push_vertex(glam::Vec3::new(0.0, 0.0, 1.0), n, glam::Vec2::ZERO);
-    let b = mesh.push_vertex(glam::Vec3::new(1.0, 0.0, 1.0), n, glam::Vec2::X);
-    let c = mesh.push_vertex(glam::Vec3::new(0.0, 1.0, 1.0), n, glam::Vec2::Y);
+    let a = mesh.push_vertex(glam::Vec3::new(0.0, 0.0, height_m), n, glam::Vec2::ZERO);
+    let b = mesh.push_vertex(glam::Vec3::new(edge_m, 0.0, height_m), n, glam::Vec2::X);
+    let c = mesh.push_vertex(glam::Vec3::new(0.0, edge_m, height_m), n, glam::Vec2::Y);
     mesh.push_triangle([a, b, c], Surface::Leaf);
-    let lights = SceneLights::from_scene(&scene);
     let model = sylva_core::species::SpeciesModel {
         name: "triangle".into(),
         mesh,
         bark_texture: sylva_core::texture::Texture::solid([90, 70, 50, 255]),
         leaf_texture: sylva_core::texture::Texture::solid([60, 140, 40, 255]),
     };
+    let lights = SceneLights::from_scene(&scene);
     let (light, _) = LbSpeciesLight::solve_sky_only(&model, &scene.lighting, &lights).unwrap();
     light.to_bytes()
+}
+
+/// A well-formed blob solved for another species than the maple.
+fn lighting_of_another_species() -> Vec<u8> {
+    lighting_of_a_triangle(1.0, 1.0)
 }
 
 const LB: &str = "model = \"lb\"\nlattice_size = 16";
@@ -911,26 +917,9 @@ async fn lighting_no_worker_can_attach_is_forgotten_and_solved_again_before_the_
     assert_eq!(status.progress.lighting_done, 2);
 }
 
-/// Another well-formed blob than [`lighting_of_another_species`] (a triangle elsewhere).
+/// Another well-formed blob than [`lighting_of_another_species`] (a larger triangle, higher).
 fn lighting_of_another_species_but_distinct() -> Vec<u8> {
-    use sylva_core::lb::species::{LbSpeciesLight, SceneLights};
-    use sylva_core::mesh::{Mesh, Surface};
-    let scene = sylva_core::scene::Scene::from_toml_str(&scene_toml(LB)).unwrap();
-    let mut mesh = Mesh::default();
-    let n = glam::Vec3::Z;
-    let a = mesh.push_vertex(glam::Vec3::new(0.0, 0.0, 2.0), n, glam::Vec2::ZERO);
-    let b = mesh.push_vertex(glam::Vec3::new(2.0, 0.0, 2.0), n, glam::Vec2::X);
-    let c = mesh.push_vertex(glam::Vec3::new(0.0, 2.0, 2.0), n, glam::Vec2::Y);
-    mesh.push_triangle([a, b, c], Surface::Leaf);
-    let lights = SceneLights::from_scene(&scene);
-    let model = sylva_core::species::SpeciesModel {
-        name: "triangle".into(),
-        mesh,
-        bark_texture: sylva_core::texture::Texture::solid([90, 70, 50, 255]),
-        leaf_texture: sylva_core::texture::Texture::solid([60, 140, 40, 255]),
-    };
-    let (light, _) = LbSpeciesLight::solve_sky_only(&model, &scene.lighting, &lights).unwrap();
-    light.to_bytes()
+    lighting_of_a_triangle(2.0, 2.0)
 }
 
 #[test]

@@ -712,6 +712,23 @@ impl Scheduler {
         }
     }
 
+    /// Ends `worker`'s lease `attempt` (a report about it arrived at `now`, which also counts as a
+    /// heartbeat) and returns it with its job.
+    fn end_lease(
+        &mut self,
+        worker: WorkerId,
+        attempt: AttemptId,
+        now: Instant,
+    ) -> Result<(Lease, &mut JobSched), AttemptError> {
+        let lease = self.take_lease(worker, attempt)?;
+        self.heartbeat(worker, now);
+        let job = self
+            .jobs
+            .get_mut(&lease.job)
+            .expect("a lease's job exists while the lease does");
+        Ok((lease, job))
+    }
+
     /// Whether `attempt` is leased to `worker` right now (checked before accepting result bytes).
     pub fn check_lease(
         &self,
@@ -737,12 +754,7 @@ impl Scheduler {
         attempt: AttemptId,
         now: Instant,
     ) -> Result<AttemptRef, AttemptError> {
-        let lease = self.take_lease(worker, attempt)?;
-        self.heartbeat(worker, now);
-        let job = self
-            .jobs
-            .get_mut(&lease.job)
-            .expect("a lease's job exists while the lease does");
+        let (lease, job) = self.end_lease(worker, attempt, now)?;
         let t = &mut job.tasks[lease.task];
         t.state = TaskState::Done;
         t.pending_prerequisites = 0;
@@ -863,12 +875,7 @@ impl Scheduler {
         attempt: AttemptId,
         now: Instant,
     ) -> Result<AttemptRef, AttemptError> {
-        let lease = self.take_lease(worker, attempt)?;
-        self.heartbeat(worker, now);
-        let job = self
-            .jobs
-            .get_mut(&lease.job)
-            .expect("a lease's job exists while the lease does");
+        let (lease, job) = self.end_lease(worker, attempt, now)?;
         job.release(lease.task);
         Ok(AttemptRef {
             job: lease.job,

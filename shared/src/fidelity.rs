@@ -205,8 +205,109 @@ fn quantile(values: &mut [f64], q: f64) -> f64 {
 }
 
 #[cfg(test)]
+#[allow(clippy::unwrap_used)]
 mod tests {
     use super::*;
+    use crate::mesh::{Mesh, Surface};
+    use crate::scene::{Camera, InstanceDef, Scene, SpeciesDef};
+    use crate::species::SpeciesModel;
+    use crate::texture::Texture;
+    use glam::Vec2;
+
+    /// A 10 m × 10 m opaque leaf card at 3 m over the ground (y from 0 to 10 m), seen from
+    /// (0, −5, 1) looking level along +y.
+    fn canopy_scene() -> PreparedScene {
+        let mut mesh = Mesh::default();
+        let n = Vec3::Z;
+        let corners = [
+            Vec3::new(-5.0, 0.0, 3.0),
+            Vec3::new(5.0, 0.0, 3.0),
+            Vec3::new(5.0, 10.0, 3.0),
+            Vec3::new(-5.0, 10.0, 3.0),
+        ];
+        let v: Vec<u32> = corners
+            .iter()
+            .map(|&c| mesh.push_vertex(c, n, Vec2::ZERO))
+            .collect();
+        mesh.push_triangle([v[0], v[1], v[2]], Surface::Leaf);
+        mesh.push_triangle([v[0], v[2], v[3]], Surface::Leaf);
+        let model = SpeciesModel {
+            name: "card".into(),
+            mesh,
+            bark_texture: Texture::solid([100, 80, 60, 255]),
+            leaf_texture: Texture::solid([60, 140, 40, 255]),
+        };
+        let scene = Scene {
+            species: vec![SpeciesDef {
+                name: "card".into(),
+                procedural: None,
+                mesh: Some("unused.obj".into()),
+            }],
+            instances: vec![InstanceDef {
+                species: "card".into(),
+                position: [0.0; 3],
+                rotation_deg: 0.0,
+                scale: 1.0,
+            }],
+            sun: Default::default(),
+            sky: Default::default(),
+            ground: Default::default(),
+            camera: Camera {
+                position: [0.0, -5.0, 1.0],
+                look_at: [0.0, 5.0, 1.0],
+                vertical_fov_deg: 60.0,
+                width: 9,
+                height: 41,
+            },
+            render: Default::default(),
+            lighting: Default::default(),
+        };
+        PreparedScene::from_models(&scene, vec![model]).unwrap()
+    }
+
+    #[test]
+    fn pixels_are_classed_by_what_their_centre_ray_meets_and_what_is_above_the_ground() {
+        let ps = canopy_scene();
+        let classes = classify(&ps);
+        // The centre column, from the top row down: sky above the card's near edge, the card's
+        // underside, sky beneath its far edge, then (below the horizon) the open ground beyond
+        // the card, the ground beneath it, and the open ground in front of it.
+        let column: Vec<SurfaceClass> = (0..41).map(|y| classes[y * 9 + 4]).collect();
+        let order: Vec<SurfaceClass> = column.iter().fold(Vec::new(), |mut runs, &c| {
+            if runs.last() != Some(&c) {
+                runs.push(c);
+            }
+            runs
+        });
+        assert_eq!(
+            order,
+            vec![
+                SurfaceClass::Sky,
+                SurfaceClass::Leaf,
+                SurfaceClass::Sky,
+                SurfaceClass::OpenGround,
+                SurfaceClass::GroundUnderCanopy,
+                SurfaceClass::OpenGround
+            ],
+            "{column:?}"
+        );
+        // The ray through row y meets the ground at y = −5 + 1 / tan(angle below the horizon):
+        // under the card exactly when that is in [0, 10] m.
+        for (y, &c) in column.iter().enumerate() {
+            let ray = ps.camera.ray(4.5, y as f32 + 0.5);
+            if ray.dir.z < 0.0 {
+                let ground_y = -5.0 + ray.dir.y * (1.0 / -ray.dir.z);
+                let want = if (0.0..=10.0).contains(&ground_y) {
+                    SurfaceClass::GroundUnderCanopy
+                } else {
+                    SurfaceClass::OpenGround
+                };
+                if ground_y.abs() > 0.05 && (ground_y - 10.0).abs() > 0.05 {
+                    assert_eq!(c, want, "row {y}: ground at y = {ground_y}");
+                }
+            }
+        }
+    }
 
     #[test]
     fn quantiles_are_nearest_rank() {

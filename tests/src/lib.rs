@@ -209,18 +209,7 @@ pub fn reference_render(path: &Path) -> anyhow::Result<(Vec<u8>, Vec<u8>)> {
         .map(sylva_core::species::load)
         .collect::<Result<Vec<_>, _>>()?;
     let mut prepared = PreparedScene::from_models(&scene, models)?;
-    if prepared.wants_lb() {
-        let lights = sylva_core::lb::species::SceneLights::from_scene(&scene);
-        let solved = prepared
-            .species
-            .iter()
-            .map(|m| {
-                sylva_core::lb::cache::load_or_solve(None, m, &scene.lighting, &lights, &mut |_| {})
-                    .map(|(light, _)| light)
-            })
-            .collect::<Result<Vec<_>, _>>()?;
-        prepared.attach_lb(solved)?;
-    }
+    prepared.light_species(None, &|_, _| {})?;
     let mut fb = Framebuffer::new(scene.camera.width, scene.camera.height);
     for tile in split_frame(
         scene.camera.width,

@@ -45,18 +45,21 @@ async fn concurrent_uploads_share_a_byte_budget_and_a_blob_that_does_not_fit_is_
     .unwrap();
     let mut stalled_client = blobs.clone();
     let stalled = tokio::spawn(async move { stalled_client.write(ReceiverStream::new(rx)).await });
-    let small = b"a small blob".to_vec();
-    let small_digest = BlobDigest::of(&small);
-    let write_small = |mut c: BlobServiceClient<tonic::transport::Channel>| {
+    // A new small blob each try: one already stored would be accepted without an upload.
+    let small_blob = |n: u32| format!("a small blob {n}").into_bytes();
+    let write_small = |mut c: BlobServiceClient<tonic::transport::Channel>, n: u32| {
+        let data = small_blob(n);
         let req = v1::WriteRequest {
-            digest: Some(small_digest.to_proto()),
-            data: small.clone(),
+            digest: Some(BlobDigest::of(&data).to_proto()),
+            data,
         };
         async move { c.write(tokio_stream::iter(vec![req])).await }
     };
+    let mut tries = 0;
     let refusal = within(async {
         loop {
-            match write_small(blobs.clone()).await {
+            tries += 1;
+            match write_small(blobs.clone(), tries).await {
                 Err(e) => break e,
                 // The stalled upload has not reached the server yet.
                 Ok(_) => tokio::time::sleep(Duration::from_millis(10)).await,
@@ -84,10 +87,14 @@ async fn concurrent_uploads_share_a_byte_budget_and_a_blob_that_does_not_fit_is_
     drop(tx);
     let done = within(stalled).await.unwrap().unwrap().into_inner();
     assert_eq!(done.committed_size_bytes, 2 << 20);
-    write_small(blobs.clone()).await.unwrap();
+    let after = tries + 1;
+    write_small(blobs.clone(), after).await.unwrap();
     let missing = blobs
         .find_missing(v1::FindMissingRequest {
-            digests: vec![big_digest.to_proto(), small_digest.to_proto()],
+            digests: vec![
+                big_digest.to_proto(),
+                BlobDigest::of(&small_blob(after)).to_proto(),
+            ],
         })
         .await
         .unwrap()

@@ -88,18 +88,7 @@ struct Run {
 fn run_with(scene: &Scene, models: &[SpeciesModel]) -> anyhow::Result<(PreparedScene, Run)> {
     let started = Instant::now();
     let mut ps = PreparedScene::from_models(scene, models.to_vec())?;
-    if ps.wants_lb() {
-        let lights = sylva_core::lb::species::SceneLights::from_scene(scene);
-        let solved = ps
-            .species
-            .iter()
-            .map(|m| {
-                sylva_core::lb::cache::load_or_solve(None, m, &scene.lighting, &lights, &mut |_| {})
-                    .map(|(light, _)| light)
-            })
-            .collect::<Result<Vec<_>, _>>()?;
-        ps.attach_lb(solved)?;
-    }
+    ps.light_species(None, &|_, _| {})?;
     let frame = render_frame(&ps, 32, |_| {});
     let wall_s = started.elapsed().as_secs_f64();
     Ok((ps, Run { frame, wall_s }))

@@ -273,45 +273,60 @@ impl PreparedScene {
         on_species_lit: &(dyn Fn(usize, usize) + Sync),
     ) -> Result<PreparedScene, PrepareError> {
         let mut ps = Self::prepare_geometry(scene)?;
-        if ps.wants_lb() {
-            let lights = crate::lb::species::SceneLights::from_scene(scene);
-            let total = ps.species.len();
-            let done = std::sync::atomic::AtomicUsize::new(0);
-            let solved = ps
-                .species
-                .par_iter()
-                .zip(&scene.species)
-                .map(|(m, def)| {
-                    let (light, outcome) = crate::lb::cache::load_or_solve(
-                        lb_cache,
-                        m,
-                        &scene.lighting,
-                        &lights,
-                        &mut |_| {},
-                    )
-                    .map_err(|e| {
-                        PrepareError(format!(
-                            "species {:?}: lattice-Boltzmann lighting: {e}",
-                            def.name
-                        ))
-                    })?;
-                    tracing::info!(
-                        "species {:?}: LB lighting {outcome:?} (key {})",
-                        def.name,
-                        light.key()
-                    );
-                    on_species_lit(
-                        done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1,
-                        total,
-                    );
-                    Ok(light)
-                })
-                .collect::<Result<Vec<_>, PrepareError>>()?;
-            // load_or_solve returns lighting keyed by exactly this mesh and these settings, so
-            // the key check of attach_lb (another hash of every mesh) is not repeated.
-            ps.install_lb(solved);
-        }
+        ps.light_species(lb_cache, on_species_lit)?;
         Ok(ps)
+    }
+
+    /// When the scene asks for lattice-Boltzmann lighting, solves every species' lighting (in
+    /// parallel; read from and written to the on-disk cache `lb_cache` when given) and makes it
+    /// the indirect term, calling `on_species_lit(done, total)` as each species is lit. Does
+    /// nothing for other scenes.
+    pub fn light_species(
+        &mut self,
+        lb_cache: Option<&std::path::Path>,
+        on_species_lit: &(dyn Fn(usize, usize) + Sync),
+    ) -> Result<(), PrepareError> {
+        if !self.wants_lb() {
+            return Ok(());
+        }
+        let scene = &self.scene;
+        let lights = crate::lb::species::SceneLights::from_scene(scene);
+        let total = self.species.len();
+        let done = std::sync::atomic::AtomicUsize::new(0);
+        let solved = self
+            .species
+            .par_iter()
+            .zip(&scene.species)
+            .map(|(m, def)| {
+                let (light, outcome) = crate::lb::cache::load_or_solve(
+                    lb_cache,
+                    m,
+                    &scene.lighting,
+                    &lights,
+                    &mut |_| {},
+                )
+                .map_err(|e| {
+                    PrepareError(format!(
+                        "species {:?}: lattice-Boltzmann lighting: {e}",
+                        def.name
+                    ))
+                })?;
+                tracing::info!(
+                    "species {:?}: LB lighting {outcome:?} (key {})",
+                    def.name,
+                    light.key()
+                );
+                on_species_lit(
+                    done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1,
+                    total,
+                );
+                Ok(light)
+            })
+            .collect::<Result<Vec<_>, PrepareError>>()?;
+        // load_or_solve returns lighting keyed by exactly this mesh and these settings, so the
+        // key check of attach_lb (another hash of every mesh) is not repeated.
+        self.install_lb(solved);
+        Ok(())
     }
 
     /// Triangles summed over instances (what a non-instanced renderer would hold).
