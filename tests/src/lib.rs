@@ -339,3 +339,87 @@ samples_per_pixel = {samples}
     std::fs::write(&path, scene)?;
     Ok(path)
 }
+
+/// A worker driven by hand over the worker protocol, for tests of workers that misbehave: it says
+/// hello and grants credits, then does only what the test tells it (take assignments, answer
+/// them with chosen bytes, or fall silent).
+pub struct HandWorker {
+    up: tokio::sync::mpsc::Sender<v1::WorkerMessage>,
+    down: tonic::Streaming<v1::CoordinatorMessage>,
+}
+
+impl HandWorker {
+    /// Connects to the coordinator at `url` as `name` and grants `credits`.
+    pub async fn connect(url: &str, name: &str, credits: u32) -> anyhow::Result<HandWorker> {
+        use sylva_proto::v1::worker_service_client::WorkerServiceClient;
+        let channel = tonic::transport::Endpoint::from_shared(url.to_string())?
+            .connect()
+            .await?;
+        let (up, rx) = tokio::sync::mpsc::channel(64);
+        let hello = v1::worker_message::Kind::Hello(v1::Hello {
+            name: name.into(),
+            capabilities: None,
+            protocol_version: sylva_proto::PROTOCOL_VERSION,
+        });
+        up.send(v1::WorkerMessage { kind: Some(hello) }).await?;
+        let down = WorkerServiceClient::new(channel)
+            .connect(tokio_stream::wrappers::ReceiverStream::new(rx))
+            .await?
+            .into_inner();
+        let w = HandWorker { up, down };
+        w.grant(credits).await?;
+        Ok(w)
+    }
+
+    /// Sends one message up the stream.
+    pub async fn send(&self, kind: v1::worker_message::Kind) -> anyhow::Result<()> {
+        self.up
+            .send(v1::WorkerMessage { kind: Some(kind) })
+            .await
+            .map_err(|_| anyhow::anyhow!("the hand worker's uplink is closed"))
+    }
+
+    /// Grants `tasks` more credits.
+    pub async fn grant(&self, tasks: u32) -> anyhow::Result<()> {
+        self.send(v1::worker_message::Kind::Credit(v1::Credit { tasks }))
+            .await
+    }
+
+    /// The next assignment, skipping other messages.
+    pub async fn next_assignment(&mut self) -> anyhow::Result<v1::Assignment> {
+        loop {
+            match self.down.message().await?.map(|m| m.kind) {
+                Some(Some(v1::coordinator_message::Kind::Assignment(a))) => return Ok(a),
+                Some(_) => continue,
+                None => anyhow::bail!("the coordinator closed the stream"),
+            }
+        }
+    }
+
+    /// Answers task `task_id` with `bytes`, in chunks as a worker would.
+    pub async fn answer(&self, task_id: u64, bytes: &[u8]) -> anyhow::Result<()> {
+        let mut offset_bytes = 0;
+        for c in sylva_proto::digest::chunks(bytes) {
+            let chunk = v1::ResultChunk {
+                task_id,
+                offset_bytes,
+                data: c.to_vec(),
+                total_size_bytes: bytes.len() as u64,
+            };
+            offset_bytes += c.len() as u64;
+            self.send(v1::worker_message::Kind::Result(chunk)).await?;
+        }
+        Ok(())
+    }
+
+    /// Reads the stream to its end: the status it ended with, or `None` if it closed cleanly.
+    pub async fn end_status(&mut self) -> Option<tonic::Status> {
+        loop {
+            match self.down.message().await {
+                Ok(Some(_)) => continue,
+                Ok(None) => return None,
+                Err(e) => return Some(e),
+            }
+        }
+    }
+}

@@ -12,7 +12,7 @@ use sylva_coordinator::CoordinatorConfig;
 use sylva_proto::digest::BlobDigest;
 use sylva_proto::v1;
 use sylva_tests::backend::{BackendStats, TestBackend};
-use sylva_tests::{reference_render, stream_error, tiny_tree_scene, within, Farm};
+use sylva_tests::{reference_render, stream_error, tiny_tree_scene, within, Farm, HandWorker};
 use sylva_worker::backend::Backend;
 
 /// A one-thread CPU backend that sleeps `delay_ms` before each tile, so tests can act while
@@ -484,7 +484,6 @@ async fn tile_throughput_is_measured_for_one_two_and_four_workers() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn silent_worker_loses_its_lease_and_its_tiles_go_elsewhere() {
-    use sylva_proto::v1::worker_service_client::WorkerServiceClient;
     let dir = tempfile::tempdir().unwrap();
     let scene = tiny_tree_scene(dir.path(), 32, 32, 16, 1).unwrap();
     let config = CoordinatorConfig {
@@ -497,40 +496,10 @@ async fn silent_worker_loses_its_lease_and_its_tiles_go_elsewhere() {
     };
     let mut farm = Farm::start(config).await.unwrap();
     // A hand-driven worker that takes two tasks and then says nothing more.
-    let channel = tonic::transport::Endpoint::from_shared(farm.url.clone())
-        .unwrap()
-        .connect()
-        .await
-        .unwrap();
-    let mut ws = WorkerServiceClient::new(channel);
-    let (tx, rx) = tokio::sync::mpsc::channel(4);
-    tx.send(v1::WorkerMessage {
-        kind: Some(v1::worker_message::Kind::Hello(v1::Hello {
-            name: "mute".into(),
-            capabilities: None,
-            protocol_version: sylva_proto::PROTOCOL_VERSION,
-        })),
-    })
-    .await
-    .unwrap();
-    tx.send(v1::WorkerMessage {
-        kind: Some(v1::worker_message::Kind::Credit(v1::Credit { tasks: 2 })),
-    })
-    .await
-    .unwrap();
-    let mut down = ws
-        .connect(tokio_stream::wrappers::ReceiverStream::new(rx))
-        .await
-        .unwrap()
-        .into_inner();
+    let mut mute = HandWorker::connect(&farm.url, "mute", 2).await.unwrap();
     let job = farm.submit(&scene).await.unwrap();
-    let mut assigned = 0;
-    while assigned < 2 {
-        if let Some(v1::coordinator_message::Kind::Assignment(_)) =
-            down.message().await.unwrap().unwrap().kind
-        {
-            assigned += 1;
-        }
+    for _ in 0..2 {
+        within(mute.next_assignment()).await.unwrap();
     }
     farm.add_cpu_worker(1).await.unwrap();
     let mut c = farm.client().await.unwrap();
@@ -539,22 +508,12 @@ async fn silent_worker_loses_its_lease_and_its_tiles_go_elsewhere() {
         .unwrap();
     assert_eq!(status.state, v1::JobState::Succeeded as i32);
     assert_eq!(sum_tasks(&status), 4);
-    let e = within(async {
-        loop {
-            match down.message().await {
-                Ok(Some(_)) => continue,
-                Ok(None) => break None,
-                Err(e) => break Some(e),
-            }
-        }
-    })
-    .await;
+    let e = within(mute.end_status()).await;
     assert_eq!(
         e.map(|e| e.code()),
         Some(tonic::Code::Unavailable),
         "the mute worker's stream was ended"
     );
-    drop(tx);
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
@@ -582,8 +541,8 @@ async fn scene_that_cannot_be_prepared_fails_the_job_instead_of_hanging() {
         status.error
     );
     assert!(
-        status.error.contains("tiny"),
-        "the error names the species: {}",
+        status.error.contains("tiny") && status.error.contains("99"),
+        "the error names the species and the bad index: {}",
         status.error
     );
 }

@@ -1,8 +1,8 @@
 //! End-to-end tests of failures that say what they are: a transient failure on the only worker is
 //! retried on it after a backoff, a hung render is abandoned after its deadline, a backend that
-//! cannot run a task leaves it to one that can, and a lighting blob that no worker can attach is
-//! solved again. Real gRPC on 127.0.0.1, real workers; the lying worker is driven by hand over
-//! the worker protocol.
+//! cannot run a task leaves it to one that can (a fatal failure is tested in `farm.rs`), and a
+//! lighting blob that no worker can attach is solved again. Real gRPC on 127.0.0.1, real workers;
+//! the lying worker is driven by hand over the worker protocol.
 
 #![allow(clippy::unwrap_used)]
 
@@ -13,7 +13,9 @@ use sylva_coordinator::scheduler::SchedulerConfig;
 use sylva_coordinator::CoordinatorConfig;
 use sylva_proto::v1;
 use sylva_tests::backend::TestBackend;
-use sylva_tests::{reference_render, tiny_tree_scene, tiny_tree_scene_lb, within, Farm};
+use sylva_tests::{
+    reference_render, tiny_tree_scene, tiny_tree_scene_lb, within, Farm, HandWorker,
+};
 
 fn progress(status: &v1::JobStatus) -> &v1::Progress {
     status.progress.as_ref().unwrap()
@@ -145,104 +147,6 @@ async fn tiles_a_backend_cannot_render_go_to_one_that_can_and_without_one_the_jo
     farm.shutdown().await.unwrap();
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
-async fn a_mesh_that_does_not_parse_fails_the_job_at_once_as_fatal() {
-    let dir = tempfile::tempdir().unwrap();
-    let scene = tiny_tree_scene(dir.path(), 32, 32, 16, 1).unwrap();
-    std::fs::write(
-        dir.path().join("tiny_tree.obj"),
-        "v 0 0 0\nv 1 0 0\nf 1 2 99\n",
-    )
-    .unwrap();
-    let mut farm = Farm::start(CoordinatorConfig::default()).await.unwrap();
-    farm.add_cpu_worker(1).await.unwrap();
-    farm.add_cpu_worker(1).await.unwrap();
-    let job = farm.submit(&scene).await.unwrap();
-    let mut c = farm.client().await.unwrap();
-    let status = within(client::watch_until_done(&mut c, &job, false, |_| {}))
-        .await
-        .unwrap();
-    assert_eq!(status.state, v1::JobState::Failed as i32);
-    assert!(
-        status.error.contains("tiny") && status.error.contains("99"),
-        "the error names the species and the bad index: {}",
-        status.error
-    );
-    assert!(
-        progress(&status).failed_attempts <= 2,
-        "fatal: not retried on every worker three times ({} attempts)",
-        progress(&status).failed_attempts
-    );
-    farm.shutdown().await.unwrap();
-}
-
-/// A worker driven by hand over the worker protocol: it takes one task and answers it with
-/// whatever bytes the test chooses.
-struct HandWorker {
-    up: tokio::sync::mpsc::Sender<v1::WorkerMessage>,
-    down: tonic::Streaming<v1::CoordinatorMessage>,
-}
-
-impl HandWorker {
-    async fn connect(url: &str, credits: u32) -> HandWorker {
-        use sylva_proto::v1::worker_service_client::WorkerServiceClient;
-        let channel = tonic::transport::Endpoint::from_shared(url.to_string())
-            .unwrap()
-            .connect()
-            .await
-            .unwrap();
-        let (up, rx) = tokio::sync::mpsc::channel(64);
-        let send = |kind| v1::WorkerMessage { kind: Some(kind) };
-        up.send(send(v1::worker_message::Kind::Hello(v1::Hello {
-            name: "liar".into(),
-            capabilities: None,
-            protocol_version: sylva_proto::PROTOCOL_VERSION,
-        })))
-        .await
-        .unwrap();
-        up.send(send(v1::worker_message::Kind::Credit(v1::Credit {
-            tasks: credits,
-        })))
-        .await
-        .unwrap();
-        let down = WorkerServiceClient::new(channel)
-            .connect(tokio_stream::wrappers::ReceiverStream::new(rx))
-            .await
-            .unwrap()
-            .into_inner();
-        HandWorker { up, down }
-    }
-
-    async fn next_assignment(&mut self) -> v1::Assignment {
-        loop {
-            if let Some(v1::coordinator_message::Kind::Assignment(a)) =
-                self.down.message().await.unwrap().unwrap().kind
-            {
-                return a;
-            }
-        }
-    }
-
-    async fn answer(&self, task_id: u64, bytes: &[u8]) {
-        let mut offset_bytes = 0;
-        for c in sylva_proto::digest::chunks(bytes) {
-            let chunk = v1::ResultChunk {
-                task_id,
-                offset_bytes,
-                data: c.to_vec(),
-                total_size_bytes: bytes.len() as u64,
-            };
-            offset_bytes += c.len() as u64;
-            self.up
-                .send(v1::WorkerMessage {
-                    kind: Some(v1::worker_message::Kind::Result(chunk)),
-                })
-                .await
-                .unwrap();
-        }
-    }
-}
-
 /// A well-formed sylva-lb blob for the scene's settings, solved for a lone leaf triangle rather
 /// than the scene's tree: it passes every format check, and no worker can attach it.
 fn lighting_of_a_triangle(scene_path: &std::path::Path) -> Vec<u8> {
@@ -274,9 +178,9 @@ async fn lighting_blobs_from_a_lying_worker_are_solved_again_and_the_image_is_ri
     for (case, lattice) in [("corrupt", 12), ("solved for another mesh", 16)] {
         let scene = tiny_tree_scene_lb(&dir.path().join(case), 48, 32, 16, lattice).unwrap();
         let (ref_exr, _) = reference_render(&scene).unwrap();
-        let mut liar = HandWorker::connect(&farm.url, 1).await;
+        let mut liar = HandWorker::connect(&farm.url, "liar", 1).await.unwrap();
         let job = farm.submit(&scene).await.unwrap();
-        let solve = within(liar.next_assignment()).await;
+        let solve = within(liar.next_assignment()).await.unwrap();
         assert!(
             matches!(solve.task, Some(v1::assignment::Task::Lb(_))),
             "{case}: the lighting solve goes out first"
@@ -290,7 +194,7 @@ async fn lighting_blobs_from_a_lying_worker_are_solved_again_and_the_image_is_ri
             }
             _ => lighting_of_a_triangle(&scene),
         };
-        liar.answer(solve.task_id, &lie).await;
+        liar.answer(solve.task_id, &lie).await.unwrap();
         // An honest worker takes the rest; the liar holds no more credits.
         let honest = farm.add_cpu_worker(1).await.unwrap();
         let mut c = farm.client().await.unwrap();

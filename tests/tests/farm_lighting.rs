@@ -11,7 +11,7 @@ use sylva_coordinator::client::{self, RenderApi};
 use sylva_coordinator::CoordinatorConfig;
 use sylva_proto::v1;
 use sylva_tests::backend::{BackendStats, TestBackend};
-use sylva_tests::{reference_render, tiny_tree_scene_lb, within, Farm};
+use sylva_tests::{reference_render, tiny_tree_scene_lb, within, Farm, HandWorker};
 use sylva_worker::backend::Backend;
 
 /// A one-thread CPU backend whose solves fail after `fail_after` when that is given, and its
@@ -143,68 +143,24 @@ async fn a_lighting_solve_failing_everywhere_fails_the_job_naming_the_species() 
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn a_worker_returning_garbage_for_a_lighting_task_fails_that_attempt_with_a_clear_error() {
-    use sylva_proto::v1::worker_service_client::WorkerServiceClient;
     let dir = tempfile::tempdir().unwrap();
     let scene = tiny_tree_scene_lb(dir.path(), 32, 32, 16, 16).unwrap();
     let farm = Farm::start(CoordinatorConfig::default()).await.unwrap();
     // A hand-driven worker: hello, one credit, then garbage as the LB task's result.
-    let channel = tonic::transport::Endpoint::from_shared(farm.url.clone())
-        .unwrap()
-        .connect()
-        .await
-        .unwrap();
-    let mut workers = WorkerServiceClient::new(channel);
-    let (tx, rx) = tokio::sync::mpsc::channel(8);
-    let send = |kind| v1::WorkerMessage { kind: Some(kind) };
-    tx.send(send(v1::worker_message::Kind::Hello(v1::Hello {
-        name: "rogue".into(),
-        capabilities: None,
-        protocol_version: sylva_proto::PROTOCOL_VERSION,
-    })))
-    .await
-    .unwrap();
-    tx.send(send(v1::worker_message::Kind::Credit(v1::Credit {
-        tasks: 1,
-    })))
-    .await
-    .unwrap();
-    let mut down = workers
-        .connect(tokio_stream::wrappers::ReceiverStream::new(rx))
-        .await
-        .unwrap()
-        .into_inner();
+    let mut rogue = HandWorker::connect(&farm.url, "rogue", 1).await.unwrap();
     let job = farm.submit(&scene).await.unwrap();
     // As the only worker, it gets the solve back after each failure (after a backoff), until the
     // task has failed `max_task_failures` (3) times.
     for attempt in 0..3 {
-        let assignment = within(async {
-            loop {
-                match down.message().await.unwrap().unwrap().kind {
-                    Some(v1::coordinator_message::Kind::Assignment(a)) => break a,
-                    _ => continue,
-                }
-            }
-        })
-        .await;
+        let assignment = within(rogue.next_assignment()).await.unwrap();
         let Some(v1::assignment::Task::Lb(lb)) = &assignment.task else {
             panic!("the first task of an LB-lit job is its lighting solve");
         };
         assert_eq!((lb.species_index, lb.species_name.as_str()), (0, "tiny"));
         assert!(assignment.lb_lighting.is_empty());
         let garbage = format!("not a lighting blob ({attempt})").into_bytes();
-        tx.send(send(v1::worker_message::Kind::Result(v1::ResultChunk {
-            task_id: assignment.task_id,
-            offset_bytes: 0,
-            total_size_bytes: garbage.len() as u64,
-            data: garbage,
-        })))
-        .await
-        .unwrap();
-        tx.send(send(v1::worker_message::Kind::Credit(v1::Credit {
-            tasks: 1,
-        })))
-        .await
-        .unwrap();
+        rogue.answer(assignment.task_id, &garbage).await.unwrap();
+        rogue.grant(1).await.unwrap();
     }
     let mut c = farm.client().await.unwrap();
     let status = within(client::watch_until_done(&mut c, &job, false, |_| {}))
@@ -222,6 +178,6 @@ async fn a_worker_returning_garbage_for_a_lighting_task_fails_that_attempt_with_
     let again = farm.submit(&scene).await.unwrap();
     let status = c.get_job(&again).await.unwrap();
     assert_eq!(progress(&status).lighting_total, 1);
-    drop(tx);
+    drop(rogue);
     farm.shutdown().await.unwrap();
 }

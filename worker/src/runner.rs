@@ -471,40 +471,20 @@ async fn execute<L: BlobSource>(
             }
             _ => tracing::Span::none(),
         };
-        if queue.time_left(&live) == Some(Duration::ZERO) {
-            // Expired while queued (behind a task that hung): the coordinator has abandoned it
-            // or is about to; running it would only be thrown away.
-            queue.forget_arrivals(&live);
-            for t in &live {
-                let failure = TaskFailure::transient(
-                    "abandoned: its deadline passed while it waited in the worker's queue",
-                );
-                if up
-                    .send(msg(worker_message::Kind::Failed(
-                        failure.to_proto(t.task_id),
-                    )))
-                    .await
-                    .is_err()
-                {
-                    return;
-                }
-            }
-            if !queue.is_closing()
-                && up
-                    .send(msg(worker_message::Kind::Credit(v1::Credit {
-                        tasks: taken,
-                    })))
-                    .await
-                    .is_err()
-            {
-                return;
-            }
-            continue;
-        }
         let run = run_batch(&live, &*link, &backend, &scenes).instrument(span);
         // The coordinator abandons a task after its deadline; so does the worker, rather than
         // wait for ever on a backend that hangs (the blocking call is left to finish on its own).
         let outcomes = match queue.time_left(&live) {
+            // Expired while queued (behind a task that hung): the coordinator has abandoned it or
+            // is about to; running it would only be thrown away.
+            Some(Duration::ZERO) => live
+                .iter()
+                .map(|_| {
+                    Err(TaskFailure::transient(
+                        "abandoned: its deadline passed while it waited in the worker's queue",
+                    ))
+                })
+                .collect(),
             Some(left) => match tokio::time::timeout(left, run).await {
                 Ok(outcomes) => outcomes,
                 Err(_) => {
