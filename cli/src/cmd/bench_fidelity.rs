@@ -36,9 +36,17 @@ pub struct FidelityBenchArgs {
     /// Lattice nodes per axis of the species solves (default: the demo's).
     #[arg(long)]
     pub lattice_size: Option<u32>,
+    /// Nodes of the scene lattice along the scene's longer side (default: the scene's,
+    /// `lighting.scene_lattice_size`).
+    #[arg(long)]
+    pub scene_lattice_size: Option<u32>,
     /// Write `<case>_{lb,reference,ambient}.png` and a side-by-side `<case>.png` here.
     #[arg(long)]
     pub images: Option<PathBuf>,
+    /// Keep each reference frame here (`<case>_reference_<digest>.npy`, named by a digest of
+    /// the scene and its sample count) and reuse it when the same reference is asked for again.
+    #[arg(long)]
+    pub reference_cache: Option<PathBuf>,
 }
 
 /// The patch of the beech demo described in the module docs.
@@ -94,6 +102,50 @@ fn run_with(scene: &Scene, models: &[SpeciesModel]) -> anyhow::Result<(PreparedS
     Ok((ps, Run { frame, wall_s }))
 }
 
+/// The path-traced reference of a case: rendered, or read from `--reference-cache` when a frame
+/// of the same scene and sample count is there (its wall time is then NaN).
+fn reference_run(
+    case: &str,
+    scene: &Scene,
+    models: &[SpeciesModel],
+    args: &FidelityBenchArgs,
+) -> anyhow::Result<Run> {
+    use sha2::Digest as _;
+    let Some(dir) = &args.reference_cache else {
+        return Ok(run_with(scene, models)?.1);
+    };
+    // Named by what the path tracer reads: not the lattice sizes nor the scene solve.
+    let mut named = scene.clone();
+    let defaults = sylva_core::lb::settings::LightingSettings::default();
+    named.lighting.lattice_size = defaults.lattice_size;
+    named.lighting.scene_solve = defaults.scene_solve;
+    named.lighting.scene_lattice_size = defaults.scene_lattice_size;
+    let digest = sha2::Sha256::digest(serde_json::to_vec(&named)?);
+    let path = dir.join(format!(
+        "{case}_reference_{}.npy",
+        hex::encode(&digest[..8])
+    ));
+    let (w, h) = (scene.camera.width, scene.camera.height);
+    if let Ok(cached) = sylva_core::npy::read_file(&path) {
+        if cached.shape == [h as usize, w as usize, 3] {
+            let mut frame = Framebuffer::new(w, h);
+            for (px, v) in frame.combined.iter_mut().zip(cached.data.chunks_exact(3)) {
+                *px = [v[0] as f32, v[1] as f32, v[2] as f32];
+            }
+            return Ok(Run {
+                frame,
+                wall_s: f64::NAN,
+            });
+        }
+    }
+    let run = run_with(scene, models)?.1;
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    let flat: Vec<f32> = run.frame.combined.iter().flatten().copied().collect();
+    sylva_core::npy::write_file_f32(&path, &[h as usize, w as usize, 3], &flat)
+        .with_context(|| format!("writing {}", path.display()))?;
+    Ok(run)
+}
+
 /// Runs the benchmark.
 pub fn run(args: FidelityBenchArgs) -> anyhow::Result<()> {
     println!(
@@ -116,6 +168,9 @@ fn run_case(case: &str, mut scene: Scene, args: &FidelityBenchArgs) -> anyhow::R
     if let Some(n) = args.lattice_size {
         scene.lighting.lattice_size = n;
     }
+    if let Some(n) = args.scene_lattice_size {
+        scene.lighting.scene_lattice_size = n;
+    }
     let t0 = Instant::now();
     let models = scene
         .species
@@ -131,14 +186,16 @@ fn run_case(case: &str, mut scene: Scene, args: &FidelityBenchArgs) -> anyhow::R
         s.render.samples_per_pixel = spp;
         s
     };
-    let (ps_ref, reference) = run_with(
-        &variant(LightingModel::Ambient, Integrator::Path, args.reference_spp),
-        &models,
-    )?;
+    let reference_scene = variant(LightingModel::Ambient, Integrator::Path, args.reference_spp);
+    let ps_ref = PreparedScene::from_models(&reference_scene, models.clone())?;
+    let reference = reference_run(case, &reference_scene, &models, args)?;
     let (_, lb) = run_with(
         &variant(LightingModel::Lb, Integrator::Shade, args.spp),
         &models,
     )?;
+    let mut per_tree_scene = variant(LightingModel::Lb, Integrator::Shade, args.spp);
+    per_tree_scene.lighting.scene_solve = false;
+    let (_, per_tree) = run_with(&per_tree_scene, &models)?;
     let (_, ambient) = run_with(
         &variant(LightingModel::Ambient, Integrator::Shade, args.spp),
         &models,
@@ -146,17 +203,30 @@ fn run_case(case: &str, mut scene: Scene, args: &FidelityBenchArgs) -> anyhow::R
     let classes = classify(&ps_ref);
     let (w, h) = (scene.camera.width, scene.camera.height);
     println!(
-        "\n{case}: {} trees of {} species, {w}×{h} px, lattice {}³ (species generated in \
-         {geometry_s:.1} s)",
+        "\n{case}: {} trees of {} species, {w}×{h} px, lattice {}³, scene lattice {} across \
+         (species generated in {geometry_s:.1} s)",
         scene.instances.len(),
         scene.species.len(),
-        scene.lighting.lattice_size
+        scene.lighting.lattice_size,
+        scene.lighting.scene_lattice_size
     );
     println!(
-        "  wall time: reference {:.1} s, LB {:.1} s (solves included), ambient {:.1} s",
-        reference.wall_s, lb.wall_s, ambient.wall_s
+        "  wall time: reference {}, LB {:.1} s (solves included), LB per tree {:.1} s, ambient \
+         {:.1} s",
+        if reference.wall_s.is_nan() {
+            "(cached)".to_string()
+        } else {
+            format!("{:.1} s", reference.wall_s)
+        },
+        lb.wall_s,
+        per_tree.wall_s,
+        ambient.wall_s
     );
-    for (label, run) in [("LB", &lb), ("ambient", &ambient)] {
+    for (label, run) in [
+        ("LB", &lb),
+        ("LB per tree (no scene solve)", &per_tree),
+        ("ambient", &ambient),
+    ] {
         let report = compare(
             &classes,
             w,

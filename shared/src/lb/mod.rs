@@ -10,6 +10,7 @@
 //! - [`field`]: a solved φ field per channel and its trilinear lookup (§6).
 //! - [`settings`]: the `[lighting]` scene table.
 //! - [`species`]: per-species solve, sun basis for instance rotation, key digest, blob.
+//! - [`scene`]: the scene-level solve: light between trees and on the forest floor (§12).
 //! - [`volume`]: the standalone solve on a density volume and the physical mapping.
 //! - [`visualize`]: PNG pictures of a field (maximum projection and slice).
 //! - [`boundary`]: sky and sun inflow populations and their units (§4.2–4.3).
@@ -25,6 +26,7 @@ pub mod field;
 pub mod lattice;
 pub mod material;
 pub mod optics;
+pub mod scene;
 pub mod settings;
 pub mod solver;
 pub mod species;

@@ -88,6 +88,33 @@ pub struct LightingSettings {
     /// Storage of the solved fields: `f16` (default) or `f32`.
     #[serde(default = "default_precision")]
     pub precision: Precision,
+    /// Light between trees and on the forest floor (lb-model §12): a coarse lattice over the
+    /// whole scene, with every instance splatted into it and the ground as its floor, corrects
+    /// each tree's light for the shade and the light of its neighbours and lights the ground.
+    /// Default true; false lights each tree alone under an open sky and the ground with the
+    /// ambient sky (the model before sylva-lb-scene/1).
+    #[serde(default = "yes", skip_serializing_if = "is_true")]
+    pub scene_solve: bool,
+    /// Nodes of the scene lattice along the scene's longer horizontal side (its spacing follows,
+    /// and the other sides take as many nodes as that spacing needs), 16..=512. Default 96.
+    #[serde(
+        default = "default_scene_lattice_size",
+        skip_serializing_if = "is_default_scene_lattice_size"
+    )]
+    pub scene_lattice_size: u32,
+}
+
+fn yes() -> bool {
+    true
+}
+fn is_true(v: &bool) -> bool {
+    *v
+}
+fn default_scene_lattice_size() -> u32 {
+    96
+}
+fn is_default_scene_lattice_size(v: &u32) -> bool {
+    *v == default_scene_lattice_size()
 }
 
 fn default_lattice_size() -> u32 {
@@ -136,6 +163,8 @@ impl Default for LightingSettings {
             tolerance: default_tolerance(),
             energy_tolerance: default_energy_tolerance(),
             precision: default_precision(),
+            scene_solve: true,
+            scene_lattice_size: default_scene_lattice_size(),
         }
     }
 }
@@ -212,6 +241,12 @@ impl LightingSettings {
         }
         if self.sun_form == SunForm::FirstCollision {
             return err("sun_form", "first-collision is only available for density volumes (`sylva lb --density`); use nearest or split".into());
+        }
+        if !(16..=512).contains(&self.scene_lattice_size) {
+            return err(
+                "scene_lattice_size",
+                format!("{} is outside 16..=512", self.scene_lattice_size),
+            );
         }
         if self.max_steps == Some(0) {
             return err("max_steps", "must be at least 1".into());

@@ -266,36 +266,86 @@ impl<T: Real> Solver<T> {
     /// inflow attenuated along its lattice line without any scattering into it (a σ_s = 0 solve,
     /// lb-model §6 improvement 1). Open faces only; with periodic axes the lines are not marched.
     pub fn uncollided_fluence(&self) -> Vec<f64> {
-        let d = self.dims;
-        let mut phi = vec![0.0; d.sites()];
+        let mut phi = vec![0.0; self.dims.sites()];
         for m in 1..Q {
             if self.inflow[m] == T::default() {
                 continue;
             }
-            let marched = self.march(m);
-            let e = lattice::E[m];
             let l = lattice::length(m);
-            for z in 0..d.nz {
-                for y in 0..d.ny {
-                    for x in 0..d.nx {
-                        let src = [
-                            x as i64 - i64::from(e[0]),
-                            y as i64 - i64::from(e[1]),
-                            z as i64 - i64::from(e[2]),
-                        ];
-                        let inside =
-                            (0..3).all(|a| src[a] >= 0 && (src[a] as usize) < d.axis_len(a));
-                        let arrival = if inside {
-                            marched[d.index(src[0] as usize, src[1] as usize, src[2] as usize)]
-                        } else {
-                            self.inflow[m]
-                        };
-                        phi[d.index(x, y, z)] += l * arrival.to_f64();
-                    }
-                }
+            for (p, a) in phi.iter_mut().zip(self.uncollided_arrivals(m)) {
+                *p += l * a;
             }
         }
         phi
+    }
+
+    /// The uncollided arrivals of direction m at every site (index [`Dims::index`]): the boundary
+    /// inflow of m attenuated along its lattice line without any scattering into it. Open faces
+    /// only (with periodic axes the lines are not marched); the ground's re-emission is not part
+    /// of it.
+    pub fn uncollided_arrivals(&self, m: usize) -> Vec<f64> {
+        let d = self.dims;
+        let marched = self.march(m);
+        let mut out = vec![0.0; d.sites()];
+        for z in 0..d.nz {
+            for y in 0..d.ny {
+                for x in 0..d.nx {
+                    out[d.index(x, y, z)] = match self.source_site(x, y, z, m, false) {
+                        Some(src) => marched[src].to_f64(),
+                        None => self.inflow[m].to_f64(),
+                    };
+                }
+            }
+        }
+        out
+    }
+
+    /// The arrivals f_m(r) of direction m at every site (index [`Dims::index`]) in the current
+    /// state: what the next collision at r sees, the post-collision population of r − e_m or,
+    /// where r − e_m lies outside an open face, the boundary inflow (sky, sun and the ground's
+    /// re-emission). φ is Σ_m |e_m| f_m of these (lb-model §6); direction-resolved quantities
+    /// such as the irradiance on a surface facing an axis are sums over a subset of them.
+    pub fn arrivals(&self, m: usize) -> Vec<f64> {
+        let d = self.dims;
+        let mut out = vec![0.0; d.sites()];
+        for z in 0..d.nz {
+            for y in 0..d.ny {
+                for x in 0..d.nx {
+                    out[d.index(x, y, z)] = match self.source_site(x, y, z, m, true) {
+                        Some(src) => {
+                            let (sx, sy, sz) =
+                                (src % d.nx, (src / d.nx) % d.ny, src / (d.nx * d.ny));
+                            self.population(sx, sy, sz, m)
+                        }
+                        None => {
+                            let below = z as i64 - i64::from(lattice::E[m][2]) < 0;
+                            self.inflow_at(m, x, y, z, below).to_f64()
+                        }
+                    };
+                }
+            }
+        }
+        out
+    }
+
+    /// The site r − e_m that direction m's arrival at r streams from (wrapped on periodic axes
+    /// when `wrap`), or `None` where it lies outside the lattice.
+    fn source_site(&self, x: usize, y: usize, z: usize, m: usize, wrap: bool) -> Option<usize> {
+        let d = self.dims;
+        let e = lattice::E[m];
+        let mut src = [0usize; 3];
+        for (a, (c, step)) in [x, y, z].into_iter().zip(e).enumerate() {
+            let n = d.axis_len(a) as i64;
+            let mut s = c as i64 - i64::from(step);
+            if wrap && self.config.periodic[a] {
+                s = s.rem_euclid(n);
+            }
+            if s < 0 || s >= n {
+                return None;
+            }
+            src[a] = s as usize;
+        }
+        Some(d.index(src[0], src[1], src[2]))
     }
 
     /// Post-collision populations of direction m after marching its inflow without scattering.

@@ -242,10 +242,32 @@ pub fn voxelize(
             }
         }
     }
-    let lambda2 = f64::from(frame.spacing_m).powi(2);
+    let (green, brown) = densities_from_areas(&leaf, &bark, frame.spacing_m, settings);
+    Ok(Voxelized {
+        frame,
+        medium: Medium { dims, green, brown },
+        leaf_area_m2: leaf.iter().map(|&v| v as f32).collect(),
+        bark_area_m2: bark.iter().map(|&v| v as f32).collect(),
+    })
+}
+
+/// Green and brown densities of sites holding one-sided opaque leaf area `leaf_m2` and bark area
+/// `bark_m2` (m², per site, same indexing) on a lattice of spacing `spacing_m`, under the density
+/// and bark models of `settings` (lb-model §5). Shared by the species voxelisation and the scene
+/// lattice ([`super::scene`]), so that both turn area into density alike.
+pub fn densities_from_areas(
+    leaf_m2: &[f64],
+    bark_m2: &[f64],
+    spacing_m: f32,
+    settings: &VoxelSettings,
+) -> (Vec<f32>, Vec<f32>) {
+    debug_assert_eq!(leaf_m2.len(), bark_m2.len());
+    let sites = leaf_m2.len();
+    let (leaf, bark) = (leaf_m2, bark_m2);
+    let lambda2 = f64::from(spacing_m).powi(2);
     let max_total = leaf
         .iter()
-        .zip(&bark)
+        .zip(bark.iter())
         .map(|(l, b)| l + b)
         .fold(0.0f64, f64::max);
     let mut green = vec![0.0f32; sites];
@@ -268,12 +290,7 @@ pub fn voxelize(
         green[i] = g as f32;
         brown[i] = (b as f32).min(1.0 - green[i]);
     }
-    Ok(Voxelized {
-        frame,
-        medium: Medium { dims, green, brown },
-        leaf_area_m2: leaf.iter().map(|&v| v as f32).collect(),
-        bark_area_m2: bark.iter().map(|&v| v as f32).collect(),
-    })
+    (green, brown)
 }
 
 #[cfg(test)]

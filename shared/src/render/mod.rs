@@ -20,6 +20,7 @@ use glam::{Affine3A, Quat, Vec3};
 use rayon::prelude::*;
 
 use crate::accel::{Placement, SceneAccel};
+use crate::lb::scene::SceneLight;
 use crate::lb::settings::LightingModel;
 use crate::lb::species::{LbKey, LbSpeciesLight};
 use crate::scene::{Integrator, Scene};
@@ -83,6 +84,9 @@ pub struct PreparedScene {
     pub indirect: IndirectLight,
     /// Leaf transmittance over reflectance per channel, from the scene's leaf optics.
     pub leaf_t_over_r: Vec3,
+    /// The scene-level lighting (light between trees and on the ground, lb-model §12), when the
+    /// indirect term is lattice-Boltzmann and `lighting.scene_solve` is on.
+    pub scene_light: Option<SceneLight>,
 }
 
 /// The source of the `shade` integrator's indirect term (the path integrator computes its own
@@ -183,6 +187,7 @@ impl PreparedScene {
                     }
                 }))
             },
+            scene_light: None,
         })
     }
 
@@ -223,20 +228,47 @@ impl PreparedScene {
                 )));
             }
         }
-        self.install_lb(lights);
-        Ok(())
+        self.install_lb(lights)
     }
 
     /// Sets the scene's current lights on each species' lighting and makes it the indirect
-    /// term. Callers have checked the keys (or obtained the lights from
-    /// [`crate::lb::cache::load_or_solve`], which guarantees them).
-    fn install_lb(&mut self, mut lights: Vec<LbSpeciesLight>) {
+    /// term; with `lighting.scene_solve`, solves the scene-level lighting too
+    /// ([`Self::solve_scene_light`]). Callers have checked the keys (or obtained the lights
+    /// from [`crate::lb::cache::load_or_solve`], which guarantees them).
+    fn install_lb(&mut self, mut lights: Vec<LbSpeciesLight>) -> Result<(), PrepareError> {
         debug_assert_eq!(lights.len(), self.species.len());
         let scene_lights = crate::lb::species::SceneLights::from_scene(&self.scene);
         for light in &mut lights {
             light.set_lights(scene_lights);
         }
         self.indirect = IndirectLight::Lb(lights);
+        self.scene_light = None;
+        if self.scene.lighting.scene_solve {
+            self.solve_scene_light()?;
+        }
+        Ok(())
+    }
+
+    /// Solves the scene-level lighting (lb-model §12) for this scene's instances and lights and
+    /// keeps it for shading.
+    pub fn solve_scene_light(&mut self) -> Result<(), PrepareError> {
+        let lights = crate::lb::species::SceneLights::from_scene(&self.scene);
+        let (light, stats) =
+            SceneLight::solve(&self.scene, &self.species, &self.scene.lighting, &lights)
+                .map_err(|e| PrepareError(e.to_string()))?;
+        tracing::info!(
+            "scene lighting: {}×{}×{} lattice at {:.2} m, {:.2} s ({:.2} s splat, {:.2} s species \
+             alone)",
+            stats.dims[0],
+            stats.dims[1],
+            stats.dims[2],
+            stats.spacing_m,
+            stats.total_s,
+            stats.splat_s,
+            stats.alone_s
+        );
+        self.scene_light = Some(light);
+        Ok(())
     }
 
     /// Loads or generates every species (in parallel) and builds the BVHs, leaving the indirect
@@ -325,8 +357,7 @@ impl PreparedScene {
             .collect::<Result<Vec<_>, PrepareError>>()?;
         // load_or_solve returns lighting keyed by exactly this mesh and these settings, so the
         // key check of attach_lb (another hash of every mesh) is not repeated.
-        self.install_lb(solved);
-        Ok(())
+        self.install_lb(solved)
     }
 
     /// Triangles summed over instances (what a non-instanced renderer would hold).

@@ -27,35 +27,57 @@ use glam::Vec3;
 use super::surface::{intersect, sun_direct, Material};
 use super::{IndirectLight, PreparedScene, Sample};
 use crate::accel::cols_to_affine;
+use crate::lb::scene::SceneLight;
 use crate::lb::species::InstanceLight;
 use crate::tile::{Tile, TileImage};
 use crate::trace::Ray;
 
+/// The lattice-Boltzmann lookups of one tile: per scene instance, its species' fine field for its
+/// rotation and, with the scene solve, its species' coarse alone field for the ratio.
+struct LbLookups<'a> {
+    fine: Vec<InstanceLight<'a>>,
+    scene: Option<(&'a SceneLight, Vec<Option<InstanceLight<'a>>>)>,
+}
+
 /// Renders `tile` with the `shade` integrator.
 pub(super) fn render_tile(ps: &PreparedScene, tile: Tile) -> TileImage {
     // Per scene instance, the LB basis weights for its rotation (cheap; once per tile).
-    let instance_lights: Option<Vec<InstanceLight<'_>>> = match &ps.indirect {
-        IndirectLight::Lb(lights) => Some(
-            ps.scene
+    let lookups: Option<LbLookups<'_>> = match &ps.indirect {
+        IndirectLight::Lb(lights) => {
+            let species_of = |inst: &crate::scene::InstanceDef| {
+                ps.scene
+                    .species_index(&inst.species)
+                    .expect("validated: instances name species")
+            };
+            let fine = ps
+                .scene
                 .instances
                 .iter()
-                .map(|inst| {
-                    let s = ps
-                        .scene
-                        .species_index(&inst.species)
-                        .expect("validated: instances name species");
-                    lights[s].instance(inst.rotation_deg.to_radians())
-                })
-                .collect(),
-        ),
+                .map(|inst| lights[species_of(inst)].instance(inst.rotation_deg.to_radians()))
+                .collect();
+            let scene = ps.scene_light.as_ref().map(|sl| {
+                let alone = ps
+                    .scene
+                    .instances
+                    .iter()
+                    .map(|inst| {
+                        sl.alone()[species_of(inst)]
+                            .as_ref()
+                            .map(|a| a.instance(inst.rotation_deg.to_radians()))
+                    })
+                    .collect();
+                (sl, alone)
+            });
+            Some(LbLookups { fine, scene })
+        }
         IndirectLight::Ambient => None,
     };
-    let lb = instance_lights.as_deref();
+    let lb = lookups.as_ref();
     super::render_samples(ps, tile, |ray, _pixel, _sample| trace_primary(ps, lb, ray))
 }
 
 /// Shades one primary ray.
-fn trace_primary(ps: &PreparedScene, lb: Option<&[InstanceLight<'_>]>, ray: Ray) -> Sample {
+fn trace_primary(ps: &PreparedScene, lb: Option<&LbLookups<'_>>, ray: Ray) -> Sample {
     let sky_l = Vec3::from(ps.scene.sky.radiance);
     let mut out = Sample {
         rays: 1,
@@ -70,12 +92,16 @@ fn trace_primary(ps: &PreparedScene, lb: Option<&[InstanceLight<'_>]>, ray: Ray)
     out.direct = direct;
     out.rays += shadow_rays;
     out.indirect = match (hit.material, lb) {
-        (Material::Leaf | Material::Bark, Some(lights)) => {
+        (Material::Leaf | Material::Bark, Some(lb)) => {
             let inst = &ps.accel.instances[hit.instance as usize];
             let object_from_world = cols_to_affine(&inst.object_from_world);
-            let phi = Vec3::from(
-                lights[inst.scene_index as usize].sample(object_from_world.transform_point3(hit.p)),
-            );
+            let local = object_from_world.transform_point3(hit.p);
+            let mut phi = Vec3::from(lb.fine[inst.scene_index as usize].sample(local));
+            if let Some((scene, alone)) = &lb.scene {
+                if let Some(alone) = &alone[inst.scene_index as usize] {
+                    phi *= scene.ratio(hit.p, Vec3::from(alone.sample(local)));
+                }
+            }
             let sides = if hit.material == Material::Leaf {
                 Vec3::ONE + ps.leaf_t_over_r
             } else {
@@ -83,7 +109,17 @@ fn trace_primary(ps: &PreparedScene, lb: Option<&[InstanceLight<'_>]>, ray: Ray)
             };
             hit.albedo * sides * phi * (0.25 / std::f32::consts::PI)
         }
-        // The ground, and trees under the ambient model, see the uniform sky.
+        // The ground under the scene solve: the irradiance on its upward face.
+        (
+            Material::Ground,
+            Some(LbLookups {
+                scene: Some((scene, _)),
+                ..
+            }),
+        ) if scene.covers_xy(hit.p) => {
+            hit.albedo * scene.irradiance(hit.p, Vec3::Z) * std::f32::consts::FRAC_1_PI
+        }
+        // The ground otherwise, and trees under the ambient model, see the uniform sky.
         _ => {
             out.ambient = hit.albedo * sky_l;
             out.ambient

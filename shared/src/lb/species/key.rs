@@ -101,7 +101,13 @@ pub fn species_key(
     h.update(mesh.surfaces.iter().map(|s| *s as u8).collect::<Vec<u8>>());
     hash_texture(&mut h, &species.leaf_texture);
     hash_texture(&mut h, &species.bark_texture);
-    h.update(serde_json::to_vec(settings).expect("lighting settings serialise to JSON"));
+    // The scene solve's settings do not change a species' own solve.
+    let own = LightingSettings {
+        scene_solve: true,
+        scene_lattice_size: LightingSettings::default().scene_lattice_size,
+        ..settings.clone()
+    };
+    h.update(serde_json::to_vec(&own).expect("lighting settings serialise to JSON"));
     for v in lights.ground_albedo {
         h.update(v.to_le_bytes());
     }
