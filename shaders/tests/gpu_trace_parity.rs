@@ -165,6 +165,10 @@ fn gpu_lb_lit_tiles_match_the_cpu_renderer_and_the_lb_term_is_not_ambient() {
         return;
     };
     let ps = prepared_patch_lb();
+    assert!(
+        ps.scene_light.is_some(),
+        "the scene-level lighting is on by default"
+    );
     let (same, total, tree_hits) = primary_hit_agreement(ctx, &ps);
     let hit_fraction = same as f64 / total as f64;
     assert!(tree_hits * 4 > total, "the camera should see mostly trees");
@@ -184,6 +188,7 @@ fn gpu_lb_lit_tiles_match_the_cpu_renderer_and_the_lb_term_is_not_ambient() {
     let ambient = prepared_patch();
     let (mut gpu_combined, mut cpu_combined) = (Vec::new(), Vec::new());
     let (mut lb_diff, mut lb_sum, mut lb_vs_ambient) = (0.0f64, 0.0f64, 0.0f64);
+    let (mut ambient_diff, mut ambient_sum) = (0.0f64, 0.0f64);
     for (tile, gpu) in tiles.iter().zip(&gpu_tiles) {
         let cpu = render_tile(&ps, *tile);
         let amb = render_tile(&ambient, *tile);
@@ -200,6 +205,9 @@ fn gpu_lb_lit_tiles_match_the_cpu_renderer_and_the_lb_term_is_not_ambient() {
                 lb_diff += (g - k).abs();
                 lb_sum += k.abs();
                 lb_vs_ambient += (k - a).abs();
+                let (ga, ka) = (f64::from(gpu.ambient[i][c]), f64::from(cpu.ambient[i][c]));
+                ambient_diff += (ga - ka).abs();
+                ambient_sum += ka.abs();
             }
         }
     }
@@ -223,5 +231,11 @@ fn gpu_lb_lit_tiles_match_the_cpu_renderer_and_the_lb_term_is_not_ambient() {
     assert!(
         lb_rel < 0.1 * ambient_rel && lb_rel <= 1e-5,
         "the GPU's LB layer differs from the CPU's by {lb_rel} (relative L1)"
+    );
+    // The ambient layer (the sky background; the ground lies under the scene lattice and is LB
+    // light) agrees too.
+    assert!(
+        ambient_diff <= 1e-5 * ambient_sum.max(1e-9),
+        "the GPU's ambient layer differs from the CPU's by {ambient_diff} of {ambient_sum}"
     );
 }

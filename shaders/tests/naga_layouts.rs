@@ -320,6 +320,13 @@ fn trace_and_shade_shaders_validate_and_mirror_the_accel_pod_types() {
             ("instance_count", offset_of!(P, instance_count)),
             ("indirect_lb", offset_of!(P, indirect_lb)),
             ("lb_chunk_words_log2", offset_of!(P, lb_chunk_words_log2)),
+            ("scene_light", offset_of!(P, scene_light)),
+            ("scene_first_word", offset_of!(P, scene_first_word)),
+            ("alone_first", offset_of!(P, alone_first)),
+            ("scene_origin_m", offset_of!(P, scene_origin_m)),
+            ("scene_spacing_m", offset_of!(P, scene_spacing_m)),
+            ("scene_dims", offset_of!(P, scene_dims)),
+            ("scene_epsilon", offset_of!(P, scene_epsilon)),
         ],
     );
     use sylva_shaders::trace::{LbInstance as I, LbTerm as T};

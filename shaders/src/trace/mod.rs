@@ -90,10 +90,28 @@ pub struct TraceParams {
     /// log2 of the words per LB data buffer: value word w is word `w & (2^k − 1)` of buffer
     /// `w >> k` (k ≤ [`MAX_LB_CHUNK_WORDS_LOG2`]).
     pub lb_chunk_words_log2: u32,
+    /// 1: the scene-level lighting (lb-model §12) scales tree light and lights the ground.
+    pub scene_light: u32,
+    /// First word of the scene lattice's node values (f32, `sylva_core::lb::scene::NODE_VALUES`
+    /// per node) in the LB value stream.
+    pub scene_first_word: u32,
+    /// Index in the LB instance array of the first alone record (one per instance, after the
+    /// instances' own records; `term_count = 0` where the species has none).
+    pub alone_first: u32,
+    /// World position of the scene lattice's node (0, 0, 0), metres.
+    pub scene_origin_m: [f32; 3],
+    /// Scene lattice spacing, metres.
+    pub scene_spacing_m: f32,
+    /// Scene lattice nodes along x, y, z.
+    pub scene_dims: [u32; 3],
     /// Padding to 16 bytes.
-    pub _pad: [u32; 3],
+    pub _pad0: u32,
+    /// ε of the scene/alone ratio per channel.
+    pub scene_epsilon: [f32; 3],
+    /// Padding to 16 bytes.
+    pub _pad1: u32,
 }
-const _: () = assert!(size_of::<TraceParams>() == 176);
+const _: () = assert!(size_of::<TraceParams>() == 224);
 
 /// Constant tables; mirrored by `struct ShadeConstants` in WGSL.
 #[repr(C)]

@@ -7,6 +7,7 @@
 //! [`kernel::LB_DATA_BINDINGS`] buffers of at most 128 MiB ([`LbUpload`]).
 
 use sylva_core::lb::field::Precision;
+use sylva_core::lb::species::LbSpeciesLight;
 use sylva_core::render::{IndirectLight, PreparedScene};
 use sylva_core::texture::srgb_to_linear;
 
@@ -28,12 +29,18 @@ pub struct GpuScene {
 /// The lattice-Boltzmann arrays of a prepared scene as the shading kernel reads them.
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct LbUpload {
-    /// One record per `SceneAccel::instances` entry.
+    /// One record per `SceneAccel::instances` entry; with the scene-level lighting, then one
+    /// alone record per entry (from [`Self::alone_first`]).
     pub instances: Vec<LbInstance>,
     /// The weighted fields of every instance, instance after instance.
     pub terms: Vec<LbTerm>,
-    /// Every species' fields (sky, then sun basis), each starting on a word boundary.
+    /// Every species' fields (sky, then sun basis), each starting on a word boundary; then the
+    /// species' alone fields and the scene lattice's node values (f32 words).
     pub words: Vec<u32>,
+    /// With the scene-level lighting: the first word of the scene lattice's node values.
+    pub scene_first_word: Option<u32>,
+    /// Index in [`Self::instances`] of the first alone record.
+    pub alone_first: u32,
 }
 
 impl LbUpload {
@@ -44,78 +51,115 @@ impl LbUpload {
         };
         let mut up = Self::default();
         // Per species: the value offset of its sky field and of each basis field.
-        let mut field_offsets: Vec<Vec<u32>> = Vec::with_capacity(lights.len());
-        for (s, light) in lights.iter().enumerate() {
-            let (sky, basis) = light.fields();
-            let frame = light.frame();
-            if frame.n < 2 {
-                return Err(GpuError::Input(format!(
-                    "species {s}: an LB lattice of {} nodes per axis cannot be interpolated",
-                    frame.n
-                )));
-            }
-            let is_f16 = sky.precision() == Precision::F16;
-            let mut offsets = Vec::with_capacity(1 + basis.len());
-            for field in std::iter::once(sky).chain(basis.iter().map(|b| &b.field)) {
-                if field.precision() != sky.precision() || field.frame() != frame {
-                    return Err(GpuError::Input(format!(
-                        "species {s}: LB fields differ in precision or lattice frame"
-                    )));
-                }
-                let word = up.words.len() as u64;
-                let value = if is_f16 { 2 * word } else { word };
-                offsets.push(u32::try_from(value).map_err(|_| {
-                    GpuError::Limits(format!("LB fields of species {s} start beyond 2^32 values"))
-                })?);
-                let bytes = field.raw_bytes();
-                up.words.extend(bytes.chunks(4).map(|c| {
-                    let mut w = [0u8; 4];
-                    w[..c.len()].copy_from_slice(c);
-                    u32::from_le_bytes(w)
-                }));
-            }
-            field_offsets.push(offsets);
-        }
+        let field_offsets = lights
+            .iter()
+            .enumerate()
+            .map(|(s, light)| up.push_fields(&format!("species {s}"), light))
+            .collect::<Result<Vec<_>>>()?;
         let scene = &ps.scene;
-        for (i, inst) in ps.accel.instances.iter().enumerate() {
-            let def = scene
-                .instances
-                .get(inst.scene_index as usize)
-                .ok_or_else(|| {
-                    GpuError::Input(format!(
-                        "accel instance {i} names scene instance {} of {}",
-                        inst.scene_index,
-                        scene.instances.len()
-                    ))
-                })?;
+        let species_of = |i: usize, scene_index: u32| -> Result<(usize, f32)> {
+            let def = scene.instances.get(scene_index as usize).ok_or_else(|| {
+                GpuError::Input(format!(
+                    "accel instance {i} names scene instance {scene_index} of {}",
+                    scene.instances.len()
+                ))
+            })?;
             let s = scene.species_index(&def.species).ok_or_else(|| {
                 GpuError::Input(format!("instance {i}: unknown species {:?}", def.species))
             })?;
-            let (light, offsets) = (&lights[s], &field_offsets[s]);
-            // The same weights as render_tile: InstanceLight for the scene rotation.
-            let view = light.instance(def.rotation_deg.to_radians());
-            let first_term = up.terms.len() as u32;
-            up.terms.push(LbTerm {
-                weight: view.sky_weight(),
-                value_offset: offsets[0],
-            });
-            for &(b, weight) in view.weights() {
-                up.terms.push(LbTerm {
-                    weight,
-                    value_offset: offsets[1 + b],
-                });
+            Ok((s, def.rotation_deg.to_radians()))
+        };
+        for (i, inst) in ps.accel.instances.iter().enumerate() {
+            let (s, rotation_rad) = species_of(i, inst.scene_index)?;
+            up.push_instance(&lights[s], &field_offsets[s], rotation_rad);
+        }
+        if let Some(sl) = &ps.scene_light {
+            let alone_offsets = sl
+                .alone()
+                .iter()
+                .enumerate()
+                .map(|(s, light)| {
+                    light
+                        .as_ref()
+                        .map(|l| up.push_fields(&format!("species {s} alone"), l))
+                        .transpose()
+                })
+                .collect::<Result<Vec<_>>>()?;
+            up.alone_first = up.instances.len() as u32;
+            for (i, inst) in ps.accel.instances.iter().enumerate() {
+                let (s, rotation_rad) = species_of(i, inst.scene_index)?;
+                match (&sl.alone()[s], &alone_offsets[s]) {
+                    (Some(light), Some(offsets)) => up.push_instance(light, offsets, rotation_rad),
+                    _ => up.instances.push(LbInstance::default()),
+                }
             }
-            let frame = light.frame();
-            up.instances.push(LbInstance {
-                origin_m: frame.origin_m,
-                spacing_m: frame.spacing_m,
-                n: frame.n,
-                first_term,
-                term_count: up.terms.len() as u32 - first_term,
-                is_f16: u32::from(light.fields().0.precision() == Precision::F16),
-            });
+            up.scene_first_word = Some(u32::try_from(up.words.len()).map_err(|_| {
+                GpuError::Limits("the scene lattice starts beyond 2^32 LB words".into())
+            })?);
+            up.words
+                .extend(sl.node_values().iter().map(|v| v.to_bits()));
         }
         Ok(Some(up))
+    }
+
+    /// Appends a species light's fields (sky, then sun basis) to the value stream; returns the
+    /// value offset of each.
+    fn push_fields(&mut self, what: &str, light: &LbSpeciesLight) -> Result<Vec<u32>> {
+        let (sky, basis) = light.fields();
+        let frame = light.frame();
+        if frame.n < 2 {
+            return Err(GpuError::Input(format!(
+                "{what}: an LB lattice of {} nodes per axis cannot be interpolated",
+                frame.n
+            )));
+        }
+        let is_f16 = sky.precision() == Precision::F16;
+        let mut offsets = Vec::with_capacity(1 + basis.len());
+        for field in std::iter::once(sky).chain(basis.iter().map(|b| &b.field)) {
+            if field.precision() != sky.precision() || field.frame() != frame {
+                return Err(GpuError::Input(format!(
+                    "{what}: LB fields differ in precision or lattice frame"
+                )));
+            }
+            let word = self.words.len() as u64;
+            let value = if is_f16 { 2 * word } else { word };
+            offsets.push(u32::try_from(value).map_err(|_| {
+                GpuError::Limits(format!("LB fields of {what} start beyond 2^32 values"))
+            })?);
+            let bytes = field.raw_bytes();
+            self.words.extend(bytes.chunks(4).map(|c| {
+                let mut w = [0u8; 4];
+                w[..c.len()].copy_from_slice(c);
+                u32::from_le_bytes(w)
+            }));
+        }
+        Ok(offsets)
+    }
+
+    /// Appends one instance record and its terms: the same weights as `render_tile`,
+    /// `InstanceLight` for the instance's rotation.
+    fn push_instance(&mut self, light: &LbSpeciesLight, offsets: &[u32], rotation_rad: f32) {
+        let view = light.instance(rotation_rad);
+        let first_term = self.terms.len() as u32;
+        self.terms.push(LbTerm {
+            weight: view.sky_weight(),
+            value_offset: offsets[0],
+        });
+        for &(b, weight) in view.weights() {
+            self.terms.push(LbTerm {
+                weight,
+                value_offset: offsets[1 + b],
+            });
+        }
+        let frame = light.frame();
+        self.instances.push(LbInstance {
+            origin_m: frame.origin_m,
+            spacing_m: frame.spacing_m,
+            n: frame.n,
+            first_term,
+            term_count: self.terms.len() as u32 - first_term,
+            is_f16: u32::from(light.fields().0.precision() == Precision::F16),
+        });
     }
 
     /// The value words split into chunks of 2^`chunk_words_log2` words, one per data binding.
@@ -243,7 +287,7 @@ impl GpuScene {
         let spp = scene.render.samples_per_pixel.max(1);
         let strata_x = (spp as f32).sqrt().ceil() as u32;
         let camera = &ps.camera;
-        let base_params = TraceParams {
+        let mut base_params = TraceParams {
             origin: camera.origin.into(),
             image_width_px: camera.width,
             forward: camera.forward.into(),
@@ -265,6 +309,20 @@ impl GpuScene {
             lb_chunk_words_log2: chunk_words_log2,
             ..TraceParams::default()
         };
+        if let (Some(sl), Some(first_word)) = (
+            &ps.scene_light,
+            lb.as_ref().and_then(|up| up.scene_first_word),
+        ) {
+            let frame = sl.frame();
+            base_params.scene_light = 1;
+            base_params.scene_first_word = first_word;
+            base_params.alone_first = lb.as_ref().map_or(0, |up| up.alone_first);
+            base_params.scene_origin_m = frame.origin_m;
+            base_params.scene_spacing_m = frame.spacing_m;
+            base_params.scene_dims =
+                [frame.dims.nx, frame.dims.ny, frame.dims.nz].map(|n| n as u32);
+            base_params.scene_epsilon = sl.epsilon();
+        }
         Ok(Self {
             bind_inputs: buffers,
             lb_inputs,
@@ -282,6 +340,19 @@ impl GpuScene {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_shading_kernel_reads_the_scene_lattice_with_the_cpu_layout() {
+        use sylva_core::lb::scene::{face_offset, MAX_RATIO, NODE_VALUES};
+        let src = include_str!("shade.wgsl");
+        for line in [
+            format!("const SCENE_NODE_VALUES: u32 = {NODE_VALUES}u;"),
+            format!("const SCENE_MAX_RATIO: f32 = {MAX_RATIO:.1};"),
+            format!("const SCENE_FACE_UP: u32 = {}u;", face_offset(2, true)),
+        ] {
+            assert!(src.contains(&line), "shade.wgsl lacks `{line}`");
+        }
+    }
     use glam::Vec3;
     use sylva_core::lb::species::{LbSpeciesLight, SceneLights};
     use sylva_core::scene::Scene;
@@ -404,17 +475,34 @@ precision = "{precision}"
             let IndirectLight::Lb(lights) = &ps.indirect else {
                 panic!("LB-lit scene");
             };
-            assert_eq!(up.instances.len(), ps.accel.instances.len());
+            // The instances' own records, then (scene-level lighting) one alone record each.
+            let count = ps.accel.instances.len();
+            let scene_light = ps.scene_light.as_ref().expect("the scene solve is on");
+            assert_eq!(up.alone_first as usize, count);
+            assert_eq!(up.instances.len(), 2 * count);
+            assert_eq!(
+                up.words[up.scene_first_word.expect("scene values") as usize..],
+                scene_light
+                    .node_values()
+                    .iter()
+                    .map(|v| v.to_bits())
+                    .collect::<Vec<_>>()[..]
+            );
             let expected_f16 = u32::from(precision == "f16");
             let mut checked = 0;
-            for (i, inst) in ps.accel.instances.iter().enumerate() {
+            for (i, inst) in (0..2 * count).map(|i| (i, &ps.accel.instances[i % count])) {
                 let li = up.instances[i];
                 assert_eq!(li.is_f16, expected_f16);
                 let def = &ps.scene.instances[inst.scene_index as usize];
                 let s = ps.scene.species_index(&def.species).expect("species");
-                let view = lights[s].instance(def.rotation_deg.to_radians());
+                let light = if i < count {
+                    &lights[s]
+                } else {
+                    scene_light.alone()[s].as_ref().expect("alone light")
+                };
+                let view = light.instance(def.rotation_deg.to_radians());
                 assert_eq!(li.term_count as usize, 1 + view.weights().len());
-                let frame = lights[s].frame();
+                let frame = light.frame();
                 let extent = frame.spacing_m * (frame.n - 1) as f32;
                 // Nodes, cell interiors, faces and points outside the lattice (clamped).
                 for k in 0..64 {

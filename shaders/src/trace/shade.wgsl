@@ -4,10 +4,16 @@
 // ground plane and the sky, box-filtered over the samples into the AOVs of
 // sylva_core::tile::TileImage. It mirrors sylva_core::render::shade::trace_primary and render_tile, and
 // the LB lookup mirrors sylva_core::lb::species::InstanceLight::sample and
-// sylva_core::lb::field::LbField::sample_lattice.
+// sylva_core::lb::field::LbField::sample_lattice; with the scene-level lighting (lb-model §12) a tree's
+// φ is scaled by the scene/alone ratio and the ground takes the scene lattice's upward irradiance,
+// mirroring sylva_core::lb::scene::SceneLight.
 
 const PI: f32 = 3.14159265358979;
 const WORDS_PER_PIXEL: u32 = 17u;
+// sylva_core::lb::scene::{NODE_VALUES, MAX_RATIO} and the value offset of the upward face.
+const SCENE_NODE_VALUES: u32 = 21u;
+const SCENE_MAX_RATIO: f32 = 4.0;
+const SCENE_FACE_UP: u32 = 15u;
 
 struct Sample {
     direct: vec3<f32>,
@@ -143,6 +149,50 @@ fn lb_phi(li: LbInstance, u_in: vec3<f32>) -> vec3<f32> {
     return out;
 }
 
+// The scene lattice's values `value`..`value + 3` (one per channel) of every node, trilinear at
+// world position p: mirrors sylva_core::lb::scene::SceneLight's lookup (clamped to the lattice,
+// NaN to 0, corners with x fastest then y then z, zero weights skipped).
+fn scene_values(p: vec3<f32>, value: u32) -> vec3<f32> {
+    let d = params.scene_dims;
+    let u_raw = (p - params.scene_origin_m) / params.scene_spacing_m;
+    let top = vec3<f32>(d - vec3<u32>(1u));
+    let u = clamp(select(u_raw, vec3<f32>(0.0), u_raw != u_raw), vec3<f32>(0.0), top);
+    let i0 = min(vec3<u32>(floor(u)), max(d, vec3<u32>(2u)) - vec3<u32>(2u));
+    let i1 = min(i0 + vec3<u32>(1u), d - vec3<u32>(1u));
+    let f = clamp(u - vec3<f32>(i0), vec3<f32>(0.0), vec3<f32>(1.0));
+    var out = vec3<f32>(0.0);
+    for (var k = 0u; k < 8u; k++) {
+        let hi = vec3<bool>((k & 1u) == 1u, ((k >> 1u) & 1u) == 1u, (k >> 2u) == 1u);
+        let wv = select(vec3<f32>(1.0) - f, f, hi);
+        let w = wv.x * wv.y * wv.z;
+        if w != 0.0 {
+            let c = select(i0, i1, hi);
+            let base = params.scene_first_word + (c.x + d.x * (c.y + d.y * c.z)) * SCENE_NODE_VALUES
+                + value;
+            out += w * vec3<f32>(
+                bitcast<f32>(lb_word(base)),
+                bitcast<f32>(lb_word(base + 1u)),
+                bitcast<f32>(lb_word(base + 2u)),
+            );
+        }
+    }
+    return out;
+}
+
+// SceneLight::ratio: the scene fluence over the alone fluence, both with ε, capped.
+fn scene_ratio(p: vec3<f32>, alone_phi: vec3<f32>) -> vec3<f32> {
+    let eps = params.scene_epsilon;
+    let r = (scene_values(p, 0u) + eps) / (max(alone_phi, vec3<f32>(0.0)) + eps);
+    return clamp(r, vec3<f32>(0.0), vec3<f32>(SCENE_MAX_RATIO));
+}
+
+// SceneLight::covers_xy.
+fn scene_covers_xy(p: vec3<f32>) -> bool {
+    let u = (p - params.scene_origin_m) / params.scene_spacing_m;
+    let d = vec3<f32>(params.scene_dims);
+    return u.x >= -0.5 && u.y >= -0.5 && u.x <= d.x - 0.5 && u.y <= d.y - 0.5;
+}
+
 fn texel_linear(t: u32) -> vec3<f32> {
     let r = t & 255u;
     let g = (t >> 8u) & 255u;
@@ -204,7 +254,13 @@ fn shade_primary(ray: Ray) -> Sample {
         if params.indirect_lb != 0u {
             let li = lb_instances[hit.instance];
             let local = transform_point(inst.object_from_world, p);
-            let phi = lb_phi(li, (local - li.origin_m) / li.spacing_m);
+            var phi = lb_phi(li, (local - li.origin_m) / li.spacing_m);
+            if params.scene_light != 0u {
+                let la = lb_instances[params.alone_first + hit.instance];
+                if la.term_count > 0u {
+                    phi *= scene_ratio(p, lb_phi(la, (local - la.origin_m) / la.spacing_m));
+                }
+            }
             var sides = vec3<f32>(1.0);
             if g.is_leaf != 0u {
                 sides = vec3<f32>(1.0) + params.leaf_transmittance_over_reflectance;
@@ -227,8 +283,12 @@ fn shade_primary(ray: Ray) -> Sample {
                 out.direct = albedo * sun_e * (cos / PI);
             }
         }
-        out.ambient = albedo * sky_l;
-        out.indirect = out.ambient;
+        if params.indirect_lb != 0u && params.scene_light != 0u && scene_covers_xy(p) {
+            out.indirect = albedo * scene_values(p, SCENE_FACE_UP) * (1.0 / PI);
+        } else {
+            out.ambient = albedo * sky_l;
+            out.indirect = out.ambient;
+        }
         out.depth = ground_t;
         out.normal = vec3<f32>(0.0, 0.0, 1.0);
     } else {

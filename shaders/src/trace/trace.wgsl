@@ -29,9 +29,15 @@ struct TraceParams {
     instance_count: u32,
     indirect_lb: u32,
     lb_chunk_words_log2: u32,
+    scene_light: u32,
+    scene_first_word: u32,
+    alone_first: u32,
+    scene_origin_m: vec3<f32>,
+    scene_spacing_m: f32,
+    scene_dims: vec3<u32>,
+    _pad0: u32,
+    scene_epsilon: vec3<f32>,
     _pad1: u32,
-    _pad2: u32,
-    _pad3: u32,
 }
 
 // Mirrors sylva_core::accel::BvhNode (32 bytes).
