@@ -43,6 +43,10 @@ pub struct FidelityBenchArgs {
     /// Write `<case>_{lb,reference,ambient}.png` and a side-by-side `<case>.png` here.
     #[arg(long)]
     pub images: Option<PathBuf>,
+    /// Which cases to run, comma-separated: `forest_patch`, `single_tree` (the default pair)
+    /// and `demo` (the whole beech demo at the same downscale).
+    #[arg(long, value_delimiter = ',', default_values_t = [String::from("forest_patch"), String::from("single_tree")])]
+    pub cases: Vec<String>,
     /// Keep each reference frame here (`<case>_reference_<digest>.npy`, named by a digest of
     /// the scene and its sample count) and reuse it when the same reference is asked for again.
     #[arg(long)]
@@ -155,10 +159,21 @@ pub fn run(args: FidelityBenchArgs) -> anyhow::Result<()> {
         args.spp,
         rayon::current_num_threads()
     );
-    for (case, scene) in [
-        ("forest_patch", beech_patch(args.downscale)),
-        ("single_tree", single_beech(args.downscale)),
-    ] {
+    for case in &args.cases {
+        let scene = match case.as_str() {
+            "forest_patch" => beech_patch(args.downscale),
+            "single_tree" => single_beech(args.downscale),
+            "demo" => {
+                let mut scene = sylva_core::demo::beech();
+                let d = args.downscale.max(1);
+                scene.camera.width = (scene.camera.width / d).max(8);
+                scene.camera.height = (scene.camera.height / d).max(8);
+                scene
+            }
+            other => anyhow::bail!(
+                "unknown case {other:?}: the cases are forest_patch, single_tree and demo"
+            ),
+        };
         run_case(case, scene, &args)?;
     }
     Ok(())
