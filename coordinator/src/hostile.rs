@@ -645,7 +645,11 @@ impl Run {
                 let bytes = match &a.task {
                     TaskSpec::Tile(tile) => {
                         let mut image = TileImage::zeroed(*tile);
-                        let bad = if noise % 2 == 0 { f32::NAN } else { -1.0 };
+                        let bad = if noise.is_multiple_of(2) {
+                            f32::NAN
+                        } else {
+                            -1.0
+                        };
                         let at = noise % image.combined.len();
                         image.combined[at][noise % 3] = bad;
                         tile_bytes(&image)
@@ -715,7 +719,7 @@ impl Run {
             if let (Some((done, fails)), Some((done_after, fails_after))) =
                 (before, self.counters(a.job))
             {
-                let bad_bytes_passed = kind % CORRUPTIONS == 0 && done_after == done + 1;
+                let bad_bytes_passed = kind.is_multiple_of(CORRUPTIONS) && done_after == done + 1;
                 if !(bad_bytes_passed || (done_after == done && fails_after == fails + 1)) {
                     return Err(format!(
                         "corruption {} of attempt {}: tasks done {done} → {done_after}, failed \
@@ -798,7 +802,7 @@ impl Run {
             // Its own live attempt is no foreign report; leave it to the other steps.
             return Ok(());
         }
-        let msg = if choice % 2 == 0 {
+        let msg = if choice.is_multiple_of(2) {
             failed(attempt, "not mine".into())
         } else {
             chunks(attempt, b"\x0a\x00", 16).remove(0)

@@ -288,7 +288,7 @@ mod tests {
                 t.indirect[i] = [0.5, v * 0.75, x * y];
                 t.ambient[i] = [0.25, v * 0.5, 0.0];
                 t.normal[i] = [x.sin(), y.cos(), 0.5];
-                t.depth[i] = if (tile.x0 + col) % 7 == 0 {
+                t.depth[i] = if (tile.x0 + col).is_multiple_of(7) {
                     f32::INFINITY
                 } else {
                     v
