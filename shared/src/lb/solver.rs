@@ -365,7 +365,7 @@ impl<T: Real> Solver<T> {
         let mut relative_change = f64::INFINITY;
         let mut converged = false;
         while self.steps < self.config.max_steps {
-            let check = (self.steps + 1) % k == 0;
+            let check = (self.steps + 1).is_multiple_of(k);
             let (phi_l1, dphi_l1) = self.step_inner(check);
             if check {
                 relative_change = if phi_l1 > 0.0 {
