@@ -67,6 +67,27 @@ pub enum CoordinatorError {
         /// The I/O error.
         source: std::io::Error,
     },
+    /// Another coordinator holds the data folder's lock (see `data_lock.rs`).
+    #[error("{}", in_use_message(dir, *holder_pid))]
+    DataDirInUse {
+        /// The data folder.
+        dir: std::path::PathBuf,
+        /// The holder's process id, as it wrote it into the lock file.
+        holder_pid: Option<u32>,
+    },
+}
+
+/// The message of [`CoordinatorError::DataDirInUse`].
+fn in_use_message(dir: &std::path::Path, holder_pid: Option<u32>) -> String {
+    let holder = match holder_pid {
+        Some(pid) => format!("another coordinator (pid {pid})"),
+        None => "another coordinator".to_string(),
+    };
+    format!(
+        "the data folder {} is in use by {holder}: one coordinator per data folder; stop that \
+         one or give this one another data_dir (--data-dir)",
+        dir.display()
+    )
 }
 
 impl From<CoordinatorError> for tonic::Status {
@@ -85,7 +106,9 @@ impl From<CoordinatorError> for tonic::Status {
             E::TooLarge(_) => tonic::Status::resource_exhausted(message),
             E::UnknownJob(_) => tonic::Status::not_found(message),
             E::Unavailable(_) => tonic::Status::unavailable(message),
-            E::Internal(_) | E::Storage { .. } => tonic::Status::internal(message),
+            E::Internal(_) | E::Storage { .. } | E::DataDirInUse { .. } => {
+                tonic::Status::internal(message)
+            }
         }
     }
 }

@@ -9,7 +9,8 @@
 //! hub with channel downlinks and no sockets.
 //!
 //! The hub owns the coordinator's data folder: the blob store (`blobs/`, its own lock) and the
-//! jobs' frames and outputs (`frames/`, see [`crate::frame_store`]).
+//! jobs' frames and outputs (`frames/`, see [`crate::frame_store`]), behind the folder's lock
+//! ([`crate::data_lock`]), taken before either is opened.
 
 use std::sync::{Arc, Mutex, MutexGuard, PoisonError};
 use std::time::Instant;
@@ -18,6 +19,7 @@ use tokio::sync::broadcast;
 
 use crate::blob_store::BlobStore;
 use crate::config::CoordinatorConfig;
+use crate::data_lock::DataDirLock;
 use crate::domain::{
     AttemptId, FailureKind, JobEvent, JobId, JobSpec, JobState, JobStatus, Outputs, SubmittedJob,
     TaskKind, WorkerEvent, WorkerHello, WorkerId, WorkerStatus,
@@ -55,6 +57,8 @@ pub struct Hub {
     frames: FrameStore,
     /// The configuration.
     config: CoordinatorConfig,
+    /// This hub's hold on the data folder (released before a temporary folder is removed).
+    _data_lock: DataDirLock,
     /// The data folder when the configuration names none: removed when the hub is dropped,
     /// after everything in it (declared last, so dropped last).
     _temporary_data_dir: Option<tempfile::TempDir>,
@@ -62,7 +66,8 @@ pub struct Hub {
 
 impl Hub {
     /// A hub with no jobs and no workers, keeping its files in `config.data_dir` (or a temporary
-    /// folder). Fails if the folder cannot be made ready.
+    /// folder). Fails if the folder cannot be made ready, or with
+    /// [`CoordinatorError::DataDirInUse`] if another coordinator holds it.
     pub fn new(config: CoordinatorConfig) -> Result<Arc<Self>, CoordinatorError> {
         let (temporary, data_dir) = match &config.data_dir {
             Some(dir) => (None, dir.clone()),
@@ -78,6 +83,8 @@ impl Hub {
                 (Some(temp), path)
             }
         };
+        // Locked before anything in it is emptied or indexed.
+        let data_lock = DataDirLock::acquire(&data_dir)?;
         let blobs = BlobStore::open(
             &data_dir.join("blobs"),
             config.max_blob_store_bytes,
@@ -94,6 +101,7 @@ impl Hub {
             blobs,
             frames,
             config,
+            _data_lock: data_lock,
             _temporary_data_dir: temporary,
         }))
     }

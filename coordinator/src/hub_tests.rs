@@ -958,3 +958,38 @@ fn a_species_solved_again_too_often_in_one_job_is_an_ordinary_failure_of_the_rep
         "the last report counts against b"
     );
 }
+
+#[test]
+fn a_second_hub_on_a_data_folder_in_use_is_refused_and_leaves_the_first_ones_jobs_alone() {
+    let temp = tempfile::tempdir().unwrap();
+    let data_dir = temp.path().join("data");
+    let on = |dir: &std::path::Path| {
+        Hub::new(CoordinatorConfig {
+            data_dir: Some(dir.to_path_buf()),
+            ..CoordinatorConfig::default()
+        })
+    };
+    let first = on(&data_dir).unwrap();
+    let job = submit_sized(&first, "", 8, 4, 4).unwrap().job;
+    let (_, job_dir) = frame_of(&first, job);
+    assert!(job_dir.exists());
+
+    let e = match on(&data_dir) {
+        Ok(_) => panic!("a second hub started on a folder in use"),
+        Err(e) => e,
+    };
+    assert!(matches!(e, CoordinatorError::DataDirInUse { .. }), "{e:?}");
+    let message = e.to_string();
+    assert!(
+        message.contains(&data_dir.display().to_string()) && message.contains("in use"),
+        "{message}"
+    );
+    // The refused hub emptied nothing: the first one's job folder and job are still there.
+    assert!(job_dir.exists(), "the refused hub emptied frames/");
+    assert_eq!(first.overview().0.len(), 1);
+
+    drop(first);
+    let second = on(&data_dir).expect("the folder is free once the first hub is dropped");
+    assert!(!job_dir.exists(), "the new hub starts with frames/ emptied");
+    submit_sized(&second, "", 8, 4, 4).unwrap();
+}

@@ -6,7 +6,8 @@
 //! connected workers and their downlinks (`workers`) and what results and failures do to a job
 //! (`results`). Species lighting solves as tasks and their reuse across jobs are in [`lighting`],
 //! the content-addressed blob store on disk in [`blob_store`], where frames are assembled (memory
-//! or a scratch file) and outputs kept in `frame_store`, the configuration in [`config`].
+//! or a scratch file) and outputs kept in `frame_store`, the configuration in [`config`], and the lock
+//! that keeps a data folder to one coordinator in [`data_lock`].
 //!
 //! At the edge, the three gRPC services and their server ([`service`]), each behind the token
 //! and role gate of [`auth`], convert wire messages with [`convert`]; errors map to gRPC status codes once, in [`error`]. The clients of those services
@@ -21,6 +22,7 @@ pub mod blob_store;
 pub mod client;
 pub mod config;
 pub mod convert;
+pub mod data_lock;
 pub mod domain;
 pub mod error;
 mod frame_store;
