@@ -3,9 +3,11 @@
 //! cache, as separate processes would have), talks to them through the real gRPC clients, and
 //! can kill a worker by aborting its task. [`reference_render`] renders a scene directly, without the farm, for
 //! comparisons; [`tiny_tree_scene`] is a small scene that keeps the suite fast on two cores;
-//! [`backend::TestBackend`] wraps a real backend with delays, batches, failures and counters.
+//! [`backend::TestBackend`] wraps a real backend with delays, batches, failures and counters;
+//! [`certs::TestCa`] makes the TLS tests' certificates.
 
 pub mod backend;
+pub mod certs;
 
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};

@@ -7,47 +7,17 @@
 
 use std::sync::Arc;
 
-use rcgen::{BasicConstraints, Certificate, CertificateParams, IsCa, KeyPair};
 use sylva_coordinator::client::{GrpcClient, RenderApi};
 use sylva_coordinator::{CoordinatorConfig, ServerTls};
 use sylva_proto::auth::Credentials;
 use sylva_proto::tls::ClientTls;
+use sylva_tests::certs::TestCa as Ca;
 use sylva_tests::{reference_render, tiny_tree_scene, within, Farm};
 use sylva_worker::backend::cpu::CpuBackend;
 use sylva_worker::backend::Backend;
 
-/// A certificate authority made for one test.
-struct Ca {
-    cert: Certificate,
-    key: KeyPair,
-}
-
-impl Ca {
-    fn new() -> Self {
-        let key = KeyPair::generate().unwrap();
-        let mut params = CertificateParams::new(Vec::<String>::new()).unwrap();
-        params.is_ca = IsCa::Ca(BasicConstraints::Unconstrained);
-        let cert = params.self_signed(&key).unwrap();
-        Self { cert, key }
-    }
-
-    /// A certificate for `names` signed by this CA: (PEM certificate, PEM key).
-    fn issue(&self, names: &[&str]) -> (Vec<u8>, Vec<u8>) {
-        let key = KeyPair::generate().unwrap();
-        let params =
-            CertificateParams::new(names.iter().map(|n| n.to_string()).collect::<Vec<_>>())
-                .unwrap();
-        let cert = params.signed_by(&key, &self.cert, &self.key).unwrap();
-        (cert.pem().into_bytes(), key.serialize_pem().into_bytes())
-    }
-
-    fn pem(&self) -> Vec<u8> {
-        self.cert.pem().into_bytes()
-    }
-}
-
 fn tls_config(server: &Ca, client_ca: Option<&Ca>) -> CoordinatorConfig {
-    let (cert_pem, key_pem) = server.issue(&["localhost", "127.0.0.1"]);
+    let (cert_pem, key_pem) = server.issue(&["localhost", "127.0.0.1"]).unwrap();
     CoordinatorConfig {
         tls: Some(ServerTls {
             cert_pem,
@@ -73,7 +43,7 @@ fn cpu() -> Arc<dyn Backend> {
 async fn a_farm_over_tls_renders_the_direct_image_and_refuses_plain_or_untrusting_clients() {
     let dir = tempfile::tempdir().unwrap();
     let scene = tiny_tree_scene(dir.path(), 32, 32, 16, 1).unwrap();
-    let ca = Ca::new();
+    let ca = Ca::new().unwrap();
     let mut farm = Farm::start_with(tls_config(&ca, None), trusting(&ca, None))
         .await
         .unwrap();
@@ -90,7 +60,7 @@ async fn a_farm_over_tls_renders_the_direct_image_and_refuses_plain_or_untrustin
         Err(_) => true,
     };
     assert!(refused, "a plain-text client was served");
-    let stranger = Ca::new();
+    let stranger = Ca::new().unwrap();
     assert!(
         GrpcClient::connect_with(&farm.url, &trusting(&stranger, None))
             .await
@@ -110,8 +80,11 @@ async fn a_farm_over_tls_renders_the_direct_image_and_refuses_plain_or_untrustin
 async fn mutual_tls_admits_only_workers_with_a_certificate_of_the_client_ca() {
     let dir = tempfile::tempdir().unwrap();
     let scene = tiny_tree_scene(dir.path(), 32, 32, 16, 1).unwrap();
-    let (server_ca, client_ca) = (Ca::new(), Ca::new());
-    let with_cert = trusting(&server_ca, Some(client_ca.issue(&["render-node-1"])));
+    let (server_ca, client_ca) = (Ca::new().unwrap(), Ca::new().unwrap());
+    let with_cert = trusting(
+        &server_ca,
+        Some(client_ca.issue(&["render-node-1"]).unwrap()),
+    );
     let mut farm = Farm::start_with(tls_config(&server_ca, Some(&client_ca)), with_cert.clone())
         .await
         .unwrap();
@@ -120,7 +93,10 @@ async fn mutual_tls_admits_only_workers_with_a_certificate_of_the_client_ca() {
         .spawn_worker_with(cpu(), &trusting(&server_ca, None))
         .unwrap();
     let foreign = farm
-        .spawn_worker_with(cpu(), &trusting(&server_ca, Some(Ca::new().issue(&["x"]))))
+        .spawn_worker_with(
+            cpu(),
+            &trusting(&server_ca, Some(Ca::new().unwrap().issue(&["x"]).unwrap())),
+        )
         .unwrap();
     for index in [bare, foreign] {
         let e = within(farm.worker(index).join()).await.unwrap_err();

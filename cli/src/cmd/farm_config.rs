@@ -439,8 +439,17 @@ mod tests {
     fn the_example_file_sets_every_key_to_its_default() {
         let path = Path::new("/etc/sylva/farm.toml");
         let file = FarmFile::parse(EXAMPLE, path).expect("the example parses");
+        // Mutual TLS is written out but left off, so that the README's walkthrough (clients
+        // without certificates) runs on the example as it is.
+        let client_ca = "# client_ca = \"clients-ca.pem\"";
+        assert!(
+            EXAMPLE.contains(client_ca),
+            "tls.client_ca is not in the example"
+        );
+        assert!(file.tls.client_ca.is_none());
         // Every key is written out (Debug shows a None for a missing one).
-        let shown = format!("{file:?}");
+        let every_key = EXAMPLE.replace(client_ca, &client_ca[2..]);
+        let shown = format!("{:?}", FarmFile::parse(&every_key, path).expect("parses"));
         assert!(
             !shown.contains("None"),
             "a key is missing from the example: {shown}"
