@@ -53,7 +53,7 @@ pub fn beech() -> Scene {
         clearing_radius_m: 6.0,
         seed: 0xBEEC,
     };
-    forest(
+    let mut scene = forest(
         &counts,
         &stand,
         camera,
@@ -62,8 +62,15 @@ pub fn beech() -> Scene {
             azimuth_deg: 235.0,
             ..Sun::default()
         },
-    )
+    );
+    scene.render.exposure_ev = BEECH_EXPOSURE_EV;
+    scene
 }
+
+/// The beech demo's exposure, in stops. The camera stands inside a closed stand, where the
+/// path-traced reference receives roughly an eighth of the light of open ground
+/// (`sylva bench fidelity --cases demo`, BENCHMARKS.md), so the frame is exposed two stops up.
+pub const BEECH_EXPOSURE_EV: f32 = 2.0;
 
 /// A white pine stand: 300 trees on a 180 m × 180 m stand.
 pub fn pine() -> Scene {

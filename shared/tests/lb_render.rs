@@ -39,10 +39,19 @@ fn scene() -> Scene {
     Scene::from_toml_str(SCENE).expect("valid test scene")
 }
 
+/// The scene with each tree lit alone (no scene-level solve, lb-model §12): the LB term then
+/// lights the trees only.
+fn per_tree_scene() -> Scene {
+    let mut scene = scene();
+    scene.lighting.scene_solve = false;
+    scene
+}
+
 #[test]
 fn lb_lighting_replaces_the_ambient_term_on_trees_only() {
-    let scene = scene();
+    let scene = per_tree_scene();
     let lb = PreparedScene::prepare(&scene).expect("prepares with LB");
+    assert!(lb.scene_light.is_none());
     assert!(matches!(lb.indirect, IndirectLight::Lb(_)));
     assert_eq!(lb.indirect.layer_name(), "lb");
     let mut ambient_scene = scene.clone();
@@ -183,8 +192,63 @@ fn exr_channels(bytes: &[u8], label: &str) -> std::collections::HashMap<String, 
 }
 
 #[test]
-fn exr_lb_layer_holds_only_lattice_light_and_the_ambient_layer_holds_ground_and_sky() {
+fn the_scene_solve_lights_the_ground_under_the_trees_and_its_light_goes_to_the_lb_layer() {
     let scene = scene();
+    let with = PreparedScene::prepare(&scene).expect("prepares with the scene solve");
+    let sl = with
+        .scene_light
+        .as_ref()
+        .expect("the scene solve is on by default");
+    let without = PreparedScene::prepare(&per_tree_scene()).expect("prepares per tree");
+    let (f, g) = (
+        render_frame(&with, 16, |_| {}),
+        render_frame(&without, 16, |_| {}),
+    );
+    assert_eq!(f.direct, g.direct, "the sun term is ray-traced either way");
+    let (mut lattice_ground, mut outside_ground) = (0, 0);
+    let (mut ground_with, mut ground_without) = (0.0f64, 0.0f64);
+    for i in 0..f.combined.len() {
+        let ground = f.depth[i].is_finite() && f.normal[i] == [0.0, 0.0, 1.0];
+        if !ground {
+            continue;
+        }
+        // The ground point seen through the pixel centre.
+        let (x, y) = (i as u32 % f.width, i as u32 / f.width);
+        let ray = with.camera.ray(x as f32 + 0.5, y as f32 + 0.5);
+        let p = ray.origin + ray.dir * (-ray.origin.z / ray.dir.z);
+        // Well inside the lattice (a node's spacing from its edge), so that every sample of the
+        // pixel lands inside too.
+        let u = sl.frame().lattice_coords(p);
+        let d = sl.frame().dims;
+        let inside = |v: f32, n: usize| (1.0..=n as f32 - 2.0).contains(&v);
+        if inside(u.x, d.nx) && inside(u.y, d.ny) {
+            assert!(sl.covers_xy(p));
+            lattice_ground += 1;
+            assert_eq!(
+                f.ambient[i], [0.0; 3],
+                "pixel {i}: ground in the lattice is LB light"
+            );
+            ground_with += f64::from(f.indirect[i][1]);
+            ground_without += f64::from(g.indirect[i][1]);
+        } else if !sl.covers_xy(p) {
+            outside_ground += 1;
+        }
+    }
+    assert!(
+        lattice_ground > 100,
+        "{lattice_ground} ground pixels over the lattice"
+    );
+    eprintln!("ground over the lattice {lattice_ground} px, beyond it {outside_ground} px");
+    // Two trees hide part of the sky from the ground near them: less light than the open sky's.
+    assert!(
+        ground_with < ground_without && ground_with > 0.0,
+        "ground indirect light {ground_with} with the scene solve, {ground_without} without"
+    );
+}
+
+#[test]
+fn exr_lb_layer_holds_only_lattice_light_and_the_ambient_layer_holds_ground_and_sky() {
+    let scene = per_tree_scene();
     let lb = PreparedScene::prepare(&scene).expect("prepares with LB");
     let fb = render_frame(&lb, 16, |_| {});
     let ch = exr_channels(
