@@ -5,9 +5,10 @@
 //!
 //! The test run by `cargo test` renders a 2048 × 2048 frame against a memory budget scaled down
 //! with it, so that the frame-to-budget ratio is that of a 16384 × 16384 frame against the
-//! default 4 GiB budget. The 16384 × 16384 frame itself took 8 minutes and 27 GiB of disk on the
-//! two-core dev VM, far more than a test should; it is the ignored test below, run by hand (its
-//! figures are in `BENCHMARKS.md`, "Frames on disk"):
+//! default 4 GiB budget. The 16384 × 16384 frame itself took 8–10 minutes and 27 GiB of disk on
+//! the two-core dev VM, more than the README's test command should take; it is the ignored test
+//! below, which `.ci/run` runs as a step of its own after that command (its figures are in
+//! `BENCHMARKS.md`, "Frames on disk"):
 //!
 //! ```sh
 //! cargo test -p sylva-tests --test farm_big_frame -- --ignored --nocapture
