@@ -257,8 +257,9 @@ impl PreparedScene {
             SceneLight::solve(&self.scene, &self.species, &self.scene.lighting, &lights)
                 .map_err(|e| PrepareError(e.to_string()))?;
         tracing::info!(
-            "scene lighting: {}×{}×{} lattice at {:.2} m, {:.2} s ({:.2} s splat, {:.2} s species \
-             alone)",
+            "scene lighting ({}): {}×{}×{} lattice at {:.2} m, {:.2} s ({:.2} s splat, {:.2} s \
+             species alone)",
+            crate::lb::scene::SCENE_SOLVER_VERSION,
             stats.dims[0],
             stats.dims[1],
             stats.dims[2],

@@ -45,7 +45,7 @@ pub mod splat;
 #[cfg(test)]
 mod tests;
 
-pub use solve::{scene_key, SceneSolveStats, SCENE_SOLVER_VERSION};
+pub use solve::{SceneSolveStats, SCENE_SOLVER_VERSION};
 pub use splat::{SceneFrame, SceneMedium};
 
 /// The largest factor by which the neighbours may brighten a tree's fine-lattice light.

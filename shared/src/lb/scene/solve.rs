@@ -1,11 +1,10 @@
 //! The scene solve (lb-model §12.2): the coarse scene lattice per colour channel under the
 //! scene's own sky, sun and ground, the per-node fluence and face irradiances without the direct
-//! sun, each species alone on the coarse spacing, and the key that names the result.
+//! sun, and each species alone on the coarse spacing.
 
 use std::time::Instant;
 
 use rayon::prelude::*;
-use sha2::{Digest, Sha256};
 
 use super::splat::{lattice_size_for_spacing, SceneMedium};
 use super::{face_offset, SceneLight, SceneLightError, NODE_VALUES, RATIO_EPSILON};
@@ -13,12 +12,12 @@ use crate::lb::boundary::{self, SkyMode};
 use crate::lb::lattice::{self, Q};
 use crate::lb::settings::LightingSettings;
 use crate::lb::solver::{Solver, SolverConfig, Sources};
-use crate::lb::species::{species_key, ChannelSolve, LbError, LbKey, LbSpeciesLight, SceneLights};
+use crate::lb::species::{ChannelSolve, LbError, LbSpeciesLight, SceneLights};
 use crate::lb::sun;
 use crate::scene::Scene;
 use crate::species::SpeciesModel;
 
-/// Version of the scene solve and of its output; part of its key.
+/// Version of the scene solve and of its output.
 pub const SCENE_SOLVER_VERSION: &str = "sylva-lb-scene/1";
 
 /// Statistics of a scene solve.
@@ -36,36 +35,6 @@ pub struct SceneSolveStats {
     pub alone_s: f64,
     /// Total wall time, seconds.
     pub total_s: f64,
-}
-
-/// Everything that decides a scene solution, hashed: the scene solver's version, every species'
-/// own key (geometry, textures, settings), every instance (species, position, rotation, scale),
-/// the lighting settings and every light (the scene field is solved for the scene's own sun and
-/// sky, not for a basis).
-pub fn scene_key(
-    scene: &Scene,
-    species: &[SpeciesModel],
-    settings: &LightingSettings,
-    lights: &SceneLights,
-) -> LbKey {
-    let mut h = Sha256::new();
-    h.update(SCENE_SOLVER_VERSION.as_bytes());
-    for model in species {
-        h.update(species_key(model, settings, lights).0);
-    }
-    h.update((scene.instances.len() as u64).to_le_bytes());
-    for inst in &scene.instances {
-        let s = scene.species_index(&inst.species).unwrap_or(usize::MAX);
-        h.update((s as u64).to_le_bytes());
-        for v in inst.position {
-            h.update(v.to_le_bytes());
-        }
-        h.update(inst.rotation_deg.to_le_bytes());
-        h.update(inst.scale.to_le_bytes());
-    }
-    h.update(serde_json::to_vec(settings).expect("lighting settings serialise to JSON"));
-    h.update(serde_json::to_vec(lights).expect("scene lights serialise to JSON"));
-    LbKey(h.finalize().into())
 }
 
 /// The lattice's quadrature of a uniform field on an axis face: a uniform radiance L puts

@@ -14,8 +14,9 @@ use crate::lb::voxel::{self, VoxelSettings};
 use crate::scene::Scene;
 use crate::species::SpeciesModel;
 
-/// The most sites a scene lattice may have (2²⁶, about 1.6 GB of populations per channel).
-pub const MAX_SCENE_SITES: usize = 1 << 26;
+/// The most sites a scene lattice may have (2²⁴: 2.5 GB of double-buffered f32 populations for
+/// the one channel solved at a time).
+pub const MAX_SCENE_SITES: usize = 1 << 24;
 
 /// The world-aligned scene lattice: node (x, y, z) sits at `origin_m + spacing_m · (x, y, z)`;
 /// the bottom layer is half a spacing above the ground plane z = 0, so the lattice's bottom face

@@ -209,3 +209,52 @@ fn the_scene_solve_is_deterministic() {
     let s = scene(&[[0.0, 0.0], [3.0, 1.0]], 3.0);
     assert_eq!(solve(&s).node_values(), solve(&s).node_values());
 }
+
+#[test]
+fn a_scene_lattice_beyond_the_site_limit_is_refused_naming_the_setting() {
+    // A 10 km tall, 1 m wide scene: its margins make it 10 km across, and 512 nodes across give
+    // about 512 × 512 × 513 sites.
+    let e = SceneFrame::covering(Vec3::ZERO, Vec3::new(1.0, 1.0, 10_000.0), 512, 0.0)
+        .expect_err("too many sites")
+        .to_string();
+    assert!(
+        e.contains("scene_lattice_size") && e.contains("exceeds"),
+        "{e}"
+    );
+    let e = SceneFrame::covering(Vec3::ONE, Vec3::ZERO, 32, 0.0)
+        .expect_err("not a box")
+        .to_string();
+    assert!(e.contains("not a box"), "{e}");
+}
+
+#[test]
+fn a_scene_lattice_size_outside_its_range_is_refused_naming_the_field() {
+    for n in [0, 15, 513] {
+        let e = LightingSettings {
+            scene_lattice_size: n,
+            ..LightingSettings::default()
+        }
+        .validate()
+        .expect_err("out of range");
+        assert_eq!(e.field, "scene_lattice_size", "{e}");
+    }
+}
+
+#[test]
+fn the_scene_settings_do_not_change_a_species_key() {
+    let s = scene(&[[0.0, 0.0]], 3.0);
+    let lights = SceneLights::from_scene(&s);
+    let key =
+        |settings: &LightingSettings| crate::lb::species::species_key(&crown(), settings, &lights);
+    let other = LightingSettings {
+        scene_solve: false,
+        scene_lattice_size: 200,
+        ..s.lighting.clone()
+    };
+    assert_eq!(key(&s.lighting), key(&other));
+    let finer = LightingSettings {
+        lattice_size: 20,
+        ..s.lighting.clone()
+    };
+    assert_ne!(key(&s.lighting), key(&finer));
+}
