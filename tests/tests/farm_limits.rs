@@ -59,6 +59,13 @@ async fn concurrent_uploads_share_a_byte_budget_and_a_blob_that_does_not_fit_is_
     let refusal = within(async {
         loop {
             tries += 1;
+            // Should the stalled upload have ended (it was refused or failed), no small write
+            // would ever be refused: say so rather than time out.
+            assert!(
+                !stalled.is_finished(),
+                "the stalled 2 MiB upload ended before any small upload was refused (after \
+                 {tries} tries)"
+            );
             match write_small(blobs.clone(), tries).await {
                 Err(e) => break e,
                 // The stalled upload has not reached the server yet.
