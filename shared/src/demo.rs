@@ -67,6 +67,25 @@ pub fn beech() -> Scene {
     scene
 }
 
+/// The part of the beech demo that the fidelity comparison renders (`sylva bench fidelity`,
+/// `shared/tests/forest_fidelity.rs`): the trees whose trunks stand in |x| ≤ 25 m,
+/// −85 m ≤ y ≤ −30 m (where the demo camera looks into the stand) and only their species, seen by
+/// the demo camera at 1/`downscale` of its resolution (at least 8 px a side).
+pub fn beech_patch(downscale: u32) -> Scene {
+    let mut scene = beech();
+    scene.instances.retain(|i| {
+        let [x, y, _] = i.position;
+        x.abs() <= 25.0 && (-85.0..=-30.0).contains(&y)
+    });
+    let used: std::collections::BTreeSet<String> =
+        scene.instances.iter().map(|i| i.species.clone()).collect();
+    scene.species.retain(|s| used.contains(&s.name));
+    let d = downscale.max(1);
+    scene.camera.width = (scene.camera.width / d).max(8);
+    scene.camera.height = (scene.camera.height / d).max(8);
+    scene
+}
+
 /// The beech demo's exposure, in stops. The camera stands inside a closed stand, where the
 /// path-traced reference receives roughly an eighth of the light of open ground
 /// (`sylva bench fidelity --cases demo`, BENCHMARKS.md), so the frame is exposed two stops up.

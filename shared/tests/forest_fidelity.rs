@@ -14,21 +14,6 @@ use sylva_core::render::{render_frame, PreparedScene};
 use sylva_core::scene::{Integrator, Scene};
 use sylva_core::species::SpeciesModel;
 
-/// The fidelity bench's patch: the demo trees with trunks in |x| ≤ 25 m, −85 m ≤ y ≤ −30 m.
-fn patch() -> Scene {
-    let mut scene = sylva_core::demo::beech();
-    scene.instances.retain(|i| {
-        let [x, y, _] = i.position;
-        x.abs() <= 25.0 && (-85.0..=-30.0).contains(&y)
-    });
-    let used: std::collections::BTreeSet<String> =
-        scene.instances.iter().map(|i| i.species.clone()).collect();
-    scene.species.retain(|s| used.contains(&s.name));
-    scene.camera.width /= 8;
-    scene.camera.height /= 8;
-    scene
-}
-
 fn errors(
     classes: &[SurfaceClass],
     scene: &Scene,
@@ -55,7 +40,7 @@ fn median(report: &[ClassError], class: SurfaceClass) -> f64 {
 
 #[test]
 fn the_scene_solve_brings_the_forest_patch_close_to_the_path_traced_reference() {
-    let scene = patch();
+    let scene = sylva_core::demo::beech_patch(8);
     let models: Vec<SpeciesModel> = scene
         .species
         .iter()

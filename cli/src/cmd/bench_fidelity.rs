@@ -53,22 +53,6 @@ pub struct FidelityBenchArgs {
     pub reference_cache: Option<PathBuf>,
 }
 
-/// The patch of the beech demo described in the module docs.
-pub fn beech_patch(downscale: u32) -> Scene {
-    let mut scene = sylva_core::demo::beech();
-    scene.instances.retain(|i| {
-        let [x, y, _] = i.position;
-        x.abs() <= 25.0 && (-85.0..=-30.0).contains(&y)
-    });
-    let used: std::collections::BTreeSet<String> =
-        scene.instances.iter().map(|i| i.species.clone()).collect();
-    scene.species.retain(|s| used.contains(&s.name));
-    let d = downscale.max(1);
-    scene.camera.width = (scene.camera.width / d).max(8);
-    scene.camera.height = (scene.camera.height / d).max(8);
-    scene
-}
-
 /// One American beech at the origin, seen from 25 m.
 pub fn single_beech(downscale: u32) -> Scene {
     let mut scene = sylva_core::demo::beech();
@@ -161,7 +145,7 @@ pub fn run(args: FidelityBenchArgs) -> anyhow::Result<()> {
     );
     for case in &args.cases {
         let scene = match case.as_str() {
-            "forest_patch" => beech_patch(args.downscale),
+            "forest_patch" => sylva_core::demo::beech_patch(args.downscale),
             "single_tree" => single_beech(args.downscale),
             "demo" => {
                 let mut scene = sylva_core::demo::beech();

@@ -8,7 +8,7 @@ use serde::{Deserialize, Serialize};
 use super::field::Precision;
 use super::material::LeafOptics;
 use super::optics::AbsorptionMode;
-use super::solver::Extinction;
+use super::solver::{Extinction, SolverConfig};
 use super::sun::SunForm;
 use super::voxel::{BarkModel, DensityModel, VoxelSettings};
 
@@ -264,6 +264,22 @@ impl LightingSettings {
             );
         }
         Ok(())
+    }
+
+    /// The solver settings of every solve these settings ask for (species and scene lattices):
+    /// open faces, warm start, the step budget and both tolerances.
+    pub fn solver_config(&self) -> SolverConfig {
+        SolverConfig {
+            mode: self.absorption,
+            extinction: self.extinction,
+            periodic: [false; 3],
+            max_steps: self.step_budget(),
+            tolerance: self.tolerance,
+            energy_tolerance: self.energy_tolerance,
+            check_interval: 10,
+            warm_start: true,
+            ..SolverConfig::default()
+        }
     }
 
     /// Voxelisation settings implied by these settings.

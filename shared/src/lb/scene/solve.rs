@@ -11,7 +11,7 @@ use super::{face_offset, SceneLight, SceneLightError, NODE_VALUES, RATIO_EPSILON
 use crate::lb::boundary::{self, SkyMode};
 use crate::lb::lattice::{self, Q};
 use crate::lb::settings::LightingSettings;
-use crate::lb::solver::{Solver, SolverConfig, Sources};
+use crate::lb::solver::{Solver, Sources};
 use crate::lb::species::{ChannelSolve, LbError, LbSpeciesLight, SceneLights};
 use crate::lb::sun;
 use crate::scene::Scene;
@@ -55,10 +55,7 @@ impl SceneLight {
         settings: &LightingSettings,
         lights: &SceneLights,
     ) -> Result<(SceneLight, SceneSolveStats), SceneLightError> {
-        settings.validate().map_err(|e| LbError::Settings {
-            field: e.field,
-            message: e.message,
-        })?;
+        settings.validate().map_err(LbError::from)?;
         let start = Instant::now();
         let sm = SceneMedium::build(scene, species, settings)?;
         let dims = sm.frame.dims;
@@ -68,17 +65,7 @@ impl SceneLight {
             splat_s: start.elapsed().as_secs_f64(),
             ..SceneSolveStats::default()
         };
-        let config = SolverConfig {
-            mode: settings.absorption,
-            extinction: settings.extinction,
-            periodic: [false; 3],
-            max_steps: settings.step_budget(),
-            tolerance: settings.tolerance,
-            energy_tolerance: settings.energy_tolerance,
-            check_interval: 10,
-            warm_start: true,
-            ..SolverConfig::default()
-        };
+        let config = settings.solver_config();
         let sites = dims.sites();
         let mut nodes = vec![0.0f32; sites * NODE_VALUES];
         let quadrature = face_quadrature();
@@ -104,16 +91,7 @@ impl SceneLight {
                 .map_err(LbError::from)?;
             let report = solver.run();
             if !report.converged {
-                return Err(LbError::NotConverged {
-                    solve: "scene".into(),
-                    channel: c,
-                    steps: report.steps,
-                    relative_change: report.relative_change,
-                    residual: report.energy.residual(),
-                    tolerance: settings.tolerance,
-                    energy_tolerance: settings.energy_tolerance,
-                }
-                .into());
+                return Err(LbError::not_converged("scene", c, &report, settings).into());
             }
             // φ and the six face irradiances from the arrivals, the uncollided sun removed.
             let mut acc = vec![[0.0f64; 7]; sites];

@@ -270,10 +270,7 @@ fn average_optics(
         }
         let optics = SpeciesMaterial::of(model)
             .optics(settings)
-            .map_err(|e| LbError::Settings {
-                field: e.field,
-                message: e.message,
-            })?
+            .map_err(LbError::from)?
             .channels;
         first.get_or_insert(optics);
         for c in 0..3 {

@@ -50,7 +50,8 @@ pub use key::{basis_directions, species_key, LbKey, SceneLights};
 pub use solve::{Progress, SpeciesSolveStats};
 
 use super::field::LbField;
-use super::solver::SolverError;
+use super::settings::{LightingSettings, SettingsError};
+use super::solver::{SolveReport, SolverError};
 use super::sun::SunForm;
 use super::voxel::{LatticeFrame, VoxelError};
 
@@ -116,6 +117,36 @@ pub enum LbError {
         /// The key of what came back.
         actual: String,
     },
+}
+
+impl From<SettingsError> for LbError {
+    fn from(e: SettingsError) -> Self {
+        LbError::Settings {
+            field: e.field,
+            message: e.message,
+        }
+    }
+}
+
+impl LbError {
+    /// The error of solve `solve` of channel `channel` that ended, per `report`, at its step cap
+    /// without meeting the convergence criteria of `settings`.
+    pub fn not_converged(
+        solve: &str,
+        channel: usize,
+        report: &SolveReport,
+        settings: &LightingSettings,
+    ) -> Self {
+        LbError::NotConverged {
+            solve: solve.to_string(),
+            channel,
+            steps: report.steps,
+            relative_change: report.relative_change,
+            residual: report.energy.residual(),
+            tolerance: settings.tolerance,
+            energy_tolerance: settings.energy_tolerance,
+        }
+    }
 }
 
 /// One basis field: the scattered light of a unit beam flux along lattice direction `direction`.

@@ -14,8 +14,8 @@ use crate::lb::boundary::{self, SkyMode};
 use crate::lb::field::LbField;
 use crate::lb::lattice::{self, Q};
 use crate::lb::material::SpeciesMaterial;
-use crate::lb::settings::{LightingSettings, SettingsError};
-use crate::lb::solver::{SolverConfig, Sources};
+use crate::lb::settings::LightingSettings;
+use crate::lb::solver::Sources;
 use crate::lb::voxel;
 use crate::species::SpeciesModel;
 
@@ -88,15 +88,8 @@ impl LbSpeciesLight {
         with_sun: bool,
         channel_solver: &dyn ChannelSolver,
     ) -> Result<(Self, SpeciesSolveStats), LbError> {
-        let settings_error = |e: SettingsError| LbError::Settings {
-            field: e.field,
-            message: e.message,
-        };
-        settings.validate().map_err(settings_error)?;
-        let optics = SpeciesMaterial::of(species)
-            .optics(settings)
-            .map_err(settings_error)?
-            .channels;
+        settings.validate()?;
+        let optics = SpeciesMaterial::of(species).optics(settings)?.channels;
         let start = Instant::now();
         let key = if with_sun {
             species_key(species, settings, lights)
@@ -118,17 +111,7 @@ impl LbSpeciesLight {
         } else {
             Vec::new()
         };
-        let config = SolverConfig {
-            mode: settings.absorption,
-            extinction: settings.extinction,
-            periodic: [false; 3],
-            max_steps: settings.step_budget(),
-            tolerance: settings.tolerance,
-            energy_tolerance: settings.energy_tolerance,
-            check_interval: 10,
-            warm_start: true,
-            ..SolverConfig::default()
-        };
+        let config = settings.solver_config();
         let total = 3 * (1 + basis.len());
         let mut done = 0;
         progress(Progress { done, total });
@@ -162,15 +145,7 @@ impl LbSpeciesLight {
                     subtract_uncollided,
                 )?;
                 if !report.converged {
-                    return Err(LbError::NotConverged {
-                        solve: label.clone(),
-                        channel: c,
-                        steps: report.steps,
-                        relative_change: report.relative_change,
-                        residual: report.energy.residual(),
-                        tolerance: settings.tolerance,
-                        energy_tolerance: settings.energy_tolerance,
-                    });
+                    return Err(LbError::not_converged(&label, c, &report, settings));
                 }
                 let phi = active.embed(&phi, vox.medium.dims, outside);
                 debug_assert_eq!(phi.len(), n);
