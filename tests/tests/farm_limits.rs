@@ -36,15 +36,20 @@ async fn concurrent_uploads_share_a_byte_budget_and_a_blob_that_does_not_fit_is_
     // A 2 MiB upload that stalls after its first chunk holds the whole budget.
     let big: Vec<u8> = (0..2u32 << 20).map(|i| (i % 251) as u8).collect();
     let big_digest = BlobDigest::of(&big);
-    let (tx, rx) = tokio::sync::mpsc::channel(4);
-    tx.send(v1::WriteRequest {
-        digest: Some(big_digest.to_proto()),
-        data: big[..1 << 20].to_vec(),
-    })
-    .await
-    .unwrap();
-    let mut stalled_client = blobs.clone();
-    let stalled = tokio::spawn(async move { stalled_client.write(ReceiverStream::new(rx)).await });
+    let start_stalled = || {
+        let (tx, rx) = tokio::sync::mpsc::channel(4);
+        tx.try_send(v1::WriteRequest {
+            digest: Some(big_digest.to_proto()),
+            data: big[..1 << 20].to_vec(),
+        })
+        .unwrap();
+        let mut c = blobs.clone();
+        (
+            tx,
+            tokio::spawn(async move { c.write(ReceiverStream::new(rx)).await }),
+        )
+    };
+    let (mut tx, mut stalled) = start_stalled();
     // A new small blob each try: one already stored would be accepted without an upload.
     let small_blob = |n: u32| format!("a small blob {n}").into_bytes();
     let write_small = |mut c: BlobServiceClient<tonic::transport::Channel>, n: u32| {
@@ -59,13 +64,15 @@ async fn concurrent_uploads_share_a_byte_budget_and_a_blob_that_does_not_fit_is_
     let refusal = within(async {
         loop {
             tries += 1;
-            // Should the stalled upload have ended (it was refused or failed), no small write
-            // would ever be refused: say so rather than time out.
-            assert!(
-                !stalled.is_finished(),
-                "the stalled 2 MiB upload ended before any small upload was refused (after \
-                 {tries} tries)"
-            );
+            // A small upload that reached the server before the big one holds part of the
+            // budget, so the big one is refused instead: the same rule, seen from the other
+            // side. Check that it was refused for the budget, and stall a new big upload.
+            if stalled.is_finished() {
+                let early = (&mut stalled).await.unwrap();
+                let status = early.expect_err("the stalled 2 MiB upload completed unfinished");
+                assert_eq!(status.code(), tonic::Code::ResourceExhausted, "{status:?}");
+                (tx, stalled) = start_stalled();
+            }
             match write_small(blobs.clone(), tries).await {
                 Err(e) => break e,
                 // The stalled upload has not reached the server yet.
