@@ -16,9 +16,11 @@ pub struct CoordinatorConfig {
     pub scheduler: SchedulerConfig,
     /// How often workers are told to send heartbeats. Default 1 s.
     pub heartbeat_interval: Duration,
-    /// Where the coordinator keeps its files: the blob store in `blobs/` (kept across restarts)
-    /// and the jobs' scratch frames and outputs in `frames/` (emptied at start). Default `None`:
-    /// a fresh temporary folder, removed when the coordinator is dropped (tests, `sylva render`).
+    /// Where the coordinator keeps its files: the blob store in `blobs/`, the jobs' scratch
+    /// frames and outputs in `frames/` and the state database `state.sqlite3`, all kept across
+    /// restarts (a coordinator started on the folder again resumes its jobs). Default `None`: a
+    /// fresh temporary folder, removed when the coordinator is dropped (tests, `sylva render`),
+    /// where frames may be assembled in memory.
     pub data_dir: Option<PathBuf>,
     /// The most bytes the blob store holds on disk, uploads in progress included; blobs no
     /// running job uses are evicted, least recently used first, to make room. Default 8 GiB.
@@ -34,6 +36,9 @@ pub struct CoordinatorConfig {
     pub max_upload_bytes_in_flight: u64,
     /// Ended jobs kept for GetJob/FetchResult before the oldest are forgotten. Default 64.
     pub keep_finished_jobs: usize,
+    /// How long an ended job (and its outputs) is kept before it is forgotten, across restarts.
+    /// Default 7 days.
+    pub finished_job_retention: Duration,
     /// What one job, and all running jobs together, may cost.
     pub admission: AdmissionLimits,
     /// TLS for every connection (and mutual TLS when it names a client CA); default none.
@@ -54,6 +59,7 @@ impl Default for CoordinatorConfig {
             max_result_bytes: 1 << 30,
             max_upload_bytes_in_flight: 2 << 30,
             keep_finished_jobs: 64,
+            finished_job_retention: Duration::from_secs(7 * 24 * 3600),
             tokens: Arc::new(TokenTable::open()),
             admission: AdmissionLimits::default(),
             tls: None,

@@ -31,15 +31,36 @@ pub fn job_id_from_string(s: &str) -> Option<JobId> {
     crate::auth::constant_time_eq(&presented, &job_id_tag(id)).then_some(id)
 }
 
-/// The first 128 bits of SHA-256(key ‖ id) under this process's job-id key.
-fn job_id_tag(id: JobId) -> [u8; 16] {
-    static KEY: std::sync::OnceLock<[u8; 32]> = std::sync::OnceLock::new();
-    let key = KEY.get_or_init(|| {
+/// The secret keying job-id tags in this process: drawn at random when first needed, or adopted
+/// from a state database ([`adopt_job_id_key`]) so that ids survive a restart.
+static JOB_ID_KEY: std::sync::OnceLock<[u8; 32]> = std::sync::OnceLock::new();
+
+/// This process's job-id key if it has one, else a fresh random one (not yet this process's).
+pub(crate) fn current_or_fresh_job_id_key() -> [u8; 32] {
+    JOB_ID_KEY.get().copied().unwrap_or_else(|| {
         let mut key = [0u8; 32];
         // Without the OS random source no id would be unguessable: nothing sensible to go on with.
         getrandom::fill(&mut key).expect("the operating system's random source is unavailable");
         key
-    });
+    })
+}
+
+/// Makes `key` (a state database's) this process's job-id key. One process serves one key: it
+/// fails if ids were already handed out under another (a second data folder, made by another
+/// process, opened in the same process).
+pub(crate) fn adopt_job_id_key(key: [u8; 32]) -> Result<(), String> {
+    if *JOB_ID_KEY.get_or_init(|| key) == key {
+        Ok(())
+    } else {
+        Err("this process already hands out job ids under another data folder's key; run one \
+             coordinator per process"
+            .into())
+    }
+}
+
+/// The first 128 bits of SHA-256(key ‖ id) under this process's job-id key.
+fn job_id_tag(id: JobId) -> [u8; 16] {
+    let key = JOB_ID_KEY.get_or_init(current_or_fresh_job_id_key);
     let digest = sha2::Sha256::new()
         .chain_update(key)
         .chain_update(id.to_le_bytes())

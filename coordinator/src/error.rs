@@ -67,6 +67,9 @@ pub enum CoordinatorError {
         /// The I/O error.
         source: std::io::Error,
     },
+    /// The state database (see `state/`) could not be opened, read or written.
+    #[error("{0}")]
+    State(String),
     /// Another coordinator holds the data folder's lock (see `data_lock.rs`).
     #[error("{}", in_use_message(dir, *holder_pid))]
     DataDirInUse {
@@ -106,7 +109,7 @@ impl From<CoordinatorError> for tonic::Status {
             E::TooLarge(_) => tonic::Status::resource_exhausted(message),
             E::UnknownJob(_) => tonic::Status::not_found(message),
             E::Unavailable(_) => tonic::Status::unavailable(message),
-            E::Internal(_) | E::Storage { .. } | E::DataDirInUse { .. } => {
+            E::Internal(_) | E::Storage { .. } | E::State(_) | E::DataDirInUse { .. } => {
                 tonic::Status::internal(message)
             }
         }

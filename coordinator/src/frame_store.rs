@@ -9,15 +9,20 @@
 //! there in chunks; no output is ever held in memory whole. What a frame costs on disk is priced
 //! by [`disk_bytes_for`] before the job is admitted.
 //!
-//! At start the folder is emptied: no job survives a restart, so neither do its files.
+//! At start the folder keeps only the folders of the jobs recovered from the state database
+//! (`state/`): a running job's scratch frame, a finished job's outputs. In a durable
+//! coordinator (one with a data folder of its own) every frame is on disk and nothing is removed
+//! when the coordinator stops, only when a job ends or is forgotten; the next coordinator resumes
+//! from the files.
 
+use std::collections::HashSet;
 use std::fs::File;
 use std::io::{BufWriter, Read as _};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU64, Ordering};
 
 use sha2::{Digest as _, Sha256};
-use sylva_core::disk_frame::DiskFramebuffer;
+use sylva_core::disk_frame::{DiskFramebuffer, TileChecksum};
 use sylva_core::output::{encoded_bytes_bound, Framebuffer, OutputError};
 use sylva_core::scene::Scene;
 use sylva_core::tile::TileImage;
@@ -55,11 +60,12 @@ pub(crate) enum FrameTarget {
 }
 
 impl FrameTarget {
-    /// Puts a finished tile's pixels into the frame.
-    pub(crate) fn insert(&mut self, tile: &TileImage) -> Result<(), OutputError> {
+    /// Puts a finished tile's pixels into the frame; on disk, returns the checksum of what was
+    /// written (recorded so that the tile can be recovered after a restart).
+    pub(crate) fn insert(&mut self, tile: &TileImage) -> Result<Option<TileChecksum>, OutputError> {
         match self {
-            FrameTarget::Memory(fb) => fb.insert(tile),
-            FrameTarget::Disk(fb) => fb.insert(tile),
+            FrameTarget::Memory(fb) => fb.insert(tile).map(|()| None),
+            FrameTarget::Disk(fb) => fb.insert(tile).map(Some),
         }
     }
 }
@@ -70,51 +76,92 @@ pub(crate) struct FrameStore {
     dir: PathBuf,
     /// Names the job folders (independent of job ids, which the scheduler hands out later).
     next: AtomicU64,
+    /// Whether job folders and scratch frames outlive the coordinator (see the module docs).
+    durable: bool,
+}
+
+/// The name of the `n`th job folder.
+fn folder_name(n: u64) -> String {
+    format!("frame-{n}")
 }
 
 impl FrameStore {
-    /// Empties (or creates) `dir`: the frames and outputs of a previous run belong to jobs that
-    /// are gone.
-    pub(crate) fn open(dir: &Path) -> Result<Self, CoordinatorError> {
-        match std::fs::remove_dir_all(dir) {
-            Err(e) if e.kind() != std::io::ErrorKind::NotFound => {
-                return Err(CoordinatorError::Storage {
-                    what: format!("emptying {}", dir.display()),
-                    source: e,
-                })
+    /// Opens (or creates) `dir`, removing every folder but those named in `keep` (the recovered
+    /// jobs'): the files of a previous run that no recorded job claims belong to jobs that are
+    /// gone. New folders are numbered after every kept one.
+    pub(crate) fn open(
+        dir: &Path,
+        keep: &HashSet<String>,
+        durable: bool,
+    ) -> Result<Self, CoordinatorError> {
+        let storage = |what: String| move |source| CoordinatorError::Storage { what, source };
+        std::fs::create_dir_all(dir).map_err(storage(format!("creating {}", dir.display())))?;
+        let mut next = 0;
+        let entries =
+            std::fs::read_dir(dir).map_err(storage(format!("listing {}", dir.display())))?;
+        for entry in entries {
+            let entry = entry.map_err(storage(format!("listing {}", dir.display())))?;
+            let name = entry.file_name().to_string_lossy().into_owned();
+            if keep.contains(&name) {
+                if let Some(n) = name.strip_prefix("frame-").and_then(|n| n.parse::<u64>().ok()) {
+                    next = next.max(n + 1);
+                }
+                continue;
             }
-            _ => {}
+            let path = entry.path();
+            let removed = if path.is_dir() {
+                std::fs::remove_dir_all(&path)
+            } else {
+                std::fs::remove_file(&path)
+            };
+            removed.map_err(storage(format!("removing {}", path.display())))?;
         }
-        std::fs::create_dir_all(dir).map_err(|source| CoordinatorError::Storage {
-            what: format!("creating {}", dir.display()),
-            source,
-        })?;
         Ok(Self {
             dir: dir.to_path_buf(),
-            next: AtomicU64::new(0),
+            next: AtomicU64::new(next),
+            durable,
         })
     }
 
     /// The folder of a new job (created when the job's frame is).
     pub(crate) fn new_job(&self) -> JobFiles {
         let n = self.next.fetch_add(1, Ordering::Relaxed);
+        self.existing_job(&folder_name(n))
+    }
+
+    /// The folder `name` of a recovered job.
+    pub(crate) fn existing_job(&self, name: &str) -> JobFiles {
         JobFiles {
-            dir: self.dir.join(format!("frame-{n}")),
+            dir: self.dir.join(name),
+            keep_on_drop: self.durable,
         }
     }
 }
 
-/// One job's folder: its scratch frame while it runs, its outputs once it succeeded. Removed when
-/// this is dropped (the job forgotten) or on [`JobFiles::remove`].
+/// One job's folder: its scratch frame while it runs, its outputs once it succeeded. Removed on
+/// [`JobFiles::remove`], and when this is dropped (the job forgotten, or the coordinator
+/// stopped) unless the coordinator is durable.
 #[derive(Debug)]
 pub(crate) struct JobFiles {
     dir: PathBuf,
+    keep_on_drop: bool,
 }
+
+/// The scratch frame's name in a job's folder.
+const SCRATCH_FILE_NAME: &str = "frame.scratch";
 
 impl JobFiles {
     /// The job's folder.
     pub(crate) fn dir(&self) -> &Path {
         &self.dir
+    }
+
+    /// The folder's name (what the state database records).
+    pub(crate) fn name(&self) -> String {
+        self.dir
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_default()
     }
 
     /// Creates the folder and the frame for a `width × height` job with `placement`.
@@ -130,11 +177,35 @@ impl JobFiles {
         })?;
         Ok(match placement {
             Placement::Memory => FrameTarget::Memory(Framebuffer::new(width, height)),
-            Placement::Disk => FrameTarget::Disk(
-                DiskFramebuffer::create(&self.dir.join("frame.scratch"), width, height)
-                    .map_err(|e| CoordinatorError::Internal(e.0))?,
-            ),
+            Placement::Disk => {
+                let mut fb =
+                    DiskFramebuffer::create(&self.dir.join(SCRATCH_FILE_NAME), width, height)
+                        .map_err(|e| CoordinatorError::Internal(e.0))?;
+                fb.set_keep_on_drop(self.keep_on_drop);
+                FrameTarget::Disk(fb)
+            }
         })
+    }
+
+    /// The scratch frame a previous coordinator left in this folder for a `width × height` job,
+    /// with no tile counted yet (see [`DiskFramebuffer::reopen`]); `None` when there is none or
+    /// it does not fit the job.
+    pub(crate) fn reopen_frame(&self, width: u32, height: u32) -> Option<DiskFramebuffer> {
+        let path = self.dir.join(SCRATCH_FILE_NAME);
+        if !path.exists() {
+            return None;
+        }
+        match DiskFramebuffer::reopen(&path, width, height) {
+            Ok(mut fb) => {
+                fb.set_keep_on_drop(self.keep_on_drop);
+                Some(fb)
+            }
+            Err(e) => {
+                tracing::warn!("a recovered job's frame is started again: {}", e.0);
+                let _ = std::fs::remove_file(&path);
+                None
+            }
+        }
     }
 
     /// Removes the folder and everything in it.
@@ -150,8 +221,15 @@ impl JobFiles {
 
 impl Drop for JobFiles {
     fn drop(&mut self) {
-        self.remove();
+        if !self.keep_on_drop {
+            self.remove();
+        }
     }
+}
+
+/// Where a job's outputs go in its folder `dir`: `image.exr` and `image.png`.
+pub(crate) fn output_paths(dir: &Path) -> (PathBuf, PathBuf) {
+    (dir.join("image.exr"), dir.join("image.png"))
 }
 
 /// Encodes `frame` with `scene`'s settings into `dir/image.exr` and `dir/image.png` (one pass
@@ -162,7 +240,7 @@ pub(crate) fn encode_outputs(
     frame: FrameTarget,
     dir: &Path,
 ) -> Result<Outputs, String> {
-    let (exr_path, png_path) = (dir.join("image.exr"), dir.join("image.png"));
+    let (exr_path, png_path) = output_paths(dir);
     let outcome = write_outputs(scene, frame, &exr_path, &png_path).and_then(|()| {
         Ok(Outputs {
             exr: output_file(exr_path.clone())?,
@@ -210,7 +288,11 @@ fn write_outputs(
         ),
     };
     encoded.map_err(|e| format!("cannot encode the outputs: {e}"))?;
-    // The frame (and its scratch file) goes before the files are flushed and hashed.
+    // The frame (and its scratch file, kept or not on drop) goes before the files are flushed
+    // and hashed.
+    if let FrameTarget::Disk(fb) = &mut frame {
+        fb.set_keep_on_drop(false);
+    }
     drop(frame);
     for (out, path) in [(exr, exr_path), (png, png_path)] {
         out.into_inner()
@@ -273,7 +355,7 @@ mod tests {
     #[test]
     fn a_frame_on_disk_gives_the_same_output_files_as_in_memory_and_its_folder_goes_with_it() {
         let dir = tempfile::tempdir().unwrap();
-        let store = FrameStore::open(&dir.path().join("frames")).unwrap();
+        let store = FrameStore::open(&dir.path().join("frames"), &HashSet::new(), false).unwrap();
         let (w, h) = (70, 33);
         let scene = scene(w, h);
         let mut outputs = Vec::new();
@@ -308,12 +390,32 @@ mod tests {
     }
 
     #[test]
-    fn opening_empties_the_folder_of_a_previous_run() {
+    fn opening_keeps_only_the_recovered_jobs_folders_and_numbers_new_ones_after_them() {
         let dir = tempfile::tempdir().unwrap();
         let frames = dir.path().join("frames");
-        std::fs::create_dir_all(frames.join("frame-3")).unwrap();
-        std::fs::write(frames.join("frame-3/frame.scratch"), b"old").unwrap();
-        let _store = FrameStore::open(&frames).unwrap();
-        assert_eq!(std::fs::read_dir(&frames).unwrap().count(), 0);
+        for n in [3, 8] {
+            std::fs::create_dir_all(frames.join(format!("frame-{n}"))).unwrap();
+            std::fs::write(frames.join(format!("frame-{n}/frame.scratch")), b"old").unwrap();
+        }
+        std::fs::write(frames.join("stray"), b"x").unwrap();
+        let keep = HashSet::from(["frame-3".to_string()]);
+        let store = FrameStore::open(&frames, &keep, true).unwrap();
+        let left: Vec<String> = std::fs::read_dir(&frames)
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+            .collect();
+        assert_eq!(left, vec!["frame-3".to_string()]);
+        let next = store.new_job();
+        assert_eq!(next.name(), "frame-4");
+        // A durable store keeps a job's files when it is dropped; only `remove` takes them.
+        let frame = next.frame(Placement::Disk, 8, 8).unwrap();
+        drop(frame);
+        drop(next);
+        assert!(frames.join("frame-4/frame.scratch").exists());
+        let again = store.existing_job("frame-4");
+        assert!(again.reopen_frame(8, 8).is_some());
+        assert!(again.reopen_frame(9, 8).is_none(), "a frame of another size is dropped");
+        again.remove();
+        assert!(!frames.join("frame-4").exists());
     }
 }

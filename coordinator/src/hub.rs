@@ -8,9 +8,11 @@
 //! a blocking thread. How results change a job is in `results.rs`; the unit tests below drive a
 //! hub with channel downlinks and no sockets.
 //!
-//! The hub owns the coordinator's data folder: the blob store (`blobs/`, its own lock) and the
-//! jobs' frames and outputs (`frames/`, see [`crate::frame_store`]), behind the folder's lock
-//! ([`crate::data_lock`]), taken before either is opened.
+//! The hub owns the coordinator's data folder: the blob store (`blobs/`, its own lock), the
+//! jobs' frames and outputs (`frames/`, see [`crate::frame_store`]) and the state database
+//! (`state.sqlite3`, see [`crate::state`]), behind the folder's lock ([`crate::data_lock`]), taken
+//! before any of them is opened. Every transition of a job is recorded in the database under the
+//! ledger's lock; a hub started on a folder with recorded jobs resumes them (`recovery.rs`).
 
 use std::sync::{Arc, Mutex, MutexGuard, PoisonError};
 use std::time::Instant;
@@ -28,6 +30,7 @@ use crate::error::CoordinatorError;
 use crate::frame_store::FrameStore;
 use crate::jobs::{JobStorage, JobStore, ValidJob};
 use crate::scheduler::{AttemptError, AttemptRef, Failure, Scheduler};
+use crate::state::{unix_ms_now, NewJob, StateStore};
 use crate::workers::{Downlink, WorkerRegistry};
 
 /// Everything the hub knows, behind its lock: the three must change together.
@@ -38,6 +41,8 @@ pub(crate) struct Ledger {
     pub(crate) jobs: JobStore,
     /// Where assignments go.
     pub(crate) workers: WorkerRegistry,
+    /// The record of every job's transitions, for a restart.
+    pub(crate) store: StateStore,
 }
 
 /// A new watcher's view of a job: its current state, and the events after it unless it ended.
@@ -90,20 +95,44 @@ impl Hub {
             config.max_blob_store_bytes,
             config.max_blob_bytes,
         )?;
-        let frames = FrameStore::open(&data_dir.join("frames"))?;
+        let store = StateStore::open(&data_dir)?;
+        let key = store.job_id_key(crate::domain::current_or_fresh_job_id_key())?;
+        crate::domain::adopt_job_id_key(key).map_err(CoordinatorError::State)?;
+        let recovered = store.load()?;
+        let frames = FrameStore::open(
+            &data_dir.join("frames"),
+            &crate::recovery::folders_to_keep(&recovered),
+            temporary.is_none(),
+        )?;
+        let mut sched = Scheduler::new(config.scheduler.clone());
+        sched.set_next_job_id(store.last_job_id()? + 1);
         tracing::debug!(data_dir = %data_dir.display(), "coordinator data folder ready");
-        Ok(Arc::new(Self {
+        let hub = Arc::new(Self {
             ledger: Mutex::new(Ledger {
-                sched: Scheduler::new(config.scheduler.clone()),
+                sched,
                 jobs: JobStore::default(),
                 workers: WorkerRegistry::default(),
+                store,
             }),
             blobs,
             frames,
             config,
             _data_lock: data_lock,
             _temporary_data_dir: temporary,
-        }))
+        });
+        hub.recover(recovered);
+        Ok(hub)
+    }
+
+    /// Whether this hub's jobs survive it: it has a data folder of its own (not a temporary
+    /// one), so every frame is assembled on disk and its files stay when it stops.
+    pub fn is_durable(&self) -> bool {
+        self._temporary_data_dir.is_none()
+    }
+
+    /// The jobs' folders.
+    pub(crate) fn frames(&self) -> &FrameStore {
+        &self.frames
     }
 
     /// The configuration.
@@ -135,33 +164,52 @@ impl Hub {
         // Parsing and validating the scene happens before the lock.
         let valid = ValidJob::check(spec, &self.blobs, &self.config.admission)?;
         let mut ledger = self.lock();
-        let admitted = ledger.jobs.admit(&valid, &self.config.admission)?;
-        for forgotten in admitted.forgotten {
-            ledger.sched.remove_job(forgotten);
-        }
+        let now = Instant::now();
+        let admitted = ledger
+            .jobs
+            .admit(&valid, &self.config.admission, self.is_durable())?;
+        ledger.forget(&admitted.forgotten);
         let files = self.frames.new_job();
         let (width, height) = valid.frame_size();
         let frame = files.frame(admitted.placement, width, height)?;
+        let folder = files.name();
+        let (scene_toml, scene_digest, assets) = valid.recorded_parts();
+        let (scene_toml, assets) = (scene_toml.to_string(), assets.to_vec());
         let storage = JobStorage {
             pins,
             files,
-            frame,
+            frame: Some(frame),
             disk_bytes: admitted.disk_bytes,
         };
         let record = ledger.jobs.new_record(valid, storage);
         let id = ledger
             .sched
             .add_job(record.task_dependencies(), record.task_costs());
+        let recorded = ledger.store.insert_job(&NewJob {
+            id,
+            name: &record.name,
+            owner: &record.owner,
+            scene_toml: &scene_toml,
+            scene: scene_digest,
+            assets: &assets,
+            folder: &folder,
+            submitted_unix_ms: unix_ms_now(),
+        });
+        if let Err(e) = recorded {
+            // Not durable, so not accepted: the client may submit again.
+            ledger.sched.cancel_job(id);
+            ledger.sched.remove_job(id);
+            record.remove_files();
+            return Err(e);
+        }
         let submitted = SubmittedJob {
             job: id,
             tiles_total: record.tiles_total(),
             lighting_tasks: record.lighting_total(),
         };
         ledger.jobs.insert(id, record);
-        for forgotten in ledger.jobs.forget_old(self.config.keep_finished_jobs) {
-            ledger.sched.remove_job(forgotten);
-        }
-        ledger.dispatch_ready(Instant::now());
+        self.forget_old_jobs(&mut ledger, now);
+        ledger.dispatch_ready(now);
         tracing::info!(
             job = id,
             tiles = submitted.tiles_total,
@@ -170,6 +218,16 @@ impl Hub {
             "job submitted"
         );
         Ok(submitted)
+    }
+
+    /// Forgets the ended jobs beyond the retention limits (count and age).
+    fn forget_old_jobs(&self, ledger: &mut Ledger, now: Instant) {
+        let forgotten = ledger.jobs.forget_old(
+            self.config.keep_finished_jobs,
+            self.config.finished_job_retention,
+            now,
+        );
+        ledger.forget(&forgotten);
     }
 
     /// Who submitted job `id` (a token name; empty in open mode).
@@ -344,6 +402,7 @@ impl Hub {
             self.fail_task(o.worker, o.attempt, Failure::Transient, &error);
         }
         let mut ledger = self.lock();
+        self.forget_old_jobs(&mut ledger, now);
         let lost = ledger.sched.expire(now);
         for l in lost {
             tracing::warn!(
@@ -406,6 +465,32 @@ impl Ledger {
         self.workers.cancel(revoked);
         if let Some(job) = self.jobs.get_mut(id) {
             job.end(id, state, now);
+            self.record_end(id);
+        }
+    }
+
+    /// Records in the state database how job `id` ended (as its record now says). A job whose end
+    /// cannot be recorded is resumed after a restart, never lost; the error is logged.
+    pub(crate) fn record_end(&mut self, id: JobId) {
+        let Some(job) = self.jobs.get(id) else {
+            return;
+        };
+        let status = job.status(id);
+        if let Err(e) =
+            self.store
+                .end_job(id, &job.state, job.outputs.as_ref(), status.progress.elapsed_s)
+        {
+            tracing::error!(job = id, "{e}");
+        }
+    }
+
+    /// Drops forgotten jobs from the scheduler and the state database.
+    pub(crate) fn forget(&mut self, forgotten: &[JobId]) {
+        for &id in forgotten {
+            self.sched.remove_job(id);
+            if let Err(e) = self.store.delete_job(id) {
+                tracing::error!(job = id, "{e}");
+            }
         }
     }
 }

@@ -990,6 +990,179 @@ fn a_second_hub_on_a_data_folder_in_use_is_refused_and_leaves_the_first_ones_job
 
     drop(first);
     let second = on(&data_dir).expect("the folder is free once the first hub is dropped");
-    assert!(!job_dir.exists(), "the new hub starts with frames/ emptied");
+    assert!(job_dir.exists(), "the new hub resumes the job in its folder");
+    assert_eq!(second.job_status(job).unwrap().state, JobState::Running);
     submit_sized(&second, "", 8, 4, 4).unwrap();
+}
+
+/// A hub on data folder `dir` with `config`'s other settings.
+fn hub_on(dir: &std::path::Path, config: CoordinatorConfig) -> Arc<Hub> {
+    Hub::new(CoordinatorConfig {
+        data_dir: Some(dir.to_path_buf()),
+        ..config
+    })
+    .unwrap()
+}
+
+/// Pixels that depend on where the tile is, so a tile in the wrong place would show.
+fn placed_pixels(a: &Assignment) -> TaskResult {
+    let t = tile_of(a);
+    let mut image = TileImage::zeroed(t);
+    for (i, c) in image.combined.iter_mut().enumerate() {
+        *c = [t.x0 as f32 * 0.01, t.y0 as f32 * 0.02, i as f32 * 0.001];
+    }
+    image.rays_cast = 3;
+    TaskResult::Tile(image)
+}
+
+/// Waits until job `job` has ended; returns its final status.
+async fn ended(hub: &Arc<Hub>, job: JobId) -> JobStatus {
+    for _ in 0..3000 {
+        let s = hub.job_status(job).unwrap();
+        if s.state.ended() {
+            return s;
+        }
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    panic!("job {job} did not end");
+}
+
+fn output_bytes(hub: &Hub, job: JobId) -> (Vec<u8>, Vec<u8>) {
+    let o = hub.outputs(job).unwrap();
+    (
+        std::fs::read(o.exr.path).unwrap(),
+        std::fs::read(o.png.path).unwrap(),
+    )
+}
+
+#[tokio::test]
+async fn a_hub_started_again_on_its_folder_resumes_a_job_under_its_id_rendering_only_the_tiles_it_lacked(
+) {
+    let temp = tempfile::tempdir().unwrap();
+    let dir = temp.path().join("data");
+    // 16×8 in 4×4 tiles: eight tiles, three done before the restart.
+    let first = hub_on(&dir, CoordinatorConfig::default());
+    let job = submit_sized(&first, "carol", 16, 8, 4).unwrap().job;
+    let wire_id = crate::domain::job_id_string(job);
+    let mut a = FakeWorker::connect(&first, "a");
+    a.credit(&first, 5);
+    let leased = a.assignments();
+    let done_before: Vec<Tile> = leased[..3].iter().map(tile_of).collect();
+    for x in &leased[..3] {
+        finish(&first, &a, x.attempt, placed_pixels(x));
+    }
+    // Two tiles were leased and unfinished when the coordinator stopped.
+    drop(a);
+    drop(first);
+
+    let second = hub_on(&dir, CoordinatorConfig::default());
+    assert_eq!(
+        crate::domain::job_id_from_string(&wire_id),
+        Some(job),
+        "the id handed out before the restart names the job after it"
+    );
+    let status = second.job_status(job).unwrap();
+    assert_eq!(status.state, JobState::Running);
+    assert_eq!(status.owner, "carol");
+    assert_eq!(
+        (status.progress.tiles_done, status.progress.tiles_total),
+        (3, 8)
+    );
+    assert_eq!(status.progress.rays_cast, 9);
+    let mut b = FakeWorker::connect(&second, "b");
+    b.credit(&second, 64);
+    let rest = b.assignments();
+    assert_eq!(rest.len(), 5, "only the tiles not in the frame go out again");
+    assert!(rest.iter().all(|x| !done_before.contains(&tile_of(x))));
+    for x in &rest {
+        finish(&second, &b, x.attempt, placed_pixels(x));
+    }
+    assert_eq!(ended(&second, job).await.state, JobState::Succeeded);
+    // A job after the restart gets a new number.
+    let later = submit_sized(&second, "", 8, 4, 4).unwrap().job;
+    assert!(later > job);
+
+    // The same frame rendered without a restart gives the same files, byte for byte.
+    let reference = hub();
+    let rjob = submit_sized(&reference, "", 16, 8, 4).unwrap().job;
+    let mut r = FakeWorker::connect(&reference, "r");
+    r.credit(&reference, 64);
+    for x in r.assignments() {
+        finish(&reference, &r, x.attempt, placed_pixels(&x));
+    }
+    ended(&reference, rjob).await;
+    assert!(output_bytes(&second, job) == output_bytes(&reference, rjob));
+    drop(second);
+    let report = crate::state::inspect(&dir).unwrap();
+    assert!(report.integrity_ok);
+    assert_eq!(report.tiles_recorded, 8, "{report:?}");
+    assert_eq!(report.tiles_recorded_again, 0, "no tile entered the frame twice");
+}
+
+#[tokio::test]
+async fn a_finished_job_stays_fetchable_after_a_restart_until_its_retention_passes() {
+    let temp = tempfile::tempdir().unwrap();
+    let dir = temp.path().join("data");
+    let first = hub_on(&dir, CoordinatorConfig::default());
+    let job = run_to_end(&first).await;
+    let outputs = output_bytes(&first, job);
+    let cancelled = submit_ambient(&first).job;
+    first.cancel(cancelled).unwrap();
+    let folder = frame_of(&first, job).1;
+    drop(first);
+
+    let second = hub_on(&dir, CoordinatorConfig::default());
+    assert_eq!(second.job_status(job).unwrap().state, JobState::Succeeded);
+    assert_eq!(second.job_status(job).unwrap().progress.tiles_done, 2);
+    assert!(output_bytes(&second, job) == outputs);
+    assert_eq!(
+        second.job_status(cancelled).unwrap().state,
+        JobState::Cancelled
+    );
+    drop(second);
+
+    // A coordinator keeping ended jobs for no time forgets them at start, files and all.
+    let third = hub_on(
+        &dir,
+        CoordinatorConfig {
+            finished_job_retention: Duration::ZERO,
+            ..CoordinatorConfig::default()
+        },
+    );
+    third.expire(std::time::Instant::now() + Duration::from_millis(5));
+    assert!(matches!(
+        third.job_status(job),
+        Err(CoordinatorError::UnknownJob(_))
+    ));
+    assert!(!folder.exists(), "its outputs went with it");
+    drop(third);
+    assert_eq!(crate::state::inspect(&dir).unwrap().jobs_by_state, vec![]);
+}
+
+#[tokio::test]
+async fn a_species_solved_before_a_restart_is_not_solved_again_after_it() {
+    let temp = tempfile::tempdir().unwrap();
+    let dir = temp.path().join("data");
+    let first = hub_on(&dir, CoordinatorConfig::default());
+    let job = submit(&first, LB).job;
+    let mut a = FakeWorker::connect(&first, "a");
+    a.credit(&first, 1);
+    let solve = a.assignments().remove(0);
+    assert!(matches!(solve.task, TaskSpec::Lighting { .. }));
+    let blob = lighting_of_a_triangle(1.0, 1.0);
+    finish(&first, &a, solve.attempt, TaskResult::Lighting(blob));
+    drop(a);
+    drop(first);
+
+    let second = hub_on(&dir, CoordinatorConfig::default());
+    let status = second.job_status(job).unwrap();
+    assert_eq!(status.progress.lighting_total, 0, "{status:?}");
+    let mut b = FakeWorker::connect(&second, "b");
+    b.credit(&second, 8);
+    let tiles = b.assignments();
+    assert_eq!(tiles.len(), 2, "the tiles go out at once");
+    assert!(tiles.iter().all(|t| matches!(t.task, TaskSpec::Tile(_))));
+    // A new job of the same scene reuses the solution too.
+    let again = submit(&second, LB);
+    assert_eq!(again.lighting_tasks, 0);
 }

@@ -25,6 +25,7 @@ use crate::domain::{
 };
 use crate::error::CoordinatorError;
 use crate::frame_store::{disk_bytes_for, FrameTarget, JobFiles, Placement};
+use sylva_core::disk_frame::TileChecksum;
 use crate::lighting::{solve_keys, LightingTask, SolveKey};
 use crate::scheduler::{CostClass, TaskCost};
 
@@ -56,6 +57,8 @@ pub(crate) enum LightingRedo {
 pub(crate) struct ValidJob {
     name: String,
     owner: String,
+    /// The scene file's text (recorded in the state database).
+    scene_toml: String,
     scene: Scene,
     scene_digest: BlobDigest,
     assets: Vec<Asset>,
@@ -109,11 +112,44 @@ impl ValidJob {
         Ok(Self {
             name: spec.name,
             owner: spec.owner,
+            scene_toml: text.to_string(),
             scene,
             scene_digest: spec.scene,
             assets: spec.assets,
             tiles,
         })
+    }
+
+    /// A job recovered from the state database: its scene text parses (it was checked at
+    /// submission; the limits of that time admitted it).
+    pub(crate) fn restored(
+        name: String,
+        owner: String,
+        scene_toml: String,
+        scene_digest: BlobDigest,
+        assets: Vec<Asset>,
+    ) -> Result<Self, CoordinatorError> {
+        let scene = Scene::from_toml_str(&scene_toml)
+            .map_err(|e| CoordinatorError::InvalidScene(e.to_string()))?;
+        let tiles = split_frame(
+            scene.camera.width,
+            scene.camera.height,
+            scene.render.tile_size,
+        );
+        Ok(Self {
+            name,
+            owner,
+            scene_toml,
+            scene,
+            scene_digest,
+            assets,
+            tiles,
+        })
+    }
+
+    /// The scene file's text, its digest and the job's assets (what the state database records).
+    pub(crate) fn recorded_parts(&self) -> (&str, BlobDigest, &[Asset]) {
+        (&self.scene_toml, self.scene_digest, &self.assets)
     }
 }
 
@@ -174,8 +210,8 @@ pub(crate) struct JobStorage {
     pub(crate) pins: BlobPins,
     /// Its folder.
     pub(crate) files: JobFiles,
-    /// Its frame, of its placement.
-    pub(crate) frame: FrameTarget,
+    /// Its frame, of its placement (none for a recovered job that had ended).
+    pub(crate) frame: Option<FrameTarget>,
     /// Its share of the disk budget.
     pub(crate) disk_bytes: u64,
 }
@@ -183,7 +219,7 @@ pub(crate) struct JobStorage {
 /// What the coordinator knows about one job.
 pub(crate) struct JobRecord {
     /// The label given at submission.
-    name: String,
+    pub(crate) name: String,
     /// Who submitted it (a token name; empty in open mode).
     pub(crate) owner: String,
     /// The parsed scene (for its camera and render settings).
@@ -273,10 +309,13 @@ impl JobStore {
     /// if it fits the memory budget (per job and for all running jobs), else on disk if it fits
     /// the disk budget, forgetting the outputs of ended jobs, oldest first, where they are in the
     /// way. Also checks the running jobs of its owner.
+    /// A durable coordinator assembles every frame on disk (`disk_only`): the scratch file is
+    /// what it resumes from after a restart.
     pub(crate) fn admit(
         &mut self,
         job: &ValidJob,
         limits: &AdmissionLimits,
+        disk_only: bool,
     ) -> Result<Admitted, CoordinatorError> {
         let own = self
             .jobs
@@ -298,7 +337,8 @@ impl JobStore {
             .map(|j| Framebuffer::bytes_for(j.scene.camera.width, j.scene.camera.height))
             .sum();
         let memory_wanted = Framebuffer::bytes_for(w, h);
-        let placement = if memory_wanted <= limits.max_job_framebuffer_bytes
+        let placement = if !disk_only
+            && memory_wanted <= limits.max_job_framebuffer_bytes
             && memory_in_use + memory_wanted <= limits.max_framebuffer_bytes
         {
             Placement::Memory
@@ -353,6 +393,7 @@ impl JobStore {
             }
             if let Some(j) = self.jobs.remove(&id) {
                 disk_in_use -= j.disk_bytes;
+                j.files.remove();
                 forgotten.push(id);
             }
         }
@@ -405,8 +446,8 @@ impl JobStore {
         }
         let species = job.scene.species.len();
         let placement = match frame {
-            FrameTarget::Memory(_) => Placement::Memory,
-            FrameTarget::Disk(_) => Placement::Disk,
+            Some(FrameTarget::Memory(_)) => Placement::Memory,
+            Some(FrameTarget::Disk(_)) | None => Placement::Disk,
         };
         JobRecord {
             first_lighting_tasks: lighting_tasks.len(),
@@ -420,7 +461,7 @@ impl JobStore {
             lighting,
             lighting_done: 0,
             tiles: job.tiles,
-            frame: Some(frame),
+            frame,
             placement,
             files,
             blobs: Some(pins),
@@ -444,22 +485,21 @@ impl JobStore {
     }
 
     /// Records the finished solve of job `id`'s lighting task `index` by `worker` (its blob
-    /// `digest`) and keeps it for later jobs.
+    /// `digest`) and keeps it for later jobs; returns its solve key.
     pub(crate) fn record_lighting(
         &mut self,
         id: JobId,
         index: usize,
         worker: WorkerId,
         digest: BlobDigest,
-    ) {
-        let Some(job) = self.jobs.get_mut(&id) else {
-            return;
-        };
+    ) -> Option<SolveKey> {
+        let job = self.jobs.get_mut(&id)?;
         let task = &job.lighting_tasks[index];
         job.lighting[task.species] = Some(digest);
         self.solutions.insert(task.key, digest);
         job.lighting_done += 1;
         *job.tasks_per_worker.entry(worker).or_insert(0) += 1;
+        Some(task.key)
     }
 
     /// Forgets the stored solution `digest` of solve key `key` (its lighting could not be
@@ -470,19 +510,35 @@ impl JobStore {
         }
     }
 
-    /// Forgets the oldest ended jobs beyond `keep`; returns their ids.
-    pub(crate) fn forget_old(&mut self, keep: usize) -> Vec<JobId> {
-        let ended: Vec<JobId> = self
+    /// Forgets the oldest ended jobs beyond `keep`, and every job that ended longer than
+    /// `max_age` before `now`, with their files; returns their ids.
+    pub(crate) fn forget_old(&mut self, keep: usize, max_age: Duration, now: Instant) -> Vec<JobId> {
+        let ended: Vec<(JobId, Option<Instant>)> = self
             .jobs
             .iter()
             .filter(|(_, j)| j.state.ended())
-            .map(|(&id, _)| id)
+            .map(|(&id, j)| (id, j.ended_at))
             .collect();
-        let forgotten = ended[..ended.len().saturating_sub(keep)].to_vec();
+        let over = ended.len().saturating_sub(keep);
+        let forgotten: Vec<JobId> = ended
+            .iter()
+            .enumerate()
+            .filter(|(i, (_, at))| {
+                *i < over || at.is_some_and(|at| now.saturating_duration_since(at) > max_age)
+            })
+            .map(|(_, &(id, _))| id)
+            .collect();
         for id in &forgotten {
-            self.jobs.remove(id);
+            if let Some(j) = self.jobs.remove(id) {
+                j.files.remove();
+            }
         }
         forgotten
+    }
+
+    /// Takes back stored solution `digest` of solve key `key` (recovered after a restart).
+    pub(crate) fn restore_solution(&mut self, key: SolveKey, digest: BlobDigest) {
+        self.solutions.insert(key, digest);
     }
 }
 
@@ -674,16 +730,21 @@ impl JobRecord {
     /// Puts a finished tile into the frame, counts it for `worker` and shows watchers its
     /// preview. An error (a scratch frame that cannot be written) means the frame cannot be
     /// assembled.
+    /// Returns the checksum of the tile as written, for a frame on disk.
     pub(crate) fn record_tile(
         &mut self,
         id: JobId,
         worker: WorkerId,
         image: &TileImage,
-    ) -> Result<(), String> {
+    ) -> Result<Option<TileChecksum>, String> {
+        let mut checksum = None;
         if let Some(frame) = self.frame.as_mut() {
-            if let Err(e) = frame.insert(image) {
-                tracing::error!(job = id, "tile not assembled: {e}");
-                return Err(format!("cannot assemble the frame: {e}"));
+            match frame.insert(image) {
+                Ok(sum) => checksum = sum,
+                Err(e) => {
+                    tracing::error!(job = id, "tile not assembled: {e}");
+                    return Err(format!("cannot assemble the frame: {e}"));
+                }
             }
         }
         self.tiles_done += 1;
@@ -692,14 +753,82 @@ impl JobRecord {
         if self.events.receiver_count() > 0 {
             let _ = self.events.send(JobEvent::Tile(self.preview(image)));
         }
-        Ok(())
+        Ok(checksum)
     }
+
+    /// The index in the job's tile list of scheduler task `task`, if it is a tile.
+    pub(crate) fn tile_index(&self, task: usize) -> Option<u32> {
+        match self.task_kind(task) {
+            TaskKind::Tile(_) => u32::try_from(task - self.first_lighting_tasks).ok(),
+            TaskKind::Lighting(_) => None,
+        }
+    }
+
+    /// The scheduler task of tile `tile`.
+    pub(crate) fn tile_task(&self, tile: u32) -> usize {
+        self.first_lighting_tasks + tile as usize
+    }
+
+    /// Takes back tile `tile` from a recovered scratch frame if its bytes still match what was
+    /// recorded; false when they do not (or the frame is not on disk), and it is rendered again.
+    pub(crate) fn restore_tile(&mut self, tile: u32, rays: u64, checksum: &TileChecksum) -> bool {
+        let (Some(FrameTarget::Disk(fb)), Some(&t)) = (self.frame.as_mut(), self.tiles.get(tile as usize))
+        else {
+            return false;
+        };
+        match fb.restore_tile(t, rays, checksum) {
+            Ok(true) => {
+                self.tiles_done += 1;
+                self.rays_cast += rays;
+                true
+            }
+            Ok(false) => false,
+            Err(e) => {
+                tracing::warn!("a recovered tile is rendered again: {}", e.0);
+                false
+            }
+        }
+    }
+
+    /// Sets what a recovered job had done before the restart: when it was submitted and how
+    /// many attempts had failed.
+    pub(crate) fn restore_history(&mut self, submitted_at: Instant, failed_attempts: u32) {
+        self.submitted_at = submitted_at;
+        self.failed_attempts = failed_attempts;
+    }
+
+    /// Ends a recovered record as it ended before the restart: at `ended_at`, with `state` and,
+    /// when it succeeded, `outputs` (already on disk); it is not in the scheduler.
+    pub(crate) fn restore_end(
+        &mut self,
+        state: JobState,
+        outputs: Option<Outputs>,
+        ended_at: Instant,
+    ) {
+        self.frame = None;
+        self.blobs = None;
+        self.ended_at = Some(ended_at);
+        self.tiles_done = if outputs.is_some() {
+            self.tiles_total()
+        } else {
+            0
+        };
+        self.disk_bytes = outputs.as_ref().map_or(0, Outputs::size_bytes);
+        self.outputs = outputs;
+        self.state = state;
+    }
+
 
     /// Holds `pins` (a species lighting blob) with the job's other blobs while it is live.
     pub(crate) fn keep_blobs(&mut self, pins: BlobPins) {
         if let Some(held) = self.blobs.as_mut() {
             held.absorb(pins);
         }
+    }
+
+    /// Removes the job's folder (a job that was not accepted after all).
+    pub(crate) fn remove_files(&self) {
+        self.files.remove();
     }
 
     /// The folder of the job's scratch frame and outputs.

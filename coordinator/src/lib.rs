@@ -7,7 +7,9 @@
 //! (`results`). Species lighting solves as tasks and their reuse across jobs are in [`lighting`],
 //! the content-addressed blob store on disk in [`blob_store`], where frames are assembled (memory
 //! or a scratch file) and outputs kept in `frame_store`, the configuration in [`config`], and the lock
-//! that keeps a data folder to one coordinator in [`data_lock`].
+//! that keeps a data folder to one coordinator in [`data_lock`]. Every job's transitions are
+//! recorded in an SQLite database ([`state`]), from which a restarted coordinator resumes its jobs
+//! (`recovery`).
 //!
 //! At the edge, the three gRPC services and their server ([`service`]), each behind the token
 //! and role gate of [`auth`], convert wire messages with [`convert`]; errors map to gRPC status codes once, in [`error`]. The clients of those services
@@ -31,9 +33,11 @@ pub mod hostile;
 pub mod hub;
 mod jobs;
 pub mod lighting;
+mod recovery;
 mod results;
 pub mod scheduler;
 pub mod service;
+pub mod state;
 mod workers;
 
 pub use config::{AdmissionLimits, CoordinatorConfig, ServerTls};

@@ -3,8 +3,9 @@
 //! encoding of a job's outputs once its last tile is in.
 //!
 //! These are the hub's methods for [`WorkerEvent::Finished`](crate::domain::WorkerEvent) and
-//! [`WorkerEvent::Failed`](crate::domain::WorkerEvent); each takes the hub's lock once and ends
-//! with a dispatch pass, since a finished or failed task can make other tasks ready.
+//! [`WorkerEvent::Failed`](crate::domain::WorkerEvent); each takes the hub's lock once, records
+//! what happened in the state database ([`crate::state`]) and ends with a dispatch pass, since a
+//! finished or failed task can make other tasks ready.
 
 use std::sync::Arc;
 use std::time::Instant;
@@ -17,6 +18,7 @@ use crate::frame_store::{encode_outputs, FrameTarget};
 use crate::hub::Hub;
 use crate::jobs::LightingRedo;
 use crate::scheduler::{AttemptError, Failure, JobFailure, JobPhase};
+use crate::state::StoredTile;
 
 impl Hub {
     /// Accepts the result of `worker`'s attempt `attempt`. A result that does not fit its task (a
@@ -106,14 +108,32 @@ impl Hub {
             .expect("a leased task's job is in the store");
         let span = job.task_span(at.job, at.task, attempt);
         let _entered = span.enter();
-        if let Err(error) = job.record_tile(at.job, worker, &image) {
-            // The frame cannot be assembled (its scratch file cannot be written): the job fails.
+        let tile = job.tile_index(at.task).expect("a tile task");
+        let recorded = job.record_tile(at.job, worker, &image).and_then(|checksum| {
+            let row = StoredTile {
+                tile,
+                rays: image.rays_cast,
+                checksum,
+            };
+            let name = ledger.workers.name(worker);
+            ledger
+                .store
+                .record_tile(at.job, &row, &name)
+                .map_err(|e| format!("cannot record the tile: {e}"))
+        });
+        if let Err(error) = recorded {
+            // The frame cannot be assembled (its scratch file cannot be written) or its progress
+            // not recorded: the job fails.
             let revoked = ledger.sched.cancel_job(at.job);
             ledger.end_job(at.job, JobState::Failed(error), &revoked, now);
             ledger.sched.remove_job(at.job);
             ledger.dispatch_ready(now);
             return Ok(());
         }
+        let job = ledger
+            .jobs
+            .get_mut(at.job)
+            .expect("a leased task's job is in the store");
         tracing::debug!(worker, rays = image.rays_cast, "tile done");
         let framebuffer = if all_done {
             job.start_finalizing(now)
@@ -163,7 +183,12 @@ impl Hub {
             .get(at.job)
             .map(|j| j.task_span(at.job, at.task, attempt));
         let _entered = span.as_ref().map(tracing::Span::enter);
-        ledger.jobs.record_lighting(at.job, index, worker, digest);
+        if let Some(key) = ledger.jobs.record_lighting(at.job, index, worker, digest) {
+            if let Err(e) = ledger.store.put_solution(&key, &digest) {
+                // Only reuse after a restart is lost: the job has its lighting.
+                tracing::error!("{e}");
+            }
+        }
         tracing::info!(worker, blob = %digest, "species lighting solved");
         if let Some(job) = ledger.jobs.get_mut(at.job) {
             job.maybe_send_progress(at.job, now, true);
@@ -174,7 +199,7 @@ impl Hub {
 
     /// Encodes the outputs of a job whose tiles are all in into its folder, then marks it
     /// succeeded (or failed).
-    fn finalize(&self, id: JobId, frame: FrameTarget) {
+    pub(crate) fn finalize(&self, id: JobId, frame: FrameTarget) {
         let Some((scene, dir)) = self
             .lock()
             .jobs
@@ -190,6 +215,7 @@ impl Hub {
         };
         job.finish(id, outcome);
         tracing::info!(job = id, state = ?job.state, "job ended");
+        ledger.record_end(id);
         ledger.sched.remove_job(id);
     }
 
@@ -221,6 +247,19 @@ impl Hub {
         let _entered = span.enter();
         job.record_failed_attempt();
         let label = job.task_label(task);
+        let tile = job.tile_index(task);
+        let kind = match failure {
+            Failure::Transient => "transient",
+            Failure::Unsupported => "unsupported",
+            Failure::Fatal => "fatal",
+        };
+        let name = ledger.workers.name(worker);
+        if let Err(e) = ledger
+            .store
+            .record_failure(job_id, &label, tile, &name, kind, error)
+        {
+            tracing::error!("{e}");
+        }
         if outcome.worker_blocklisted {
             tracing::warn!(
                 worker,
@@ -317,6 +356,9 @@ impl Hub {
         let name = job.scene.species[species].name.clone();
         if let Some(digest) = dropped {
             ledger.jobs.forget_solution(&key, digest);
+            if let Err(e) = ledger.store.delete_solution(&key, &digest) {
+                tracing::error!("{e}");
+            }
             tracing::warn!(
                 job = at.job,
                 worker,

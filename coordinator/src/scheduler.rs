@@ -350,9 +350,24 @@ impl Scheduler {
     /// (indices into the same list, in any order, forming no cycle). Tasks with no dependencies
     /// are ready at once. A job with no tasks is done immediately.
     pub fn add_job(&mut self, deps: Vec<Vec<usize>>, costs: Vec<TaskCost>) -> JobId {
-        debug_assert_eq!(deps.len(), costs.len(), "one cost per task");
         let id = self.next_job;
-        self.next_job += 1;
+        self.restore_job(id, deps, costs);
+        id
+    }
+
+    /// Job numbers from `next` on are handed out by [`Self::add_job`] (a coordinator that
+    /// recovered its jobs continues after the last number it ever handed out).
+    pub fn set_next_job_id(&mut self, next: JobId) {
+        self.next_job = self.next_job.max(next);
+    }
+
+    /// [`Self::add_job`] under a given id: a job recovered after a restart keeps its number (and
+    /// later ones come after it). Tasks done before the restart are then marked with
+    /// [`Self::restore_done`].
+    pub fn restore_job(&mut self, id: JobId, deps: Vec<Vec<usize>>, costs: Vec<TaskCost>) {
+        debug_assert_eq!(deps.len(), costs.len(), "one cost per task");
+        debug_assert!(!self.jobs.contains_key(&id), "job {id} added twice");
+        self.next_job = self.next_job.max(id + 1);
         let n = deps.len();
         let mut tasks: Vec<TaskSched> = deps
             .iter()
@@ -392,7 +407,50 @@ impl Scheduler {
                 seconds_per_unit: [None; 2],
             },
         );
-        id
+    }
+
+    /// Marks tasks `tasks` of running job `job` done without an attempt: work finished before a
+    /// restart (its results recovered). Their dependents may become ready; the job is
+    /// [`JobPhase::AllTasksDone`] if nothing is left. Tasks already done, leased or out of range
+    /// are skipped. Returns how many were marked.
+    pub fn restore_done(&mut self, job: JobId, tasks: &[usize]) -> usize {
+        let Some(j) = self.jobs.get_mut(&job) else {
+            return 0;
+        };
+        let mut marked = HashSet::new();
+        for &task in tasks {
+            let Some(t) = j.tasks.get_mut(task) else {
+                continue;
+            };
+            if !matches!(t.state, TaskState::Ready | TaskState::Waiting(_)) {
+                continue;
+            }
+            t.state = TaskState::Done;
+            j.done += 1;
+            marked.insert(task);
+            for d in std::mem::take(&mut t.dependents) {
+                if let TaskState::Waiting(n) = &mut j.tasks[d].state {
+                    *n -= 1;
+                    if *n == 0 {
+                        j.tasks[d].state = TaskState::Ready;
+                        j.ready.push_back(d);
+                    }
+                }
+            }
+        }
+        j.ready.retain(|t| !marked.contains(t));
+        if j.done == j.tasks.len() {
+            j.phase = JobPhase::AllTasksDone;
+        }
+        marked.len()
+    }
+
+    /// Sets how many transient failures task `task` of job `job` had before a restart (they
+    /// count toward [`SchedulerConfig::max_task_failures`]).
+    pub fn restore_failures(&mut self, job: JobId, task: usize, failures: u32) {
+        if let Some(t) = self.jobs.get_mut(&job).and_then(|j| j.tasks.get_mut(task)) {
+            t.failures = failures;
+        }
     }
 
     /// Adds to running job `job` a new task costing `cost` that the tasks `dependents` (not done
@@ -963,6 +1021,36 @@ mod tests {
         );
         s.grant_credits(w, 1, t0);
         assert_eq!(s.dispatch(t0).len(), 1);
+    }
+
+    #[test]
+    fn a_restored_job_keeps_its_number_and_hands_out_only_the_tasks_not_done_before() {
+        let (mut s, t0) = sched();
+        // Task 0 is a lighting solve the tiles 1..=3 wait for; tiles 1 and 3 were done before.
+        let deps = vec![vec![], vec![0], vec![0], vec![0]];
+        s.restore_job(7, deps, vec![TILE; 4]);
+        assert_eq!(s.restore_done(7, &[1, 3, 3, 99]), 2, "once each, in range");
+        assert_eq!(s.job_counts(7), Some((2, 4)));
+        s.restore_failures(7, 2, 2);
+        let w = s.add_worker(t0);
+        s.grant_credits(w, 8, t0);
+        let first = s.dispatch(t0);
+        assert_eq!(first.iter().map(|d| d.task).collect::<Vec<_>>(), vec![0]);
+        s.complete(w, first[0].attempt, t0).unwrap();
+        let next = s.dispatch(t0);
+        assert_eq!(next.iter().map(|d| d.task).collect::<Vec<_>>(), vec![2]);
+        // Its restored failures count: one more failure ends the job (3 by default).
+        let out = s
+            .fail(w, next[0].attempt, Failure::Transient, "boom", t0)
+            .unwrap();
+        assert!(out.job_failed.is_some(), "{out:?}");
+        assert_eq!(add(&mut s, independent(1)), 8, "later jobs come after it");
+        s.set_next_job_id(20);
+        assert_eq!(add(&mut s, independent(1)), 20);
+        // A job whose every task was done before the restart is done at once.
+        s.restore_job(30, independent(2), vec![TILE; 2]);
+        s.restore_done(30, &[0, 1]);
+        assert_eq!(s.job_phase(30), Some(&JobPhase::AllTasksDone));
     }
 
     #[test]

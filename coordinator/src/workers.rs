@@ -50,6 +50,15 @@ impl WorkerRegistry {
         );
     }
 
+    /// How the state database names worker `id`: its id and the name it gave, `worker-3 (gpu-a)`.
+    pub(crate) fn name(&self, id: WorkerId) -> String {
+        let w = crate::domain::worker_id_string(id);
+        match self.workers.get(&id) {
+            Some(c) => format!("{w} ({})", c.hello.name),
+            None => w,
+        }
+    }
+
     /// Whether worker `id` is still registered.
     pub(crate) fn contains(&self, id: WorkerId) -> bool {
         self.workers.contains_key(&id)

@@ -7,12 +7,52 @@
 //! `f32`s, in order `combined` RGB, `direct` RGB, `indirect` RGB, `ambient` RGB, `normal` XYZ and
 //! `depth`. It is created at its full length (sparse where the file system allows) and removed
 //! when the framebuffer is dropped. There is no memory mapping: the workspace forbids unsafe code.
+//!
+//! A frame can outlive its process: a coordinator that recorded which tiles it wrote (with the
+//! [`TileChecksum`] each write returns) reopens the file after a restart
+//! ([`DiskFramebuffer::reopen`]) and takes back every tile whose bytes still match
+//! ([`DiskFramebuffer::restore_tile`]); the others are rendered again.
 
 use std::fs::{File, OpenOptions};
 use std::path::{Path, PathBuf};
 
 use crate::output::{check_tile_fits, FrameRows, OutputError, Rows};
 use crate::tile::TileImage;
+
+/// A checksum of a tile's bytes as written to a scratch file, to find torn or lost writes after
+/// a crash (not a defence against tampering: the file is the coordinator's own).
+pub type TileChecksum = [u8; 16];
+
+/// Two 64-bit lanes of a multiply-rotate hash over 8-byte words (scratch rows are whole
+/// pixels, so always a multiple of 8 bytes).
+#[derive(Clone, Copy)]
+struct Checksum([u64; 2]);
+
+impl Checksum {
+    const K: [u64; 2] = [0x9E37_79B9_7F4A_7C15, 0xC2B2_AE3D_27D4_EB4F];
+
+    fn new() -> Self {
+        Checksum([0x243F_6A88_85A3_08D3, 0x1319_8A2E_0370_7344])
+    }
+
+    fn update(&mut self, bytes: &[u8]) {
+        for w in bytes.chunks_exact(8) {
+            let w = u64::from_le_bytes(w.try_into().expect("eight bytes"));
+            for (h, k) in self.0.iter_mut().zip(Self::K) {
+                *h = (*h ^ w).wrapping_mul(k).rotate_left(29);
+            }
+        }
+    }
+
+    fn finish(self, len: u64) -> TileChecksum {
+        let mut out = [0; 16];
+        for (i, (h, k)) in self.0.into_iter().zip(Self::K).enumerate() {
+            let h = (h ^ len).wrapping_mul(k);
+            out[8 * i..8 * i + 8].copy_from_slice(&(h ^ (h >> 31)).to_le_bytes());
+        }
+        out
+    }
+}
 
 /// Bytes one pixel takes in a scratch file: 16 `f32`s (every layer; no coverage count).
 pub const DISK_BYTES_PER_PIXEL: u64 = 16 * 4;
@@ -36,6 +76,8 @@ pub struct DiskFramebuffer {
     io: Vec<u8>,
     /// The rows last lent by [`FrameRows::rows`]; reused.
     block: RowBlock,
+    /// Whether the file outlives this value ([`Self::set_keep_on_drop`]).
+    keep_on_drop: bool,
 }
 
 /// Rows of every layer, owned: what [`DiskFramebuffer::rows`] decodes a read into.
@@ -73,6 +115,7 @@ impl DiskFramebuffer {
             rays_cast: 0,
             io: Vec::new(),
             block: RowBlock::default(),
+            keep_on_drop: false,
         };
         // Dropping `frame` on error removes the file again.
         frame
@@ -80,6 +123,79 @@ impl DiskFramebuffer {
             .set_len(Self::bytes_for(width, height))
             .map_err(|e| frame.io_error("cannot size", &e))?;
         Ok(frame)
+    }
+
+    /// Opens the scratch file `path` of a `width × height` frame that a previous process left
+    /// (it must have the frame's length), with no tile counted yet: [`Self::restore_tile`] takes
+    /// back the tiles known to be in it.
+    pub fn reopen(path: &Path, width: u32, height: u32) -> Result<Self, OutputError> {
+        let file = OpenOptions::new()
+            .read(true)
+            .write(true)
+            .open(path)
+            .map_err(|e| OutputError(format!("cannot open {}: {e}", path.display())))?;
+        let frame = Self {
+            width,
+            height,
+            file,
+            path: path.to_path_buf(),
+            pixels_written: 0,
+            rays_cast: 0,
+            io: Vec::new(),
+            block: RowBlock::default(),
+            keep_on_drop: false,
+        };
+        let len = frame
+            .file
+            .metadata()
+            .map_err(|e| frame.io_error("cannot read the length of", &e))?
+            .len();
+        if len != Self::bytes_for(width, height) {
+            return Err(OutputError(format!(
+                "the scratch frame {} has {len} bytes, not the {} of a {width}x{height} frame",
+                path.display(),
+                Self::bytes_for(width, height)
+            )));
+        }
+        Ok(frame)
+    }
+
+    /// Takes back tile `tile` (which cast `rays_cast` rays) from the file if its bytes still have
+    /// `checksum`, what [`Self::insert`] returned when it wrote them; `Ok(false)` when they do
+    /// not (the write was lost or torn), and the tile must be rendered again.
+    pub fn restore_tile(
+        &mut self,
+        tile: crate::tile::Tile,
+        rays_cast: u64,
+        checksum: &TileChecksum,
+    ) -> Result<bool, OutputError> {
+        check_tile_fits(&TileImage::zeroed(tile), self.width, self.height)?;
+        let w = tile.width as usize;
+        let mut io = std::mem::take(&mut self.io);
+        io.resize(w * DISK_BYTES_PER_PIXEL as usize, 0);
+        let mut sum = Checksum::new();
+        for row in 0..tile.height {
+            let offset = self.pixel_offset(tile.x0, tile.y0 + row);
+            if let Err(e) = read_exact_at(&self.file, &mut io, offset) {
+                self.io = io;
+                return Err(self.io_error("cannot read a tile from", &e));
+            }
+            sum.update(&io);
+        }
+        let bytes = io.len() as u64 * u64::from(tile.height);
+        self.io = io;
+        if sum.finish(bytes) != *checksum {
+            return Ok(false);
+        }
+        self.pixels_written += tile.pixel_count() as u64;
+        self.rays_cast += rays_cast;
+        Ok(true)
+    }
+
+    /// Whether the file stays when this is dropped (a coordinator shutting down leaves its
+    /// running jobs' frames for the next one); by default it is removed.
+    pub fn set_keep_on_drop(&mut self, keep: bool) {
+        self.keep_on_drop = keep;
     }
 
     /// The scratch file's path.
@@ -105,14 +221,16 @@ impl DiskFramebuffer {
         ))
     }
 
-    /// Writes a tile's pixels at their offsets, one positioned write per tile row. Errors if the
-    /// tile does not lie inside the frame, its arrays have the wrong length, or the write fails.
-    pub fn insert(&mut self, t: &TileImage) -> Result<(), OutputError> {
+    /// Writes a tile's pixels at their offsets, one positioned write per tile row, and returns
+    /// the checksum of the bytes written. Errors if the tile does not lie inside the frame, its
+    /// arrays have the wrong length, or the write fails.
+    pub fn insert(&mut self, t: &TileImage) -> Result<TileChecksum, OutputError> {
         check_tile_fits(t, self.width, self.height)?;
         let tile = t.tile;
         let w = tile.width as usize;
         let mut io = std::mem::take(&mut self.io);
         io.resize(w * DISK_BYTES_PER_PIXEL as usize, 0);
+        let mut sum = Checksum::new();
         for row in 0..tile.height as usize {
             let src = row * w;
             for (i, px) in io
@@ -136,11 +254,13 @@ impl DiskFramebuffer {
                 self.io = io;
                 return Err(self.io_error("cannot write a tile to", &e));
             }
+            sum.update(&io);
         }
+        let bytes = io.len() as u64 * u64::from(tile.height);
         self.io = io;
         self.pixels_written += tile.pixel_count() as u64;
         self.rays_cast += t.rays_cast;
-        Ok(())
+        Ok(sum.finish(bytes))
     }
 
     /// The file offset of pixel `(x, y)`.
@@ -214,6 +334,9 @@ impl FrameRows for DiskFramebuffer {
 
 impl Drop for DiskFramebuffer {
     fn drop(&mut self) {
+        if self.keep_on_drop {
+            return;
+        }
         if let Err(e) = std::fs::remove_file(&self.path) {
             if e.kind() != std::io::ErrorKind::NotFound {
                 tracing::warn!(path = %self.path.display(), "cannot remove a scratch frame: {e}");
@@ -273,6 +396,58 @@ mod tests {
     use crate::output::{encode_exr_and_png_to, encode_exr_to, encode_png_to, Framebuffer};
     use crate::scene::ToneMapper;
     use crate::tile::{split_frame, Tile};
+
+    #[test]
+    fn a_reopened_frame_takes_back_the_tiles_whose_bytes_match_and_encodes_like_the_original() {
+        let dir = tempfile_dir("reopen");
+        let path = dir.join("frame.scratch");
+        let (w, h) = (40, 24);
+        let tiles = split_frame(w, h, 16);
+        let mut sums = Vec::new();
+        let mut memory = Framebuffer::new(w, h);
+        {
+            let mut disk = DiskFramebuffer::create(&path, w, h).expect("create");
+            disk.set_keep_on_drop(true);
+            for &t in &tiles {
+                let mut image = varied_tile(t);
+                image.rays_cast = 5;
+                sums.push(disk.insert(&image).expect("fits"));
+                memory.insert(&image).expect("fits");
+            }
+        }
+        assert!(path.exists(), "kept on drop");
+        // One tile's bytes are damaged, as by a write lost in a crash.
+        let damaged = tiles[2];
+        let at = (u64::from(damaged.y0) * u64::from(w) + u64::from(damaged.x0)) * DISK_BYTES_PER_PIXEL;
+        write_all_at(&File::options().write(true).open(&path).expect("open"), &[0xff; 4], at)
+            .expect("damage");
+        let mut disk = DiskFramebuffer::reopen(&path, w, h).expect("reopen");
+        let taken: Vec<bool> = tiles
+            .iter()
+            .zip(&sums)
+            .map(|(&t, sum)| disk.restore_tile(t, 5, sum).expect("reads"))
+            .collect();
+        assert_eq!(taken.iter().filter(|&&ok| !ok).count(), 1);
+        assert!(!taken[2], "the damaged tile is rendered again");
+        assert!(!disk.is_complete());
+        let mut again = varied_tile(damaged);
+        again.rays_cast = 5;
+        assert_eq!(disk.insert(&again).expect("fits"), sums[2], "same bytes, same checksum");
+        assert!(disk.is_complete());
+        assert_eq!(disk.rays_cast(), 5 * tiles.len() as u64);
+        fn encode(rows: &mut impl FrameRows) -> Vec<u8> {
+            let mut exr = Vec::new();
+            encode_exr_to(rows, "lb", std::io::Cursor::new(&mut exr)).expect("exr");
+            exr
+        }
+        assert_eq!(encode(&mut disk), encode(&mut &memory));
+        drop(disk);
+        assert!(!path.exists(), "removed on drop by default");
+        std::fs::write(&path, b"short").expect("write");
+        let e = DiskFramebuffer::reopen(&path, w, h).expect_err("wrong length");
+        assert!(e.0.contains("not the"), "{}", e.0);
+        std::fs::remove_dir_all(&dir).ok();
+    }
 
     /// A tile whose every layer varies per pixel, channel and layer (so a misplaced or mixed-up
     /// value shows), with a few sky pixels (infinite depth, zero normal).

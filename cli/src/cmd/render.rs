@@ -161,13 +161,10 @@ async fn embedded(
     args: &RenderArgs,
 ) -> anyhow::Result<()> {
     let start = Instant::now();
-    // The coordinator's blobs, scratch frames and outputs: removed when this returns.
-    let data_dir = tempfile::Builder::new()
-        .prefix("sylva-render-")
-        .tempdir()
-        .context("creating the coordinator's data folder")?;
+    // No data folder: the coordinator's blobs, scratch frames, outputs and state go to a
+    // temporary one, removed when it stops (nothing here outlives this render).
     let mut farm = LocalFarm::start(CoordinatorConfig {
-        data_dir: Some(data_dir.path().to_path_buf()),
+        data_dir: None,
         ..CoordinatorConfig::default()
     })
     .await?;

@@ -1,0 +1,263 @@
+//! Recovery: what a hub started on a data folder takes back from the state database
+//! ([`crate::state`]) before it accepts any call.
+//!
+//! - **Stored lighting solutions** whose blob is still in the store serve later jobs again.
+//! - **Running jobs** are planned again from their recorded scene and assets (species with a
+//!   stored solution need no solve), keep their job number, and reopen their scratch frame: every
+//!   recorded tile whose bytes still match its checksum is marked done in the scheduler, the rest
+//!   are rendered again. Tasks that were leased when the last coordinator died simply are not
+//!   done: their leases died with it. Transient failures recorded against a tile still count
+//!   toward its limit. A job whose every tile is back is encoded at once. A job that cannot be
+//!   resumed (its blobs are gone) ends as failed, saying why.
+//! - **Ended jobs** keep their state, their times and, for succeeded ones whose files are still
+//!   there, their outputs, until the retention limits forget them.
+//!
+//! Workers hold no state the coordinator needs: they reconnect by themselves and get the
+//! remaining tasks.
+
+use std::collections::{HashMap, HashSet};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use crate::domain::{JobState, OutputFile, Outputs};
+use crate::error::CoordinatorError;
+use crate::frame_store::{disk_bytes_for, output_paths, FrameTarget, Placement};
+use crate::hub::{Hub, Ledger};
+use crate::jobs::{JobStorage, ValidJob};
+use crate::scheduler::JobPhase;
+use crate::state::{unix_ms_now, Recovered, StoredJob, StoredState};
+
+/// The job folders under `frames/` that recovered jobs still use: running jobs' scratch frames
+/// and succeeded jobs' outputs.
+pub(crate) fn folders_to_keep(recovered: &Recovered) -> HashSet<String> {
+    recovered
+        .jobs
+        .iter()
+        .filter(|j| matches!(j.state, StoredState::Running | StoredState::Succeeded { .. }))
+        .map(|j| j.folder.clone())
+        .collect()
+}
+
+/// What one recovery took back, for the log line at start.
+#[derive(Debug, Default)]
+struct Summary {
+    resumed: usize,
+    ended: usize,
+    failed_to_resume: usize,
+    tiles_recovered: usize,
+    tiles_again: usize,
+    solutions: usize,
+}
+
+/// The `Instant` of a wall-clock time `unix_ms`, given that `now` is `now_unix_ms`; `now` when it
+/// lies before what an `Instant` can express.
+fn instant_of(unix_ms: i64, now: Instant, now_unix_ms: i64) -> Instant {
+    let ago = Duration::from_millis(u64::try_from(now_unix_ms - unix_ms).unwrap_or(0));
+    now.checked_sub(ago).unwrap_or(now)
+}
+
+impl Hub {
+    /// Takes back everything `recovered` holds (see the module docs); logs what it took.
+    pub(crate) fn recover(self: &Arc<Self>, recovered: Recovered) {
+        let (now, now_ms) = (Instant::now(), unix_ms_now());
+        let mut summary = Summary::default();
+        let mut to_finalize = Vec::new();
+        let mut ledger = self.lock();
+        for (key, digest) in recovered.solutions {
+            if self.blobs().contains(&digest) {
+                ledger.jobs.restore_solution(key, digest);
+                summary.solutions += 1;
+            } else if let Err(e) = ledger.store.delete_solution(&key, &digest) {
+                tracing::error!("{e}");
+            }
+        }
+        for job in recovered.jobs {
+            let submitted_at = instant_of(job.submitted_unix_ms, now, now_ms);
+            if job.state != StoredState::Running {
+                summary.ended += usize::from(self.restore_ended(&mut ledger, job, submitted_at));
+                continue;
+            }
+            let id = job.id;
+            match self.resume(&mut ledger, &job, submitted_at) {
+                Ok((recovered_tiles, again)) => {
+                    summary.resumed += 1;
+                    summary.tiles_recovered += recovered_tiles;
+                    summary.tiles_again += again;
+                    if ledger.sched.job_phase(id) == Some(&JobPhase::AllTasksDone) {
+                        let record = ledger.jobs.get_mut(id).expect("just resumed");
+                        if let Some(frame) = record.start_finalizing(now) {
+                            to_finalize.push((id, frame));
+                        }
+                    }
+                }
+                Err(e) => {
+                    tracing::warn!(job = id, "job cannot be resumed: {e}");
+                    summary.failed_to_resume += 1;
+                    let mut failed = job;
+                    failed.state = StoredState::Failed(format!(
+                        "the coordinator restarted and could not resume the job: {e}"
+                    ));
+                    if self.restore_ended(&mut ledger, failed, submitted_at) {
+                        ledger.record_end(id);
+                    }
+                }
+            }
+        }
+        drop(ledger);
+        for (id, frame) in to_finalize {
+            let hub = Arc::clone(self);
+            std::thread::spawn(move || {
+                tracing::info_span!("job", job = id).in_scope(|| hub.finalize(id, frame));
+            });
+        }
+        if summary.resumed + summary.ended + summary.failed_to_resume + summary.solutions > 0 {
+            tracing::info!(
+                jobs_resumed = summary.resumed,
+                tiles_recovered = summary.tiles_recovered,
+                tiles_to_render_again = summary.tiles_again,
+                jobs_ended = summary.ended,
+                jobs_not_resumable = summary.failed_to_resume,
+                lighting_solutions = summary.solutions,
+                "recovered the previous coordinator's state"
+            );
+        }
+    }
+
+    /// Plans running job `job` again under its number and takes back its recorded tiles from
+    /// its scratch frame. Returns the tiles taken back and those to render again.
+    fn resume(
+        &self,
+        ledger: &mut Ledger,
+        job: &StoredJob,
+        submitted_at: Instant,
+    ) -> Result<(usize, usize), CoordinatorError> {
+        let mut wanted = vec![("scene".to_string(), job.scene)];
+        wanted.extend(
+            job.assets
+                .iter()
+                .map(|a| (format!("asset {:?}", a.path), a.digest)),
+        );
+        let pins = self.blobs().pin(&wanted)?;
+        let valid = ValidJob::restored(
+            job.name.clone(),
+            job.owner.clone(),
+            job.scene_toml.clone(),
+            job.scene,
+            job.assets.clone(),
+        )?;
+        let files = self.frames().existing_job(&job.folder);
+        let (width, height) = valid.frame_size();
+        let frame = match files.reopen_frame(width, height) {
+            Some(fb) => FrameTarget::Disk(fb),
+            None => files.frame(Placement::Disk, width, height)?,
+        };
+        let storage = JobStorage {
+            pins,
+            files,
+            frame: Some(frame),
+            disk_bytes: disk_bytes_for(Placement::Disk, width, height),
+        };
+        let mut record = ledger.jobs.new_record(valid, storage);
+        ledger
+            .sched
+            .restore_job(job.id, record.task_dependencies(), record.task_costs());
+        // The last row of a tile is what its bytes in the frame are.
+        let latest: HashMap<u32, &crate::state::StoredTile> =
+            job.tiles.iter().map(|t| (t.tile, t)).collect();
+        let mut done = Vec::new();
+        for (&tile, row) in &latest {
+            let back = row
+                .checksum
+                .is_some_and(|sum| record.restore_tile(tile, row.rays, &sum));
+            if back {
+                done.push(record.tile_task(tile));
+            }
+        }
+        ledger.sched.restore_done(job.id, &done);
+        let mut transient: HashMap<u32, u32> = HashMap::new();
+        for &(tile, is_transient) in &job.failures {
+            if let (Some(tile), true) = (tile, is_transient) {
+                *transient.entry(tile).or_insert(0) += 1;
+            }
+        }
+        for (tile, n) in transient {
+            ledger
+                .sched
+                .restore_failures(job.id, record.tile_task(tile), n);
+        }
+        let failed_attempts = u32::try_from(job.failures.len()).unwrap_or(u32::MAX);
+        record.restore_history(submitted_at, failed_attempts);
+        let again = latest.len() - done.len();
+        ledger.jobs.insert(job.id, record);
+        Ok((done.len(), again))
+    }
+
+    /// Takes back ended job `job` as it ended (a succeeded one only while both its output files
+    /// are there); returns false when it is forgotten instead.
+    fn restore_ended(&self, ledger: &mut Ledger, job: StoredJob, submitted_at: Instant) -> bool {
+        let id = job.id;
+        let files = self.frames().existing_job(&job.folder);
+        let (state, outputs) = match job.state {
+            StoredState::Succeeded {
+                outputs: (exr, png),
+            } => {
+                let (exr_path, png_path) = output_paths(files.dir());
+                let intact = |path: &std::path::Path, size: u64| {
+                    std::fs::metadata(path).is_ok_and(|m| m.len() == size)
+                };
+                if !intact(&exr_path, exr.size_bytes) || !intact(&png_path, png.size_bytes) {
+                    tracing::warn!(job = id, "a finished job's outputs are gone; forgotten");
+                    ledger.forget(&[id]);
+                    return false;
+                }
+                let outputs = Outputs {
+                    exr: OutputFile {
+                        path: exr_path,
+                        digest: exr,
+                    },
+                    png: OutputFile {
+                        path: png_path,
+                        digest: png,
+                    },
+                };
+                (JobState::Succeeded, Some(outputs))
+            }
+            StoredState::Failed(e) => (JobState::Failed(e), None),
+            StoredState::Cancelled | StoredState::Running => (JobState::Cancelled, None),
+        };
+        if outputs.is_none() {
+            files.remove();
+        }
+        let restored = ValidJob::restored(job.name, job.owner, job.scene_toml, job.scene, job.assets)
+            .and_then(|valid| {
+                let pins = self.blobs().pin(&[])?;
+                Ok(ledger.jobs.new_record(
+                    valid,
+                    JobStorage {
+                        pins,
+                        files,
+                        frame: None,
+                        disk_bytes: 0,
+                    },
+                ))
+            });
+        let mut record = match restored {
+            Ok(r) => r,
+            Err(e) => {
+                tracing::warn!(job = id, "a recorded job cannot be read back ({e}); forgotten");
+                ledger.forget(&[id]);
+                return false;
+            }
+        };
+        let failed_attempts = u32::try_from(job.failures.len()).unwrap_or(u32::MAX);
+        let elapsed = Duration::from_secs_f64(job.elapsed_s.unwrap_or(0.0).clamp(0.0, 1e9));
+        let ended_at = job.ended_unix_ms.map_or(submitted_at + elapsed, |ms| {
+            instant_of(ms, Instant::now(), unix_ms_now())
+        });
+        // Its elapsed time stays what it was, whatever the clocks did.
+        record.restore_history(ended_at.checked_sub(elapsed).unwrap_or(submitted_at), failed_attempts);
+        record.restore_end(state, outputs, ended_at);
+        ledger.jobs.insert(id, record);
+        true
+    }
+}

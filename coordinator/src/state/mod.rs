@@ -1,0 +1,600 @@
+//! The coordinator's durable state: an embedded SQLite database, `DATA/state.sqlite3`, that
+//! records every job (its scene, assets and settings), every tile that entered a job's frame,
+//! every failed attempt, every job's end and outputs, and the stored species lighting solutions,
+//! so that a coordinator started again on the same data folder resumes where the last one died.
+//!
+//! - **Who writes.** The hub, under its lock, at each transition of a job (see `hub.rs` and
+//!   `results.rs`): the scheduler stays a pure state machine, and this store only records what
+//!   happened. Recovery (`recovery.rs`) reads it back once, at start.
+//! - **Durability.** WAL journal, `synchronous = NORMAL`: every statement is its own transaction,
+//!   written to the operating system before the call returns, so a killed process (`kill -9`, an
+//!   out-of-memory kill) loses nothing it recorded and never leaves a database that does not
+//!   open. A power loss may roll back the last transactions since a checkpoint, never corrupt
+//!   the file; the tiles such a rollback forgets are rendered again. Tile pixels are not in the
+//!   database: they are in the job's scratch frame, and each tile row carries the checksum of what
+//!   was written there, checked when the tile is recovered.
+//! - **Schema.** Versioned with migrations from the first version on ([`schema`]).
+//! - **Job ids.** The secret that keys the job-id tags ([`crate::domain::job_id_string`]) and the
+//!   last job number are kept in the `meta` table, so ids handed out before a restart stay valid
+//!   and are never handed out again.
+
+mod schema;
+
+use std::path::{Path, PathBuf};
+use std::time::{SystemTime, UNIX_EPOCH};
+
+use rusqlite::{params, Connection, OptionalExtension as _};
+use sylva_proto::digest::BlobDigest;
+
+use crate::domain::{Asset, JobId, JobState, Outputs};
+use crate::error::CoordinatorError;
+use crate::lighting::SolveKey;
+
+/// The database's file name in the data folder.
+pub const STATE_FILE_NAME: &str = "state.sqlite3";
+
+/// The newest schema version this build knows.
+pub(crate) const SCHEMA_VERSION: u32 = schema::MIGRATIONS.len() as u32;
+
+/// Milliseconds since the Unix epoch, now.
+pub(crate) fn unix_ms_now() -> i64 {
+    SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map_or(0, |d| i64::try_from(d.as_millis()).unwrap_or(i64::MAX))
+}
+
+/// A new job as it is recorded at submission.
+pub(crate) struct NewJob<'a> {
+    pub(crate) id: JobId,
+    pub(crate) name: &'a str,
+    pub(crate) owner: &'a str,
+    pub(crate) scene_toml: &'a str,
+    pub(crate) scene: BlobDigest,
+    pub(crate) assets: &'a [Asset],
+    /// The job's folder under `frames/`.
+    pub(crate) folder: &'a str,
+    pub(crate) submitted_unix_ms: i64,
+}
+
+/// A tile that entered a job's frame.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub(crate) struct StoredTile {
+    /// Its index in the job's tile list.
+    pub(crate) tile: u32,
+    /// Rays it cast.
+    pub(crate) rays: u64,
+    /// The checksum of its pixels as written to the scratch frame, when the frame is on disk.
+    pub(crate) checksum: Option<[u8; 16]>,
+}
+
+/// How a recorded job stands.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub(crate) enum StoredState {
+    Running,
+    Succeeded { outputs: (BlobDigest, BlobDigest) },
+    Failed(String),
+    Cancelled,
+}
+
+/// A job as the database holds it.
+#[derive(Clone, Debug)]
+pub(crate) struct StoredJob {
+    pub(crate) id: JobId,
+    pub(crate) name: String,
+    pub(crate) owner: String,
+    pub(crate) scene_toml: String,
+    pub(crate) scene: BlobDigest,
+    pub(crate) assets: Vec<Asset>,
+    pub(crate) folder: String,
+    pub(crate) state: StoredState,
+    pub(crate) submitted_unix_ms: i64,
+    pub(crate) ended_unix_ms: Option<i64>,
+    /// Seconds from submission to its end, for an ended job.
+    pub(crate) elapsed_s: Option<f64>,
+    /// Every tile row, in the order they were recorded (a tile recorded twice appears twice).
+    pub(crate) tiles: Vec<StoredTile>,
+    /// Failed attempts: `(tile index or None for a lighting task, transient)`.
+    pub(crate) failures: Vec<(Option<u32>, bool)>,
+}
+
+/// Everything a coordinator starting on this database recovers.
+#[derive(Debug, Default)]
+pub(crate) struct Recovered {
+    /// Every job, oldest first.
+    pub(crate) jobs: Vec<StoredJob>,
+    /// Stored lighting solutions.
+    pub(crate) solutions: Vec<(SolveKey, BlobDigest)>,
+}
+
+/// The open state database.
+pub(crate) struct StateStore {
+    conn: Connection,
+    path: PathBuf,
+}
+
+impl std::fmt::Debug for StateStore {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("StateStore")
+            .field("path", &self.path)
+            .finish()
+    }
+}
+
+impl StateStore {
+    /// Opens (or creates) the database `dir/state.sqlite3` and brings its schema up to date.
+    pub(crate) fn open(dir: &Path) -> Result<Self, CoordinatorError> {
+        let path = dir.join(STATE_FILE_NAME);
+        let conn = Connection::open(&path).map_err(|e| state_error(&path, "opening", &e))?;
+        let store = Self { conn, path };
+        store
+            .conn
+            .execute_batch(
+                "PRAGMA journal_mode = WAL; PRAGMA synchronous = NORMAL; PRAGMA foreign_keys = ON;",
+            )
+            .map_err(|e| store.error("configuring", &e))?;
+        store.migrate()?;
+        Ok(store)
+    }
+
+    fn error(&self, what: &str, e: &rusqlite::Error) -> CoordinatorError {
+        state_error(&self.path, what, e)
+    }
+
+    /// The schema version recorded in the file.
+    pub(crate) fn schema_version(&self) -> Result<u32, CoordinatorError> {
+        self.conn
+            .query_row("PRAGMA user_version", [], |r| r.get(0))
+            .map_err(|e| self.error("reading the schema version of", &e))
+    }
+
+    fn migrate(&self) -> Result<(), CoordinatorError> {
+        let found = self.schema_version()?;
+        if found > SCHEMA_VERSION {
+            return Err(CoordinatorError::State(format!(
+                "{} has schema version {found}, newer than this coordinator knows \
+                 ({SCHEMA_VERSION}): it was written by a newer sylva; run that version, or \
+                 start on another data folder",
+                self.path.display()
+            )));
+        }
+        for (i, sql) in schema::MIGRATIONS.iter().enumerate().skip(found as usize) {
+            let version = i + 1;
+            let batch = format!("BEGIN; {sql}; PRAGMA user_version = {version}; COMMIT;");
+            if let Err(e) = self.conn.execute_batch(&batch) {
+                let _ = self.conn.execute_batch("ROLLBACK");
+                return Err(self.error(&format!("migrating to schema version {version}"), &e));
+            }
+        }
+        Ok(())
+    }
+
+    /// The secret keying job-id tags: the one recorded, or `fresh` (recorded now) in a new
+    /// database.
+    pub(crate) fn job_id_key(&self, fresh: [u8; 32]) -> Result<[u8; 32], CoordinatorError> {
+        let stored: Option<Vec<u8>> = self
+            .conn
+            .query_row("SELECT value FROM meta WHERE key = 'job_id_key'", [], |r| {
+                r.get(0)
+            })
+            .optional()
+            .map_err(|e| self.error("reading the job-id key from", &e))?;
+        match stored {
+            Some(v) => <[u8; 32]>::try_from(v.as_slice()).map_err(|_| {
+                CoordinatorError::State(format!(
+                    "{}: the stored job-id key has {} bytes, not 32",
+                    self.path.display(),
+                    v.len()
+                ))
+            }),
+            None => {
+                self.conn
+                    .execute(
+                        "INSERT INTO meta (key, value) VALUES ('job_id_key', ?1)",
+                        [fresh.as_slice()],
+                    )
+                    .map_err(|e| self.error("recording the job-id key in", &e))?;
+                Ok(fresh)
+            }
+        }
+    }
+
+    /// The highest job number ever handed out (0 in a new database).
+    pub(crate) fn last_job_id(&self) -> Result<JobId, CoordinatorError> {
+        let v: Option<i64> = self
+            .conn
+            .query_row("SELECT value FROM meta WHERE key = 'last_job_id'", [], |r| {
+                r.get(0)
+            })
+            .optional()
+            .map_err(|e| self.error("reading the last job id from", &e))?;
+        Ok(v.map_or(0, |v| v.max(0) as JobId))
+    }
+
+    /// Records a new, running job (and that its number is taken).
+    pub(crate) fn insert_job(&mut self, job: &NewJob<'_>) -> Result<(), CoordinatorError> {
+        let tx = self
+            .conn
+            .transaction()
+            .map_err(|e| state_error(&self.path, "recording a job in", &e))?;
+        let id = to_i64(job.id);
+        tx.execute(
+            "INSERT INTO jobs (id, name, owner, scene_toml, scene_sha256, scene_size, folder, \
+             state, submitted_unix_ms) VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, 'running', ?8)",
+            params![
+                id,
+                job.name,
+                job.owner,
+                job.scene_toml,
+                job.scene.sha256.as_slice(),
+                to_i64(job.scene.size_bytes),
+                job.folder,
+                job.submitted_unix_ms
+            ],
+        )
+        .and_then(|_| {
+            let mut insert = tx.prepare(
+                "INSERT INTO assets (job, position, path, sha256, size) VALUES (?1, ?2, ?3, ?4, ?5)",
+            )?;
+            for (i, a) in job.assets.iter().enumerate() {
+                insert.execute(params![
+                    id,
+                    i as i64,
+                    a.path,
+                    a.digest.sha256.as_slice(),
+                    to_i64(a.digest.size_bytes)
+                ])?;
+            }
+            Ok(())
+        })
+        .and_then(|()| {
+            tx.execute(
+                "INSERT INTO meta (key, value) VALUES ('last_job_id', ?1) \
+                 ON CONFLICT (key) DO UPDATE SET value = max(value, excluded.value)",
+                [id],
+            )
+        })
+        .and_then(|_| tx.commit())
+        .map_err(|e| state_error(&self.path, "recording a job in", &e))
+    }
+
+    /// Records that tile `tile` of job `job` entered its frame, from `worker`.
+    pub(crate) fn record_tile(
+        &self,
+        job: JobId,
+        tile: &StoredTile,
+        worker: &str,
+    ) -> Result<(), CoordinatorError> {
+        let mut insert = self
+            .conn
+            .prepare_cached(
+                "INSERT INTO tiles (job, tile, rays, checksum, worker, at_unix_ms) \
+                 VALUES (?1, ?2, ?3, ?4, ?5, ?6)",
+            )
+            .map_err(|e| self.error("recording a tile in", &e))?;
+        insert
+            .execute(params![
+                to_i64(job),
+                tile.tile,
+                to_i64(tile.rays),
+                tile.checksum.as_ref().map(<[u8; 16]>::as_slice),
+                worker,
+                unix_ms_now()
+            ])
+            .map(drop)
+            .map_err(|e| self.error("recording a tile in", &e))
+    }
+
+    /// Records a failed attempt of job `job`'s task `task` (tile index `tile` when it is a tile).
+    pub(crate) fn record_failure(
+        &self,
+        job: JobId,
+        task: &str,
+        tile: Option<u32>,
+        worker: &str,
+        kind: &str,
+        error: &str,
+    ) -> Result<(), CoordinatorError> {
+        self.conn
+            .execute(
+                "INSERT INTO failures (job, task, tile, worker, kind, error, at_unix_ms) \
+                 VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7)",
+                params![to_i64(job), task, tile, worker, kind, error, unix_ms_now()],
+            )
+            .map(drop)
+            .map_err(|e| self.error("recording a failure in", &e))
+    }
+
+    /// Records the end of job `job`: its state, its outputs when it succeeded, and how long it
+    /// took. Its tile rows stay until the job is forgotten.
+    pub(crate) fn end_job(
+        &mut self,
+        job: JobId,
+        state: &JobState,
+        outputs: Option<&Outputs>,
+        elapsed_s: f64,
+    ) -> Result<(), CoordinatorError> {
+        let (name, error) = match state {
+            JobState::Succeeded => ("succeeded", None),
+            JobState::Failed(e) => ("failed", Some(e.as_str())),
+            JobState::Cancelled => ("cancelled", None),
+            JobState::Running | JobState::Finalizing => return Ok(()),
+        };
+        let digest = |d: Option<&BlobDigest>| {
+            (
+                d.map(|d| d.sha256.to_vec()),
+                d.map(|d| to_i64(d.size_bytes)),
+            )
+        };
+        let (exr_sha, exr_size) = digest(outputs.map(|o| &o.exr.digest));
+        let (png_sha, png_size) = digest(outputs.map(|o| &o.png.digest));
+        self.conn
+            .execute(
+                "UPDATE jobs SET state = ?2, error = ?3, ended_unix_ms = ?4, elapsed_s = ?5, \
+                 exr_sha256 = ?6, exr_size = ?7, png_sha256 = ?8, png_size = ?9 WHERE id = ?1",
+                params![
+                    to_i64(job),
+                    name,
+                    error,
+                    unix_ms_now(),
+                    elapsed_s,
+                    exr_sha,
+                    exr_size,
+                    png_sha,
+                    png_size
+                ],
+            )
+            .map(drop)
+            .map_err(|e| self.error("recording the end of a job in", &e))
+    }
+
+    /// Forgets job `job` and everything recorded of it.
+    pub(crate) fn delete_job(&self, job: JobId) -> Result<(), CoordinatorError> {
+        self.conn
+            .execute("DELETE FROM jobs WHERE id = ?1", [to_i64(job)])
+            .map(drop)
+            .map_err(|e| self.error("forgetting a job in", &e))
+    }
+
+    /// Records `digest` as the stored solution of solve key `key`.
+    pub(crate) fn put_solution(
+        &self,
+        key: &SolveKey,
+        digest: &BlobDigest,
+    ) -> Result<(), CoordinatorError> {
+        self.conn
+            .execute(
+                "INSERT INTO solutions (solve_key, sha256, size, at_unix_ms) VALUES (?1, ?2, ?3, ?4) \
+                 ON CONFLICT (solve_key) DO UPDATE SET sha256 = excluded.sha256, \
+                 size = excluded.size, at_unix_ms = excluded.at_unix_ms",
+                params![
+                    key.as_slice(),
+                    digest.sha256.as_slice(),
+                    to_i64(digest.size_bytes),
+                    unix_ms_now()
+                ],
+            )
+            .map(drop)
+            .map_err(|e| self.error("recording a lighting solution in", &e))
+    }
+
+    /// Forgets the stored solution of `key` if it is `digest`.
+    pub(crate) fn delete_solution(
+        &self,
+        key: &SolveKey,
+        digest: &BlobDigest,
+    ) -> Result<(), CoordinatorError> {
+        self.conn
+            .execute(
+                "DELETE FROM solutions WHERE solve_key = ?1 AND sha256 = ?2",
+                params![key.as_slice(), digest.sha256.as_slice()],
+            )
+            .map(drop)
+            .map_err(|e| self.error("forgetting a lighting solution in", &e))
+    }
+
+    /// Everything recorded, for a coordinator starting on this database.
+    pub(crate) fn load(&self) -> Result<Recovered, CoordinatorError> {
+        self.load_inner()
+            .map_err(|e| self.error("reading the recorded jobs from", &e))
+    }
+
+    fn load_inner(&self) -> rusqlite::Result<Recovered> {
+        let mut jobs = Vec::new();
+        let mut select = self.conn.prepare(
+            "SELECT id, name, owner, scene_toml, scene_sha256, scene_size, folder, state, error, \
+             submitted_unix_ms, ended_unix_ms, elapsed_s, exr_sha256, exr_size, png_sha256, \
+             png_size FROM jobs ORDER BY id",
+        )?;
+        let mut rows = select.query([])?;
+        while let Some(r) = rows.next()? {
+            let digest = |sha: usize, size: usize| -> rusqlite::Result<Option<BlobDigest>> {
+                let sha: Option<Vec<u8>> = r.get(sha)?;
+                let size: Option<i64> = r.get(size)?;
+                Ok(match (sha, size) {
+                    (Some(sha), Some(size)) => Some(blob_digest(&sha, size)?),
+                    _ => None,
+                })
+            };
+            let state: String = r.get(7)?;
+            let state = match state.as_str() {
+                "running" => StoredState::Running,
+                "succeeded" => match (digest(12, 13)?, digest(14, 15)?) {
+                    (Some(exr), Some(png)) => StoredState::Succeeded {
+                        outputs: (exr, png),
+                    },
+                    _ => StoredState::Failed("its outputs were not recorded".into()),
+                },
+                "failed" => StoredState::Failed(r.get::<_, Option<String>>(8)?.unwrap_or_default()),
+                _ => StoredState::Cancelled,
+            };
+            jobs.push(StoredJob {
+                id: r.get::<_, i64>(0)? as JobId,
+                name: r.get(1)?,
+                owner: r.get(2)?,
+                scene_toml: r.get(3)?,
+                scene: blob_digest(&r.get::<_, Vec<u8>>(4)?, r.get(5)?)?,
+                assets: Vec::new(),
+                folder: r.get(6)?,
+                state,
+                submitted_unix_ms: r.get(9)?,
+                ended_unix_ms: r.get(10)?,
+                elapsed_s: r.get(11)?,
+                tiles: Vec::new(),
+                failures: Vec::new(),
+            });
+        }
+        let index: std::collections::HashMap<JobId, usize> =
+            jobs.iter().enumerate().map(|(i, j)| (j.id, i)).collect();
+        let mut assets = self
+            .conn
+            .prepare("SELECT job, path, sha256, size FROM assets ORDER BY job, position")?;
+        let mut rows = assets.query([])?;
+        while let Some(r) = rows.next()? {
+            if let Some(&i) = index.get(&(r.get::<_, i64>(0)? as JobId)) {
+                jobs[i].assets.push(Asset {
+                    path: r.get(1)?,
+                    digest: blob_digest(&r.get::<_, Vec<u8>>(2)?, r.get(3)?)?,
+                });
+            }
+        }
+        let mut tiles = self
+            .conn
+            .prepare("SELECT job, tile, rays, checksum FROM tiles ORDER BY id")?;
+        let mut rows = tiles.query([])?;
+        while let Some(r) = rows.next()? {
+            if let Some(&i) = index.get(&(r.get::<_, i64>(0)? as JobId)) {
+                let checksum: Option<Vec<u8>> = r.get(3)?;
+                jobs[i].tiles.push(StoredTile {
+                    tile: r.get(1)?,
+                    rays: r.get::<_, i64>(2)?.max(0) as u64,
+                    checksum: checksum.and_then(|c| <[u8; 16]>::try_from(c.as_slice()).ok()),
+                });
+            }
+        }
+        let mut failures = self
+            .conn
+            .prepare("SELECT job, tile, kind FROM failures ORDER BY id")?;
+        let mut rows = failures.query([])?;
+        while let Some(r) = rows.next()? {
+            if let Some(&i) = index.get(&(r.get::<_, i64>(0)? as JobId)) {
+                let kind: String = r.get(2)?;
+                jobs[i].failures.push((r.get(1)?, kind == "transient"));
+            }
+        }
+        let mut solutions = Vec::new();
+        let mut select = self
+            .conn
+            .prepare("SELECT solve_key, sha256, size FROM solutions")?;
+        let mut rows = select.query([])?;
+        while let Some(r) = rows.next()? {
+            let key: Vec<u8> = r.get(0)?;
+            if let Ok(key) = SolveKey::try_from(key.as_slice()) {
+                solutions.push((key, blob_digest(&r.get::<_, Vec<u8>>(1)?, r.get(2)?)?));
+            }
+        }
+        Ok(Recovered { jobs, solutions })
+    }
+
+    /// `PRAGMA integrity_check`: `Ok` when SQLite finds the file sound, else what it found.
+    #[cfg(test)]
+    pub(crate) fn integrity_check(&self) -> Result<(), CoordinatorError> {
+        let report: String = self
+            .conn
+            .query_row("PRAGMA integrity_check", [], |r| r.get(0))
+            .map_err(|e| self.error("checking", &e))?;
+        if report == "ok" {
+            Ok(())
+        } else {
+            Err(CoordinatorError::State(format!(
+                "{} failed its integrity check: {report}",
+                self.path.display()
+            )))
+        }
+    }
+}
+
+/// What [`inspect`] finds in a data folder's state database.
+#[derive(Clone, Debug, Default, PartialEq, Eq)]
+pub struct StateReport {
+    /// Whether `PRAGMA integrity_check` found the file sound.
+    pub integrity_ok: bool,
+    /// The schema version recorded in the file.
+    pub schema_version: u32,
+    /// Jobs recorded, by state (`running`, `succeeded`, `failed`, `cancelled`).
+    pub jobs_by_state: Vec<(String, u64)>,
+    /// Tile rows: tiles that entered a frame from a worker.
+    pub tiles_recorded: u64,
+    /// Tiles (job, tile index) that entered their frame more than once, as rows beyond the first.
+    pub tiles_recorded_again: u64,
+    /// Failed attempts recorded.
+    pub failures: u64,
+    /// Stored lighting solutions.
+    pub solutions: u64,
+}
+
+/// Opens the state database of data folder `data_dir` (read only, beside a running coordinator
+/// or after one died) and reports what it holds and whether it is sound: for operators and the
+/// chaos test.
+pub fn inspect(data_dir: &Path) -> Result<StateReport, CoordinatorError> {
+    let path = data_dir.join(STATE_FILE_NAME);
+    let conn = Connection::open_with_flags(&path, rusqlite::OpenFlags::SQLITE_OPEN_READ_ONLY)
+        .map_err(|e| state_error(&path, "opening", &e))?;
+    let count = |sql: &str| -> Result<u64, CoordinatorError> {
+        conn.query_row(sql, [], |r| r.get::<_, i64>(0))
+            .map(|n| n.max(0) as u64)
+            .map_err(|e| state_error(&path, "reading", &e))
+    };
+    let integrity: String = conn
+        .query_row("PRAGMA integrity_check", [], |r| r.get(0))
+        .map_err(|e| state_error(&path, "checking", &e))?;
+    let mut jobs_by_state = Vec::new();
+    let mut select = conn
+        .prepare("SELECT state, count(*) FROM jobs GROUP BY state ORDER BY state")
+        .map_err(|e| state_error(&path, "reading", &e))?;
+    let rows = select
+        .query_map([], |r| Ok((r.get::<_, String>(0)?, r.get::<_, i64>(1)?.max(0) as u64)))
+        .map_err(|e| state_error(&path, "reading", &e))?;
+    for row in rows {
+        jobs_by_state.push(row.map_err(|e| state_error(&path, "reading", &e))?);
+    }
+    let tiles_recorded = count("SELECT count(*) FROM tiles")?;
+    let distinct = count("SELECT count(*) FROM (SELECT DISTINCT job, tile FROM tiles)")?;
+    Ok(StateReport {
+        integrity_ok: integrity == "ok",
+        schema_version: conn
+            .query_row("PRAGMA user_version", [], |r| r.get(0))
+            .map_err(|e| state_error(&path, "reading", &e))?,
+        jobs_by_state,
+        tiles_recorded,
+        tiles_recorded_again: tiles_recorded - distinct,
+        failures: count("SELECT count(*) FROM failures")?,
+        solutions: count("SELECT count(*) FROM solutions")?,
+    })
+}
+
+/// A digest read back from its two columns.
+fn blob_digest(sha256: &[u8], size: i64) -> rusqlite::Result<BlobDigest> {
+    let sha256 = <[u8; 32]>::try_from(sha256).map_err(|_| {
+        rusqlite::Error::FromSqlConversionFailure(
+            sha256.len(),
+            rusqlite::types::Type::Blob,
+            "a sha256 of other than 32 bytes".into(),
+        )
+    })?;
+    Ok(BlobDigest {
+        sha256,
+        size_bytes: size.max(0) as u64,
+    })
+}
+
+/// SQLite integers are signed 64-bit; every count and size here is far below `i64::MAX`.
+fn to_i64(v: u64) -> i64 {
+    i64::try_from(v).unwrap_or(i64::MAX)
+}
+
+fn state_error(path: &Path, what: &str, e: &rusqlite::Error) -> CoordinatorError {
+    CoordinatorError::State(format!("{what} the state database {}: {e}", path.display()))
+}
+
+#[cfg(test)]
+mod tests;
