@@ -217,7 +217,8 @@ def main():
                     env, SYLVA_COORDINATOR_TOKENS=f"submit:interop:{token},worker:interop-worker:{worker_token}"
                 )
                 children.append(
-                    subprocess.Popen([args.sylva, "coordinator", "--listen", address], env=coordinator_env)
+                    subprocess.Popen([args.sylva, "coordinator", "--listen", address, "--ephemeral"],
+                                     env=coordinator_env)
                 )
                 env = dict(env, SYLVA_TOKEN=worker_token)
                 time.sleep(0.3)

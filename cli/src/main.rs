@@ -31,6 +31,8 @@ enum Command {
     Submit(cmd::submit::SubmitArgs),
     /// Show a coordinator's jobs, workers and throughput.
     Status(cmd::status::StatusArgs),
+    /// Write the outputs of a finished job to files.
+    Fetch(cmd::fetch::FetchArgs),
     /// Write, inspect or export scenes.
     #[command(subcommand)]
     Scene(cmd::scene::SceneCommand),
@@ -78,6 +80,7 @@ fn main() -> std::process::ExitCode {
         Command::Worker(a) => cmd::worker::run(a),
         Command::Submit(a) => cmd::submit::run(a),
         Command::Status(a) => cmd::status::run(a),
+        Command::Fetch(a) => cmd::fetch::run(a),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

@@ -9,12 +9,13 @@
 
 #![allow(clippy::unwrap_used)]
 
-use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, ExitStatus, Stdio};
-use std::sync::{mpsc, Arc, Mutex};
+use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
+mod support;
+
+use support::{s, Sylva};
 use sylva_tests::certs::TestCa;
 use sylva_tests::{reference_render, tiny_tree_scene};
 
@@ -32,94 +33,6 @@ fn tokens_file() -> String {
 
 /// A `sylva` child process, killed on drop so that a failing test leaves none behind; its
 /// stdout and stderr are collected as they come.
-struct Sylva {
-    child: Child,
-    stdout: Arc<Mutex<String>>,
-    log: Arc<Mutex<String>>,
-}
-
-/// Keeps every line of `stream` in `kept`, sending the lines that contain `needle` down `found`.
-fn collect(
-    stream: impl std::io::Read + Send + 'static,
-    kept: Arc<Mutex<String>>,
-    watch_for: Option<(&'static str, mpsc::Sender<String>)>,
-) {
-    std::thread::spawn(move || {
-        for line in BufReader::new(stream).lines() {
-            let Ok(line) = line else { break };
-            if let Some((needle, found)) = &watch_for {
-                if line.contains(needle) {
-                    let _ = found.send(line.clone());
-                }
-            }
-            let mut kept = kept.lock().unwrap();
-            kept.push_str(&line);
-            kept.push('\n');
-        }
-    });
-}
-
-impl Sylva {
-    /// Starts `sylva args…` with `token` as `SYLVA_TOKEN` (none: unset). A stderr line that
-    /// contains `watch_for`'s text is also sent down its channel.
-    fn spawn(
-        args: &[&str],
-        token: Option<&str>,
-        watch_for: Option<(&'static str, mpsc::Sender<String>)>,
-    ) -> Sylva {
-        let mut cmd = Command::new(env!("CARGO_BIN_EXE_sylva"));
-        cmd.args(args)
-            .env("RUST_LOG", "info")
-            .env_remove("SYLVA_TOKEN")
-            .env_remove("SYLVA_COORDINATOR_TOKENS")
-            .stdout(Stdio::piped())
-            .stderr(Stdio::piped());
-        if let Some(token) = token {
-            cmd.env("SYLVA_TOKEN", token);
-        }
-        let mut child = cmd.spawn().expect("the sylva binary starts");
-        let (stdout, log) = Default::default();
-        collect(child.stdout.take().unwrap(), Arc::clone(&stdout), None);
-        collect(child.stderr.take().unwrap(), Arc::clone(&log), watch_for);
-        Sylva { child, stdout, log }
-    }
-
-    fn log(&self) -> String {
-        self.log.lock().unwrap().clone()
-    }
-
-    /// Waits for the process to end within `limit`: its exit status, stdout and stderr.
-    fn finish(mut self, limit: Duration) -> (ExitStatus, String, String) {
-        let deadline = Instant::now() + limit;
-        let status = loop {
-            if let Some(status) = self.child.try_wait().unwrap() {
-                break status;
-            }
-            assert!(
-                Instant::now() < deadline,
-                "sylva did not finish within {limit:?}; its log:\n{}",
-                self.log()
-            );
-            std::thread::sleep(Duration::from_millis(50));
-        };
-        // The readers end at the pipes' end, shortly after the process.
-        std::thread::sleep(Duration::from_millis(200));
-        let stdout = self.stdout.lock().unwrap().clone();
-        (status, stdout, self.log())
-    }
-}
-
-impl Drop for Sylva {
-    fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
-}
-
-fn s(path: &Path) -> &str {
-    path.to_str().expect("UTF-8 path")
-}
-
 /// The farm folder of the README: the example config as `farm.toml` and the files it names.
 fn farm_folder(dir: &Path) -> PathBuf {
     let ca = TestCa::new().unwrap();

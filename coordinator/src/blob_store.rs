@@ -6,7 +6,8 @@
 //! - **Writes** ([`BlobUpload`]). An upload reserves its declared size against the cap before its
 //!   first byte is written (evicting unreferenced blobs to make room, or refusing it if even that
 //!   would not), may not write more than it declared, streams into a temporary file while its
-//!   sha256 is computed, and is renamed into place only once its digest verifies. Uploads in
+//!   sha256 is computed, and is flushed to disk and renamed into place only once its digest verifies
+//!   (so a crash leaves no partial blob under a blob's name). Uploads in
 //!   progress therefore count against the cap as they stream, never after.
 //! - **Reads** re-verify: [`BlobStore::get`] hashes the bytes before handing them out (a corrupt
 //!   file is removed and reported), and a streamed read ([`BlobStore::open_blob`]) is verified by its
@@ -534,6 +535,13 @@ impl BlobUpload {
                 actual,
             });
         }
+        // On disk before it is renamed into place, and the rename before the blob is handed
+        // out: a crash at any moment leaves either no file under the blob's name or all of it.
+        if let Some((file, tmp)) = &self.file {
+            if let Err(e) = file.sync_all() {
+                return Err(storage(format!("flushing {} to disk", tmp.display()))(e));
+            }
+        }
         let store = Arc::clone(&self.store);
         let mut index = store.lock();
         if let Some((file, tmp)) = self.file.take() {
@@ -546,6 +554,10 @@ impl BlobUpload {
                 if let Err(e) = std::fs::rename(&tmp, &path) {
                     let _ = std::fs::remove_file(&tmp);
                     return Err(storage(format!("moving {} into place", path.display()))(e));
+                }
+                // The rename itself is durable once the folder is.
+                if let Err(e) = File::open(&store.dir).and_then(|d| d.sync_all()) {
+                    tracing::warn!(dir = %store.dir.display(), "cannot flush the blob folder: {e}");
                 }
                 index.insert(actual);
             }

@@ -52,9 +52,11 @@ pub(crate) fn adopt_job_id_key(key: [u8; 32]) -> Result<(), String> {
     if *JOB_ID_KEY.get_or_init(|| key) == key {
         Ok(())
     } else {
-        Err("this process already hands out job ids under another data folder's key; run one \
+        Err(
+            "this process already hands out job ids under another data folder's key; run one \
              coordinator per process"
-            .into())
+                .into(),
+        )
     }
 }
 

@@ -103,7 +103,10 @@ impl FrameStore {
             let entry = entry.map_err(storage(format!("listing {}", dir.display())))?;
             let name = entry.file_name().to_string_lossy().into_owned();
             if keep.contains(&name) {
-                if let Some(n) = name.strip_prefix("frame-").and_then(|n| n.parse::<u64>().ok()) {
+                if let Some(n) = name
+                    .strip_prefix("frame-")
+                    .and_then(|n| n.parse::<u64>().ok())
+                {
                     next = next.max(n + 1);
                 }
                 continue;
@@ -414,7 +417,10 @@ mod tests {
         assert!(frames.join("frame-4/frame.scratch").exists());
         let again = store.existing_job("frame-4");
         assert!(again.reopen_frame(8, 8).is_some());
-        assert!(again.reopen_frame(9, 8).is_none(), "a frame of another size is dropped");
+        assert!(
+            again.reopen_frame(9, 8).is_none(),
+            "a frame of another size is dropped"
+        );
         again.remove();
         assert!(!frames.join("frame-4").exists());
     }

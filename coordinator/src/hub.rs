@@ -476,10 +476,12 @@ impl Ledger {
             return;
         };
         let status = job.status(id);
-        if let Err(e) =
-            self.store
-                .end_job(id, &job.state, job.outputs.as_ref(), status.progress.elapsed_s)
-        {
+        if let Err(e) = self.store.end_job(
+            id,
+            &job.state,
+            job.outputs.as_ref(),
+            status.progress.elapsed_s,
+        ) {
             tracing::error!(job = id, "{e}");
         }
     }

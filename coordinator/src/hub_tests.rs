@@ -990,7 +990,10 @@ fn a_second_hub_on_a_data_folder_in_use_is_refused_and_leaves_the_first_ones_job
 
     drop(first);
     let second = on(&data_dir).expect("the folder is free once the first hub is dropped");
-    assert!(job_dir.exists(), "the new hub resumes the job in its folder");
+    assert!(
+        job_dir.exists(),
+        "the new hub resumes the job in its folder"
+    );
     assert_eq!(second.job_status(job).unwrap().state, JobState::Running);
     submit_sized(&second, "", 8, 4, 4).unwrap();
 }
@@ -1072,7 +1075,11 @@ async fn a_hub_started_again_on_its_folder_resumes_a_job_under_its_id_rendering_
     let mut b = FakeWorker::connect(&second, "b");
     b.credit(&second, 64);
     let rest = b.assignments();
-    assert_eq!(rest.len(), 5, "only the tiles not in the frame go out again");
+    assert_eq!(
+        rest.len(),
+        5,
+        "only the tiles not in the frame go out again"
+    );
     assert!(rest.iter().all(|x| !done_before.contains(&tile_of(x))));
     for x in &rest {
         finish(&second, &b, x.attempt, placed_pixels(x));
@@ -1096,7 +1103,10 @@ async fn a_hub_started_again_on_its_folder_resumes_a_job_under_its_id_rendering_
     let report = crate::state::inspect(&dir).unwrap();
     assert!(report.integrity_ok);
     assert_eq!(report.tiles_recorded, 8, "{report:?}");
-    assert_eq!(report.tiles_recorded_again, 0, "no tile entered the frame twice");
+    assert_eq!(
+        report.tiles_recorded_again, 0,
+        "no tile entered the frame twice"
+    );
 }
 
 #[tokio::test]

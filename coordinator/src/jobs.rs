@@ -25,9 +25,9 @@ use crate::domain::{
 };
 use crate::error::CoordinatorError;
 use crate::frame_store::{disk_bytes_for, FrameTarget, JobFiles, Placement};
-use sylva_core::disk_frame::TileChecksum;
 use crate::lighting::{solve_keys, LightingTask, SolveKey};
 use crate::scheduler::{CostClass, TaskCost};
+use sylva_core::disk_frame::TileChecksum;
 
 /// How many events a watcher may fall behind before it misses some (previews and progress only:
 /// the final event is always the last one sent).
@@ -512,7 +512,12 @@ impl JobStore {
 
     /// Forgets the oldest ended jobs beyond `keep`, and every job that ended longer than
     /// `max_age` before `now`, with their files; returns their ids.
-    pub(crate) fn forget_old(&mut self, keep: usize, max_age: Duration, now: Instant) -> Vec<JobId> {
+    pub(crate) fn forget_old(
+        &mut self,
+        keep: usize,
+        max_age: Duration,
+        now: Instant,
+    ) -> Vec<JobId> {
         let ended: Vec<(JobId, Option<Instant>)> = self
             .jobs
             .iter()
@@ -772,7 +777,8 @@ impl JobRecord {
     /// Takes back tile `tile` from a recovered scratch frame if its bytes still match what was
     /// recorded; false when they do not (or the frame is not on disk), and it is rendered again.
     pub(crate) fn restore_tile(&mut self, tile: u32, rays: u64, checksum: &TileChecksum) -> bool {
-        let (Some(FrameTarget::Disk(fb)), Some(&t)) = (self.frame.as_mut(), self.tiles.get(tile as usize))
+        let (Some(FrameTarget::Disk(fb)), Some(&t)) =
+            (self.frame.as_mut(), self.tiles.get(tile as usize))
         else {
             return false;
         };
@@ -817,7 +823,6 @@ impl JobRecord {
         self.outputs = outputs;
         self.state = state;
     }
-
 
     /// Holds `pins` (a species lighting blob) with the job's other blobs while it is live.
     pub(crate) fn keep_blobs(&mut self, pins: BlobPins) {

@@ -33,7 +33,12 @@ pub(crate) fn folders_to_keep(recovered: &Recovered) -> HashSet<String> {
     recovered
         .jobs
         .iter()
-        .filter(|j| matches!(j.state, StoredState::Running | StoredState::Succeeded { .. }))
+        .filter(|j| {
+            matches!(
+                j.state,
+                StoredState::Running | StoredState::Succeeded { .. }
+            )
+        })
         .map(|j| j.folder.clone())
         .collect()
 }
@@ -228,23 +233,27 @@ impl Hub {
         if outputs.is_none() {
             files.remove();
         }
-        let restored = ValidJob::restored(job.name, job.owner, job.scene_toml, job.scene, job.assets)
-            .and_then(|valid| {
-                let pins = self.blobs().pin(&[])?;
-                Ok(ledger.jobs.new_record(
-                    valid,
-                    JobStorage {
-                        pins,
-                        files,
-                        frame: None,
-                        disk_bytes: 0,
-                    },
-                ))
-            });
+        let restored =
+            ValidJob::restored(job.name, job.owner, job.scene_toml, job.scene, job.assets)
+                .and_then(|valid| {
+                    let pins = self.blobs().pin(&[])?;
+                    Ok(ledger.jobs.new_record(
+                        valid,
+                        JobStorage {
+                            pins,
+                            files,
+                            frame: None,
+                            disk_bytes: 0,
+                        },
+                    ))
+                });
         let mut record = match restored {
             Ok(r) => r,
             Err(e) => {
-                tracing::warn!(job = id, "a recorded job cannot be read back ({e}); forgotten");
+                tracing::warn!(
+                    job = id,
+                    "a recorded job cannot be read back ({e}); forgotten"
+                );
                 ledger.forget(&[id]);
                 return false;
             }
@@ -255,7 +264,10 @@ impl Hub {
             instant_of(ms, Instant::now(), unix_ms_now())
         });
         // Its elapsed time stays what it was, whatever the clocks did.
-        record.restore_history(ended_at.checked_sub(elapsed).unwrap_or(submitted_at), failed_attempts);
+        record.restore_history(
+            ended_at.checked_sub(elapsed).unwrap_or(submitted_at),
+            failed_attempts,
+        );
         record.restore_end(state, outputs, ended_at);
         ledger.jobs.insert(id, record);
         true

@@ -109,18 +109,20 @@ impl Hub {
         let span = job.task_span(at.job, at.task, attempt);
         let _entered = span.enter();
         let tile = job.tile_index(at.task).expect("a tile task");
-        let recorded = job.record_tile(at.job, worker, &image).and_then(|checksum| {
-            let row = StoredTile {
-                tile,
-                rays: image.rays_cast,
-                checksum,
-            };
-            let name = ledger.workers.name(worker);
-            ledger
-                .store
-                .record_tile(at.job, &row, &name)
-                .map_err(|e| format!("cannot record the tile: {e}"))
-        });
+        let recorded = job
+            .record_tile(at.job, worker, &image)
+            .and_then(|checksum| {
+                let row = StoredTile {
+                    tile,
+                    rays: image.rays_cast,
+                    checksum,
+                };
+                let name = ledger.workers.name(worker);
+                ledger
+                    .store
+                    .record_tile(at.job, &row, &name)
+                    .map_err(|e| format!("cannot record the tile: {e}"))
+            });
         if let Err(error) = recorded {
             // The frame cannot be assembled (its scratch file cannot be written) or its progress
             // not recorded: the job fails.

@@ -418,9 +418,14 @@ mod tests {
         assert!(path.exists(), "kept on drop");
         // One tile's bytes are damaged, as by a write lost in a crash.
         let damaged = tiles[2];
-        let at = (u64::from(damaged.y0) * u64::from(w) + u64::from(damaged.x0)) * DISK_BYTES_PER_PIXEL;
-        write_all_at(&File::options().write(true).open(&path).expect("open"), &[0xff; 4], at)
-            .expect("damage");
+        let at =
+            (u64::from(damaged.y0) * u64::from(w) + u64::from(damaged.x0)) * DISK_BYTES_PER_PIXEL;
+        write_all_at(
+            &File::options().write(true).open(&path).expect("open"),
+            &[0xff; 4],
+            at,
+        )
+        .expect("damage");
         let mut disk = DiskFramebuffer::reopen(&path, w, h).expect("reopen");
         let taken: Vec<bool> = tiles
             .iter()
@@ -432,7 +437,11 @@ mod tests {
         assert!(!disk.is_complete());
         let mut again = varied_tile(damaged);
         again.rays_cast = 5;
-        assert_eq!(disk.insert(&again).expect("fits"), sums[2], "same bytes, same checksum");
+        assert_eq!(
+            disk.insert(&again).expect("fits"),
+            sums[2],
+            "same bytes, same checksum"
+        );
         assert!(disk.is_complete());
         assert_eq!(disk.rays_cast(), 5 * tiles.len() as u64);
         fn encode(rows: &mut impl FrameRows) -> Vec<u8> {

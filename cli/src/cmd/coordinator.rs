@@ -47,11 +47,17 @@ pub struct CoordinatorArgs {
     /// worker without a certificate signed by it is refused at the handshake.
     #[arg(long)]
     pub client_ca: Option<PathBuf>,
-    /// Folder of the coordinator's files: the blob store (`blobs/`, kept across restarts) and the
-    /// jobs' scratch frames and outputs (`frames/`, emptied at start). Default: a temporary
-    /// folder removed at exit (give a folder on a disk: a temporary folder may be in memory).
-    #[arg(long)]
+    /// Folder of the coordinator's files, all kept across restarts: the blob store (`blobs/`),
+    /// the jobs' scratch frames and outputs (`frames/`) and the state database
+    /// (`state.sqlite3`), from which a coordinator started again resumes its jobs. Default:
+    /// `sylva/coordinator` under the user's data folder (`$XDG_DATA_HOME`, else
+    /// `~/.local/share`).
+    #[arg(long, visible_alias = "state-dir", conflicts_with = "ephemeral")]
     pub data_dir: Option<PathBuf>,
+    /// Keep everything in a temporary folder removed at exit: no job survives a restart (tests,
+    /// throw-away farms).
+    #[arg(long)]
+    pub ephemeral: bool,
     /// Allow neither tokens nor TLS on a non-loopback address: anyone who can reach the port can
     /// submit, cancel and fetch any job and pose as a worker. Only for trusted networks.
     #[arg(long)]
@@ -101,6 +107,19 @@ fn server_tls(
     }
 }
 
+/// `sylva/coordinator` under the user's data folder: `$XDG_DATA_HOME`, else `~/.local/share`.
+fn default_data_dir() -> Option<PathBuf> {
+    let nonempty = |v: std::ffi::OsString| (!v.is_empty()).then(|| PathBuf::from(v));
+    std::env::var_os("XDG_DATA_HOME")
+        .and_then(nonempty)
+        .or_else(|| {
+            std::env::var_os("HOME")
+                .and_then(nonempty)
+                .map(|h| h.join(".local/share"))
+        })
+        .map(|d| d.join("sylva/coordinator"))
+}
+
 /// Everything `sylva coordinator` runs with, from the flags, the config file and the defaults.
 struct Settings {
     listen: String,
@@ -122,7 +141,18 @@ fn settings(args: &CoordinatorArgs) -> anyhow::Result<Settings> {
         either(&args.client_ca, &file.tls.client_ca).as_deref(),
     )?;
     config.tokens = Arc::new(tokens);
-    config.data_dir = either(&args.data_dir, &file.data_dir);
+    config.data_dir = if args.ephemeral {
+        None
+    } else {
+        Some(
+            either(&args.data_dir, &file.data_dir)
+                .or_else(default_data_dir)
+                .context(
+                    "no data folder: give --data-dir (neither XDG_DATA_HOME nor HOME is set), \
+                     or --ephemeral",
+                )?,
+        )
+    };
     Ok(Settings {
         listen: args
             .listen
@@ -206,7 +236,8 @@ pub fn run(args: CoordinatorArgs) -> anyhow::Result<()> {
         match &config.data_dir {
             Some(dir) => tracing::info!(data_dir = %dir.display(), "coordinator files"),
             None => tracing::warn!(
-                "no --data-dir: blobs, frames and outputs go to a temporary folder removed at exit"
+                "--ephemeral: blobs, frames, outputs and job state go to a temporary folder \
+                 removed at exit; no job survives a restart"
             ),
         }
         let coordinator = Coordinator::new(config).context("preparing the data folder")?;

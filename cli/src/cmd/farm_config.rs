@@ -111,6 +111,10 @@ pub struct LimitsSection {
     /// Ended jobs kept for status and fetching. Default 64.
     #[arg(long)]
     pub keep_finished_jobs: Option<usize>,
+    /// Seconds an ended job (and its outputs) is kept, across restarts, before it is forgotten.
+    /// Default 604800 (7 days).
+    #[arg(long)]
+    pub finished_job_retention_s: Option<f64>,
     /// Most framebuffer memory one job may take, bytes (65 bytes a pixel); a larger frame is
     /// assembled on disk. Default 4 GiB.
     #[arg(long)]
@@ -424,10 +428,29 @@ pub fn resolve(flags: &Tunables, file: &FarmFile) -> anyhow::Result<CoordinatorC
             ),
             1,
         )?,
+        finished_job_retention: {
+            let (value, name) = pick(
+                fl.finished_job_retention_s,
+                l.finished_job_retention_s,
+                defaults.finished_job_retention.as_secs_f64(),
+                (
+                    "finished-job-retention-s",
+                    "limits.finished_job_retention_s",
+                ),
+            );
+            anyhow::ensure!(
+                value.is_finite() && (0.0..=MAX_RETENTION_S).contains(&value),
+                "{name} must be a number of seconds in [0, {MAX_RETENTION_S}], got {value}"
+            );
+            Duration::from_secs_f64(value)
+        },
         admission,
         ..defaults
     })
 }
+
+/// The longest retention accepted: ten years.
+const MAX_RETENTION_S: f64 = 10.0 * 365.0 * 86400.0;
 
 #[cfg(test)]
 mod tests {
@@ -473,6 +496,10 @@ mod tests {
             defaults.max_upload_bytes_in_flight
         );
         assert_eq!(config.keep_finished_jobs, defaults.keep_finished_jobs);
+        assert_eq!(
+            config.finished_job_retention,
+            defaults.finished_job_retention
+        );
         // Relative paths are taken from the file's folder; absolute ones are kept.
         assert_eq!(
             file.tokens.as_deref(),
@@ -540,6 +567,10 @@ mod tests {
             (
                 "[limits]\nmax_frame_disk_bytes = 0\n",
                 "limits.max_frame_disk_bytes",
+            ),
+            (
+                "[limits]\nfinished_job_retention_s = -1\n",
+                "limits.finished_job_retention_s",
             ),
         ];
         for (text, wanted) in cases {

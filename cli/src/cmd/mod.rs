@@ -7,6 +7,7 @@ pub mod bench_lb;
 pub mod coordinator;
 pub mod credentials;
 pub mod farm_config;
+pub mod fetch;
 pub mod lb;
 pub mod render;
 pub mod scene;

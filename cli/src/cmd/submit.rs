@@ -1,8 +1,11 @@
 //! `sylva submit`: uploads a scene's missing blobs to a coordinator, submits it, shows a progress
 //! bar while it renders, and writes the outputs. The embedded `sylva render` uses the same
-//! [`submit_and_fetch`].
+//! [`submit_and_fetch`]. A coordinator that goes away while the job renders (a restart, a
+//! crash) is waited for: the client reconnects with backoff for up to
+//! [`RECONNECT_FOR`] and keeps watching the job, which the coordinator resumed.
 
 use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
 
 use super::credentials::CredentialArgs;
 use anyhow::Context;
@@ -63,7 +66,7 @@ pub async fn submit_and_fetch(
         crate::progress::Progress::new(u64::from(job.lighting_tasks), "species lighting solves")
     });
     let mut tiles: Option<crate::progress::Progress> = None;
-    let status = client::watch_until_done(&mut c, &job.job_id, false, |e| {
+    let status = watch_riding_out_restarts(&mut c, url, credentials, &job.job_id, |e| {
         if let Some(v1::job_event::Event::Progress(s) | v1::job_event::Event::Finished(s)) =
             &e.event
         {
@@ -93,24 +96,80 @@ pub async fn submit_and_fetch(
         anyhow::bail!("job {} ended as {state}: {}", job.job_id, status.error);
     }
     for (path, format) in outputs.iter().zip(formats) {
-        let ext = match format {
-            ImageFormat::Png => "png",
-            ImageFormat::Exr => "exr",
-        };
-        fetch_to_file(&mut c, &job.job_id, ext, path).await?;
+        fetch_to_file(&mut c, &job.job_id, format, path).await?;
         println!("wrote {}", path.display());
     }
     Ok(status)
 }
 
-/// Streams one output of job `job_id` into the file `path` (never whole in memory); a failed or
-/// corrupt download leaves no file behind.
-async fn fetch_to_file(
+/// How long a client keeps trying to reach a coordinator that went away while its job rendered.
+pub const RECONNECT_FOR: Duration = Duration::from_secs(600);
+
+/// Whether `e` means the connection to the coordinator was lost (it stopped or restarted), not
+/// that the coordinator refused something.
+fn is_connection_loss(e: &client::ClientError) -> bool {
+    match e {
+        client::ClientError::Rpc { status, .. } => matches!(
+            status.code(),
+            tonic::Code::Unavailable | tonic::Code::Unknown | tonic::Code::Cancelled
+        ),
+        // The stream ended without the job's end: the coordinator shut down.
+        client::ClientError::Protocol(_) => true,
+        client::ClientError::Local { .. } => false,
+    }
+}
+
+/// Watches job `job_id` to its end like [`client::watch_until_done`]; when the connection is
+/// lost, reconnects to `url` with backoff (0.2 s doubling to 5 s) for up to [`RECONNECT_FOR`] and
+/// watches again. `c` is the connection in use at the end.
+async fn watch_riding_out_restarts(
+    c: &mut GrpcClient,
+    url: &str,
+    credentials: &Credentials,
+    job_id: &str,
+    mut on_event: impl FnMut(&v1::JobEvent) + Send,
+) -> anyhow::Result<v1::JobStatus> {
+    loop {
+        let lost = match client::watch_until_done(c, job_id, false, &mut on_event).await {
+            Ok(status) => return Ok(status),
+            Err(e) if is_connection_loss(&e) => e,
+            Err(e) => return Err(e.into()),
+        };
+        tracing::warn!("lost the coordinator ({lost}); reconnecting to follow {job_id}");
+        let deadline = Instant::now() + RECONNECT_FOR;
+        let mut backoff = Duration::from_millis(200);
+        *c = loop {
+            tokio::time::sleep(backoff).await;
+            backoff = (backoff * 2).min(Duration::from_secs(5));
+            match GrpcClient::connect_with(url, credentials).await {
+                Ok(fresh) => break fresh,
+                Err(e) if Instant::now() < deadline => {
+                    tracing::debug!("coordinator not reachable yet: {e}");
+                }
+                Err(e) => {
+                    return Err(anyhow::Error::from(e).context(format!(
+                        "the coordinator stayed unreachable for {} s while job {job_id} rendered; \
+                         `sylva fetch {job_id}` gets its outputs once it is back",
+                        RECONNECT_FOR.as_secs()
+                    )))
+                }
+            }
+        };
+    }
+}
+
+/// Streams one output of job `job_id` in `format` into the file `path` (never whole in memory);
+/// a failed or corrupt download leaves no file behind.
+pub async fn fetch_to_file(
     c: &mut GrpcClient,
     job_id: &str,
-    format: &str,
+    format: ImageFormat,
     path: &Path,
 ) -> anyhow::Result<()> {
+    let format = match format {
+        ImageFormat::Png => "png",
+        ImageFormat::Exr => "exr",
+    };
     let file =
         std::fs::File::create(path).with_context(|| format!("cannot create {}", path.display()))?;
     let mut out = std::io::BufWriter::new(file);

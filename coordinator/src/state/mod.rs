@@ -202,9 +202,11 @@ impl StateStore {
     pub(crate) fn last_job_id(&self) -> Result<JobId, CoordinatorError> {
         let v: Option<i64> = self
             .conn
-            .query_row("SELECT value FROM meta WHERE key = 'last_job_id'", [], |r| {
-                r.get(0)
-            })
+            .query_row(
+                "SELECT value FROM meta WHERE key = 'last_job_id'",
+                [],
+                |r| r.get(0),
+            )
             .optional()
             .map_err(|e| self.error("reading the last job id from", &e))?;
         Ok(v.map_or(0, |v| v.max(0) as JobId))
@@ -552,7 +554,9 @@ pub fn inspect(data_dir: &Path) -> Result<StateReport, CoordinatorError> {
         .prepare("SELECT state, count(*) FROM jobs GROUP BY state ORDER BY state")
         .map_err(|e| state_error(&path, "reading", &e))?;
     let rows = select
-        .query_map([], |r| Ok((r.get::<_, String>(0)?, r.get::<_, i64>(1)?.max(0) as u64)))
+        .query_map([], |r| {
+            Ok((r.get::<_, String>(0)?, r.get::<_, i64>(1)?.max(0) as u64))
+        })
         .map_err(|e| state_error(&path, "reading", &e))?;
     for row in rows {
         jobs_by_state.push(row.map_err(|e| state_error(&path, "reading", &e))?);

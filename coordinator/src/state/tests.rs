@@ -71,9 +71,13 @@ fn jobs_tiles_failures_solutions_and_the_job_id_key_survive_a_reopen() {
         store
             .record_failure(3, "lighting", None, "w-a", "unsupported", "no lb")
             .unwrap();
-        store.put_solution(&[1; 32], &BlobDigest::of(b"lb")).unwrap();
+        store
+            .put_solution(&[1; 32], &BlobDigest::of(b"lb"))
+            .unwrap();
         store.put_solution(&[2; 32], &BlobDigest::of(b"x")).unwrap();
-        store.delete_solution(&[2; 32], &BlobDigest::of(b"x")).unwrap();
+        store
+            .delete_solution(&[2; 32], &BlobDigest::of(b"x"))
+            .unwrap();
         // Only the named digest is forgotten.
         store
             .delete_solution(&[1; 32], &BlobDigest::of(b"other"))
@@ -90,7 +94,10 @@ fn jobs_tiles_failures_solutions_and_the_job_id_key_survive_a_reopen() {
     let r = store.load().unwrap();
     assert_eq!(r.jobs.len(), 2);
     let j = &r.jobs[0];
-    assert_eq!((j.id, j.name.as_str(), j.owner.as_str()), (3, "stand", "alice"));
+    assert_eq!(
+        (j.id, j.name.as_str(), j.owner.as_str()),
+        (3, "stand", "alice")
+    );
     assert_eq!(j.scene, BlobDigest::of(b"scene"));
     assert_eq!(j.scene_toml, "[camera]\n");
     assert_eq!(j.assets, assets);

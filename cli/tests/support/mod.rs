@@ -1,0 +1,103 @@
+//! What the CLI's process tests share: a `sylva` child process with its output collected.
+
+#![allow(clippy::unwrap_used, dead_code)]
+
+use std::io::{BufRead, BufReader};
+use std::path::Path;
+use std::process::{Child, Command, ExitStatus, Stdio};
+use std::sync::{mpsc, Arc, Mutex};
+use std::time::{Duration, Instant};
+
+/// A `sylva` process of the test, its stdout and its log (stderr) collected as it runs; killed
+/// when dropped.
+pub struct Sylva {
+    /// The process.
+    pub child: Child,
+    stdout: Arc<Mutex<String>>,
+    log: Arc<Mutex<String>>,
+}
+
+/// Keeps every line of `stream` in `kept`, sending the lines that contain `needle` down `found`.
+fn collect(
+    stream: impl std::io::Read + Send + 'static,
+    kept: Arc<Mutex<String>>,
+    watch_for: Option<(&'static str, mpsc::Sender<String>)>,
+) {
+    std::thread::spawn(move || {
+        for line in BufReader::new(stream).lines() {
+            let Ok(line) = line else { break };
+            if let Some((needle, found)) = &watch_for {
+                if line.contains(needle) {
+                    let _ = found.send(line.clone());
+                }
+            }
+            let mut kept = kept.lock().unwrap();
+            kept.push_str(&line);
+            kept.push('\n');
+        }
+    });
+}
+
+impl Sylva {
+    /// Starts `sylva args…` with `token` as `SYLVA_TOKEN` (none: unset). A stderr line that
+    /// contains `watch_for`'s text is also sent down its channel.
+    pub fn spawn(
+        args: &[&str],
+        token: Option<&str>,
+        watch_for: Option<(&'static str, mpsc::Sender<String>)>,
+    ) -> Sylva {
+        let mut cmd = Command::new(env!("CARGO_BIN_EXE_sylva"));
+        cmd.args(args)
+            .env("RUST_LOG", "info")
+            .env_remove("SYLVA_TOKEN")
+            .env_remove("SYLVA_COORDINATOR_TOKENS")
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped());
+        if let Some(token) = token {
+            cmd.env("SYLVA_TOKEN", token);
+        }
+        let mut child = cmd.spawn().expect("the sylva binary starts");
+        let (stdout, log) = Default::default();
+        collect(child.stdout.take().unwrap(), Arc::clone(&stdout), None);
+        collect(child.stderr.take().unwrap(), Arc::clone(&log), watch_for);
+        Sylva { child, stdout, log }
+    }
+
+    /// The log so far.
+    pub fn log(&self) -> String {
+        self.log.lock().unwrap().clone()
+    }
+
+    /// Waits for the process to end within `limit`: its exit status, stdout and stderr.
+    /// Waits up to `limit` for the process to end; its status, stdout and log.
+    pub fn finish(mut self, limit: Duration) -> (ExitStatus, String, String) {
+        let deadline = Instant::now() + limit;
+        let status = loop {
+            if let Some(status) = self.child.try_wait().unwrap() {
+                break status;
+            }
+            assert!(
+                Instant::now() < deadline,
+                "sylva did not finish within {limit:?}; its log:\n{}",
+                self.log()
+            );
+            std::thread::sleep(Duration::from_millis(50));
+        };
+        // The readers end at the pipes' end, shortly after the process.
+        std::thread::sleep(Duration::from_millis(200));
+        let stdout = self.stdout.lock().unwrap().clone();
+        (status, stdout, self.log())
+    }
+}
+
+impl Drop for Sylva {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+/// A path as a UTF-8 argument.
+pub fn s(path: &Path) -> &str {
+    path.to_str().expect("UTF-8 path")
+}
