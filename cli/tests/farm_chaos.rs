@@ -133,8 +133,8 @@ fn jobs_survive_killed_workers_and_two_coordinator_kills_and_match_their_embedde
     let data_dir = dir.path().join("data");
     // Three jobs: two ambient, one lit by lattice-Boltzmann (its species solve is a task too).
     let scenes: Vec<PathBuf> = vec![
-        tiny_tree_scene(&dir.path().join("job-0"), 384, 256, 16, 32).unwrap(),
-        tiny_tree_scene(&dir.path().join("job-1"), 320, 320, 16, 24).unwrap(),
+        tiny_tree_scene(&dir.path().join("job-0"), 384, 256, 16, 128).unwrap(),
+        tiny_tree_scene(&dir.path().join("job-1"), 320, 320, 16, 96).unwrap(),
         tiny_tree_scene_lb(&dir.path().join("job-2"), 320, 256, 16, 16).unwrap(),
     ];
     let tiles_total: u64 = [(384u32, 256u32), (320, 320), (320, 256)]
@@ -178,7 +178,9 @@ fn jobs_survive_killed_workers_and_two_coordinator_kills_and_match_their_embedde
         .collect();
 
     let (mut worker_kills, mut coordinator_kills) = (0u32, 0u32);
-    let mut tiles_at_kill = Vec::new();
+    let mut tiles_at_kill: Vec<u64> = Vec::new();
+    let mut recorded = 0u64;
+    let mut next_worker_kill_at = rng.below(tiles_total / 10);
     let mut client_results = vec![None; clients.len()];
     while clients.iter().any(Option::is_some) {
         assert!(
@@ -186,7 +188,7 @@ fn jobs_survive_killed_workers_and_two_coordinator_kills_and_match_their_embedde
             "the farm did not finish within {RUN_LIMIT:?} (seed {seed}); coordinator log:\n{}",
             coordinator.log()
         );
-        std::thread::sleep(Duration::from_millis(100 + rng.below(300)));
+        std::thread::sleep(Duration::from_millis(30 + rng.below(120)));
         for (i, slot) in clients.iter_mut().enumerate() {
             if slot
                 .as_mut()
@@ -196,12 +198,15 @@ fn jobs_survive_killed_workers_and_two_coordinator_kills_and_match_their_embedde
                 client_results[i] = Some((status, stdout, log));
             }
         }
-        // The coordinator dies twice while tiles are coming in: once a tenth of the tiles and
-        // once half of them are in the frames.
-        let recorded = report(&data_dir).map_or(0, |r| r.tiles_recorded);
-        let due = match coordinator_kills {
-            0 => recorded * 10 >= tiles_total,
-            1 => recorded * 2 >= tiles_total,
+        // The coordinator dies twice while tiles are coming in: once a twentieth of the tiles
+        // are in the frames, and again once another twentieth came in after its restart. (A
+        // read that fails, the database being busy, keeps the last count.)
+        if let Some(r) = report(&data_dir) {
+            recorded = r.tiles_recorded;
+        }
+        let due = match (coordinator_kills, tiles_at_kill.last()) {
+            (0, _) => recorded * 20 >= tiles_total,
+            (1, Some(&at)) => (recorded - at.min(recorded)) * 20 >= tiles_total,
             _ => false,
         };
         if due && recorded < tiles_total {
@@ -214,7 +219,10 @@ fn jobs_survive_killed_workers_and_two_coordinator_kills_and_match_their_embedde
             coordinator = start_coordinator(port, &data_dir);
             continue;
         }
-        if rng.below(2) == 0 {
+        // A worker dies every tenth or so of the tiles (at a random point of it), and now and
+        // then besides.
+        if recorded >= next_worker_kill_at || rng.below(8) == 0 {
+            next_worker_kill_at = recorded + tiles_total / 20 + rng.below(tiles_total / 10);
             let k = rng.below(workers.len() as u64) as usize;
             workers[k].child.kill().unwrap();
             workers[k].child.wait().unwrap();
@@ -261,6 +269,24 @@ fn jobs_survive_killed_workers_and_two_coordinator_kills_and_match_their_embedde
         "a tile entered its frame twice: {r:?}"
     );
     assert_eq!(r.tiles_recorded, tiles_total, "{r:?}");
+    // And every blob it stored still matches the digest in its name.
+    let mut blobs = 0;
+    for entry in std::fs::read_dir(data_dir.join("blobs")).unwrap() {
+        let path = entry.unwrap().path();
+        if path.is_dir() {
+            continue;
+        }
+        let name = path.file_name().unwrap().to_string_lossy().into_owned();
+        let bytes = std::fs::read(&path).unwrap();
+        let digest = sylva_proto::digest::BlobDigest::of(&bytes);
+        assert_eq!(
+            name,
+            format!("{}-{}", digest.hex(), digest.size_bytes),
+            "a blob does not match its name"
+        );
+        blobs += 1;
+    }
+    assert!(blobs >= scenes.len(), "{blobs} blobs");
     assert!(
         coordinator_logs
             .iter()
@@ -268,6 +294,34 @@ fn jobs_survive_killed_workers_and_two_coordinator_kills_and_match_their_embedde
             .all(|l| l.contains("recovered the previous coordinator's state")),
         "every restarted coordinator logs what it recovered"
     );
+    // After yet another start, `sylva status` lists the jobs and `sylva fetch` serves the
+    // outputs of one submitted before every restart.
+    let coordinator = start_coordinator(port, &data_dir);
+    let (_, stdout, _) = client_results[0].as_ref().unwrap();
+    let job_id = stdout
+        .lines()
+        .rev()
+        .find_map(|l| l.split(':').next().filter(|id| id.starts_with("job-")))
+        .unwrap_or_else(|| panic!("no job id in the output of sylva submit: {stdout}"))
+        .to_string();
+    let status = Sylva::spawn(&["status", "--coordinator", &url], None, None);
+    let (ok, listing, log) = status.finish(Duration::from_secs(60));
+    assert!(ok.success(), "{log}");
+    assert_eq!(
+        listing.matches("succeeded").count(),
+        scenes.len(),
+        "{listing}"
+    );
+    let refetched = dir.path().join("refetched.exr");
+    let fetch = Sylva::spawn(
+        &["fetch", &job_id, "--coordinator", &url, "-o", s(&refetched)],
+        None,
+        None,
+    );
+    let (ok, _, log) = fetch.finish(Duration::from_secs(60));
+    assert!(ok.success(), "{log}");
+    assert!(std::fs::read(&refetched).unwrap() == references[0]);
+    drop(coordinator);
     let requeued: u64 = coordinator_logs.iter().map(|l| requeued_tasks(l)).sum();
     println!(
         "survived {coordinator_kills} coordinator kills (at {tiles_at_kill:?} of {tiles_total} \

@@ -51,6 +51,11 @@ pub struct DispatchBenchArgs {
     /// Lattice size of the scaling scene's LB solves (default: the scene's).
     #[arg(long)]
     pub scaling_lattice_size: Option<u32>,
+    /// Run the dispatch coordinator on this data folder, as `sylva coordinator --data-dir` does:
+    /// durable (its state database there, every frame on disk). Default: a temporary folder
+    /// (state database there too, frames in memory). The folder must hold no other farm's jobs.
+    #[arg(long)]
+    pub data_dir: Option<std::path::PathBuf>,
 }
 
 fn dispatch_scene(size_px: u32, tile_px: u32) -> String {
@@ -127,7 +132,11 @@ async fn simulated_worker(channel: tonic::transport::Channel, index: usize) -> a
 }
 
 async fn dispatch(args: &DispatchBenchArgs) -> anyhow::Result<()> {
-    let mut coordinator = LocalCoordinator::start(CoordinatorConfig::default()).await?;
+    let mut coordinator = LocalCoordinator::start(CoordinatorConfig {
+        data_dir: args.data_dir.clone(),
+        ..CoordinatorConfig::default()
+    })
+    .await?;
     let url = coordinator.url();
     let channel = tonic::transport::Endpoint::from_shared(url.clone())?
         .connect()
