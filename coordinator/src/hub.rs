@@ -402,6 +402,9 @@ impl Hub {
             self.fail_task(o.worker, o.attempt, Failure::Transient, &error);
         }
         let mut ledger = self.lock();
+        if let Err(e) = ledger.store.commit_if_due() {
+            tracing::error!("{e}");
+        }
         self.forget_old_jobs(&mut ledger, now);
         let lost = ledger.sched.expire(now);
         for l in lost {

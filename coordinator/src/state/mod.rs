@@ -6,11 +6,14 @@
 //! - **Who writes.** The hub, under its lock, at each transition of a job (see `hub.rs` and
 //!   `results.rs`): the scheduler stays a pure state machine, and this store only records what
 //!   happened. Recovery (`recovery.rs`) reads it back once, at start.
-//! - **Durability.** WAL journal, `synchronous = NORMAL`: every statement is its own transaction,
-//!   written to the operating system before the call returns, so a killed process (`kill -9`, an
-//!   out-of-memory kill) loses nothing it recorded and never leaves a database that does not
-//!   open. A power loss may roll back the last transactions since a checkpoint, never corrupt
-//!   the file; the tiles such a rollback forgets are rendered again. Tile pixels are not in the
+//! - **Durability.** WAL journal, `synchronous = NORMAL`. A submission, a job's end, a forgotten
+//!   job and a lighting solution are committed before the call returns; tile and failure rows
+//!   go into a batch (one transaction) committed at [`MAX_BATCH_STATEMENTS`] rows or within
+//!   [`MAX_BATCH_AGE`] by the hub's tick, so that recording costs little dispatch capacity. A
+//!   committed transaction reaches the operating system before the commit returns, so a killed
+//!   process (`kill -9`, an out-of-memory kill) loses only the open batch (its tiles are rendered
+//!   again) and never leaves a database that does not open. A power loss may roll back the last
+//!   transactions since a checkpoint, never corrupt the file. Tile pixels are not in the
 //!   database: they are in the job's scratch frame, and each tile row carries the checksum of what
 //!   was written there, checked when the tile is recovered.
 //! - **Schema.** Versioned with migrations from the first version on ([`schema`]).
@@ -21,7 +24,7 @@
 mod schema;
 
 use std::path::{Path, PathBuf};
-use std::time::{SystemTime, UNIX_EPOCH};
+use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use rusqlite::{params, Connection, OptionalExtension as _};
 use sylva_proto::digest::BlobDigest;
@@ -106,10 +109,35 @@ pub(crate) struct Recovered {
     pub(crate) solutions: Vec<(SolveKey, BlobDigest)>,
 }
 
+/// The most statements one batch (one transaction) holds before it is committed.
+pub(crate) const MAX_BATCH_STATEMENTS: u32 = 512;
+
+/// The longest a batch stays open: the hub's tick commits an older one.
+pub(crate) const MAX_BATCH_AGE: Duration = Duration::from_millis(50);
+
+/// An open transaction of tile and failure rows.
+#[derive(Debug)]
+struct Batch {
+    started: Instant,
+    statements: u32,
+}
+
 /// The open state database.
 pub(crate) struct StateStore {
     conn: Connection,
     path: PathBuf,
+    /// The open batch, if any: tile and failure rows are written in transactions of up to
+    /// [`MAX_BATCH_STATEMENTS`], committed within [`MAX_BATCH_AGE`] (or at once by any other
+    /// write), so that recording does not cost dispatch capacity.
+    batch: Option<Batch>,
+}
+
+impl Drop for StateStore {
+    fn drop(&mut self) {
+        if let Err(e) = self.commit() {
+            tracing::error!("{e}");
+        }
+    }
 }
 
 impl std::fmt::Debug for StateStore {
@@ -125,7 +153,11 @@ impl StateStore {
     pub(crate) fn open(dir: &Path) -> Result<Self, CoordinatorError> {
         let path = dir.join(STATE_FILE_NAME);
         let conn = Connection::open(&path).map_err(|e| state_error(&path, "opening", &e))?;
-        let store = Self { conn, path };
+        let store = Self {
+            conn,
+            path,
+            batch: None,
+        };
         store
             .conn
             .execute_batch(
@@ -212,29 +244,77 @@ impl StateStore {
         Ok(v.map_or(0, |v| v.max(0) as JobId))
     }
 
-    /// Records a new, running job (and that its number is taken).
+    /// Runs `statements` in the open batch (beginning one if none is open), then commits the
+    /// batch if `now` or if it holds [`MAX_BATCH_STATEMENTS`]. On an error the batch is rolled
+    /// back: what it held is not recorded (the tiles in it are rendered again after a restart).
+    fn write(
+        &mut self,
+        what: &str,
+        now: bool,
+        statements: impl FnOnce(&Connection) -> rusqlite::Result<()>,
+    ) -> Result<(), CoordinatorError> {
+        if self.batch.is_none() {
+            self.conn
+                .execute_batch("BEGIN")
+                .map_err(|e| self.error(what, &e))?;
+            self.batch = Some(Batch {
+                started: Instant::now(),
+                statements: 0,
+            });
+        }
+        if let Err(e) = statements(&self.conn) {
+            self.batch = None;
+            let _ = self.conn.execute_batch("ROLLBACK");
+            return Err(self.error(what, &e));
+        }
+        let batch = self.batch.as_mut().expect("a batch is open");
+        batch.statements += 1;
+        if now || batch.statements >= MAX_BATCH_STATEMENTS {
+            self.commit()?;
+        }
+        Ok(())
+    }
+
+    /// Commits the open batch, if any.
+    pub(crate) fn commit(&mut self) -> Result<(), CoordinatorError> {
+        if self.batch.take().is_some() {
+            if let Err(e) = self.conn.execute_batch("COMMIT") {
+                let _ = self.conn.execute_batch("ROLLBACK");
+                return Err(self.error("committing to", &e));
+            }
+        }
+        Ok(())
+    }
+
+    /// Commits the open batch if it began [`MAX_BATCH_AGE`] or longer ago (the hub's periodic
+    /// tick calls this, so no row waits long).
+    pub(crate) fn commit_if_due(&mut self) -> Result<(), CoordinatorError> {
+        match &self.batch {
+            Some(b) if b.started.elapsed() >= MAX_BATCH_AGE => self.commit(),
+            _ => Ok(()),
+        }
+    }
+
+    /// Records a new, running job (and that its number is taken), at once: a job is accepted
+    /// only once it is recorded.
     pub(crate) fn insert_job(&mut self, job: &NewJob<'_>) -> Result<(), CoordinatorError> {
-        let tx = self
-            .conn
-            .transaction()
-            .map_err(|e| state_error(&self.path, "recording a job in", &e))?;
         let id = to_i64(job.id);
-        tx.execute(
-            "INSERT INTO jobs (id, name, owner, scene_toml, scene_sha256, scene_size, folder, \
-             state, submitted_unix_ms) VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, 'running', ?8)",
-            params![
-                id,
-                job.name,
-                job.owner,
-                job.scene_toml,
-                job.scene.sha256.as_slice(),
-                to_i64(job.scene.size_bytes),
-                job.folder,
-                job.submitted_unix_ms
-            ],
-        )
-        .and_then(|_| {
-            let mut insert = tx.prepare(
+        self.write("recording a job in", true, |conn| {
+            conn.execute(
+                "INSERT INTO jobs (id, name, owner, scene_toml, scene_sha256, scene_size, folder, \
+                 state, submitted_unix_ms) VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, 'running', ?8)",
+                params![
+                    id,
+                    job.name,
+                    job.owner,
+                    job.scene_toml,
+                    job.scene.sha256.as_slice(),
+                    to_i64(job.scene.size_bytes),
+                    job.folder,
+                    job.submitted_unix_ms
+                ],
+            )?;
+            let mut insert = conn.prepare_cached(
                 "INSERT INTO assets (job, position, path, sha256, size) VALUES (?1, ?2, ?3, ?4, ?5)",
             )?;
             for (i, a) in job.assets.iter().enumerate() {
@@ -246,34 +326,27 @@ impl StateStore {
                     to_i64(a.digest.size_bytes)
                 ])?;
             }
-            Ok(())
-        })
-        .and_then(|()| {
-            tx.execute(
+            conn.execute(
                 "INSERT INTO meta (key, value) VALUES ('last_job_id', ?1) \
                  ON CONFLICT (key) DO UPDATE SET value = max(value, excluded.value)",
                 [id],
-            )
+            )?;
+            Ok(())
         })
-        .and_then(|_| tx.commit())
-        .map_err(|e| state_error(&self.path, "recording a job in", &e))
     }
 
-    /// Records that tile `tile` of job `job` entered its frame, from `worker`.
+    /// Records that tile `tile` of job `job` entered its frame, from `worker` (in the open batch).
     pub(crate) fn record_tile(
-        &self,
+        &mut self,
         job: JobId,
         tile: &StoredTile,
         worker: &str,
     ) -> Result<(), CoordinatorError> {
-        let mut insert = self
-            .conn
-            .prepare_cached(
+        self.write("recording a tile in", false, |conn| {
+            conn.prepare_cached(
                 "INSERT INTO tiles (job, tile, rays, checksum, worker, at_unix_ms) \
                  VALUES (?1, ?2, ?3, ?4, ?5, ?6)",
-            )
-            .map_err(|e| self.error("recording a tile in", &e))?;
-        insert
+            )?
             .execute(params![
                 to_i64(job),
                 tile.tile,
@@ -283,12 +356,13 @@ impl StateStore {
                 unix_ms_now()
             ])
             .map(drop)
-            .map_err(|e| self.error("recording a tile in", &e))
+        })
     }
 
-    /// Records a failed attempt of job `job`'s task `task` (tile index `tile` when it is a tile).
+    /// Records a failed attempt of job `job`'s task `task` (tile index `tile` when it is a tile),
+    /// in the open batch.
     pub(crate) fn record_failure(
-        &self,
+        &mut self,
         job: JobId,
         task: &str,
         tile: Option<u32>,
@@ -296,18 +370,26 @@ impl StateStore {
         kind: &str,
         error: &str,
     ) -> Result<(), CoordinatorError> {
-        self.conn
-            .execute(
+        self.write("recording a failure in", false, |conn| {
+            conn.prepare_cached(
                 "INSERT INTO failures (job, task, tile, worker, kind, error, at_unix_ms) \
                  VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7)",
-                params![to_i64(job), task, tile, worker, kind, error, unix_ms_now()],
-            )
+            )?
+            .execute(params![
+                to_i64(job),
+                task,
+                tile,
+                worker,
+                kind,
+                error,
+                unix_ms_now()
+            ])
             .map(drop)
-            .map_err(|e| self.error("recording a failure in", &e))
+        })
     }
 
-    /// Records the end of job `job`: its state, its outputs when it succeeded, and how long it
-    /// took. Its tile rows stay until the job is forgotten.
+    /// Records the end of job `job`, at once: its state, its outputs when it succeeded, and how
+    /// long it took. Its tile rows stay until the job is forgotten.
     pub(crate) fn end_job(
         &mut self,
         job: JobId,
@@ -329,8 +411,8 @@ impl StateStore {
         };
         let (exr_sha, exr_size) = digest(outputs.map(|o| &o.exr.digest));
         let (png_sha, png_size) = digest(outputs.map(|o| &o.png.digest));
-        self.conn
-            .execute(
+        self.write("recording the end of a job in", true, |conn| {
+            conn.execute(
                 "UPDATE jobs SET state = ?2, error = ?3, ended_unix_ms = ?4, elapsed_s = ?5, \
                  exr_sha256 = ?6, exr_size = ?7, png_sha256 = ?8, png_size = ?9 WHERE id = ?1",
                 params![
@@ -346,28 +428,28 @@ impl StateStore {
                 ],
             )
             .map(drop)
-            .map_err(|e| self.error("recording the end of a job in", &e))
+        })
     }
 
     /// Forgets job `job` and everything recorded of it.
-    pub(crate) fn delete_job(&self, job: JobId) -> Result<(), CoordinatorError> {
-        self.conn
-            .execute("DELETE FROM jobs WHERE id = ?1", [to_i64(job)])
-            .map(drop)
-            .map_err(|e| self.error("forgetting a job in", &e))
+    pub(crate) fn delete_job(&mut self, job: JobId) -> Result<(), CoordinatorError> {
+        self.write("forgetting a job in", true, |conn| {
+            conn.execute("DELETE FROM jobs WHERE id = ?1", [to_i64(job)])
+                .map(drop)
+        })
     }
 
     /// Records `digest` as the stored solution of solve key `key`.
     pub(crate) fn put_solution(
-        &self,
+        &mut self,
         key: &SolveKey,
         digest: &BlobDigest,
     ) -> Result<(), CoordinatorError> {
-        self.conn
-            .execute(
-                "INSERT INTO solutions (solve_key, sha256, size, at_unix_ms) VALUES (?1, ?2, ?3, ?4) \
-                 ON CONFLICT (solve_key) DO UPDATE SET sha256 = excluded.sha256, \
-                 size = excluded.size, at_unix_ms = excluded.at_unix_ms",
+        self.write("recording a lighting solution in", true, |conn| {
+            conn.execute(
+                "INSERT INTO solutions (solve_key, sha256, size, at_unix_ms) \
+                 VALUES (?1, ?2, ?3, ?4) ON CONFLICT (solve_key) DO UPDATE SET \
+                 sha256 = excluded.sha256, size = excluded.size, at_unix_ms = excluded.at_unix_ms",
                 params![
                     key.as_slice(),
                     digest.sha256.as_slice(),
@@ -376,22 +458,22 @@ impl StateStore {
                 ],
             )
             .map(drop)
-            .map_err(|e| self.error("recording a lighting solution in", &e))
+        })
     }
 
     /// Forgets the stored solution of `key` if it is `digest`.
     pub(crate) fn delete_solution(
-        &self,
+        &mut self,
         key: &SolveKey,
         digest: &BlobDigest,
     ) -> Result<(), CoordinatorError> {
-        self.conn
-            .execute(
+        self.write("forgetting a lighting solution in", true, |conn| {
+            conn.execute(
                 "DELETE FROM solutions WHERE solve_key = ?1 AND sha256 = ?2",
                 params![key.as_slice(), digest.sha256.as_slice()],
             )
             .map(drop)
-            .map_err(|e| self.error("forgetting a lighting solution in", &e))
+        })
     }
 
     /// Everything recorded, for a coordinator starting on this database.
