@@ -99,13 +99,13 @@ fn report(data_dir: &Path) -> Option<StateReport> {
     inspect(data_dir).ok()
 }
 
-/// Sums the `tasks=N` of the coordinator's "worker gone" lines: tasks a killed worker held,
-/// which go back to the queue and are rendered again.
-fn requeued_tasks(log: &str) -> u64 {
+/// Sums the `field=N` of the log lines that contain `marker`.
+fn sum_of(log: &str, marker: &str, field: &str) -> u64 {
+    let key = format!("{field}=");
     log.lines()
-        .filter(|l| l.contains("its tasks are back in the queue"))
+        .filter(|l| l.contains(marker))
         .filter_map(|l| {
-            let at = l.find("tasks=")? + "tasks=".len();
+            let at = l.find(&key)? + key.len();
             l[at..]
                 .split(|c: char| !c.is_ascii_digit())
                 .next()?
@@ -322,11 +322,24 @@ fn jobs_survive_killed_workers_and_two_coordinator_kills_and_match_their_embedde
     assert!(ok.success(), "{log}");
     assert!(std::fs::read(&refetched).unwrap() == references[0]);
     drop(coordinator);
-    let requeued: u64 = coordinator_logs.iter().map(|l| requeued_tasks(l)).sum();
+    // Tasks a killed worker held go back to the queue ("worker gone" lines); a restarted
+    // coordinator takes back the tiles recorded before (its "recovered" line).
+    let all_logs = coordinator_logs.join("\n");
+    let requeued = sum_of(&all_logs, "its tasks are back in the queue", "tasks");
+    let recovered = sum_of(
+        &all_logs,
+        "recovered the previous coordinator",
+        "tiles_recovered",
+    );
+    assert!(
+        recovered > 0,
+        "no restarted coordinator took back a tile (seed {seed})"
+    );
     println!(
         "survived {coordinator_kills} coordinator kills (at {tiles_at_kill:?} of {tiles_total} \
-         tiles recorded) and {worker_kills} worker kills in {:.1} s; tasks requeued from killed \
-         workers: {requeued}; every tile entered its frame once",
+         tiles recorded) and {worker_kills} worker kills in {:.1} s; tiles taken back by the \
+         restarted coordinators: {recovered}; tasks requeued from killed workers: {requeued}; \
+         every tile entered its frame once",
         started.elapsed().as_secs_f64()
     );
 }

@@ -96,7 +96,19 @@ pub async fn submit_and_fetch(
         anyhow::bail!("job {} ended as {state}: {}", job.job_id, status.error);
     }
     for (path, format) in outputs.iter().zip(formats) {
-        fetch_to_file(&mut c, &job.job_id, format, path).await?;
+        for attempt in 1.. {
+            match fetch_to_file(&mut c, &job.job_id, format, path).await {
+                Ok(()) => break,
+                Err(e)
+                    if attempt < MAX_FETCH_ATTEMPTS
+                        && e.downcast_ref().is_some_and(is_connection_loss) =>
+                {
+                    tracing::warn!("lost the coordinator ({e}); reconnecting to fetch the outputs");
+                    c = reconnect(url, credentials, &job.job_id).await?;
+                }
+                Err(e) => return Err(e),
+            }
+        }
         println!("wrote {}", path.display());
     }
     Ok(status)
@@ -104,6 +116,9 @@ pub async fn submit_and_fetch(
 
 /// How long a client keeps trying to reach a coordinator that went away while its job rendered.
 pub const RECONNECT_FOR: Duration = Duration::from_secs(600);
+
+/// How many times one output is fetched when the connection keeps breaking.
+const MAX_FETCH_ATTEMPTS: u32 = 20;
 
 /// Whether `e` means the connection to the coordinator was lost (it stopped or restarted), not
 /// that the coordinator refused something.
@@ -113,15 +128,13 @@ fn is_connection_loss(e: &client::ClientError) -> bool {
             status.code(),
             tonic::Code::Unavailable | tonic::Code::Unknown | tonic::Code::Cancelled
         ),
-        // The stream ended without the job's end: the coordinator shut down.
-        client::ClientError::Protocol(_) => true,
-        client::ClientError::Local { .. } => false,
+        client::ClientError::Protocol(_) | client::ClientError::Local { .. } => false,
     }
 }
 
 /// Watches job `job_id` to its end like [`client::watch_until_done`]; when the connection is
-/// lost, reconnects to `url` with backoff (0.2 s doubling to 5 s) for up to [`RECONNECT_FOR`] and
-/// watches again. `c` is the connection in use at the end.
+/// lost, reconnects to `url` ([`reconnect`]) and watches again. `c` is the connection in use at
+/// the end.
 async fn watch_riding_out_restarts(
     c: &mut GrpcClient,
     url: &str,
@@ -132,29 +145,40 @@ async fn watch_riding_out_restarts(
     loop {
         let lost = match client::watch_until_done(c, job_id, false, &mut on_event).await {
             Ok(status) => return Ok(status),
-            Err(e) if is_connection_loss(&e) => e,
+            // A stream that ended without the job's end: the coordinator shut down.
+            Err(e) if is_connection_loss(&e) || matches!(e, client::ClientError::Protocol(_)) => e,
             Err(e) => return Err(e.into()),
         };
         tracing::warn!("lost the coordinator ({lost}); reconnecting to follow {job_id}");
-        let deadline = Instant::now() + RECONNECT_FOR;
-        let mut backoff = Duration::from_millis(200);
-        *c = loop {
-            tokio::time::sleep(backoff).await;
-            backoff = (backoff * 2).min(Duration::from_secs(5));
-            match GrpcClient::connect_with(url, credentials).await {
-                Ok(fresh) => break fresh,
-                Err(e) if Instant::now() < deadline => {
-                    tracing::debug!("coordinator not reachable yet: {e}");
-                }
-                Err(e) => {
-                    return Err(anyhow::Error::from(e).context(format!(
-                        "the coordinator stayed unreachable for {} s while job {job_id} rendered; \
-                         `sylva fetch {job_id}` gets its outputs once it is back",
-                        RECONNECT_FOR.as_secs()
-                    )))
-                }
+        *c = reconnect(url, credentials, job_id).await?;
+    }
+}
+
+/// Connects to `url` again after the connection was lost, with backoff (0.2 s doubling to 5 s)
+/// for up to [`RECONNECT_FOR`]; the error names job `job_id` and how to fetch it later.
+async fn reconnect(
+    url: &str,
+    credentials: &Credentials,
+    job_id: &str,
+) -> anyhow::Result<GrpcClient> {
+    let deadline = Instant::now() + RECONNECT_FOR;
+    let mut backoff = Duration::from_millis(200);
+    loop {
+        tokio::time::sleep(backoff).await;
+        backoff = (backoff * 2).min(Duration::from_secs(5));
+        match GrpcClient::connect_with(url, credentials).await {
+            Ok(fresh) => return Ok(fresh),
+            Err(e) if Instant::now() < deadline => {
+                tracing::debug!("coordinator not reachable yet: {e}");
             }
-        };
+            Err(e) => {
+                return Err(anyhow::Error::from(e).context(format!(
+                    "the coordinator stayed unreachable for {} s while job {job_id} was followed; \
+                     `sylva fetch {job_id}` gets its outputs once it is back",
+                    RECONNECT_FOR.as_secs()
+                )))
+            }
+        }
     }
 }
 

@@ -8,8 +8,9 @@
 //!   happened. Recovery (`recovery.rs`) reads it back once, at start.
 //! - **Durability.** WAL journal, `synchronous = NORMAL`. A submission, a job's end, a forgotten
 //!   job and a lighting solution are committed before the call returns; tile and failure rows
-//!   go into a batch (one transaction) committed at [`MAX_BATCH_STATEMENTS`] rows or within
-//!   [`MAX_BATCH_AGE`] by the hub's tick, so that recording costs little dispatch capacity. A
+//!   go into a batch (one transaction) committed at [`MAX_BATCH_STATEMENTS`] rows, by the first
+//!   row [`MAX_BATCH_AGE`] after it began, or else by the hub's periodic tick, so that
+//!   recording costs little dispatch capacity. A
 //!   committed transaction reaches the operating system before the commit returns, so a killed
 //!   process (`kill -9`, an out-of-memory kill) loses only the open batch (its tiles are rendered
 //!   again) and never leaves a database that does not open. A power loss may roll back the last
@@ -112,7 +113,8 @@ pub(crate) struct Recovered {
 /// The most statements one batch (one transaction) holds before it is committed.
 pub(crate) const MAX_BATCH_STATEMENTS: u32 = 512;
 
-/// The longest a batch stays open: the hub's tick commits an older one.
+/// The longest a batch stays open while rows come in (the next row commits an older one); the
+/// hub's periodic tick commits one that no row follows.
 pub(crate) const MAX_BATCH_AGE: Duration = Duration::from_millis(50);
 
 /// An open transaction of tile and failure rows.
@@ -245,7 +247,7 @@ impl StateStore {
     }
 
     /// Runs `statements` in the open batch (beginning one if none is open), then commits the
-    /// batch if `now` or if it holds [`MAX_BATCH_STATEMENTS`]. On an error the batch is rolled
+    /// batch if `now`, if it holds [`MAX_BATCH_STATEMENTS`] or if it began [`MAX_BATCH_AGE`] ago. On an error the batch is rolled
     /// back: what it held is not recorded (the tiles in it are rendered again after a restart).
     fn write(
         &mut self,
@@ -269,7 +271,10 @@ impl StateStore {
         }
         let batch = self.batch.as_mut().expect("a batch is open");
         batch.statements += 1;
-        if now || batch.statements >= MAX_BATCH_STATEMENTS {
+        if now
+            || batch.statements >= MAX_BATCH_STATEMENTS
+            || batch.started.elapsed() >= MAX_BATCH_AGE
+        {
             self.commit()?;
         }
         Ok(())
