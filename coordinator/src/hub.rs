@@ -29,6 +29,8 @@ use crate::domain::{
 use crate::error::CoordinatorError;
 use crate::frame_store::FrameStore;
 use crate::jobs::{JobStorage, JobStore, ValidJob};
+use crate::ops::metrics::{job_state_index, CoordinatorMetrics, Snapshot};
+use crate::scheduler::TaskCounts;
 use crate::scheduler::{AttemptError, AttemptRef, Failure, Scheduler};
 use crate::state::{unix_ms_now, NewJob, StateStore};
 use crate::workers::{Downlink, WorkerRegistry};
@@ -62,6 +64,8 @@ pub struct Hub {
     frames: FrameStore,
     /// The configuration.
     config: CoordinatorConfig,
+    /// Counters and histograms for the metrics endpoint.
+    metrics: CoordinatorMetrics,
     /// This hub's hold on the data folder (released before a temporary folder is removed).
     _data_lock: DataDirLock,
     /// The data folder when the configuration names none: removed when the hub is dropped,
@@ -117,6 +121,7 @@ impl Hub {
             blobs,
             frames,
             config,
+            metrics: CoordinatorMetrics::new(),
             _data_lock: data_lock,
             _temporary_data_dir: temporary,
         });
@@ -249,6 +254,32 @@ impl Hub {
             .map(|(id, j)| j.status(id))
             .collect();
         (jobs, ledger.workers.statuses(&ledger.sched))
+    }
+
+    /// Unfinished tasks of running jobs by class and state (the autoscaling signal).
+    pub fn task_counts(&self) -> TaskCounts {
+        self.lock().sched.task_counts()
+    }
+
+    /// The hub's counters and histograms.
+    pub(crate) fn metrics(&self) -> &CoordinatorMetrics {
+        &self.metrics
+    }
+
+    /// What the metrics' gauges show now.
+    pub(crate) fn metrics_snapshot(&self) -> Snapshot {
+        let ledger = self.lock();
+        let mut jobs = [0usize; 5];
+        for (_, job) in ledger.jobs.newest_first() {
+            jobs[job_state_index(&job.state)] += 1;
+        }
+        Snapshot {
+            tasks: ledger.sched.task_counts(),
+            workers: ledger.workers.statuses(&ledger.sched),
+            jobs,
+            blob_store_bytes: self.blobs.stored_bytes(),
+            blob_store_capacity_bytes: self.config.max_blob_store_bytes,
+        }
     }
 
     /// Starts watching job `id`.
@@ -399,6 +430,7 @@ impl Hub {
                 "abandoned: no result within its deadline of {:.1} s",
                 o.deadline.as_secs_f64()
             );
+            self.metrics.task_abandoned();
             self.fail_task(o.worker, o.attempt, Failure::Transient, &error);
         }
         let mut ledger = self.lock();
@@ -408,6 +440,7 @@ impl Hub {
         self.forget_old_jobs(&mut ledger, now);
         let lost = ledger.sched.expire(now);
         for l in lost {
+            self.metrics.worker_lost(l.requeued.len());
             tracing::warn!(
                 worker = l.worker,
                 tasks = l.requeued.len(),

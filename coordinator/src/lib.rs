@@ -11,6 +11,9 @@
 //! recorded in an SQLite database ([`state`]), from which a restarted coordinator resumes its jobs
 //! (`recovery`).
 //!
+//! For the cluster around it, [`ops`] has gRPC health, the KEDA external scaler, server
+//! reflection and the Prometheus metrics.
+//!
 //! At the edge, the three gRPC services and their server ([`service`]), each behind the token
 //! and role gate of [`auth`], convert wire messages with [`convert`]; errors map to gRPC status codes once, in [`error`]. The clients of those services
 //! used by `sylva submit`, `sylva status` and the embedded `sylva render` are in [`client`].
@@ -33,6 +36,7 @@ pub mod hostile;
 pub mod hub;
 mod jobs;
 pub mod lighting;
+pub mod ops;
 mod recovery;
 mod results;
 pub mod scheduler;

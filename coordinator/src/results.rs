@@ -15,9 +15,9 @@ use sylva_core::tile::TileImage;
 
 use crate::domain::{AttemptId, JobId, JobState, TaskKind, TaskResult, WorkerId};
 use crate::frame_store::{encode_outputs, FrameTarget};
-use crate::hub::Hub;
+use crate::hub::{Hub, Ledger};
 use crate::jobs::LightingRedo;
-use crate::scheduler::{AttemptError, Failure, JobFailure, JobPhase};
+use crate::scheduler::{AttemptError, AttemptRef, Failure, JobFailure, JobPhase};
 use crate::state::StoredTile;
 
 impl Hub {
@@ -89,6 +89,23 @@ impl Hub {
         }
     }
 
+    /// Ends the lease of a finished attempt in the scheduler, counting the task and its
+    /// dispatch-to-result time in the metrics.
+    fn complete_lease(
+        &self,
+        ledger: &mut Ledger,
+        worker: WorkerId,
+        attempt: AttemptId,
+        now: Instant,
+    ) -> Result<AttemptRef, AttemptError> {
+        let age = ledger.sched.lease_age(attempt, now);
+        let at = ledger.sched.complete(worker, attempt, now)?;
+        if let Some((class, age)) = age {
+            self.metrics().task_completed(class, age.as_secs_f64());
+        }
+        Ok(at)
+    }
+
     /// Puts a finished tile (already checked to be the assigned one) into its job; after the
     /// job's last tile, encodes the outputs on a blocking thread.
     fn complete_tile(
@@ -99,7 +116,7 @@ impl Hub {
     ) -> Result<(), AttemptError> {
         let now = Instant::now();
         let mut ledger = self.lock();
-        let at = ledger.sched.complete(worker, attempt, now)?;
+        let at = self.complete_lease(&mut ledger, worker, attempt, now)?;
         let all_done = ledger.sched.job_phase(at.job) == Some(&JobPhase::AllTasksDone);
         ledger.workers.count_done(worker);
         let job = ledger
@@ -175,7 +192,7 @@ impl Hub {
         let digest = pin.digests()[0];
         let now = Instant::now();
         let mut ledger = self.lock();
-        let at = ledger.sched.complete(worker, attempt, now)?;
+        let at = self.complete_lease(&mut ledger, worker, attempt, now)?;
         ledger.workers.count_done(worker);
         if let Some(job) = ledger.jobs.get_mut(at.job) {
             job.keep_blobs(pin);
@@ -241,6 +258,7 @@ impl Hub {
         };
         let (job_id, task) = (outcome.attempt.job, outcome.attempt.task);
         ledger.workers.count_failed(worker);
+        self.metrics().task_failed(failure.as_str());
         let Some(job) = ledger.jobs.get_mut(job_id) else {
             ledger.dispatch_ready(now);
             return;
@@ -250,11 +268,7 @@ impl Hub {
         job.record_failed_attempt();
         let label = job.task_label(task);
         let tile = job.tile_index(task);
-        let kind = match failure {
-            Failure::Transient => "transient",
-            Failure::Unsupported => "unsupported",
-            Failure::Fatal => "fatal",
-        };
+        let kind = failure.as_str();
         let name = ledger.workers.name(worker);
         if let Err(e) = ledger
             .store
@@ -327,7 +341,7 @@ impl Hub {
             }
         };
         match redo {
-            LightingRedo::Plan => {}
+            LightingRedo::Plan => self.metrics().task_failed("lighting_unusable"),
             LightingRedo::Pending => {
                 if let Err(e) = ledger.sched.requeue(worker, attempt, now) {
                     tracing::debug!(worker, attempt, "requeue after unusable lighting: {e}");

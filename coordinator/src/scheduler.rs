@@ -92,11 +92,59 @@ pub enum CostClass {
 }
 
 impl CostClass {
+    /// Both classes, in [`TaskCounts::by_class`] order.
+    pub const ALL: [CostClass; 2] = [CostClass::Tile, CostClass::Lighting];
+
+    /// Its name in metrics: `tile` or `lighting`.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            CostClass::Tile => "tile",
+            CostClass::Lighting => "lighting",
+        }
+    }
+
     fn index(self) -> usize {
         match self {
             CostClass::Tile => 0,
             CostClass::Lighting => 1,
         }
+    }
+}
+
+/// How many tasks of one class are in each unfinished state, over every job.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct ClassCounts {
+    /// Waiting for prerequisites (tiles waiting for their species' lighting).
+    pub waiting: usize,
+    /// Queued: ready to go to the next worker with a credit.
+    pub ready: usize,
+    /// Leased to a worker now.
+    pub leased: usize,
+}
+
+impl ClassCounts {
+    /// Every task of the class not yet done.
+    pub fn outstanding(&self) -> usize {
+        self.waiting + self.ready + self.leased
+    }
+}
+
+/// Unfinished tasks by class and state ([`Scheduler::task_counts`]).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct TaskCounts {
+    /// Indexed as [`CostClass::ALL`].
+    pub by_class: [ClassCounts; 2],
+}
+
+impl TaskCounts {
+    /// The counts of one class.
+    pub fn class(&self, class: CostClass) -> ClassCounts {
+        self.by_class[class.index()]
+    }
+
+    /// Every task not yet done, of either class.
+    pub fn outstanding(&self) -> usize {
+        self.by_class.iter().map(ClassCounts::outstanding).sum()
     }
 }
 
@@ -118,6 +166,17 @@ pub enum Failure {
     Unsupported,
     /// No worker can run it: the job fails.
     Fatal,
+}
+
+impl Failure {
+    /// Its name in logs, the state database and metrics.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Failure::Transient => "transient",
+            Failure::Unsupported => "unsupported",
+            Failure::Fatal => "fatal",
+        }
+    }
 }
 
 /// Why a failure ended its job.
@@ -509,6 +568,34 @@ impl Scheduler {
     /// The job's phase, if known.
     pub fn job_phase(&self, job: JobId) -> Option<&JobPhase> {
         self.jobs.get(&job).map(|j| &j.phase)
+    }
+
+    /// Unfinished tasks of jobs still running, by class and state (one pass over their tasks).
+    pub fn task_counts(&self) -> TaskCounts {
+        let mut counts = TaskCounts::default();
+        for job in self.jobs.values() {
+            if job.phase != JobPhase::Running {
+                continue;
+            }
+            for t in &job.tasks {
+                let c = &mut counts.by_class[t.cost.class.index()];
+                match t.state {
+                    TaskState::Waiting(_) => c.waiting += 1,
+                    TaskState::Ready => c.ready += 1,
+                    TaskState::Leased(_) => c.leased += 1,
+                    TaskState::Done => {}
+                }
+            }
+        }
+        counts
+    }
+
+    /// The class of the task leased as `attempt` and how long ago it was handed out, while the
+    /// lease lasts (for the dispatch-to-result latency).
+    pub fn lease_age(&self, attempt: AttemptId, now: Instant) -> Option<(CostClass, Duration)> {
+        let lease = self.leases.get(&attempt)?;
+        let class = self.jobs.get(&lease.job)?.tasks[lease.task].cost.class;
+        Some((class, now.saturating_duration_since(lease.started)))
     }
 
     /// Tasks done and total for a job.
@@ -1051,6 +1138,62 @@ mod tests {
         s.restore_job(30, independent(2), vec![TILE; 2]);
         s.restore_done(30, &[0, 1]);
         assert_eq!(s.job_phase(30), Some(&JobPhase::AllTasksDone));
+    }
+
+    #[test]
+    fn task_counts_follow_tasks_from_waiting_to_done_by_class_and_the_lease_age_by_its_start() {
+        let (mut s, t0) = sched();
+        let lighting = TaskCost {
+            class: CostClass::Lighting,
+            units: 1.0,
+        };
+        // Task 0 is a lighting solve the three tiles wait for.
+        let job = s.add_job(
+            vec![vec![], vec![0], vec![0], vec![0]],
+            vec![lighting, TILE, TILE, TILE],
+        );
+        let counts = s.task_counts();
+        let class = |c: TaskCounts, k| c.class(k);
+        assert_eq!(
+            class(counts, CostClass::Lighting),
+            ClassCounts {
+                waiting: 0,
+                ready: 1,
+                leased: 0
+            }
+        );
+        assert_eq!(
+            class(counts, CostClass::Tile),
+            ClassCounts {
+                waiting: 3,
+                ready: 0,
+                leased: 0
+            }
+        );
+        let w = s.add_worker(t0);
+        s.grant_credits(w, 2, t0);
+        let d = s.dispatch(t0);
+        assert_eq!(s.task_counts().class(CostClass::Lighting).leased, 1);
+        let later = t0 + Duration::from_millis(1500);
+        assert_eq!(
+            s.lease_age(d[0].attempt, later),
+            Some((CostClass::Lighting, Duration::from_millis(1500)))
+        );
+        s.complete(w, d[0].attempt, later).unwrap();
+        assert_eq!(s.lease_age(d[0].attempt, later), None, "the lease ended");
+        let counts = s.task_counts();
+        assert_eq!(counts.class(CostClass::Lighting).outstanding(), 0);
+        assert_eq!(counts.class(CostClass::Tile).ready, 3);
+        assert_eq!(counts.outstanding(), 3);
+        let d = s.dispatch(later);
+        assert_eq!(d.len(), 1, "one credit left");
+        assert_eq!(s.task_counts().class(CostClass::Tile).leased, 1);
+        s.cancel_job(job);
+        assert_eq!(
+            s.task_counts(),
+            TaskCounts::default(),
+            "a cancelled job has no work left"
+        );
     }
 
     #[test]

@@ -32,22 +32,37 @@ use crate::domain::{
 };
 use crate::error::CoordinatorError;
 use crate::hub::{Hub, JobWatch};
+use crate::ops::Ops;
 
 type BoxStream<T> = Pin<Box<dyn Stream<Item = Result<T, Status>> + Send + 'static>>;
 
-/// A coordinator: the hub and the services over it.
+/// A coordinator: the hub, the services over it, and its health statuses.
 #[derive(Clone)]
 pub struct Coordinator {
     hub: Arc<Hub>,
+    ops: Ops,
 }
 
 impl Coordinator {
     /// A coordinator with no jobs and no workers, its files in `config.data_dir` (or a temporary
     /// folder); fails if that folder cannot be made ready.
     pub fn new(config: CoordinatorConfig) -> Result<Self, CoordinatorError> {
+        Self::with_ops(config, Ops::new())
+    }
+
+    /// [`Coordinator::new`] reporting its health through `ops`, which may already be serving
+    /// (NOT_SERVING while the data folder is opened and jobs recovered; SERVING from
+    /// [`Coordinator::serve`] on).
+    pub fn with_ops(config: CoordinatorConfig, ops: Ops) -> Result<Self, CoordinatorError> {
         Ok(Self {
             hub: Hub::new(config)?,
+            ops,
         })
+    }
+
+    /// Its health statuses and ops services.
+    pub fn ops(&self) -> &Ops {
+        &self.ops
     }
 
     /// The hub the services run over.
@@ -61,8 +76,8 @@ impl Coordinator {
         self,
         listener: TcpListener,
         shutdown: impl Future<Output = ()> + Send + 'static,
-    ) -> Result<(), tonic::transport::Error> {
-        let hub = self.hub;
+    ) -> Result<(), ServeError> {
+        let (hub, ops) = (self.hub, self.ops);
         let (stop_tx, stop_rx) = watch::channel(false);
         // Often enough to notice a lost worker, an attempt past its deadline, or a retry whose
         // backoff has passed, soon after it happens.
@@ -95,10 +110,11 @@ impl Coordinator {
             hub: Arc::clone(&hub),
         };
         let closing = {
-            let hub = Arc::clone(&hub);
+            let (hub, ops) = (Arc::clone(&hub), ops.clone());
             async move {
                 shutdown.await;
                 tracing::info!("coordinator shutting down");
+                ops.stopping().await;
                 let _ = stop_tx.send(true);
                 hub.close_all_workers();
             }
@@ -111,8 +127,15 @@ impl Coordinator {
         if let Some(tls) = &hub.config().tls {
             server = server.tls_config(tls.server_config())?;
         }
+        // Health and reflection need no token: they say whether the coordinator serves and
+        // what its services are, nothing about jobs.
+        let (reflection_v1, reflection_v1alpha) = crate::ops::reflection_service()?;
+        ops.ready(&hub).await;
         let result = server
             .http2_keepalive_interval(Some(Duration::from_secs(10)))
+            .add_service(ops.health_service())
+            .add_service(reflection_v1)
+            .add_service(reflection_v1alpha)
             .add_service(InterceptedService::new(
                 render_service_server::RenderServiceServer::new(render)
                     .max_decoding_message_size(MAX_MESSAGE_BYTES)
@@ -134,7 +157,7 @@ impl Coordinator {
             .serve_with_incoming_shutdown(TcpListenerStream::new(listener), closing)
             .await;
         ticker.abort();
-        result
+        Ok(result?)
     }
 }
 
@@ -147,6 +170,9 @@ pub enum ServeError {
     /// The server task panicked or was aborted.
     #[error("the coordinator's server task ended abnormally: {0}")]
     Task(#[from] tokio::task::JoinError),
+    /// The reflection service could not be built from the compiled descriptors.
+    #[error("cannot build the gRPC reflection service: {0}")]
+    Reflection(#[from] tonic_reflection::server::Error),
 }
 
 /// A coordinator serving in a tokio task, from [`start`]. Dropping it shuts the coordinator down
@@ -157,7 +183,7 @@ pub struct CoordinatorHandle {
     /// Resolves the server's shutdown future when sent or dropped.
     stop: Option<oneshot::Sender<()>>,
     /// The server.
-    server: JoinHandle<Result<(), tonic::transport::Error>>,
+    server: JoinHandle<Result<(), ServeError>>,
 }
 
 impl CoordinatorHandle {

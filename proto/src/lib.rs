@@ -1,7 +1,7 @@
 //! sylva-proto: the gRPC protocol of sylva, generated from `proto/sylva/v1/*.proto`.
 //!
 //! Owns the generated code, the protocol constants, content digests ([`digest`]), bearer tokens
-//! on the wire ([`auth`]), clients' TLS settings ([`tls`]) and the wire form of `sylva_core`'s tiles and tile pixels
+//! on the wire ([`auth`]), the Prometheus text endpoint ([`metrics_http`]), clients' TLS settings ([`tls`]) and the wire form of `sylva_core`'s tiles and tile pixels
 //! ([`convert`]). The generated types stop at the edges: the coordinator converts them to its domain types in its `convert` module, called only
 //! by its services; the worker crate converts them on its side.
 
@@ -10,6 +10,17 @@ pub mod v1 {
     #![allow(missing_docs, clippy::all, clippy::pedantic, rust_2018_idioms)]
     tonic::include_proto!("sylva.v1");
 }
+
+/// KEDA's external scaler protocol (`proto/externalscaler/`), which the coordinator serves on
+/// its ops port so that KEDA can scale workers by the queue.
+pub mod externalscaler {
+    #![allow(missing_docs, clippy::all, clippy::pedantic, rust_2018_idioms)]
+    tonic::include_proto!("externalscaler");
+}
+
+/// The encoded `FileDescriptorSet` of `proto/sylva/v1`, for gRPC server reflection.
+pub const FILE_DESCRIPTOR_SET: &[u8] =
+    include_bytes!(concat!(env!("OUT_DIR"), "/sylva_descriptor.bin"));
 
 /// The protocol revision of `proto/sylva/v1`, sent in a worker's hello. 3: `TilePixels` carries
 /// the `ambient` AOV (a revision-2 worker's tiles would lack it). 4: `TaskFailed` carries a
@@ -26,4 +37,5 @@ pub const MAX_MESSAGE_BYTES: usize = 4 << 20;
 pub mod auth;
 pub mod convert;
 pub mod digest;
+pub mod metrics_http;
 pub mod tls;

@@ -48,6 +48,12 @@ impl BlobCache {
 
     /// The blob's bytes if cached and intact; a corrupt file is removed.
     pub fn get(&self, digest: &BlobDigest) -> Option<Vec<u8>> {
+        let found = self.read_intact(digest);
+        crate::metrics::global().cache_lookup(crate::metrics::Cache::Blob, found.is_some());
+        found
+    }
+
+    fn read_intact(&self, digest: &BlobDigest) -> Option<Vec<u8>> {
         let path = self.path_of(digest);
         let data = std::fs::read(&path).ok()?;
         if BlobDigest::of(&data) != *digest {

@@ -648,10 +648,20 @@ async fn render_on_backend(
         [tile] => format!("rendering tile {tile:?}"),
         _ => format!("rendering {count} tiles"),
     };
-    let images = tokio::task::spawn_blocking(move || backend.render_tiles(&scene, &tiles))
-        .await
-        .map_err(|e| TaskFailure::transient(format!("render task panicked: {e}")))?
-        .map_err(|e| TaskFailure::from(e).context(what))?;
+    let images = tokio::task::spawn_blocking(move || {
+        let started = std::time::Instant::now();
+        let images = backend.render_tiles(&scene, &tiles);
+        crate::metrics::global().device_ran(
+            &crate::metrics::device_of(backend.as_ref()),
+            "tile",
+            count as u64,
+            started.elapsed().as_secs_f64(),
+        );
+        images
+    })
+    .await
+    .map_err(|e| TaskFailure::transient(format!("render task panicked: {e}")))?
+    .map_err(|e| TaskFailure::from(e).context(what))?;
     if images.len() != count {
         return Err(TaskFailure::transient(format!(
             "the backend returned {} images for {count} tiles",

@@ -8,6 +8,7 @@ use std::collections::VecDeque;
 use std::sync::{Arc, Mutex};
 
 use sha2::{Digest as _, Sha256};
+use sylva_core::lb::cache::CacheOutcome;
 use sylva_core::lb::species::{LbSpeciesLight, SceneLights};
 use sylva_core::render::PreparedScene;
 use sylva_core::scene::Scene;
@@ -19,6 +20,7 @@ use crate::backend::{Backend, WorkerScene};
 use crate::blob_cache::BlobCache;
 use crate::client::BlobSource;
 use crate::failure::{FailureKind, TaskFailure};
+use crate::metrics::Cache;
 
 /// Why a scene could not be prepared or a species lit: a [`TaskFailure`] whose message names the
 /// scene blob.
@@ -183,13 +185,17 @@ impl SceneCache {
             })
             .collect::<Result<Vec<_>, _>>()?;
         let key = preparation_key(&scene_digest, &lighting);
+        let metrics = crate::metrics::global();
         if let Some(hit) = self.lookup(&key) {
+            metrics.cache_lookup(Cache::Scene, true);
             return Ok(hit);
         }
         let _guard = self.preparing.lock().await;
         if let Some(hit) = self.lookup(&key) {
+            metrics.cache_lookup(Cache::Scene, true);
             return Ok(hit);
         }
+        metrics.cache_lookup(Cache::Scene, false);
         let (_, scene) = self.load_scene(source, scene, assets).await?;
         let started = std::time::Instant::now();
         let prepared = if scene.wants_lb() {
@@ -243,11 +249,12 @@ impl SceneCache {
                 })?
                 .map_err(|e| fail(FailureKind::Fatal, e.to_string()))?
         };
+        let prepare_s = started.elapsed().as_secs_f64();
+        metrics.scene_prepared(prepare_s);
         *self
             .last_prepare_s
             .lock()
-            .unwrap_or_else(std::sync::PoisonError::into_inner) =
-            Some(started.elapsed().as_secs_f64());
+            .unwrap_or_else(std::sync::PoisonError::into_inner) = Some(prepare_s);
         let entry = WorkerScene {
             digest_hex: key.clone(),
             prepared: Arc::new(prepared),
@@ -306,9 +313,20 @@ impl SceneCache {
                 &model,
                 &scene.lighting,
                 &lights,
-                &mut || backend.solve_lb(&model, &scene.lighting, &lights, &mut |_| {}),
+                &mut || {
+                    let solve_started = std::time::Instant::now();
+                    let solved = backend.solve_lb(&model, &scene.lighting, &lights, &mut |_| {});
+                    crate::metrics::global().device_ran(
+                        &crate::metrics::device_of(backend.as_ref()),
+                        "lighting",
+                        1,
+                        solve_started.elapsed().as_secs_f64(),
+                    );
+                    solved
+                },
             )
             .map_err(|e| TaskFailure::from(e).context(format!("species {name:?}")))?;
+            crate::metrics::global().cache_lookup(Cache::Lighting, outcome == CacheOutcome::Hit);
             tracing::info!(
                 "species {name:?}: LB lighting {outcome:?} (key {})",
                 light.key()

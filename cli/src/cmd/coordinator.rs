@@ -16,6 +16,7 @@ use std::time::Duration;
 use anyhow::Context;
 use clap::Args;
 use sylva_coordinator::auth::{TokenTable, TOKENS_ENV};
+use sylva_coordinator::ops::Ops;
 use sylva_coordinator::{Coordinator, CoordinatorConfig, ServerTls};
 
 use super::farm_config::{resolve, FarmFile, Tunables};
@@ -62,6 +63,14 @@ pub struct CoordinatorArgs {
     /// submit, cancel and fetch any job and pose as a worker. Only for trusted networks.
     #[arg(long)]
     pub insecure: bool,
+    /// Serve gRPC health and KEDA's external scaler on this address too, in plaintext and
+    /// without tokens (for Kubernetes probes and KEDA; keep it cluster-internal), e.g.
+    /// `0.0.0.0:7401`. Health says NOT_SERVING until the state is open and the jobs recovered.
+    #[arg(long)]
+    pub ops_listen: Option<String>,
+    /// Serve Prometheus metrics (`GET /metrics`, HTTP) on this address, e.g. `0.0.0.0:9400`.
+    #[arg(long)]
+    pub metrics_listen: Option<String>,
     /// Scheduling and size settings (`[scheduler]` and `[limits]` of the config file).
     #[command(flatten)]
     pub tunables: Tunables,
@@ -123,6 +132,8 @@ fn default_data_dir() -> Option<PathBuf> {
 /// Everything `sylva coordinator` runs with, from the flags, the config file and the defaults.
 struct Settings {
     listen: String,
+    ops_listen: Option<String>,
+    metrics_listen: Option<String>,
     insecure: bool,
     config: CoordinatorConfig,
 }
@@ -159,6 +170,8 @@ fn settings(args: &CoordinatorArgs) -> anyhow::Result<Settings> {
             .clone()
             .or(file.listen)
             .unwrap_or_else(|| "0.0.0.0:7400".into()),
+        ops_listen: args.ops_listen.clone().or(file.ops_listen.clone()),
+        metrics_listen: args.metrics_listen.clone().or(file.metrics_listen.clone()),
         insecure: args.insecure || file.insecure.unwrap_or(false),
         config,
     })
@@ -217,6 +230,8 @@ pub fn run(args: CoordinatorArgs) -> anyhow::Result<()> {
     // Every check before anything listens.
     let Settings {
         listen,
+        ops_listen,
+        metrics_listen,
         insecure,
         config,
     } = settings(&args)?;
@@ -240,10 +255,40 @@ pub fn run(args: CoordinatorArgs) -> anyhow::Result<()> {
                  removed at exit; no job survives a restart"
             ),
         }
-        let coordinator = Coordinator::new(config).context("preparing the data folder")?;
-        let listener = tokio::net::TcpListener::bind(&listen)
-            .await
-            .with_context(|| format!("cannot listen on {listen}"))?;
+        // The ops port first, so that probes see NOT_SERVING while the state is opened and
+        // the jobs recovered, rather than a refused connection.
+        let ops = Ops::new();
+        let (stopped_tx, stopped) = tokio::sync::watch::channel(false);
+        let on_stop = |mut stopped: tokio::sync::watch::Receiver<bool>| async move {
+            let _ = stopped.wait_for(|s| *s).await;
+        };
+        let mut side_servers = Vec::new();
+        if let Some(ops_listen) = &ops_listen {
+            let listener = bind(ops_listen, "--ops-listen").await?;
+            tracing::info!(
+                "ops port (gRPC health, KEDA scaler; no tokens) on {}",
+                listener.local_addr()?
+            );
+            let (ops, stopped) = (ops.clone(), stopped.clone());
+            side_servers.push(tokio::spawn(async move {
+                if let Err(e) = ops.serve(listener, on_stop(stopped)).await {
+                    tracing::error!("the ops port failed: {e}");
+                }
+            }));
+        }
+        let coordinator =
+            Coordinator::with_ops(config, ops).context("preparing the data folder")?;
+        if let Some(metrics_listen) = &metrics_listen {
+            let listener = bind(metrics_listen, "--metrics-listen").await?;
+            tracing::info!("metrics on http://{}/metrics", listener.local_addr()?);
+            let hub = Arc::clone(coordinator.hub());
+            side_servers.push(tokio::spawn(sylva_proto::metrics_http::serve(
+                listener,
+                move || hub.metrics_text(),
+                on_stop(stopped.clone()),
+            )));
+        }
+        let listener = bind(&listen, "--listen").await?;
         let addr = listener.local_addr()?;
         if tokens.is_open() {
             tracing::warn!("no tokens: every caller is allowed everything (open mode)");
@@ -251,12 +296,21 @@ pub fn run(args: CoordinatorArgs) -> anyhow::Result<()> {
             tracing::info!("{} tokens: {tokens:?}", tokens.len());
         }
         tracing::info!("coordinator listening on {addr}");
-        coordinator
-            .serve(listener, shutdown_signal())
-            .await
-            .context("serving")?;
+        let served = coordinator.serve(listener, shutdown_signal()).await;
+        let _ = stopped_tx.send(true);
+        for server in side_servers {
+            let _ = server.await;
+        }
+        served.context("serving")?;
         Ok(())
     })
+}
+
+/// Binds `addr` (given by `flag`), saying which flag a failure came from.
+async fn bind(addr: &str, flag: &str) -> anyhow::Result<tokio::net::TcpListener> {
+    tokio::net::TcpListener::bind(addr)
+        .await
+        .with_context(|| format!("cannot listen on {addr} ({flag})"))
 }
 
 #[cfg(test)]

@@ -23,6 +23,10 @@ pub struct FarmFile {
     pub listen: Option<String>,
     /// Allow neither tokens nor TLS on a non-loopback address.
     pub insecure: Option<bool>,
+    /// Address of the ops port (gRPC health and the KEDA scaler; plaintext, no tokens).
+    pub ops_listen: Option<String>,
+    /// Address of the Prometheus metrics endpoint (HTTP).
+    pub metrics_listen: Option<String>,
     /// The token file.
     pub tokens: Option<PathBuf>,
     /// Where the blob store and the jobs' frames and outputs live.
@@ -470,8 +474,19 @@ mod tests {
             "tls.client_ca is not in the example"
         );
         assert!(file.tls.client_ca.is_none());
+        // The ops port and the metrics endpoint are written out but off by default too.
+        let ops_listen = "# ops_listen = \"0.0.0.0:7401\"";
+        let metrics_listen = "# metrics_listen = \"0.0.0.0:9400\"";
+        for key in [ops_listen, metrics_listen] {
+            assert!(EXAMPLE.contains(key), "{key} is not in the example");
+        }
+        assert!(file.ops_listen.is_none() && file.metrics_listen.is_none());
         // Every key is written out (Debug shows a None for a missing one).
-        let every_key = EXAMPLE.replace(client_ca, &client_ca[2..]);
+        let every_key = [client_ca, ops_listen, metrics_listen]
+            .iter()
+            .fold(EXAMPLE.to_string(), |text, key| {
+                text.replace(key, &key[2..])
+            });
         let shown = format!("{:?}", FarmFile::parse(&every_key, path).expect("parses"));
         assert!(
             !shown.contains("None"),

@@ -57,6 +57,10 @@ pub struct WorkerArgs {
     /// Name shown by `sylva status` (default: host name and backend).
     #[arg(long)]
     pub name: Option<String>,
+    /// Serve this process's Prometheus metrics (`GET /metrics`, HTTP) on this address, e.g.
+    /// `0.0.0.0:9401`: device busy time, tasks, scene preparation times, cache hits.
+    #[arg(long)]
+    pub metrics_listen: Option<String>,
     /// Token and TLS settings.
     #[command(flatten)]
     pub credentials: CredentialArgs,
@@ -107,6 +111,18 @@ pub fn run(args: WorkerArgs) -> anyhow::Result<()> {
     let blobs = Arc::new(BlobCache::open(&cache_dir, args.cache_max_bytes)?);
     let runtime = tokio::runtime::Runtime::new().context("starting the async runtime")?;
     runtime.block_on(async {
+        if let Some(addr) = &args.metrics_listen {
+            let listener = tokio::net::TcpListener::bind(addr)
+                .await
+                .with_context(|| format!("cannot listen on {addr} (--metrics-listen)"))?;
+            tracing::info!("metrics on http://{}/metrics", listener.local_addr()?);
+            // Served until the process exits.
+            tokio::spawn(sylva_proto::metrics_http::serve(
+                listener,
+                || sylva_worker::metrics::global().text(),
+                std::future::pending(),
+            ));
+        }
         let link = link_with(&args.coordinator, &args.credentials.load()?)?;
         let mut workers = Vec::new();
         for (i, backend) in backends.into_iter().enumerate() {
