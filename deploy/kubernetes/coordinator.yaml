@@ -5,8 +5,7 @@
 # would refuse the folder anyway, and the volume is ReadWriteOnce).
 # Ports: 7400 `grpc` (clients and workers; tokens and TLS), 7401 `ops` (plaintext, no tokens:
 # gRPC health and KEDA's external scaler only; the probes and KEDA use it), 9400 `metrics`
-# (Prometheus text on GET /metrics). --ops-listen and --metrics-listen are being added to the
-# coordinator alongside these files.
+# (Prometheus text on GET /metrics); docs/operations.md describes both.
 apiVersion: apps/v1
 kind: StatefulSet
 metadata:

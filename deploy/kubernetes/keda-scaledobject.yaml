@@ -1,7 +1,7 @@
 # KEDA autoscaling of the GPU workers, from 0 to maxReplicaCount. The coordinator serves KEDA's
-# external scaler protocol (externalscaler.ExternalScaler) on its plaintext ops port, being added
-# alongside these files. It reports sylva_outstanding_tasks: queued plus running tile and lighting
-# tasks. It is active while any task is outstanding, so KEDA starts a worker within a
+# external scaler protocol (externalscaler.ExternalScaler) on its plaintext ops port. It reports
+# sylva_outstanding_tasks: every unfinished tile and lighting task of running jobs (waiting for
+# lighting, queued or running). It is active while any task is outstanding, so KEDA starts a worker within a
 # pollingInterval of a submission and scales to zero cooldownPeriod seconds after the last task.
 # In between, the HPA that KEDA makes keeps about outstanding / tasksPerWorker replicas: 32 is
 # what one GPU worker keeps in flight (its default --credits). Needs KEDA (docs/deploy.md).

@@ -3,7 +3,7 @@
 # adapter the pod sees (here one). The image is the Dockerfile's `gpu` target, which carries the
 # Vulkan loader and NVIDIA's ICD file but no software Vulkan driver. Workers dial out to the
 # coordinator over TLS with a worker token; they serve only Prometheus metrics (port 9401,
-# --metrics-listen, being added alongside these files). `replicas` is left to KEDA
+# --metrics-listen). `replicas` is left to KEDA
 # (keda-scaledobject.yaml); without KEDA: kubectl -n sylva scale deployment/sylva-worker-gpu
 # --replicas=N.
 apiVersion: apps/v1
