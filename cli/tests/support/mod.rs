@@ -46,7 +46,33 @@ impl Sylva {
         token: Option<&str>,
         watch_for: Option<(&'static str, mpsc::Sender<String>)>,
     ) -> Sylva {
-        let mut cmd = Command::new(env!("CARGO_BIN_EXE_sylva"));
+        Self::start(
+            Command::new(env!("CARGO_BIN_EXE_sylva")),
+            args,
+            token,
+            watch_for,
+        )
+    }
+
+    /// [`Sylva::spawn`] inside the network namespace `netns` (`ip netns exec NETNS sylva args…`,
+    /// which runs `sylva` in place of `ip`: the child is the `sylva` process itself).
+    pub fn spawn_in(
+        netns: &str,
+        args: &[&str],
+        token: Option<&str>,
+        watch_for: Option<(&'static str, mpsc::Sender<String>)>,
+    ) -> Sylva {
+        let mut cmd = Command::new("ip");
+        cmd.args(["netns", "exec", netns, env!("CARGO_BIN_EXE_sylva")]);
+        Self::start(cmd, args, token, watch_for)
+    }
+
+    fn start(
+        mut cmd: Command,
+        args: &[&str],
+        token: Option<&str>,
+        watch_for: Option<(&'static str, mpsc::Sender<String>)>,
+    ) -> Sylva {
         cmd.args(args)
             .env("RUST_LOG", "info")
             .env_remove("SYLVA_TOKEN")
