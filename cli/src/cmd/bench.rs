@@ -20,6 +20,10 @@ pub enum BenchCommand {
     Lb(super::bench_lb::LbBenchArgs),
     /// Coordinator dispatch capacity with 64 simulated workers, and 1 → 2 CPU worker scaling.
     Dispatch(crate::cmd::bench_dispatch::DispatchBenchArgs),
+    /// Scaling beyond this machine, by simulation: the real scheduler on a virtual clock with
+    /// 1–256 simulated workers whose tile costs follow the beech frame's measured cost map;
+    /// efficiency of one frame and of a frame sequence.
+    Scaling(crate::cmd::bench_scaling::ScalingBenchArgs),
     /// Lighting fidelity: the LB and ambient models against the path-traced reference on a
     /// forest patch and a single tree, per surface class, with wall times.
     Fidelity(crate::cmd::bench_fidelity::FidelityBenchArgs),
@@ -41,6 +45,7 @@ pub fn run(command: BenchCommand) -> anyhow::Result<()> {
         BenchCommand::Trace(args) => trace_bench(args),
         BenchCommand::Lb(args) => super::bench_lb::run_lb_bench(args),
         BenchCommand::Dispatch(args) => crate::cmd::bench_dispatch::run(args),
+        BenchCommand::Scaling(args) => crate::cmd::bench_scaling::run(args),
         BenchCommand::Fidelity(args) => crate::cmd::bench_fidelity::run(args),
     }
 }

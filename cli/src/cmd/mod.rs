@@ -4,6 +4,7 @@ pub mod bench;
 pub mod bench_dispatch;
 pub mod bench_fidelity;
 pub mod bench_lb;
+pub mod bench_scaling;
 pub mod coordinator;
 pub mod credentials;
 pub mod farm_config;
