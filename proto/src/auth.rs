@@ -33,9 +33,20 @@ pub enum TokenError {
 }
 
 /// A client interceptor that adds `authorization: Bearer TOKEN` to every request (nothing when
-/// the client has no token, as on a loopback farm without authentication).
-#[derive(Clone, Debug, Default)]
+/// the client has no token, as on a loopback farm without authentication). Its `Debug` says
+/// only whether there is a token, never the token.
+#[derive(Clone, Default)]
 pub struct BearerToken(Option<MetadataValue<Ascii>>);
+
+impl std::fmt::Debug for BearerToken {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        // Never the token.
+        let shown = if self.is_some() { "<redacted>" } else { "none" };
+        f.debug_tuple("BearerToken")
+            .field(&format_args!("{shown}"))
+            .finish()
+    }
+}
 
 impl BearerToken {
     /// No token: requests go out as they are.
@@ -85,7 +96,8 @@ impl tonic::service::Interceptor for BearerToken {
     }
 }
 
-/// What a client connects with: its bearer token and its TLS settings.
+/// What a client connects with: its bearer token and its TLS settings. Its `Debug` shows
+/// neither the token nor a private key.
 #[derive(Clone, Debug, Default)]
 pub struct Credentials {
     /// The token every request carries.
@@ -124,6 +136,26 @@ mod tests {
             .call(tonic::Request::new(()))
             .expect("passes");
         assert_eq!(presented_token(req.metadata()), None);
+    }
+
+    #[test]
+    fn debug_output_of_a_token_and_of_credentials_never_shows_the_secret() {
+        let secret = "s3cret-token_0123";
+        let token = BearerToken::new(secret, "test").expect("valid");
+        let shown = format!("{token:?} {token:#?}");
+        assert!(!shown.contains(secret), "{shown}");
+        assert!(shown.contains("redacted"), "{shown}");
+        let credentials = Credentials {
+            token,
+            tls: crate::tls::ClientTls::from_pem(
+                Some(b"CA PEM".to_vec()),
+                Some((b"CERT PEM".to_vec(), b"KEY PEM".to_vec())),
+            ),
+        };
+        let shown = format!("{credentials:?} {credentials:#?}");
+        assert!(!shown.contains(secret), "{shown}");
+        assert!(!shown.contains("KEY PEM"), "{shown}");
+        assert!(format!("{:?}", BearerToken::none()).contains("none"));
     }
 
     #[test]
