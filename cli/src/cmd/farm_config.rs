@@ -1,9 +1,11 @@
 //! `sylva coordinator --config farm.toml`: every coordinator setting in one file, each one
 //! overridable by its flag. A flag wins over the file, the file over the built-in default.
 //! Unknown keys are errors with the file, line and key; out-of-range values are errors naming
-//! the key (or the flag) and the range, never panics. Paths in the file are relative to the file.
+//! the flag, or the key with its file and line, and the range, never panics. Paths in the file
+//! are relative to the file.
 //! `deploy/farm.example.toml` lists every key with its default.
 
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
@@ -36,6 +38,28 @@ pub struct FarmFile {
     /// Sizes and budgets.
     #[serde(default)]
     pub limits: LimitsSection,
+    /// Where the file's `[scheduler]` and `[limits]` keys were written, for range errors.
+    #[serde(skip)]
+    pub origin: Origin,
+}
+
+/// The file a [`FarmFile`] was read from and the line of each of its `[scheduler]` and
+/// `[limits]` keys (`scheduler.lease_timeout_s` → 2).
+#[derive(Debug, Default)]
+pub struct Origin {
+    /// The file.
+    pub path: PathBuf,
+    /// The line (from 1) of each key's value.
+    pub lines: BTreeMap<String, usize>,
+}
+
+/// The sections whose values are range-checked, each key with the span of its value.
+#[derive(Default, Deserialize)]
+struct KeySpans {
+    #[serde(default)]
+    scheduler: BTreeMap<String, toml::Spanned<serde::de::IgnoredAny>>,
+    #[serde(default)]
+    limits: BTreeMap<String, toml::Spanned<serde::de::IgnoredAny>>,
 }
 
 /// `[tls]`.
@@ -157,8 +181,24 @@ pub struct Tunables {
 impl FarmFile {
     /// Parses `text`; `path` names the file in errors and anchors its relative paths.
     pub fn parse(text: &str, path: &Path) -> anyhow::Result<Self> {
-        let mut file: FarmFile = toml::from_str(text)
-            .map_err(|e| anyhow::anyhow!("{}: {}", path.display(), e.to_string().trim_end()))?;
+        let error = |e: toml::de::Error| {
+            anyhow::anyhow!("{}: {}", path.display(), e.to_string().trim_end())
+        };
+        let mut file: FarmFile = toml::from_str(text).map_err(error)?;
+        let spans: KeySpans = toml::from_str(text).map_err(error)?;
+        let line_of = |span: std::ops::Range<usize>| text[..span.start].matches('\n').count() + 1;
+        let keys = |section: &str, keys: BTreeMap<String, toml::Spanned<_>>| {
+            keys.into_iter()
+                .map(move |(k, v)| (format!("{section}.{k}"), line_of(v.span())))
+                .collect::<Vec<_>>()
+        };
+        file.origin = Origin {
+            path: path.to_path_buf(),
+            lines: keys("scheduler", spans.scheduler)
+                .into_iter()
+                .chain(keys("limits", spans.limits))
+                .collect(),
+        };
         let dir = path.parent().unwrap_or(Path::new("."));
         for p in [
             &mut file.tokens,
@@ -185,19 +225,31 @@ impl FarmFile {
     }
 }
 
-/// Where a setting came from, for its error: a flag or a key of the file.
-fn source(flag: &str, key: &str, from_flag: bool) -> String {
-    if from_flag {
-        format!("--{flag}")
-    } else {
-        format!("{key} (config file)")
+impl Origin {
+    /// Where a setting came from, for its error: a flag, or a key of the file with the file
+    /// and the key's line.
+    fn source(&self, flag: &str, key: &str, from_flag: bool) -> String {
+        if from_flag {
+            return format!("--{flag}");
+        }
+        match self.lines.get(key) {
+            Some(line) => format!("{key} ({}, line {line})", self.path.display()),
+            None => format!("{key} (config file)"),
+        }
     }
-}
 
-/// A flag's value, else the file's, else `default`; with the name to blame if it is out of range.
-fn pick<T: Copy>(flag: Option<T>, file: Option<T>, default: T, names: (&str, &str)) -> (T, String) {
-    let name = source(names.0, names.1, flag.is_some());
-    (flag.or(file).unwrap_or(default), name)
+    /// A flag's value, else the file's, else `default`; with the name to blame if it is out of
+    /// range.
+    fn pick<T: Copy>(
+        &self,
+        flag: Option<T>,
+        file: Option<T>,
+        default: T,
+        names: (&str, &str),
+    ) -> (T, String) {
+        let name = self.source(names.0, names.1, flag.is_some());
+        (flag.or(file).unwrap_or(default), name)
+    }
 }
 
 fn seconds(value: f64, name: &str) -> anyhow::Result<Duration> {
@@ -211,12 +263,13 @@ fn seconds(value: f64, name: &str) -> anyhow::Result<Duration> {
 /// A duration setting in seconds: the flag, else the file, else `default`, checked by
 /// [`seconds`].
 fn seconds_setting(
+    origin: &Origin,
     flag: Option<f64>,
     file: Option<f64>,
     default: Duration,
     names: (&str, &str),
 ) -> anyhow::Result<Duration> {
-    let (value, name) = pick(flag, file, default.as_secs_f64(), names);
+    let (value, name) = origin.pick(flag, file, default.as_secs_f64(), names);
     seconds(value, &name)
 }
 
@@ -232,16 +285,16 @@ fn at_least<T: PartialOrd + Copy + std::fmt::Display>(
 /// defaults (tokens and TLS are read by the caller), every value checked.
 pub fn resolve(flags: &Tunables, file: &FarmFile) -> anyhow::Result<CoordinatorConfig> {
     let defaults = CoordinatorConfig::default();
-    let (s, l) = (&file.scheduler, &file.limits);
+    let (s, l, origin) = (&file.scheduler, &file.limits, &file.origin);
     let (fs, fl) = (&flags.scheduler, &flags.limits);
     let (sd, ad) = (SchedulerConfig::default(), AdmissionLimits::default());
-    let (lease, lease_name) = pick(
+    let (lease, lease_name) = origin.pick(
         fs.lease_timeout_s,
         s.lease_timeout_s,
         sd.lease_timeout.as_secs_f64(),
         ("lease-timeout-s", "scheduler.lease_timeout_s"),
     );
-    let (beat, beat_name) = pick(
+    let (beat, beat_name) = origin.pick(
         fs.heartbeat_interval_s,
         s.heartbeat_interval_s,
         defaults.heartbeat_interval.as_secs_f64(),
@@ -255,12 +308,14 @@ pub fn resolve(flags: &Tunables, file: &FarmFile) -> anyhow::Result<CoordinatorC
          ({lease} s, {lease_name}), or every worker would be lost between two heartbeats"
     );
     let retry_backoff = seconds_setting(
+        origin,
         fs.retry_backoff_s,
         s.retry_backoff_s,
         sd.retry_backoff,
         ("retry-backoff-s", "scheduler.retry_backoff_s"),
     )?;
     let retry_backoff_max = seconds_setting(
+        origin,
         fs.retry_backoff_max_s,
         s.retry_backoff_max_s,
         sd.retry_backoff_max,
@@ -275,7 +330,7 @@ pub fn resolve(flags: &Tunables, file: &FarmFile) -> anyhow::Result<CoordinatorC
     let scheduler = SchedulerConfig {
         lease_timeout,
         max_task_failures: at_least(
-            pick(
+            origin.pick(
                 fs.max_task_failures,
                 s.max_task_failures,
                 sd.max_task_failures,
@@ -284,7 +339,7 @@ pub fn resolve(flags: &Tunables, file: &FarmFile) -> anyhow::Result<CoordinatorC
             1,
         )?,
         blocklist_after_failures: at_least(
-            pick(
+            origin.pick(
                 fs.blocklist_after_failures,
                 s.blocklist_after_failures,
                 sd.blocklist_after_failures,
@@ -296,7 +351,7 @@ pub fn resolve(flags: &Tunables, file: &FarmFile) -> anyhow::Result<CoordinatorC
             1,
         )?,
         max_credits: at_least(
-            pick(
+            origin.pick(
                 fs.max_credits,
                 s.max_credits,
                 sd.max_credits,
@@ -307,19 +362,21 @@ pub fn resolve(flags: &Tunables, file: &FarmFile) -> anyhow::Result<CoordinatorC
         retry_backoff,
         retry_backoff_max,
         task_deadline_first: seconds_setting(
+            origin,
             fs.task_deadline_first_s,
             s.task_deadline_first_s,
             sd.task_deadline_first,
             ("task-deadline-first-s", "scheduler.task_deadline_first_s"),
         )?,
         task_deadline_min: seconds_setting(
+            origin,
             fs.task_deadline_min_s,
             s.task_deadline_min_s,
             sd.task_deadline_min,
             ("task-deadline-min-s", "scheduler.task_deadline_min_s"),
         )?,
         task_deadline_factor: {
-            let (factor, name) = pick(
+            let (factor, name) = origin.pick(
                 fs.task_deadline_factor,
                 s.task_deadline_factor,
                 sd.task_deadline_factor,
@@ -332,7 +389,7 @@ pub fn resolve(flags: &Tunables, file: &FarmFile) -> anyhow::Result<CoordinatorC
             factor
         },
     };
-    let bytes = |flag, key, default, names| at_least(pick(flag, key, default, names), 1u64);
+    let bytes = |flag, key, default, names| at_least(origin.pick(flag, key, default, names), 1u64);
     let admission = AdmissionLimits {
         max_job_framebuffer_bytes: bytes(
             fl.max_job_framebuffer_bytes,
@@ -368,7 +425,7 @@ pub fn resolve(flags: &Tunables, file: &FarmFile) -> anyhow::Result<CoordinatorC
             ("max-tasks-per-job", "limits.max_tasks_per_job"),
         )?,
         min_tile_size_px: at_least(
-            pick(
+            origin.pick(
                 fl.min_tile_size_px,
                 l.min_tile_size_px,
                 ad.min_tile_size_px,
@@ -377,7 +434,7 @@ pub fn resolve(flags: &Tunables, file: &FarmFile) -> anyhow::Result<CoordinatorC
             1,
         )?,
         max_running_jobs_per_owner: at_least(
-            pick(
+            origin.pick(
                 fl.max_running_jobs_per_token,
                 l.max_running_jobs_per_token,
                 ad.max_running_jobs_per_owner,
@@ -420,7 +477,7 @@ pub fn resolve(flags: &Tunables, file: &FarmFile) -> anyhow::Result<CoordinatorC
             ),
         )?,
         keep_finished_jobs: at_least(
-            pick(
+            origin.pick(
                 fl.keep_finished_jobs,
                 l.keep_finished_jobs,
                 defaults.keep_finished_jobs,
@@ -429,7 +486,7 @@ pub fn resolve(flags: &Tunables, file: &FarmFile) -> anyhow::Result<CoordinatorC
             1,
         )?,
         finished_job_retention: {
-            let (value, name) = pick(
+            let (value, name) = origin.pick(
                 fl.finished_job_retention_s,
                 l.finished_job_retention_s,
                 defaults.finished_job_retention.as_secs_f64(),
@@ -593,5 +650,52 @@ mod tests {
         };
         let e = resolve(&flags, &FarmFile::default()).expect_err("NaN");
         assert!(e.to_string().contains("--lease-timeout-s"), "{e}");
+    }
+
+    #[test]
+    fn out_of_range_values_in_a_config_file_name_its_path_the_line_and_the_key() {
+        let dir = tempfile::tempdir().expect("scratch dir");
+        let path = dir.path().join("farm.toml");
+        let cases = [
+            (
+                "# a farm\nlisten = \"127.0.0.1:7400\"\n\n[scheduler]\nmax_credits = 4\n\
+                 lease_timeout_s = 1e30\n",
+                "scheduler.lease_timeout_s",
+                6,
+            ),
+            (
+                "[scheduler]\nlease_timeout_s = 30\n[limits]\nmax_blob_bytes = 1\n\
+                 min_tile_size_px = 0\n",
+                "limits.min_tile_size_px",
+                5,
+            ),
+            (
+                "\nlimits = { max_frame_pixels = 0 }\n",
+                "limits.max_frame_pixels",
+                2,
+            ),
+            (
+                "listen = \"127.0.0.1:7400\"\nscheduler.task_deadline_factor = 0.5\n",
+                "scheduler.task_deadline_factor",
+                2,
+            ),
+        ];
+        for (text, key, line) in cases {
+            std::fs::write(&path, text).expect("write");
+            let file = FarmFile::load(&path).expect(text);
+            let e = resolve(&Tunables::default(), &file)
+                .expect_err(text)
+                .to_string();
+            let wanted = format!("{key} ({}, line {line})", path.display());
+            assert!(e.contains(&wanted), "{text}: {e}");
+        }
+        // A flag that overrides the file's key is blamed as the flag.
+        std::fs::write(&path, "[scheduler]\nlease_timeout_s = 30\n").expect("write");
+        let file = FarmFile::load(&path).expect("valid");
+        let mut flags = Tunables::default();
+        flags.scheduler.lease_timeout_s = Some(1e30);
+        let e = resolve(&flags, &file).expect_err("1e30").to_string();
+        assert!(e.contains("--lease-timeout-s"), "{e}");
+        assert!(!e.contains("line"), "{e}");
     }
 }
