@@ -1,19 +1,22 @@
-//! Per-connection resource bounds over real sockets: uploads in progress share one byte budget
-//! (a blob that does not fit beside them is refused with RESOURCE_EXHAUSTED), and a worker may
-//! not hold more unfinished result bytes than one largest result.
+//! Resource bounds over real sockets: a submission over the per-job limits (task count, frame
+//! size) is refused with RESOURCE_EXHAUSTED naming the limit while a running job goes on;
+//! uploads in progress share one byte budget (a blob that does not fit beside them is refused
+//! with RESOURCE_EXHAUSTED); and a worker may not hold more unfinished result bytes than one
+//! largest result.
 
 #![allow(clippy::unwrap_used)]
 
 use std::time::Duration;
 
 use sylva_coordinator::client::{self, RenderApi};
-use sylva_coordinator::CoordinatorConfig;
+use sylva_coordinator::{AdmissionLimits, CoordinatorConfig};
 use sylva_proto::digest::BlobDigest;
 use sylva_proto::v1::{
     self, blob_service_client::BlobServiceClient, worker_message,
     worker_service_client::WorkerServiceClient,
 };
-use sylva_tests::{stream_error, tiny_tree_scene, within, Farm};
+use sylva_tests::backend::TestBackend;
+use sylva_tests::{reference_render, stream_error, tiny_tree_scene, within, Farm};
 use tokio_stream::wrappers::ReceiverStream;
 
 async fn channel(farm: &Farm) -> tonic::transport::Channel {
@@ -22,6 +25,81 @@ async fn channel(farm: &Farm) -> tonic::transport::Channel {
         .connect()
         .await
         .unwrap()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn jobs_over_the_per_job_limits_are_refused_naming_the_limit_while_a_running_job_completes() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut farm = Farm::start(CoordinatorConfig {
+        admission: AdmissionLimits {
+            max_tasks_per_job: 64,
+            max_frame_pixels: 100_000,
+            ..AdmissionLimits::default()
+        },
+        ..CoordinatorConfig::default()
+    })
+    .await
+    .unwrap();
+    // A worker slow enough (0.4 s a tile, 8 tiles) that the job is still running while the
+    // oversized ones are refused.
+    let (slow, _) = TestBackend::cpu()
+        .unwrap()
+        .tile_delay(Duration::from_millis(400))
+        .build();
+    farm.add_worker_with(slow).await.unwrap();
+    let normal = tiny_tree_scene(&dir.path().join("normal"), 64, 32, 16, 1).unwrap();
+    let (ref_exr, ref_png) = reference_render(&normal).unwrap();
+    let job = farm.submit(&normal).await.unwrap();
+    let mut c = farm.client().await.unwrap();
+    let running = |status: &v1::JobStatus| status.state == v1::JobState::Running as i32;
+    assert!(running(&c.get_job(&job).await.unwrap()));
+
+    let submit = |scene: std::path::PathBuf| {
+        let mut c = c.clone();
+        async move {
+            let blobs = client::read_scene_blobs(&scene).unwrap();
+            client::upload_missing(&mut c, &blobs).await.unwrap();
+            c.submit_job(client::submit_request(&blobs, "oversized"))
+                .await
+                .expect_err("an oversized job was accepted")
+        }
+    };
+    // 256 tiles of 16 px and a species: 257 tasks, above 64; 65,536 pixels, within the limit.
+    let many_tasks = tiny_tree_scene(&dir.path().join("tasks"), 256, 256, 16, 1).unwrap();
+    let e = within(submit(many_tasks)).await;
+    assert_eq!(e.code(), tonic::Code::ResourceExhausted, "{e:?}");
+    assert!(
+        e.message().contains("limit of 64 tasks per job"),
+        "{}",
+        e.message()
+    );
+    // 512 × 512 = 262,144 pixels, above 100,000, in 17 tasks.
+    let big_frame = tiny_tree_scene(&dir.path().join("frame"), 512, 512, 128, 1).unwrap();
+    let e = within(submit(big_frame)).await;
+    assert_eq!(e.code(), tonic::Code::ResourceExhausted, "{e:?}");
+    assert!(e.message().contains("max_frame_pixels"), "{}", e.message());
+    assert!(e.message().contains("100000 pixels"), "{}", e.message());
+
+    // The refused jobs left no trace, and the running one renders the direct image.
+    let status = c.get_job(&job).await.unwrap();
+    assert!(
+        running(&status),
+        "the job ended before the refusals were checked"
+    );
+    let jobs = c.list_jobs().await.unwrap().jobs;
+    assert_eq!(jobs.len(), 1, "{jobs:?}");
+    let done = within(client::watch_until_done(&mut c, &job, false, |_| {}))
+        .await
+        .unwrap();
+    assert_eq!(
+        done.state,
+        v1::JobState::Succeeded as i32,
+        "{:?}",
+        done.error
+    );
+    assert!(client::fetch_output(&mut c, &job, "exr").await.unwrap() == ref_exr);
+    assert!(client::fetch_output(&mut c, &job, "png").await.unwrap() == ref_png);
+    farm.shutdown().await.unwrap();
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
