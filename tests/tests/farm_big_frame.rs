@@ -199,7 +199,7 @@ async fn a_frame_over_the_memory_budget_is_assembled_on_disk_in_bounded_memory()
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-#[ignore = "a 16384² frame: about 8 minutes and 27 GiB of disk on two cores; run by hand"]
+#[ignore = "a 16384² frame, ~8 min and 27 GiB of disk on two cores: .ci/run runs it as its own step"]
 async fn a_16k_frame_is_assembled_on_disk_in_bounded_memory() {
     let (w, h) = (16_384, 16_384);
     // The default budget: 4 GiB per job, far below the frame's 16.3 GiB.
