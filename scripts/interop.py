@@ -5,16 +5,23 @@ The stubs are generated at run time from proto/sylva/v1/*.proto with grpcio-tool
 that the .proto files alone are enough to talk to a sylva coordinator. It uploads a small scene
 and its mesh through BlobService (FindMissing, then Write in chunks of at most 1 MiB), submits it
 through RenderService.SubmitJob, follows WatchJob to the end, fetches the PNG and EXR outputs with
-FetchResult and verifies their sha256 against the header. Every call presents a bearer token:
-with --sylva the started coordinator gets a submit token for this client and a worker token for
-its worker (and a call without the token must be refused); with --coordinator the token comes
-from --token or SYLVA_TOKEN.
+FetchResult and verifies their sha256 against the header. Every call presents a bearer token,
+read as sylva's own clients read it: the first line of --token-file, else SYLVA_TOKEN. With --ca
+the client talks TLS and trusts only that CA.
+
+With --sylva the script starts a coordinator with a token file (--tokens) holding a submit token
+for this client, which it writes to a file of its own and reads back as --token-file is read, and
+a worker token for its worker (given as SYLVA_TOKEN); a call without the token must be refused. When the openssl
+command is found, the coordinator also serves TLS with a certificate for 127.0.0.1 signed by a
+CA made for the run, and the client and the worker trust only that CA; without openssl the run
+says so and uses plain TCP.
 
     pip install grpcio grpcio-tools
     cargo build -p sylva
     python3 scripts/interop.py --sylva target/debug/sylva        # starts its own coordinator + worker
     python3 scripts/interop.py --sylva target/debug/sylva --backend wgpu   # ... with a GPU worker
-    python3 scripts/interop.py --coordinator 127.0.0.1:7400      # or uses a running farm
+    python3 scripts/interop.py --coordinator 127.0.0.1:7400 --token-file alice.token --ca ca.pem
+                                                                 # or uses a running farm
 
 Exits non-zero on any failure.
 """
@@ -24,6 +31,7 @@ import hashlib
 import os
 import pathlib
 import secrets
+import shutil
 import socket
 import subprocess
 import sys
@@ -99,15 +107,73 @@ def free_port():
         return s.getsockname()[1]
 
 
+def read_token(path):
+    """The token in the first line of `path`, as `sylva submit --token-file` reads it."""
+    lines = pathlib.Path(path).read_text().splitlines()
+    token = lines[0].strip() if lines else ""
+    if not token or not all(33 <= ord(c) <= 126 for c in token):
+        sys.exit(f"{path}: a token must be non-empty printable ASCII without spaces")
+    return token
+
+
+# A minimal openssl configuration, so that the certificates do not depend on the system's.
+OPENSSL_CONFIG = """\
+[req]
+distinguished_name = dn
+prompt = no
+[dn]
+CN = sylva interop
+[ca]
+basicConstraints = critical, CA:TRUE
+keyUsage = critical, keyCertSign, cRLSign
+subjectKeyIdentifier = hash
+[head]
+basicConstraints = critical, CA:FALSE
+keyUsage = critical, digitalSignature
+extendedKeyUsage = serverAuth
+subjectAltName = IP:127.0.0.1
+"""
+
+
+def make_tls_files(out_dir):
+    """A CA made for the run and a certificate for 127.0.0.1 signed by it, made with the openssl
+    command: (CA PEM, certificate PEM, key PEM) paths, or None without openssl."""
+    openssl = shutil.which("openssl")
+    if openssl is None:
+        return None
+    d = pathlib.Path(out_dir)
+    config = d / "openssl.cnf"
+    config.write_text(OPENSSL_CONFIG)
+    ec = ["-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:P-256", "-nodes", "-config", config]
+
+    def openssl_run(*args):
+        done = subprocess.run([openssl, *map(str, args)], capture_output=True, text=True)
+        if done.returncode != 0:
+            sys.exit(f"openssl {args[0]} failed: {done.stderr.strip()}")
+
+    openssl_run("req", "-x509", *ec, "-extensions", "ca", "-subj", "/CN=sylva interop CA",
+                "-days", "1", "-keyout", d / "ca.key", "-out", d / "ca.pem")
+    openssl_run("req", "-new", *ec, "-subj", "/CN=127.0.0.1", "-keyout", d / "head.key",
+                "-out", d / "head.csr")
+    openssl_run("x509", "-req", "-in", d / "head.csr", "-CA", d / "ca.pem", "-CAkey", d / "ca.key",
+                "-set_serial", "1", "-days", "1", "-extfile", config, "-extensions", "head",
+                "-out", d / "head.pem")
+    return d / "ca.pem", d / "head.pem", d / "head.key"
+
+
 def digest_of(pb, data):
     return pb.Digest(sha256_hex=hashlib.sha256(data).hexdigest(), size_bytes=len(data))
 
 
-def run(address, token):
+def run(address, token, ca=None):
     import grpc
     from sylva.v1 import blob_pb2, blob_pb2_grpc, common_pb2, render_pb2, render_pb2_grpc
 
-    channel = grpc.insecure_channel(address)
+    if ca:
+        credentials = grpc.ssl_channel_credentials(root_certificates=pathlib.Path(ca).read_bytes())
+        channel = grpc.secure_channel(address, credentials)
+    else:
+        channel = grpc.insecure_channel(address)
     grpc.channel_ready_future(channel).result(timeout=30)
     blobs = blob_pb2_grpc.BlobServiceStub(channel)
     render = render_pb2_grpc.RenderServiceStub(channel)
@@ -195,37 +261,56 @@ def main():
     ap.add_argument("--sylva", help="path of the sylva binary: start a coordinator and a worker for the run")
     ap.add_argument("--backend", choices=["cpu", "wgpu"], default="cpu",
                     help="with --sylva: the started worker's backend (default cpu)")
-    ap.add_argument("--token", default=os.environ.get("SYLVA_TOKEN"),
-                    help="with --coordinator: the submit token to present (default: $SYLVA_TOKEN)")
+    ap.add_argument("--token-file",
+                    help="with --coordinator: file whose first line is the submit token to present "
+                         "(default: $SYLVA_TOKEN)")
+    ap.add_argument("--ca", help="with --coordinator: PEM CA certificate that signed the coordinator's "
+                                 "certificate (talk TLS)")
     args = ap.parse_args()
     if not args.coordinator and not args.sylva:
         ap.error("give --coordinator or --sylva")
+    if args.sylva and (args.token_file or args.ca):
+        ap.error("--token-file and --ca go with --coordinator (--sylva makes its own)")
     with tempfile.TemporaryDirectory() as tmp:
         generate_stubs(pathlib.Path(tmp))
         children = []
         try:
             address = args.coordinator
-            token = args.token
+            ca = args.ca
+            token_file = args.token_file
             if args.sylva:
                 port = free_port()
                 address = f"127.0.0.1:{port}"
                 env = dict(os.environ, RUST_LOG=os.environ.get("RUST_LOG", "warn"))
-                # The started farm has tokens: this client submits, the worker has its own.
-                token = secrets.token_hex(16)
+                env.pop("SYLVA_COORDINATOR_TOKENS", None)
+                # The started farm has a token file: this client submits, the worker has its own.
+                client_token = secrets.token_hex(16)
                 worker_token = secrets.token_hex(16)
-                coordinator_env = dict(
-                    env, SYLVA_COORDINATOR_TOKENS=f"submit:interop:{token},worker:interop-worker:{worker_token}"
+                tokens = pathlib.Path(tmp) / "farm-tokens.toml"
+                tokens.write_text(
+                    f'[[tokens]]\nname = "interop"\nrole = "submit"\ntoken = "{client_token}"\n\n'
+                    f'[[tokens]]\nname = "interop-worker"\nrole = "worker"\ntoken = "{worker_token}"\n'
                 )
-                children.append(
-                    subprocess.Popen([args.sylva, "coordinator", "--listen", address, "--ephemeral"],
-                                     env=coordinator_env)
-                )
+                token_file = pathlib.Path(tmp) / "interop.token"
+                token_file.write_text(client_token + "\n")
+                coordinator = [args.sylva, "coordinator", "--listen", address, "--ephemeral",
+                               "--tokens", str(tokens)]
+                worker_tls, scheme = [], "http"
+                tls = make_tls_files(tmp)
+                if tls:
+                    ca, cert, key = tls
+                    coordinator += ["--tls-cert", str(cert), "--tls-key", str(key)]
+                    worker_tls, scheme = ["--ca", str(ca)], "https"
+                    print("TLS: a certificate for 127.0.0.1 signed by a CA made for the run")
+                else:
+                    print("openssl not found: the started coordinator serves plain TCP (tokens only)")
+                children.append(subprocess.Popen(coordinator, env=env))
                 env = dict(env, SYLVA_TOKEN=worker_token)
                 time.sleep(0.3)
                 children.append(
                     subprocess.Popen(
-                        [args.sylva, "worker", "--coordinator", f"http://{address}", "--backend", args.backend,
-                         "--cache-dir", str(pathlib.Path(tmp) / "cache")],
+                        [args.sylva, "worker", "--coordinator", f"{scheme}://{address}", *worker_tls,
+                         "--backend", args.backend, "--cache-dir", str(pathlib.Path(tmp) / "cache")],
                         env=env,
                     )
                 )
@@ -236,7 +321,8 @@ def main():
                 if children[-1].poll() is not None:
                     sys.exit(f"the {args.backend} worker exited at start (status {children[-1].returncode})")
                 print(f"worker backend: {args.backend}")
-            run(address, token)
+            token = read_token(token_file) if token_file else os.environ.get("SYLVA_TOKEN", "").strip()
+            run(address, token or None, ca)
         finally:
             for c in reversed(children):
                 c.terminate()
