@@ -28,9 +28,18 @@ fn failure(digest: &str, kind: FailureKind, message: impl std::fmt::Display) -> 
     TaskFailure::new(kind, format!("preparing scene {digest}: {message}"))
 }
 
-/// Prepared scenes by digest, the most recently used first, at most `capacity`.
+/// A prepared scene and the species lighting it was prepared with.
+struct Entry {
+    scene: WorkerScene,
+    lighting: Vec<BlobDigest>,
+}
+
+/// Prepared scenes by digest, the most recently used first, at most `capacity`. A scene that
+/// differs from a held one only in its camera (the next frame of a camera path) reuses that
+/// preparation ([`PreparedScene::reaimed`]) instead of building its BVHs and solving its
+/// scene-level lighting again.
 pub struct SceneCache {
-    entries: Mutex<VecDeque<WorkerScene>>,
+    entries: Mutex<VecDeque<Entry>>,
     capacity: usize,
     /// Held while preparing, so concurrent tasks of one new scene prepare it once.
     preparing: AsyncMutex<()>,
@@ -69,10 +78,13 @@ impl SceneCache {
             .entries
             .lock()
             .unwrap_or_else(std::sync::PoisonError::into_inner);
-        let pos = entries.iter().position(|e| e.digest_hex == digest_hex)?;
+        let pos = entries
+            .iter()
+            .position(|e| e.scene.digest_hex == digest_hex)?;
         let entry = entries.remove(pos).expect("position is in range");
-        entries.push_front(entry.clone());
-        Some(entry)
+        let scene = entry.scene.clone();
+        entries.push_front(entry);
+        Some(scene)
     }
 
     /// The most recently used prepared scene, if any.
@@ -81,7 +93,7 @@ impl SceneCache {
             .lock()
             .unwrap_or_else(std::sync::PoisonError::into_inner)
             .front()
-            .cloned()
+            .map(|e| e.scene.clone())
     }
 
     /// Seconds this worker spent in LB tasks (solving or reading its lighting cache), in all.
@@ -197,6 +209,15 @@ impl SceneCache {
         }
         metrics.cache_lookup(Cache::Scene, false);
         let (_, scene) = self.load_scene(source, scene, assets).await?;
+        if let Some(entry) = self.reaim(&scene, &lighting, &key) {
+            metrics.cache_lookup(Cache::Scene, true);
+            tracing::info!(
+                scene = %scene_digest,
+                preparation = %key,
+                "scene prepared from a held one with another camera"
+            );
+            return Ok(entry);
+        }
         let started = std::time::Instant::now();
         let prepared = if scene.wants_lb() {
             if lighting.len() != scene.species.len() {
@@ -255,18 +276,47 @@ impl SceneCache {
             .last_prepare_s
             .lock()
             .unwrap_or_else(std::sync::PoisonError::into_inner) = Some(prepare_s);
-        let entry = WorkerScene {
-            digest_hex: key.clone(),
-            prepared: Arc::new(prepared),
+        let entry = self.insert(key.clone(), Arc::new(prepared), lighting);
+        tracing::info!(scene = %scene_digest, preparation = %key, "scene prepared");
+        Ok(entry)
+    }
+
+    /// Holds `prepared` under `key` as the most recent entry, dropping the oldest beyond the
+    /// capacity.
+    fn insert(
+        &self,
+        key: String,
+        prepared: Arc<PreparedScene>,
+        lighting: Vec<BlobDigest>,
+    ) -> WorkerScene {
+        let scene = WorkerScene {
+            digest_hex: key,
+            prepared,
         };
         let mut entries = self
             .entries
             .lock()
             .unwrap_or_else(std::sync::PoisonError::into_inner);
-        entries.push_front(entry.clone());
+        entries.push_front(Entry {
+            scene: scene.clone(),
+            lighting,
+        });
         entries.truncate(self.capacity);
-        tracing::info!(scene = %scene_digest, preparation = %key, "scene prepared");
-        Ok(entry)
+        scene
+    }
+
+    /// `scene` prepared from a held entry with the same species lighting whose scene differs
+    /// from it only in the camera, if there is one; held under `key`.
+    fn reaim(&self, scene: &Scene, lighting: &[BlobDigest], key: &str) -> Option<WorkerScene> {
+        let base = self
+            .entries
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner)
+            .iter()
+            .find(|e| e.lighting == lighting && e.scene.prepared.differs_only_in_camera(scene))
+            .map(|e| Arc::clone(&e.scene.prepared))?;
+        let reaimed = Arc::new(base.reaimed(scene));
+        Some(self.insert(key.to_string(), reaimed, lighting.to_vec()))
     }
 
     /// Runs an LB task: generates or loads species `species_index` of the assignment's scene and
@@ -512,5 +562,79 @@ model = "ambient"
             "the scene blob was fetched once"
         );
         assert_eq!(cache.len(), 1);
+    }
+
+    /// Serves blobs by digest, counting reads.
+    struct MapSource(std::collections::HashMap<BlobDigest, Vec<u8>>);
+
+    impl BlobSource for MapSource {
+        async fn read(&self, digest: BlobDigest) -> Result<Vec<u8>, FetchError> {
+            Ok(self.0.get(&digest).cloned().unwrap_or_default())
+        }
+    }
+
+    #[tokio::test]
+    async fn a_scene_that_differs_only_in_its_camera_reuses_the_preparation_and_renders_the_same() {
+        let dir = tempfile::tempdir().unwrap();
+        let blobs = Arc::new(BlobCache::open(dir.path(), 1 << 20).unwrap());
+        let obj = b"v -1 0 0\nv 1 0 0\nv 0 0 3\nusemtl bark\nf 1 2 3\n".to_vec();
+        let obj_digest = BlobDigest::of(&obj);
+        blobs.put(&obj_digest, &obj).unwrap();
+        let first = SCENE.replace(
+            "[camera]",
+            "[[instances]]\nspecies = \"t\"\nposition = [0.0, 0.0, 0.0]\n\n[camera]",
+        );
+        // The next frame of a camera path; and the same frame under another sun.
+        let moved = first.replace(
+            "position = [0.0, -10.0, 2.0]",
+            "position = [0.5, -3.0, 1.5]",
+        );
+        let other_sun = format!("{first}\n[sun]\nelevation_deg = 20.0\n");
+        let source = MapSource(
+            [&first, &moved, &other_sun]
+                .iter()
+                .map(|t| (BlobDigest::of(t.as_bytes()), t.as_bytes().to_vec()))
+                .collect(),
+        );
+        let assets = [v1::WorkerAsset {
+            path: "t.obj".into(),
+            digest: Some(obj_digest.to_proto()),
+        }];
+        let cache = SceneCache::new(4, Arc::clone(&blobs));
+        let prepare = |text: &str| {
+            let digest = BlobDigest::of(text.as_bytes()).to_proto();
+            let (cache, source, assets) = (&cache, &source, &assets);
+            async move {
+                cache
+                    .get_or_prepare(source, Some(&digest), assets, &[])
+                    .await
+                    .unwrap()
+            }
+        };
+        let a = prepare(&first).await;
+        let b = prepare(&moved).await;
+        assert_ne!(a.digest_hex, b.digest_hex, "each frame has its own entry");
+        let moved_scene = Scene::from_toml_str(&moved).unwrap();
+        assert_eq!(b.prepared.scene.camera, moved_scene.camera);
+        assert_eq!(
+            b.prepared.accel.tlas_nodes.len(),
+            a.prepared.accel.tlas_nodes.len()
+        );
+        // What a fresh preparation of the moved frame renders, the reused one renders too.
+        let mut fresh_scene = moved_scene.clone();
+        for s in &mut fresh_scene.species {
+            s.mesh = Some(blobs.path_of(&obj_digest));
+        }
+        let fresh = PreparedScene::prepare_geometry(&fresh_scene).unwrap();
+        let pixels = |ps: &PreparedScene| {
+            sylva_core::render::render_frame(ps, 4, |_| {})
+                .to_srgb8(0.0, ps.scene.render.tone_mapper)
+        };
+        assert_eq!(pixels(&b.prepared), pixels(&fresh));
+        assert_ne!(pixels(&a.prepared), pixels(&b.prepared), "the camera moved");
+        // Another sun is another scene: prepared anew, with its own sun.
+        let c = prepare(&other_sun).await;
+        assert_ne!(c.prepared.sun_dir, a.prepared.sun_dir);
+        assert_eq!(cache.len(), 3);
     }
 }

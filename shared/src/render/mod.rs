@@ -68,7 +68,9 @@ impl fmt::Display for PrepareError {
 impl std::error::Error for PrepareError {}
 
 /// A scene ready to trace: species geometry, both BVH levels and the camera frame. Built once per
-/// scene and shared by every tile.
+/// scene and shared by every tile; a frame of the same scene through another camera is a copy
+/// ([`PreparedScene::reaimed`]), not a new preparation.
+#[derive(Clone)]
 pub struct PreparedScene {
     /// The validated scene.
     pub scene: Scene,
@@ -91,6 +93,7 @@ pub struct PreparedScene {
 
 /// The source of the `shade` integrator's indirect term (the path integrator computes its own
 /// and ignores this).
+#[derive(Clone)]
 pub enum IndirectLight {
     /// `albedo · L_sky` everywhere (also used before the LB results are attached).
     Ambient,
@@ -247,6 +250,27 @@ impl PreparedScene {
             self.solve_scene_light()?;
         }
         Ok(())
+    }
+
+    /// Whether `scene` is this prepared scene's scene but for its camera: everything else (species,
+    /// instances, sun, sky, ground, render and lighting settings) equal, so the BVHs, the species'
+    /// lighting and the scene-level lighting hold for it as they are (none depends on the
+    /// camera).
+    pub fn differs_only_in_camera(&self, scene: &Scene) -> bool {
+        let mut same_camera = scene.clone();
+        same_camera.camera = self.scene.camera.clone();
+        same_camera == self.scene
+    }
+
+    /// This prepared scene seen through `scene`'s camera, for a `scene` that
+    /// [`Self::differs_only_in_camera`]: a copy with the new camera frame, nothing built or solved
+    /// again (a camera path's frames prepare once).
+    pub fn reaimed(&self, scene: &Scene) -> PreparedScene {
+        debug_assert!(self.differs_only_in_camera(scene));
+        let mut p = self.clone();
+        p.scene.camera = scene.camera.clone();
+        p.camera = CameraFrame::new(&scene.camera);
+        p
     }
 
     /// Solves the scene-level lighting (lb-model §12) for this scene's instances and lights and
