@@ -289,6 +289,7 @@ pub fn run(args: ScalingBenchArgs) -> anyhow::Result<()> {
 }
 
 #[cfg(test)]
+#[allow(clippy::unwrap_used)]
 mod tests {
     use super::*;
 
