@@ -26,6 +26,11 @@
 //!   so does a task that no connected worker may run any more;
 //! - a worker that fails [`SchedulerConfig::blocklist_after_failures`] tasks of a job is
 //!   blocklisted for that job;
+//! - with scene affinity ([`SchedulerConfig::scene_affinity`], on by default) a worker keeps to
+//!   the job it last worked on while that job has queued tasks, and otherwise joins the job
+//!   with the most queued tasks per worker already on it (the oldest of equals), so that the
+//!   frames of a sequence are spread over the workers instead of every worker preparing every
+//!   frame;
 //! - a running job can gain a prerequisite ([`Scheduler::add_prerequisite`]: a lighting solve
 //!   redone because its first result could not be used), which the tasks not yet done then wait
 //!   for.
@@ -64,6 +69,11 @@ pub struct SchedulerConfig {
     /// A task's deadline, once the cost of its class is known, is this many times its estimated
     /// duration (its cost units times the slowest rate seen in the job). Default 10.
     pub task_deadline_factor: f64,
+    /// Scene affinity: a worker keeps getting tasks of the job it last worked on (whose scene it
+    /// holds prepared) while that job has any queued; otherwise it joins the job with the most
+    /// queued tasks per worker already on it, the oldest of equals. Off: every worker takes the
+    /// oldest job's tasks first. Default on.
+    pub scene_affinity: bool,
 }
 
 impl Default for SchedulerConfig {
@@ -78,6 +88,7 @@ impl Default for SchedulerConfig {
             task_deadline_first: Duration::from_secs(30 * 60),
             task_deadline_min: Duration::from_secs(60),
             task_deadline_factor: 10.0,
+            scene_affinity: true,
         }
     }
 }
@@ -338,6 +349,8 @@ struct JobSched {
     blocklist: HashSet<WorkerId>,
     /// Per [`CostClass`], the most seconds per cost unit a finished task of the class took.
     seconds_per_unit: [Option<f64>; 2],
+    /// Workers whose last task was one of this job's (so they hold its scene prepared).
+    affine_workers: usize,
 }
 
 impl JobSched {
@@ -361,6 +374,8 @@ struct WorkerSched {
     leases: BTreeSet<AttemptId>,
     last_seen: Instant,
     draining: bool,
+    /// The job of the last task it was given: the scene it holds prepared.
+    last_job: Option<JobId>,
 }
 
 #[derive(Clone, Copy, Debug)]
@@ -464,6 +479,7 @@ impl Scheduler {
                 failures_by_worker: HashMap::new(),
                 blocklist: HashSet::new(),
                 seconds_per_unit: [None; 2],
+                affine_workers: 0,
             },
         );
     }
@@ -621,6 +637,7 @@ impl Scheduler {
                 leases: BTreeSet::new(),
                 last_seen: now,
                 draining: false,
+                last_job: None,
             },
         );
         id
@@ -664,6 +681,9 @@ impl Scheduler {
         let Some(w) = self.workers.remove(&worker) else {
             return Vec::new();
         };
+        if let Some(job) = w.last_job.and_then(|j| self.jobs.get_mut(&j)) {
+            job.affine_workers = job.affine_workers.saturating_sub(1);
+        }
         let mut requeued = Vec::new();
         // Newest lease first, so that after `push_front` the oldest is first in line again.
         for attempt in w.leases.into_iter().rev() {
@@ -736,8 +756,8 @@ impl Scheduler {
         }
     }
 
-    /// Hands ready tasks to workers with credits, oldest job first, spreading them over workers in
-    /// turn. Each dispatch consumes one credit and creates a lease with a deadline.
+    /// Hands ready tasks to workers with credits (by scene affinity, else oldest job first),
+    /// spreading them over workers in turn. Each dispatch consumes one credit and creates a lease with a deadline.
     pub fn dispatch(&mut self, now: Instant) -> Vec<Dispatch> {
         let mut out = Vec::new();
         if !self
@@ -806,11 +826,15 @@ impl Scheduler {
         out
     }
 
-    /// Pops the first ready task (oldest job first) that `worker` may run at `now`: one it never
+    /// Pops the first ready task that `worker` may run at `now`, of its job by scene affinity
+    /// (or of the oldest job): one it never
     /// failed on, or, once its backoff has passed, one that no other connected worker may run.
     fn take_ready_for(&mut self, worker: WorkerId, now: Instant) -> Option<(JobId, usize)> {
         let workers = &self.workers;
-        for (&job_id, job) in self.jobs.iter_mut() {
+        let last_job = workers.get(&worker).and_then(|w| w.last_job);
+        // (job, position in its queue, score) of the best candidate so far.
+        let mut best: Option<(JobId, usize, f64)> = None;
+        for (&job_id, job) in self.jobs.iter() {
             if job.phase != JobPhase::Running || job.blocklist.contains(&worker) {
                 continue;
             }
@@ -831,13 +855,45 @@ impl Scheduler {
                 });
                 backed_off && !someone_else
             };
-            let pos = job.ready.iter().position(|&t| may_run(&job.tasks[t]));
-            if let Some(pos) = pos {
-                let task = job.ready.remove(pos).expect("position is in range");
-                return Some((job_id, task));
+            let Some(pos) = job.ready.iter().position(|&t| may_run(&job.tasks[t])) else {
+                continue;
+            };
+            if !self.config.scene_affinity {
+                best = Some((job_id, pos, 0.0));
+                break;
+            }
+            if last_job == Some(job_id) {
+                // Its scene is prepared on this worker: stay.
+                best = Some((job_id, pos, f64::INFINITY));
+                break;
+            }
+            // Elsewhere, the job with the most queued tasks per worker already on it; the oldest
+            // of equals (strictly greater replaces).
+            let score = job.ready.len() as f64 / (1 + job.affine_workers) as f64;
+            if best.is_none_or(|(_, _, b)| score > b) {
+                best = Some((job_id, pos, score));
             }
         }
-        None
+        let (job_id, pos, _) = best?;
+        let task = self
+            .jobs
+            .get_mut(&job_id)
+            .expect("a job just seen")
+            .ready
+            .remove(pos)
+            .expect("position is in range");
+        if last_job != Some(job_id) {
+            if let Some(old) = last_job.and_then(|j| self.jobs.get_mut(&j)) {
+                old.affine_workers = old.affine_workers.saturating_sub(1);
+            }
+            if let Some(job) = self.jobs.get_mut(&job_id) {
+                job.affine_workers += 1;
+            }
+            if let Some(w) = self.workers.get_mut(&worker) {
+                w.last_job = Some(job_id);
+            }
+        }
+        Some((job_id, task))
     }
 
     /// Validates that `attempt` is leased to `worker` and removes the lease.
@@ -1194,6 +1250,76 @@ mod tests {
             TaskCounts::default(),
             "a cancelled job has no work left"
         );
+    }
+
+    #[test]
+    fn with_scene_affinity_workers_keep_to_their_job_and_spread_over_frames_without_it_the_oldest_first(
+    ) {
+        for affinity in [true, false] {
+            let t0 = Instant::now();
+            let mut s = Scheduler::new(SchedulerConfig {
+                scene_affinity: affinity,
+                ..SchedulerConfig::default()
+            });
+            let first = add(&mut s, independent(4));
+            let second = add(&mut s, independent(4));
+            let a = s.add_worker(t0);
+            s.grant_credits(a, 1, t0);
+            let d = s.dispatch(t0);
+            assert_eq!(
+                d[0].job, first,
+                "a fresh worker starts on the oldest of equals"
+            );
+            // A second worker: the first job has 3 queued tasks for 1 worker, the second 4 for
+            // none.
+            let b = s.add_worker(t0);
+            s.grant_credits(b, 1, t0);
+            let d = s.dispatch(t0);
+            assert_eq!(d[0].job, if affinity { second } else { first });
+            // Each keeps to its job while it has tasks queued.
+            let mut jobs_of = |w| {
+                (0..3)
+                    .map(|_| {
+                        s.grant_credits(w, 1, t0);
+                        s.dispatch(t0)[0].job
+                    })
+                    .collect::<Vec<_>>()
+            };
+            if affinity {
+                assert_eq!(jobs_of(a), vec![first; 3]);
+                assert_eq!(jobs_of(b), vec![second; 3]);
+            } else {
+                assert_eq!(jobs_of(a), vec![first, first, second]);
+            }
+        }
+    }
+
+    #[test]
+    fn a_worker_whose_job_ran_dry_joins_the_job_with_the_most_queued_tasks_per_worker() {
+        let (mut s, t0) = sched();
+        let one = add(&mut s, independent(1));
+        let six = add(&mut s, independent(6));
+        let two = add(&mut s, independent(2));
+        let next = |s: &mut Scheduler, w| {
+            s.grant_credits(w, 1, t0);
+            let d = s.dispatch(t0);
+            assert_eq!(d.len(), 1);
+            s.complete(w, d[0].attempt, t0).unwrap();
+            d[0].job
+        };
+        // Queued per worker on it: 1, 6, 2 → a joins `six`; then 1, 5/2, 2 → b too; then
+        // 1, 4/3, 2 → c joins `two`.
+        let (a, b, c) = (s.add_worker(t0), s.add_worker(t0), s.add_worker(t0));
+        assert_eq!(next(&mut s, a), six);
+        assert_eq!(next(&mut s, b), six);
+        assert_eq!(next(&mut s, c), two);
+        // c keeps to `two` until it runs dry, then joins `six` (3 queued for 2 others: 1.5 per
+        // worker) rather than `one` (1 for none).
+        assert_eq!(next(&mut s, c), two);
+        assert_eq!(next(&mut s, c), six);
+        // `six` now has 2 queued for 3 workers; a worker without a job takes `one`.
+        let d = s.add_worker(t0);
+        assert_eq!(next(&mut s, d), one);
     }
 
     #[test]

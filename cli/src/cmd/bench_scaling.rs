@@ -9,8 +9,10 @@
 //!   beech demo frame's measured per-tile seconds, 98 tiles of 64 px that differ by up to ~10×)
 //!   times the frame's own variation;
 //! - before its first tile of a frame it has not prepared, pays `--prep-s` (the measured scene
-//!   preparation: the geometry's BVHs and the lighting attached; a sequence's frames differ in
-//!   their camera, so each is a new scene to a worker) and, before its first tile at all,
+//!   preparation: the geometry's BVHs, the scene-level lighting solve and the species' lighting
+//!   attached) or, when it holds a prepared frame of a camera path (`--frames-differ camera`),
+//!   `--reaim-s` (the measured copy of that preparation with the new camera,
+//!   `PreparedScene::reaimed`), and, before its first tile at all,
 //!   `--download-s` (the measured fetch of the species' lighting blobs, once: the frames share
 //!   their lighting); it keeps `--scene-cache` prepared scenes;
 //! - adds `--latency-ms` of network round trip to every task.
@@ -79,6 +81,27 @@ pub struct ScalingBenchArgs {
     /// The order in which a frame's tiles go out.
     #[arg(long, value_enum, default_value_t = TileOrder::Raster)]
     pub order: TileOrder,
+    /// How the sequence's frames differ: `camera` (a camera path: a worker holding a prepared
+    /// frame re-aims it for the next in `--reaim-s`) or `scene` (every frame a new scene,
+    /// prepared in full).
+    #[arg(long, value_enum, default_value_t = FramesDiffer::Camera)]
+    pub frames_differ: FramesDiffer,
+    /// Seconds a worker takes to re-aim a prepared frame for the next one of a camera path.
+    #[arg(long, default_value_t = 0.5)]
+    pub reaim_s: f64,
+    /// Run the scheduler without scene affinity (every worker takes the oldest frame's tiles
+    /// first), as before it had any.
+    #[arg(long)]
+    pub no_affinity: bool,
+}
+
+/// What changes from one frame of the sequence to the next.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum FramesDiffer {
+    /// Only the camera.
+    Camera,
+    /// The scene.
+    Scene,
 }
 
 /// Reads a `tile,seconds` CSV (a header line and `#` comments allowed).
@@ -130,6 +153,7 @@ fn simulate(args: &ScalingBenchArgs, costs: &[f64], workers: usize, frames: usiz
         task_deadline_first: Duration::from_secs(1 << 30),
         task_deadline_min: Duration::from_secs(1 << 30),
         max_credits: args.credits.max(1),
+        scene_affinity: !args.no_affinity,
         ..SchedulerConfig::default()
     });
     // Task index → tile, per frame: raster order or most expensive first.
@@ -189,6 +213,8 @@ fn simulate(args: &ScalingBenchArgs, costs: &[f64], workers: usize, frames: usiz
             }
             if let Some(pos) = w.prepared.iter().position(|&j| j == job) {
                 w.prepared.remove(pos);
+            } else if args.frames_differ == FramesDiffer::Camera && !w.prepared.is_empty() {
+                seconds += args.reaim_s;
             } else {
                 seconds += args.prep_s;
             }
@@ -237,6 +263,7 @@ pub fn run(args: ScalingBenchArgs) -> anyhow::Result<()> {
         ("--prep-s", args.prep_s),
         ("--download-s", args.download_s),
         ("--latency-ms", args.latency_ms),
+        ("--reaim-s", args.reaim_s),
     ] {
         anyhow::ensure!(
             v.is_finite() && (0.0..=3600.0).contains(&v),
@@ -252,7 +279,8 @@ pub fn run(args: ScalingBenchArgs) -> anyhow::Result<()> {
         .fold((0.0f64, f64::INFINITY), |(a, b), &c| (a.max(c), b.min(c)));
     println!(
         "cost map: {} tiles, {:.3} s in all, {:.3}–{:.3} s per tile ({:.1}×); prep {:.2} s, \
-         download {:.2} s, {} credits, latency {} ms, order {:?}",
+         download {:.2} s, re-aim {:.2} s, frames differ in {:?}, {} credits, latency {} ms, \
+         order {:?}, scene affinity {}",
         costs.len(),
         costs.iter().sum::<f64>(),
         min,
@@ -260,9 +288,12 @@ pub fn run(args: ScalingBenchArgs) -> anyhow::Result<()> {
         max / min,
         args.prep_s,
         args.download_s,
+        args.reaim_s,
+        args.frames_differ,
         args.credits,
         args.latency_ms,
-        args.order
+        args.order,
+        if args.no_affinity { "off" } else { "on" }
     );
     let seed = [(2, 1.96), (4, 3.42), (8, 6.49), (16, 13.4)];
     let one_frame = simulate(&args, &costs, 1, 1);
@@ -305,6 +336,9 @@ mod tests {
             latency_ms: 0.0,
             frame_variation: 0.0,
             order,
+            frames_differ: FramesDiffer::Scene,
+            reaim_s: 0.25,
+            no_affinity: false,
         }
     }
 
@@ -314,6 +348,20 @@ mod tests {
         let a = args(TileOrder::Raster);
         let t = simulate(&a, &costs, 1, 3);
         assert!((t - (3.0 * 6.0 + 3.0 * 1.0 + 0.5)).abs() < 1e-5, "{t}");
+    }
+
+    #[test]
+    fn a_camera_path_prepares_once_and_re_aims_for_each_later_frame() {
+        let costs = [1.0, 2.0, 3.0];
+        let a = ScalingBenchArgs {
+            frames_differ: FramesDiffer::Camera,
+            ..args(TileOrder::Raster)
+        };
+        let t = simulate(&a, &costs, 1, 3);
+        assert!(
+            (t - (3.0 * 6.0 + 1.0 + 2.0 * 0.25 + 0.5)).abs() < 1e-5,
+            "{t}"
+        );
     }
 
     #[test]

@@ -116,6 +116,11 @@ pub struct SchedulerSection {
     /// Most credits (tasks in flight) a worker may hold. Default 64.
     #[arg(long)]
     pub max_credits: Option<u32>,
+    /// Scene affinity: a worker keeps to the job whose scene it holds prepared while that job
+    /// has queued tasks, and otherwise joins the job with the most queued tasks per worker on
+    /// it; `false`: every worker takes the oldest job's tasks first. Default true.
+    #[arg(long)]
+    pub scene_affinity: Option<bool>,
 }
 
 /// `[limits]` of the file, and the flags of the same names.
@@ -392,6 +397,14 @@ pub fn resolve(flags: &Tunables, file: &FarmFile) -> anyhow::Result<CoordinatorC
             );
             factor
         },
+        scene_affinity: origin
+            .pick(
+                fs.scene_affinity,
+                s.scene_affinity,
+                sd.scene_affinity,
+                ("scene-affinity", "scheduler.scene_affinity"),
+            )
+            .0,
     };
     let bytes = |flag, key, default, names| at_least(origin.pick(flag, key, default, names), 1u64);
     let admission = AdmissionLimits {
