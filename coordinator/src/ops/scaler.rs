@@ -89,6 +89,8 @@ impl ExternalScaler for Scaler {
                 tokio::select! {
                     _ = tick.tick() => {}
                     _ = stop.changed() => return,
+                    // KEDA hung up: stop looking.
+                    _ = tx.closed() => return,
                 }
                 let Some(hub) = shared.hub() else { continue };
                 let active = hub.task_counts().outstanding() > 0;
