@@ -35,14 +35,18 @@ pub fn job_id_from_string(s: &str) -> Option<JobId> {
 /// from a state database ([`adopt_job_id_key`]) so that ids survive a restart.
 static JOB_ID_KEY: std::sync::OnceLock<[u8; 32]> = std::sync::OnceLock::new();
 
-/// This process's job-id key if it has one, else a fresh random one (not yet this process's).
-pub(crate) fn current_or_fresh_job_id_key() -> [u8; 32] {
-    JOB_ID_KEY.get().copied().unwrap_or_else(|| {
-        let mut key = [0u8; 32];
-        // Without the OS random source no id would be unguessable: nothing sensible to go on with.
-        getrandom::fill(&mut key).expect("the operating system's random source is unavailable");
-        key
-    })
+fn random_job_id_key() -> [u8; 32] {
+    let mut key = [0u8; 32];
+    // Without the OS random source no id would be unguessable: nothing sensible to go on with.
+    getrandom::fill(&mut key).expect("the operating system's random source is unavailable");
+    key
+}
+
+/// This process's job-id key, drawn at random on first use. A state database without a key of
+/// its own records this one, so that coordinators started at the same time in one process (the
+/// tests) agree on it instead of racing to adopt keys of their own.
+pub(crate) fn process_job_id_key() -> [u8; 32] {
+    *JOB_ID_KEY.get_or_init(random_job_id_key)
 }
 
 /// Makes `key` (a state database's) this process's job-id key. One process serves one key: it
@@ -62,7 +66,7 @@ pub(crate) fn adopt_job_id_key(key: [u8; 32]) -> Result<(), String> {
 
 /// The first 128 bits of SHA-256(key ‖ id) under this process's job-id key.
 fn job_id_tag(id: JobId) -> [u8; 16] {
-    let key = JOB_ID_KEY.get_or_init(current_or_fresh_job_id_key);
+    let key = JOB_ID_KEY.get_or_init(random_job_id_key);
     let digest = sha2::Sha256::new()
         .chain_update(key)
         .chain_update(id.to_le_bytes())

@@ -100,7 +100,7 @@ impl Hub {
             config.max_blob_bytes,
         )?;
         let store = StateStore::open(&data_dir)?;
-        let key = store.job_id_key(crate::domain::current_or_fresh_job_id_key())?;
+        let key = store.job_id_key(crate::domain::process_job_id_key)?;
         crate::domain::adopt_job_id_key(key).map_err(CoordinatorError::State)?;
         let recovered = store.load()?;
         let frames = FrameStore::open(

@@ -172,6 +172,26 @@ fn lighting_of_another_species() -> Vec<u8> {
 const LB: &str = "model = \"lb\"\nlattice_size = 16";
 
 #[test]
+fn hubs_started_at_once_in_one_process_agree_on_the_job_id_key() {
+    // Each on a fresh temporary folder, as the tests' farms start in parallel: none may find
+    // that another already handed out ids under a different key.
+    let barrier = std::sync::Arc::new(std::sync::Barrier::new(8));
+    let starts: Vec<_> = (0..8)
+        .map(|_| {
+            let barrier = std::sync::Arc::clone(&barrier);
+            std::thread::spawn(move || {
+                barrier.wait();
+                Hub::new(CoordinatorConfig::default()).map(|_| ())
+            })
+        })
+        .collect();
+    for start in starts {
+        let started = start.join().expect("no panic");
+        assert!(started.is_ok(), "{:?}", started.err());
+    }
+}
+
+#[test]
 fn a_submitted_job_is_split_into_tiles_that_go_out_only_against_credits() {
     let hub = hub();
     let job = submit_ambient(&hub);

@@ -202,9 +202,12 @@ impl StateStore {
         Ok(())
     }
 
-    /// The secret keying job-id tags: the one recorded, or `fresh` (recorded now) in a new
+    /// The secret keying job-id tags: the one recorded, or `fresh()` (recorded now) in a new
     /// database.
-    pub(crate) fn job_id_key(&self, fresh: [u8; 32]) -> Result<[u8; 32], CoordinatorError> {
+    pub(crate) fn job_id_key(
+        &self,
+        fresh: impl FnOnce() -> [u8; 32],
+    ) -> Result<[u8; 32], CoordinatorError> {
         let stored: Option<Vec<u8>> = self
             .conn
             .query_row("SELECT value FROM meta WHERE key = 'job_id_key'", [], |r| {
@@ -221,6 +224,7 @@ impl StateStore {
                 ))
             }),
             None => {
+                let fresh = fresh();
                 self.conn
                     .execute(
                         "INSERT INTO meta (key, value) VALUES ('job_id_key', ?1)",

@@ -59,7 +59,7 @@ fn jobs_tiles_failures_solutions_and_the_job_id_key_survive_a_reopen() {
     let key = {
         let mut store = StateStore::open(dir.path()).unwrap();
         assert_eq!(store.last_job_id().unwrap(), 0);
-        let key = store.job_id_key([7; 32]).unwrap();
+        let key = store.job_id_key(|| [7; 32]).unwrap();
         assert_eq!(key, [7; 32]);
         store.insert_job(&new_job(3, &assets)).unwrap();
         store.insert_job(&new_job(5, &[])).unwrap();
@@ -86,7 +86,7 @@ fn jobs_tiles_failures_solutions_and_the_job_id_key_survive_a_reopen() {
     };
     let store = StateStore::open(dir.path()).unwrap();
     assert_eq!(
-        store.job_id_key([9; 32]).unwrap(),
+        store.job_id_key(|| [9; 32]).unwrap(),
         key,
         "the recorded key wins"
     );
