@@ -97,16 +97,9 @@ impl DiskFramebuffer {
         u64::from(width) * u64::from(height) * DISK_BYTES_PER_PIXEL
     }
 
-    /// Creates the scratch file `path` (which must not exist) for an empty `width × height`
-    /// frame.
-    pub fn create(path: &Path, width: u32, height: u32) -> Result<Self, OutputError> {
-        let file = OpenOptions::new()
-            .read(true)
-            .write(true)
-            .create_new(true)
-            .open(path)
-            .map_err(|e| OutputError(format!("cannot create {}: {e}", path.display())))?;
-        let frame = Self {
+    /// A frame over the open scratch file `file` at `path`, no tile counted yet.
+    fn over(file: std::fs::File, path: &Path, width: u32, height: u32) -> Self {
+        Self {
             width,
             height,
             file,
@@ -116,7 +109,19 @@ impl DiskFramebuffer {
             io: Vec::new(),
             block: RowBlock::default(),
             keep_on_drop: false,
-        };
+        }
+    }
+
+    /// Creates the scratch file `path` (which must not exist) for an empty `width × height`
+    /// frame.
+    pub fn create(path: &Path, width: u32, height: u32) -> Result<Self, OutputError> {
+        let file = OpenOptions::new()
+            .read(true)
+            .write(true)
+            .create_new(true)
+            .open(path)
+            .map_err(|e| OutputError(format!("cannot create {}: {e}", path.display())))?;
+        let frame = Self::over(file, path, width, height);
         // Dropping `frame` on error removes the file again.
         frame
             .file
@@ -134,17 +139,7 @@ impl DiskFramebuffer {
             .write(true)
             .open(path)
             .map_err(|e| OutputError(format!("cannot open {}: {e}", path.display())))?;
-        let frame = Self {
-            width,
-            height,
-            file,
-            path: path.to_path_buf(),
-            pixels_written: 0,
-            rays_cast: 0,
-            io: Vec::new(),
-            block: RowBlock::default(),
-            keep_on_drop: false,
-        };
+        let frame = Self::over(file, path, width, height);
         let len = frame
             .file
             .metadata()
