@@ -7,7 +7,7 @@
 use std::future::Future;
 use std::path::Path;
 
-use sylva_core::scene::Scene;
+use sylva_core::scene::{Scene, SpeciesDef};
 use sylva_proto::auth::{BearerToken, Credentials};
 use sylva_proto::digest::{chunks, BlobDigest};
 use sylva_proto::v1::{
@@ -256,10 +256,8 @@ pub fn read_scene_blobs(path: &Path) -> Result<SceneBlobs, ClientError> {
     let mut blobs = vec![(scene_digest, text)];
     let mut assets = Vec::new();
     for s in &scene.species {
-        if let Some(mesh) = &s.mesh {
-            let file = base.join(mesh);
-            let data = std::fs::read(&file)
-                .map_err(|e| local(&file, format!("mesh of species {:?}: {e}", s.name)))?;
+        if let Some(mesh) = s.file() {
+            let data = species_file_bytes(s, &base.join(mesh))?;
             let d = BlobDigest::of(&data);
             assets.push((mesh.to_string_lossy().into_owned(), d));
             blobs.push((d, data));
@@ -280,11 +278,8 @@ pub fn scene_blobs_from_scene(scene: &Scene) -> Result<SceneBlobs, ClientError> 
     let mut blobs = vec![(scene_digest, text)];
     let mut assets = Vec::new();
     for s in &scene.species {
-        if let Some(mesh) = &s.mesh {
-            let data = std::fs::read(mesh).map_err(|e| ClientError::Local {
-                path: mesh.display().to_string(),
-                message: format!("mesh of species {:?}: {e}", s.name),
-            })?;
+        if let Some(mesh) = s.file() {
+            let data = species_file_bytes(s, mesh)?;
             let d = BlobDigest::of(&data);
             assets.push((mesh.to_string_lossy().into_owned(), d));
             blobs.push((d, data));
@@ -295,6 +290,28 @@ pub fn scene_blobs_from_scene(scene: &Scene) -> Result<SceneBlobs, ClientError> 
         assets,
         blobs,
     })
+}
+
+/// The bytes a species' geometry file is shipped as: an OBJ file as it is; a glTF file with
+/// the external buffers and images it names embedded as `data:` URIs, so that the species is
+/// one self-contained asset that workers read without any other file.
+fn species_file_bytes(s: &SpeciesDef, file: &Path) -> Result<Vec<u8>, ClientError> {
+    let local = |message: String| ClientError::Local {
+        path: file.display().to_string(),
+        message,
+    };
+    let kind = if s.gltf.is_some() {
+        "glTF file"
+    } else {
+        "mesh"
+    };
+    let data =
+        std::fs::read(file).map_err(|e| local(format!("{kind} of species {:?}: {e}", s.name)))?;
+    if s.gltf.is_none() {
+        return Ok(data);
+    }
+    sylva_core::species::gltf::embed_external_files(&data, file)
+        .map_err(|e| local(format!("glTF file of species {:?}: {e}", s.name)))
 }
 
 /// Uploads the blobs the coordinator lacks; returns how many bytes were sent.

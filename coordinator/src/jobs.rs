@@ -93,11 +93,16 @@ impl ValidJob {
             }
         }
         for s in &scene.species {
-            if let Some(mesh) = &s.mesh {
-                let path = mesh.to_string_lossy();
+            if let Some(file) = s.file() {
+                let path = file.to_string_lossy();
                 if !spec.assets.iter().any(|a| a.path == path) {
+                    let kind = if s.gltf.is_some() {
+                        "glTF file"
+                    } else {
+                        "mesh"
+                    };
                     return Err(CoordinatorError::InvalidArgument(format!(
-                        "species {:?} uses mesh {path:?}, which is not among the submitted assets",
+                        "species {:?} uses {kind} {path:?}, which is not among the submitted assets",
                         s.name
                     )));
                 }

@@ -52,10 +52,14 @@ pub fn solve_keys(scene: &Scene, assets: &[Asset]) -> Vec<SolveKey> {
                     h.update(recipe.seed.to_le_bytes());
                 }
                 None => {
-                    h.update(b"mesh\0");
+                    // The kind of file keeps an OBJ and a glTF species of equal bytes apart.
+                    h.update(if def.gltf.is_some() {
+                        b"gltf\0".as_slice()
+                    } else {
+                        b"mesh\0".as_slice()
+                    });
                     let written = def
-                        .mesh
-                        .as_ref()
+                        .file()
                         .map(|m| m.to_string_lossy().into_owned())
                         .unwrap_or_default();
                     let digest = assets.iter().find(|a| a.path == written).map(|a| a.digest);

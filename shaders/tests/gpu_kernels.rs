@@ -726,6 +726,7 @@ fn gpu_species_solve_with_texture_optics_matches_the_cpu_species_solve() {
             seed: 3,
         }),
         mesh: None,
+        gltf: None,
     };
     let model = sylva_core::species::load(&def).expect("species");
     let settings = LightingSettings {

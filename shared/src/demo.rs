@@ -162,6 +162,7 @@ fn forest(counts: &[(&str, usize)], stand: &Stand, camera: Camera, sun: Sun) -> 
                 seed: 1,
             }),
             mesh: None,
+            gltf: None,
         })
         .collect();
     Scene {

@@ -242,6 +242,7 @@ mod tests {
                 name: "card".into(),
                 procedural: None,
                 mesh: Some("unused.obj".into()),
+                gltf: None,
             }],
             instances: vec![InstanceDef {
                 species: "card".into(),

@@ -362,6 +362,7 @@ mod tests {
                 seed: 1,
             }),
             mesh: None,
+            gltf: None,
         };
         let inst = |species: &str, x: f32, rotation_deg: f32| InstanceDef {
             species: species.into(),

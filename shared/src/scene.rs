@@ -63,13 +63,34 @@ pub struct Scene {
 pub struct SpeciesDef {
     /// Unique name, used by instances.
     pub name: String,
-    /// Exactly one of `procedural` or `mesh`.
+    /// Exactly one of `procedural`, `mesh` or `gltf`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub procedural: Option<ProceduralRecipe>,
     /// A Wavefront OBJ file (path relative to the scene file). Faces with material name
     /// containing `leaf` are leaves (alpha-tested with the procedural leaf texture), others bark.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub mesh: Option<PathBuf>,
+    /// A glTF 2.0 file, `.glb` or `.gltf` (path relative to the scene file), read by
+    /// [`crate::species::gltf`]: alpha-masked and blended materials are leaves, opaque ones
+    /// bark, with the file's own textures.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub gltf: Option<PathBuf>,
+}
+
+impl SpeciesDef {
+    /// The species' geometry file, OBJ (`mesh`) or glTF (`gltf`), whichever is given; `None`
+    /// for a procedural species. The farm ships this file as the species' one asset.
+    pub fn file(&self) -> Option<&PathBuf> {
+        self.mesh.as_ref().or(self.gltf.as_ref())
+    }
+
+    /// The geometry file, mutable (to resolve it against a folder or point it at a cached copy).
+    pub fn file_mut(&mut self) -> Option<&mut PathBuf> {
+        match self.mesh {
+            Some(ref mut mesh) => Some(mesh),
+            None => self.gltf.as_mut(),
+        }
+    }
 }
 
 /// A procedural tree: a built-in preset and a seed.
@@ -564,7 +585,8 @@ impl SceneError {
 }
 
 impl Scene {
-    /// Reads and validates a scene file. Relative mesh paths are resolved against its folder.
+    /// Reads and validates a scene file. Relative mesh and glTF paths are resolved against its
+    /// folder.
     pub fn load(path: &Path) -> Result<Scene, SceneError> {
         let text = std::fs::read_to_string(path).map_err(|e| SceneError {
             file: Some(path.to_path_buf()),
@@ -578,9 +600,9 @@ impl Scene {
         })?;
         let base = path.parent().unwrap_or_else(|| Path::new("."));
         for species in &mut scene.species {
-            if let Some(mesh) = &mut species.mesh {
-                if mesh.is_relative() {
-                    *mesh = base.join(&*mesh);
+            if let Some(file) = species.file_mut() {
+                if file.is_relative() {
+                    *file = base.join(&*file);
                 }
             }
         }
@@ -658,32 +680,45 @@ impl Scene {
                     format!("duplicate species name {:?}", s.name),
                 ));
             }
-            match (&s.procedural, &s.mesh) {
-                (Some(_), Some(_)) => {
-                    return Err(SceneError::field(
-                        f("mesh"),
-                        "give either `procedural` or `mesh`, not both",
-                    ))
-                }
-                (None, None) => {
+            let sources = [
+                ("procedural", s.procedural.is_some()),
+                ("mesh", s.mesh.is_some()),
+                ("gltf", s.gltf.is_some()),
+            ];
+            let given: Vec<&str> = sources.iter().filter(|g| g.1).map(|g| g.0).collect();
+            match given.as_slice() {
+                [] => {
                     return Err(SceneError::field(
                         f("procedural"),
-                        "give either `procedural` or `mesh`",
+                        "give one of `procedural`, `mesh` or `gltf`",
                     ))
                 }
-                (Some(p), None) => {
-                    if !crate::species::preset_names().contains(&p.preset.as_str()) {
-                        return Err(SceneError::field(
-                            f("procedural.preset"),
-                            format!(
-                                "unknown preset {:?}; known presets: {}",
-                                p.preset,
-                                crate::species::preset_names().join(", ")
-                            ),
-                        ));
-                    }
+                [_] => {}
+                [.., last] => {
+                    return Err(SceneError::field(
+                        f(last),
+                        format!(
+                            "give one of `procedural`, `mesh` or `gltf`, not {}",
+                            given
+                                .iter()
+                                .map(|g| format!("`{g}`"))
+                                .collect::<Vec<_>>()
+                                .join(" and ")
+                        ),
+                    ))
                 }
-                (None, Some(_)) => {}
+            }
+            if let Some(p) = &s.procedural {
+                if !crate::species::preset_names().contains(&p.preset.as_str()) {
+                    return Err(SceneError::field(
+                        f("procedural.preset"),
+                        format!(
+                            "unknown preset {:?}; known presets: {}",
+                            p.preset,
+                            crate::species::preset_names().join(", ")
+                        ),
+                    ));
+                }
             }
         }
         for (i, inst) in self.instances.iter().enumerate() {
@@ -1034,6 +1069,52 @@ mod sun_tests {
                 "[sun]\nelevation_deg = 40.0\nazimuth_deg = 135.0\nirradiance = [3.0, 2.85, 2.6]\n"
             ),
             "{text}"
+        );
+    }
+}
+
+#[cfg(test)]
+mod species_source_tests {
+    use super::*;
+
+    fn scene_with_species(source: &str) -> Result<Scene, SceneError> {
+        Scene::from_toml_str(&format!(
+            "[[species]]\nname = \"oak\"\n{source}\n\n[[instances]]\nspecies = \"oak\"\n\
+             position = [0.0, 0.0, 0.0]\n\n\
+             [camera]\nposition = [0.0, -10.0, 2.0]\nlook_at = [0.0, 0.0, 2.0]\n"
+        ))
+    }
+
+    #[test]
+    fn a_gltf_species_round_trips_through_toml_and_resolves_against_the_scene_folder() {
+        let scene = scene_with_species("gltf = \"models/oak.glb\"").expect("valid scene");
+        assert_eq!(scene.species[0].gltf, Some(PathBuf::from("models/oak.glb")));
+        assert_eq!(
+            scene.species[0].file(),
+            Some(&PathBuf::from("models/oak.glb"))
+        );
+        let again = Scene::from_toml_str(&scene.to_toml_string()).expect("reads back");
+        assert_eq!(again.species, scene.species);
+        let dir = std::env::temp_dir().join(format!("sylva-scene-gltf-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).expect("temp dir");
+        let path = dir.join("forest.toml");
+        std::fs::write(&path, scene.to_toml_string()).expect("write scene");
+        let loaded = Scene::load(&path).expect("loads");
+        assert_eq!(loaded.species[0].gltf, Some(dir.join("models/oak.glb")));
+        std::fs::remove_dir_all(&dir).expect("clean up");
+    }
+
+    #[test]
+    fn a_species_needs_exactly_one_of_procedural_mesh_and_gltf() {
+        let e = scene_with_species("mesh = \"oak.obj\"\ngltf = \"oak.glb\"").expect_err("two");
+        let text = e.to_string();
+        assert!(text.contains("species[0].gltf"), "{text}");
+        assert!(text.contains("not `mesh` and `gltf`"), "{text}");
+        let e = scene_with_species("").expect_err("none");
+        assert!(
+            e.to_string()
+                .contains("give one of `procedural`, `mesh` or `gltf`"),
+            "{e}"
         );
     }
 }

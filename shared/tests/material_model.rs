@@ -67,6 +67,7 @@ fn material_model_figures_per_preset() {
                 seed: 1,
             }),
             mesh: None,
+            gltf: None,
         };
         let model = species::load(&def).expect("preset loads");
         let material = SpeciesMaterial::of(&model);

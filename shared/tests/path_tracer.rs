@@ -93,6 +93,7 @@ fn path_scene(name: &str, placed: bool, camera: Camera, spp: u32) -> Scene {
             name: name.into(),
             procedural: None,
             mesh: Some("unused.obj".into()),
+            gltf: None,
         }],
         instances: if placed {
             vec![InstanceDef {

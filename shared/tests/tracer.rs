@@ -290,11 +290,13 @@ fn small_scene(spp: u32) -> (Scene, Vec<SpeciesModel>) {
                 name: "soup".into(),
                 procedural: None,
                 mesh: Some("unused.obj".into()),
+                gltf: None,
             },
             SpeciesDef {
                 name: "leaf".into(),
                 procedural: None,
                 mesh: Some("unused.obj".into()),
+                gltf: None,
             },
         ],
         instances,

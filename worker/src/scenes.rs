@@ -149,14 +149,15 @@ impl SceneCache {
         let text = String::from_utf8(text).map_err(|e| fail(format!("scene is not UTF-8: {e}")))?;
         let mut scene =
             Scene::from_toml_str(&text).map_err(|e| fail(format!("invalid scene: {e}")))?;
-        // Mesh species point at the cached blob files of their assets.
+        // Mesh and glTF species point at the cached blob files of their assets (a glTF asset
+        // has its external files embedded by the client, so the blob alone is the model).
         for s in &mut scene.species {
-            if let Some(mesh) = &mut s.mesh {
+            let name = s.name.clone();
+            if let Some(mesh) = s.file_mut() {
                 let written = mesh.to_string_lossy().into_owned();
                 let asset = assets.iter().find(|a| a.path == written).ok_or_else(|| {
                     fail(format!(
-                        "species {:?}: mesh {written:?} is not among the assets",
-                        s.name
+                        "species {name:?}: file {written:?} is not among the assets"
                     ))
                 })?;
                 let d = BlobDigest::from_proto_opt(asset.digest.as_ref())

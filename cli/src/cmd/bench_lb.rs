@@ -86,6 +86,7 @@ pub fn run_lb_bench(args: LbBenchArgs) -> anyhow::Result<()> {
                     seed: 1,
                 }),
                 mesh: None,
+                gltf: None,
             })
             .collect()
     };

@@ -322,6 +322,7 @@ fn run_species(args: &LbArgs, name: String) -> anyhow::Result<()> {
                     seed: args.seed,
                 }),
                 mesh: None,
+                gltf: None,
             };
             (
                 def,

@@ -1,11 +1,12 @@
 //! Species: the geometry and textures of one kind of tree, either generated procedurally from a
-//! built-in preset and a seed, or loaded from a mesh file.
+//! built-in preset and a seed, or loaded from a mesh file (Wavefront OBJ or glTF 2.0).
 //!
 //! Owns the public entry points [`generate`] and [`load`] and their error, [`SpeciesError`].
 //! The submodules hold the recursive branching generator (`tree`, after Weber and Penn 1995),
 //! the presets (`presets`), the procedural leaf and bark textures ([`textures`]), the Wavefront
-//! OBJ reader ([`obj`]) and the generator's random numbers (`rng`).
+//! OBJ reader ([`obj`]), the glTF reader ([`gltf`]) and the generator's random numbers (`rng`).
 
+pub mod gltf;
 pub mod obj;
 mod presets;
 pub(crate) mod rng;
@@ -61,7 +62,7 @@ pub enum SpeciesError {
         /// What went wrong.
         message: String,
     },
-    /// A species definition with neither or both of `procedural` and `mesh`.
+    /// A species definition without exactly one of `procedural`, `mesh` and `gltf`.
     Definition {
         /// The species' name.
         species: String,
@@ -163,29 +164,37 @@ pub fn preset_triangle_target(preset: &str) -> Option<usize> {
     presets::preset(preset).map(|p| p.tree.target_triangles)
 }
 
-/// Loads the species of a scene: generated from its recipe, or read from its OBJ file (path as
-/// given, so resolve it first; [`crate::scene::Scene::load`] does). Mesh species get the generic
-/// procedural bark and leaf textures. The model takes the definition's name.
+/// Loads the species of a scene: generated from its recipe, or read from its OBJ or glTF file
+/// (path as given, so resolve it first; [`crate::scene::Scene::load`] does). OBJ species get the
+/// generic procedural bark and leaf textures, glTF species their file's own. The model takes
+/// the definition's name.
 pub fn load(def: &SpeciesDef) -> Result<SpeciesModel, SpeciesError> {
-    let mut model = match (&def.procedural, &def.mesh) {
-        (Some(recipe), None) => generate(recipe)?,
-        (None, Some(path)) => SpeciesModel {
+    let definition = |message: &str| SpeciesError::Definition {
+        species: def.name.clone(),
+        message: message.into(),
+    };
+    let mut model = match (&def.procedural, &def.mesh, &def.gltf) {
+        (Some(recipe), None, None) => generate(recipe)?,
+        (None, Some(path), None) => SpeciesModel {
             name: def.name.clone(),
             mesh: obj::read_obj_file(path)?,
             bark_texture: textures::bark_texture(textures::BarkStyle::Generic, 1),
             leaf_texture: textures::leaf_texture(textures::LeafShape::Generic, [80, 120, 44], 1),
         },
-        (Some(_), Some(_)) => {
-            return Err(SpeciesError::Definition {
-                species: def.name.clone(),
-                message: "give either `procedural` or `mesh`, not both".into(),
-            })
+        (None, None, Some(path)) => {
+            let imported = gltf::read_gltf_file(path)?;
+            SpeciesModel {
+                name: def.name.clone(),
+                mesh: imported.mesh,
+                bark_texture: imported.bark_texture,
+                leaf_texture: imported.leaf_texture,
+            }
         }
-        (None, None) => {
-            return Err(SpeciesError::Definition {
-                species: def.name.clone(),
-                message: "give either `procedural` or `mesh`".into(),
-            })
+        (None, None, None) => return Err(definition("give one of `procedural`, `mesh` or `gltf`")),
+        _ => {
+            return Err(definition(
+                "give one of `procedural`, `mesh` or `gltf`, not several",
+            ))
         }
     };
     model.name = def.name.clone();

@@ -201,6 +201,7 @@ fn load_uses_the_recipe_or_the_obj_file_and_the_scene_name() {
         name: "beech-1".into(),
         procedural: Some(recipe("american_beech", 1)),
         mesh: None,
+        gltf: None,
     };
     let m = load(&def).expect("procedural species loads");
     assert_eq!(m.name, "beech-1");
@@ -218,6 +219,7 @@ fn load_uses_the_recipe_or_the_obj_file_and_the_scene_name() {
         name: "stick".into(),
         procedural: None,
         mesh: Some(path.clone()),
+        gltf: None,
     };
     let m = load(&def).expect("obj species loads");
     assert_eq!(m.name, "stick");
@@ -232,6 +234,7 @@ fn load_uses_the_recipe_or_the_obj_file_and_the_scene_name() {
         name: "ghost".into(),
         procedural: None,
         mesh: None,
+        gltf: None,
     };
     assert!(load(&neither)
         .expect_err("nothing to load")

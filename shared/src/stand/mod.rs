@@ -18,6 +18,9 @@
 //! mesh = "birch.obj"        # relative to species.toml
 //! height_m = 21.0           # the model's height, when it should not be measured
 //! crown_diameter_m = 8.0    # the model's crown width, likewise
+//!
+//! [species."Quercus robur"]
+//! gltf = "oak.glb"          # glTF 2.0, .glb or .gltf, relative to species.toml
 //! ```
 //!
 //! An inventory name that is itself a preset's name (`paper_birch`) needs no entry.
@@ -133,8 +136,10 @@ pub struct ModelEntry {
     /// A Wavefront OBJ file (relative to `species.toml`), as a scene's `[[species]] mesh`.
     #[serde(default)]
     pub mesh: Option<PathBuf>,
-    // glTF models (`gltf = "oak.glb"`) join here once scenes read them: a third source of
-    // geometry, carried into the scene by `SpeciesMap::species_def`.
+    /// A glTF 2.0 file, `.glb` or `.gltf` (relative to `species.toml`), as a scene's
+    /// `[[species]] gltf`.
+    #[serde(default)]
+    pub gltf: Option<PathBuf>,
     /// The model's height, metres; measured from the model (its highest point) when absent.
     #[serde(default)]
     pub height_m: Option<f32>,
@@ -185,7 +190,7 @@ fn entry_line(text: &str, name: &str) -> Option<usize> {
 }
 
 impl SpeciesMap {
-    /// Reads `species.toml`; mesh paths are resolved against its folder.
+    /// Reads `species.toml`; mesh and glTF paths are resolved against its folder.
     pub fn load(path: &Path) -> Result<Self, StandError> {
         let text = std::fs::read_to_string(path).map_err(|e| StandError {
             file: Some(path.to_path_buf()),
@@ -196,9 +201,9 @@ impl SpeciesMap {
         let mut map = Self::parse(&text).map_err(|e| e.in_file(path))?;
         let base = path.parent().unwrap_or_else(|| Path::new("."));
         for entry in map.entries.values_mut() {
-            if let Some(mesh) = &mut entry.mesh {
-                if mesh.is_relative() {
-                    *mesh = base.join(&*mesh);
+            for file in [&mut entry.mesh, &mut entry.gltf].into_iter().flatten() {
+                if file.is_relative() {
+                    *file = base.join(&*file);
                 }
             }
         }
@@ -229,24 +234,40 @@ impl SpeciesMap {
                 column: None,
                 message: format!("species.{name:?}: {message}"),
             };
-            match (&entry.procedural, &entry.mesh) {
-                (Some(_), Some(_)) => {
-                    return Err(fail("give either `procedural` or `mesh`, not both".into()))
-                }
-                (None, None) => return Err(fail(
-                    "give a model: `procedural = { preset = \"...\" }` or `mesh = \"tree.obj\"`"
+            let given: Vec<&str> = [
+                ("procedural", entry.procedural.is_some()),
+                ("mesh", entry.mesh.is_some()),
+                ("gltf", entry.gltf.is_some()),
+            ]
+            .iter()
+            .filter(|g| g.1)
+            .map(|g| g.0)
+            .collect();
+            if given.len() > 1 {
+                return Err(fail(format!(
+                    "give one of `procedural`, `mesh` or `gltf`, not {}",
+                    given
+                        .iter()
+                        .map(|g| format!("`{g}`"))
+                        .collect::<Vec<_>>()
+                        .join(" and ")
+                )));
+            }
+            if given.is_empty() {
+                return Err(fail(
+                    "give a model: `procedural = { preset = \"...\" }`, `mesh = \"tree.obj\"` or \
+                     `gltf = \"tree.glb\"`"
                         .into(),
-                )),
-                (Some(p), None) => {
-                    if !crate::species::preset_names().contains(&p.preset.as_str()) {
-                        return Err(fail(format!(
-                            "unknown preset {:?}; known presets: {}",
-                            p.preset,
-                            crate::species::preset_names().join(", ")
-                        )));
-                    }
+                ));
+            }
+            if let Some(p) = &entry.procedural {
+                if !crate::species::preset_names().contains(&p.preset.as_str()) {
+                    return Err(fail(format!(
+                        "unknown preset {:?}; known presets: {}",
+                        p.preset,
+                        crate::species::preset_names().join(", ")
+                    )));
                 }
-                (None, Some(_)) => {}
             }
             for (key, v) in [
                 ("height_m", entry.height_m),
@@ -279,6 +300,7 @@ impl SpeciesMap {
                 name: name.to_string(),
                 procedural: entry.procedural.clone(),
                 mesh: entry.mesh.clone(),
+                gltf: entry.gltf.clone(),
             }),
             None if crate::species::preset_names().contains(&name) => Some(SpeciesDef {
                 name: name.to_string(),
@@ -287,6 +309,7 @@ impl SpeciesMap {
                     seed: 1,
                 }),
                 mesh: None,
+                gltf: None,
             }),
             None => None,
         }

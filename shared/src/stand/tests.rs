@@ -223,7 +223,7 @@ fn species_map_errors_name_the_entry_and_its_line() {
     let e = SpeciesMap::parse(both).expect_err("both");
     assert_eq!(e.line, Some(1));
     assert!(
-        e.to_string().contains("species.\"beech\": give either"),
+        e.to_string().contains("species.\"beech\": give one of"),
         "{e}"
     );
     let unknown = "[species.a]\nprocedural = { preset = \"american_beech\" }\n\n[species.oak]\nprocedural = { preset = \"quercus\" }\n";

@@ -57,6 +57,7 @@ fn scene(positions: &[[f32; 2]], sun_irradiance: f32) -> Scene {
             name: "crown".into(),
             procedural: None,
             mesh: Some("unused.obj".into()),
+            gltf: None,
         }],
         instances: positions
             .iter()
