@@ -39,11 +39,17 @@ pub enum SceneCommand {
         #[arg(short, long, default_value = "forest.glb")]
         output: PathBuf,
     },
-    /// List the procedural species presets with their triangle counts and sizes.
+    /// List the procedural species presets with their triangle counts and sizes, or, with
+    /// `--gltf`, say what sylva reads from a glTF species file.
     Species {
         /// Seed to generate each preset with.
         #[arg(long, default_value_t = 1)]
         seed: u64,
+        /// A glTF 2.0 file (.glb or .gltf): print its materials (bark or leaf, alpha mode,
+        /// texture size, triangles), the model's size after the z-up conversion, the leaf
+        /// alpha coverage and the leaf optics used.
+        #[arg(long, value_name = "FILE")]
+        gltf: Option<PathBuf>,
     },
     /// Build a scene from a tree inventory: a CSV with a header row and one tree a row.
     ///
@@ -170,7 +176,10 @@ pub fn run(command: SceneCommand) -> anyhow::Result<()> {
         }
         SceneCommand::Demo { preset, output } => write_demo(&preset, &output),
         SceneCommand::Export { scene, output } => export(&scene, &output),
-        SceneCommand::Species { seed } => list_species(seed),
+        SceneCommand::Species {
+            gltf: Some(file), ..
+        } => describe_gltf(&file),
+        SceneCommand::Species { seed, gltf: None } => list_species(seed),
         SceneCommand::FromInventory(args) => from_inventory(&args),
         SceneCommand::Plant(args) => plant(&args),
     }
@@ -382,6 +391,71 @@ fn export(scene_path: &Path, output: &Path) -> anyhow::Result<()> {
         output.display(),
         models.len(),
         scene.instances.len()
+    );
+    Ok(())
+}
+
+/// Prints what sylva reads from a glTF species file: one line per material, the model's size,
+/// the leaf alpha coverage and the leaf optics.
+fn describe_gltf(file: &Path) -> anyhow::Result<()> {
+    use sylva_core::mesh::Surface;
+    let model = species::gltf::read_gltf_file(file)?;
+    let leaf = model
+        .mesh
+        .surfaces
+        .iter()
+        .filter(|&&s| s == Surface::Leaf)
+        .count();
+    println!(
+        "{}: {} triangles ({} bark, {leaf} leaf), {} materials",
+        file.display(),
+        model.mesh.triangle_count(),
+        model.mesh.triangle_count() - leaf,
+        model.materials.len()
+    );
+    println!(
+        "{:<24} {:<5} {:<11} {:>11} {:>10}",
+        "material", "kind", "alpha", "texture_px", "triangles"
+    );
+    for m in &model.materials {
+        let kind = if m.surface == Surface::Leaf {
+            "leaf"
+        } else {
+            "bark"
+        };
+        let alpha = match m.alpha_cutoff {
+            Some(cutoff) => format!("{} {cutoff:.2}", m.alpha_mode),
+            None => m.alpha_mode.to_string(),
+        };
+        let texture = match m.texture_size_px {
+            Some([w, h]) => format!("{w}x{h}"),
+            None => "solid".to_string(),
+        };
+        println!(
+            "{:<24} {kind:<5} {alpha:<11} {texture:>11} {:>10}",
+            format!("{:?}", m.name),
+            m.triangles
+        );
+    }
+    let (height_m, crown_m) = species::height_and_width_m(&model.mesh);
+    println!("size (z up): height {height_m:.2} m, crown width {crown_m:.2} m");
+    let leaves: Vec<_> = model
+        .materials
+        .iter()
+        .filter(|m| m.surface == Surface::Leaf && m.triangles > 0)
+        .collect();
+    if leaves.is_empty() {
+        println!("leaf alpha coverage: no leaf materials");
+    } else {
+        let parts: Vec<String> = leaves
+            .iter()
+            .map(|m| format!("{:?} {:.1}%", m.name, 100.0 * m.opaque_fraction))
+            .collect();
+        println!("leaf alpha coverage (solid texels): {}", parts.join(", "));
+    }
+    println!(
+        "leaf transmittance: default optics (the scene's [lighting]; transmission extensions \
+         are not read)"
     );
     Ok(())
 }
