@@ -345,3 +345,14 @@ fn tempdir() -> PathBuf {
     std::fs::create_dir_all(&dir).expect("temp dir");
     dir
 }
+
+#[test]
+fn a_gltf_entry_in_the_species_map_becomes_a_gltf_species_and_cannot_be_combined() {
+    let map = SpeciesMap::parse("[species.oak]\ngltf = \"oak.glb\"\n").expect("valid map");
+    let def = map.species_def("oak").expect("an entry");
+    assert_eq!(def.gltf, Some(PathBuf::from("oak.glb")));
+    assert_eq!((def.mesh, def.procedural), (None, None));
+    let e = SpeciesMap::parse("[species.oak]\nmesh = \"oak.obj\"\ngltf = \"oak.glb\"\n")
+        .expect_err("two sources");
+    assert!(e.to_string().contains("not `mesh` and `gltf`"), "{e}");
+}
