@@ -173,6 +173,7 @@ fn forest(counts: &[(&str, usize)], stand: &Stand, camera: Camera, sun: Sun) -> 
         camera,
         render: RenderSettings::default(),
         lighting: demo_lighting(),
+        sequence: None,
     }
 }
 

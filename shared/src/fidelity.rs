@@ -261,6 +261,7 @@ mod tests {
             },
             render: Default::default(),
             lighting: Default::default(),
+            sequence: None,
         };
         PreparedScene::from_models(&scene, vec![model]).unwrap()
     }

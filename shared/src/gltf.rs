@@ -380,6 +380,7 @@ mod tests {
             sky: Default::default(),
             ground: Default::default(),
             lighting: Default::default(),
+            sequence: None,
             camera: Camera {
                 position: [0.0, -10.0, 2.0],
                 look_at: [0.0, 0.0, 5.0],

@@ -25,6 +25,7 @@ pub mod npy;
 pub mod output;
 pub mod render;
 pub mod scene;
+pub mod sequence;
 pub mod solar;
 pub mod species;
 pub mod stand;

@@ -55,6 +55,10 @@ pub struct Scene {
     /// [`crate::lb::settings::LightingSettings`].
     #[serde(default)]
     pub lighting: crate::lb::settings::LightingSettings,
+    /// Many frames of this scene: a camera path and/or sun times. Default none (one frame).
+    /// See [`crate::sequence`].
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub sequence: Option<crate::sequence::Sequence>,
 }
 
 /// One species: a name and where its geometry comes from.
@@ -553,7 +557,7 @@ impl fmt::Display for SceneError {
 impl std::error::Error for SceneError {}
 
 impl SceneError {
-    fn field(field: impl Into<String>, message: impl Into<String>) -> Self {
+    pub(crate) fn field(field: impl Into<String>, message: impl Into<String>) -> Self {
         Self {
             file: None,
             line: None,
@@ -715,37 +719,7 @@ impl Scene {
                 "each channel must be at most 1",
             ));
         }
-        let c = &self.camera;
-        finite3("camera.position", c.position)?;
-        finite3("camera.look_at", c.look_at)?;
-        if Vec3::from(c.position).distance(Vec3::from(c.look_at)) < 1e-6 {
-            return Err(SceneError::field(
-                "camera.look_at",
-                "must differ from camera.position",
-            ));
-        }
-        let forward = (Vec3::from(c.look_at) - Vec3::from(c.position)).normalize();
-        if !forward.is_finite() {
-            return Err(SceneError::field(
-                "camera.look_at",
-                "is too far from camera.position for a finite view direction",
-            ));
-        }
-        if forward.cross(Vec3::Z).length() < 1e-6 {
-            return Err(SceneError::field(
-                "camera.look_at",
-                "the camera must not look straight up or down",
-            ));
-        }
-        finite("camera.vertical_fov_deg", c.vertical_fov_deg)?;
-        if !(c.vertical_fov_deg > 0.0 && c.vertical_fov_deg < 180.0) {
-            return Err(SceneError::field(
-                "camera.vertical_fov_deg",
-                "must be in (0, 180) degrees",
-            ));
-        }
-        in_range("camera.width", c.width, 1, MAX_RESOLUTION_PX)?;
-        in_range("camera.height", c.height, 1, MAX_RESOLUTION_PX)?;
+        self.camera.check("camera")?;
         let r = &self.render;
         in_range(
             "render.samples_per_pixel",
@@ -765,6 +739,9 @@ impl Scene {
         self.lighting
             .validate()
             .map_err(|e| SceneError::field(format!("lighting.{}", e.field), e.message))?;
+        if let Some(sequence) = &self.sequence {
+            sequence.validate(self)?;
+        }
         Ok(())
     }
 
@@ -803,6 +780,63 @@ impl Scene {
     /// Looks a species up by name.
     pub fn species_index(&self, name: &str) -> Option<usize> {
         self.species.iter().position(|s| s.name == name)
+    }
+}
+
+// --- Frame sequences: the per-frame checks and suns that `crate::sequence` uses. ---
+
+impl Camera {
+    /// Checks the camera's constraints; errors name fields under `prefix` (e.g. `camera` or
+    /// `sequence.cameras[2]`).
+    pub(crate) fn check(&self, prefix: &str) -> Result<(), SceneError> {
+        let f = |name: &str| format!("{prefix}.{name}");
+        finite3(&f("position"), self.position)?;
+        finite3(&f("look_at"), self.look_at)?;
+        if Vec3::from(self.position).distance(Vec3::from(self.look_at)) < 1e-6 {
+            return Err(SceneError::field(
+                f("look_at"),
+                format!("must differ from {prefix}.position"),
+            ));
+        }
+        let forward = (Vec3::from(self.look_at) - Vec3::from(self.position)).normalize();
+        if !forward.is_finite() {
+            return Err(SceneError::field(
+                f("look_at"),
+                format!("is too far from {prefix}.position for a finite view direction"),
+            ));
+        }
+        if forward.cross(Vec3::Z).length() < 1e-6 {
+            return Err(SceneError::field(
+                f("look_at"),
+                "the camera must not look straight up or down",
+            ));
+        }
+        finite(&f("vertical_fov_deg"), self.vertical_fov_deg)?;
+        if !(self.vertical_fov_deg > 0.0 && self.vertical_fov_deg < 180.0) {
+            return Err(SceneError::field(
+                f("vertical_fov_deg"),
+                "must be in (0, 180) degrees",
+            ));
+        }
+        in_range(&f("width"), self.width, 1, MAX_RESOLUTION_PX)?;
+        in_range(&f("height"), self.height, 1, MAX_RESOLUTION_PX)?;
+        Ok(())
+    }
+}
+
+impl Sun {
+    /// This sun of a date and a place at another `time` (RFC 3339) at the same place, with its
+    /// direction derived again; the error (as for `[sun]`) names the time when it is malformed
+    /// or the sun is below the horizon then. A sun without a place has no other time.
+    pub(crate) fn at_time(&self, time: &str) -> Result<Sun, String> {
+        if self.place.is_none() {
+            return Err(
+                "the sun has no place (latitude_deg, longitude_deg) to move in time".into(),
+            );
+        }
+        let mut toml = SunToml::from(self.clone());
+        toml.time = Some(time.to_string());
+        Sun::try_from(toml)
     }
 }
 

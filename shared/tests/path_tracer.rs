@@ -117,6 +117,7 @@ fn path_scene(name: &str, placed: bool, camera: Camera, spp: u32) -> Scene {
             ..RenderSettings::default()
         },
         lighting: Default::default(),
+        sequence: None,
     }
 }
 

@@ -302,6 +302,7 @@ fn small_scene(spp: u32) -> (Scene, Vec<SpeciesModel>) {
         sky: Default::default(),
         ground: Default::default(),
         lighting: Default::default(),
+        sequence: None,
         camera: Camera {
             position: [0.0, -12.0, 3.0],
             look_at: [0.0, 4.0, 2.0],

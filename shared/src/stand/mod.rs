@@ -511,6 +511,7 @@ pub fn build_scene(
             camera: frame_camera(&instances, &heights_m),
             render: Default::default(),
             lighting: Default::default(),
+            sequence: None,
         },
     };
     let scene = Scene {

@@ -86,6 +86,7 @@ fn scene(positions: &[[f32; 2]], sun_irradiance: f32) -> Scene {
             scene_lattice_size: 32,
             ..LightingSettings::default()
         },
+        sequence: None,
     }
 }
 
