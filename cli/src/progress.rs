@@ -50,6 +50,14 @@ impl Progress {
         }
     }
 
+    /// Prints a line for people above the bar (or logs it without a terminal).
+    pub fn println(&self, line: &str) {
+        match &self.bar {
+            Some(bar) => bar.println(line),
+            None => tracing::info!("{line}"),
+        }
+    }
+
     /// Stops reporting.
     pub fn finish(&self) {
         if let Some(bar) = &self.bar {

@@ -78,11 +78,18 @@ pub trait RenderApi: Send {
         job_id: &str,
         include_tiles: bool,
     ) -> impl Future<Output = Result<ServerStream<v1::JobEvent>, tonic::Status>> + Send;
-    /// `FetchResult`.
+    /// `FetchResult` of a job's first (or only) frame.
     fn fetch_result(
         &mut self,
         job_id: &str,
         format: &str,
+    ) -> impl Future<Output = Result<ServerStream<v1::FetchResultResponse>, tonic::Status>> + Send;
+    /// `FetchResult` of frame `frame` (0-based) of a sequence job.
+    fn fetch_frame_result(
+        &mut self,
+        job_id: &str,
+        format: &str,
+        frame: u32,
     ) -> impl Future<Output = Result<ServerStream<v1::FetchResultResponse>, tonic::Status>> + Send;
 }
 
@@ -196,11 +203,20 @@ impl RenderApi for GrpcClient {
         job_id: &str,
         format: &str,
     ) -> Result<ServerStream<v1::FetchResultResponse>, tonic::Status> {
+        self.fetch_frame_result(job_id, format, 0).await
+    }
+    async fn fetch_frame_result(
+        &mut self,
+        job_id: &str,
+        format: &str,
+        frame: u32,
+    ) -> Result<ServerStream<v1::FetchResultResponse>, tonic::Status> {
         Ok(self
             .render
             .fetch_result(v1::FetchResultRequest {
                 job_id: job_id.into(),
                 format: format.into(),
+                frame,
             })
             .await?
             .into_inner())
@@ -386,9 +402,33 @@ pub async fn fetch_output_to<R: RenderApi>(
     format: &str,
     out: &mut (impl std::io::Write + Send),
 ) -> Result<BlobDigest, ClientError> {
+    fetch_frame_output_to(client, job_id, format, 0, out).await
+}
+
+/// Downloads one output of frame `frame` (0-based) of a finished job into memory, verifying its
+/// sha256 (frame 0 of a single-frame job is its only frame).
+pub async fn fetch_frame_output<R: RenderApi>(
+    client: &mut R,
+    job_id: &str,
+    format: &str,
+    frame: u32,
+) -> Result<Vec<u8>, ClientError> {
+    let mut data = Vec::new();
+    fetch_frame_output_to(client, job_id, format, frame, &mut data).await?;
+    Ok(data)
+}
+
+/// [`fetch_output_to`] of frame `frame` (0-based) of a sequence job.
+pub async fn fetch_frame_output_to<R: RenderApi>(
+    client: &mut R,
+    job_id: &str,
+    format: &str,
+    frame: u32,
+    out: &mut (impl std::io::Write + Send),
+) -> Result<BlobDigest, ClientError> {
     use sha2::Digest as _;
     let mut stream = client
-        .fetch_result(job_id, format)
+        .fetch_frame_result(job_id, format, frame)
         .await
         .map_err(rpc("RenderService.FetchResult"))?;
     let mut header = None;

@@ -58,6 +58,7 @@ pub fn submitted_to_proto(s: SubmittedJob) -> v1::SubmitJobResponse {
         job_id: job_id_string(s.job),
         tiles_total: s.tiles_total,
         lighting_tasks: s.lighting_tasks,
+        frames_total: s.frames_total,
     }
 }
 
@@ -92,6 +93,9 @@ pub fn job_status_to_proto(s: &JobStatus) -> v1::JobStatus {
             failed_attempts: p.failed_attempts,
             lighting_done: p.lighting_done,
             lighting_total: p.lighting_total,
+            frames_total: p.frames_total,
+            frames_done: p.frames_done,
+            frame_tiles_done: p.frame_tiles_done.clone(),
         }),
         error,
         width: s.width,
@@ -105,9 +109,10 @@ pub fn job_event_to_proto(e: &JobEvent) -> v1::JobEvent {
     let event = match e {
         JobEvent::Progress(s) => Event::Progress(job_status_to_proto(s)),
         JobEvent::Finished(s) => Event::Finished(job_status_to_proto(s)),
-        JobEvent::Tile(TilePreview { tile, rgb8 }) => Event::Tile(v1::TilePreview {
+        JobEvent::Tile(TilePreview { tile, frame, rgb8 }) => Event::Tile(v1::TilePreview {
             tile: Some(tile_to_proto(*tile)),
             rgb8: rgb8.clone(),
+            frame: *frame,
         }),
     };
     v1::JobEvent { event: Some(event) }

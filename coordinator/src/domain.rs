@@ -109,10 +109,12 @@ pub struct JobSpec {
 pub struct SubmittedJob {
     /// Its id.
     pub job: JobId,
-    /// Tile tasks the frame was split into.
+    /// Tile tasks the frames were split into, all frames together.
     pub tiles_total: u32,
     /// Species lighting solves scheduled before the tiles (stored solves are not counted).
     pub lighting_tasks: u32,
+    /// Frames in the job (1 unless its scene has a `[sequence]`).
+    pub frames_total: u32,
 }
 
 /// What one scheduler task of a job is.
@@ -304,6 +306,13 @@ pub struct Progress {
     pub lighting_done: u32,
     /// Species lighting solves the job needs.
     pub lighting_total: u32,
+    /// Frames in the job (1 unless its scene has a `[sequence]`).
+    pub frames_total: u32,
+    /// Frames whose every tile is in.
+    pub frames_done: u32,
+    /// Tiles in the framebuffer per frame (frame order; `tiles_total / frames_total` each at
+    /// most).
+    pub frame_tiles_done: Vec<u32>,
 }
 
 /// A job's state and progress.
@@ -330,6 +339,8 @@ pub struct JobStatus {
 pub struct TilePreview {
     /// Where it belongs.
     pub tile: Tile,
+    /// The frame it belongs to (0-based; 0 for a single-frame job).
+    pub frame: u32,
     /// RGB triples, row-major within the tile.
     pub rgb8: Vec<u8>,
 }
@@ -372,12 +383,42 @@ pub struct Outputs {
     pub exr: OutputFile,
     /// Tone-mapped 8-bit sRGB PNG.
     pub png: OutputFile,
+    /// The outputs of the second and later frames of a sequence job (empty for one frame).
+    pub later_frames: Vec<FrameFiles>,
+}
+
+/// The two output files of one frame of a sequence job.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct FrameFiles {
+    /// Linear OpenEXR with AOV layers.
+    pub exr: OutputFile,
+    /// Tone-mapped 8-bit sRGB PNG.
+    pub png: OutputFile,
 }
 
 impl Outputs {
-    /// Bytes of both files together.
+    /// Bytes of every file together.
     pub fn size_bytes(&self) -> u64 {
-        self.exr.digest.size_bytes + self.png.digest.size_bytes
+        self.exr.digest.size_bytes
+            + self.png.digest.size_bytes
+            + self
+                .later_frames
+                .iter()
+                .map(|f| f.exr.digest.size_bytes + f.png.digest.size_bytes)
+                .sum::<u64>()
+    }
+
+    /// How many frames have outputs.
+    pub fn frames(&self) -> usize {
+        1 + self.later_frames.len()
+    }
+
+    /// The EXR and PNG of frame `frame` (0-based), if the job has it.
+    pub fn frame(&self, frame: usize) -> Option<(&OutputFile, &OutputFile)> {
+        match frame {
+            0 => Some((&self.exr, &self.png)),
+            n => self.later_frames.get(n - 1).map(|f| (&f.exr, &f.png)),
+        }
     }
 }
 

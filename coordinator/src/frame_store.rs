@@ -5,7 +5,9 @@
 //! A job's frame is a [`FrameTarget`]: a [`Framebuffer`] in memory when it fits the memory
 //! budget, else a [`DiskFramebuffer`] (a scratch file in the job's folder that finished tiles are
 //! written into at their offsets). Either way its outputs are encoded in one streaming pass
-//! ([`encode_outputs`]) into `image.exr` and `image.png` in the job's folder, and served from
+//! ([`encode_outputs`]) into `image.exr` and `image.png` in the job's folder (a sequence job's
+//! frames, stacked from top to bottom in one frame, into `frame_0001.exr`, `frame_0001.png`,
+//! … one frame at a time), and served from
 //! there in chunks; no output is ever held in memory whole. What a frame costs on disk is priced
 //! by [`disk_bytes_for`] before the job is admitted.
 //!
@@ -23,12 +25,12 @@ use std::sync::atomic::{AtomicU64, Ordering};
 
 use sha2::{Digest as _, Sha256};
 use sylva_core::disk_frame::{DiskFramebuffer, TileChecksum};
-use sylva_core::output::{encoded_bytes_bound, Framebuffer, OutputError};
+use sylva_core::output::{encoded_bytes_bound, FrameRows, Framebuffer, OutputError, Rows};
 use sylva_core::scene::Scene;
 use sylva_core::tile::TileImage;
 use sylva_proto::digest::BlobDigest;
 
-use crate::domain::{OutputFile, Outputs};
+use crate::domain::{FrameFiles, OutputFile, Outputs};
 use crate::error::CoordinatorError;
 
 /// Where a job's frame is assembled.
@@ -230,29 +232,78 @@ impl Drop for JobFiles {
     }
 }
 
-/// Where a job's outputs go in its folder `dir`: `image.exr` and `image.png`.
-pub(crate) fn output_paths(dir: &Path) -> (PathBuf, PathBuf) {
-    (dir.join("image.exr"), dir.join("image.png"))
+/// Where the outputs of frame `frame` (0-based) of a job of `frames` frames go in its folder
+/// `dir`: `image.exr` and `image.png` for one frame, `frame_0001.exr` and `frame_0001.png`
+/// (1-based, at least 4 digits) and so on for a sequence.
+pub(crate) fn output_paths(dir: &Path, frame: u32, frames: u32) -> (PathBuf, PathBuf) {
+    if frames <= 1 {
+        (dir.join("image.exr"), dir.join("image.png"))
+    } else {
+        let stem = format!("frame_{:04}", u64::from(frame) + 1);
+        (
+            dir.join(format!("{stem}.exr")),
+            dir.join(format!("{stem}.png")),
+        )
+    }
 }
 
-/// Encodes `frame` with `scene`'s settings into `dir/image.exr` and `dir/image.png` (one pass
-/// over the frame's rows), then hashes both files; the frame (and a scratch file) is dropped.
-/// On error the files are removed and the error says which output failed.
+/// Rows `y0..y0 + height` of a stack of frames, seen as one frame of its own.
+struct FrameSlice<'a, F: FrameRows> {
+    stack: &'a mut F,
+    y0: u32,
+    height: u32,
+}
+
+impl<F: FrameRows> FrameRows for FrameSlice<'_, F> {
+    fn width(&self) -> u32 {
+        self.stack.width()
+    }
+
+    fn height(&self) -> u32 {
+        self.height
+    }
+
+    fn rows(&mut self, y0: u32, count: u32) -> Result<Rows<'_>, OutputError> {
+        self.stack.rows(self.y0 + y0, count)
+    }
+}
+
+/// Encodes `frame` (a stack of `frames` frames of `scene`'s size, see
+/// [`crate::jobs::ValidJob::frame_size`]) with `scene`'s settings into each frame's EXR and PNG
+/// ([`output_paths`]; one pass over each frame's rows), then hashes the files; the frame (and a
+/// scratch file) is dropped. On error the files are removed and the error says which output
+/// failed.
 pub(crate) fn encode_outputs(
     scene: &Scene,
     frame: FrameTarget,
     dir: &Path,
+    frames: u32,
 ) -> Result<Outputs, String> {
-    let (exr_path, png_path) = output_paths(dir);
-    let outcome = write_outputs(scene, frame, &exr_path, &png_path).and_then(|()| {
+    let paths: Vec<(PathBuf, PathBuf)> = (0..frames.max(1))
+        .map(|f| output_paths(dir, f, frames))
+        .collect();
+    let outcome = write_outputs(scene, frame, &paths).and_then(|()| {
+        let mut files = paths
+            .iter()
+            .map(|(exr, png)| {
+                Ok(FrameFiles {
+                    exr: output_file(exr.clone())?,
+                    png: output_file(png.clone())?,
+                })
+            })
+            .collect::<Result<Vec<FrameFiles>, String>>()?
+            .into_iter();
+        let first = files.next().ok_or("a job has at least one frame")?;
         Ok(Outputs {
-            exr: output_file(exr_path.clone())?,
-            png: output_file(png_path.clone())?,
+            exr: first.exr,
+            png: first.png,
+            later_frames: files.collect(),
         })
     });
     if outcome.is_err() {
-        for p in [&exr_path, &png_path] {
-            let _ = std::fs::remove_file(p);
+        for (exr, png) in &paths {
+            let _ = std::fs::remove_file(exr);
+            let _ = std::fs::remove_file(png);
         }
     }
     outcome
@@ -261,6 +312,43 @@ pub(crate) fn encode_outputs(
 fn write_outputs(
     scene: &Scene,
     mut frame: FrameTarget,
+    paths: &[(PathBuf, PathBuf)],
+) -> Result<(), String> {
+    let height = scene.camera.height;
+    for (f, (exr_path, png_path)) in paths.iter().enumerate() {
+        let y0 = u32::try_from(f).unwrap_or(u32::MAX).saturating_mul(height);
+        match &mut frame {
+            FrameTarget::Memory(fb) => {
+                let mut stack = &*fb;
+                let mut slice = FrameSlice {
+                    stack: &mut stack,
+                    y0,
+                    height,
+                };
+                write_frame(scene, &mut slice, exr_path, png_path)?;
+            }
+            FrameTarget::Disk(fb) => {
+                let mut slice = FrameSlice {
+                    stack: fb,
+                    y0,
+                    height,
+                };
+                write_frame(scene, &mut slice, exr_path, png_path)?;
+            }
+        }
+    }
+    // The frame (and its scratch file, kept or not on drop) goes once every output is written.
+    if let FrameTarget::Disk(fb) = &mut frame {
+        fb.set_keep_on_drop(false);
+    }
+    drop(frame);
+    Ok(())
+}
+
+/// Encodes one frame's rows into its EXR and PNG, flushed.
+fn write_frame(
+    scene: &Scene,
+    frame: &mut impl FrameRows,
     exr_path: &Path,
     png_path: &Path,
 ) -> Result<(), String> {
@@ -272,31 +360,15 @@ fn write_outputs(
     let (mut exr, mut png) = (create(exr_path)?, create(png_path)?);
     let r = &scene.render;
     let layer = sylva_core::render::indirect_layer_name(scene);
-    let encoded = match &mut frame {
-        FrameTarget::Memory(fb) => sylva_core::output::encode_exr_and_png_to(
-            &mut &*fb,
-            layer,
-            &mut exr,
-            r.exposure_ev,
-            r.tone_mapper,
-            &mut png,
-        ),
-        FrameTarget::Disk(fb) => sylva_core::output::encode_exr_and_png_to(
-            fb,
-            layer,
-            &mut exr,
-            r.exposure_ev,
-            r.tone_mapper,
-            &mut png,
-        ),
-    };
-    encoded.map_err(|e| format!("cannot encode the outputs: {e}"))?;
-    // The frame (and its scratch file, kept or not on drop) goes before the files are flushed
-    // and hashed.
-    if let FrameTarget::Disk(fb) = &mut frame {
-        fb.set_keep_on_drop(false);
-    }
-    drop(frame);
+    sylva_core::output::encode_exr_and_png_to(
+        frame,
+        layer,
+        &mut exr,
+        r.exposure_ev,
+        r.tone_mapper,
+        &mut png,
+    )
+    .map_err(|e| format!("cannot encode the outputs: {e}"))?;
     for (out, path) in [(exr, exr_path), (png, png_path)] {
         out.into_inner()
             .map_err(|e| format!("cannot write {}: {}", path.display(), e.error()))?;
@@ -371,7 +443,7 @@ mod tests {
             }
             let scratch = files.dir().join("frame.scratch");
             assert_eq!(scratch.exists(), placement == Placement::Disk);
-            outputs.push(encode_outputs(&scene, frame, files.dir()).unwrap());
+            outputs.push(encode_outputs(&scene, frame, files.dir(), 1).unwrap());
             assert!(!scratch.exists(), "the scratch file goes once encoded");
             folders.push(files);
         }

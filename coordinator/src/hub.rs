@@ -224,6 +224,7 @@ impl Hub {
             job: id,
             tiles_total: record.tiles_total(),
             lighting_tasks: record.lighting_total(),
+            frames_total: record.frames_total(),
         };
         ledger.jobs.insert(id, record);
         self.forget_old_jobs(&mut ledger, now);

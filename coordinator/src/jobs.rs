@@ -9,6 +9,7 @@
 
 use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use sylva_core::output::Framebuffer;
@@ -36,6 +37,10 @@ const WATCH_BUFFER_EVENTS: usize = 1024;
 /// The shortest gap between two progress broadcasts of one job.
 const PROGRESS_INTERVAL: Duration = Duration::from_millis(100);
 
+/// The most bytes the single-frame scenes of one sequence job may take together (each frame's
+/// scene is a blob of its own, which workers fetch).
+pub(crate) const MAX_SEQUENCE_SCENE_BYTES: u64 = 256 << 20;
+
 /// How many times one species' lighting may be solved again within one job because workers could
 /// not attach it.
 pub(crate) const MAX_LIGHTING_REDOS: u32 = 2;
@@ -62,7 +67,81 @@ pub(crate) struct ValidJob {
     scene: Scene,
     scene_digest: BlobDigest,
     assets: Vec<Asset>,
+    /// The tiles of one frame (every frame has the same).
     tiles: Vec<Tile>,
+    /// Its frames: their scenes and lighting.
+    frames: FramePlan,
+}
+
+/// The frames of a job: the scene blob each frame's tiles name and the solve keys of its
+/// species. One frame (no `[sequence]`) names the submitted scene itself; a sequence's frames
+/// name their single-frame scenes ([`Scene::frame`]), derived deterministically and stored as
+/// blobs at admission (and again at recovery).
+pub(crate) struct FramePlan {
+    /// The scene blob of each frame.
+    scenes: Vec<BlobDigest>,
+    /// The distinct solve-key lists (one key per species) among the frames; empty lists when
+    /// the scene needs no LB lighting.
+    key_sets: Vec<Vec<SolveKey>>,
+    /// Per frame, its index in `key_sets`.
+    frame_set: Vec<usize>,
+    /// The frame scene blobs, pinned (none for one frame, or for an ended recovered job).
+    pins: Option<BlobPins>,
+}
+
+impl FramePlan {
+    /// Derives the frames of valid `scene` (blob `digest`, files `assets`); with `blobs`, stores
+    /// each sequence frame's scene text as a pinned blob.
+    fn derive(
+        scene: &Scene,
+        digest: BlobDigest,
+        assets: &[Asset],
+        blobs: Option<&Arc<BlobStore>>,
+    ) -> Result<Self, CoordinatorError> {
+        let count = scene.frame_count();
+        // The solve keys depend on the sun only through its elevation: one list per elevation,
+        // computed on the scene without its instances (they do not enter the keys).
+        let mut light = scene.clone();
+        light.instances = Vec::new();
+        let mut by_elevation: HashMap<u32, usize> = HashMap::new();
+        let (mut key_sets, mut frame_set) = (Vec::new(), Vec::new());
+        let mut scenes = Vec::new();
+        let mut pins: Option<BlobPins> = None;
+        let invalid =
+            |e: sylva_core::scene::SceneError| CoordinatorError::InvalidScene(e.to_string());
+        for f in 0..count {
+            let frame_light = light.frame(f).map_err(invalid)?;
+            let bits = frame_light.sun.elevation_deg.to_bits();
+            let set = *by_elevation.entry(bits).or_insert_with(|| {
+                key_sets.push(if scene.wants_lb() {
+                    solve_keys(&frame_light, assets)
+                } else {
+                    Vec::new()
+                });
+                key_sets.len() - 1
+            });
+            frame_set.push(set);
+            if scene.sequence.is_none() {
+                scenes.push(digest);
+                continue;
+            }
+            let text = scene.frame(f).map_err(invalid)?.to_toml_string();
+            scenes.push(BlobDigest::of(text.as_bytes()));
+            if let Some(store) = blobs {
+                let pin = store.insert_pinned(text.as_bytes())?;
+                match pins.as_mut() {
+                    Some(p) => p.absorb(pin),
+                    None => pins = Some(pin),
+                }
+            }
+        }
+        Ok(Self {
+            scenes,
+            key_sets,
+            frame_set,
+            pins,
+        })
+    }
 }
 
 impl ValidJob {
@@ -70,7 +149,7 @@ impl ValidJob {
     /// scene, every asset is present and every mesh species has its asset.
     pub(crate) fn check(
         spec: JobSpec,
-        blobs: &BlobStore,
+        blobs: &Arc<BlobStore>,
         limits: &AdmissionLimits,
     ) -> Result<Self, CoordinatorError> {
         let scene_bytes = blobs.get(&spec.scene).map_err(|e| match e {
@@ -103,12 +182,13 @@ impl ValidJob {
                 }
             }
         }
-        price(&scene, limits)?;
+        price(&scene, text.len(), limits)?;
         let tiles = split_frame(
             scene.camera.width,
             scene.camera.height,
             scene.render.tile_size,
         );
+        let frames = FramePlan::derive(&scene, spec.scene, &spec.assets, Some(blobs))?;
         Ok(Self {
             name: spec.name,
             owner: spec.owner,
@@ -117,17 +197,20 @@ impl ValidJob {
             scene_digest: spec.scene,
             assets: spec.assets,
             tiles,
+            frames,
         })
     }
 
     /// A job recovered from the state database: its scene text parses (it was checked at
-    /// submission; the limits of that time admitted it).
+    /// submission; the limits of that time admitted it). With `blobs` (a job to resume), a
+    /// sequence's frame scenes are stored again.
     pub(crate) fn restored(
         name: String,
         owner: String,
         scene_toml: String,
         scene_digest: BlobDigest,
         assets: Vec<Asset>,
+        blobs: Option<&Arc<BlobStore>>,
     ) -> Result<Self, CoordinatorError> {
         let scene = Scene::from_toml_str(&scene_toml)
             .map_err(|e| CoordinatorError::InvalidScene(e.to_string()))?;
@@ -136,6 +219,7 @@ impl ValidJob {
             scene.camera.height,
             scene.render.tile_size,
         );
+        let frames = FramePlan::derive(&scene, scene_digest, &assets, blobs)?;
         Ok(Self {
             name,
             owner,
@@ -144,6 +228,7 @@ impl ValidJob {
             scene_digest,
             assets,
             tiles,
+            frames,
         })
     }
 
@@ -154,40 +239,80 @@ impl ValidJob {
 }
 
 impl ValidJob {
-    /// The frame's width and height, pixels.
+    /// The width and height of what the job's tiles are assembled into, pixels: one frame, or
+    /// a sequence's frames stacked from top to bottom (frame `f` at rows `f·height..`).
     pub(crate) fn frame_size(&self) -> (u32, u32) {
-        (self.scene.camera.width, self.scene.camera.height)
+        stack_size(&self.scene)
     }
 }
 
-/// Checks what a valid scene would cost against the per-job limits, before anything is
-/// allocated for it.
-fn price(scene: &Scene, limits: &AdmissionLimits) -> Result<(), CoordinatorError> {
+/// The size of a scene's stack of frames: its frames one below the other.
+fn stack_size(scene: &Scene) -> (u32, u32) {
+    let frames = scene.frame_count();
+    // Priced at admission: frames × pixels is within max_frame_pixels, far below u32::MAX rows.
+    (
+        scene.camera.width,
+        scene.camera.height.saturating_mul(frames),
+    )
+}
+
+/// Checks what a valid scene (of `text_bytes` bytes of TOML) would cost against the per-job
+/// limits, before anything is allocated for it: every frame's tiles count as tasks and every
+/// frame's pixels towards the frame size.
+fn price(
+    scene: &Scene,
+    text_bytes: usize,
+    limits: &AdmissionLimits,
+) -> Result<(), CoordinatorError> {
     let (w, h, tile) = (
         scene.camera.width,
         scene.camera.height,
         scene.render.tile_size,
     );
-    let tiles = u64::from(w.div_ceil(tile)) * u64::from(h.div_ceil(tile));
+    let frames = u64::from(scene.frame_count());
+    let frame_scene_bytes = frames.saturating_mul(text_bytes as u64);
+    if frames > 1 && frame_scene_bytes > MAX_SEQUENCE_SCENE_BYTES {
+        return Err(CoordinatorError::TooLarge(format!(
+            "{frames} frames of a {text_bytes}-byte scene would need about {} MiB of frame \
+             scenes, above this coordinator's limit of {} MiB per job; render fewer frames or \
+             split the sequence",
+            frame_scene_bytes >> 20,
+            MAX_SEQUENCE_SCENE_BYTES >> 20
+        )));
+    }
+    let frame_tiles = u64::from(w.div_ceil(tile)) * u64::from(h.div_ceil(tile));
+    let tiles = frame_tiles * frames;
     if tiles > 1 && tile < limits.min_tile_size_px {
         return Err(CoordinatorError::TooLarge(format!(
             "render.tile_size = {tile} is below this coordinator's minimum tile size of {} pixels",
             limits.min_tile_size_px
         )));
     }
-    let tasks = tiles + scene.species.len() as u64;
+    // At most one lighting solve per species and frame (frames of equal sun elevation share).
+    let tasks = tiles + scene.species.len() as u64 * frames;
     if tasks > limits.max_tasks_per_job {
+        let of_frames = if frames > 1 {
+            format!(" over {frames} frames")
+        } else {
+            String::new()
+        };
         return Err(CoordinatorError::TooLarge(format!(
-            "the job would have {tasks} tasks ({tiles} tiles of {tile} px), above this \
-             coordinator's limit of {} tasks per job; use larger tiles",
-            limits.max_tasks_per_job
+            "the job would have up to {tasks} tasks ({tiles} tiles of {tile} px{of_frames}), \
+             above this coordinator's limit of {} tasks per job; use larger tiles{}",
+            limits.max_tasks_per_job,
+            if frames > 1 { " or fewer frames" } else { "" }
         )));
     }
-    let pixels = u64::from(w) * u64::from(h);
+    let pixels = u64::from(w) * u64::from(h) * frames;
     if pixels > limits.max_frame_pixels {
+        let what = if frames > 1 {
+            format!("{frames} frames of {w}×{h} have")
+        } else {
+            format!("a {w}×{h} frame has")
+        };
         return Err(CoordinatorError::TooLarge(format!(
-            "a {w}×{h} frame has {pixels} pixels, above this coordinator's limit of {} pixels \
-             per job (max_frame_pixels)",
+            "{what} {pixels} pixels, above this coordinator's limit of {} pixels per job \
+             (max_frame_pixels)",
             limits.max_frame_pixels
         )));
     }
@@ -224,8 +349,16 @@ pub(crate) struct JobRecord {
     pub(crate) owner: String,
     /// The parsed scene (for its camera and render settings).
     pub(crate) scene: Scene,
-    /// The scene blob, sent with every assignment.
-    scene_digest: BlobDigest,
+    /// The scene blob of each frame, sent with its assignments (for one frame, the submitted
+    /// scene).
+    frame_scenes: Vec<BlobDigest>,
+    /// Per frame, its index in `key_sets`.
+    frame_set: Vec<usize>,
+    /// The distinct species solves of the job: (species, solve key); `lighting` and
+    /// `lighting_redone` are indexed by slot.
+    slots: Vec<(usize, SolveKey)>,
+    /// Per key set, per species, its slot.
+    set_slots: Vec<Vec<usize>>,
     /// The scene's files, sent with every assignment.
     assets: Vec<Asset>,
     /// Species lighting solves. The first `first_lighting_tasks` are scheduler tasks `0..` (before
@@ -235,18 +368,24 @@ pub(crate) struct JobRecord {
     lighting_tasks: Vec<LightingTask>,
     /// Lighting tasks planned at submission.
     first_lighting_tasks: usize,
-    /// Per species, how many times its lighting was solved again in this job.
+    /// Per slot, how many times its lighting was solved again in this job.
     lighting_redone: Vec<u32>,
-    /// The solved lighting blob of every species (in scene order) once known; filled from the
-    /// stored solutions at submission and by the lighting tasks. Empty for scenes that need no LB lighting
-    /// (ambient model, path integrator).
+    /// The solved lighting blob of every slot once known; filled from the stored solutions at
+    /// submission and by the lighting tasks. Empty for scenes that need no LB lighting (ambient
+    /// model, path integrator).
     lighting: Vec<Option<BlobDigest>>,
     /// Lighting tasks finished.
     lighting_done: u32,
-    /// Tile `i` is scheduler task `first_lighting_tasks + i`; every tile depends on every
-    /// lighting task.
+    /// The tiles of one frame. Tile `i` of the job (frame `i / tiles.len()`, its tile
+    /// `i % tiles.len()`) is scheduler task `first_lighting_tasks + i`; it depends on the
+    /// lighting tasks of its frame's slots.
     tiles: Vec<Tile>,
-    /// Where tile pixels are assembled (memory or a scratch file); taken out when the outputs
+    /// Frames in the job.
+    frames: u32,
+    /// Tiles in the frame per frame.
+    frame_tiles_done: Vec<u32>,
+    /// Where tile pixels are assembled (memory or a scratch file; a sequence's frames stacked
+    /// from top to bottom, see [`ValidJob::frame_size`]); taken out when the outputs
     /// are encoded, dropped when the job fails or is cancelled.
     frame: Option<FrameTarget>,
     /// Where the frame was assembled.
@@ -329,12 +468,15 @@ impl JobStore {
                 job.owner
             )));
         }
-        let (w, h) = (job.scene.camera.width, job.scene.camera.height);
+        let (w, h) = job.frame_size();
         let memory_in_use: u64 = self
             .jobs
             .values()
             .filter(|j| !j.state.ended() && j.placement == Placement::Memory)
-            .map(|j| Framebuffer::bytes_for(j.scene.camera.width, j.scene.camera.height))
+            .map(|j| {
+                let (w, h) = stack_size(&j.scene);
+                Framebuffer::bytes_for(w, h)
+            })
             .sum();
         let memory_wanted = Framebuffer::bytes_for(w, h);
         let placement = if !disk_only
@@ -425,10 +567,33 @@ impl JobStore {
             frame,
             disk_bytes,
         } = storage;
+        let FramePlan {
+            scenes: frame_scenes,
+            key_sets,
+            frame_set,
+            pins: frame_pins,
+        } = job.frames;
+        if let Some(frame_pins) = frame_pins {
+            pins.absorb(frame_pins);
+        }
         let mut lighting = Vec::new();
         let mut lighting_tasks = Vec::new();
-        if job.scene.wants_lb() {
-            for (i, key) in solve_keys(&job.scene, &job.assets).into_iter().enumerate() {
+        let mut slots: Vec<(usize, SolveKey)> = Vec::new();
+        let mut slot_of: HashMap<(usize, SolveKey), usize> = HashMap::new();
+        let mut set_slots = Vec::with_capacity(key_sets.len());
+        for (set, keys) in key_sets.iter().enumerate() {
+            // The first frame of this set: its scene is what the solve is assigned with.
+            let frame = frame_set.iter().position(|&s| s == set).unwrap_or(0);
+            let mut species_slots = Vec::with_capacity(keys.len());
+            for (i, &key) in keys.iter().enumerate() {
+                if let Some(&slot) = slot_of.get(&(i, key)) {
+                    species_slots.push(slot);
+                    continue;
+                }
+                let slot = slots.len();
+                slots.push((i, key));
+                slot_of.insert((i, key), slot);
+                species_slots.push(slot);
                 let stored = self
                     .solutions
                     .get(&key)
@@ -439,23 +604,30 @@ impl JobStore {
                         species: i,
                         species_name: job.scene.species[i].name.clone(),
                         key,
+                        frame: u32::try_from(frame).unwrap_or(0),
                     });
                 }
                 lighting.push(stored);
             }
+            set_slots.push(species_slots);
         }
-        let species = job.scene.species.len();
+        let frames = u32::try_from(frame_scenes.len()).expect("at most MAX_FRAMES frames");
         let placement = match frame {
             Some(FrameTarget::Memory(_)) => Placement::Memory,
             Some(FrameTarget::Disk(_)) | None => Placement::Disk,
         };
         JobRecord {
             first_lighting_tasks: lighting_tasks.len(),
-            lighting_redone: vec![0; species],
+            lighting_redone: vec![0; slots.len()],
             name: job.name,
             owner: job.owner,
             scene: job.scene,
-            scene_digest: job.scene_digest,
+            frame_scenes,
+            frame_set,
+            slots,
+            set_slots,
+            frames,
+            frame_tiles_done: vec![0; frames as usize],
             assets: job.assets,
             lighting_tasks,
             lighting,
@@ -495,7 +667,8 @@ impl JobStore {
     ) -> Option<SolveKey> {
         let job = self.jobs.get_mut(&id)?;
         let task = &job.lighting_tasks[index];
-        job.lighting[task.species] = Some(digest);
+        let slot = job.slot(task.species, &task.key)?;
+        job.lighting[slot] = Some(digest);
         self.solutions.insert(task.key, digest);
         job.lighting_done += 1;
         *job.tasks_per_worker.entry(worker).or_insert(0) += 1;
@@ -549,15 +722,57 @@ impl JobStore {
 
 impl JobRecord {
     /// The scheduler's dependency lists of this job's tasks at submission: lighting tasks first,
-    /// with none, then every tile, waiting for every lighting task.
+    /// with none, then every tile of every frame, waiting for the lighting tasks of its frame's
+    /// species solves only (so a frame whose lighting is in renders while others still solve).
     pub(crate) fn task_dependencies(&self) -> Vec<Vec<usize>> {
         let n_lighting = self.first_lighting_tasks;
         let mut deps = vec![Vec::new(); n_lighting];
-        deps.extend(std::iter::repeat_n(
-            (0..n_lighting).collect::<Vec<_>>(),
-            self.tiles.len(),
-        ));
+        let per_set: Vec<Vec<usize>> = self
+            .set_slots
+            .iter()
+            .map(|slots| {
+                (0..n_lighting)
+                    .filter(|&i| {
+                        let t = &self.lighting_tasks[i];
+                        self.slot(t.species, &t.key)
+                            .is_some_and(|slot| slots.contains(&slot))
+                    })
+                    .collect()
+            })
+            .collect();
+        for f in 0..self.frames as usize {
+            let frame_deps = self
+                .frame_set
+                .get(f)
+                .and_then(|&set| per_set.get(set))
+                .cloned()
+                .unwrap_or_default();
+            deps.extend(std::iter::repeat_n(frame_deps, self.tiles.len()));
+        }
         deps
+    }
+
+    /// The slot of species `species` solved under `key`.
+    fn slot(&self, species: usize, key: &SolveKey) -> Option<usize> {
+        self.slots
+            .iter()
+            .position(|(s, k)| *s == species && k == key)
+    }
+
+    /// The frame (0-based) of the job's tile `tile` (a global tile index).
+    fn frame_of_tile(&self, tile: usize) -> usize {
+        tile / self.tiles.len().max(1)
+    }
+
+    /// The slot of species `species` in frame `frame`.
+    fn frame_slot(&self, frame: usize, species: usize) -> Option<usize> {
+        let set = *self.frame_set.get(frame)?;
+        self.set_slots.get(set)?.get(species).copied()
+    }
+
+    /// Frames in the job.
+    pub(crate) fn frames_total(&self) -> u32 {
+        self.frames
     }
 
     /// The estimated cost of each task of [`Self::task_dependencies`], from which the scheduler
@@ -565,10 +780,12 @@ impl JobRecord {
     pub(crate) fn task_costs(&self) -> Vec<TaskCost> {
         let spp = f64::from(self.scene.render.samples_per_pixel);
         let mut costs = vec![self.lighting_cost(); self.first_lighting_tasks];
-        costs.extend(self.tiles.iter().map(|t| TaskCost {
-            class: CostClass::Tile,
-            units: f64::from(t.width) * f64::from(t.height) * spp,
-        }));
+        for _ in 0..self.frames {
+            costs.extend(self.tiles.iter().map(|t| TaskCost {
+                class: CostClass::Tile,
+                units: f64::from(t.width) * f64::from(t.height) * spp,
+            }));
+        }
         costs
     }
 
@@ -582,26 +799,41 @@ impl JobRecord {
 
     /// The scheduler indices of every tile task.
     pub(crate) fn tile_tasks(&self) -> std::ops::Range<usize> {
-        self.first_lighting_tasks..self.first_lighting_tasks + self.tiles.len()
+        self.first_lighting_tasks..self.first_lighting_tasks + self.all_tiles()
     }
 
-    /// Whether species `species` may be solved again because a worker could not attach its
-    /// lighting: see [`LightingRedo`].
-    pub(crate) fn check_redo_lighting(&self, species: usize) -> LightingRedo {
-        let Some(def) = self.scene.species.get(species) else {
+    /// Tiles of all frames together.
+    fn all_tiles(&self) -> usize {
+        self.tiles.len() * self.frames as usize
+    }
+
+    /// The frame (0-based) of scheduler task `task` if it is a tile.
+    pub(crate) fn task_frame(&self, task: usize) -> Option<usize> {
+        self.tile_index(task)
+            .map(|tile| self.frame_of_tile(tile as usize))
+    }
+
+    /// Whether species `species` of frame `frame` may be solved again because a worker could
+    /// not attach its lighting: see [`LightingRedo`].
+    pub(crate) fn check_redo_lighting(&self, frame: usize, species: usize) -> LightingRedo {
+        let (Some(def), Some(slot)) = (
+            self.scene.species.get(species),
+            self.frame_slot(frame, species),
+        ) else {
             return LightingRedo::Refused(format!(
-                "the worker named species {species}, which the scene lacks"
+                "the worker named species {species}, which the scene lacks or which has no \
+                 lighting"
             ));
         };
         let pending = self.lighting_tasks[self.first_lighting_tasks..]
             .iter()
-            .any(|t| t.species == species);
-        match self.lighting.get(species).copied().flatten() {
+            .any(|t| self.slot(t.species, &t.key) == Some(slot));
+        match self.lighting.get(slot).copied().flatten() {
             None if pending => LightingRedo::Pending,
             None => {
                 LightingRedo::Refused(format!("species {:?} has no lighting to replace", def.name))
             }
-            Some(_) if self.lighting_redone[species] >= MAX_LIGHTING_REDOS => {
+            Some(_) if self.lighting_redone[slot] >= MAX_LIGHTING_REDOS => {
                 LightingRedo::Refused(format!(
                     "the lighting of species {:?} was already solved again {MAX_LIGHTING_REDOS} \
                      times in this job",
@@ -612,33 +844,39 @@ impl JobRecord {
         }
     }
 
-    /// Plans solving species `species` again (checked by [`Self::check_redo_lighting`]): the
-    /// species loses its lighting and gets a new lighting task, which is scheduler task
-    /// `scheduler_index` (what [`crate::scheduler::Scheduler::add_prerequisite`] returned).
-    /// Returns the solve key and the dropped lighting, whose stored solution must be forgotten.
+    /// Plans solving species `species` of frame `frame` again (checked by
+    /// [`Self::check_redo_lighting`]): its slot loses its lighting and gets a new lighting task,
+    /// which is scheduler task `scheduler_index` (what
+    /// [`crate::scheduler::Scheduler::add_prerequisite`] returned). Returns the solve key and
+    /// the dropped lighting, whose stored solution must be forgotten.
     pub(crate) fn redo_lighting(
         &mut self,
+        frame: usize,
         species: usize,
         scheduler_index: usize,
     ) -> (SolveKey, Option<BlobDigest>) {
         debug_assert_eq!(
             scheduler_index,
-            self.tiles.len() + self.lighting_tasks.len(),
+            self.all_tiles() + self.lighting_tasks.len(),
             "redo tasks follow the tiles in order"
         );
-        let key = solve_keys(&self.scene, &self.assets)[species];
-        self.lighting_redone[species] += 1;
+        let slot = self
+            .frame_slot(frame, species)
+            .expect("check_redo_lighting found the slot");
+        let key = self.slots[slot].1;
+        self.lighting_redone[slot] += 1;
         self.lighting_tasks.push(LightingTask {
             species,
             species_name: self.scene.species[species].name.clone(),
             key,
+            frame: u32::try_from(frame).unwrap_or(0),
         });
-        (key, self.lighting[species].take())
+        (key, self.lighting[slot].take())
     }
 
     /// Tiles in the job.
     pub(crate) fn tiles_total(&self) -> u32 {
-        u32::try_from(self.tiles.len()).expect("submission checked the tile count fits in u32")
+        u32::try_from(self.all_tiles()).expect("submission checked the tile count fits in u32")
     }
 
     /// Lighting tasks in the job.
@@ -651,8 +889,8 @@ impl JobRecord {
         let first = self.first_lighting_tasks;
         match task.checked_sub(first) {
             None => TaskKind::Lighting(task),
-            Some(t) if t < self.tiles.len() => TaskKind::Tile(self.tiles[t]),
-            Some(_) => TaskKind::Lighting(task - self.tiles.len()),
+            Some(t) if t < self.all_tiles() => TaskKind::Tile(self.tiles[t % self.tiles.len()]),
+            Some(_) => TaskKind::Lighting(task - self.all_tiles()),
         }
     }
 
@@ -664,14 +902,22 @@ impl JobRecord {
                 "the lighting solve of species {:?}",
                 self.lighting_tasks[i].species_name
             ),
-            TaskKind::Tile(t) => format!(
-                "tile {} (at {}, {}, {}×{})",
-                task - self.first_lighting_tasks,
-                t.x0,
-                t.y0,
-                t.width,
-                t.height
-            ),
+            TaskKind::Tile(t) => {
+                let index = task - self.first_lighting_tasks;
+                let frame = if self.frames > 1 {
+                    format!("frame {} ", self.frame_of_tile(index) + 1)
+                } else {
+                    String::new()
+                };
+                format!(
+                    "{frame}tile {} (at {}, {}, {}×{})",
+                    index % self.tiles.len(),
+                    t.x0,
+                    t.y0,
+                    t.width,
+                    t.height
+                )
+            }
         }
     }
 
@@ -701,30 +947,40 @@ impl JobRecord {
         attempt: u64,
         deadline: Duration,
     ) -> Assignment {
-        let (task, lighting) = match self.task_kind(task) {
+        let scheduler_task = task;
+        let (task, lighting, frame) = match self.task_kind(task) {
             TaskKind::Lighting(i) => {
                 let t = &self.lighting_tasks[i];
                 let spec = TaskSpec::Lighting {
                     species_index: t.species,
                     species_name: t.species_name.clone(),
                 };
-                (spec, Vec::new())
+                (spec, Vec::new(), t.frame as usize)
             }
             TaskKind::Tile(tile) => {
-                // A tile is ready only after every lighting task of its job, so every species
+                // A tile is ready only after every lighting task of its frame, so every species
                 // has its lighting here.
+                let frame = self.task_frame(scheduler_task).unwrap_or(0);
                 let lighting = self
-                    .lighting
-                    .iter()
-                    .map(|d| d.expect("tiles wait for every species' lighting"))
-                    .collect();
-                (TaskSpec::Tile(tile), lighting)
+                    .frame_set
+                    .get(frame)
+                    .and_then(|&set| self.set_slots.get(set))
+                    .map(|slots| {
+                        slots
+                            .iter()
+                            .map(|&slot| {
+                                self.lighting[slot].expect("tiles wait for their frame's lighting")
+                            })
+                            .collect()
+                    })
+                    .unwrap_or_default();
+                (TaskSpec::Tile(tile), lighting, frame)
             }
         };
         Assignment {
             attempt,
             job: id,
-            scene: self.scene_digest,
+            scene: self.frame_scenes[frame],
             assets: self.assets.clone(),
             task,
             lighting,
@@ -736,15 +992,25 @@ impl JobRecord {
     /// preview. An error (a scratch frame that cannot be written) means the frame cannot be
     /// assembled.
     /// Returns the checksum of the tile as written, for a frame on disk.
+    /// `image` is the tile of scheduler task `task` in its frame's coordinates.
     pub(crate) fn record_tile(
         &mut self,
         id: JobId,
+        task: usize,
         worker: WorkerId,
-        image: &TileImage,
+        image: &mut TileImage,
     ) -> Result<Option<TileChecksum>, String> {
         let mut checksum = None;
+        let frame_index = self.task_frame(task).unwrap_or(0);
+        // Frame f's rows in the stack start at f·height.
+        let offset = u32::try_from(frame_index)
+            .unwrap_or(0)
+            .saturating_mul(self.scene.camera.height);
         if let Some(frame) = self.frame.as_mut() {
-            match frame.insert(image) {
+            image.tile.y0 += offset;
+            let inserted = frame.insert(image);
+            image.tile.y0 -= offset;
+            match inserted {
                 Ok(sum) => checksum = sum,
                 Err(e) => {
                     tracing::error!(job = id, "tile not assembled: {e}");
@@ -752,11 +1018,15 @@ impl JobRecord {
                 }
             }
         }
+        if let Some(n) = self.frame_tiles_done.get_mut(frame_index) {
+            *n += 1;
+        }
         self.tiles_done += 1;
         self.rays_cast += image.rays_cast;
         *self.tasks_per_worker.entry(worker).or_insert(0) += 1;
         if self.events.receiver_count() > 0 {
-            let _ = self.events.send(JobEvent::Tile(self.preview(image)));
+            let frame = u32::try_from(frame_index).unwrap_or(0);
+            let _ = self.events.send(JobEvent::Tile(self.preview(image, frame)));
         }
         Ok(checksum)
     }
@@ -777,13 +1047,25 @@ impl JobRecord {
     /// Takes back tile `tile` from a recovered scratch frame if its bytes still match what was
     /// recorded; false when they do not (or the frame is not on disk), and it is rendered again.
     pub(crate) fn restore_tile(&mut self, tile: u32, rays: u64, checksum: &TileChecksum) -> bool {
-        let (Some(FrameTarget::Disk(fb)), Some(&t)) =
-            (self.frame.as_mut(), self.tiles.get(tile as usize))
-        else {
+        let frame_index = self.frame_of_tile(tile as usize);
+        let per_frame = self.tiles.len().max(1);
+        let height = self.scene.camera.height;
+        let (Some(FrameTarget::Disk(fb)), Some(&t), true) = (
+            self.frame.as_mut(),
+            self.tiles.get(tile as usize % per_frame),
+            (tile as usize) < self.tiles.len() * self.frames as usize,
+        ) else {
             return false;
         };
+        let mut t = t;
+        t.y0 += u32::try_from(frame_index)
+            .unwrap_or(0)
+            .saturating_mul(height);
         match fb.restore_tile(t, rays, checksum) {
             Ok(true) => {
+                if let Some(n) = self.frame_tiles_done.get_mut(frame_index) {
+                    *n += 1;
+                }
                 self.tiles_done += 1;
                 self.rays_cast += rays;
                 true
@@ -819,6 +1101,10 @@ impl JobRecord {
         } else {
             0
         };
+        let per_frame = u32::try_from(self.tiles.len()).unwrap_or(u32::MAX);
+        for n in &mut self.frame_tiles_done {
+            *n = if outputs.is_some() { per_frame } else { 0 };
+        }
         self.disk_bytes = outputs.as_ref().map_or(0, Outputs::size_bytes);
         self.outputs = outputs;
         self.state = state;
@@ -925,6 +1211,15 @@ impl JobRecord {
                 failed_attempts: self.failed_attempts,
                 lighting_done: self.lighting_done,
                 lighting_total: self.lighting_total(),
+                frames_total: self.frames,
+                frames_done: u32::try_from(
+                    self.frame_tiles_done
+                        .iter()
+                        .filter(|&&n| n as usize >= self.tiles.len())
+                        .count(),
+                )
+                .unwrap_or(u32::MAX),
+                frame_tiles_done: self.frame_tiles_done.clone(),
             },
             width: self.scene.camera.width,
             height: self.scene.camera.height,
@@ -958,7 +1253,7 @@ impl JobRecord {
     }
 
     /// An 8-bit preview of a finished tile, with the job's exposure and tone mapper.
-    fn preview(&self, image: &TileImage) -> TilePreview {
+    fn preview(&self, image: &TileImage, frame: u32) -> TilePreview {
         let r = &self.scene.render;
         let rgb8 = image
             .combined
@@ -967,6 +1262,7 @@ impl JobRecord {
             .collect();
         TilePreview {
             tile: image.tile,
+            frame,
             rgb8,
         }
     }

@@ -28,6 +28,9 @@ pub struct LightingTask {
     pub species_name: String,
     /// Under which key the result is stored for reuse.
     pub key: SolveKey,
+    /// The first frame (0-based) whose lighting this solve is: the assignment names that
+    /// frame's scene, whose sun elevation the solve depends on (0 for a single frame).
+    pub frame: u32,
 }
 
 /// The solve key of every species of `scene`, in species order; `assets` are the job's files,

@@ -23,7 +23,7 @@ use std::collections::{HashMap, HashSet};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use crate::domain::{JobState, OutputFile, Outputs};
+use crate::domain::{FrameFiles, JobState, OutputFile, Outputs};
 use crate::error::CoordinatorError;
 use crate::frame_store::{disk_bytes_for, output_paths, FrameTarget, Placement};
 use crate::hub::{Hub, Ledger};
@@ -187,6 +187,7 @@ impl Hub {
             job.scene_toml.clone(),
             job.scene,
             job.assets.clone(),
+            Some(self.blobs()),
         )?;
         let files = self.frames().existing_job(&job.folder);
         let (width, height) = valid.frame_size();
@@ -243,25 +244,40 @@ impl Hub {
         let (state, outputs) = match job.state {
             StoredState::Succeeded {
                 outputs: (exr, png),
+                later_frames,
             } => {
-                let (exr_path, png_path) = output_paths(files.dir());
+                let frames = u32::try_from(1 + later_frames.len()).unwrap_or(u32::MAX);
                 let intact = |path: &std::path::Path, size: u64| {
                     std::fs::metadata(path).is_ok_and(|m| m.len() == size)
                 };
-                if !intact(&exr_path, exr.size_bytes) || !intact(&png_path, png.size_bytes) {
-                    tracing::warn!(job = id, "a finished job's outputs are gone; forgotten");
-                    ledger.forget(&[id]);
-                    return false;
+                let mut files_of_frames = Vec::new();
+                for (f, (exr, png)) in std::iter::once((exr, png)).chain(later_frames).enumerate() {
+                    let (exr_path, png_path) =
+                        output_paths(files.dir(), u32::try_from(f).unwrap_or(u32::MAX), frames);
+                    if !intact(&exr_path, exr.size_bytes) || !intact(&png_path, png.size_bytes) {
+                        tracing::warn!(job = id, "a finished job's outputs are gone; forgotten");
+                        ledger.forget(&[id]);
+                        return false;
+                    }
+                    files_of_frames.push(FrameFiles {
+                        exr: OutputFile {
+                            path: exr_path,
+                            digest: exr,
+                        },
+                        png: OutputFile {
+                            path: png_path,
+                            digest: png,
+                        },
+                    });
                 }
+                let mut frames_iter = files_of_frames.into_iter();
+                let Some(first) = frames_iter.next() else {
+                    return false;
+                };
                 let outputs = Outputs {
-                    exr: OutputFile {
-                        path: exr_path,
-                        digest: exr,
-                    },
-                    png: OutputFile {
-                        path: png_path,
-                        digest: png,
-                    },
+                    exr: first.exr,
+                    png: first.png,
+                    later_frames: frames_iter.collect(),
                 };
                 (JobState::Succeeded, Some(outputs))
             }
@@ -271,20 +287,26 @@ impl Hub {
         if outputs.is_none() {
             files.remove();
         }
-        let restored =
-            ValidJob::restored(job.name, job.owner, job.scene_toml, job.scene, job.assets)
-                .and_then(|valid| {
-                    let pins = self.blobs().pin(&[])?;
-                    Ok(ledger.jobs.new_record(
-                        valid,
-                        JobStorage {
-                            pins,
-                            files,
-                            frame: None,
-                            disk_bytes: 0,
-                        },
-                    ))
-                });
+        let restored = ValidJob::restored(
+            job.name,
+            job.owner,
+            job.scene_toml,
+            job.scene,
+            job.assets,
+            None,
+        )
+        .and_then(|valid| {
+            let pins = self.blobs().pin(&[])?;
+            Ok(ledger.jobs.new_record(
+                valid,
+                JobStorage {
+                    pins,
+                    files,
+                    frame: None,
+                    disk_bytes: 0,
+                },
+            ))
+        });
         let mut record = match restored {
             Ok(r) => r,
             Err(e) => {

@@ -112,7 +112,7 @@ impl Hub {
         self: &Arc<Self>,
         worker: WorkerId,
         attempt: AttemptId,
-        image: TileImage,
+        mut image: TileImage,
     ) -> Result<(), AttemptError> {
         let now = Instant::now();
         let mut ledger = self.lock();
@@ -127,7 +127,7 @@ impl Hub {
         let _entered = span.enter();
         let tile = job.tile_index(at.task).expect("a tile task");
         let recorded = job
-            .record_tile(at.job, worker, &image)
+            .record_tile(at.job, at.task, worker, &mut image)
             .and_then(|checksum| {
                 let row = StoredTile {
                     tile,
@@ -220,15 +220,16 @@ impl Hub {
     /// Encodes the outputs of a job whose tiles are all in into its folder, then marks it
     /// succeeded (or failed).
     pub(crate) fn finalize(&self, id: JobId, frame: FrameTarget) {
-        let Some((scene, dir)) = self
-            .lock()
-            .jobs
-            .get(id)
-            .map(|j| (j.scene.clone(), j.files_dir().to_path_buf()))
-        else {
+        let Some((scene, dir, frames)) = self.lock().jobs.get(id).map(|j| {
+            (
+                j.scene.clone(),
+                j.files_dir().to_path_buf(),
+                j.frames_total(),
+            )
+        }) else {
             return;
         };
-        let outcome = encode_outputs(&scene, frame, &dir);
+        let outcome = encode_outputs(&scene, frame, &dir, frames);
         let mut ledger = self.lock();
         let Some(job) = ledger.jobs.get_mut(id) else {
             return;
@@ -335,12 +336,17 @@ impl Hub {
         let Ok(at) = ledger.sched.check_lease(worker, attempt) else {
             return;
         };
+        let frame = ledger
+            .jobs
+            .get(at.job)
+            .and_then(|j| j.task_frame(at.task))
+            .unwrap_or(0);
         let redo = match ledger.task_kind(at) {
             TaskKind::Tile(_) => ledger
                 .jobs
                 .get(at.job)
                 .expect("a leased task's job is in the store")
-                .check_redo_lighting(species),
+                .check_redo_lighting(frame, species),
             TaskKind::Lighting(_) => {
                 LightingRedo::Refused("the report came from a lighting task".into())
             }
@@ -373,7 +379,7 @@ impl Hub {
             .jobs
             .get_mut(at.job)
             .expect("a leased task's job is in the store");
-        let (key, dropped) = job.redo_lighting(species, index);
+        let (key, dropped) = job.redo_lighting(frame, species, index);
         let name = job.scene.species[species].name.clone();
         if let Some(digest) = dropped {
             ledger.jobs.forget_solution(&key, digest);

@@ -343,9 +343,19 @@ impl render_service_server::RenderService for RenderApi {
         let id = self.own_job(&req, &req.get_ref().job_id)?;
         let req = req.into_inner();
         let outputs = self.hub.outputs(id)?;
-        let (name, output) = match req.format.as_str() {
-            "exr" => ("image.exr", outputs.exr),
-            "png" => ("image.png", outputs.png),
+        let frames = outputs.frames();
+        let Some((exr, png)) = outputs.frame(req.frame as usize) else {
+            return Err(CoordinatorError::InvalidArgument(format!(
+                "job {} has {frames} frame(s), 0..={} (0-based); there is no frame {}",
+                req.job_id,
+                frames - 1,
+                req.frame
+            ))
+            .into());
+        };
+        let output = match req.format.as_str() {
+            "exr" => exr.clone(),
+            "png" => png.clone(),
             other => {
                 return Err(CoordinatorError::InvalidArgument(format!(
                     "unknown output format {other:?}; use \"exr\" or \"png\""
@@ -353,6 +363,11 @@ impl render_service_server::RenderService for RenderApi {
                 .into())
             }
         };
+        let name: String = output
+            .path
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_default();
         let file = std::fs::File::open(&output.path).map_err(|source| {
             if source.kind() == std::io::ErrorKind::NotFound {
                 CoordinatorError::UnknownJob(format!(
@@ -369,13 +384,13 @@ impl render_service_server::RenderService for RenderApi {
         let digest = output.digest;
         tracing::debug!(
             job = id,
-            file = name,
+            file = %name,
             size_bytes = digest.size_bytes,
             "sending output"
         );
         let header = v1::FetchResultResponse {
             part: Some(v1::fetch_result_response::Part::Header(v1::FileHeader {
-                name: name.to_string(),
+                name: name.clone(),
                 size_bytes: digest.size_bytes,
                 sha256_hex: digest.hex(),
             })),
@@ -386,7 +401,7 @@ impl render_service_server::RenderService for RenderApi {
             |c| v1::FetchResultResponse {
                 part: Some(v1::fetch_result_response::Part::Data(c)),
             },
-            move || tracing::error!(job = id, file = name, "an output file is corrupt"),
+            move || tracing::error!(job = id, file = %name, "an output file is corrupt"),
         );
         Ok(Response::new(Box::pin(
             tokio_stream::once(Ok(header)).chain(data),

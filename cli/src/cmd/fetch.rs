@@ -6,7 +6,7 @@ use std::path::PathBuf;
 use super::credentials::CredentialArgs;
 use anyhow::Context;
 use clap::Args;
-use sylva_coordinator::client::GrpcClient;
+use sylva_coordinator::client::{GrpcClient, RenderApi};
 use sylva_core::output::ImageFormat;
 
 /// Arguments of `sylva fetch`.
@@ -36,11 +36,21 @@ pub fn run(args: FetchArgs) -> anyhow::Result<()> {
     let runtime = tokio::runtime::Runtime::new().context("starting the async runtime")?;
     runtime.block_on(async {
         let mut c = GrpcClient::connect_with(&args.coordinator, &args.credentials.load()?).await?;
+        // A sequence job's frames go to numbered files (0 from older coordinators: one frame).
+        let frames = c
+            .get_job(&args.job_id)
+            .await
+            .with_context(|| format!("looking up job {}", args.job_id))?
+            .progress
+            .map_or(1, |p| p.frames_total.max(1));
         for (path, format) in args.outputs.iter().zip(formats) {
-            super::submit::fetch_to_file(&mut c, &args.job_id, format, path)
-                .await
-                .with_context(|| format!("fetching job {}", args.job_id))?;
-            println!("wrote {}", path.display());
+            for frame in 0..frames {
+                let path = super::submit::frame_path(path, frame, frames);
+                super::submit::fetch_to_file(&mut c, &args.job_id, format, frame, &path)
+                    .await
+                    .with_context(|| format!("fetching job {}", args.job_id))?;
+                println!("wrote {}", path.display());
+            }
         }
         Ok(())
     })

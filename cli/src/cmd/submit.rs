@@ -1,5 +1,6 @@
 //! `sylva submit`: uploads a scene's missing blobs to a coordinator, submits it, shows a progress
-//! bar while it renders, and writes the outputs. The embedded `sylva render` uses the same
+//! bar while it renders (and, for a frame sequence, a line as each frame completes), and writes
+//! the outputs (a sequence's as numbered files, [`frame_path`]). The embedded `sylva render` uses the same
 //! [`submit_and_fetch`]. A coordinator that goes away while the job renders (a restart, a
 //! crash) is waited for: the client reconnects with backoff for up to
 //! [`RECONNECT_FOR`] and keeps watching the job, which the coordinator resumed.
@@ -66,6 +67,9 @@ pub async fn submit_and_fetch(
         crate::progress::Progress::new(u64::from(job.lighting_tasks), "species lighting solves")
     });
     let mut tiles: Option<crate::progress::Progress> = None;
+    // 0 from a coordinator older than frame sequences: one frame.
+    let frames = job.frames_total.max(1);
+    let mut frames_reported = 0u32;
     let status = watch_riding_out_restarts(&mut c, url, credentials, &job.job_id, |e| {
         if let Some(v1::job_event::Event::Progress(s) | v1::job_event::Event::Finished(s)) =
             &e.event
@@ -79,11 +83,32 @@ pub async fn submit_and_fetch(
                     l.finish();
                     lighting = None;
                 }
-                tiles
-                    .get_or_insert_with(|| {
-                        crate::progress::Progress::new(u64::from(job.tiles_total), "tiles")
-                    })
-                    .set(u64::from(p.tiles_done));
+                let bar = tiles.get_or_insert_with(|| {
+                    let unit = if frames > 1 {
+                        "tiles of all frames"
+                    } else {
+                        "tiles"
+                    };
+                    crate::progress::Progress::new(u64::from(job.tiles_total), unit)
+                });
+                bar.set(u64::from(p.tiles_done));
+                if frames > 1 && p.frames_done > frames_reported {
+                    frames_reported = p.frames_done;
+                    let per_frame = job.tiles_total / frames;
+                    let busy: Vec<String> = p
+                        .frame_tiles_done
+                        .iter()
+                        .enumerate()
+                        .filter(|(_, &n)| n > 0 && n < per_frame)
+                        .map(|(f, n)| format!("frame {} at {n}/{per_frame} tiles", f + 1))
+                        .collect();
+                    let busy = if busy.is_empty() {
+                        String::new()
+                    } else {
+                        format!("; {}", busy.join(", "))
+                    };
+                    bar.println(&format!("frames done: {frames_reported}/{frames}{busy}"));
+                }
             }
         }
     })
@@ -96,22 +121,49 @@ pub async fn submit_and_fetch(
         anyhow::bail!("job {} ended as {state}: {}", job.job_id, status.error);
     }
     for (path, format) in outputs.iter().zip(formats) {
-        for attempt in 1.. {
-            match fetch_to_file(&mut c, &job.job_id, format, path).await {
-                Ok(()) => break,
-                Err(e)
-                    if attempt < MAX_FETCH_ATTEMPTS
-                        && e.downcast_ref().is_some_and(is_connection_loss) =>
-                {
-                    tracing::warn!("lost the coordinator ({e}); reconnecting to fetch the outputs");
-                    c = reconnect(url, credentials, &job.job_id).await?;
+        for frame in 0..frames {
+            let path = frame_path(path, frame, frames);
+            for attempt in 1.. {
+                match fetch_to_file(&mut c, &job.job_id, format, frame, &path).await {
+                    Ok(()) => break,
+                    Err(e)
+                        if attempt < MAX_FETCH_ATTEMPTS
+                            && e.downcast_ref().is_some_and(is_connection_loss) =>
+                    {
+                        tracing::warn!(
+                            "lost the coordinator ({e}); reconnecting to fetch the outputs"
+                        );
+                        c = reconnect(url, credentials, &job.job_id).await?;
+                    }
+                    Err(e) => return Err(e),
                 }
-                Err(e) => return Err(e),
             }
+            println!("wrote {}", path.display());
         }
-        println!("wrote {}", path.display());
     }
     Ok(status)
+}
+
+/// Where frame `frame` (0-based) of a job of `frames` frames goes for the output `path`: `path`
+/// itself for one frame, else `path` with `_0001`, `_0002`, … (1-based, at least 4 digits)
+/// before its extension: `out/shadow.png` → `out/shadow_0001.png`.
+pub fn frame_path(path: &Path, frame: u32, frames: u32) -> PathBuf {
+    if frames <= 1 {
+        return path.to_path_buf();
+    }
+    let stem = path
+        .file_stem()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    let name = match path.extension() {
+        Some(ext) => format!(
+            "{stem}_{:04}.{}",
+            u64::from(frame) + 1,
+            ext.to_string_lossy()
+        ),
+        None => format!("{stem}_{:04}", u64::from(frame) + 1),
+    };
+    path.with_file_name(name)
 }
 
 /// How long a client keeps trying to reach a coordinator that went away while its job rendered.
@@ -182,12 +234,13 @@ async fn reconnect(
     }
 }
 
-/// Streams one output of job `job_id` in `format` into the file `path` (never whole in memory);
-/// a failed or corrupt download leaves no file behind.
+/// Streams one output of frame `frame` (0-based) of job `job_id` in `format` into the file
+/// `path` (never whole in memory); a failed or corrupt download leaves no file behind.
 pub async fn fetch_to_file(
     c: &mut GrpcClient,
     job_id: &str,
     format: ImageFormat,
+    frame: u32,
     path: &Path,
 ) -> anyhow::Result<()> {
     let format = match format {
@@ -197,7 +250,7 @@ pub async fn fetch_to_file(
     let file =
         std::fs::File::create(path).with_context(|| format!("cannot create {}", path.display()))?;
     let mut out = std::io::BufWriter::new(file);
-    let fetched = client::fetch_output_to(c, job_id, format, &mut out)
+    let fetched = client::fetch_frame_output_to(c, job_id, format, frame, &mut out)
         .await
         .map_err(anyhow::Error::from)
         .and_then(|_| {
@@ -228,10 +281,15 @@ pub fn run(args: SubmitArgs) -> anyhow::Result<()> {
     ))?;
     let p = status.progress.unwrap_or_default();
     println!(
-        "{}: {} species lighting solves and {} tiles in {:.2} s ({:.1} tiles/s), {} rays, {} failed attempts",
+        "{}: {} species lighting solves and {} tiles{} in {:.2} s ({:.1} tiles/s), {} rays, {} failed attempts",
         status.job_id,
         p.lighting_total,
         p.tiles_total,
+        if p.frames_total > 1 {
+            format!(" of {} frames", p.frames_total)
+        } else {
+            String::new()
+        },
         p.elapsed_s,
         p.tiles_per_s,
         p.rays_cast,

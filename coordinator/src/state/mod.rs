@@ -88,7 +88,12 @@ pub(crate) struct StoredFailure {
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub(crate) enum StoredState {
     Running,
-    Succeeded { outputs: (BlobDigest, BlobDigest) },
+    /// Succeeded with the EXR and PNG of its first frame and of every later frame (a
+    /// sequence's; empty for one frame).
+    Succeeded {
+        outputs: (BlobDigest, BlobDigest),
+        later_frames: Vec<(BlobDigest, BlobDigest)>,
+    },
     Failed(String),
     Cancelled,
 }
@@ -496,7 +501,22 @@ impl StateStore {
         };
         let (exr_sha, exr_size) = digest(outputs.map(|o| &o.exr.digest));
         let (png_sha, png_size) = digest(outputs.map(|o| &o.png.digest));
+        let later = outputs.map(|o| o.later_frames.as_slice()).unwrap_or(&[]);
         self.write("recording the end of a job in", true, |conn| {
+            for (i, f) in later.iter().enumerate() {
+                conn.execute(
+                    "INSERT OR REPLACE INTO frame_outputs (job, frame, exr_sha256, exr_size, \
+                     png_sha256, png_size) VALUES (?1, ?2, ?3, ?4, ?5, ?6)",
+                    params![
+                        to_i64(job),
+                        to_i64(i as u64 + 1),
+                        f.exr.digest.sha256.to_vec(),
+                        to_i64(f.exr.digest.size_bytes),
+                        f.png.digest.sha256.to_vec(),
+                        to_i64(f.png.digest.size_bytes)
+                    ],
+                )?;
+            }
             conn.execute(
                 "UPDATE jobs SET state = ?2, error = ?3, ended_unix_ms = ?4, elapsed_s = ?5, \
                  exr_sha256 = ?6, exr_size = ?7, png_sha256 = ?8, png_size = ?9 WHERE id = ?1",
@@ -590,6 +610,7 @@ impl StateStore {
                 "succeeded" => match (digest(12, 13)?, digest(14, 15)?) {
                     (Some(exr), Some(png)) => StoredState::Succeeded {
                         outputs: (exr, png),
+                        later_frames: Vec::new(),
                     },
                     _ => StoredState::Failed("its outputs were not recorded".into()),
                 },
@@ -624,6 +645,20 @@ impl StateStore {
                     path: r.get(1)?,
                     digest: blob_digest(&r.get::<_, Vec<u8>>(2)?, r.get(3)?)?,
                 });
+            }
+        }
+        let mut frame_outputs = self.conn.prepare(
+            "SELECT job, exr_sha256, exr_size, png_sha256, png_size FROM frame_outputs \
+             ORDER BY job, frame",
+        )?;
+        let mut rows = frame_outputs.query([])?;
+        while let Some(r) = rows.next()? {
+            if let Some(&i) = index.get(&(r.get::<_, i64>(0)? as JobId)) {
+                let exr = blob_digest(&r.get::<_, Vec<u8>>(1)?, r.get(2)?)?;
+                let png = blob_digest(&r.get::<_, Vec<u8>>(3)?, r.get(4)?)?;
+                if let StoredState::Succeeded { later_frames, .. } = &mut jobs[i].state {
+                    later_frames.push((exr, png));
+                }
             }
         }
         let mut tiles = self

@@ -70,4 +70,15 @@ pub(crate) const MIGRATIONS: &[&str] = &[
     // of workers that give no key.
     "ALTER TABLE tiles ADD COLUMN worker_key TEXT;
      ALTER TABLE failures ADD COLUMN worker_key TEXT;",
+    // 3: the outputs of the second and later frames of a succeeded sequence job (frame 0's stay
+    // in `jobs`); `frame` is 0-based.
+    "CREATE TABLE frame_outputs (
+         job INTEGER NOT NULL REFERENCES jobs(id) ON DELETE CASCADE,
+         frame INTEGER NOT NULL,
+         exr_sha256 BLOB NOT NULL,
+         exr_size INTEGER NOT NULL,
+         png_sha256 BLOB NOT NULL,
+         png_size INTEGER NOT NULL,
+         PRIMARY KEY (job, frame)
+     ) STRICT;",
 ];

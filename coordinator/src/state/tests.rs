@@ -148,6 +148,17 @@ fn an_ended_job_keeps_its_outputs_and_a_forgotten_one_leaves_no_rows() {
             path: "x/image.png".into(),
             digest: BlobDigest::of(b"png"),
         },
+        // A sequence's second frame: its outputs come back from their own table.
+        later_frames: vec![crate::domain::FrameFiles {
+            exr: OutputFile {
+                path: "x/frame_0002.exr".into(),
+                digest: BlobDigest::of(b"exr 2"),
+            },
+            png: OutputFile {
+                path: "x/frame_0002.png".into(),
+                digest: BlobDigest::of(b"png 2"),
+            },
+        }],
     };
     store
         .end_job(1, &JobState::Succeeded, Some(&outputs), 2.5)
@@ -161,7 +172,8 @@ fn an_ended_job_keeps_its_outputs_and_a_forgotten_one_leaves_no_rows() {
     assert_eq!(
         r.jobs[0].state,
         StoredState::Succeeded {
-            outputs: (outputs.exr.digest, outputs.png.digest)
+            outputs: (outputs.exr.digest, outputs.png.digest),
+            later_frames: vec![(BlobDigest::of(b"exr 2"), BlobDigest::of(b"png 2"))],
         }
     );
     assert_eq!(r.jobs[0].elapsed_s, Some(2.5));
