@@ -262,6 +262,7 @@ mod tests {
             },
             render: Default::default(),
             lighting: Default::default(),
+            sequence: None,
         };
         PreparedScene::from_models(&scene, vec![model]).unwrap()
     }
