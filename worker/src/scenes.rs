@@ -219,6 +219,10 @@ impl SceneCache {
             );
             return Ok(entry);
         }
+        // A frame of a shadow study (or any scene that differs from a held one only in its
+        // camera, sun and sky) keeps that one's species models and BVHs and only attaches its
+        // own lighting.
+        let geometry = self.same_geometry(&scene);
         let started = std::time::Instant::now();
         let prepared = if scene.wants_lb() {
             if lighting.len() != scene.species.len() {
@@ -242,7 +246,8 @@ impl SceneCache {
                 blobs.push(bytes);
             }
             let hex = hex.clone();
-            tokio::task::spawn_blocking(move || prepare_lit(&scene, &blobs, &hex))
+            let geometry = geometry.clone();
+            tokio::task::spawn_blocking(move || prepare_lit(&scene, &blobs, &hex, geometry))
                 .await
                 .map_err(|e| {
                     fail(
@@ -261,15 +266,19 @@ impl SceneCache {
                     ),
                 ));
             }
-            tokio::task::spawn_blocking(move || PreparedScene::prepare_geometry(&scene))
-                .await
-                .map_err(|e| {
-                    fail(
-                        FailureKind::Transient,
-                        format!("preparation task failed: {e}"),
-                    )
-                })?
-                .map_err(|e| fail(FailureKind::Fatal, e.to_string()))?
+            let geometry = geometry.clone();
+            tokio::task::spawn_blocking(move || match geometry {
+                Some(base) => Ok(base.relit(&scene)),
+                None => PreparedScene::prepare_geometry(&scene),
+            })
+            .await
+            .map_err(|e| {
+                fail(
+                    FailureKind::Transient,
+                    format!("preparation task failed: {e}"),
+                )
+            })?
+            .map_err(|e| fail(FailureKind::Fatal, e.to_string()))?
         };
         let prepare_s = started.elapsed().as_secs_f64();
         metrics.scene_prepared(prepare_s);
@@ -278,7 +287,15 @@ impl SceneCache {
             .lock()
             .unwrap_or_else(std::sync::PoisonError::into_inner) = Some(prepare_s);
         let entry = self.insert(key.clone(), Arc::new(prepared), lighting);
-        tracing::info!(scene = %scene_digest, preparation = %key, "scene prepared");
+        if geometry.is_some() {
+            tracing::info!(
+                scene = %scene_digest,
+                preparation = %key,
+                "scene prepared on the geometry of a held one with another camera, sun or sky"
+            );
+        } else {
+            tracing::info!(scene = %scene_digest, preparation = %key, "scene prepared");
+        }
         Ok(entry)
     }
 
@@ -318,6 +335,17 @@ impl SceneCache {
             .map(|e| Arc::clone(&e.scene.prepared))?;
         let reaimed = Arc::new(base.reaimed(scene));
         Some(self.insert(key.to_string(), reaimed, lighting.to_vec()))
+    }
+
+    /// A held prepared scene whose scene differs from `scene` only in its camera, sun and sky,
+    /// if there is one: its species models and BVHs hold for `scene`.
+    fn same_geometry(&self, scene: &Scene) -> Option<Arc<PreparedScene>> {
+        self.entries
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner)
+            .iter()
+            .find(|e| e.scene.prepared.differs_only_in_view(scene))
+            .map(|e| Arc::clone(&e.scene.prepared))
     }
 
     /// Runs an LB task: generates or loads species `species_index` of the assignment's scene and
@@ -441,8 +469,15 @@ fn preparation_key(scene: &BlobDigest, lighting: &[BlobDigest]) -> String {
 /// Prepares an LB-lit scene with its species lighting `blobs` (one per species, in order). A blob
 /// that does not decode, or was solved for another species or settings than the species it is
 /// given for, is [`FailureKind::LightingUnusable`] naming that species, so that the coordinator
-/// solves it again instead of failing every tile that carries it.
-fn prepare_lit(scene: &Scene, blobs: &[Vec<u8>], hex: &str) -> Result<PreparedScene, TaskFailure> {
+/// solves it again instead of failing every tile that carries it. With `geometry`, a prepared
+/// scene that [`PreparedScene::differs_only_in_view`] from `scene`, its species models and BVHs
+/// are reused ([`PreparedScene::relit`]) instead of built again.
+fn prepare_lit(
+    scene: &Scene,
+    blobs: &[Vec<u8>],
+    hex: &str,
+    geometry: Option<Arc<PreparedScene>>,
+) -> Result<PreparedScene, TaskFailure> {
     let unusable = |species: usize, message: String| {
         failure(hex, FailureKind::LightingUnusable { species }, message)
     };
@@ -456,8 +491,11 @@ fn prepare_lit(scene: &Scene, blobs: &[Vec<u8>], hex: &str) -> Result<PreparedSc
                 .map_err(|e| unusable(i, format!("species {:?} lighting blob: {e}", def.name)))
         })
         .collect::<Result<Vec<_>, _>>()?;
-    let mut ps = PreparedScene::prepare_geometry(scene)
-        .map_err(|e| failure(hex, FailureKind::Fatal, e.to_string()))?;
+    let mut ps = match geometry {
+        Some(base) => base.relit(scene),
+        None => PreparedScene::prepare_geometry(scene)
+            .map_err(|e| failure(hex, FailureKind::Fatal, e.to_string()))?,
+    };
     let given: Vec<_> = lights.iter().map(LbSpeciesLight::key).collect();
     if let Err(e) = ps.attach_lb(lights) {
         // Which species? Only on this path is every mesh hashed a second time.
@@ -575,7 +613,7 @@ model = "ambient"
     }
 
     #[tokio::test]
-    async fn a_scene_that_differs_only_in_its_camera_reuses_the_preparation_and_renders_the_same() {
+    async fn a_frame_with_another_camera_or_sun_reuses_the_geometry_and_renders_the_same() {
         let dir = tempfile::tempdir().unwrap();
         let blobs = Arc::new(BlobCache::open(dir.path(), 1 << 20).unwrap());
         let obj = b"v -1 0 0\nv 1 0 0\nv 0 0 3\nusemtl bark\nf 1 2 3\n".to_vec();
@@ -633,9 +671,27 @@ model = "ambient"
         };
         assert_eq!(pixels(&b.prepared), pixels(&fresh));
         assert_ne!(pixels(&a.prepared), pixels(&b.prepared), "the camera moved");
-        // Another sun is another scene: prepared anew, with its own sun.
+        assert!(
+            Arc::ptr_eq(&a.prepared.accel, &b.prepared.accel),
+            "the moved frame shares the held BVHs"
+        );
+        // Another sun (a shadow study's next frame) keeps the geometry too: the species models
+        // and BVHs are shared, the sun is its own, and it renders as a fresh preparation does.
         let c = prepare(&other_sun).await;
         assert_ne!(c.prepared.sun_dir, a.prepared.sun_dir);
+        assert!(
+            Arc::ptr_eq(&a.prepared.accel, &c.prepared.accel)
+                && Arc::ptr_eq(&a.prepared.species, &c.prepared.species),
+            "a frame under another sun shares the held species models and BVHs"
+        );
+        let mut fresh_sun = Scene::from_toml_str(&other_sun).unwrap();
+        for s in &mut fresh_sun.species {
+            s.mesh = Some(blobs.path_of(&obj_digest));
+        }
+        let fresh_sun = PreparedScene::prepare_geometry(&fresh_sun).unwrap();
+        assert_eq!(fresh_sun.sun_dir, c.prepared.sun_dir);
+        assert_eq!(pixels(&c.prepared), pixels(&fresh_sun));
+        assert_ne!(pixels(&c.prepared), pixels(&a.prepared), "the sun moved");
         assert_eq!(cache.len(), 3);
     }
 }

@@ -15,6 +15,7 @@
 //! numbers come from `sampler.rs`, pure functions of (seed, pixel, sample, bounce, dimension).
 
 use std::fmt;
+use std::sync::Arc;
 
 use glam::{Affine3A, Quat, Vec3};
 use rayon::prelude::*;
@@ -68,16 +69,17 @@ impl fmt::Display for PrepareError {
 impl std::error::Error for PrepareError {}
 
 /// A scene ready to trace: species geometry, both BVH levels and the camera frame. Built once per
-/// scene and shared by every tile; a frame of the same scene through another camera is a copy
-/// ([`PreparedScene::reaimed`]), not a new preparation.
+/// scene and shared by every tile. A frame of the same scene through another camera
+/// ([`PreparedScene::reaimed`]), or under another sun and sky ([`PreparedScene::relit`]), shares
+/// the species models and BVHs of this one (reference counted), not a new preparation.
 #[derive(Clone)]
 pub struct PreparedScene {
     /// The validated scene.
     pub scene: Scene,
-    /// Species models, in the order of `scene.species`.
-    pub species: Vec<SpeciesModel>,
-    /// Acceleration structures and GPU-ready arrays.
-    pub accel: SceneAccel,
+    /// Species models, in the order of `scene.species`; shared by the frames of a sequence.
+    pub species: Arc<Vec<SpeciesModel>>,
+    /// Acceleration structures and GPU-ready arrays; shared by the frames of a sequence.
+    pub accel: Arc<SceneAccel>,
     /// The camera.
     pub camera: CameraFrame,
     /// Unit vector towards the sun.
@@ -172,8 +174,8 @@ impl PreparedScene {
         check_traversal_depth(&accel, scene)?;
         Ok(PreparedScene {
             scene: scene.clone(),
-            species,
-            accel,
+            species: Arc::new(species),
+            accel: Arc::new(accel),
             camera: CameraFrame::new(&scene.camera),
             sun_dir: scene.sun.direction_to_sun(),
             indirect: IndirectLight::Ambient,
@@ -271,6 +273,38 @@ impl PreparedScene {
         p.scene.camera = scene.camera.clone();
         p.camera = CameraFrame::new(&scene.camera);
         p
+    }
+
+    /// Whether `scene` is this prepared scene's scene but for its camera, sun and sky: species,
+    /// instances, ground, render and lighting settings equal, so the species models and BVHs
+    /// hold for it (none depends on the view or the lights), while the species' lighting may
+    /// need other solves (another sun elevation can need another sun basis) and the scene-level
+    /// lighting a new solve. What frames of a shadow study share.
+    pub fn differs_only_in_view(&self, scene: &Scene) -> bool {
+        let mut same_view = scene.clone();
+        same_view.camera = self.scene.camera.clone();
+        same_view.sun = self.scene.sun.clone();
+        same_view.sky = self.scene.sky.clone();
+        same_view == self.scene
+    }
+
+    /// This prepared scene's geometry — species models and BVHs, shared, neither copied nor
+    /// rebuilt — under `scene`'s camera, sun and sky, for a `scene` that
+    /// [`Self::differs_only_in_view`]. The indirect term is ambient and there is no scene-level
+    /// lighting until [`Self::attach_lb`] is given the species lighting for the new sun (it
+    /// solves the scene-level lighting too, as after [`Self::prepare_geometry`]).
+    pub fn relit(&self, scene: &Scene) -> PreparedScene {
+        debug_assert!(self.differs_only_in_view(scene));
+        PreparedScene {
+            scene: scene.clone(),
+            species: Arc::clone(&self.species),
+            accel: Arc::clone(&self.accel),
+            camera: CameraFrame::new(&scene.camera),
+            sun_dir: scene.sun.direction_to_sun(),
+            indirect: IndirectLight::Ambient,
+            leaf_t_over_r: self.leaf_t_over_r,
+            scene_light: None,
+        }
     }
 
     /// Solves the scene-level lighting (lb-model §12) for this scene's instances and lights and
