@@ -153,6 +153,7 @@ impl SceneCache {
         // has its external files embedded by the client, so the blob alone is the model).
         for s in &mut scene.species {
             let name = s.name.clone();
+            let is_gltf = s.gltf.is_some();
             if let Some(mesh) = s.file_mut() {
                 let written = mesh.to_string_lossy().into_owned();
                 let asset = assets.iter().find(|a| a.path == written).ok_or_else(|| {
@@ -162,7 +163,21 @@ impl SceneCache {
                 })?;
                 let d = BlobDigest::from_proto_opt(asset.digest.as_ref())
                     .map_err(|e| fail(format!("asset {written:?}: {e}")))?;
-                self.fetch(source, d).await.map_err(transient)?;
+                let bytes = self.fetch(source, d).await.map_err(transient)?;
+                // The blob alone is the model: a glTF naming other files would have them read
+                // beside the blob, among this worker's cached blobs.
+                if is_gltf {
+                    let external = sylva_core::species::gltf::external_uris(&bytes)
+                        .map_err(|e| fail(format!("species {name:?}: glTF {written:?}: {e}")))?;
+                    if !external.is_empty() {
+                        return Err(fail(format!(
+                            "species {name:?}: glTF {written:?} names external files \
+                             ({}); on the farm a glTF species is one self-contained file \
+                             (`sylva submit` embeds a .gltf's files as data: URIs)",
+                            external.join(", ")
+                        )));
+                    }
+                }
                 *mesh = self.blobs.path_of(&d);
             }
         }

@@ -39,6 +39,7 @@
 
 use std::collections::HashMap;
 use std::path::{Component, Path, PathBuf};
+use std::sync::Arc;
 
 use base64::Engine;
 use glam::{Mat3, Mat4, Vec2, Vec3};
@@ -60,6 +61,14 @@ pub const MAX_TEXTURE_EDGE_PX: u32 = 8192;
 pub const MAX_ATLAS_EDGE_PX: u32 = 16384;
 /// Deepest accepted node hierarchy (guards against cycles, which glTF forbids).
 pub const MAX_NODE_DEPTH: usize = 256;
+/// Largest accepted number of vertices after every node's primitives are placed (three per
+/// triangle of a closed mesh, as many as [`MAX_GLTF_TRIANGLES`]): a small file whose nodes reuse one large mesh many
+/// times is refused before it is expanded.
+pub const MAX_GLTF_VERTICES: usize = MAX_GLTF_TRIANGLES;
+/// Largest accepted number of texels decoded and baked in all, over every image and every
+/// distinct baked material texture (2^27 = 128 Mi texels, 512 MiB as RGBA8): a small file of
+/// highly compressible images used by many materials is refused before it is expanded.
+pub const MAX_GLTF_TEXELS: u64 = 1 << 27;
 
 /// Reads an external file a `.gltf` names, by its relative path (URI already decoded and
 /// checked by [`relative_uri_path`]); returns its bytes or why not.
@@ -181,6 +190,14 @@ pub fn read_gltf(
         .buffers()
         .map(|buffer| {
             let data = match buffer.source() {
+                // glTF 2.0 (GLB-stored buffer): only the first buffer may be the binary chunk,
+                // so it is copied once, however many buffers name it.
+                gltf::buffer::Source::Bin if buffer.index() != 0 => {
+                    return Err(err(format!(
+                        "buffer {} has no uri, but only buffer 0 may be the binary chunk",
+                        buffer.index()
+                    )))
+                }
                 gltf::buffer::Source::Bin => gltf.blob.clone().ok_or_else(|| {
                     err(format!(
                         "buffer {} is the binary chunk, but the file has none",
@@ -219,6 +236,9 @@ pub fn read_gltf(
         slots: Vec::new(),
         material_slot: HashMap::new(),
         images: HashMap::new(),
+        baked: HashMap::new(),
+        visited: vec![false; gltf.document.nodes().len()],
+        texels: 0,
     };
     // y-up to z-up: (x, y, z) → (x, -z, y).
     let y_up_to_z_up = Mat4::from_cols(
@@ -337,7 +357,7 @@ fn percent_decode(text: &str) -> Option<String> {
 /// One material as it is baked, and the triangles that use it.
 struct Slot {
     summary: MaterialSummary,
-    texture: Texture,
+    texture: Arc<Texture>,
 }
 
 /// Where a triangle came from: its material slot and its primitive (for atlas errors).
@@ -359,8 +379,19 @@ struct Builder<'a> {
     primitive_labels: Vec<String>,
     slots: Vec<Slot>,
     material_slot: HashMap<Option<usize>, usize>,
-    images: HashMap<usize, Texture>,
+    images: HashMap<usize, Arc<Texture>>,
+    /// Baked textures by (image, base-colour factor bits, surface, cutoff bits): materials that
+    /// bake the same texture share it.
+    baked: HashMap<BakeKey, Arc<Texture>>,
+    /// Nodes already placed: a glTF node has at most one parent, and a file whose nodes share a
+    /// child (which would be placed once per path to it) is refused.
+    visited: Vec<bool>,
+    /// Texels decoded and baked so far, against [`MAX_GLTF_TEXELS`].
+    texels: u64,
 }
+
+/// What a baked texture is made from (`f32`s as bits, so the key can hash).
+type BakeKey = (Option<usize>, [u32; 4], Surface, Option<u32>);
 
 fn mesh_label(mesh: &gltf::Mesh<'_>) -> String {
     match mesh.name() {
@@ -385,6 +416,15 @@ impl Builder<'_> {
                 "node {} is deeper than {MAX_NODE_DEPTH} levels (or the hierarchy has a cycle)",
                 node.index()
             )));
+        }
+        match self.visited.get_mut(node.index()) {
+            Some(seen) if !*seen => *seen = true,
+            _ => {
+                return Err(self.err(format!(
+                    "node {} is reached twice: it is the child of two nodes, listed twice, or                      also a root of the scene, but a glTF node has at most one parent",
+                    node.index()
+                )))
+            }
         }
         let local = Mat4::from_cols_array_2d(&node.transform().matrix());
         let world = snap_near_integers(parent * local);
@@ -505,6 +545,11 @@ impl Builder<'_> {
                 "the model has more than {MAX_GLTF_TRIANGLES} triangles"
             ));
         }
+        if self.mesh.positions.len() + count > MAX_GLTF_VERTICES {
+            return Err(format!(
+                "the model has more than {MAX_GLTF_VERTICES} vertices once every node's                  primitives are placed"
+            ));
+        }
         let linear = Mat3::from_mat4(world);
         let determinant = linear.determinant();
         if determinant == 0.0 || !determinant.is_finite() {
@@ -582,12 +627,34 @@ impl Builder<'_> {
             return Err(context(format!("baseColorFactor {factor:?} is not finite")));
         }
         let image = match pbr.base_color_texture() {
-            Some(info) => Some(self.image(&info.texture().source()).map_err(context)?),
+            Some(info) => {
+                let source = info.texture().source();
+                Some((
+                    source.index(),
+                    self.image(&source).map_err(|m| context(m.clone()))?,
+                ))
+            }
             None => None,
         };
-        let texture_size_px = image.as_ref().map(|t| [t.width, t.height]);
-        let source = image.unwrap_or_else(|| Texture::solid([255; 4]));
-        let texture = bake(&source, factor, surface, alpha_cutoff);
+        let texture_size_px = image.as_ref().map(|(_, t)| [t.width, t.height]);
+        let key: BakeKey = (
+            image.as_ref().map(|(i, _)| *i),
+            factor.map(f32::to_bits),
+            surface,
+            alpha_cutoff.map(f32::to_bits),
+        );
+        let texture = match self.baked.get(&key) {
+            Some(t) => Arc::clone(t),
+            None => {
+                let solid = Texture::solid([255; 4]);
+                let source = image.as_ref().map_or(&solid, |(_, t)| t.as_ref());
+                self.spend_texels(u64::from(source.width) * u64::from(source.height))
+                    .map_err(context)?;
+                let t = Arc::new(bake(source, factor, surface, alpha_cutoff));
+                self.baked.insert(key, Arc::clone(&t));
+                t
+            }
+        };
         let opaque = texture
             .texels
             .iter()
@@ -608,10 +675,21 @@ impl Builder<'_> {
         Ok(slot)
     }
 
+    /// Counts `texels` more decoded or baked texels against [`MAX_GLTF_TEXELS`].
+    fn spend_texels(&mut self, texels: u64) -> Result<(), String> {
+        self.texels += texels;
+        if self.texels > MAX_GLTF_TEXELS {
+            return Err(format!(
+                "the model's images and baked textures need more than {MAX_GLTF_TEXELS} texels"
+            ));
+        }
+        Ok(())
+    }
+
     /// The decoded RGBA8 image, cached by image index.
-    fn image(&mut self, image: &gltf::Image<'_>) -> Result<Texture, String> {
+    fn image(&mut self, image: &gltf::Image<'_>) -> Result<Arc<Texture>, String> {
         if let Some(t) = self.images.get(&image.index()) {
-            return Ok(t.clone());
+            return Ok(Arc::clone(t));
         }
         let what = format!("image {}", image.index());
         // Read from the JSON: `Image::source` panics on an image without a MIME type or source.
@@ -650,8 +728,11 @@ impl Builder<'_> {
                 .map_err(|m| format!("{what}: {m}"))?,
             (None, None) => return Err(format!("{what} has neither a bufferView nor a uri")),
         };
-        let texture = decode_png(&bytes).map_err(|m| format!("{what}: {m}"))?;
-        self.images.insert(image.index(), texture.clone());
+        let (width, height) = png_dimensions(&bytes).map_err(|m| format!("{what}: {m}"))?;
+        self.spend_texels(u64::from(width) * u64::from(height))
+            .map_err(|m| format!("{what}: {m}"))?;
+        let texture = Arc::new(decode_png(&bytes).map_err(|m| format!("{what}: {m}"))?);
+        self.images.insert(image.index(), Arc::clone(&texture));
         Ok(texture)
     }
 
@@ -684,10 +765,10 @@ impl Builder<'_> {
             if slot.summary.surface != surface || slot.summary.triangles == 0 {
                 continue;
             }
-            let region = match regions
-                .iter()
-                .position(|&r| self.slots[r].texture == slot.texture)
-            {
+            let region = match regions.iter().position(|&r| {
+                Arc::ptr_eq(&self.slots[r].texture, &slot.texture)
+                    || self.slots[r].texture == slot.texture
+            }) {
                 Some(r) => r,
                 None => {
                     regions.push(s);
@@ -698,7 +779,7 @@ impl Builder<'_> {
         }
         match regions.as_slice() {
             [] => return Ok(Texture::solid([128, 128, 128, 255])),
-            [only] => return Ok(self.slots[*only].texture.clone()),
+            [only] => return Ok(self.slots[*only].texture.as_ref().clone()),
             _ => {}
         }
         let width_px = regions
@@ -723,7 +804,8 @@ impl Builder<'_> {
             height: height_px,
             texels: vec![[0, 0, 0, 0]; (width_px * height_px) as usize],
         };
-        // (x scale, y offset, y scale) per region, in atlas coordinates.
+        // (x scale, y offset, y scale, region width, region height) per region, in atlas
+        // coordinates and texels.
         let mut placement = Vec::with_capacity(regions.len());
         let mut row = 0u32;
         for &r in &regions {
@@ -738,11 +820,15 @@ impl Builder<'_> {
                 t.width as f32 / width_px as f32,
                 row as f32 / height_px as f32,
                 t.height as f32 / height_px as f32,
+                t.width as f32,
+                t.height as f32,
             ));
             row += t.height;
         }
         // Each vertex is remapped for one cell; a vertex shared by triangles in other cells is
-        // duplicated.
+        // duplicated. Cells and remapped coordinates come from the file's coordinates
+        // (`original`, which copies join), never from a vertex another triangle already moved.
+        let mut original: Vec<Vec2> = self.mesh.uvs.clone();
         let mut vertex_cell: HashMap<u32, (i64, i64, u32)> = HashMap::new();
         for t in 0..self.mesh.triangles.len() {
             if self.mesh.surfaces[t] != surface {
@@ -750,7 +836,7 @@ impl Builder<'_> {
             }
             let source = self.triangle_slot[t];
             let region = region_of_slot[&source.slot];
-            let uvs = self.mesh.triangles[t].map(|v| self.mesh.uvs[v as usize]);
+            let uvs = self.mesh.triangles[t].map(|v| original[v as usize]);
             let lo = uvs[0].min(uvs[1]).min(uvs[2]);
             let hi = uvs[0].max(uvs[1]).max(uvs[2]);
             let cell = lo.floor();
@@ -778,36 +864,25 @@ impl Builder<'_> {
                         let copy = self.mesh.push_vertex(
                             self.mesh.positions[i],
                             self.mesh.normals[i],
-                            self.original_uv(v, &vertex_cell, &placement),
+                            original[i],
                         );
+                        original.push(original[i]);
                         vertex_cell.insert(copy, key);
                         self.mesh.triangles[t][corner] = copy;
                         copy
                     }
                 };
-                let (sx, oy, sy) = placement[region];
-                let uv = self.mesh.uvs[v as usize] - cell;
-                self.mesh.uvs[v as usize] = Vec2::new(uv.x * sx, oy + uv.y * sy);
+                let (sx, oy, sy, w_px, h_px) = placement[region];
+                // Inset by half a texel, so that a coordinate on the cell's edge (u = 1) and
+                // float rounding stay in this region's texels, never the next region's or the
+                // padding beside a narrower one.
+                let uv = original[v as usize] - cell;
+                let u = uv.x.clamp(0.5 / w_px, 1.0 - 0.5 / w_px);
+                let w = uv.y.clamp(0.5 / h_px, 1.0 - 0.5 / h_px);
+                self.mesh.uvs[v as usize] = Vec2::new(u * sx, oy + w * sy);
             }
         }
         Ok(atlas)
-    }
-
-    /// The file's texture coordinate of a vertex already remapped into an atlas region.
-    fn original_uv(
-        &self,
-        v: u32,
-        vertex_cell: &HashMap<u32, (i64, i64, u32)>,
-        placement: &[(f32, f32, f32)],
-    ) -> Vec2 {
-        let uv = self.mesh.uvs[v as usize];
-        match vertex_cell.get(&v) {
-            Some(&(cx, cy, region)) => {
-                let (sx, oy, sy) = placement[region as usize];
-                Vec2::new(uv.x / sx + cx as f32, (uv.y - oy) / sy + cy as f32)
-            }
-            None => uv,
-        }
     }
 }
 
@@ -879,8 +954,9 @@ fn bake(image: &Texture, factor: [f32; 4], surface: Surface, cutoff: Option<f32>
     }
 }
 
-/// Decodes a PNG image to RGBA8, refusing other formats and images above the edge limit.
-fn decode_png(bytes: &[u8]) -> Result<Texture, String> {
+/// The size of a PNG image from its header, `(width, height)` texels, refusing other formats
+/// and images above the edge limit; nothing is decoded.
+fn png_dimensions(bytes: &[u8]) -> Result<(u32, u32), String> {
     if !bytes.starts_with(b"\x89PNG\r\n\x1a\n") {
         let kind = if bytes.starts_with(&[0xFF, 0xD8]) {
             "JPEG"
@@ -901,6 +977,12 @@ fn decode_png(bytes: &[u8]) -> Result<Texture, String> {
             "the image is {width}×{height} texels; each edge must be 1 to {MAX_TEXTURE_EDGE_PX}"
         ));
     }
+    Ok((width, height))
+}
+
+/// Decodes a PNG image to RGBA8, refusing other formats and images above the edge limit.
+fn decode_png(bytes: &[u8]) -> Result<Texture, String> {
+    let (width, height) = png_dimensions(bytes)?;
     let rgba = image::load_from_memory_with_format(bytes, image::ImageFormat::Png)
         .map_err(|e| format!("cannot decode the PNG: {e}"))?
         .to_rgba8();
@@ -1058,18 +1140,7 @@ fn read_indices(accessor: &gltf::Accessor<'_>, buffers: &[Vec<u8>]) -> Result<Ve
 pub fn embed_external_files(bytes: &[u8], path: &Path) -> Result<Vec<u8>, SpeciesError> {
     let err = |message: String| parse_error(path, message);
     let base = path.parent().unwrap_or_else(|| Path::new("."));
-    let is_glb = bytes.starts_with(b"glTF");
-    let glb = if is_glb {
-        Some(gltf::Glb::from_slice(bytes).map_err(|e| err(format!("not a valid .glb: {e}")))?)
-    } else {
-        None
-    };
-    let json_bytes: &[u8] = match &glb {
-        Some(glb) => &glb.json,
-        None => bytes,
-    };
-    let mut json: Value =
-        serde_json::from_slice(json_bytes).map_err(|e| err(format!("not valid glTF JSON: {e}")))?;
+    let (glb, mut json) = json_of(bytes).map_err(err)?;
     let mut total_bytes = bytes.len() as u64;
     let mut changed = false;
     for (list, default_mime) in [
@@ -1109,6 +1180,17 @@ pub fn embed_external_files(bytes: &[u8], path: &Path) -> Result<Vec<u8>, Specie
         return Ok(bytes.to_vec());
     }
     let new_json = serde_json::to_vec(&json).map_err(|e| err(format!("cannot write JSON: {e}")))?;
+    let bin_bytes = glb
+        .as_ref()
+        .and_then(|g| g.bin.as_ref())
+        .map_or(0, |b| b.len() as u64);
+    let embedded_bytes = new_json.len() as u64 + bin_bytes;
+    if embedded_bytes > MAX_GLTF_BYTES {
+        return Err(err(format!(
+            "with its files embedded (base64) the model is {embedded_bytes} bytes, above the \
+             limit of {MAX_GLTF_BYTES} bytes"
+        )));
+    }
     match glb {
         None => Ok(new_json),
         Some(glb) => {
@@ -1121,6 +1203,46 @@ pub fn embed_external_files(bytes: &[u8], path: &Path) -> Result<Vec<u8>, Specie
                 .map_err(|e| err(format!("cannot write the .glb: {e}")))
         }
     }
+}
+
+/// The `.glb` container (if `bytes` is one) and the glTF JSON.
+fn json_of(bytes: &[u8]) -> Result<(Option<gltf::Glb<'_>>, Value), String> {
+    let glb = if bytes.starts_with(b"glTF") {
+        Some(gltf::Glb::from_slice(bytes).map_err(|e| format!("not a valid .glb: {e}"))?)
+    } else {
+        None
+    };
+    let json_bytes: &[u8] = match &glb {
+        Some(glb) => &glb.json,
+        None => bytes,
+    };
+    let json =
+        serde_json::from_slice(json_bytes).map_err(|e| format!("not valid glTF JSON: {e}"))?;
+    Ok((glb, json))
+}
+
+/// The external files (relative URIs, as written) that a glTF's buffers and images name; empty
+/// for a self-contained model. A farm worker reads glTF species only from their one embedded
+/// blob and refuses a model that names other files (a client that did not embed them, or a
+/// file naming the worker's own cached blobs).
+pub fn external_uris(bytes: &[u8]) -> Result<Vec<String>, String> {
+    let (_, json) = json_of(bytes)?;
+    let mut uris = Vec::new();
+    for list in ["buffers", "images"] {
+        for item in json
+            .get(list)
+            .and_then(Value::as_array)
+            .into_iter()
+            .flatten()
+        {
+            if let Some(uri) = item.get("uri").and_then(Value::as_str) {
+                if !uri.starts_with("data:") {
+                    uris.push(uri.to_string());
+                }
+            }
+        }
+    }
+    Ok(uris)
 }
 
 #[cfg(test)]

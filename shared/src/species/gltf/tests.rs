@@ -460,6 +460,140 @@ fn atlas_triangles_crossing_a_repeat_cell_are_refused_naming_mesh_primitive_and_
     read_gltf(&doc.glb(), Path::new("t.glb"), None).expect("one material repeats");
 }
 
+/// A quad (two triangles sharing two vertices) of two leaf materials whose texture coordinates
+/// fill the repeat cell u ∈ [2, 3], v ∈ [0, 1] to its edges.
+fn shared_vertex_quad_of_two_materials() -> Doc {
+    let mut doc = two_leaf_materials(2.9);
+    let p = doc.vec3s(&[
+        [0.0, 0.0, 0.0],
+        [1.0, 0.0, 0.0],
+        [0.0, 1.0, 0.0],
+        [1.0, 1.0, 0.0],
+    ]);
+    let uv = doc.vec2s(&[[2.0, 0.0], [3.0, 0.0], [2.0, 1.0], [3.0, 1.0]]);
+    let indices = doc.u16_indices(&[0, 1, 2, 2, 1, 3]);
+    for primitive in doc.json["meshes"][0]["primitives"]
+        .as_array_mut()
+        .expect("list")
+    {
+        primitive["attributes"] = json!({ "POSITION": p, "TEXCOORD_0": uv });
+        primitive["indices"] = json!(indices);
+    }
+    doc
+}
+
+#[test]
+fn atlas_coordinates_of_shared_vertices_and_cell_edges_stay_in_their_own_region() {
+    let model = read_gltf(
+        &shared_vertex_quad_of_two_materials().glb(),
+        Path::new("t.glb"),
+        None,
+    )
+    .expect("each triangle lies in one cell");
+    let atlas = &model.leaf_texture;
+    assert_eq!(
+        (atlas.width, atlas.height),
+        (2, 3),
+        "2×2 texture over 1×1 red"
+    );
+    // The quad's corners in the file: (2,0) (3,0) (2,1) (3,1), i.e. texels (0,0) (1,0) (0,1)
+    // (1,1) of the needles texture, whose texel (1, 0) is a hole.
+    let texel_of_corner = |uv_file: Vec2| -> [u8; 4] {
+        match (uv_file.x > 2.5, uv_file.y > 0.5) {
+            (true, false) => [10, 200, 10, 0],
+            _ => [10, 200, 10, 255],
+        }
+    };
+    let file_uvs = [
+        Vec2::new(2.0, 0.0),
+        Vec2::new(3.0, 0.0),
+        Vec2::new(2.0, 1.0),
+        Vec2::new(3.0, 1.0),
+    ];
+    let file_corners = [[0usize, 1, 2], [2, 1, 3]];
+    for t in 0..4 {
+        let material = t / 2; // needles' two triangles, then petals' two
+        let corners = model.mesh.triangles[t];
+        let mut centre = Vec2::ZERO;
+        for (k, &v) in corners.iter().enumerate() {
+            let uv = model.mesh.uvs[v as usize];
+            centre += uv / 3.0;
+            let want = if material == 0 {
+                texel_of_corner(file_uvs[file_corners[t % 2][k]])
+            } else {
+                [255, 0, 0, 255]
+            };
+            assert_eq!(atlas.texel(uv), want, "triangle {t} corner {k} at {uv}");
+        }
+        let region_rows = if material == 0 {
+            0.0..2.0 / 3.0
+        } else {
+            2.0 / 3.0..1.0
+        };
+        assert!(
+            region_rows.contains(&centre.y) && centre.x < 1.0,
+            "triangle {t} samples inside its own region, not a neighbour's: centre {centre}"
+        );
+    }
+}
+
+#[test]
+fn a_node_reached_twice_is_refused_instead_of_placed_once_per_path() {
+    // Node 1 is a child of node 0 twice: placed per path, 2^depth copies of a chain would grow
+    // from a few bytes of JSON.
+    let mut doc = two_leaf_materials(2.9);
+    doc.json["nodes"] = json!([{ "children": [1, 1] }, { "mesh": 0 }]);
+    doc.json["scenes"][0]["nodes"] = json!([0]);
+    let text = refusal(&doc);
+    assert!(text.contains("node 1 is reached twice"), "{text}");
+    // And a root listed twice.
+    let mut doc = two_leaf_materials(2.9);
+    doc.json["scenes"][0]["nodes"] = json!([0, 0]);
+    let text = refusal(&doc);
+    assert!(text.contains("node 0 is reached twice"), "{text}");
+}
+
+#[test]
+fn only_buffer_0_may_be_the_binary_chunk_and_workers_see_a_models_external_files() {
+    let doc = two_leaf_materials(2.9);
+    let mut json = doc.json.clone();
+    json["buffers"] = json!([{ "byteLength": doc.bin.len() }, { "byteLength": 1 }]);
+    let glb = gltf::Glb {
+        header: gltf::binary::Header {
+            magic: *b"glTF",
+            version: 2,
+            length: 0,
+        },
+        json: std::borrow::Cow::Owned(serde_json::to_vec(&json).expect("JSON")),
+        bin: Some(std::borrow::Cow::Owned(doc.bin.clone())),
+    }
+    .to_vec()
+    .expect("a glb");
+    let text = read_gltf(&glb, Path::new("two.glb"), None)
+        .expect_err("buffer 1 without uri")
+        .to_string();
+    assert!(
+        text.contains("only buffer 0 may be the binary chunk"),
+        "{text}"
+    );
+    // What a worker checks before it reads a glTF asset.
+    assert_eq!(
+        external_uris(&doc.glb()).expect("valid"),
+        Vec::<String>::new()
+    );
+    assert_eq!(
+        external_uris(&doc.embedded_gltf()).expect("valid"),
+        Vec::<String>::new()
+    );
+    let mut external = doc.json.clone();
+    external["buffers"] = json!([{ "byteLength": doc.bin.len(), "uri": "lb/cached.blob" }]);
+    let external = serde_json::to_vec(&external).expect("JSON");
+    assert_eq!(
+        external_uris(&external).expect("valid"),
+        vec!["lb/cached.blob".to_string()]
+    );
+}
+
 fn refusal(doc: &Doc) -> String {
     read_gltf(&doc.glb(), Path::new("bad.glb"), None)
         .expect_err("refused")
