@@ -24,6 +24,9 @@ pub struct DataDirLock {
     file: File,
     /// Its path, for messages.
     path: PathBuf,
+    /// Dropped after `file` (fields drop in order), so that its receivers ([`Self::released`])
+    /// learn of the release once the lock is gone.
+    released: tokio::sync::watch::Sender<()>,
 }
 
 impl DataDirLock {
@@ -64,7 +67,18 @@ impl DataDirLock {
             .and_then(|_| file.write_all(record.as_bytes()))
             .and_then(|()| file.flush())
             .map_err(storage(format!("writing the lock file {}", path.display())))?;
-        Ok(Self { file, path })
+        Ok(Self {
+            file,
+            path,
+            released: tokio::sync::watch::Sender::new(()),
+        })
+    }
+
+    /// A receiver whose `changed()` fails once this lock is released (dropped, the file
+    /// closed): what a caller that stops a coordinator waits on before starting another on the
+    /// same folder in the same process.
+    pub fn released(&self) -> tokio::sync::watch::Receiver<()> {
+        self.released.subscribe()
     }
 
     /// The lock file.
@@ -127,5 +141,23 @@ mod tests {
         let empty = std::fs::read_to_string(dir.join(LOCK_FILE_NAME)).expect("lock file kept");
         assert_eq!(empty, "", "a released lock names no holder");
         DataDirLock::acquire(&dir).expect("the folder is free once the first lock is dropped");
+    }
+
+    #[test]
+    fn the_release_signal_comes_only_once_the_folder_can_be_locked_again() {
+        let temp = tempfile::tempdir().expect("temp dir");
+        let dir = temp.path().join("data");
+        let lock = DataDirLock::acquire(&dir).expect("first lock");
+        let released = lock.released();
+        assert!(
+            released.has_changed().is_ok(),
+            "no release signal while the lock is held"
+        );
+        drop(lock);
+        assert!(
+            released.has_changed().is_err(),
+            "the signal comes with the drop"
+        );
+        DataDirLock::acquire(&dir).expect("the folder is free once the signal came");
     }
 }

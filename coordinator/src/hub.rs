@@ -86,6 +86,12 @@ pub struct Hub {
 }
 
 impl Hub {
+    /// See [`DataDirLock::released`]: fails its `changed()` once this hub is dropped and its
+    /// data folder unlocked.
+    pub(crate) fn data_folder_released(&self) -> tokio::sync::watch::Receiver<()> {
+        self._data_lock.released()
+    }
+
     /// A hub with no jobs and no workers, keeping its files in `config.data_dir` (or a temporary
     /// folder). Fails if the folder cannot be made ready, or with
     /// [`CoordinatorError::DataDirInUse`] if another coordinator holds it.

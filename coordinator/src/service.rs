@@ -202,7 +202,9 @@ impl CoordinatorHandle {
         format!("http://{}", self.addr)
     }
 
-    /// Shuts it down (worker streams and watchers end) and waits until its connections are done.
+    /// Shuts it down (worker streams and watchers end) and waits until its connections are done
+    /// and its hub is released (the data folder unlocked, so that another coordinator may start
+    /// on it).
     pub async fn shutdown(mut self) -> Result<(), ServeError> {
         if let Some(stop) = self.stop.take() {
             let _ = stop.send(());
@@ -227,15 +229,42 @@ pub fn start(
         other => std::io::Error::other(other.to_string()),
     })?;
     let (stop, stopped) = oneshot::channel::<()>();
-    let server = tokio::spawn(coordinator.serve(listener, async {
-        // Sent or dropped: either way the coordinator stops.
-        let _ = stopped.await;
-    }));
+    let released = coordinator.hub().data_folder_released();
+    let server = tokio::spawn(async move {
+        let served = coordinator
+            .serve(listener, async {
+                // Sent or dropped: either way the coordinator stops.
+                let _ = stopped.await;
+            })
+            .await;
+        data_folder_released(released).await;
+        served
+    });
     Ok(CoordinatorHandle {
         addr,
         stop: Some(stop),
         server,
     })
+}
+
+/// How long a stopped coordinator waits for the tasks still holding its hub (worker uplinks
+/// and watchers ending, an encoding in flight) before it returns anyway.
+const HUB_RELEASE_TIMEOUT: Duration = Duration::from_secs(30);
+
+/// Waits until the hub has been dropped (no task holds it any more) and its data folder's
+/// lock released, so that another coordinator may start on the folder in this process once
+/// [`CoordinatorHandle::shutdown`] returns; gives up, saying so, after [`HUB_RELEASE_TIMEOUT`].
+async fn data_folder_released(mut released: watch::Receiver<()>) {
+    let dropped = async { while released.changed().await.is_ok() {} };
+    if tokio::time::timeout(HUB_RELEASE_TIMEOUT, dropped)
+        .await
+        .is_err()
+    {
+        tracing::warn!(
+            "the stopped coordinator's hub is still held after {HUB_RELEASE_TIMEOUT:?}: its data \
+             folder stays locked until the last task holding it ends"
+        );
+    }
 }
 
 /// `RenderService` over the hub.

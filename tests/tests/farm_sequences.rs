@@ -7,6 +7,7 @@
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
+use std::time::Duration;
 
 use sylva_coordinator::client::{self, RenderApi};
 use sylva_coordinator::CoordinatorConfig;
@@ -171,6 +172,108 @@ async fn a_shadow_study_solves_once_per_sun_basis_and_matches_single_frame_jobs(
         );
         assert!(
             *png == ref_png,
+            "frame {f}: the PNG differs from its single-frame job"
+        );
+    }
+    farm.shutdown().await.unwrap();
+}
+
+/// Polls the job until at least `tiles` of its tiles are done; returns its progress then.
+async fn wait_for_tiles(farm: &Farm, job: &str, tiles: u32) -> v1::Progress {
+    let mut c = farm.client().await.unwrap();
+    loop {
+        let status = c.get_job(job).await.unwrap();
+        let p = status.progress.clone().unwrap_or_default();
+        if p.tiles_done >= tiles {
+            return p;
+        }
+        assert_eq!(
+            status.state,
+            v1::JobState::Running as i32,
+            "the job ended before {tiles} tiles were done: {}",
+            status.error
+        );
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+}
+
+/// A coordinator stopped while a 3-frame job is part done and started again on the same data
+/// folder (in the same process, as soon as the stopped one's shutdown returns) takes the job
+/// back with its recorded tiles, finishes it, and serves each frame byte for byte as its
+/// single-frame job renders it.
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_sequence_job_resumes_after_a_coordinator_restart_and_its_frames_match_single_frame_jobs()
+{
+    let dir = tempfile::tempdir().unwrap();
+    let scene = tiny_tree_scene_lb(&dir.path().join("scene"), 48, 32, 16, 16).unwrap();
+    append(
+        &scene,
+        "\n[sequence]\nframes = 3\n\
+         [[sequence.camera_keys]]\nframe = 1\nposition = [0.0, -14.0, 3.0]\nlook_at = [0.0, 0.0, 2.5]\n\
+         [[sequence.camera_keys]]\nframe = 3\nposition = [6.0, -12.0, 4.0]\nlook_at = [0.0, 0.0, 2.5]\n",
+    );
+    let config = || CoordinatorConfig {
+        data_dir: Some(dir.path().join("data")),
+        ..CoordinatorConfig::default()
+    };
+    let mut farm = Farm::start(config()).await.unwrap();
+    // Slow workers, so that the restart lands in the middle of the job: 18 tiles at 150 ms
+    // each take over a second on two workers.
+    for _ in 0..2 {
+        let (backend, _) = TestBackend::cpu()
+            .unwrap()
+            .tile_delay(Duration::from_millis(150))
+            .build();
+        farm.add_worker_with(backend).await.unwrap();
+    }
+    let job = farm.submit(&scene).await.unwrap();
+    let before = within(wait_for_tiles(&farm, &job, 4)).await;
+    assert!(
+        before.tiles_done < before.tiles_total,
+        "the restart must come before the job ends: {before:?}"
+    );
+    within(farm.restart_coordinator(config())).await.unwrap();
+    let mut c = farm.client().await.unwrap();
+    let resumed = c.get_job(&job).await.unwrap();
+    assert_eq!(
+        resumed.state,
+        v1::JobState::Running as i32,
+        "the restarted coordinator took the job back: {}",
+        resumed.error
+    );
+    let p = resumed.progress.as_ref().unwrap();
+    assert_eq!(p.frames_total, 3);
+    assert!(
+        p.tiles_done >= 1,
+        "the tiles recorded before the restart are kept: {p:?}"
+    );
+    let status = within(client::watch_until_done(&mut c, &job, false, |_| {}))
+        .await
+        .unwrap();
+    assert_eq!(
+        status.state,
+        v1::JobState::Succeeded as i32,
+        "{}",
+        status.error
+    );
+    let p = status.progress.as_ref().unwrap();
+    assert_eq!((p.frames_done, p.tiles_done), (3, 18), "{p:?}");
+    assert_eq!(p.frame_tiles_done, vec![6, 6, 6]);
+    for f in 0..3 {
+        let exr = client::fetch_frame_output(&mut c, &job, "exr", f)
+            .await
+            .unwrap();
+        let png = client::fetch_frame_output(&mut c, &job, "png", f)
+            .await
+            .unwrap();
+        let single = write_frame_scene(&scene, f);
+        let (_, ref_exr, ref_png) = within(farm.render(&single)).await.unwrap();
+        assert!(
+            exr == ref_exr,
+            "frame {f}: the EXR differs from its single-frame job"
+        );
+        assert!(
+            png == ref_png,
             "frame {f}: the PNG differs from its single-frame job"
         );
     }
