@@ -1378,3 +1378,63 @@ async fn a_result_whose_rows_were_rolled_back_is_never_acknowledged() {
     );
     assert_eq!(crate::state::inspect(&dir).unwrap().tiles_recorded, 1);
 }
+
+#[test]
+fn a_lighting_solve_done_again_holds_back_only_the_frames_that_share_it() {
+    let hub = hub();
+    // Two frames of a shadow study whose suns select two sun bases: a solve each.
+    let study = format!(
+        "{LB}\n\n[sun]\ntime = \"2026-06-21T07:00:00+02:00\"\nlatitude_deg = 48.137\n\
+         longitude_deg = 11.575\n\n[sequence]\nsun_times = [\"2026-06-21T07:00:00+02:00\", \
+         \"2026-06-21T13:00:00+02:00\"]\n"
+    );
+    let job = submit(&hub, &study);
+    assert_eq!(job.lighting_tasks, 2, "one solve per sun basis");
+    let mut a = FakeWorker::connect(&hub, "a");
+    a.credit(&hub, 2);
+    let solves = a.assignments();
+    assert_eq!(solves.len(), 2);
+    finish(
+        &hub,
+        &a,
+        solves[0].attempt,
+        TaskResult::Lighting(lighting_of_another_species()),
+    );
+    finish(
+        &hub,
+        &a,
+        solves[1].attempt,
+        TaskResult::Lighting(lighting_of_another_species_but_distinct()),
+    );
+    a.credit(&hub, 1);
+    let first = a.assignments().remove(0);
+    assert!(matches!(first.task, TaskSpec::Tile(_)), "{first:?}");
+    fail_as(
+        &hub,
+        &a,
+        first.attempt,
+        FailureKind::LightingUnusable { species: 0 },
+        "species \"maple\": LB result was solved for another species",
+    );
+    // The redo holds back the tiles of the failed tile's frame only: the other frame's tiles
+    // go out beside the new solve.
+    a.credit(&hub, 8);
+    let next = a.assignments();
+    let solves_again = next
+        .iter()
+        .filter(|x| matches!(x.task, TaskSpec::Lighting { .. }))
+        .count();
+    assert_eq!(
+        solves_again, 1,
+        "the failed frame's species is solved again"
+    );
+    let tiles: Vec<_> = next
+        .iter()
+        .filter(|x| matches!(x.task, TaskSpec::Tile(_)))
+        .collect();
+    assert_eq!(tiles.len(), 2, "the other frame's two tiles: {next:?}");
+    assert!(
+        tiles.iter().all(|t| t.scene != first.scene),
+        "no tile of the frame waiting for its new solve goes out"
+    );
+}

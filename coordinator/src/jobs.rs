@@ -275,10 +275,19 @@ fn price(
         scene.render.tile_size,
     );
     let frames = u64::from(scene.frame_count());
+    // Priced on a frame scene as it is stored (written back with every default spelled out, it
+    // can be larger than the submitted text), not on the submitted text.
+    let text_bytes = if frames > 1 {
+        scene
+            .frame(0)
+            .map_or(text_bytes, |f| f.to_toml_string().len().max(text_bytes))
+    } else {
+        text_bytes
+    };
     let frame_scene_bytes = frames.saturating_mul(text_bytes as u64);
     if frames > 1 && frame_scene_bytes > MAX_SEQUENCE_SCENE_BYTES {
         return Err(CoordinatorError::TooLarge(format!(
-            "{frames} frames of a {text_bytes}-byte scene would need about {} MiB of frame \
+            "{frames} frames of a {text_bytes}-byte frame scene would need about {} MiB of frame \
              scenes, above this coordinator's limit of {} MiB per job; render fewer frames or \
              split the sequence",
             frame_scene_bytes >> 20,
@@ -802,9 +811,21 @@ impl JobRecord {
         }
     }
 
-    /// The scheduler indices of every tile task.
-    pub(crate) fn tile_tasks(&self) -> std::ops::Range<usize> {
-        self.first_lighting_tasks..self.first_lighting_tasks + self.all_tiles()
+    /// The scheduler tasks of the tiles that use the lighting of species `species` in frame
+    /// `frame`: every tile of each frame that shares that solve (its slot), and no other, so a
+    /// solve done again holds back only the frames that need it.
+    pub(crate) fn tile_tasks_sharing_lighting(&self, frame: usize, species: usize) -> Vec<usize> {
+        let Some(slot) = self.frame_slot(frame, species) else {
+            return Vec::new();
+        };
+        let per_frame = self.tiles.len();
+        (0..self.frames as usize)
+            .filter(|&f| self.frame_slot(f, species) == Some(slot))
+            .flat_map(|f| {
+                let first = self.first_lighting_tasks + f * per_frame;
+                first..first + per_frame
+            })
+            .collect()
     }
 
     /// Tiles of all frames together.

@@ -322,8 +322,8 @@ impl Hub {
     /// A worker could not attach the lighting of species `species` to its tile task (corrupt, or
     /// solved for another species or settings): unless the job already solved that species again
     /// too often, the stored solution is forgotten, the species gets a new lighting task that
-    /// every unfinished tile waits for, and the tile goes back in line without counting against
-    /// the worker. Otherwise the report is an ordinary transient failure.
+    /// every unfinished tile of the frames sharing that solve waits for, and the tile goes back
+    /// in line without counting against the worker. Otherwise the report is an ordinary transient failure.
     pub(crate) fn lighting_unusable(
         &self,
         worker: WorkerId,
@@ -371,7 +371,10 @@ impl Hub {
             .jobs
             .get(at.job)
             .expect("a leased task's job is in the store");
-        let (cost, tiles) = (job.lighting_cost(), job.tile_tasks().collect::<Vec<_>>());
+        let (cost, tiles) = (
+            job.lighting_cost(),
+            job.tile_tasks_sharing_lighting(frame, species),
+        );
         let Some(index) = ledger.sched.add_prerequisite(at.job, cost, &tiles) else {
             return;
         };

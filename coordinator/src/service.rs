@@ -374,13 +374,13 @@ impl render_service_server::RenderService for RenderApi {
         let outputs = self.hub.outputs(id)?;
         let frames = outputs.frames();
         let Some((exr, png)) = outputs.frame(req.frame as usize) else {
-            return Err(CoordinatorError::InvalidArgument(format!(
+            // OUT_OF_RANGE, as render.proto says: a valid request past the job's last frame.
+            return Err(Status::out_of_range(format!(
                 "job {} has {frames} frame(s), 0..={} (0-based); there is no frame {}",
                 req.job_id,
-                frames - 1,
+                frames.saturating_sub(1),
                 req.frame
-            ))
-            .into());
+            )));
         };
         let output = match req.format.as_str() {
             "exr" => exr.clone(),

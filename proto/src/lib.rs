@@ -25,8 +25,9 @@ pub const FILE_DESCRIPTOR_SET: &[u8] =
 /// The protocol revision of `proto/sylva/v1`, sent in a worker's hello. 3: `TilePixels` carries
 /// the `ambient` AOV (a revision-2 worker's tiles would lack it). 4: `TaskFailed` carries a
 /// failure kind and assignments a deadline. 5: the coordinator acknowledges results once they
-/// are durable, and a hello carries the worker's key.
-pub const PROTOCOL_VERSION: u32 = 5;
+/// are durable, and a hello carries the worker's key. 6: scenes may hold glTF species and frame
+/// sequences (a revision-5 worker would refuse such a scene as invalid and fail its job).
+pub const PROTOCOL_VERSION: u32 = 6;
 
 /// The largest payload of any chunked message (blob chunks, result chunks, output chunks): 1 MiB,
 /// well under gRPC's 4 MiB default message limit.

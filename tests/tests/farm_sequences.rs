@@ -69,7 +69,17 @@ async fn render_sequence(farm: &Farm, scene: &Path) -> (v1::JobStatus, Vec<(Vec<
         outputs.push((exr, png));
     }
     let past_the_end = client::fetch_frame_output(&mut c, &job, "png", frames).await;
-    assert!(past_the_end.is_err(), "there is no frame {frames}");
+    match past_the_end {
+        Err(client::ClientError::Rpc { status, .. }) => assert_eq!(
+            status.code(),
+            tonic::Code::OutOfRange,
+            "there is no frame {frames}: {status:?}"
+        ),
+        other => panic!(
+            "there is no frame {frames}, yet: {:?}",
+            other.map(|b| b.len())
+        ),
+    }
     (status, outputs)
 }
 
