@@ -164,6 +164,7 @@ fn lighting_of_a_triangle(edge_m: f32, height_m: f32) -> Vec<u8> {
         mesh,
         bark_texture: sylva_core::texture::Texture::solid([90, 70, 50, 255]),
         leaf_texture: sylva_core::texture::Texture::solid([60, 140, 40, 255]),
+        leaf_t_over_r: None,
     };
     let lights = SceneLights::from_scene(&scene);
     let (light, _) = LbSpeciesLight::solve_sky_only(&model, &scene.lighting, &lights).unwrap();

@@ -310,10 +310,6 @@ fn trace_and_shade_shaders_validate_and_mirror_the_accel_pod_types() {
             ("samples_per_pixel", offset_of!(P, samples_per_pixel)),
             ("ground_albedo", offset_of!(P, ground_albedo)),
             ("strata_x", offset_of!(P, strata_x)),
-            (
-                "leaf_transmittance_over_reflectance",
-                offset_of!(P, leaf_transmittance_over_reflectance),
-            ),
             ("strata_y", offset_of!(P, strata_y)),
             ("seed_lo", offset_of!(P, seed_lo)),
             ("seed_hi", offset_of!(P, seed_hi)),
@@ -356,7 +352,10 @@ fn trace_and_shade_shaders_validate_and_mirror_the_accel_pod_types() {
         &module,
         "ShadeConstants",
         size_of::<C>(),
-        &[("srgb_to_linear", offset_of!(C, srgb_to_linear))],
+        &[
+            ("srgb_to_linear", offset_of!(C, srgb_to_linear)),
+            ("leaf_t_over_r", offset_of!(C, leaf_t_over_r)),
+        ],
     );
 }
 

@@ -236,6 +236,7 @@ mod tests {
             mesh,
             bark_texture: Texture::solid([100, 80, 60, 255]),
             leaf_texture: Texture::solid([60, 140, 40, 255]),
+            leaf_t_over_r: None,
         };
         let scene = Scene {
             species: vec![SpeciesDef {

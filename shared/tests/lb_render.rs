@@ -332,9 +332,9 @@ fn shading_and_the_lb_medium_use_one_leaf_transmission_ratio() {
     let medium = sylva_core::lb::material::transmittance_over_reflectance(&scene.lighting);
     for c in 0..3 {
         assert!(
-            (f64::from(ps.leaf_t_over_r[c]) - medium[c]).abs() <= 1e-7,
+            (f64::from(ps.leaf_t_over_r[0][c]) - medium[c]).abs() <= 1e-7,
             "channel {c}: shading {} vs medium {}",
-            ps.leaf_t_over_r[c],
+            ps.leaf_t_over_r[0][c],
             medium[c]
         );
     }

@@ -72,6 +72,7 @@ fn model(name: &str, mesh: Mesh, bark: Texture, leaf: Texture) -> SpeciesModel {
         mesh,
         bark_texture: bark,
         leaf_texture: leaf,
+        leaf_t_over_r: None,
     }
 }
 
@@ -708,7 +709,7 @@ fn black_leaf_layer_passes_the_sun_by_its_beer_lambert_gap_fraction() {
 }
 
 /// An infinite horizontal leaf sheet (texel albedo R, transmittance T = R·T/R of the leaf
-/// optics) 1 m over a Lambertian ground of albedo ρ, under sky L and sun E at elevation θ: the
+/// optics: the species' own T/R seen from under the sheet, the scene's from above) 1 m over a Lambertian ground of albedo ρ, under sky L and sun E at elevation θ: the
 /// two-stream problem between two Lambertian planes has the closed form
 /// - downward radiance under the sheet `L↓ = T (L + E sin θ / π) / (1 − R ρ)` (the sheet
 ///   transmits what falls on its top and reflects the ground's `L↑ = ρ L↓` back down);
@@ -761,22 +762,30 @@ fn scattering_leaf_sheet_over_ground_matches_the_two_stream_solution() {
             irradiance: [3.0, 2.85, 2.6],
             ..Sun::default()
         };
-        let ps = PreparedScene::from_models(
-            &scene,
-            vec![model(
-                "sheet",
-                mesh.clone(),
-                Texture::solid([0, 0, 0, 255]),
-                leaf.clone(),
-            )],
-        )
-        .expect("prepares");
+        let under = view == "under the sheet";
+        // Under the sheet, where all light has passed through it, the species has its own
+        // leaf T/R (as a glTF transmission extension gives it); over it, the scene's.
+        let own_t_over_r = under.then_some([0.9f32, 0.6, 0.4]);
+        let mut sheet = model(
+            "sheet",
+            mesh.clone(),
+            Texture::solid([0, 0, 0, 255]),
+            leaf.clone(),
+        );
+        sheet.leaf_t_over_r = own_t_over_r;
+        let ps = PreparedScene::from_models(&scene, vec![sheet]).expect("prepares");
+        if let Some(own) = own_t_over_r {
+            assert_eq!(
+                ps.leaf_t_over_r[0].to_array(),
+                own,
+                "the species' own ratio"
+            );
+        }
         let img = render_whole(&ps);
         let sin_el = f64::from(scene.sun.direction_to_sun().z);
-        let under = view == "under the sheet";
         for ch in 0..3 {
             let r = f64::from(srgb_to_linear(leaf.texels[0][ch]));
-            let t = r * f64::from(ps.leaf_t_over_r[ch]);
+            let t = r * f64::from(ps.leaf_t_over_r[0][ch]);
             assert!(r + t <= 1.0, "a physical leaf");
             let rho = f64::from(scene.ground.albedo[ch]);
             let down = f64::from(scene.sky.radiance[ch])

@@ -54,6 +54,7 @@ fn model(name: &str, mesh: Mesh) -> SpeciesModel {
         mesh,
         bark_texture: Texture::solid([120, 90, 60, 255]),
         leaf_texture: half_alpha_texture(),
+        leaf_t_over_r: None,
     }
 }
 

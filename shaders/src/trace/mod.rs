@@ -74,8 +74,8 @@ pub struct TraceParams {
     pub ground_albedo: [f32; 3],
     /// Sample strata along x, ⌈√spp⌉ (computed on the CPU so both sides agree).
     pub strata_x: u32,
-    /// Back-lit leaf colour factor, T/R per channel (`PreparedScene::leaf_t_over_r`).
-    pub leaf_transmittance_over_reflectance: [f32; 3],
+    /// Padding (the leaf T/R is per species, [`ShadeConstants::leaf_t_over_r`]).
+    pub _pad_leaf: [u32; 3],
     /// Sample strata along y, ⌈spp / strata_x⌉.
     pub strata_y: u32,
     /// Low 32 bits of the job seed.
@@ -113,14 +113,21 @@ pub struct TraceParams {
 }
 const _: () = assert!(size_of::<TraceParams>() == 224);
 
-/// Constant tables; mirrored by `struct ShadeConstants` in WGSL.
+/// Entries of [`ShadeConstants::leaf_t_over_r`]: one per species a scene may hold (the WGSL
+/// constant `MAX_SPECIES`).
+pub const MAX_SPECIES: usize = sylva_core::scene::MAX_SPECIES;
+
+/// Constant tables and per-species values; mirrored by `struct ShadeConstants` in WGSL.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, PartialEq, Pod, Zeroable)]
 pub struct ShadeConstants {
     /// `srgb_to_linear(v)` for v = 0..255 (the CPU's own values, so texture colours agree).
     pub srgb_to_linear: [f32; 256],
+    /// Back-lit leaf colour factor T/R per channel (xyz; w unused) per species, indexed by
+    /// `InstanceData::species`: `PreparedScene::leaf_t_over_r`, zero past the scene's species.
+    pub leaf_t_over_r: [[f32; 4]; MAX_SPECIES],
 }
-const _: () = assert!(size_of::<ShadeConstants>() == 1024);
+const _: () = assert!(size_of::<ShadeConstants>() == 1024 + 16 * MAX_SPECIES);
 
 /// Binding of the [`LbInstance`] array in the shading module (after the output at 9).
 pub const LB_INSTANCES_BINDING: u32 = 10;

@@ -230,11 +230,23 @@ impl GpuScene {
         }
         let mut constants = ShadeConstants {
             srgb_to_linear: [0.0; 256],
+            leaf_t_over_r: [[0.0; 4]; kernel::MAX_SPECIES],
         };
         for (v, out) in constants.srgb_to_linear.iter_mut().enumerate() {
             *out = srgb_to_linear(v as u8);
         }
-        let mut size_bytes = arrays.iter().map(|(_, b)| b.len() as u64).sum::<u64>() + 1024;
+        if ps.leaf_t_over_r.len() > kernel::MAX_SPECIES {
+            return Err(GpuError::Input(format!(
+                "{} species is above the limit of {}",
+                ps.leaf_t_over_r.len(),
+                kernel::MAX_SPECIES
+            )));
+        }
+        for (out, ratio) in constants.leaf_t_over_r.iter_mut().zip(&ps.leaf_t_over_r) {
+            *out = ratio.extend(0.0).to_array();
+        }
+        let mut size_bytes = arrays.iter().map(|(_, b)| b.len() as u64).sum::<u64>()
+            + size_of::<ShadeConstants>() as u64;
         if let Some(up) = &lb {
             size_bytes += (up.words.len() * 4
                 + up.instances.len() * size_of::<LbInstance>()
@@ -300,7 +312,6 @@ impl GpuScene {
             samples_per_pixel: spp,
             ground_albedo: scene.ground.albedo,
             strata_x,
-            leaf_transmittance_over_reflectance: ps.leaf_t_over_r.into(),
             strata_y: spp.div_ceil(strata_x),
             seed_lo: scene.render.seed as u32,
             seed_hi: (scene.render.seed >> 32) as u32,

@@ -231,13 +231,14 @@ fn shade_primary(ray: Ray) -> Sample {
         let p = ray.origin + ray.dir * hit.t;
         let albedo = texel_linear(texel(g.texture, interpolate_uv(hit.triangle, u, v)));
         let cos_sun = dot(n, sun);
+        let leaf_t_over_r = constants.leaf_t_over_r[inst.species].xyz;
         var side = vec3<f32>(0.0);
         var cos = 0.0;
         if cos_sun >= 0.0 {
             side = vec3<f32>(1.0);
             cos = cos_sun;
         } else if g.is_leaf != 0u {
-            side = params.leaf_transmittance_over_reflectance;
+            side = leaf_t_over_r;
             cos = -cos_sun;
         }
         if cos > 0.0 {
@@ -263,7 +264,7 @@ fn shade_primary(ray: Ray) -> Sample {
             }
             var sides = vec3<f32>(1.0);
             if g.is_leaf != 0u {
-                sides = vec3<f32>(1.0) + params.leaf_transmittance_over_reflectance;
+                sides = vec3<f32>(1.0) + leaf_t_over_r;
             }
             out.indirect = albedo * sides * phi * (0.25 / PI);
         } else {

@@ -22,7 +22,7 @@ struct TraceParams {
     samples_per_pixel: u32,
     ground_albedo: vec3<f32>,
     strata_x: u32,
-    leaf_transmittance_over_reflectance: vec3<f32>,
+    _pad_leaf: vec3<u32>,
     strata_y: u32,
     seed_lo: u32,
     seed_hi: u32,
@@ -83,9 +83,15 @@ struct TextureInfo {
     _pad0: u32,
 }
 
+// Entries of ShadeConstants.leaf_t_over_r (sylva_core::scene::MAX_SPECIES).
+const MAX_SPECIES: u32 = 1024u;
+
 struct ShadeConstants {
     // srgb_to_linear(v) for v = 0..255, component v % 4 of entry v / 4 (exactly the CPU's values).
     srgb_to_linear: array<vec4<f32>, 64>,
+    // Leaf transmittance over reflectance (xyz) per species, indexed by InstanceData.species
+    // (PreparedScene::leaf_t_over_r); w unused.
+    leaf_t_over_r: array<vec4<f32>, MAX_SPECIES>,
 }
 
 @group(0) @binding(0) var<uniform> params: TraceParams;

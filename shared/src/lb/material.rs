@@ -9,8 +9,11 @@
 //! - [`SpeciesMaterial::optics`]: the per-channel optics a species solve uses
 //!   ([`SpeciesOptics`]). With `lighting.leaf_optics = "texture"` (the default) the leaf
 //!   reflectance is the texture's mean opaque albedo R_c, which is what the shading reflects, and
-//!   the transmittance is T_c = R_c (T/R)_c with the ratio of the scene's `leaf_transmittance`
-//!   over `leaf_reflectance`, which is what the shading transmits. Bark sites back-scatter
+//!   the transmittance is T_c = R_c (T/R)_c with the species' ratio
+//!   ([`species_transmittance_over_reflectance`]: its own, from a glTF transmission extension,
+//!   else the scene's `leaf_transmittance` over `leaf_reflectance`), which is what the shading
+//!   transmits. With `"scene"` every species takes the scene's R and T as given, its own ratio
+//!   included (the measured-optics reading). Bark sites back-scatter
 //!   (g = −1) with the bark texture's mean albedo unless `lighting.bark_albedo` overrides it.
 //! - [`opaque_coverage`]: the share of a leaf triangle's UV footprint that lies over opaque
 //!   texels, which the voxelisation multiplies into the leaf area (lb-model §5).
@@ -47,6 +50,9 @@ pub struct SpeciesMaterial {
     pub leaf_albedo: Option<[f64; 3]>,
     /// Mean linear RGB of every bark texel (bark is never cut out).
     pub bark_albedo: [f64; 3],
+    /// The species' own leaf T/R per channel ([`SpeciesModel::leaf_t_over_r`]); `None` takes
+    /// the scene's.
+    pub leaf_t_over_r: Option<[f64; 3]>,
 }
 
 impl SpeciesMaterial {
@@ -59,12 +65,16 @@ impl SpeciesMaterial {
             leaf_opaque_fraction: opaque as f64 / leaf_texels,
             leaf_albedo: (opaque > 0).then(|| leaf_sum.map(|s| s / opaque as f64)),
             bark_albedo: bark_sum.map(|s| s / all.max(1) as f64),
+            leaf_t_over_r: None,
         }
     }
 
-    /// The statistics of a species' textures.
+    /// The statistics of a species' textures, with its own leaf T/R if it has one.
     pub fn of(species: &SpeciesModel) -> Self {
-        Self::from_textures(&species.leaf_texture, &species.bark_texture)
+        Self {
+            leaf_t_over_r: species.leaf_t_over_r.map(|r| r.map(f64::from)),
+            ..Self::from_textures(&species.leaf_texture, &species.bark_texture)
+        }
     }
 
     /// The optics a species solve uses under `settings` (lb-model §2.5, §5.1): leaves from the
@@ -85,7 +95,9 @@ impl SpeciesMaterial {
                          leaf_optics = \"scene\""
                     ),
                 })?;
-                let ratio = transmittance_over_reflectance(settings);
+                let ratio = self
+                    .leaf_t_over_r
+                    .unwrap_or_else(|| transmittance_over_reflectance(settings));
                 let t = std::array::from_fn(|c| albedo[c] * ratio[c]);
                 (albedo, t)
             }
@@ -98,13 +110,18 @@ impl SpeciesMaterial {
         for (c, o) in channels.iter_mut().enumerate() {
             let (r, t) = (leaf_r[c], leaf_t[c]);
             if settings.leaf_optics == LeafOptics::Texture && r + t > 1.0 {
+                let source = if self.leaf_t_over_r.is_some() {
+                    "species' own T/R (from its glTF leaf materials' KHR_materials_diffuse_\
+                     transmission or KHR_materials_transmission)"
+                } else {
+                    "scene's T/R (leaf_transmittance / leaf_reflectance)"
+                };
                 return Err(SettingsError {
                     field: "leaf_optics",
                     message: format!(
                         "channel {c}: the leaf texture's mean opaque albedo R = {r:.4} with the \
-                         scene's T/R = {:.4} (leaf_transmittance / leaf_reflectance) gives \
-                         R + T = {:.4} > 1; darken the leaf texture, lower the ratio, or set \
-                         leaf_optics = \"scene\"",
+                         {source} = {:.4} gives R + T = {:.4} > 1; darken the leaf texture, \
+                         lower the ratio, or set leaf_optics = \"scene\"",
                         t / r,
                         r + t
                     ),
@@ -129,6 +146,20 @@ impl SpeciesMaterial {
             bark_albedo: bark,
             channels,
         })
+    }
+}
+
+/// A species' leaf transmittance over reflectance per channel: its own
+/// ([`SpeciesModel::leaf_t_over_r`], from a glTF transmission extension), else the scene's
+/// ([`transmittance_over_reflectance`]). The one place the choice is made: the shading, the path
+/// integrator, the GPU backend and the LB medium (`leaf_optics = "texture"`) all take it.
+pub fn species_transmittance_over_reflectance(
+    species: &SpeciesModel,
+    settings: &LightingSettings,
+) -> [f64; 3] {
+    match species.leaf_t_over_r {
+        Some(own) => own.map(f64::from),
+        None => transmittance_over_reflectance(settings),
     }
 }
 

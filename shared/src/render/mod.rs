@@ -84,8 +84,11 @@ pub struct PreparedScene {
     pub sun_dir: Vec3,
     /// Where the indirect term comes from.
     pub indirect: IndirectLight,
-    /// Leaf transmittance over reflectance per channel, from the scene's leaf optics.
-    pub leaf_t_over_r: Vec3,
+    /// Leaf transmittance over reflectance per channel, one per species in `scene.species`
+    /// order: the species' own or the scene's
+    /// ([`crate::lb::material::species_transmittance_over_reflectance`]). Indexed by
+    /// `SceneAccel::instances[i].species`.
+    pub leaf_t_over_r: Vec<Vec3>,
     /// The scene-level lighting (light between trees and on the ground, lb-model §12), when the
     /// indirect term is lattice-Boltzmann and `lighting.scene_solve` is on.
     pub scene_light: Option<SceneLight>,
@@ -168,6 +171,16 @@ impl PreparedScene {
                 }
             })
             .collect();
+        // f32 operands divided in f64 and rounded once equal the f32 quotient, so species
+        // without their own ratio shade exactly as before.
+        let leaf_t_over_r: Vec<Vec3> = species
+            .iter()
+            .map(|m| {
+                let ratio =
+                    crate::lb::material::species_transmittance_over_reflectance(m, &scene.lighting);
+                Vec3::from_array(ratio.map(|v| v as f32))
+            })
+            .collect();
         let accel = SceneAccel::build(&species, &placements);
         check_traversal_depth(&accel, scene)?;
         Ok(PreparedScene {
@@ -177,19 +190,7 @@ impl PreparedScene {
             camera: CameraFrame::new(&scene.camera),
             sun_dir: scene.sun.direction_to_sun(),
             indirect: IndirectLight::Ambient,
-            leaf_t_over_r: {
-                let (r, t) = (
-                    scene.lighting.leaf_reflectance,
-                    scene.lighting.leaf_transmittance,
-                );
-                Vec3::from_array(std::array::from_fn(|c| {
-                    if r[c] > 0.0 {
-                        t[c] / r[c]
-                    } else {
-                        0.0
-                    }
-                }))
-            },
+            leaf_t_over_r,
             scene_light: None,
         })
     }

@@ -96,7 +96,7 @@ fn trace_path(
         if bounce == max_bounces {
             break;
         }
-        let Some((dir, weight, side)) = scatter(ps, &hit, &sampler, bounce) else {
+        let Some((dir, weight, side)) = scatter(&hit, &sampler, bounce) else {
             break;
         };
         throughput *= weight;
@@ -127,18 +127,13 @@ fn trace_path(
 /// normal of the side it leaves from)`, or `None` when the path ends there (a black leaf, or a
 /// direction that would cross the surface the wrong way).
 #[inline]
-fn scatter(
-    ps: &PreparedScene,
-    hit: &SurfaceHit,
-    sampler: &PathSampler,
-    bounce: u32,
-) -> Option<(Vec3, Vec3, Vec3)> {
+fn scatter(hit: &SurfaceHit, sampler: &PathSampler, bounce: u32) -> Option<(Vec3, Vec3, Vec3)> {
     // `n` and `geo_n` face the side the path arrived from.
     let (lobe_n, weight, leaves_front) = match hit.material {
         Material::Ground | Material::Bark => (hit.n, hit.albedo, true),
         Material::Leaf => {
             let reflectance = hit.albedo;
-            let transmittance = hit.albedo * ps.leaf_t_over_r;
+            let transmittance = hit.albedo * hit.leaf_t_over_r;
             let (r_sum, t_sum) = (reflectance.element_sum(), transmittance.element_sum());
             if r_sum + t_sum <= 0.0 {
                 // A black leaf absorbs the path.

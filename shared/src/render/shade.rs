@@ -103,7 +103,7 @@ fn trace_primary(ps: &PreparedScene, lb: Option<&LbLookups<'_>>, ray: Ray) -> Sa
                 }
             }
             let sides = if hit.material == Material::Leaf {
-                Vec3::ONE + ps.leaf_t_over_r
+                Vec3::ONE + hit.leaf_t_over_r
             } else {
                 Vec3::ONE
             };

@@ -15,7 +15,7 @@ use crate::trace::{self, Ray, RAY_EPSILON_M};
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub(super) enum Material {
     /// A leaf triangle: two-sided, reflects `albedo` on the side the ray came from and transmits
-    /// `albedo ⊙ T/R` to the other side.
+    /// `albedo ⊙ T/R` (its species' ratio, [`SurfaceHit::leaf_t_over_r`]) to the other side.
     Leaf,
     /// A bark triangle: opaque Lambertian with the texel albedo.
     Bark,
@@ -40,6 +40,9 @@ pub(super) struct SurfaceHit {
     pub albedo: Vec3,
     /// The surface kind.
     pub material: Material,
+    /// Leaf transmittance over reflectance per channel of the hit tree's species
+    /// (`PreparedScene::leaf_t_over_r`); zero for the ground.
+    pub leaf_t_over_r: Vec3,
     /// Index into `accel.instances` of the tree hit (0 for the ground, where it is unused).
     pub instance: u32,
     /// How far off the surface rays leaving it start, metres: `RAY_EPSILON_M · (1 + t)`, which
@@ -93,6 +96,7 @@ pub(super) fn intersect(ps: &PreparedScene, ray: Ray) -> Option<SurfaceHit> {
                 } else {
                     Material::Bark
                 },
+                leaf_t_over_r: ps.leaf_t_over_r[inst.species as usize],
                 instance: h.instance,
                 offset_m: RAY_EPSILON_M * (1.0 + h.t),
             })
@@ -104,6 +108,7 @@ pub(super) fn intersect(ps: &PreparedScene, ray: Ray) -> Option<SurfaceHit> {
             geo_n: Vec3::Z,
             albedo: Vec3::from(ps.scene.ground.albedo),
             material: Material::Ground,
+            leaf_t_over_r: Vec3::ZERO,
             instance: 0,
             offset_m: RAY_EPSILON_M * (1.0 + ground_t),
         }),
@@ -115,7 +120,7 @@ pub(super) fn intersect(ps: &PreparedScene, ray: Ray) -> Option<SurfaceHit> {
 /// (next-event estimation with one shadow ray), and the number of rays cast for it (0 or 1).
 ///
 /// On the side facing the sun a surface reflects `albedo · E_sun cos θ / π`; a leaf lit from
-/// behind transmits `albedo ⊙ T/R · E_sun |cos θ| / π`; bark and ground lit from behind get
+/// behind transmits `albedo ⊙ T/R · E_sun |cos θ| / π` (T/R of its species); bark and ground lit from behind get
 /// nothing. The shadow ray starts [`SurfaceHit::offset_m`] off the surface on the sun's side.
 #[inline]
 pub(super) fn sun_direct(ps: &PreparedScene, hit: &SurfaceHit) -> (Vec3, u64) {
@@ -124,7 +129,7 @@ pub(super) fn sun_direct(ps: &PreparedScene, hit: &SurfaceHit) -> (Vec3, u64) {
     let (side_factor, cos, offset_n) = if cos_sun > 0.0 {
         (Vec3::ONE, cos_sun, hit.n)
     } else if cos_sun < 0.0 && hit.material == Material::Leaf {
-        (ps.leaf_t_over_r, -cos_sun, -hit.n)
+        (hit.leaf_t_over_r, -cos_sun, -hit.n)
     } else {
         // Grazing, or bark and ground lit from behind.
         return (Vec3::ZERO, 0);

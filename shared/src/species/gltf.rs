@@ -28,10 +28,28 @@
 //!   (`[k, k + 1]` in u and v, shifted to the region); otherwise the import fails naming the
 //!   file, mesh, primitive and material. With one texture per kind, coordinates repeat as in
 //!   the file.
+//! - **Leaf transmission.** A leaf material's `KHR_materials_diffuse_transmission` (else its
+//!   `KHR_materials_transmission`) gives the species its own leaf transmittance over reflectance
+//!   ([`GltfSpecies::leaf_transmission`], which becomes [`super::SpeciesModel::leaf_t_over_r`]);
+//!   without either on any leaf material the species keeps the scene's `[lighting]` optics. The
+//!   extensions split the diffuse lobe (the diffuse-transmission spec's "Implementation"
+//!   section): a leaf with transmission strength t reflects (1 − t) · baseColor and transmits
+//!   t · diffuseTransmissionColor (diffuse transmission) or t · baseColor (`transmission`,
+//!   specular in glTF, made diffuse here: sylva's leaves are Lambertian on both sides). So the
+//!   baked leaf texels are the base colour times (1 − t), and T/R per channel is t · c / R̄ with
+//!   R̄ the mean linear albedo of the material's baked opaque texels (t / (1 − t) for
+//!   `transmission`): the transmitted light is then t · c on average, as the spec says.
+//!   Strength and colour textures are reduced to their mean over all texels (strength from the
+//!   alpha channel for diffuse transmission, the red channel for `transmission`; colour in
+//!   linear light). t must lie in [0, 1): a leaf that reflects nothing cannot transmit in
+//!   sylva's model (T = R · T/R). Several leaf materials with transmission: the leaf-area
+//!   (m², after the node transforms) weighted mean of their T/R; leaf materials without an
+//!   extension do not count. The extensions are read from the raw JSON when `extensionsUsed`
+//!   lists them (glTF requires every extension used to be listed).
 //! - **Not read.** Samplers (sylva's lookup is nearest and repeating), texture transforms,
-//!   other textures than base colour, cameras, lights, animations and skins; transmission
-//!   extensions (leaves keep the scene's optics). A file whose `extensionsRequired` lists any
-//!   extension is refused. Images must be PNG.
+//!   other textures than base colour (but the transmission strength and colour), cameras,
+//!   lights, animations and skins. A file whose `extensionsRequired` lists any extension but
+//!   the two transmission extensions ([`READ_EXTENSIONS`]) is refused. Images must be PNG.
 //!
 //! Errors name the file, and where it matters the mesh (name and index), the primitive and
 //! what is wrong. Limits: [`MAX_GLTF_BYTES`] per file and for all its files together,
@@ -60,6 +78,13 @@ pub const MAX_TEXTURE_EDGE_PX: u32 = 8192;
 pub const MAX_ATLAS_EDGE_PX: u32 = 16384;
 /// Deepest accepted node hierarchy (guards against cycles, which glTF forbids).
 pub const MAX_NODE_DEPTH: usize = 256;
+/// The glTF extension for thin diffuse transmission, read on leaf materials.
+pub const DIFFUSE_TRANSMISSION: &str = "KHR_materials_diffuse_transmission";
+/// The glTF extension for (specular) transmission, read on leaf materials without
+/// [`DIFFUSE_TRANSMISSION`].
+pub const TRANSMISSION: &str = "KHR_materials_transmission";
+/// The extensions sylva reads, so a file may list them in `extensionsRequired`.
+pub const READ_EXTENSIONS: [&str; 2] = [DIFFUSE_TRANSMISSION, TRANSMISSION];
 
 /// Reads an external file a `.gltf` names, by its relative path (URI already decoded and
 /// checked by [`relative_uri_path`]); returns its bytes or why not.
@@ -82,6 +107,34 @@ pub struct MaterialSummary {
     pub opaque_fraction: f64,
     /// Triangles of this material in the model.
     pub triangles: usize,
+    /// The leaf transmission the material states (leaf materials with a transmission
+    /// extension only).
+    pub transmission: Option<MaterialTransmission>,
+}
+
+/// What one leaf material's transmission extension says, and the T/R sylva makes of it (module
+/// docs, "Leaf transmission").
+#[derive(Clone, Debug, PartialEq)]
+pub struct MaterialTransmission {
+    /// [`DIFFUSE_TRANSMISSION`] or [`TRANSMISSION`].
+    pub extension: &'static str,
+    /// Transmission strength t in [0, 1): the factor times its texture's mean.
+    pub strength: f32,
+    /// Linear RGB colour of the transmitted light: `diffuseTransmissionColorFactor` times its
+    /// texture's mean; for [`TRANSMISSION`], the material's mean base colour.
+    pub colour: [f32; 3],
+    /// Leaf transmittance over reflectance per channel (unitless).
+    pub t_over_r: [f32; 3],
+}
+
+/// A model's leaf transmission: the leaf-area weighted mean T/R of its leaf materials with a
+/// transmission extension.
+#[derive(Clone, Debug, PartialEq)]
+pub struct LeafTransmission {
+    /// Leaf transmittance over reflectance per channel (unitless).
+    pub t_over_r: [f32; 3],
+    /// Names of the leaf materials it comes from.
+    pub materials: Vec<String>,
 }
 
 /// An imported glTF model: what [`super::SpeciesModel`] takes, plus what each material became.
@@ -95,6 +148,9 @@ pub struct GltfSpecies {
     pub leaf_texture: Texture,
     /// One entry per material used, in order of first use.
     pub materials: Vec<MaterialSummary>,
+    /// The species' own leaf transmission; `None` when no leaf material has a transmission
+    /// extension (the species keeps the scene's optics).
+    pub leaf_transmission: Option<LeafTransmission>,
 }
 
 fn parse_error(path: &Path, message: String) -> SpeciesError {
@@ -151,6 +207,7 @@ pub fn read_gltf(
         )));
     }
     let invalid = |e: gltf::Error| err(format!("not valid glTF: {e}"));
+    let raw_materials = raw_materials(bytes).map_err(|m| err(format!("not valid glTF: {m}")))?;
     let gltf::Gltf { document, blob } =
         gltf::Gltf::from_slice_without_validation(bytes).map_err(invalid)?;
     // The glTF crate's validation indexes the accessors with POSITION unchecked; check first.
@@ -168,13 +225,37 @@ pub fn read_gltf(
             }
         }
     }
-    let document = gltf::Document::from_json(document.into_json()).map_err(invalid)?;
+    // The `gltf` crate refuses required extensions it is not built for; those sylva reads
+    // itself are taken off its list (and remembered) before it validates.
+    let mut json = document.into_json();
+    let required_read = json
+        .extensions_required
+        .iter()
+        .any(|ext| READ_EXTENSIONS.contains(&ext.as_str()));
+    json.extensions_required
+        .retain(|ext| !READ_EXTENSIONS.contains(&ext.as_str()));
+    let document = gltf::Document::from_json(json).map_err(invalid)?;
     let gltf = gltf::Gltf { document, blob };
-    if let Some(ext) = gltf.document.extensions_required().next() {
+    if let Some(ext) = gltf
+        .document
+        .extensions_required()
+        .find(|ext| !READ_EXTENSIONS.contains(ext))
+    {
         return Err(err(format!(
-            "requires extension {ext}, which sylva does not read (it reads none)"
+            "requires extension {ext}, which sylva does not read (it reads only {})",
+            READ_EXTENSIONS.join(" and ")
         )));
     }
+    let lists_transmission = required_read
+        || gltf
+            .document
+            .extensions_used()
+            .any(|ext| READ_EXTENSIONS.contains(&ext));
+    let raw_materials = if lists_transmission {
+        raw_materials
+    } else {
+        Vec::new()
+    };
     let mut sources = Sources::new(path, resolver);
     let buffers = gltf
         .document
@@ -219,6 +300,7 @@ pub fn read_gltf(
         slots: Vec::new(),
         material_slot: HashMap::new(),
         images: HashMap::new(),
+        raw_materials,
     };
     // y-up to z-up: (x, y, z) → (x, -z, y).
     let y_up_to_z_up = Mat4::from_cols(
@@ -338,6 +420,8 @@ fn percent_decode(text: &str) -> Option<String> {
 struct Slot {
     summary: MaterialSummary,
     texture: Texture,
+    /// Area of its triangles in sylva's frame, m².
+    area_m2: f64,
 }
 
 /// Where a triangle came from: its material slot and its primitive (for atlas errors).
@@ -360,6 +444,29 @@ struct Builder<'a> {
     slots: Vec<Slot>,
     material_slot: HashMap<Option<usize>, usize>,
     images: HashMap<usize, Texture>,
+    /// The raw JSON of every material when the file lists a transmission extension (else
+    /// empty): the `gltf` crate is built without its extension features.
+    raw_materials: Vec<Value>,
+}
+
+/// The raw JSON `materials` array of glTF bytes (`.glb` JSON chunk or `.gltf` text), empty when
+/// there is none.
+fn raw_materials(bytes: &[u8]) -> Result<Vec<Value>, String> {
+    let glb;
+    let json: &[u8] = if bytes.starts_with(b"glTF") {
+        glb = gltf::Glb::from_slice(bytes).map_err(|e| e.to_string())?;
+        &glb.json
+    } else {
+        bytes
+    };
+    /// Only the materials are kept; the rest of the file is skipped unparsed.
+    #[derive(serde::Deserialize)]
+    struct Root {
+        #[serde(default)]
+        materials: Vec<Value>,
+    }
+    let root: Root = serde_json::from_slice(json).map_err(|e| e.to_string())?;
+    Ok(root.materials)
 }
 
 fn mesh_label(mesh: &gltf::Mesh<'_>) -> String {
@@ -549,6 +656,12 @@ impl Builder<'_> {
             });
         }
         self.slots[slot].summary.triangles += self.mesh.triangle_count() - first_triangle;
+        self.slots[slot].area_m2 += (first_triangle..self.mesh.triangle_count())
+            .map(|t| {
+                let [a, b, c] = self.mesh.triangle_positions(t);
+                f64::from(0.5 * (b - a).cross(c - a).length())
+            })
+            .sum::<f64>();
         if normals.is_none() {
             compute_normals(&mut self.mesh, base as usize, first_triangle);
         }
@@ -587,12 +700,57 @@ impl Builder<'_> {
         };
         let texture_size_px = image.as_ref().map(|t| [t.width, t.height]);
         let source = image.unwrap_or_else(|| Texture::solid([255; 4]));
-        let texture = bake(&source, factor, surface, alpha_cutoff);
-        let opaque = texture
-            .texels
-            .iter()
-            .filter(|t| t[3] >= ALPHA_CUTOFF)
-            .count();
+        let stated = match (surface, material.index()) {
+            (Surface::Leaf, Some(index)) => self.stated_transmission(index).map_err(context)?,
+            _ => None,
+        };
+        // The diffuse lobe keeps 1 − t of the base colour (module docs).
+        let kept = stated.as_ref().map_or(1.0, |s| 1.0 - s.strength);
+        let baked_factor = [
+            factor[0] * kept,
+            factor[1] * kept,
+            factor[2] * kept,
+            factor[3],
+        ];
+        let texture = bake(&source, baked_factor, surface, alpha_cutoff);
+        let (opaque, linear_sum) = texture.texels.iter().filter(|t| t[3] >= ALPHA_CUTOFF).fold(
+            (0usize, [0.0f64; 3]),
+            |(n, s), t| {
+                (
+                    n + 1,
+                    std::array::from_fn(|c| s[c] + f64::from(srgb_to_linear(t[c]))),
+                )
+            },
+        );
+        let transmission = stated.map(|s| {
+            let reflectance = linear_sum.map(|v| v / opaque.max(1) as f64);
+            let t_over_r = match s.kind {
+                StatedKind::Diffuse { colour } => std::array::from_fn(|c| {
+                    if reflectance[c] > 0.0 {
+                        (f64::from(s.strength * colour[c]) / reflectance[c]) as f32
+                    } else {
+                        0.0
+                    }
+                }),
+                StatedKind::Specular => [s.strength / (1.0 - s.strength); 3],
+            };
+            MaterialTransmission {
+                extension: s.extension,
+                strength: s.strength,
+                colour: match s.kind {
+                    StatedKind::Diffuse { colour } => colour,
+                    // What is transmitted: t · baseColor, the unscaled reflectance.
+                    StatedKind::Specular => reflectance.map(|r| {
+                        if kept > 0.0 {
+                            (r / f64::from(kept)) as f32
+                        } else {
+                            0.0
+                        }
+                    }),
+                },
+                t_over_r,
+            }
+        });
         let summary = MaterialSummary {
             name,
             surface,
@@ -601,11 +759,122 @@ impl Builder<'_> {
             texture_size_px,
             opaque_fraction: opaque as f64 / texture.texels.len() as f64,
             triangles: 0,
+            transmission,
         };
-        self.slots.push(Slot { summary, texture });
+        self.slots.push(Slot {
+            summary,
+            texture,
+            area_m2: 0.0,
+        });
         let slot = self.slots.len() - 1;
         self.material_slot.insert(material.index(), slot);
         Ok(slot)
+    }
+
+    /// The transmission a leaf material's raw JSON states: its `KHR_materials_diffuse_transmission`,
+    /// else its `KHR_materials_transmission`, else `None`. Strength and colour textures are
+    /// reduced to their means; the strength must lie in [0, 1).
+    fn stated_transmission(&mut self, index: usize) -> Result<Option<Stated>, String> {
+        let Some(extensions) = self
+            .raw_materials
+            .get(index)
+            .and_then(|m| m.get("extensions"))
+            .cloned()
+        else {
+            return Ok(None);
+        };
+        let (extension, object) = match (
+            extensions.get(DIFFUSE_TRANSMISSION),
+            extensions.get(TRANSMISSION),
+        ) {
+            (Some(o), _) => (DIFFUSE_TRANSMISSION, o),
+            (None, Some(o)) => (TRANSMISSION, o),
+            (None, None) => return Ok(None),
+        };
+        let context = |m: String| format!("{extension}: {m}");
+        if !object.is_object() {
+            return Err(context("is not a JSON object".into()));
+        }
+        let (factor_name, texture_name, channel) = match extension {
+            DIFFUSE_TRANSMISSION => ("diffuseTransmissionFactor", "diffuseTransmissionTexture", 3),
+            _ => ("transmissionFactor", "transmissionTexture", 0),
+        };
+        let factor = number(object, factor_name, 0.0).map_err(context)?;
+        let strength_mean = match self.texture_mean(object, texture_name).map_err(context)? {
+            Some(mean) => mean[channel],
+            None => 1.0,
+        };
+        let strength = factor * strength_mean;
+        if !(0.0..1.0).contains(&strength) {
+            return Err(context(format!(
+                "transmission strength {strength} ({factor_name} {factor} times its texture's                  mean {strength_mean}) must lie in [0, 1): sylva's leaves transmit in proportion                  to what they reflect (T = R · T/R), and a leaf with strength 1 reflects nothing"
+            )));
+        }
+        let kind = if extension == DIFFUSE_TRANSMISSION {
+            let mut colour = [1.0f32; 3];
+            if let Some(value) = object.get("diffuseTransmissionColorFactor") {
+                let list = value.as_array().filter(|l| l.len() == 3).ok_or_else(|| {
+                    context("diffuseTransmissionColorFactor is not 3 numbers".into())
+                })?;
+                for (c, v) in list.iter().enumerate() {
+                    colour[c] = v
+                        .as_f64()
+                        .map(|v| v as f32)
+                        .filter(|v| (0.0..=1.0).contains(v))
+                        .ok_or_else(|| {
+                            context(format!(
+                                "diffuseTransmissionColorFactor {value} must be 3 numbers in [0, 1]"
+                            ))
+                        })?;
+                }
+            }
+            if let Some(mean) = self
+                .texture_mean(object, "diffuseTransmissionColorTexture")
+                .map_err(context)?
+            {
+                for c in 0..3 {
+                    colour[c] *= mean[c];
+                }
+            }
+            StatedKind::Diffuse { colour }
+        } else {
+            StatedKind::Specular
+        };
+        Ok(Some(Stated {
+            extension,
+            strength,
+            kind,
+        }))
+    }
+
+    /// The mean over all texels of the texture a `textureInfo` field names: RGB in linear light
+    /// (decoded from sRGB) and alpha; `None` without the field.
+    fn texture_mean(&mut self, object: &Value, field: &str) -> Result<Option<[f32; 4]>, String> {
+        let Some(info) = object.get(field) else {
+            return Ok(None);
+        };
+        let index = info
+            .get("index")
+            .and_then(Value::as_u64)
+            .ok_or_else(|| format!("{field} has no texture index"))?;
+        let texture = self
+            .document
+            .textures()
+            .nth(index as usize)
+            .ok_or_else(|| format!("{field} names texture {index}, which does not exist"))?;
+        let image = self
+            .image(&texture.source())
+            .map_err(|m| format!("{field}: {m}"))?;
+        let n = image.texels.len().max(1) as f64;
+        let sum = image.texels.iter().fold([0.0f64; 4], |s, t| {
+            [
+                s[0] + f64::from(srgb_to_linear(t[0])),
+                s[1] + f64::from(srgb_to_linear(t[1])),
+                s[2] + f64::from(srgb_to_linear(t[2])),
+                s[3] + f64::from(t[3]) / 255.0,
+            ]
+        });
+        Ok(Some(sum.map(|v| (v / n) as f32)))
     }
 
     /// The decoded RGBA8 image, cached by image index.
@@ -665,11 +934,13 @@ impl Builder<'_> {
         self.mesh
             .check()
             .map_err(|m| self.err(format!("the imported mesh is inconsistent: {m}")))?;
+        let leaf_transmission = leaf_transmission(&self.slots);
         Ok(GltfSpecies {
             mesh: self.mesh,
             bark_texture,
             leaf_texture,
             materials: self.slots.into_iter().map(|s| s.summary).collect(),
+            leaf_transmission,
         })
     }
 
@@ -809,6 +1080,67 @@ impl Builder<'_> {
             None => uv,
         }
     }
+}
+
+/// A leaf material's transmission as its extension states it, before baking.
+struct Stated {
+    extension: &'static str,
+    /// t in [0, 1).
+    strength: f32,
+    kind: StatedKind,
+}
+
+enum StatedKind {
+    /// `KHR_materials_diffuse_transmission`: transmits t times this linear colour.
+    Diffuse { colour: [f32; 3] },
+    /// `KHR_materials_transmission`: transmits t times the base colour.
+    Specular,
+}
+
+/// A number field of an extension object, `default` when absent; it must be finite.
+fn number(object: &Value, field: &str, default: f32) -> Result<f32, String> {
+    match object.get(field) {
+        None => Ok(default),
+        Some(v) => v
+            .as_f64()
+            .map(|v| v as f32)
+            .filter(|v| v.is_finite())
+            .ok_or_else(|| format!("{field} {v} is not a finite number")),
+    }
+}
+
+/// The leaf-area weighted mean T/R of the leaf materials that state a transmission (module
+/// docs); `None` when none does. Materials without leaf area weigh equally.
+fn leaf_transmission(slots: &[Slot]) -> Option<LeafTransmission> {
+    let stating: Vec<(&Slot, &MaterialTransmission)> = slots
+        .iter()
+        .filter(|s| s.summary.surface == Surface::Leaf && s.summary.triangles > 0)
+        .filter_map(|s| s.summary.transmission.as_ref().map(|t| (s, t)))
+        .collect();
+    if stating.is_empty() {
+        return None;
+    }
+    let total_m2: f64 = stating.iter().map(|(s, _)| s.area_m2).sum();
+    let weight = |s: &Slot| {
+        if total_m2 > 0.0 {
+            s.area_m2 / total_m2
+        } else {
+            1.0 / stating.len() as f64
+        }
+    };
+    let t_over_r = std::array::from_fn(|c| {
+        stating
+            .iter()
+            .map(|(s, t)| weight(s) * f64::from(t.t_over_r[c]))
+            .sum::<f64>() as f32
+    });
+    Some(LeafTransmission {
+        t_over_r,
+        materials: stating
+            .iter()
+            .map(|(s, _)| s.summary.name.clone())
+            .collect(),
+    })
 }
 
 fn surface_name(surface: Surface) -> &'static str {

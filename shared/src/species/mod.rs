@@ -31,6 +31,12 @@ pub struct SpeciesModel {
     pub bark_texture: Texture,
     /// Colour and cut-out alpha of leaf triangles.
     pub leaf_texture: Texture,
+    /// The species' own leaf transmittance over reflectance per channel (T/R, unitless), which
+    /// replaces the scene's `leaf_transmittance / leaf_reflectance` for this species in the
+    /// shading, the path integrator, the GPU backend and the LB medium; `None` (procedural and
+    /// OBJ species, and glTF files without a transmission extension) keeps the scene's. Resolved
+    /// in one place, [`crate::lb::material::species_transmittance_over_reflectance`].
+    pub leaf_t_over_r: Option<[f32; 3]>,
 }
 
 /// Names of the built-in procedural presets.
@@ -155,6 +161,7 @@ pub fn generate(recipe: &ProceduralRecipe) -> Result<SpeciesModel, SpeciesError>
         mesh,
         bark_texture: textures::bark_texture(preset.bark_style, recipe.seed),
         leaf_texture: textures::leaf_texture(preset.leaf_shape, preset.leaf_rgb, recipe.seed),
+        leaf_t_over_r: None,
     })
 }
 
@@ -180,6 +187,7 @@ pub fn load(def: &SpeciesDef) -> Result<SpeciesModel, SpeciesError> {
             mesh: obj::read_obj_file(path)?,
             bark_texture: textures::bark_texture(textures::BarkStyle::Generic, 1),
             leaf_texture: textures::leaf_texture(textures::LeafShape::Generic, [80, 120, 44], 1),
+            leaf_t_over_r: None,
         },
         (None, None, Some(path)) => {
             let imported = gltf::read_gltf_file(path)?;
@@ -188,6 +196,7 @@ pub fn load(def: &SpeciesDef) -> Result<SpeciesModel, SpeciesError> {
                 mesh: imported.mesh,
                 bark_texture: imported.bark_texture,
                 leaf_texture: imported.leaf_texture,
+                leaf_t_over_r: imported.leaf_transmission.map(|t| t.t_over_r),
             }
         }
         (None, None, None) => return Err(definition("give one of `procedural`, `mesh` or `gltf`")),

@@ -288,3 +288,71 @@ fn degenerate_and_huge_uv_footprints_have_defined_coverage() {
     let huge = opaque_coverage(&texture, uv([(0.0, 0.0), (1500.0, 0.0), (0.0, 1500.0)]));
     assert!(close(huge, 0.25, 0.02), "{huge}");
 }
+
+#[test]
+fn a_species_own_leaf_ratio_replaces_the_scene_ratio_in_texture_optics_and_is_checked() {
+    let bark = Texture::solid([200, 150, 100, 255]);
+    let leaf = Texture::solid([128, 150, 100, 255]);
+    let model = SpeciesModel {
+        name: "oak".into(),
+        mesh: crate::mesh::Mesh::default(),
+        bark_texture: bark.clone(),
+        leaf_texture: leaf.clone(),
+        leaf_t_over_r: Some([0.5, 1.25, 2.0]),
+    };
+    let settings = LightingSettings::default();
+    let own = SpeciesMaterial::of(&model)
+        .optics(&settings)
+        .expect("valid optics");
+    let albedo = [LIN_128, LIN_150, LIN_100];
+    for (c, ratio) in [0.5, 1.25, 2.0].into_iter().enumerate() {
+        assert!(close(own.leaf_reflectance[c], albedo[c], 1e-7));
+        assert!(
+            close(own.leaf_transmittance[c], albedo[c] * ratio, 1e-6),
+            "channel {c}: T = R · the species' T/R, {:?}",
+            own.leaf_transmittance
+        );
+    }
+    assert_eq!(
+        species_transmittance_over_reflectance(&model, &settings),
+        [0.5, 1.25, 2.0]
+    );
+    // Without its own ratio the species takes the scene's.
+    let plain = SpeciesModel {
+        leaf_t_over_r: None,
+        ..model.clone()
+    };
+    let scene = SpeciesMaterial::of(&plain)
+        .optics(&settings)
+        .expect("valid");
+    assert_ne!(scene.leaf_transmittance, own.leaf_transmittance);
+    assert_eq!(
+        species_transmittance_over_reflectance(&plain, &settings),
+        transmittance_over_reflectance(&settings)
+    );
+    // `leaf_optics = "scene"` keeps the scene's R and T for every species.
+    let measured = LightingSettings {
+        leaf_optics: LeafOptics::Scene,
+        ..LightingSettings::default()
+    };
+    let m = SpeciesMaterial::of(&model)
+        .optics(&measured)
+        .expect("valid");
+    assert_eq!(
+        m.leaf_transmittance,
+        measured.leaf_transmittance.map(f64::from)
+    );
+    // R + T > 1 with the species' own ratio is refused, naming where the ratio came from.
+    let bright = SpeciesModel {
+        leaf_t_over_r: Some([4.0, 0.1, 0.1]),
+        ..model
+    };
+    let e = SpeciesMaterial::of(&bright)
+        .optics(&settings)
+        .expect_err("R + T = 1.08 > 1 in red");
+    assert!(
+        e.message.contains("species' own T/R") && e.message.contains("glTF"),
+        "{}",
+        e.message
+    );
+}

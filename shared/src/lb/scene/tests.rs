@@ -48,6 +48,7 @@ fn crown() -> SpeciesModel {
         mesh,
         bark_texture: Texture::solid([110, 90, 70, 255]),
         leaf_texture: Texture::solid([60, 140, 40, 255]),
+        leaf_t_over_r: None,
     }
 }
 

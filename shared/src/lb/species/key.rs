@@ -68,7 +68,8 @@ pub fn basis_directions(form: SunForm, travel_z: f64) -> Vec<usize> {
 
 /// Everything that decides a species solution, hashed: solver version, geometry (positions,
 /// texture coordinates, triangles, surface kinds), the leaf and bark textures (which give the
-/// medium its optics and the leaves their alpha coverage, lb-model §5.1), the lighting settings
+/// medium its optics and the leaves their alpha coverage, lb-model §5.1), the species' own leaf
+/// T/R when it has one (`SpeciesModel::leaf_t_over_r`), the lighting settings
 /// (optics, lattice size, modes, tolerances), the ground albedo and the sun basis directions
 /// (which the sun elevation decides).
 pub fn species_key(
@@ -101,6 +102,14 @@ pub fn species_key(
     h.update(mesh.surfaces.iter().map(|s| *s as u8).collect::<Vec<u8>>());
     hash_texture(&mut h, &species.leaf_texture);
     hash_texture(&mut h, &species.bark_texture);
+    // Only a species' own leaf T/R is hashed, so the keys of species without one stay as they
+    // were (the scene's ratio is in the settings below).
+    if let Some(own) = species.leaf_t_over_r {
+        h.update(b"leaf_t_over_r");
+        for v in own {
+            h.update(v.to_le_bytes());
+        }
+    }
     // The scene solve's settings do not change a species' own solve.
     let own = LightingSettings {
         scene_solve: true,

@@ -89,7 +89,13 @@ impl LbSpeciesLight {
         channel_solver: &dyn ChannelSolver,
     ) -> Result<(Self, SpeciesSolveStats), LbError> {
         settings.validate()?;
-        let optics = SpeciesMaterial::of(species).optics(settings)?.channels;
+        let optics = SpeciesMaterial::of(species)
+            .optics(settings)
+            .map_err(|mut e| {
+                e.message = format!("species {:?}: {}", species.name, e.message);
+                e
+            })?
+            .channels;
         let start = Instant::now();
         let key = if with_sun {
             species_key(species, settings, lights)

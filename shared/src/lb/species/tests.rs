@@ -66,6 +66,7 @@ fn species_of(mesh: Mesh) -> SpeciesModel {
         mesh,
         bark_texture: Texture::solid([br, bg, bb, 255]),
         leaf_texture: Texture::solid([r, g, b, 255]),
+        leaf_t_over_r: None,
     }
 }
 
@@ -240,6 +241,12 @@ fn key_changes_with_the_leaf_texture_the_bark_texture_and_the_uvs() {
     let mut uvs = species.clone();
     uvs.mesh.uvs[40].x += 0.25;
     assert_ne!(k, species_key(&uvs, &s, &l), "texture coordinates");
+    let mut own = species.clone();
+    own.leaf_t_over_r = Some([0.5, 0.6, 0.7]);
+    let own_key = species_key(&own, &s, &l);
+    assert_ne!(k, own_key, "the species' own leaf T/R");
+    own.leaf_t_over_r = Some([0.5, 0.6, 0.75]);
+    assert_ne!(own_key, species_key(&own, &s, &l), "another own leaf T/R");
     // The same textures in a fresh model give the same key.
     assert_eq!(k, species_key(&toy_species(), &s, &l));
 }

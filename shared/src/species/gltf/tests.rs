@@ -643,6 +643,7 @@ fn sylva_export_of_one_species_imports_to_the_same_triangles_and_renders_the_sam
         mesh: imported.mesh,
         bark_texture: imported.bark_texture,
         leaf_texture: imported.leaf_texture,
+        leaf_t_over_r: None,
     };
     let (a, b) = (render(original), render(imported_model));
     assert!(a.combined.iter().any(|p| p != &[0.0; 3]));
@@ -650,4 +651,192 @@ fn sylva_export_of_one_species_imports_to_the_same_triangles_and_renders_the_sam
         a.combined == b.combined,
         "the imported tree renders other pixels"
     );
+}
+
+/// A leaf quad (MASK, solid base colour (0.4, 0.6, 0.2), 2 m²) and a bark triangle; the leaf
+/// material takes `extensions` as given.
+fn transmission_doc(extensions: Value) -> Doc {
+    let mut doc = Doc::new();
+    let quad = doc.vec3s(&[
+        [0.0, 0.0, 0.0],
+        [2.0, 0.0, 0.0],
+        [2.0, 1.0, 0.0],
+        [0.0, 1.0, 0.0],
+    ]);
+    let indices = doc.u16_indices(&[0, 1, 2, 0, 2, 3]);
+    let triangle = doc.vec3s(&[[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]);
+    let mut leaf = json!({
+        "name": "leaf", "alphaMode": "MASK",
+        "pbrMetallicRoughness": { "baseColorFactor": [0.4, 0.6, 0.2, 1.0] },
+    });
+    if !extensions.is_null() {
+        let names: Vec<String> = extensions
+            .as_object()
+            .expect("an object")
+            .keys()
+            .cloned()
+            .collect();
+        doc.json["extensionsUsed"] = json!(names);
+        leaf["extensions"] = extensions;
+    }
+    let leaf = doc.push("materials", leaf);
+    let bark = doc.push("materials", json!({ "name": "bark" }));
+    let mesh = doc.push(
+        "meshes",
+        json!({ "primitives": [
+            { "attributes": { "POSITION": quad }, "indices": indices, "material": leaf },
+            { "attributes": { "POSITION": triangle }, "material": bark },
+        ]}),
+    );
+    let node = doc.push("nodes", json!({ "mesh": mesh }));
+    doc.json["scenes"][0]["nodes"] = json!([node]);
+    doc
+}
+
+/// The linear value sylva bakes for a base colour scaled by `kept`, and reads back.
+fn baked_linear(base: f32, kept: f32) -> f32 {
+    srgb_to_linear(linear_to_srgb8(base * kept))
+}
+
+#[test]
+fn leaf_transmission_is_read_from_either_extension_and_absent_without_one() {
+    let base = [0.4f32, 0.6, 0.2];
+    // No extension: the scene's optics, the texture as before.
+    let plain = read_gltf(
+        &transmission_doc(Value::Null).glb(),
+        Path::new("t.glb"),
+        None,
+    )
+    .expect("valid");
+    assert_eq!(plain.leaf_transmission, None);
+    assert_eq!(plain.materials[0].transmission, None);
+    assert_eq!(
+        plain.leaf_texture,
+        Texture::solid([
+            linear_to_srgb8(0.4),
+            linear_to_srgb8(0.6),
+            linear_to_srgb8(0.2),
+            255
+        ])
+    );
+
+    // Diffuse transmission t = 0.25, colour (1, 0.9, 0.85): reflects 0.75 · base, transmits
+    // 0.25 · colour, so T/R = 0.25 · colour / (baked 0.75 · base).
+    let mut doc = transmission_doc(json!({ DIFFUSE_TRANSMISSION: {
+        "diffuseTransmissionFactor": 0.25,
+        "diffuseTransmissionColorFactor": [1.0, 0.9, 0.85],
+    }}));
+    doc.json["extensionsRequired"] = json!([DIFFUSE_TRANSMISSION]);
+    let model = read_gltf(&doc.glb(), Path::new("t.glb"), None).expect("required but read");
+    let colour = [1.0f32, 0.9, 0.85];
+    let own = model.leaf_transmission.as_ref().expect("stated");
+    assert_eq!(own.materials, vec!["leaf".to_string()]);
+    for c in 0..3 {
+        let reflected = baked_linear(base[c], 0.75);
+        let want = 0.25 * colour[c] / reflected;
+        assert!(
+            (own.t_over_r[c] - want).abs() < 1e-5,
+            "channel {c}: {:?} vs {want}",
+            own.t_over_r
+        );
+        // Up to the 8-bit texels: T/R ≈ t c / ((1 − t) base).
+        let ideal = 0.25 * colour[c] / (0.75 * base[c]);
+        assert!((own.t_over_r[c] / ideal - 1.0).abs() < 0.03, "channel {c}");
+        assert_eq!(
+            model.leaf_texture.texels[0][c],
+            linear_to_srgb8(base[c] * 0.75),
+            "the reflected lobe keeps 1 − t of the base colour"
+        );
+    }
+    let stated = model.materials[0].transmission.as_ref().expect("leaf");
+    assert_eq!(stated.extension, DIFFUSE_TRANSMISSION);
+    assert_eq!(stated.strength, 0.25);
+    assert_eq!(model.materials[1].transmission, None, "bark");
+
+    // Specular transmission t = 0.2, mapped to diffuse: T/R = t / (1 − t) in every channel.
+    let doc = transmission_doc(json!({ TRANSMISSION: { "transmissionFactor": 0.2 } }));
+    let model = read_gltf(&doc.glb(), Path::new("t.glb"), None).expect("valid");
+    let own = model.leaf_transmission.expect("stated");
+    for c in 0..3 {
+        assert!((own.t_over_r[c] - 0.25).abs() < 1e-6, "{:?}", own.t_over_r);
+    }
+    assert_eq!(
+        model.materials[0]
+            .transmission
+            .as_ref()
+            .map(|t| t.extension),
+        Some(TRANSMISSION)
+    );
+
+    // Both: diffuse transmission wins. A factor of 1 is refused, naming the material.
+    let both = transmission_doc(json!({
+        DIFFUSE_TRANSMISSION: { "diffuseTransmissionFactor": 0.5 },
+        TRANSMISSION: { "transmissionFactor": 0.2 },
+    }));
+    let model = read_gltf(&both.glb(), Path::new("t.glb"), None).expect("valid");
+    assert_eq!(
+        model.materials[0]
+            .transmission
+            .as_ref()
+            .map(|t| t.extension),
+        Some(DIFFUSE_TRANSMISSION)
+    );
+    let full =
+        transmission_doc(json!({ DIFFUSE_TRANSMISSION: { "diffuseTransmissionFactor": 1.0 } }));
+    let text = refusal(&full);
+    for part in ["bad.glb", "\"leaf\"", DIFFUSE_TRANSMISSION, "[0, 1)"] {
+        assert!(text.contains(part), "{part}: {text}");
+    }
+    // Other required extensions are still refused.
+    let mut other = transmission_doc(Value::Null);
+    other.json["extensionsRequired"] = json!(["KHR_materials_volume"]);
+    assert!(refusal(&other).contains("KHR_materials_volume"));
+}
+
+#[test]
+fn several_leaf_materials_give_the_leaf_area_weighted_mean_ratio() {
+    // Material a: 3 m² with T/R 1/3 (t = 0.25); material b: 1 m² with T/R 1 (t = 0.5).
+    let mut doc = Doc::new();
+    let big = doc.vec3s(&[[0.0, 0.0, 0.0], [3.0, 0.0, 0.0], [0.0, 2.0, 0.0]]);
+    let small = doc.vec3s(&[[0.0, 0.0, 1.0], [1.0, 0.0, 1.0], [0.0, 2.0, 1.0]]);
+    let material = |t: f32, name: &str| {
+        json!({ "name": name, "alphaMode": "BLEND",
+            "extensions": { TRANSMISSION: { "transmissionFactor": t } } })
+    };
+    let a = doc.push("materials", material(0.25, "a"));
+    let b = doc.push("materials", material(0.5, "b"));
+    let plain = doc.push("materials", json!({ "name": "plain", "alphaMode": "MASK" }));
+    doc.json["extensionsUsed"] = json!([TRANSMISSION]);
+    let mesh = doc.push(
+        "meshes",
+        json!({ "primitives": [
+            { "attributes": { "POSITION": big }, "material": a },
+            { "attributes": { "POSITION": small }, "material": b },
+            { "attributes": { "POSITION": small }, "material": plain },
+        ]}),
+    );
+    let node = doc.push("nodes", json!({ "mesh": mesh }));
+    doc.json["scenes"][0]["nodes"] = json!([node]);
+    let model = read_gltf(&doc.glb(), Path::new("t.glb"), None).expect("valid");
+    let own = model.leaf_transmission.expect("stated");
+    assert_eq!(own.materials, vec!["a".to_string(), "b".to_string()]);
+    let want = (3.0 * (0.25 / 0.75) + 1.0 * 1.0) / 4.0;
+    for c in 0..3 {
+        assert!(
+            (own.t_over_r[c] - want).abs() < 1e-6,
+            "{:?} vs {want}",
+            own.t_over_r
+        );
+    }
+    // The model's species takes it.
+    let path = temp_dir("weighted").join("t.glb");
+    std::fs::write(&path, doc.glb()).expect("write");
+    let def = crate::scene::SpeciesDef {
+        name: "weighted".into(),
+        procedural: None,
+        mesh: None,
+        gltf: Some(path),
+    };
+    let species = crate::species::load(&def).expect("loads");
+    assert_eq!(species.leaf_t_over_r, Some(own.t_over_r));
 }
