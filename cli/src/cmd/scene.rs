@@ -453,10 +453,37 @@ fn describe_gltf(file: &Path) -> anyhow::Result<()> {
             .collect();
         println!("leaf alpha coverage (solid texels): {}", parts.join(", "));
     }
-    println!(
-        "leaf transmittance: default optics (the scene's [lighting]; transmission extensions \
-         are not read)"
-    );
+    for m in &leaves {
+        if let Some(t) = &m.transmission {
+            println!(
+                "leaf transmission {:?}: {} t = {:.3}, colour ({:.3}, {:.3}, {:.3}), T/R ({:.3}, \
+                 {:.3}, {:.3})",
+                m.name,
+                t.extension,
+                t.strength,
+                t.colour[0],
+                t.colour[1],
+                t.colour[2],
+                t.t_over_r[0],
+                t.t_over_r[1],
+                t.t_over_r[2]
+            );
+        }
+    }
+    match &model.leaf_transmission {
+        Some(own) => println!(
+            "leaf transmittance: the species' own T/R ({:.3}, {:.3}, {:.3}) (leaf-area weighted \
+             over {}), in place of the scene's [lighting] ratio",
+            own.t_over_r[0],
+            own.t_over_r[1],
+            own.t_over_r[2],
+            own.materials.join(", ")
+        ),
+        None => println!(
+            "leaf transmittance: default optics (the scene's [lighting]; no leaf material has \
+             KHR_materials_diffuse_transmission or KHR_materials_transmission)"
+        ),
+    }
     Ok(())
 }
 
