@@ -239,3 +239,49 @@ fn gpu_lb_lit_tiles_match_the_cpu_renderer_and_the_lb_term_is_not_ambient() {
         "the GPU's ambient layer differs from the CPU's by {ambient_diff} of {ambient_sum}"
     );
 }
+
+#[test]
+fn gpu_tiles_follow_a_per_species_leaf_transmission_as_the_cpu_does() {
+    let test = "gpu_tiles_follow_a_per_species_leaf_transmission_as_the_cpu_does";
+    let Some(ctx) = gpu_or_skip(test) else {
+        return;
+    };
+    let plain = prepared_patch_lb();
+    // The species' own leaf T/R (as a glTF transmission extension gives it), far from the
+    // scene's: its leaves pass four times the scene's light.
+    let mut ps = plain.clone();
+    for ratio in ps.leaf_t_over_r.iter_mut() {
+        *ratio *= 4.0;
+    }
+    let gpu_scene = GpuScene::upload(ctx, &ps).expect("upload");
+    let tracer = GpuTracer::new(ctx).expect("pipelines");
+    let tiles = split_frame(ps.camera.width, ps.camera.height, 32);
+    let gpu_tiles = tracer
+        .render_tiles(ctx, &gpu_scene, &tiles)
+        .expect("render");
+    let (mut gpu, mut cpu, mut cpu_plain) = (Vec::new(), Vec::new(), Vec::new());
+    for (tile, g) in tiles.iter().zip(&gpu_tiles) {
+        gpu.extend_from_slice(&g.combined);
+        cpu.extend_from_slice(&render_tile(&ps, *tile).combined);
+        cpu_plain.extend_from_slice(&render_tile(&plain, *tile).combined);
+    }
+    let l1 = |a: &[[f32; 3]], b: &[[f32; 3]]| -> f64 {
+        a.iter()
+            .zip(b)
+            .map(|(x, y)| (0..3).map(|c| f64::from((x[c] - y[c]).abs())).sum::<f64>())
+            .sum()
+    };
+    let (gpu_vs_cpu, override_effect) = (l1(&gpu, &cpu), l1(&cpu, &cpu_plain));
+    let mean = tone_mapped_mean_abs(&cpu, &gpu);
+    eprintln!(
+        "{test}: tone-mapped mean |Δ| = {mean:.4}/255; L1 GPU vs CPU {gpu_vs_cpu:.3e}, override \
+         vs scene ratio {override_effect:.3e}; on {}",
+        ctx.adapter.name
+    );
+    assert!(mean <= 1.0, "mean absolute difference {mean}/255");
+    assert!(
+        override_effect > 0.0 && gpu_vs_cpu < 0.01 * override_effect,
+        "the GPU does not follow the species' own T/R: it differs from the CPU by {gpu_vs_cpu}, \
+         the override changes the CPU image by {override_effect}"
+    );
+}
