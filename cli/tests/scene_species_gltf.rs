@@ -3,24 +3,9 @@
 //! the z-up conversion; leaf alpha coverage; leaf optics), and a file sylva cannot read fails
 //! naming the file and the problem.
 
-use std::path::Path;
-use std::process::{Command, Output};
+mod support;
 
-fn sylva(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_sylva"))
-        .args(args)
-        .env("RUST_LOG", "warn")
-        .output()
-        .expect("running sylva")
-}
-
-fn text(bytes: &[u8]) -> String {
-    String::from_utf8_lossy(bytes).into_owned()
-}
-
-fn path(p: &Path) -> &str {
-    p.to_str().expect("UTF-8 path")
-}
+use support::{run as sylva, s as path, text};
 
 #[test]
 fn scene_species_gltf_describes_an_exported_tree() {

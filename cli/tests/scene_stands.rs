@@ -4,23 +4,10 @@
 //! plants the same stand; an impossible count says how many trees fit.
 
 use std::path::Path;
-use std::process::{Command, Output};
 
-fn sylva(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_sylva"))
-        .args(args)
-        .env("RUST_LOG", "warn")
-        .output()
-        .expect("running sylva")
-}
+mod support;
 
-fn text(bytes: &[u8]) -> String {
-    String::from_utf8_lossy(bytes).into_owned()
-}
-
-fn path(p: &Path) -> &str {
-    p.to_str().expect("UTF-8 path")
-}
+use support::{run as sylva, s as path, text};
 
 /// A small stand's files: a 6 m tall OBJ "tree" and a species map with two names for it.
 fn stand_files(dir: &Path) {

@@ -140,3 +140,17 @@ pub fn until_listening(
 pub fn s(path: &Path) -> &str {
     path.to_str().expect("UTF-8 path")
 }
+
+/// Runs `sylva` with `args` to the end (log level `warn`) and returns what it printed.
+pub fn run(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_sylva"))
+        .args(args)
+        .env("RUST_LOG", "warn")
+        .output()
+        .expect("running sylva")
+}
+
+/// Printed bytes as text.
+pub fn text(bytes: &[u8]) -> String {
+    String::from_utf8_lossy(bytes).into_owned()
+}
