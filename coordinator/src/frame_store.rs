@@ -42,14 +42,15 @@ pub(crate) enum Placement {
     Disk,
 }
 
-/// The bytes of disk a `width × height` job may take: its outputs (at most
-/// [`encoded_bytes_bound`]) and, for a frame on disk, its scratch file.
-pub(crate) fn disk_bytes_for(placement: Placement, width: u32, height: u32) -> u64 {
+/// The bytes of disk a job of `frames` frames of `width × height` may take: each frame's
+/// outputs (at most [`encoded_bytes_bound`], its fixed per-file allowance counted per frame)
+/// and, for frames assembled on disk, the scratch file of their stack.
+pub(crate) fn disk_bytes_for(placement: Placement, width: u32, height: u32, frames: u32) -> u64 {
     let scratch = match placement {
         Placement::Memory => 0,
-        Placement::Disk => DiskFramebuffer::bytes_for(width, height),
+        Placement::Disk => DiskFramebuffer::bytes_for(width, height.saturating_mul(frames)),
     };
-    scratch + encoded_bytes_bound(width, height)
+    scratch + u64::from(frames) * encoded_bytes_bound(width, height)
 }
 
 /// A job's frame while its tiles come in.
@@ -455,7 +456,7 @@ mod tests {
             BlobDigest::of(&read(&outputs[1].exr))
         );
         assert!(read(&outputs[1].png).starts_with(b"\x89PNG"));
-        assert!(outputs[1].size_bytes() <= disk_bytes_for(Placement::Memory, w, h));
+        assert!(outputs[1].size_bytes() <= disk_bytes_for(Placement::Memory, w, h, 1));
         let dirs: Vec<PathBuf> = folders.iter().map(|f| f.dir().to_path_buf()).collect();
         drop(folders);
         assert!(

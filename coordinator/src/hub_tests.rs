@@ -623,8 +623,8 @@ fn running_jobs_share_a_memory_budget_beyond_which_frames_go_to_disk_within_a_di
         admission: crate::config::AdmissionLimits {
             max_framebuffer_bytes: 3 * fb,
             // Three frames' outputs and one frame on disk.
-            max_frame_disk_bytes: 3 * disk_bytes_for(Placement::Memory, 100, 100)
-                + disk_bytes_for(Placement::Disk, 100, 100),
+            max_frame_disk_bytes: 3 * disk_bytes_for(Placement::Memory, 100, 100, 1)
+                + disk_bytes_for(Placement::Disk, 100, 100, 1),
             max_running_jobs_per_owner: 2,
             ..Default::default()
         },
@@ -706,7 +706,7 @@ async fn ended_jobs_outputs_are_forgotten_oldest_first_to_make_room_on_disk() {
     let job = run_to_end(&probe).await;
     let outputs_bytes = probe.outputs(job).unwrap().size_bytes();
     // Room for two running 8×4 jobs and one finished job's outputs.
-    let bound = disk_bytes_for(Placement::Memory, 8, 4);
+    let bound = disk_bytes_for(Placement::Memory, 8, 4, 1);
     let hub = Hub::new(CoordinatorConfig {
         admission: crate::config::AdmissionLimits {
             max_frame_disk_bytes: 2 * bound + outputs_bytes,
@@ -1438,4 +1438,41 @@ fn a_lighting_solve_done_again_holds_back_only_the_frames_that_share_it() {
         tiles.iter().all(|t| t.scene != first.scene),
         "no tile of the frame waiting for its new solve goes out"
     );
+}
+
+#[test]
+fn a_sequence_is_priced_on_disk_for_every_frames_outputs() {
+    use crate::frame_store::{disk_bytes_for, Placement};
+    // Room for the outputs of two 8×4 frames: a single frame fits, three frames do not.
+    let hub = Hub::new(CoordinatorConfig {
+        admission: crate::config::AdmissionLimits {
+            max_frame_disk_bytes: 2 * disk_bytes_for(Placement::Memory, 8, 4, 1),
+            ..Default::default()
+        },
+        ..CoordinatorConfig::default()
+    })
+    .unwrap();
+    assert_eq!(
+        disk_bytes_for(Placement::Memory, 8, 4, 3),
+        3 * disk_bytes_for(Placement::Memory, 8, 4, 1),
+        "each frame's files have their own allowance"
+    );
+    let three_frames = "model = \"ambient\"\n\n[sequence]\ncameras = [\
+        { position = [0.0, -10.0, 2.0], look_at = [0.0, 0.0, 2.0] }, \
+        { position = [1.0, -10.0, 2.0], look_at = [0.0, 0.0, 2.0] }, \
+        { position = [2.0, -10.0, 2.0], look_at = [0.0, 0.0, 2.0] }]\n";
+    let scene = hub
+        .blobs()
+        .insert(scene_toml(three_frames).as_bytes())
+        .unwrap();
+    let e = hub
+        .submit(JobSpec {
+            name: "three frames".into(),
+            owner: String::new(),
+            scene,
+            assets: Vec::new(),
+        })
+        .expect_err("three frames' outputs need more than the budget");
+    assert!(e.to_string().contains("max_frame_disk_bytes"), "{e}");
+    submit_ambient(&hub);
 }

@@ -249,6 +249,18 @@ impl ValidJob {
     pub(crate) fn frame_size(&self) -> (u32, u32) {
         stack_size(&self.scene)
     }
+
+    /// The disk the job may take with its frames placed as `placement` says: every frame's
+    /// outputs and, on disk, the scratch file of the stack ([`disk_bytes_for`]).
+    pub(crate) fn disk_bytes(&self, placement: Placement) -> u64 {
+        let frames = self.scene.frame_count();
+        disk_bytes_for(
+            placement,
+            self.scene.camera.width,
+            self.scene.camera.height,
+            frames,
+        )
+    }
 }
 
 /// The size of a scene's stack of frames: its frames one below the other.
@@ -501,7 +513,7 @@ impl JobStore {
         } else {
             Placement::Disk
         };
-        let disk_wanted = disk_bytes_for(placement, w, h);
+        let disk_wanted = job.disk_bytes(placement);
         let disk_live: u64 = self
             .jobs
             .values()

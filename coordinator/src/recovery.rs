@@ -25,7 +25,7 @@ use std::time::{Duration, Instant};
 
 use crate::domain::{FrameFiles, JobState, OutputFile, Outputs};
 use crate::error::CoordinatorError;
-use crate::frame_store::{disk_bytes_for, output_paths, FrameTarget, Placement};
+use crate::frame_store::{output_paths, FrameTarget, Placement};
 use crate::hub::{Hub, Ledger};
 use crate::jobs::{JobStorage, ValidJob};
 use crate::scheduler::JobPhase;
@@ -199,7 +199,7 @@ impl Hub {
             pins,
             files,
             frame: Some(frame),
-            disk_bytes: disk_bytes_for(Placement::Disk, width, height),
+            disk_bytes: valid.disk_bytes(Placement::Disk),
         };
         let mut record = ledger.jobs.new_record(valid, storage);
         ledger
