@@ -28,6 +28,29 @@ pub const MAX_SPECIES: usize = 1_024;
 /// Largest accepted `render.max_bounces` of the path integrator.
 pub const MAX_BOUNCES: u32 = 1_024;
 
+/// Which of a species' geometry sources are given, by their key (`procedural`, `mesh`,
+/// `gltf`), in that order; shared by scenes and inventory species maps.
+pub fn geometry_sources(procedural: bool, mesh: bool, gltf: bool) -> Vec<&'static str> {
+    [("procedural", procedural), ("mesh", mesh), ("gltf", gltf)]
+        .into_iter()
+        .filter(|g| g.1)
+        .map(|g| g.0)
+        .collect()
+}
+
+/// The error for a species given more than one geometry source (`given`, from
+/// [`geometry_sources`]).
+pub fn several_sources(given: &[&str]) -> String {
+    format!(
+        "give one of `procedural`, `mesh` or `gltf`, not {}",
+        given
+            .iter()
+            .map(|g| format!("`{g}`"))
+            .collect::<Vec<_>>()
+            .join(" and ")
+    )
+}
+
 /// A whole scene: the top level of `scene.toml`.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -684,12 +707,8 @@ impl Scene {
                     format!("duplicate species name {:?}", s.name),
                 ));
             }
-            let sources = [
-                ("procedural", s.procedural.is_some()),
-                ("mesh", s.mesh.is_some()),
-                ("gltf", s.gltf.is_some()),
-            ];
-            let given: Vec<&str> = sources.iter().filter(|g| g.1).map(|g| g.0).collect();
+            let given =
+                geometry_sources(s.procedural.is_some(), s.mesh.is_some(), s.gltf.is_some());
             match given.as_slice() {
                 [] => {
                     return Err(SceneError::field(
@@ -698,19 +717,7 @@ impl Scene {
                     ))
                 }
                 [_] => {}
-                [.., last] => {
-                    return Err(SceneError::field(
-                        f(last),
-                        format!(
-                            "give one of `procedural`, `mesh` or `gltf`, not {}",
-                            given
-                                .iter()
-                                .map(|g| format!("`{g}`"))
-                                .collect::<Vec<_>>()
-                                .join(" and ")
-                        ),
-                    ))
-                }
+                [.., last] => return Err(SceneError::field(f(last), several_sources(&given))),
             }
             if let Some(p) = &s.procedural {
                 if !crate::species::preset_names().contains(&p.preset.as_str()) {

@@ -234,24 +234,13 @@ impl SpeciesMap {
                 column: None,
                 message: format!("species.{name:?}: {message}"),
             };
-            let given: Vec<&str> = [
-                ("procedural", entry.procedural.is_some()),
-                ("mesh", entry.mesh.is_some()),
-                ("gltf", entry.gltf.is_some()),
-            ]
-            .iter()
-            .filter(|g| g.1)
-            .map(|g| g.0)
-            .collect();
+            let given = crate::scene::geometry_sources(
+                entry.procedural.is_some(),
+                entry.mesh.is_some(),
+                entry.gltf.is_some(),
+            );
             if given.len() > 1 {
-                return Err(fail(format!(
-                    "give one of `procedural`, `mesh` or `gltf`, not {}",
-                    given
-                        .iter()
-                        .map(|g| format!("`{g}`"))
-                        .collect::<Vec<_>>()
-                        .join(" and ")
-                )));
+                return Err(fail(crate::scene::several_sources(&given)));
             }
             if given.is_empty() {
                 return Err(fail(
