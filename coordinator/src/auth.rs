@@ -279,6 +279,15 @@ impl TokenTable {
                  (sylva: --token-file or SYLVA_TOKEN)",
             )
         })?;
+        self.authenticate_token(token)
+    }
+
+    /// The caller `token` authenticates (the dashboard's login): anonymous in open mode;
+    /// UNAUTHENTICATED for a token this table does not hold.
+    pub fn authenticate_token(&self, token: &str) -> Result<Caller, Status> {
+        if self.is_open() {
+            return Ok(Caller::anonymous());
+        }
         let presented: [u8; 32] = Sha256::digest(token.as_bytes()).into();
         // Compare with every entry, in constant time per entry, without stopping at a match.
         let mut found: Option<&Entry> = None;

@@ -8,8 +8,8 @@ use sylva_proto::v1;
 
 use crate::domain::{
     job_id_string, worker_id_string, Asset, Assignment, Capabilities, FailureKind, JobEvent, JobId,
-    JobSpec, JobState, JobStatus, SubmittedJob, TaskKind, TaskResult, TaskSpec, TilePreview,
-    WorkerCommand, WorkerHello, WorkerStatus,
+    JobSpec, JobState, JobStatus, SubmittedJob, TaskKind, TaskResult, TaskSpec, WorkerCommand,
+    WorkerHello, WorkerStatus,
 };
 use crate::error::CoordinatorError;
 
@@ -109,10 +109,10 @@ pub fn job_event_to_proto(e: &JobEvent) -> v1::JobEvent {
     let event = match e {
         JobEvent::Progress(s) => Event::Progress(job_status_to_proto(s)),
         JobEvent::Finished(s) => Event::Finished(job_status_to_proto(s)),
-        JobEvent::Tile(TilePreview { tile, frame, rgb8 }) => Event::Tile(v1::TilePreview {
-            tile: Some(tile_to_proto(*tile)),
-            rgb8: rgb8.clone(),
-            frame: *frame,
+        JobEvent::Tile(p) => Event::Tile(v1::TilePreview {
+            tile: Some(tile_to_proto(p.tile)),
+            rgb8: p.rgb8(),
+            frame: p.frame,
         }),
     };
     v1::JobEvent { event: Some(event) }
@@ -156,6 +156,8 @@ pub fn worker_status_to_proto(w: &WorkerStatus) -> v1::WorkerStatus {
         tasks_done: w.tasks_done,
         tasks_failed: w.tasks_failed,
         draining: w.draining,
+        current_tasks: w.current_tasks.clone(),
+        last_seen_ms: w.last_seen_ms,
     }
 }
 

@@ -7,8 +7,10 @@
 //! services convert them to and from the wire in [`crate::convert`].
 
 use std::collections::BTreeMap;
+use std::sync::Arc;
 
 use sha2::Digest as _;
+use sylva_core::scene::ToneMapper;
 use sylva_core::tile::{Tile, TileImage};
 use sylva_proto::digest::BlobDigest;
 
@@ -334,15 +336,113 @@ pub struct JobStatus {
     pub height: u32,
 }
 
-/// A tone-mapped 8-bit sRGB preview of a finished tile.
-#[derive(Clone, Debug, PartialEq, Eq)]
+/// A finished tile for watchers: its linear pixels (shared, not copied per watcher) and the
+/// job's display transform, so that each watcher tone-maps only the layer it shows, outside the
+/// hub's lock ([`TilePreview::rgb8`] for the gRPC preview, the dashboard for its layers).
+#[derive(Clone, Debug, PartialEq)]
 pub struct TilePreview {
     /// Where it belongs.
     pub tile: Tile,
     /// The frame it belongs to (0-based; 0 for a single-frame job).
     pub frame: u32,
-    /// RGB triples, row-major within the tile.
-    pub rgb8: Vec<u8>,
+    /// Its pixels and AOVs, in the tile's own coordinates.
+    pub image: Arc<TileImage>,
+    /// The job's exposure, stops.
+    pub exposure_ev: f32,
+    /// The job's tone mapper.
+    pub tone_mapper: ToneMapper,
+    /// Dispatch-to-result time of the attempt that rendered it, seconds (0 when unknown).
+    pub seconds: f32,
+}
+
+impl TilePreview {
+    /// The tone-mapped 8-bit sRGB preview: RGB triples of `combined`, row-major within the
+    /// tile, as the job's PNG encodes them.
+    pub fn rgb8(&self) -> Vec<u8> {
+        self.image
+            .combined
+            .iter()
+            .flat_map(|&c| {
+                sylva_core::tonemap::to_display_srgb8(c, self.exposure_ev, self.tone_mapper)
+            })
+            .collect()
+    }
+}
+
+/// A failed attempt of a job, as listings show it.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct FailureNote {
+    /// Which task (its label: the tile and frame, or the species solve).
+    pub task: String,
+    /// The worker's name.
+    pub worker: String,
+    /// The failure's kind (`transient`, `fatal`, `unsupported`, …).
+    pub kind: &'static str,
+    /// What the worker (or the coordinator) said.
+    pub message: String,
+}
+
+/// A finished tile's place and cost, for the per-tile timing map.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct TileTiming {
+    /// The frame (0-based).
+    pub frame: u32,
+    /// Where it is in its frame.
+    pub tile: Tile,
+    /// Dispatch-to-result time of the attempt that rendered it, seconds.
+    pub seconds: f32,
+}
+
+/// A job with what a dashboard shows beyond its status.
+#[derive(Clone, Debug, PartialEq)]
+pub struct JobDetail {
+    /// State and counters.
+    pub status: JobStatus,
+    /// The latest failed attempts, oldest first (at most [`MAX_FAILURE_NOTES`]).
+    pub failures: Vec<FailureNote>,
+    /// Every finished tile with its time, in the order they finished.
+    pub tiles: Vec<TileTiming>,
+    /// Whether the live view can show its layers (its frame is assembled in memory, or its
+    /// outputs are done); false for frames assembled on disk.
+    pub live_view: bool,
+}
+
+/// The most failed attempts a job keeps for listings (every failure is also in the state
+/// store and the log).
+pub const MAX_FAILURE_NOTES: usize = 20;
+
+/// A layer of a job's frame a live view can show.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ViewLayer {
+    /// The beauty image.
+    Combined,
+    /// Local illumination (sun with shadows).
+    Direct,
+    /// The indirect light without its ambient part (lattice-Boltzmann light; for the path
+    /// integrator every bounce).
+    Indirect,
+    /// Primary hit distance.
+    Depth,
+    /// World-space normal of the primary hit.
+    Normal,
+}
+
+/// Pixels of one layer of a frame as they stand, for a live view: linear values (depth in
+/// the first channel) and which pixels are rendered yet.
+#[derive(Clone, Debug, PartialEq)]
+pub struct LayerPixels {
+    /// Width, pixels.
+    pub width: u32,
+    /// Height, pixels.
+    pub height: u32,
+    /// One value per pixel, row-major.
+    pub values: Vec<[f32; 3]>,
+    /// Whether each pixel is rendered.
+    pub covered: Vec<bool>,
+    /// The job's exposure, stops.
+    pub exposure_ev: f32,
+    /// The job's tone mapper.
+    pub tone_mapper: ToneMapper,
 }
 
 /// One event for a job's watchers.
@@ -373,6 +473,10 @@ pub struct WorkerStatus {
     pub tasks_failed: u64,
     /// True after its drain message.
     pub draining: bool,
+    /// What it runs now: the labels of its leased tasks, each with its job's id.
+    pub current_tasks: Vec<String>,
+    /// Milliseconds since it was last heard from (heartbeat or any message).
+    pub last_seen_ms: u64,
 }
 
 /// The encoded outputs of a finished job: files in the coordinator's data folder, kept until the

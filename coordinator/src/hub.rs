@@ -23,8 +23,8 @@ use crate::blob_store::BlobStore;
 use crate::config::CoordinatorConfig;
 use crate::data_lock::DataDirLock;
 use crate::domain::{
-    AttemptId, FailureKind, JobEvent, JobId, JobSpec, JobState, JobStatus, Outputs, SubmittedJob,
-    TaskKind, WorkerEvent, WorkerHello, WorkerId, WorkerStatus,
+    AttemptId, FailureKind, JobDetail, JobEvent, JobId, JobSpec, JobState, JobStatus, LayerPixels,
+    Outputs, SubmittedJob, TaskKind, ViewLayer, WorkerEvent, WorkerHello, WorkerId, WorkerStatus,
 };
 use crate::error::CoordinatorError;
 use crate::frame_store::FrameStore;
@@ -57,6 +57,19 @@ pub(crate) struct PendingAck {
     pub(crate) attempt: AttemptId,
     /// [`StateStore::current_batch`] when the result had been dealt with.
     pub(crate) batch: u64,
+}
+
+impl Ledger {
+    /// Every connected worker, with the labels of the tasks it runs.
+    pub(crate) fn workers_now(&self) -> Vec<WorkerStatus> {
+        self.workers.statuses(&self.sched, |job, task| {
+            let id = crate::domain::job_id_string(job);
+            match self.jobs.get(job) {
+                Some(j) => format!("job {id}: {}", j.task_label(task)),
+                None => format!("job {id}"),
+            }
+        })
+    }
 }
 
 /// A new watcher's view of a job: its current state, and the events after it unless it ended.
@@ -273,7 +286,43 @@ impl Hub {
             .newest_first()
             .map(|(id, j)| j.status(id))
             .collect();
-        (jobs, ledger.workers.statuses(&ledger.sched))
+        (jobs, ledger.workers_now())
+    }
+
+    /// Job `id` with its latest failures and its tiles' timings.
+    pub fn job_detail(&self, id: JobId) -> Result<JobDetail, CoordinatorError> {
+        Ok(self.lock().jobs.find(id)?.detail(id))
+    }
+
+    /// The name of job `id`'s indirect layer: `lb`, `path` or `ambient` (no indirect layer of
+    /// its own).
+    pub fn job_indirect_layer(&self, id: JobId) -> Result<&'static str, CoordinatorError> {
+        let ledger = self.lock();
+        Ok(sylva_core::render::indirect_layer_name(
+            &ledger.jobs.find(id)?.scene,
+        ))
+    }
+
+    /// Job `id`'s display transform: its exposure (stops) and tone mapper.
+    pub fn job_display(
+        &self,
+        id: JobId,
+    ) -> Result<(f32, sylva_core::scene::ToneMapper), CoordinatorError> {
+        let ledger = self.lock();
+        let r = &ledger.jobs.find(id)?.scene.render;
+        Ok((r.exposure_ev, r.tone_mapper))
+    }
+
+    /// Layer `layer` of frame `frame` of job `id` as assembled so far (copied under the lock;
+    /// tone-map it outside). `None` when the frame is not in memory: assembled on disk, or
+    /// already handed to encoding (its outputs are then the view).
+    pub fn layer_pixels(
+        &self,
+        id: JobId,
+        frame: u32,
+        layer: ViewLayer,
+    ) -> Result<Option<LayerPixels>, CoordinatorError> {
+        Ok(self.lock().jobs.find(id)?.layer_pixels(frame, layer))
     }
 
     /// Unfinished tasks of running jobs by class and state (the autoscaling signal).
@@ -295,7 +344,7 @@ impl Hub {
         }
         Snapshot {
             tasks: ledger.sched.task_counts(),
-            workers: ledger.workers.statuses(&ledger.sched),
+            workers: ledger.workers.statuses(&ledger.sched, |_, _| String::new()),
             jobs,
             blob_store_bytes: self.blobs.stored_bytes(),
             blob_store_capacity_bytes: self.config.max_blob_store_bytes,

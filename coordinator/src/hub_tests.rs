@@ -264,11 +264,11 @@ async fn finished_tiles_fill_the_frame_and_the_job_succeeds_with_its_outputs() {
         sylva_core::tonemap::to_display_srgb8([0.5; 3], r.exposure_ev, r.tone_mapper).to_vec();
     assert_eq!(previews[1].tile, tile_of(&a[1]));
     assert_eq!(
-        previews[1].rgb8[..3],
+        previews[1].rgb8()[..3],
         expected[..],
         "the preview is tone-mapped"
     );
-    assert_eq!(previews[1].rgb8.len(), 16 * 3);
+    assert_eq!(previews[1].rgb8().len(), 16 * 3);
     let outputs = hub.outputs(job).unwrap();
     assert!(std::fs::read(&outputs.png.path)
         .unwrap()

@@ -21,8 +21,9 @@ use tokio::sync::broadcast;
 use crate::blob_store::{BlobPins, BlobStore};
 use crate::config::AdmissionLimits;
 use crate::domain::{
-    job_id_string, Asset, Assignment, JobEvent, JobId, JobSpec, JobState, JobStatus, Outputs,
-    Progress, TaskKind, TaskSpec, TilePreview, WorkerId,
+    job_id_string, Asset, Assignment, FailureNote, JobDetail, JobEvent, JobId, JobSpec, JobState,
+    JobStatus, LayerPixels, Outputs, Progress, TaskKind, TaskSpec, TilePreview, TileTiming,
+    ViewLayer, WorkerId, MAX_FAILURE_NOTES,
 };
 use crate::error::CoordinatorError;
 use crate::frame_store::{disk_bytes_for, FrameTarget, JobFiles, Placement};
@@ -437,6 +438,11 @@ pub(crate) struct JobRecord {
     failed_attempts: u32,
     /// Tasks completed per worker.
     tasks_per_worker: BTreeMap<WorkerId, u32>,
+    /// The latest failed attempts (at most [`MAX_FAILURE_NOTES`]), oldest first.
+    failures: std::collections::VecDeque<FailureNote>,
+    /// Every tile finished in this run of the coordinator, with its time, in order (4 + 16
+    /// bytes a tile; tiles recovered after a restart have no time and are not listed).
+    tile_timings: Vec<TileTiming>,
     /// Set when the job succeeded.
     pub(crate) outputs: Option<Outputs>,
     /// Progress, previews and the final event go to every watcher.
@@ -671,6 +677,8 @@ impl JobStore {
             rays_cast: 0,
             failed_attempts: 0,
             tasks_per_worker: BTreeMap::new(),
+            failures: std::collections::VecDeque::new(),
+            tile_timings: Vec::new(),
             outputs: None,
             events: broadcast::channel(WATCH_BUFFER_EVENTS).0,
             last_progress_at: None,
@@ -1037,6 +1045,7 @@ impl JobRecord {
         task: usize,
         worker: WorkerId,
         image: &mut TileImage,
+        seconds: f32,
     ) -> Result<Option<TileChecksum>, String> {
         let mut checksum = None;
         let frame_index = self.task_frame(task).unwrap_or(0);
@@ -1062,9 +1071,17 @@ impl JobRecord {
         self.tiles_done += 1;
         self.rays_cast += image.rays_cast;
         *self.tasks_per_worker.entry(worker).or_insert(0) += 1;
+        let frame = u32::try_from(frame_index).unwrap_or(0);
+        self.tile_timings.push(TileTiming {
+            frame,
+            tile: image.tile,
+            seconds,
+        });
+        // Previews are made only for watchers connected now.
         if self.events.receiver_count() > 0 {
-            let frame = u32::try_from(frame_index).unwrap_or(0);
-            let _ = self.events.send(JobEvent::Tile(self.preview(image, frame)));
+            let _ = self
+                .events
+                .send(JobEvent::Tile(self.preview(image, frame, seconds)));
         }
         Ok(checksum)
     }
@@ -1290,18 +1307,72 @@ impl JobRecord {
         }
     }
 
-    /// An 8-bit preview of a finished tile, with the job's exposure and tone mapper.
-    fn preview(&self, image: &TileImage, frame: u32) -> TilePreview {
+    /// A finished tile for watchers, with the job's exposure and tone mapper (the watchers
+    /// tone-map it).
+    fn preview(&self, image: &TileImage, frame: u32, seconds: f32) -> TilePreview {
         let r = &self.scene.render;
-        let rgb8 = image
-            .combined
-            .iter()
-            .flat_map(|&c| sylva_core::tonemap::to_display_srgb8(c, r.exposure_ev, r.tone_mapper))
-            .collect();
         TilePreview {
             tile: image.tile,
             frame,
-            rgb8,
+            image: Arc::new(image.clone()),
+            exposure_ev: r.exposure_ev,
+            tone_mapper: r.tone_mapper,
+            seconds,
         }
+    }
+
+    /// Keeps a failed attempt for listings (the latest [`MAX_FAILURE_NOTES`]).
+    pub(crate) fn note_failure(&mut self, note: FailureNote) {
+        if self.failures.len() == MAX_FAILURE_NOTES {
+            self.failures.pop_front();
+        }
+        self.failures.push_back(note);
+    }
+
+    /// The job's status with its latest failures and its tiles' timings.
+    pub(crate) fn detail(&self, id: JobId) -> JobDetail {
+        JobDetail {
+            status: self.status(id),
+            failures: self.failures.iter().cloned().collect(),
+            tiles: self.tile_timings.clone(),
+            live_view: matches!(self.frame, Some(FrameTarget::Memory(_))) || self.outputs.is_some(),
+        }
+    }
+
+    /// Layer `layer` of frame `frame` as assembled so far, while the frame is in memory; `None`
+    /// for a frame on disk, or once the frame was handed to encoding.
+    pub(crate) fn layer_pixels(&self, frame: u32, layer: ViewLayer) -> Option<LayerPixels> {
+        let Some(FrameTarget::Memory(fb)) = &self.frame else {
+            return None;
+        };
+        if frame >= self.frames {
+            return None;
+        }
+        let (w, h) = (self.scene.camera.width, self.scene.camera.height);
+        let n = w as usize * h as usize;
+        let range = frame as usize * n..(frame as usize + 1) * n;
+        let values: Vec<[f32; 3]> = match layer {
+            ViewLayer::Combined => fb.combined[range.clone()].to_vec(),
+            ViewLayer::Direct => fb.direct[range.clone()].to_vec(),
+            ViewLayer::Indirect => fb.indirect[range.clone()]
+                .iter()
+                .zip(&fb.ambient[range.clone()])
+                .map(|(i, a)| [i[0] - a[0], i[1] - a[1], i[2] - a[2]])
+                .collect(),
+            ViewLayer::Depth => fb.depth[range.clone()]
+                .iter()
+                .map(|&d| [d, 0.0, 0.0])
+                .collect(),
+            ViewLayer::Normal => fb.normal[range.clone()].to_vec(),
+        };
+        let r = &self.scene.render;
+        Some(LayerPixels {
+            width: w,
+            height: h,
+            values,
+            covered: fb.coverage[range].iter().map(|&c| c > 0).collect(),
+            exposure_ev: r.exposure_ev,
+            tone_mapper: r.tone_mapper,
+        })
     }
 }

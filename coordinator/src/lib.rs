@@ -11,7 +11,8 @@
 //! recorded in an SQLite database ([`state`]), from which a restarted coordinator resumes its jobs
 //! (`recovery`).
 //!
-//! For the cluster around it, [`ops`] has gRPC health, the KEDA external scaler, server
+//! For people, [`dashboard`] serves the web dashboard (jobs, workers, the live view, submitting
+//! from a browser) on its own HTTP port. For the cluster around it, [`ops`] has gRPC health, the KEDA external scaler, server
 //! reflection and the Prometheus metrics.
 //!
 //! At the edge, the three gRPC services and their server ([`service`]), each behind the token
@@ -27,6 +28,7 @@ pub mod blob_store;
 pub mod client;
 pub mod config;
 pub mod convert;
+pub mod dashboard;
 pub mod data_lock;
 pub mod domain;
 pub mod error;
@@ -45,5 +47,5 @@ pub mod state;
 mod workers;
 
 pub use config::{AdmissionLimits, CoordinatorConfig, ServerTls};
-pub use service::{start, Coordinator, CoordinatorHandle, ServeError};
+pub use service::{start, start_with_dashboard, Coordinator, CoordinatorHandle, ServeError};
 pub use workers::Downlink;

@@ -13,7 +13,7 @@ use std::time::Instant;
 use sylva_core::lb::species::LbSpeciesLight;
 use sylva_core::tile::TileImage;
 
-use crate::domain::{AttemptId, JobId, JobState, TaskKind, TaskResult, WorkerId};
+use crate::domain::{AttemptId, FailureNote, JobId, JobState, TaskKind, TaskResult, WorkerId};
 use crate::frame_store::{encode_outputs, FrameTarget};
 use crate::hub::{Hub, Ledger};
 use crate::jobs::LightingRedo;
@@ -97,13 +97,15 @@ impl Hub {
         worker: WorkerId,
         attempt: AttemptId,
         now: Instant,
-    ) -> Result<AttemptRef, AttemptError> {
+    ) -> Result<(AttemptRef, f32), AttemptError> {
         let age = ledger.sched.lease_age(attempt, now);
         let at = ledger.sched.complete(worker, attempt, now)?;
+        let mut seconds = 0.0;
         if let Some((class, age)) = age {
             self.metrics().task_completed(class, age.as_secs_f64());
+            seconds = age.as_secs_f32();
         }
-        Ok(at)
+        Ok((at, seconds))
     }
 
     /// Puts a finished tile (already checked to be the assigned one) into its job; after the
@@ -116,7 +118,7 @@ impl Hub {
     ) -> Result<(), AttemptError> {
         let now = Instant::now();
         let mut ledger = self.lock();
-        let at = self.complete_lease(&mut ledger, worker, attempt, now)?;
+        let (at, seconds) = self.complete_lease(&mut ledger, worker, attempt, now)?;
         let all_done = ledger.sched.job_phase(at.job) == Some(&JobPhase::AllTasksDone);
         ledger.workers.count_done(worker);
         let job = ledger
@@ -127,7 +129,7 @@ impl Hub {
         let _entered = span.enter();
         let tile = job.tile_index(at.task).expect("a tile task");
         let recorded = job
-            .record_tile(at.job, at.task, worker, &mut image)
+            .record_tile(at.job, at.task, worker, &mut image, seconds)
             .and_then(|checksum| {
                 let row = StoredTile {
                     tile,
@@ -193,7 +195,7 @@ impl Hub {
         let digest = pin.digests()[0];
         let now = Instant::now();
         let mut ledger = self.lock();
-        let at = self.complete_lease(&mut ledger, worker, attempt, now)?;
+        let (at, _) = self.complete_lease(&mut ledger, worker, attempt, now)?;
         ledger.workers.count_done(worker);
         if let Some(job) = ledger.jobs.get_mut(at.job) {
             job.keep_blobs(pin);
@@ -263,6 +265,7 @@ impl Hub {
             .workers
             .count_failed(worker, job_id, failure == Failure::Transient);
         self.metrics().task_failed(failure.as_str());
+        let name = ledger.workers.name(worker);
         let Some(job) = ledger.jobs.get_mut(job_id) else {
             ledger.dispatch_ready(now);
             return;
@@ -273,7 +276,12 @@ impl Hub {
         let label = job.task_label(task);
         let tile = job.tile_index(task);
         let kind = failure.as_str();
-        let name = ledger.workers.name(worker);
+        job.note_failure(FailureNote {
+            task: label.clone(),
+            worker: name.clone(),
+            kind,
+            message: error.to_string(),
+        });
         let key = ledger.workers.key(worker).map(str::to_string);
         if let Err(e) =
             ledger

@@ -708,6 +708,18 @@ impl Scheduler {
         self.workers.get(&worker).map_or(0, |w| w.leases.len())
     }
 
+    /// When `worker` was last heard from, and the (job, task) of each of its leases.
+    pub fn worker_activity(&self, worker: WorkerId) -> Option<(Instant, Vec<(JobId, usize)>)> {
+        let w = self.workers.get(&worker)?;
+        let leases = w
+            .leases
+            .iter()
+            .filter_map(|a| self.leases.get(a))
+            .map(|l| (l.job, l.task))
+            .collect();
+        Some((w.last_seen, leases))
+    }
+
     /// Credits `worker` holds.
     pub fn credits(&self, worker: WorkerId) -> u32 {
         self.workers.get(&worker).map_or(0, |w| w.credits)

@@ -34,7 +34,7 @@ use crate::error::CoordinatorError;
 use crate::hub::{Hub, JobWatch};
 use crate::ops::Ops;
 
-type BoxStream<T> = Pin<Box<dyn Stream<Item = Result<T, Status>> + Send + 'static>>;
+pub(crate) type BoxStream<T> = Pin<Box<dyn Stream<Item = Result<T, Status>> + Send + 'static>>;
 
 /// A coordinator: the hub, the services over it, and its health statuses.
 #[derive(Clone)]
@@ -77,6 +77,17 @@ impl Coordinator {
         listener: TcpListener,
         shutdown: impl Future<Output = ()> + Send + 'static,
     ) -> Result<(), ServeError> {
+        self.serve_with_dashboard(listener, None, shutdown).await
+    }
+
+    /// [`Self::serve`], and the web dashboard ([`crate::dashboard`]) on `dashboard` when given,
+    /// with the same TLS, until the same shutdown.
+    pub async fn serve_with_dashboard(
+        self,
+        listener: TcpListener,
+        dashboard: Option<TcpListener>,
+        shutdown: impl Future<Output = ()> + Send + 'static,
+    ) -> Result<(), ServeError> {
         let (hub, ops) = (self.hub, self.ops);
         let (stop_tx, stop_rx) = watch::channel(false);
         // Often enough to notice a lost worker, an attempt past its deadline, or a retry whose
@@ -114,6 +125,19 @@ impl Coordinator {
             ))),
             hub: Arc::clone(&hub),
         };
+        let dashboard = dashboard.map(|listener| {
+            let (hub, mut stop) = (Arc::clone(&hub), stop_rx.clone());
+            tokio::spawn(async move {
+                let tls = hub.config().tls.clone();
+                let stopped = async move {
+                    let _ = stop.wait_for(|s| *s).await;
+                };
+                if let Err(e) = crate::dashboard::serve(hub, listener, tls.as_ref(), stopped).await
+                {
+                    tracing::error!("the dashboard failed: {e}");
+                }
+            })
+        });
         let closing = {
             let (hub, ops) = (Arc::clone(&hub), ops.clone());
             async move {
@@ -162,6 +186,9 @@ impl Coordinator {
             .serve_with_incoming_shutdown(TcpListenerStream::new(listener), closing)
             .await;
         ticker.abort();
+        if let Some(dashboard) = dashboard {
+            let _ = dashboard.await;
+        }
         Ok(result?)
     }
 }
@@ -221,6 +248,15 @@ pub fn start(
     listener: TcpListener,
     config: CoordinatorConfig,
 ) -> std::io::Result<CoordinatorHandle> {
+    start_with_dashboard(listener, None, config)
+}
+
+/// [`start`], with the web dashboard on `dashboard` when given.
+pub fn start_with_dashboard(
+    listener: TcpListener,
+    dashboard: Option<TcpListener>,
+    config: CoordinatorConfig,
+) -> std::io::Result<CoordinatorHandle> {
     let addr = listener.local_addr()?;
     let coordinator = Coordinator::new(config).map_err(|e| match e {
         CoordinatorError::Storage { what, source } => {
@@ -232,7 +268,7 @@ pub fn start(
     let released = coordinator.hub().data_folder_released();
     let server = tokio::spawn(async move {
         let served = coordinator
-            .serve(listener, async {
+            .serve_with_dashboard(listener, dashboard, async {
                 // Sent or dropped: either way the coordinator stops.
                 let _ = stopped.await;
             })
@@ -445,7 +481,7 @@ const STREAM_CHUNKS_IN_FLIGHT: usize = 4;
 /// blocking thread (at most [`STREAM_CHUNKS_IN_FLIGHT`] chunks in memory), each wrapped by `wrap`.
 /// The bytes are verified as they are read: a file that does not hash to `digest` ends the stream
 /// with DATA_LOSS instead of its last chunk, after `on_corrupt`.
-fn stream_verified<T: Send + 'static>(
+pub(crate) fn stream_verified<T: Send + 'static>(
     file: std::fs::File,
     digest: BlobDigest,
     wrap: fn(Vec<u8>) -> T,

@@ -254,18 +254,32 @@ impl WorkerRegistry {
         }
     }
 
-    /// Every connected worker, with its leases as `sched` counts them.
-    pub(crate) fn statuses(&self, sched: &Scheduler) -> Vec<WorkerStatus> {
+    /// Every connected worker, with its leases as `sched` counts them; `label` names a leased
+    /// (job, task) for [`WorkerStatus::current_tasks`].
+    pub(crate) fn statuses(
+        &self,
+        sched: &Scheduler,
+        label: impl Fn(JobId, usize) -> String,
+    ) -> Vec<WorkerStatus> {
+        let now = std::time::Instant::now();
         self.workers
             .iter()
-            .map(|(&id, w)| WorkerStatus {
-                worker: id,
-                name: w.hello.name.clone(),
-                capabilities: w.hello.capabilities.clone(),
-                tasks_in_flight: u32::try_from(sched.in_flight(id)).unwrap_or(u32::MAX),
-                tasks_done: w.tasks_done,
-                tasks_failed: w.tasks_failed,
-                draining: w.draining,
+            .map(|(&id, w)| {
+                let (last_seen, leases) = sched.worker_activity(id).unwrap_or((now, Vec::new()));
+                WorkerStatus {
+                    worker: id,
+                    name: w.hello.name.clone(),
+                    capabilities: w.hello.capabilities.clone(),
+                    tasks_in_flight: u32::try_from(leases.len()).unwrap_or(u32::MAX),
+                    tasks_done: w.tasks_done,
+                    tasks_failed: w.tasks_failed,
+                    draining: w.draining,
+                    current_tasks: leases.into_iter().map(|(j, t)| label(j, t)).collect(),
+                    last_seen_ms: u64::try_from(
+                        now.saturating_duration_since(last_seen).as_millis(),
+                    )
+                    .unwrap_or(u64::MAX),
+                }
             })
             .collect()
     }

@@ -4,10 +4,12 @@
 //! can kill a worker by aborting its task. [`reference_render`] renders a scene directly, without the farm, for
 //! comparisons; [`tiny_tree_scene`] is a small scene that keeps the suite fast on two cores;
 //! [`backend::TestBackend`] wraps a real backend with delays, batches, failures and counters;
-//! [`certs::TestCa`] makes the TLS tests' certificates.
+//! [`certs::TestCa`] makes the TLS tests' certificates; [`http`] is the dashboard tests' HTTP
+//! client.
 
 pub mod backend;
 pub mod certs;
+pub mod http;
 
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
@@ -52,6 +54,25 @@ impl Farm {
         credentials: Credentials,
     ) -> anyhow::Result<Farm> {
         let local = LocalFarm::start_with(config, credentials).await?;
+        Self::around(local)
+    }
+
+    /// [`Self::start_with`], with the coordinator's web dashboard on its own loopback port
+    /// ([`Self::dashboard_addr`]).
+    pub async fn start_with_dashboard(
+        config: CoordinatorConfig,
+        credentials: Credentials,
+    ) -> anyhow::Result<Farm> {
+        let local = LocalFarm::start_with_dashboard(config, credentials).await?;
+        Self::around(local)
+    }
+
+    /// Where the web dashboard listens (farms from [`Self::start_with_dashboard`]).
+    pub fn dashboard_addr(&self) -> Option<SocketAddr> {
+        self.local.dashboard_addr()
+    }
+
+    fn around(local: LocalFarm) -> anyhow::Result<Farm> {
         Ok(Farm {
             url: local.url(),
             addr: local.addr(),

@@ -210,6 +210,8 @@ impl Drop for LocalWorker {
 /// handle, stoppable in place and aware of whether it serves TLS.
 pub struct LocalCoordinator {
     addr: SocketAddr,
+    /// Where its web dashboard listens, when started with one.
+    dashboard: Option<SocketAddr>,
     tls: bool,
     /// Dropping it stops the coordinator without waiting.
     handle: Option<CoordinatorHandle>,
@@ -224,20 +226,56 @@ impl LocalCoordinator {
     /// Starts a coordinator with `config` listening on `addr` (e.g. the port of a coordinator
     /// that was stopped, to restart it in place).
     pub async fn start_on(addr: SocketAddr, config: CoordinatorConfig) -> Result<Self> {
+        Self::start_serving(addr, None, config).await
+    }
+
+    /// [`Self::start`], with the web dashboard on another ephemeral loopback port
+    /// ([`Self::dashboard_addr`]).
+    pub async fn start_with_dashboard(config: CoordinatorConfig) -> Result<Self> {
+        let loopback = SocketAddr::from(([127, 0, 0, 1], 0));
+        Self::start_serving(loopback, Some(loopback), config).await
+    }
+
+    async fn start_serving(
+        addr: SocketAddr,
+        dashboard: Option<SocketAddr>,
+        config: CoordinatorConfig,
+    ) -> Result<Self> {
         let io = |what: String| move |source| LocalFarmError::Io { what, source };
         let listener = tokio::net::TcpListener::bind(addr)
             .await
             .map_err(io(format!("binding {addr}")))?;
+        let dashboard = match dashboard {
+            Some(at) => Some(
+                tokio::net::TcpListener::bind(at)
+                    .await
+                    .map_err(io(format!("binding {at}")))?,
+            ),
+            None => None,
+        };
+        let dashboard_addr = match &dashboard {
+            Some(l) => Some(
+                l.local_addr()
+                    .map_err(io("the dashboard's address".into()))?,
+            ),
+            None => None,
+        };
         let tls = config.tls.is_some();
-        let handle = sylva_coordinator::start(listener, config)
+        let handle = sylva_coordinator::start_with_dashboard(listener, dashboard, config)
             .map_err(io("starting the coordinator".into()))?;
         let addr = handle.local_addr();
         tracing::debug!(%addr, "local coordinator listening");
         Ok(Self {
             addr,
+            dashboard: dashboard_addr,
             tls,
             handle: Some(handle),
         })
+    }
+
+    /// Where its web dashboard listens, when started with one.
+    pub fn dashboard_addr(&self) -> Option<SocketAddr> {
+        self.dashboard
     }
 
     /// Its address.
@@ -303,6 +341,25 @@ impl LocalFarm {
     /// with `credentials`.
     pub async fn start_with(config: CoordinatorConfig, credentials: Credentials) -> Result<Self> {
         let coordinator = LocalCoordinator::start(config).await?;
+        Self::around(coordinator, credentials)
+    }
+
+    /// [`Self::start_with`], with the coordinator's web dashboard on its own loopback port
+    /// ([`Self::dashboard_addr`]).
+    pub async fn start_with_dashboard(
+        config: CoordinatorConfig,
+        credentials: Credentials,
+    ) -> Result<Self> {
+        let coordinator = LocalCoordinator::start_with_dashboard(config).await?;
+        Self::around(coordinator, credentials)
+    }
+
+    /// Where the coordinator's web dashboard listens, when started with one.
+    pub fn dashboard_addr(&self) -> Option<SocketAddr> {
+        self.coordinator.dashboard_addr()
+    }
+
+    fn around(coordinator: LocalCoordinator, credentials: Credentials) -> Result<Self> {
         let link = link_with(&coordinator.url(), &credentials)?;
         Ok(Self {
             coordinator,

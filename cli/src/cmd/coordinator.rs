@@ -71,6 +71,11 @@ pub struct CoordinatorArgs {
     /// Serve Prometheus metrics (`GET /metrics`, HTTP) on this address, e.g. `0.0.0.0:9400`.
     #[arg(long)]
     pub metrics_listen: Option<String>,
+    /// Serve the web dashboard on this address, e.g. `0.0.0.0:7480`: jobs, workers, the live
+    /// view of a job filling in, submitting a scene from a browser (docs/dashboard.md). Same
+    /// tokens (log in with a submit or admin token) and the same TLS as the gRPC port.
+    #[arg(long)]
+    pub http_listen: Option<String>,
     /// Scheduling and size settings (`[scheduler]` and `[limits]` of the config file).
     #[command(flatten)]
     pub tunables: Tunables,
@@ -134,6 +139,7 @@ struct Settings {
     listen: String,
     ops_listen: Option<String>,
     metrics_listen: Option<String>,
+    http_listen: Option<String>,
     insecure: bool,
     config: CoordinatorConfig,
 }
@@ -172,6 +178,7 @@ fn settings(args: &CoordinatorArgs) -> anyhow::Result<Settings> {
             .unwrap_or_else(|| "0.0.0.0:7400".into()),
         ops_listen: args.ops_listen.clone().or(file.ops_listen.clone()),
         metrics_listen: args.metrics_listen.clone().or(file.metrics_listen.clone()),
+        http_listen: args.http_listen.clone().or(file.http_listen.clone()),
         insecure: args.insecure || file.insecure.unwrap_or(false),
         config,
     })
@@ -232,6 +239,7 @@ pub fn run(args: CoordinatorArgs) -> anyhow::Result<()> {
         listen,
         ops_listen,
         metrics_listen,
+        http_listen,
         insecure,
         config,
     } = settings(&args)?;
@@ -243,6 +251,13 @@ pub fn run(args: CoordinatorArgs) -> anyhow::Result<()> {
             .collect();
         let (tokens, tls) = (Arc::clone(&config.tokens), config.tls.is_some());
         check_exposure(&addrs, &tokens, tls, insecure)?;
+        if let Some(http_listen) = &http_listen {
+            let http_addrs: Vec<SocketAddr> = tokio::net::lookup_host(http_listen)
+                .await
+                .with_context(|| format!("cannot resolve the --http-listen address {http_listen}"))?
+                .collect();
+            check_exposure(&http_addrs, &tokens, tls, insecure)?;
+        }
         if !tokens.is_open() && !tls && addrs.iter().any(|a| !a.ip().is_loopback()) {
             tracing::warn!(
                 "tokens without TLS: they travel in clear text; give --tls-cert and --tls-key"
@@ -288,6 +303,15 @@ pub fn run(args: CoordinatorArgs) -> anyhow::Result<()> {
                 on_stop(stopped.clone()),
             )));
         }
+        let dashboard = match &http_listen {
+            Some(http_listen) => {
+                let listener = bind(http_listen, "--http-listen").await?;
+                let scheme = if tls { "https" } else { "http" };
+                tracing::info!("dashboard on {scheme}://{}/", listener.local_addr()?);
+                Some(listener)
+            }
+            None => None,
+        };
         let listener = bind(&listen, "--listen").await?;
         let addr = listener.local_addr()?;
         if tokens.is_open() {
@@ -296,7 +320,9 @@ pub fn run(args: CoordinatorArgs) -> anyhow::Result<()> {
             tracing::info!("{} tokens: {tokens:?}", tokens.len());
         }
         tracing::info!("coordinator listening on {addr}");
-        let served = coordinator.serve(listener, shutdown_signal()).await;
+        let served = coordinator
+            .serve_with_dashboard(listener, dashboard, shutdown_signal())
+            .await;
         let _ = stopped_tx.send(true);
         for server in side_servers {
             let _ = server.await;

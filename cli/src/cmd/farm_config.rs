@@ -29,6 +29,8 @@ pub struct FarmFile {
     pub ops_listen: Option<String>,
     /// Address of the Prometheus metrics endpoint (HTTP).
     pub metrics_listen: Option<String>,
+    /// Address of the web dashboard (HTTP, or HTTPS with the TLS files).
+    pub http_listen: Option<String>,
     /// The token file.
     pub tokens: Option<PathBuf>,
     /// Where the blob store and the jobs' frames and outputs live.
@@ -562,12 +564,14 @@ mod tests {
         // The ops port and the metrics endpoint are written out but off by default too.
         let ops_listen = "# ops_listen = \"0.0.0.0:7401\"";
         let metrics_listen = "# metrics_listen = \"0.0.0.0:9400\"";
-        for key in [ops_listen, metrics_listen] {
+        let http_listen = "# http_listen = \"0.0.0.0:7480\"";
+        for key in [ops_listen, metrics_listen, http_listen] {
             assert!(EXAMPLE.contains(key), "{key} is not in the example");
         }
         assert!(file.ops_listen.is_none() && file.metrics_listen.is_none());
+        assert!(file.http_listen.is_none());
         // Every key is written out (Debug shows a None for a missing one).
-        let every_key = [client_ca, ops_listen, metrics_listen]
+        let every_key = [client_ca, ops_listen, metrics_listen, http_listen]
             .iter()
             .fold(EXAMPLE.to_string(), |text, key| {
                 text.replace(key, &key[2..])
