@@ -3,6 +3,9 @@
 //! - **Dispatch**: a coordinator on loopback and 64 simulated workers that answer every
 //!   assignment at once with a black tile; reports tiles dispatched, collected and assembled per
 //!   second. Nothing is rendered, so this measures the scheduler, the protocol and the framebuffer.
+//!   With `--viewers N` the job runs twice on fresh coordinators, first unwatched, then with N
+//!   dashboard viewers streaming its tiles (server-sent events over HTTP, as the page does), and
+//!   both rates are printed with their ratio.
 //! - **Scaling** (`--scaling`): the same scene rendered by 1 and then 2 one-thread CPU workers
 //!   through the embedded farm (after a warm-up job, so scene preparation is excluded); reports
 //!   the wall-clock efficiency `t1 / (2 · t2)` and the CPU-time efficiency `cpu1 / cpu2` (how much
@@ -56,6 +59,30 @@ pub struct DispatchBenchArgs {
     /// (state database there too, frames in memory). The folder must hold no other farm's jobs.
     #[arg(long)]
     pub data_dir: Option<std::path::PathBuf>,
+    /// Also run the dispatch job with this many dashboard viewers watching its tiles live.
+    #[arg(long, default_value_t = 0)]
+    pub viewers: usize,
+}
+
+/// A dashboard viewer: streams job `job`'s events from the dashboard at `addr` as the page does
+/// (`GET /api/jobs/{id}/events`, open mode) and counts the tiles it receives until `finished`.
+async fn dashboard_viewer(addr: std::net::SocketAddr, job: String) -> anyhow::Result<u64> {
+    use tokio::io::{AsyncBufReadExt as _, AsyncWriteExt as _};
+    let mut stream = tokio::net::TcpStream::connect(addr).await?;
+    let request = format!(
+        "GET /api/jobs/{job}/events HTTP/1.0\r\nHost: {addr}\r\nAccept: text/event-stream\r\n\r\n"
+    );
+    stream.write_all(request.as_bytes()).await?;
+    let mut lines = tokio::io::BufReader::new(stream).lines();
+    let mut tiles = 0;
+    while let Some(line) = lines.next_line().await? {
+        match line.as_str() {
+            "event: tile" => tiles += 1,
+            "event: finished" => break,
+            _ => {}
+        }
+    }
+    Ok(tiles)
 }
 
 fn dispatch_scene(size_px: u32, tile_px: u32) -> String {
@@ -132,12 +159,41 @@ async fn simulated_worker(channel: tonic::transport::Channel, index: usize) -> a
     Ok(())
 }
 
+/// What one dispatch run measured: the job's tiles, seconds until its last tile, seconds with
+/// its outputs encoded, and the tiles each viewer received.
+struct DispatchRun {
+    tiles: u32,
+    elapsed_s: f64,
+    wall_s: f64,
+    viewer_tiles: Vec<u64>,
+}
+
 async fn dispatch(args: &DispatchBenchArgs) -> anyhow::Result<()> {
-    let mut coordinator = LocalCoordinator::start(CoordinatorConfig {
+    let quiet = dispatch_run(args, 0).await?;
+    if args.viewers > 0 {
+        let watched = dispatch_run(args, args.viewers).await?;
+        let (r0, r1) = (
+            f64::from(quiet.tiles) / quiet.elapsed_s,
+            f64::from(watched.tiles) / watched.elapsed_s,
+        );
+        println!(
+            "dispatch with {} dashboard viewer(s): {:.0} tiles/s against {:.0} unwatched (ratio {:.2}); tiles streamed to each viewer: {:?} of {}; job with outputs encoded: {:.3} s",
+            args.viewers, r1, r0, r1 / r0, watched.viewer_tiles, watched.tiles, watched.wall_s
+        );
+    }
+    Ok(())
+}
+
+async fn dispatch_run(args: &DispatchBenchArgs, viewers: usize) -> anyhow::Result<DispatchRun> {
+    let config = CoordinatorConfig {
         data_dir: args.data_dir.clone(),
         ..CoordinatorConfig::default()
-    })
-    .await?;
+    };
+    let mut coordinator = if viewers > 0 {
+        LocalCoordinator::start_with_dashboard(config).await?
+    } else {
+        LocalCoordinator::start(config).await?
+    };
     let url = coordinator.url();
     let channel = tonic::transport::Endpoint::from_shared(url.clone())?
         .connect()
@@ -161,6 +217,12 @@ async fn dispatch(args: &DispatchBenchArgs) -> anyhow::Result<()> {
     let job = c
         .submit_job(client::submit_request(&blobs, "dispatch bench"))
         .await?;
+    let watching: Vec<_> = match coordinator.dashboard_addr() {
+        Some(addr) => (0..viewers)
+            .map(|_| tokio::spawn(dashboard_viewer(addr, job.job_id.clone())))
+            .collect(),
+        None => Vec::new(),
+    };
     let status = client::watch_until_done(&mut c, &job.job_id, false, |_| {}).await?;
     let wall_s = t0.elapsed().as_secs_f64();
     let p = status.progress.unwrap_or_default();
@@ -176,8 +238,12 @@ async fn dispatch(args: &DispatchBenchArgs) -> anyhow::Result<()> {
         .map(|w| w.tasks_done)
         .min()
         .unwrap_or(0);
+    let mut viewer_tiles = Vec::new();
+    for v in watching {
+        viewer_tiles.push(v.await??);
+    }
     println!(
-        "dispatch: {} simulated workers, {} tiles of {}x{} px: last tile in after {:.3} s = {:.0} tiles/s (job with outputs encoded: {:.3} s); tiles per worker {idlest}..{busiest}",
+        "dispatch ({viewers} viewers): {} simulated workers, {} tiles of {}x{} px: last tile in after {:.3} s = {:.0} tiles/s (job with outputs encoded: {:.3} s); tiles per worker {idlest}..{busiest}",
         args.workers,
         p.tiles_total,
         args.tile_px,
@@ -190,7 +256,12 @@ async fn dispatch(args: &DispatchBenchArgs) -> anyhow::Result<()> {
     for s in sims {
         s.abort();
     }
-    Ok(())
+    Ok(DispatchRun {
+        tiles: p.tiles_total,
+        elapsed_s: p.elapsed_s,
+        wall_s,
+        viewer_tiles,
+    })
 }
 
 /// CPU seconds (user + system) this process has used so far, from `/proc/self/stat` (Linux; the
