@@ -472,3 +472,84 @@ async fn a_running_job_shows_its_frame_so_far_and_is_cancelled_by_its_owner_only
     assert_eq!(r.status, 409, "{:?}", r.json());
     farm.shutdown().await.unwrap();
 }
+
+/// A request over TLS trusting `ca_pem`: the whole answer as text (HTTP/1.0, no ALPN).
+async fn https(addr: std::net::SocketAddr, ca_pem: &[u8], request: String) -> String {
+    use tokio::io::{AsyncReadExt as _, AsyncWriteExt as _};
+    use tokio_rustls::rustls;
+    let text = String::from_utf8(ca_pem.to_vec()).unwrap();
+    let body: String = text.lines().filter(|l| !l.starts_with("-----")).collect();
+    let der = base64::engine::general_purpose::STANDARD
+        .decode(body)
+        .unwrap();
+    let mut roots = rustls::RootCertStore::empty();
+    roots.add(der.into()).unwrap();
+    // ring is rustls' only provider in this build (tonic's `tls-ring`), so it is the default;
+    // rustls 0.23.49 deprecates the shortcut in favour of naming a provider, which for ring is
+    // deprecated too (no post-quantum key exchange), irrelevant to a loopback test.
+    #[allow(deprecated)]
+    let config = rustls::ClientConfig::builder()
+        .with_root_certificates(roots)
+        .with_no_client_auth();
+    let connector = tokio_rustls::TlsConnector::from(Arc::new(config));
+    let tcp = tokio::net::TcpStream::connect(addr).await.unwrap();
+    let name = rustls::pki_types::ServerName::try_from("localhost").unwrap();
+    let mut tls = connector.connect(name, tcp).await.unwrap();
+    tls.write_all(request.as_bytes()).await.unwrap();
+    let mut out = Vec::new();
+    // The server may close without a TLS close_notify; what arrived is the answer.
+    let _ = tls.read_to_end(&mut out).await;
+    String::from_utf8_lossy(&out).into_owned()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn the_dashboard_speaks_https_with_the_coordinators_certificate_and_secure_cookies() {
+    use sylva_coordinator::ServerTls;
+    let ca = sylva_tests::certs::TestCa::new().unwrap();
+    let (cert_pem, key_pem) = ca.issue(&["localhost", "127.0.0.1"]).unwrap();
+    let config = CoordinatorConfig {
+        tls: Some(ServerTls {
+            cert_pem,
+            key_pem,
+            client_ca_pem: None,
+        }),
+        ..config()
+    };
+    let credentials = Credentials {
+        token: BearerToken::new(ADMIN, "test").unwrap(),
+        tls: sylva_proto::tls::ClientTls::from_pem(Some(ca.pem()), None),
+    };
+    let farm = Farm::start_with_dashboard(config, credentials)
+        .await
+        .unwrap();
+    let addr = farm.dashboard_addr().unwrap();
+
+    let answer = https(
+        addr,
+        &ca.pem(),
+        format!("GET /api/jobs HTTP/1.0\r\nHost: {addr}\r\n\r\n"),
+    )
+    .await;
+    assert!(answer.starts_with("HTTP/1.0 401"), "{answer}");
+    let body = format!(r#"{{"token": "{ALICE}"}}"#);
+    let answer = https(
+        addr,
+        &ca.pem(),
+        format!(
+            "POST /api/login HTTP/1.0\r\nHost: {addr}\r\nContent-Type: application/json\r\nContent-Length: {}\r\n\r\n{body}",
+            body.len()
+        ),
+    )
+    .await;
+    assert!(answer.starts_with("HTTP/1.0 200"), "{answer}");
+    let cookie_line = answer
+        .lines()
+        .find(|l| l.to_ascii_lowercase().starts_with("set-cookie:"))
+        .unwrap();
+    assert!(cookie_line.contains("; Secure"), "{cookie_line}");
+
+    // Plain HTTP to the TLS port gets no dashboard.
+    let plain = http::get(addr, "/api/session", None).await;
+    assert!(plain.is_err() || plain.unwrap().status != 401);
+    farm.shutdown().await.unwrap();
+}

@@ -388,8 +388,8 @@ function startStream() {
     if (live.job.state === "done") await drawSnapshot();
   });
   es.onerror = () => { /* EventSource reconnects by itself; refreshJob keeps the facts current */ };
-  // After subscribing, so that no tile falls between the snapshot and the stream.
-  es.addEventListener("open", () => drawSnapshot(), { once: true });
+  // After (re)subscribing, so that no tile falls between the snapshot and the stream.
+  es.addEventListener("open", () => drawSnapshot());
 }
 
 async function refreshJob() {
@@ -538,8 +538,14 @@ $("#submit-form").addEventListener("submit", async (ev) => {
   ev.preventDefault();
   showSceneErrors([]);
   $("#submit-status").textContent = "Submitting…";
+  // Each file goes under the path the scene spells for it (a quoted path ending in its name,
+  // e.g. "meshes/oak.obj" for oak.obj), else under its own name.
+  const quoted = [...$("#scene-text").value.matchAll(/"([^"\n]+)"/g)].map((m) => m[1]);
   const assets = {};
-  for (const f of $("#asset-files").files) assets[f.name] = base64Of(await f.arrayBuffer());
+  for (const f of $("#asset-files").files) {
+    const path = quoted.find((q) => q === f.name || q.endsWith(`/${f.name}`)) || f.name;
+    assets[path] = base64Of(await f.arrayBuffer());
+  }
   const request = {
     name: $("#submit-name").value,
     scene: $("#scene-text").value,
