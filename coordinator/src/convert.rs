@@ -147,7 +147,7 @@ fn capabilities_to_proto(c: &Capabilities) -> v1::Capabilities {
 }
 
 /// A connected worker as the wire describes it.
-pub fn worker_status_to_proto(w: &WorkerStatus) -> v1::WorkerStatus {
+pub fn worker_status_to_proto(w: &WorkerStatus, caller: &crate::auth::Caller) -> v1::WorkerStatus {
     v1::WorkerStatus {
         worker_id: worker_id_string(w.worker),
         name: w.name.clone(),
@@ -156,7 +156,11 @@ pub fn worker_status_to_proto(w: &WorkerStatus) -> v1::WorkerStatus {
         tasks_done: w.tasks_done,
         tasks_failed: w.tasks_failed,
         draining: w.draining,
-        current_tasks: w.current_tasks.clone(),
+        current_tasks: w
+            .current_tasks
+            .iter()
+            .map(|t| t.describe_for(caller))
+            .collect(),
         last_seen_ms: w.last_seen_ms,
     }
 }

@@ -473,10 +473,33 @@ pub struct WorkerStatus {
     pub tasks_failed: u64,
     /// True after its drain message.
     pub draining: bool,
-    /// What it runs now: the labels of its leased tasks, each with its job's id.
-    pub current_tasks: Vec<String>,
+    /// What it runs now: its leased tasks.
+    pub current_tasks: Vec<CurrentTask>,
     /// Milliseconds since it was last heard from (heartbeat or any message).
     pub last_seen_ms: u64,
+}
+
+/// A task a worker runs now.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct CurrentTask {
+    /// Its job.
+    pub job: JobId,
+    /// The job's owner (who may see which job it is).
+    pub owner: String,
+    /// The task (its tile and frame, or species solve).
+    pub label: String,
+}
+
+impl CurrentTask {
+    /// How a listing for `caller` names it: its job and task for the job's owner and admins,
+    /// nothing that identifies another user's job (job ids are secrets) for anyone else.
+    pub fn describe_for(&self, caller: &crate::auth::Caller) -> String {
+        if caller.may_access(&self.owner) {
+            format!("job {}: {}", job_id_string(self.job), self.label)
+        } else {
+            "another user's task".to_string()
+        }
+    }
 }
 
 /// The encoded outputs of a finished job: files in the coordinator's data folder, kept until the

@@ -1040,7 +1040,7 @@ pub(crate) fn ledger_invariants(hub: &Hub) -> Result<(), String> {
     ledger.sched.check_invariants()?;
     let registered: Vec<WorkerId> = ledger
         .workers
-        .statuses(&ledger.sched, |_, _| String::new())
+        .statuses(&ledger.sched, |_, _| None)
         .iter()
         .map(|w| w.worker)
         .collect();

@@ -63,11 +63,11 @@ impl Ledger {
     /// Every connected worker, with the labels of the tasks it runs.
     pub(crate) fn workers_now(&self) -> Vec<WorkerStatus> {
         self.workers.statuses(&self.sched, |job, task| {
-            let id = crate::domain::job_id_string(job);
-            match self.jobs.get(job) {
-                Some(j) => format!("job {id}: {}", j.task_label(task)),
-                None => format!("job {id}"),
-            }
+            self.jobs.get(job).map(|j| crate::domain::CurrentTask {
+                job,
+                owner: j.owner.clone(),
+                label: j.task_label(task),
+            })
         })
     }
 }
@@ -344,7 +344,7 @@ impl Hub {
         }
         Snapshot {
             tasks: ledger.sched.task_counts(),
-            workers: ledger.workers.statuses(&ledger.sched, |_, _| String::new()),
+            workers: ledger.workers.statuses(&ledger.sched, |_, _| None),
             jobs,
             blob_store_bytes: self.blobs.stored_bytes(),
             blob_store_capacity_bytes: self.config.max_blob_store_bytes,

@@ -370,7 +370,7 @@ impl render_service_server::RenderService for RenderApi {
                 .collect(),
             workers: workers
                 .iter()
-                .map(convert::worker_status_to_proto)
+                .map(|w| convert::worker_status_to_proto(w, &caller))
                 .collect(),
         }))
     }

@@ -17,7 +17,7 @@ use std::collections::{BTreeMap, HashMap};
 use tokio::sync::mpsc;
 
 use crate::domain::{
-    Assignment, AttemptId, JobId, WorkerCommand, WorkerHello, WorkerId, WorkerStatus,
+    Assignment, AttemptId, CurrentTask, JobId, WorkerCommand, WorkerHello, WorkerId, WorkerStatus,
 };
 use crate::error::CoordinatorError;
 use crate::scheduler::Scheduler;
@@ -254,12 +254,12 @@ impl WorkerRegistry {
         }
     }
 
-    /// Every connected worker, with its leases as `sched` counts them; `label` names a leased
-    /// (job, task) for [`WorkerStatus::current_tasks`].
+    /// Every connected worker, with its leases as `sched` counts them; `task` describes a leased
+    /// (job, task) for [`WorkerStatus::current_tasks`] (`None`: left out).
     pub(crate) fn statuses(
         &self,
         sched: &Scheduler,
-        label: impl Fn(JobId, usize) -> String,
+        task: impl Fn(JobId, usize) -> Option<CurrentTask>,
     ) -> Vec<WorkerStatus> {
         let now = std::time::Instant::now();
         self.workers
@@ -274,7 +274,7 @@ impl WorkerRegistry {
                     tasks_done: w.tasks_done,
                     tasks_failed: w.tasks_failed,
                     draining: w.draining,
-                    current_tasks: leases.into_iter().map(|(j, t)| label(j, t)).collect(),
+                    current_tasks: leases.into_iter().filter_map(|(j, t)| task(j, t)).collect(),
                     last_seen_ms: u64::try_from(
                         now.saturating_duration_since(last_seen).as_millis(),
                     )

@@ -450,8 +450,26 @@ async fn a_running_job_shows_its_frame_so_far_and_is_cancelled_by_its_owner_only
     assert_eq!(listed[0]["state"], "running");
     assert_eq!(listed[0]["may_cancel"], true);
 
-    // Bob may not cancel it; Alice may.
+    // Bob sees that the worker is busy, not with which job: job ids are secrets, on the
+    // dashboard and in gRPC's ListJobs alike.
     let bob = login(addr, BOB).await;
+    let seen = http::get(addr, "/api/workers", Some(&bob)).await.unwrap();
+    let seen = String::from_utf8_lossy(&seen.body).into_owned();
+    assert!(
+        !seen.contains(&job) && seen.contains("another user's task"),
+        "{seen}"
+    );
+    let mut bob_grpc = farm.client_with(&token(BOB)).await.unwrap();
+    let listed = sylva_coordinator::client::RenderApi::list_jobs(&mut bob_grpc)
+        .await
+        .unwrap();
+    let tasks = &listed.workers[0].current_tasks;
+    assert!(
+        !tasks.is_empty() && tasks.iter().all(|t| !t.contains(&job)),
+        "{tasks:?}"
+    );
+
+    // Bob may not cancel it; Alice may.
     let path = format!("/api/jobs/{job}/cancel");
     let r = http::json(addr, "POST", &path, Some(&bob), &json!({}))
         .await

@@ -164,7 +164,7 @@ pub(super) async fn cancel(
     Ok(Json(status_json(&status, &caller)))
 }
 
-fn worker_json(w: &WorkerStatus) -> Value {
+fn worker_json(w: &WorkerStatus, caller: &Caller) -> Value {
     let c = &w.capabilities;
     let state = if w.draining {
         "draining"
@@ -183,7 +183,11 @@ fn worker_json(w: &WorkerStatus) -> Value {
         "memory_bytes": c.memory_bytes,
         "version": c.version,
         "state": state,
-        "current_tasks": w.current_tasks,
+        "current_tasks": w
+            .current_tasks
+            .iter()
+            .map(|t| t.describe_for(caller))
+            .collect::<Vec<_>>(),
         "tasks_in_flight": w.tasks_in_flight,
         "tasks_done": w.tasks_done,
         "tasks_failed": w.tasks_failed,
@@ -191,38 +195,17 @@ fn worker_json(w: &WorkerStatus) -> Value {
     })
 }
 
-/// `GET /api/workers`: every connected worker. A submitter sees the labels only of its own
-/// jobs' tasks.
+/// `GET /api/workers`: every connected worker. A submitter sees which job and task a worker
+/// runs only for its own jobs.
 pub(super) async fn workers(
     State(app): State<App>,
     headers: HeaderMap,
 ) -> Result<Json<Value>, ApiError> {
     let caller = caller(&app, &headers)?;
-    let (jobs, workers) = app.hub.overview();
-    let visible: Vec<String> = jobs
-        .iter()
-        .filter(|j| caller.may_access(&j.owner))
-        .map(|j| format!("job {}:", job_id_string(j.job)))
-        .collect();
-    let out: Vec<Value> = workers
-        .iter()
-        .map(|w| {
-            let mut v = worker_json(w);
-            v["current_tasks"] = w
-                .current_tasks
-                .iter()
-                .map(|t| {
-                    if visible.iter().any(|p| t.starts_with(p.as_str())) {
-                        json!(t)
-                    } else {
-                        json!("another user's task")
-                    }
-                })
-                .collect();
-            v
-        })
-        .collect();
-    Ok(Json(Value::Array(out)))
+    let (_, workers) = app.hub.overview();
+    Ok(Json(
+        workers.iter().map(|w| worker_json(w, &caller)).collect(),
+    ))
 }
 
 #[derive(Deserialize)]
