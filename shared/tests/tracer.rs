@@ -5,11 +5,11 @@ use glam::{Affine3A, Quat, Vec2, Vec3};
 use sylva_core::accel::{cols_to_affine, Placement, SceneAccel};
 use sylva_core::mesh::{Mesh, Surface};
 use sylva_core::output::Framebuffer;
-use sylva_core::render::{render_tile, PreparedScene};
+use sylva_core::render::{render_tile, render_tile_samples, PreparedScene};
 use sylva_core::scene::{Camera, InstanceDef, RenderSettings, Scene, SpeciesDef};
 use sylva_core::species::SpeciesModel;
 use sylva_core::texture::Texture;
-use sylva_core::tile::split_frame;
+use sylva_core::tile::{sample_passes, split_frame, Tile, TileSums};
 use sylva_core::trace::{closest_hit, occluded, ray_triangle, Ray};
 
 /// A tiny deterministic generator for test data (xorshift64*).
@@ -335,6 +335,67 @@ fn assemble(ps: &PreparedScene, tile_size: u32, reverse: bool) -> Framebuffer {
     }
     assert!(fb.is_complete());
     fb
+}
+
+/// The bits of every AOV of a tile image, for exact comparisons (`==` on floats would equate −0
+/// and +0).
+fn image_bits(img: &sylva_core::tile::TileImage) -> Vec<u32> {
+    let mut bits: Vec<u32> = [
+        &img.combined,
+        &img.direct,
+        &img.indirect,
+        &img.ambient,
+        &img.normal,
+    ]
+    .iter()
+    .flat_map(|l| l.iter().flatten().map(|v| v.to_bits()))
+    .collect();
+    bits.extend(img.depth.iter().map(|v| v.to_bits()));
+    bits.push(img.rays_cast as u32);
+    bits
+}
+
+#[test]
+fn progressive_passes_fold_to_the_single_pass_tile_bit_for_bit() {
+    use sylva_core::scene::Integrator;
+    for integrator in [Integrator::Shade, Integrator::Path] {
+        for spp in [1, 4, 7, 16] {
+            let (mut scene, models) = small_scene(spp);
+            scene.render.integrator = integrator;
+            if integrator == Integrator::Path {
+                scene.render.max_bounces = 2;
+            }
+            let ps = PreparedScene::from_models(&scene, models).expect("prepares");
+            let tile = Tile {
+                x0: 30,
+                y0: 10,
+                width: 19,
+                height: 13,
+            };
+            let single = render_tile(&ps, tile);
+            let mut acc = TileSums::empty(tile, 0);
+            let mut previews = Vec::new();
+            for pass in sample_passes(spp) {
+                let sums = render_tile_samples(&ps, tile, pass.clone());
+                assert_eq!(sums.samples, pass);
+                acc.fold(&sums);
+                previews.push(acc.finish(pass.end));
+            }
+            assert_eq!(acc.samples, 0..spp);
+            let folded = acc.finish(spp);
+            assert_eq!(
+                image_bits(&folded),
+                image_bits(&single),
+                "{integrator:?} at {spp} spp: the folded passes differ from one pass"
+            );
+            assert_eq!(folded.rays_cast, single.rays_cast);
+            // The last preview is the final tile; earlier ones are coarser estimates of it.
+            assert_eq!(previews.last().map(image_bits), Some(image_bits(&single)));
+            if spp >= 4 {
+                assert_ne!(image_bits(&previews[0]), image_bits(&single));
+            }
+        }
+    }
 }
 
 #[test]

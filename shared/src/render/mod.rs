@@ -15,6 +15,7 @@
 //! numbers come from `sampler.rs`, pure functions of (seed, pixel, sample, bounce, dimension).
 
 use std::fmt;
+use std::ops::Range;
 use std::sync::Arc;
 
 use glam::{Affine3A, Quat, Vec3};
@@ -26,7 +27,7 @@ use crate::lb::settings::LightingModel;
 use crate::lb::species::{LbKey, LbSpeciesLight};
 use crate::scene::{Integrator, Scene};
 use crate::species::SpeciesModel;
-use crate::tile::{Tile, TileImage};
+use crate::tile::{Tile, TileImage, TileSums};
 use crate::trace::{self, CameraFrame, Ray};
 
 pub mod path;
@@ -451,82 +452,134 @@ struct Sample {
 /// Renders every pixel of `tile` with all its samples, with the scene's integrator
 /// (`render.integrator`). Deterministic: the result depends only on the prepared scene and the
 /// pixel coordinates, never on the tile's size or neighbours. `rays_cast` counts every ray
-/// traced: camera rays, shadow rays and (path integrator) bounce rays.
+/// traced: camera rays, shadow rays and (path integrator) bounce rays. The same as folding the
+/// [`render_tile_samples`] of every group of [`crate::tile::sample_passes`] and finishing the
+/// sums, bit for bit.
 pub fn render_tile(ps: &PreparedScene, tile: Tile) -> TileImage {
+    let n = ps.scene.render.samples_per_pixel;
+    render_tile_samples(ps, tile, 0..n).finish(n)
+}
+
+/// The per-pixel sums of samples `samples` of `tile` (of the scene's `samples_per_pixel`): one
+/// pass of a progressive render, or, for `0..samples_per_pixel`, the whole tile before
+/// averaging. `samples` must start and end on group boundaries of
+/// [`crate::tile::sample_passes`] (checked in debug builds); samples are summed group by group in
+/// the canonical order, so folding the passes' sums in order gives the single-pass sums exactly.
+/// A sample's camera ray does not depend on the range: its sub-pixel position is stratified over
+/// all `samples_per_pixel` samples.
+pub fn render_tile_samples(ps: &PreparedScene, tile: Tile, samples: Range<u32>) -> TileSums {
     match ps.scene.render.integrator {
-        Integrator::Shade => shade::render_tile(ps, tile),
-        Integrator::Path => path::render_tile(ps, tile),
+        Integrator::Shade => shade::render_tile(ps, tile, samples),
+        Integrator::Path => path::render_tile(ps, tile, samples),
     }
 }
 
-/// The per-pixel loop of both integrators: for each pixel of `tile` and each of its samples,
-/// `trace(camera ray, pixel index, sample index)`, box-filtered into the AOVs. Rows render in
-/// parallel.
+/// Whether `samples` is a contiguous run of whole groups of [`crate::tile::sample_passes`] of
+/// `n` samples (what a progressive pass or a whole tile is).
+pub fn is_whole_groups(samples: &Range<u32>, n: u32) -> bool {
+    let passes = crate::tile::sample_passes(n);
+    samples.start < samples.end
+        && passes.iter().any(|p| p.start == samples.start)
+        && passes.iter().any(|p| p.end == samples.end)
+}
+
+/// One pixel's running sums (see [`TileSums`]).
+#[derive(Clone, Copy, Default)]
+struct PixelSums {
+    direct: Vec3,
+    indirect: Vec3,
+    ambient: Vec3,
+    normal: Vec3,
+    depth: f32,
+    depth_hits: u32,
+}
+
+impl PixelSums {
+    fn add(&mut self, o: &PixelSums) {
+        self.direct += o.direct;
+        self.indirect += o.indirect;
+        self.ambient += o.ambient;
+        self.normal += o.normal;
+        self.depth += o.depth;
+        self.depth_hits += o.depth_hits;
+    }
+}
+
+/// The per-pixel loop of both integrators: for each pixel of `tile` and each of its samples in
+/// `samples`, `trace(camera ray, pixel index, sample index)`, summed into the AOVs group by group
+/// ([`crate::tile::sample_passes`]: within a group in sample order from zero, then the group sums
+/// in group order from zero). A sum that starts at +0 is never −0, so adding it to zero is exact
+/// and [`TileSums::fold`] may take a first pass as it is; for up to 3 samples the order is the
+/// plain sequential one. Rows render in parallel.
 fn render_samples(
     ps: &PreparedScene,
     tile: Tile,
+    samples: Range<u32>,
     trace: impl Fn(Ray, u32, u32) -> Sample + Sync,
-) -> TileImage {
-    let mut img = TileImage::zeroed(tile);
+) -> TileSums {
     let spp = ps.scene.render.samples_per_pixel;
+    debug_assert!(
+        is_whole_groups(&samples, spp),
+        "{samples:?} is not whole sample groups of {spp}"
+    );
+    let groups: Vec<Range<u32>> = crate::tile::sample_passes(spp)
+        .into_iter()
+        .filter(|g| g.start >= samples.start && g.end <= samples.end)
+        .collect();
     let seed = ps.scene.render.seed;
     let width = ps.camera.width;
-    // Rows render in parallel, each into its own one-row image, then are copied in order.
-    let rows: Vec<TileImage> = (0..tile.height)
+    // Rows render in parallel, each into its own sums, then are copied in order.
+    let rows: Vec<(Vec<PixelSums>, u64)> = (0..tile.height)
         .into_par_iter()
         .map(|row| {
             let y = tile.y0 + row;
-            let mut out = TileImage::zeroed(Tile {
-                x0: tile.x0,
-                y0: y,
-                width: tile.width,
-                height: 1,
-            });
-            for col in 0..tile.width {
-                let x = tile.x0 + col;
-                let pixel = y * width + x;
-                let (mut d_sum, mut i_sum, mut n_sum) = (Vec3::ZERO, Vec3::ZERO, Vec3::ZERO);
-                let mut a_sum = Vec3::ZERO;
-                let (mut depth_sum, mut depth_hits) = (0.0f32, 0u32);
-                for s in 0..spp {
-                    let off = trace::stratified_offset(seed, pixel, s, spp);
-                    let sample = trace(ps.camera.ray(x as f32 + off.x, y as f32 + off.y), pixel, s);
-                    d_sum += sample.direct;
-                    i_sum += sample.indirect;
-                    a_sum += sample.ambient;
-                    n_sum += sample.normal;
-                    if let Some(t) = sample.depth {
-                        depth_sum += t;
-                        depth_hits += 1;
+            let mut rays = 0u64;
+            let sums = (0..tile.width)
+                .map(|col| {
+                    let x = tile.x0 + col;
+                    let pixel = y * width + x;
+                    let mut total = PixelSums::default();
+                    for group in &groups {
+                        let mut g = PixelSums::default();
+                        for s in group.clone() {
+                            let off = trace::stratified_offset(seed, pixel, s, spp);
+                            let sample =
+                                trace(ps.camera.ray(x as f32 + off.x, y as f32 + off.y), pixel, s);
+                            let one = PixelSums {
+                                direct: sample.direct,
+                                indirect: sample.indirect,
+                                ambient: sample.ambient,
+                                normal: sample.normal,
+                                depth: sample.depth.unwrap_or(0.0),
+                                depth_hits: u32::from(sample.depth.is_some()),
+                            };
+                            g.add(&one);
+                            rays += sample.rays;
+                        }
+                        total.add(&g);
                     }
-                    out.rays_cast += sample.rays;
-                }
-                let inv = 1.0 / spp as f32;
-                let c = col as usize;
-                out.direct[c] = (d_sum * inv).into();
-                out.indirect[c] = (i_sum * inv).into();
-                out.ambient[c] = (a_sum * inv).into();
-                out.combined[c] = ((d_sum + i_sum) * inv).into();
-                out.normal[c] = n_sum.normalize_or_zero().into();
-                if depth_hits > 0 {
-                    out.depth[c] = depth_sum / depth_hits as f32;
-                }
-            }
-            out
+                    total
+                })
+                .collect();
+            (sums, rays)
         })
         .collect();
+    let mut out = TileSums::empty(tile, samples.start);
+    out.samples = samples;
     let w = tile.width as usize;
-    for (row, r) in rows.into_iter().enumerate() {
-        let range = row * w..(row + 1) * w;
-        img.combined[range.clone()].copy_from_slice(&r.combined);
-        img.direct[range.clone()].copy_from_slice(&r.direct);
-        img.indirect[range.clone()].copy_from_slice(&r.indirect);
-        img.ambient[range.clone()].copy_from_slice(&r.ambient);
-        img.depth[range.clone()].copy_from_slice(&r.depth);
-        img.normal[range].copy_from_slice(&r.normal);
-        img.rays_cast += r.rays_cast;
+    for (row, (sums, rays)) in rows.into_iter().enumerate() {
+        for (col, p) in sums.iter().enumerate() {
+            let i = row * w + col;
+            out.direct[i] = p.direct.into();
+            out.indirect[i] = p.indirect.into();
+            out.ambient[i] = p.ambient.into();
+            out.normal[i] = p.normal.into();
+            out.depth[i] = p.depth;
+            out.depth_hits[i] = p.depth_hits;
+        }
+        out.rays_cast += rays;
     }
-    img
+    out
 }
 
 /// Renders the whole frame on this machine, tiles in parallel, calling `on_tile` after each tile

@@ -33,7 +33,7 @@ use glam::Vec3;
 use super::sampler::{PathSampler, DIM_DIR_U, DIM_DIR_V, DIM_LOBE, DIM_ROULETTE};
 use super::surface::{intersect, sun_direct, Material, SurfaceHit};
 use super::{PreparedScene, Sample};
-use crate::tile::{Tile, TileImage};
+use crate::tile::{Tile, TileSums};
 use crate::trace::{Ray, RAY_EPSILON_M};
 
 /// Bounces (scatterings) a path makes before Russian roulette may end it: the first few carry
@@ -45,11 +45,15 @@ pub const ROULETTE_START_BOUNCE: u32 = 3;
 /// average, instead of always running to `render.max_bounces`.
 pub const ROULETTE_MAX_SURVIVAL: f32 = 0.95;
 
-/// Renders `tile` with the path integrator.
-pub(super) fn render_tile(ps: &PreparedScene, tile: Tile) -> TileImage {
+/// The sums of samples `samples` of `tile` with the path integrator.
+pub(super) fn render_tile(
+    ps: &PreparedScene,
+    tile: Tile,
+    samples: std::ops::Range<u32>,
+) -> TileSums {
     let seed = ps.scene.render.seed;
     let max_bounces = ps.scene.render.max_bounces;
-    super::render_samples(ps, tile, |ray, pixel, sample| {
+    super::render_samples(ps, tile, samples, |ray, pixel, sample| {
         trace_path(ps, ray, PathSampler::new(seed, pixel, sample), max_bounces)
     })
 }

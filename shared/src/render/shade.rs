@@ -29,7 +29,7 @@ use super::{IndirectLight, PreparedScene, Sample};
 use crate::accel::cols_to_affine;
 use crate::lb::scene::SceneLight;
 use crate::lb::species::InstanceLight;
-use crate::tile::{Tile, TileImage};
+use crate::tile::{Tile, TileSums};
 use crate::trace::Ray;
 
 /// The lattice-Boltzmann lookups of one tile: per scene instance, its species' fine field for its
@@ -39,8 +39,12 @@ struct LbLookups<'a> {
     scene: Option<(&'a SceneLight, Vec<Option<InstanceLight<'a>>>)>,
 }
 
-/// Renders `tile` with the `shade` integrator.
-pub(super) fn render_tile(ps: &PreparedScene, tile: Tile) -> TileImage {
+/// The sums of samples `samples` of `tile` with the `shade` integrator.
+pub(super) fn render_tile(
+    ps: &PreparedScene,
+    tile: Tile,
+    samples: std::ops::Range<u32>,
+) -> TileSums {
     // Per scene instance, the LB basis weights for its rotation (cheap; once per tile).
     let lookups: Option<LbLookups<'_>> = match &ps.indirect {
         IndirectLight::Lb(lights) => {
@@ -73,7 +77,9 @@ pub(super) fn render_tile(ps: &PreparedScene, tile: Tile) -> TileImage {
         IndirectLight::Ambient => None,
     };
     let lb = lookups.as_ref();
-    super::render_samples(ps, tile, |ray, _pixel, _sample| trace_primary(ps, lb, ray))
+    super::render_samples(ps, tile, samples, |ray, _pixel, _sample| {
+        trace_primary(ps, lb, ray)
+    })
 }
 
 /// Shades one primary ray.
