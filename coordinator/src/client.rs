@@ -355,8 +355,18 @@ pub async fn upload_missing<B: BlobApi>(
     Ok(sent)
 }
 
-/// The submission for uploaded scene blobs.
+/// The submission for uploaded scene blobs, with the default render options.
 pub fn submit_request(blobs: &SceneBlobs, name: &str) -> v1::SubmitJobRequest {
+    submit_request_with(blobs, name, None)
+}
+
+/// The submission for uploaded scene blobs with render `options` (for example
+/// `v1::RenderOptions { progressive: true }`); `None`: the defaults.
+pub fn submit_request_with(
+    blobs: &SceneBlobs,
+    name: &str,
+    options: Option<v1::RenderOptions>,
+) -> v1::SubmitJobRequest {
     v1::SubmitJobRequest {
         scene: Some(blobs.scene.to_proto()),
         assets: blobs
@@ -368,6 +378,7 @@ pub fn submit_request(blobs: &SceneBlobs, name: &str) -> v1::SubmitJobRequest {
             })
             .collect(),
         name: name.to_string(),
+        options,
     }
 }
 

@@ -2,7 +2,7 @@
 //! ([`crate::domain`]), with the checks on the way in (digests, ids, task results). Only the
 //! services call these; the hub, the job store and the worker registry never see a wire type.
 
-use sylva_proto::convert::{pixels_from_proto, tile_to_proto};
+use sylva_proto::convert::{pixels_from_proto, sums_from_proto, tile_to_proto};
 use sylva_proto::digest::BlobDigest;
 use sylva_proto::v1;
 
@@ -49,6 +49,7 @@ pub fn job_spec_from_proto(req: v1::SubmitJobRequest) -> Result<JobSpec, Coordin
         owner: String::new(),
         scene,
         assets,
+        progressive: req.options.is_some_and(|o| o.progressive),
     })
 }
 
@@ -59,6 +60,7 @@ pub fn submitted_to_proto(s: SubmittedJob) -> v1::SubmitJobResponse {
         tiles_total: s.tiles_total,
         lighting_tasks: s.lighting_tasks,
         frames_total: s.frames_total,
+        passes_per_tile: s.passes_per_tile,
     }
 }
 
@@ -96,6 +98,9 @@ pub fn job_status_to_proto(s: &JobStatus) -> v1::JobStatus {
             frames_total: p.frames_total,
             frames_done: p.frames_done,
             frame_tiles_done: p.frame_tiles_done.clone(),
+            passes_per_tile: p.passes_per_tile,
+            passes_done: p.passes_done,
+            passes_total: p.passes_total,
         }),
         error,
         width: s.width,
@@ -109,10 +114,18 @@ pub fn job_event_to_proto(e: &JobEvent) -> v1::JobEvent {
     let event = match e {
         JobEvent::Progress(s) => Event::Progress(job_status_to_proto(s)),
         JobEvent::Finished(s) => Event::Finished(job_status_to_proto(s)),
-        JobEvent::Tile(TilePreview { tile, frame, rgb8 }) => Event::Tile(v1::TilePreview {
+        JobEvent::Tile(TilePreview {
+            tile,
+            frame,
+            rgb8,
+            samples,
+            passes_done,
+        }) => Event::Tile(v1::TilePreview {
             tile: Some(tile_to_proto(*tile)),
             rgb8: rgb8.clone(),
             frame: *frame,
+            samples: *samples,
+            passes_done: *passes_done,
         }),
     };
     v1::JobEvent { event: Some(event) }
@@ -171,6 +184,13 @@ pub fn assignment_to_proto(a: Assignment) -> v1::Assignment {
     let task = match a.task {
         TaskSpec::Tile(tile) => v1::assignment::Task::Tile(v1::TileTask {
             tile: Some(tile_to_proto(tile)),
+            sample_begin: 0,
+            sample_end: 0,
+        }),
+        TaskSpec::TilePass { tile, samples } => v1::assignment::Task::Tile(v1::TileTask {
+            tile: Some(tile_to_proto(tile)),
+            sample_begin: samples.start,
+            sample_end: samples.end,
         }),
         TaskSpec::Lighting {
             species_index,
@@ -218,8 +238,8 @@ pub fn worker_command_to_proto(c: WorkerCommand) -> Result<v1::CoordinatorMessag
 }
 
 /// A task's reassembled result bytes as the result of a task of `kind`: an encoded `TilePixels`
-/// for a tile (its every AOV checked against its tile), the lighting blob itself for a lighting
-/// solve. The error says what is malformed.
+/// for a tile (its every AOV checked against its tile), an encoded `TileSums` for a progressive
+/// pass, the lighting blob itself for a lighting solve. The error says what is malformed.
 pub fn task_result_from_bytes(kind: &TaskKind, bytes: Vec<u8>) -> Result<TaskResult, String> {
     match kind {
         TaskKind::Tile(_) => {
@@ -228,6 +248,13 @@ pub fn task_result_from_bytes(kind: &TaskKind, bytes: Vec<u8>) -> Result<TaskRes
             pixels_from_proto(&pixels)
                 .map(TaskResult::Tile)
                 .map_err(|e| format!("malformed tile result: {e}"))
+        }
+        TaskKind::TilePass { .. } => {
+            let sums = <v1::TileSums as prost::Message>::decode(bytes.as_slice())
+                .map_err(|e| format!("malformed pass result: {e}"))?;
+            sums_from_proto(&sums)
+                .map(TaskResult::Sums)
+                .map_err(|e| format!("malformed pass result: {e}"))
         }
         TaskKind::Lighting(_) => Ok(TaskResult::Lighting(bytes)),
     }
@@ -270,6 +297,7 @@ mod tests {
                 }),
             }],
             name: String::new(),
+            options: None,
         };
         let e = job_spec_from_proto(req).unwrap_err();
         assert!(e.to_string().contains("tree.obj"), "{e}");

@@ -9,7 +9,7 @@
 use std::collections::BTreeMap;
 
 use sha2::Digest as _;
-use sylva_core::tile::{Tile, TileImage};
+use sylva_core::tile::{Tile, TileImage, TileSums};
 use sylva_proto::digest::BlobDigest;
 
 use crate::error::CoordinatorError;
@@ -102,6 +102,10 @@ pub struct JobSpec {
     pub scene: BlobDigest,
     /// The files the scene refers to.
     pub assets: Vec<Asset>,
+    /// Render progressively: every tile in passes of the canonical sample groups
+    /// ([`sylva_core::tile::sample_passes`]), pass 0 of the whole frame first, each pass a tile
+    /// task; the final image is bit-identical to the job without it.
+    pub progressive: bool,
 }
 
 /// An accepted job.
@@ -115,6 +119,8 @@ pub struct SubmittedJob {
     pub lighting_tasks: u32,
     /// Frames in the job (1 unless its scene has a `[sequence]`).
     pub frames_total: u32,
+    /// Passes per tile: 1, or for a progressive job its sample groups.
+    pub passes_per_tile: u32,
 }
 
 /// What one scheduler task of a job is.
@@ -124,6 +130,14 @@ pub enum TaskKind {
     Lighting(usize),
     /// Render this tile.
     Tile(Tile),
+    /// Render samples `samples` of this tile and return their sums: one pass of a progressive
+    /// job.
+    TilePass {
+        /// The pixels.
+        tile: Tile,
+        /// The pass's samples (one canonical sample group).
+        samples: std::ops::Range<u32>,
+    },
 }
 
 /// The work of one assignment.
@@ -131,6 +145,13 @@ pub enum TaskKind {
 pub enum TaskSpec {
     /// Render the pixels of one tile.
     Tile(Tile),
+    /// Render samples `samples` of one tile and return their sums (a progressive pass).
+    TilePass {
+        /// The pixels.
+        tile: Tile,
+        /// The pass's samples (one canonical sample group).
+        samples: std::ops::Range<u32>,
+    },
     /// Solve one species' lattice-Boltzmann lighting.
     Lighting {
         /// Index of the species in the scene's `[[species]]` list.
@@ -179,6 +200,8 @@ pub enum WorkerCommand {
 pub enum TaskResult {
     /// A tile's pixels.
     Tile(TileImage),
+    /// A progressive pass's per-pixel sums.
+    Sums(TileSums),
     /// A species lighting blob in the sylva-lb format (checked by the coordinator before use).
     Lighting(Vec<u8>),
 }
@@ -313,6 +336,12 @@ pub struct Progress {
     /// Tiles in the framebuffer per frame (frame order; `tiles_total / frames_total` each at
     /// most).
     pub frame_tiles_done: Vec<u32>,
+    /// Passes per tile: 1, or for a progressive job its sample groups.
+    pub passes_per_tile: u32,
+    /// Pass tasks folded into their tiles (equal to `tiles_done` at one pass per tile).
+    pub passes_done: u32,
+    /// Pass tasks in the job: `tiles_total × passes_per_tile`.
+    pub passes_total: u32,
 }
 
 /// A job's state and progress.
@@ -334,7 +363,8 @@ pub struct JobStatus {
     pub height: u32,
 }
 
-/// A tone-mapped 8-bit sRGB preview of a finished tile.
+/// A tone-mapped 8-bit sRGB preview of a finished tile, or of a progressive job's tile after a
+/// pass (its estimate from the samples so far).
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct TilePreview {
     /// Where it belongs.
@@ -343,6 +373,10 @@ pub struct TilePreview {
     pub frame: u32,
     /// RGB triples, row-major within the tile.
     pub rgb8: Vec<u8>,
+    /// Samples per pixel in this estimate (the scene's count once the tile is finished).
+    pub samples: u32,
+    /// Passes folded into it, 1-based (the job's passes per tile once finished).
+    pub passes_done: u32,
 }
 
 /// One event for a job's watchers.
@@ -350,7 +384,7 @@ pub struct TilePreview {
 pub enum JobEvent {
     /// Counters after a change (throttled to 10 per second).
     Progress(JobStatus),
-    /// A tile entered the framebuffer.
+    /// A tile entered the framebuffer, or a pass of a progressive job's tile was folded in.
     Tile(TilePreview),
     /// The job ended; nothing follows.
     Finished(JobStatus),

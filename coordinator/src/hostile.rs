@@ -254,6 +254,11 @@ fn config() -> CoordinatorConfig {
 fn honest_result(a: &Assignment) -> Vec<u8> {
     match &a.task {
         TaskSpec::Tile(tile) => tile_bytes(&TileImage::zeroed(*tile)),
+        TaskSpec::TilePass { tile, samples } => {
+            let mut sums = sylva_core::tile::TileSums::empty(*tile, samples.start);
+            sums.samples = samples.clone();
+            prost::Message::encode_to_vec(&sylva_proto::convert::sums_to_proto(&sums))
+        }
         TaskSpec::Lighting { .. } => sylva_core::hostile::lb_blob(2, Precision::F16, &[1, 5]),
     }
 }
@@ -475,6 +480,7 @@ impl Run {
             owner: String::new(),
             scene,
             assets,
+            progressive: false,
         };
         match self.hub.submit(spec) {
             Ok(job) => {
@@ -658,6 +664,8 @@ impl Run {
                         image.combined[at][noise % 3] = bad;
                         tile_bytes(&image)
                     }
+                    // Scripts submit no progressive jobs; an honest result stands in.
+                    TaskSpec::TilePass { .. } => honest_result(&a),
                     TaskSpec::Lighting { .. } => {
                         // A NaN among the last field's values, behind a valid checksum.
                         let mut blob = sylva_core::hostile::lb_blob(2, Precision::F32, &[1]);

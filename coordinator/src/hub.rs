@@ -199,6 +199,7 @@ impl Hub {
         let folder = files.name();
         let (scene_toml, scene_digest, assets) = valid.recorded_parts();
         let (scene_toml, assets) = (scene_toml.to_string(), assets.to_vec());
+        let progressive = valid.progressive();
         let storage = JobStorage {
             pins,
             files,
@@ -218,6 +219,7 @@ impl Hub {
             assets: &assets,
             folder: &folder,
             submitted_unix_ms: unix_ms_now(),
+            progressive,
         });
         if let Err(e) = recorded {
             // Not durable, so not accepted: the client may submit again.
@@ -231,6 +233,7 @@ impl Hub {
             tiles_total: record.tiles_total(),
             lighting_tasks: record.lighting_total(),
             frames_total: record.frames_total(),
+            passes_per_tile: record.passes_per_tile(),
         };
         ledger.jobs.insert(id, record);
         self.forget_old_jobs(&mut ledger, now);

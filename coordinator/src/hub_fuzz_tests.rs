@@ -249,6 +249,7 @@ fn a_tile_result_claiming_a_tile_of_u32_max_pixels_fails_the_attempt_without_a_p
             owner: String::new(),
             scene,
             assets: Vec::new(),
+            progressive: false,
         })
         .unwrap()
         .job;

@@ -49,6 +49,7 @@ fn submit(hub: &Hub, lighting: &str) -> SubmittedJob {
         owner: String::new(),
         scene,
         assets: Vec::new(),
+        progressive: false,
     })
     .unwrap()
 }
@@ -519,6 +520,7 @@ fn a_submission_with_a_missing_scene_or_mesh_asset_is_rejected() {
         owner: String::new(),
         scene: sylva_proto::digest::BlobDigest::of(b"never uploaded"),
         assets: Vec::new(),
+        progressive: false,
     });
     assert!(matches!(
         missing,
@@ -535,6 +537,7 @@ fn a_submission_with_a_missing_scene_or_mesh_asset_is_rejected() {
             owner: String::new(),
             scene,
             assets: Vec::new(),
+            progressive: false,
         })
         .unwrap_err();
     assert!(matches!(e, CoordinatorError::InvalidArgument(ref m) if m.contains("tree.obj")));
@@ -559,6 +562,7 @@ fn submit_sized(
         owner: owner.into(),
         scene,
         assets: Vec::new(),
+        progressive: false,
     })
 }
 
@@ -747,6 +751,7 @@ fn submit_ambient_err(hub: &Hub) -> CoordinatorError {
         owner: String::new(),
         scene,
         assets: Vec::new(),
+        progressive: false,
     })
     .unwrap_err()
 }
@@ -1471,6 +1476,7 @@ fn a_sequence_is_priced_on_disk_for_every_frames_outputs() {
             owner: String::new(),
             scene,
             assets: Vec::new(),
+            progressive: false,
         })
         .expect_err("three frames' outputs need more than the budget");
     assert!(e.to_string().contains("max_frame_disk_bytes"), "{e}");

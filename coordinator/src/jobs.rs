@@ -3,18 +3,27 @@
 //! reuse across jobs. Admission decides where a job's frame is assembled (memory or disk, see
 //! [`crate::frame_store`]) within the budgets.
 //!
+//! A progressive job ([`JobSpec::progressive`]) renders each tile in passes, one per canonical
+//! sample group ([`sample_passes`]), each pass a scheduler task; the record folds a tile's pass
+//! sums in pass order (holding a pass that arrives before its turn), shows watchers the tile's
+//! estimate after each pass, and puts the tile in the frame once its last pass is folded. The
+//! partial sums live only in memory, 56 bytes per pixel of every tile with some passes in (and
+//! as much again per held pass): after a restart such a tile is rendered again from its first
+//! pass, while finished tiles are recovered as for any job.
+//!
 //! It speaks only domain types: a [`JobSpec`] comes in, [`Assignment`]s, [`JobStatus`]es and
 //! [`JobEvent`]s go out. It knows nothing of the scheduler's leases or of workers' streams; the
 //! hub ties the three together.
 
 use std::collections::{BTreeMap, HashMap};
+use std::ops::Range;
 use std::path::Path;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use sylva_core::output::Framebuffer;
 use sylva_core::scene::Scene;
-use sylva_core::tile::{split_frame, Tile, TileImage};
+use sylva_core::tile::{sample_passes, split_frame, Tile, TileImage, TileSums};
 use sylva_proto::digest::BlobDigest;
 use tokio::sync::broadcast;
 
@@ -71,6 +80,8 @@ pub(crate) struct ValidJob {
     tiles: Vec<Tile>,
     /// Its frames: their scenes and lighting.
     frames: FramePlan,
+    /// Rendered progressively ([`JobSpec::progressive`]).
+    progressive: bool,
 }
 
 /// The frames of a job: the scene blob each frame's tiles name and the solve keys of its
@@ -187,7 +198,8 @@ impl ValidJob {
                 }
             }
         }
-        price(&scene, text.len(), limits)?;
+        let passes = passes_of(&scene, spec.progressive).len();
+        price(&scene, text.len(), passes, limits)?;
         let tiles = split_frame(
             scene.camera.width,
             scene.camera.height,
@@ -203,6 +215,7 @@ impl ValidJob {
             assets: spec.assets,
             tiles,
             frames,
+            progressive: spec.progressive,
         })
     }
 
@@ -215,6 +228,7 @@ impl ValidJob {
         scene_toml: String,
         scene_digest: BlobDigest,
         assets: Vec<Asset>,
+        progressive: bool,
         blobs: Option<&Arc<BlobStore>>,
     ) -> Result<Self, CoordinatorError> {
         let scene = Scene::from_toml_str(&scene_toml)
@@ -234,12 +248,18 @@ impl ValidJob {
             assets,
             tiles,
             frames,
+            progressive,
         })
     }
 
     /// The scene file's text, its digest and the job's assets (what the state database records).
     pub(crate) fn recorded_parts(&self) -> (&str, BlobDigest, &[Asset]) {
         (&self.scene_toml, self.scene_digest, &self.assets)
+    }
+
+    /// Whether the job renders progressively (recorded in the state database too).
+    pub(crate) fn progressive(&self) -> bool {
+        self.progressive
     }
 }
 
@@ -263,6 +283,18 @@ impl ValidJob {
     }
 }
 
+/// The sample ranges of each tile's passes: the canonical groups of a progressive job, one range
+/// of every sample otherwise.
+fn passes_of(scene: &Scene, progressive: bool) -> Vec<Range<u32>> {
+    let n = scene.render.samples_per_pixel;
+    let groups = sample_passes(n);
+    if progressive && !groups.is_empty() {
+        groups
+    } else {
+        vec![0..n]
+    }
+}
+
 /// The size of a scene's stack of frames: its frames one below the other.
 fn stack_size(scene: &Scene) -> (u32, u32) {
     let frames = scene.frame_count();
@@ -274,11 +306,12 @@ fn stack_size(scene: &Scene) -> (u32, u32) {
 }
 
 /// Checks what a valid scene (of `text_bytes` bytes of TOML) would cost against the per-job
-/// limits, before anything is allocated for it: every frame's tiles count as tasks and every
-/// frame's pixels towards the frame size.
+/// limits, before anything is allocated for it: every pass (`passes` per tile) of every frame's
+/// tiles counts as a task and every frame's pixels towards the frame size.
 fn price(
     scene: &Scene,
     text_bytes: usize,
+    passes: usize,
     limits: &AdmissionLimits,
 ) -> Result<(), CoordinatorError> {
     let (w, h, tile) = (
@@ -315,15 +348,20 @@ fn price(
         )));
     }
     // At most one lighting solve per species and frame (frames of equal sun elevation share).
-    let tasks = tiles + scene.species.len() as u64 * frames;
+    let tasks = tiles * passes as u64 + scene.species.len() as u64 * frames;
     if tasks > limits.max_tasks_per_job {
         let of_frames = if frames > 1 {
             format!(" over {frames} frames")
         } else {
             String::new()
         };
+        let of_passes = if passes > 1 {
+            format!(" in {passes} progressive passes")
+        } else {
+            String::new()
+        };
         return Err(CoordinatorError::TooLarge(format!(
-            "the job would have up to {tasks} tasks ({tiles} tiles of {tile} px{of_frames}), \
+            "the job would have up to {tasks} tasks ({tiles} tiles of {tile} px{of_frames}{of_passes}), \
              above this coordinator's limit of {} tasks per job; use larger tiles{}",
             limits.max_tasks_per_job,
             if frames > 1 { " or fewer frames" } else { "" }
@@ -402,10 +440,25 @@ pub(crate) struct JobRecord {
     lighting: Vec<Option<BlobDigest>>,
     /// Lighting tasks finished.
     lighting_done: u32,
-    /// The tiles of one frame. Tile `i` of the job (frame `i / tiles.len()`, its tile
-    /// `i % tiles.len()`) is scheduler task `first_lighting_tasks + i`; it depends on the
-    /// lighting tasks of its frame's slots.
+    /// The tiles of one frame. Tile `i` of the job (frame `f = i / tiles.len()`, its tile
+    /// `k = i % tiles.len()`) has one scheduler task per pass `p`, task
+    /// `first_lighting_tasks + (f · passes + p) · tiles.len() + k` (frame by frame, and within a
+    /// frame pass 0 of every tile before pass 1 of any, so that the scheduler's queue order hands
+    /// out the coarse pass of the whole frame first); each depends on the lighting tasks of its
+    /// frame's slots.
     tiles: Vec<Tile>,
+    /// The sample range of each pass of a tile: one of every sample, or a progressive job's
+    /// canonical groups.
+    passes: Vec<Range<u32>>,
+    /// Rendered progressively: tile tasks are [`TaskKind::TilePass`]es returning sums.
+    progressive: bool,
+    /// Progressive jobs: the partial sums of every tile with some but not all passes in, by job
+    /// tile index. Dropped when the tile is finished or the job ends.
+    accumulators: HashMap<u32, TileAccumulator>,
+    /// Pass tasks done (folded or held), all tiles together.
+    passes_done: u32,
+    /// Samples folded per tile, summed over tiles (for a progressive job's ETA).
+    samples_folded: u64,
     /// Frames in the job.
     frames: u32,
     /// Tiles in the frame per frame.
@@ -642,6 +695,7 @@ impl JobStore {
             Some(FrameTarget::Memory(_)) => Placement::Memory,
             Some(FrameTarget::Disk(_)) | None => Placement::Disk,
         };
+        let passes = passes_of(&job.scene, job.progressive);
         JobRecord {
             first_lighting_tasks: lighting_tasks.len(),
             lighting_redone: vec![0; slots.len()],
@@ -658,6 +712,11 @@ impl JobStore {
             lighting_tasks,
             lighting,
             lighting_done: 0,
+            passes,
+            progressive: job.progressive,
+            accumulators: HashMap::new(),
+            passes_done: 0,
+            samples_folded: 0,
             tiles: job.tiles,
             frame,
             placement,
@@ -773,7 +832,10 @@ impl JobRecord {
                 .and_then(|&set| per_set.get(set))
                 .cloned()
                 .unwrap_or_default();
-            deps.extend(std::iter::repeat_n(frame_deps, self.tiles.len()));
+            deps.extend(std::iter::repeat_n(
+                frame_deps,
+                self.tiles.len() * self.passes.len(),
+            ));
         }
         deps
     }
@@ -783,6 +845,32 @@ impl JobRecord {
         self.slots
             .iter()
             .position(|(s, k)| *s == species && k == key)
+    }
+
+    /// The job tile index and the pass of tile task `rel` (a scheduler task less the first
+    /// lighting tasks), by the layout of [`JobRecord::tiles`].
+    fn tile_and_pass(&self, rel: usize) -> (usize, usize) {
+        let per_frame = self.tiles.len().max(1);
+        let per_pass_frame = per_frame * self.passes.len().max(1);
+        let (frame, within) = (rel / per_pass_frame, rel % per_pass_frame);
+        (frame * per_frame + within % per_frame, within / per_frame)
+    }
+
+    /// The scheduler task of pass `pass` of job tile `tile`.
+    fn pass_task(&self, tile: usize, pass: usize) -> usize {
+        let per_frame = self.tiles.len().max(1);
+        let (frame, k) = (tile / per_frame, tile % per_frame);
+        self.first_lighting_tasks + (frame * self.passes.len() + pass) * per_frame + k
+    }
+
+    /// Tile tasks of all frames and passes together.
+    fn tile_tasks(&self) -> usize {
+        self.all_tiles() * self.passes.len()
+    }
+
+    /// Passes per tile: 1, or a progressive job's sample groups.
+    pub(crate) fn passes_per_tile(&self) -> u32 {
+        u32::try_from(self.passes.len()).unwrap_or(u32::MAX)
     }
 
     /// The frame (0-based) of the job's tile `tile` (a global tile index).
@@ -804,13 +892,15 @@ impl JobRecord {
     /// The estimated cost of each task of [`Self::task_dependencies`], from which the scheduler
     /// derives deadlines: a tile costs its pixel samples, a lighting solve its lattice sites.
     pub(crate) fn task_costs(&self) -> Vec<TaskCost> {
-        let spp = f64::from(self.scene.render.samples_per_pixel);
         let mut costs = vec![self.lighting_cost(); self.first_lighting_tasks];
         for _ in 0..self.frames {
-            costs.extend(self.tiles.iter().map(|t| TaskCost {
-                class: CostClass::Tile,
-                units: f64::from(t.width) * f64::from(t.height) * spp,
-            }));
+            for pass in &self.passes {
+                let spp = f64::from(pass.end - pass.start);
+                costs.extend(self.tiles.iter().map(|t| TaskCost {
+                    class: CostClass::Tile,
+                    units: f64::from(t.width) * f64::from(t.height) * spp,
+                }));
+            }
         }
         costs
     }
@@ -830,7 +920,7 @@ impl JobRecord {
         let Some(slot) = self.frame_slot(frame, species) else {
             return Vec::new();
         };
-        let per_frame = self.tiles.len();
+        let per_frame = self.tiles.len() * self.passes.len();
         (0..self.frames as usize)
             .filter(|&f| self.frame_slot(f, species) == Some(slot))
             .flat_map(|f| {
@@ -895,7 +985,7 @@ impl JobRecord {
     ) -> (SolveKey, Option<BlobDigest>) {
         debug_assert_eq!(
             scheduler_index,
-            self.all_tiles() + self.lighting_tasks.len(),
+            self.tile_tasks() + self.lighting_tasks.len(),
             "redo tasks follow the tiles in order"
         );
         let slot = self
@@ -927,8 +1017,19 @@ impl JobRecord {
         let first = self.first_lighting_tasks;
         match task.checked_sub(first) {
             None => TaskKind::Lighting(task),
-            Some(t) if t < self.all_tiles() => TaskKind::Tile(self.tiles[t % self.tiles.len()]),
-            Some(_) => TaskKind::Lighting(task - self.all_tiles()),
+            Some(t) if t < self.tile_tasks() => {
+                let (tile, pass) = self.tile_and_pass(t);
+                let rect = self.tiles[tile % self.tiles.len()];
+                if self.progressive {
+                    TaskKind::TilePass {
+                        tile: rect,
+                        samples: self.passes[pass].clone(),
+                    }
+                } else {
+                    TaskKind::Tile(rect)
+                }
+            }
+            Some(_) => TaskKind::Lighting(task - self.tile_tasks()),
         }
     }
 
@@ -940,15 +1041,27 @@ impl JobRecord {
                 "the lighting solve of species {:?}",
                 self.lighting_tasks[i].species_name
             ),
-            TaskKind::Tile(t) => {
-                let index = task - self.first_lighting_tasks;
+            TaskKind::Tile(t) | TaskKind::TilePass { tile: t, .. } => {
+                let (index, pass) = self.tile_and_pass(task - self.first_lighting_tasks);
                 let frame = if self.frames > 1 {
                     format!("frame {} ", self.frame_of_tile(index) + 1)
                 } else {
                     String::new()
                 };
+                let pass = if self.progressive {
+                    let s = &self.passes[pass];
+                    format!(
+                        " pass {} of {} (samples {}..{})",
+                        pass + 1,
+                        self.passes.len(),
+                        s.start,
+                        s.end
+                    )
+                } else {
+                    String::new()
+                };
                 format!(
-                    "{frame}tile {} (at {}, {}, {}×{})",
+                    "{frame}tile {} (at {}, {}, {}×{}){pass}",
                     index % self.tiles.len(),
                     t.x0,
                     t.y0,
@@ -974,7 +1087,34 @@ impl JobRecord {
                 task = attempt,
                 tile = %format!("{},{} {}x{}", t.x0, t.y0, t.width, t.height)
             ),
+            TaskKind::TilePass { tile: t, samples } => tracing::info_span!(
+                "task",
+                job = id,
+                task = attempt,
+                tile = %format!("{},{} {}x{}", t.x0, t.y0, t.width, t.height),
+                samples = %format!("{}..{}", samples.start, samples.end)
+            ),
         }
+    }
+
+    /// The species lighting of tile task `task`'s frame, and the frame. A tile is ready only
+    /// after every lighting task of its frame, so every species has its lighting here.
+    fn tile_lighting(&self, task: usize) -> (Vec<BlobDigest>, usize) {
+        let frame = self.task_frame(task).unwrap_or(0);
+        let lighting = self
+            .frame_set
+            .get(frame)
+            .and_then(|&set| self.set_slots.get(set))
+            .map(|slots| {
+                slots
+                    .iter()
+                    .map(|&slot| {
+                        self.lighting[slot].expect("tiles wait for their frame's lighting")
+                    })
+                    .collect()
+            })
+            .unwrap_or_default();
+        (lighting, frame)
     }
 
     /// The assignment of scheduler task `task` as attempt `attempt`, leased for `deadline`.
@@ -996,23 +1136,12 @@ impl JobRecord {
                 (spec, Vec::new(), t.frame as usize)
             }
             TaskKind::Tile(tile) => {
-                // A tile is ready only after every lighting task of its frame, so every species
-                // has its lighting here.
-                let frame = self.task_frame(scheduler_task).unwrap_or(0);
-                let lighting = self
-                    .frame_set
-                    .get(frame)
-                    .and_then(|&set| self.set_slots.get(set))
-                    .map(|slots| {
-                        slots
-                            .iter()
-                            .map(|&slot| {
-                                self.lighting[slot].expect("tiles wait for their frame's lighting")
-                            })
-                            .collect()
-                    })
-                    .unwrap_or_default();
+                let (lighting, frame) = self.tile_lighting(scheduler_task);
                 (TaskSpec::Tile(tile), lighting, frame)
+            }
+            TaskKind::TilePass { tile, samples } => {
+                let (lighting, frame) = self.tile_lighting(scheduler_task);
+                (TaskSpec::TilePass { tile, samples }, lighting, frame)
             }
         };
         Assignment {
@@ -1061,25 +1190,89 @@ impl JobRecord {
         }
         self.tiles_done += 1;
         self.rays_cast += image.rays_cast;
-        *self.tasks_per_worker.entry(worker).or_insert(0) += 1;
+        // A progressive job counts each pass task as it arrives (fold_pass).
+        if !self.progressive {
+            *self.tasks_per_worker.entry(worker).or_insert(0) += 1;
+            self.passes_done += 1;
+        }
         if self.events.receiver_count() > 0 {
             let frame = u32::try_from(frame_index).unwrap_or(0);
-            let _ = self.events.send(JobEvent::Tile(self.preview(image, frame)));
+            let samples = self.scene.render.samples_per_pixel;
+            let preview = self.preview(image, frame, samples, self.passes_per_tile());
+            let _ = self.events.send(JobEvent::Tile(preview));
         }
         Ok(checksum)
     }
 
-    /// The index in the job's tile list of scheduler task `task`, if it is a tile.
+    /// Takes the sums of progressive pass task `task` (done by `worker`, already checked to be
+    /// its tile and samples) into its tile's accumulator: folded at once when every earlier pass
+    /// of the tile is in (with any later passes held until then), else held. Watchers see the
+    /// tile's new estimate when it advanced but is not finished. Returns the finished tile image
+    /// once its last pass is folded (for [`Self::record_tile`]); `None` until then.
+    pub(crate) fn fold_pass(
+        &mut self,
+        task: usize,
+        worker: WorkerId,
+        sums: TileSums,
+    ) -> Option<TileImage> {
+        debug_assert!(self.progressive, "only progressive jobs have passes");
+        let (tile, pass) = self.tile_and_pass(task - self.first_lighting_tasks);
+        *self.tasks_per_worker.entry(worker).or_insert(0) += 1;
+        self.passes_done += 1;
+        let tile_key = u32::try_from(tile).unwrap_or(u32::MAX);
+        let acc = self
+            .accumulators
+            .entry(tile_key)
+            .or_insert_with(|| TileAccumulator::new(sums.tile));
+        let before = acc.next;
+        acc.held.insert(pass, sums);
+        while let Some(next) = acc.held.remove(&acc.next) {
+            acc.sums.fold(&next);
+            acc.next += 1;
+        }
+        let folded = acc.next - before;
+        let samples_so_far = acc.sums.samples.end;
+        let passes_so_far = acc.next;
+        let folded_samples: u64 = self.passes[before..passes_so_far]
+            .iter()
+            .map(|p| u64::from(p.end - p.start))
+            .sum();
+        self.samples_folded += folded_samples;
+        if passes_so_far == self.passes.len() {
+            let acc = self
+                .accumulators
+                .remove(&tile_key)
+                .expect("the accumulator just folded");
+            return Some(acc.sums.finish(self.scene.render.samples_per_pixel));
+        }
+        if folded > 0 && self.events.receiver_count() > 0 {
+            let acc = &self.accumulators[&tile_key];
+            let estimate = acc.sums.finish(samples_so_far);
+            let frame = u32::try_from(self.frame_of_tile(tile)).unwrap_or(0);
+            let passes = u32::try_from(passes_so_far).unwrap_or(u32::MAX);
+            let preview = self.preview(&estimate, frame, samples_so_far, passes);
+            let _ = self.events.send(JobEvent::Tile(preview));
+        }
+        None
+    }
+
+    /// The index in the job's tile list of scheduler task `task`, if it is a tile (or a pass of
+    /// one).
     pub(crate) fn tile_index(&self, task: usize) -> Option<u32> {
         match self.task_kind(task) {
-            TaskKind::Tile(_) => u32::try_from(task - self.first_lighting_tasks).ok(),
+            TaskKind::Tile(_) | TaskKind::TilePass { .. } => {
+                let (tile, _) = self.tile_and_pass(task - self.first_lighting_tasks);
+                u32::try_from(tile).ok()
+            }
             TaskKind::Lighting(_) => None,
         }
     }
 
-    /// The scheduler task of tile `tile`.
-    pub(crate) fn tile_task(&self, tile: u32) -> usize {
-        self.first_lighting_tasks + tile as usize
+    /// The scheduler tasks of tile `tile`, one per pass in pass order.
+    pub(crate) fn tile_tasks_of(&self, tile: u32) -> Vec<usize> {
+        (0..self.passes.len())
+            .map(|pass| self.pass_task(tile as usize, pass))
+            .collect()
     }
 
     /// Takes back tile `tile` from a recovered scratch frame if its bytes still match what was
@@ -1106,6 +1299,8 @@ impl JobRecord {
                 }
                 self.tiles_done += 1;
                 self.rays_cast += rays;
+                self.passes_done += self.passes_per_tile();
+                self.samples_folded += u64::from(self.scene.render.samples_per_pixel);
                 true
             }
             Ok(false) => false,
@@ -1139,6 +1334,8 @@ impl JobRecord {
         } else {
             0
         };
+        self.passes_done = self.tiles_done.saturating_mul(self.passes_per_tile());
+        self.accumulators.clear();
         let per_frame = u32::try_from(self.tiles.len()).unwrap_or(u32::MAX);
         for n in &mut self.frame_tiles_done {
             *n = if outputs.is_some() { per_frame } else { 0 };
@@ -1209,6 +1406,7 @@ impl JobRecord {
         self.state = state;
         self.ended_at = Some(now);
         self.frame = None;
+        self.accumulators = HashMap::new();
         self.files.remove();
         self.disk_bytes = 0;
         self.blobs = None;
@@ -1226,9 +1424,15 @@ impl JobRecord {
             0.0
         };
         let remaining = f64::from(tiles_total - self.tiles_done.min(tiles_total));
+        // A progressive job's tiles finish only with their last pass: its ETA follows the
+        // samples folded instead.
+        let work_total = f64::from(tiles_total) * f64::from(self.scene.render.samples_per_pixel);
+        let work_done = self.samples_folded as f64;
         let eta_s = if remaining == 0.0 {
             0.0
-        } else if tiles_per_s > 0.0 {
+        } else if self.progressive && work_done > 0.0 {
+            elapsed_s * (work_total - work_done).max(0.0) / work_done
+        } else if !self.progressive && tiles_per_s > 0.0 {
             remaining / tiles_per_s
         } else {
             -1.0
@@ -1258,6 +1462,9 @@ impl JobRecord {
                 )
                 .unwrap_or(u32::MAX),
                 frame_tiles_done: self.frame_tiles_done.clone(),
+                passes_per_tile: self.passes_per_tile(),
+                passes_done: self.passes_done,
+                passes_total: tiles_total.saturating_mul(self.passes_per_tile()),
             },
             width: self.scene.camera.width,
             height: self.scene.camera.height,
@@ -1290,8 +1497,15 @@ impl JobRecord {
         }
     }
 
-    /// An 8-bit preview of a finished tile, with the job's exposure and tone mapper.
-    fn preview(&self, image: &TileImage, frame: u32) -> TilePreview {
+    /// An 8-bit preview of a tile (finished, or a progressive estimate of `samples` samples
+    /// after `passes_done` passes), with the job's exposure and tone mapper.
+    fn preview(
+        &self,
+        image: &TileImage,
+        frame: u32,
+        samples: u32,
+        passes_done: u32,
+    ) -> TilePreview {
         let r = &self.scene.render;
         let rgb8 = image
             .combined
@@ -1302,6 +1516,29 @@ impl JobRecord {
             tile: image.tile,
             frame,
             rgb8,
+            samples,
+            passes_done,
+        }
+    }
+}
+
+/// The partial sums of one tile of a progressive job ([`JobRecord::fold_pass`]).
+struct TileAccumulator {
+    /// The fold of passes `0..next`.
+    sums: TileSums,
+    /// The next pass to fold.
+    next: usize,
+    /// Passes that arrived before their turn, by pass index (a later pass can finish first when
+    /// an earlier one was retried).
+    held: BTreeMap<usize, TileSums>,
+}
+
+impl TileAccumulator {
+    fn new(tile: Tile) -> Self {
+        Self {
+            sums: TileSums::empty(tile, 0),
+            next: 0,
+            held: BTreeMap::new(),
         }
     }
 }

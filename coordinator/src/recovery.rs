@@ -187,6 +187,7 @@ impl Hub {
             job.scene_toml.clone(),
             job.scene,
             job.assets.clone(),
+            job.progressive,
             Some(self.blobs()),
         )?;
         let files = self.frames().existing_job(&job.folder);
@@ -214,7 +215,9 @@ impl Hub {
                 .checksum
                 .is_some_and(|sum| record.restore_tile(tile, row.rays, &sum));
             if back {
-                done.push(record.tile_task(tile));
+                // Every pass of a finished tile; a progressive tile whose passes were only
+                // partly folded was in memory only and is rendered again from its first pass.
+                done.extend(record.tile_tasks_of(tile));
             }
         }
         ledger.sched.restore_done(job.id, &done);
@@ -225,9 +228,10 @@ impl Hub {
             }
         }
         for (tile, n) in transient {
-            ledger
-                .sched
-                .restore_failures(job.id, record.tile_task(tile), n);
+            // Counted against the tile's first pass (a failure row names its tile only).
+            if let Some(&task) = record.tile_tasks_of(tile).first() {
+                ledger.sched.restore_failures(job.id, task, n);
+            }
         }
         let failed_attempts = u32::try_from(job.failures.len()).unwrap_or(u32::MAX);
         record.restore_history(submitted_at, failed_attempts);
@@ -293,6 +297,7 @@ impl Hub {
             job.scene_toml,
             job.scene,
             job.assets,
+            job.progressive,
             None,
         )
         .and_then(|valid| {

@@ -11,7 +11,7 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use sylva_core::lb::species::LbSpeciesLight;
-use sylva_core::tile::TileImage;
+use sylva_core::tile::{TileImage, TileSums};
 
 use crate::domain::{AttemptId, JobId, JobState, TaskKind, TaskResult, WorkerId};
 use crate::frame_store::{encode_outputs, FrameTarget};
@@ -56,6 +56,37 @@ impl Hub {
                 );
                 Ok(())
             }
+            (TaskKind::TilePass { tile, samples }, TaskResult::Sums(sums))
+                if tile == sums.tile && samples == sums.samples =>
+            {
+                match sums.check_plausible() {
+                    Ok(()) => self.complete_pass(worker, attempt, sums),
+                    Err(e) => {
+                        let error = format!("the worker returned implausible sums: {e}");
+                        self.fail_task(worker, attempt, Failure::Transient, &error);
+                        Ok(())
+                    }
+                }
+            }
+            (TaskKind::TilePass { .. }, TaskResult::Sums(_)) => {
+                self.fail_task(
+                    worker,
+                    attempt,
+                    Failure::Transient,
+                    "the worker returned sums for a different tile or samples than assigned",
+                );
+                Ok(())
+            }
+            (TaskKind::TilePass { .. } | TaskKind::Lighting(_), TaskResult::Tile(_))
+            | (TaskKind::Tile(_) | TaskKind::Lighting(_), TaskResult::Sums(_)) => {
+                self.fail_task(
+                    worker,
+                    attempt,
+                    Failure::Transient,
+                    "the worker returned a result of another kind than its task",
+                );
+                Ok(())
+            }
             (TaskKind::Lighting(index), TaskResult::Lighting(blob)) => {
                 // Checked here (magic, format version, header, sizes, trailing sha256) so that a
                 // broken solve is retried elsewhere instead of failing every tile that reads it.
@@ -68,21 +99,12 @@ impl Hub {
                     }
                 }
             }
-            (TaskKind::Tile(_), TaskResult::Lighting(_)) => {
+            (TaskKind::Tile(_) | TaskKind::TilePass { .. }, TaskResult::Lighting(_)) => {
                 self.fail_task(
                     worker,
                     attempt,
                     Failure::Transient,
                     "the worker returned lighting for a tile task",
-                );
-                Ok(())
-            }
-            (TaskKind::Lighting(_), TaskResult::Tile(_)) => {
-                self.fail_task(
-                    worker,
-                    attempt,
-                    Failure::Transient,
-                    "the worker returned pixels for a lighting task",
                 );
                 Ok(())
             }
@@ -112,13 +134,63 @@ impl Hub {
         self: &Arc<Self>,
         worker: WorkerId,
         attempt: AttemptId,
-        mut image: TileImage,
+        image: TileImage,
     ) -> Result<(), AttemptError> {
         let now = Instant::now();
         let mut ledger = self.lock();
         let at = self.complete_lease(&mut ledger, worker, attempt, now)?;
-        let all_done = ledger.sched.job_phase(at.job) == Some(&JobPhase::AllTasksDone);
         ledger.workers.count_done(worker);
+        self.finish_tile(ledger, at, worker, attempt, image, now);
+        Ok(())
+    }
+
+    /// Folds the sums of a finished progressive pass (already checked to be the assigned tile
+    /// and samples) into its tile ([`crate::jobs::JobRecord::fold_pass`]); the pass that
+    /// completes the tile puts it into the frame as [`Self::complete_tile`] does.
+    fn complete_pass(
+        self: &Arc<Self>,
+        worker: WorkerId,
+        attempt: AttemptId,
+        sums: TileSums,
+    ) -> Result<(), AttemptError> {
+        let now = Instant::now();
+        let mut ledger = self.lock();
+        let at = self.complete_lease(&mut ledger, worker, attempt, now)?;
+        ledger.workers.count_done(worker);
+        let job = ledger
+            .jobs
+            .get_mut(at.job)
+            .expect("a leased task's job is in the store");
+        let finished = {
+            let span = job.task_span(at.job, at.task, attempt);
+            let _entered = span.enter();
+            let finished = job.fold_pass(at.task, worker, sums);
+            if finished.is_none() {
+                tracing::debug!(worker, "pass done");
+                job.maybe_send_progress(at.job, now, false);
+            }
+            finished
+        };
+        match finished {
+            Some(image) => self.finish_tile(ledger, at, worker, attempt, image, now),
+            None => ledger.dispatch_ready(now),
+        }
+        Ok(())
+    }
+
+    /// Records the finished tile `image` of the completed attempt `at` (its lease already
+    /// ended): into the frame and the state database; after the job's last tile, encodes the
+    /// outputs on a blocking thread.
+    fn finish_tile(
+        self: &Arc<Self>,
+        mut ledger: std::sync::MutexGuard<'_, Ledger>,
+        at: AttemptRef,
+        worker: WorkerId,
+        attempt: AttemptId,
+        mut image: TileImage,
+        now: Instant,
+    ) {
+        let all_done = ledger.sched.job_phase(at.job) == Some(&JobPhase::AllTasksDone);
         let job = ledger
             .jobs
             .get_mut(at.job)
@@ -148,7 +220,7 @@ impl Hub {
             ledger.end_job(at.job, JobState::Failed(error), &revoked, now);
             ledger.sched.remove_job(at.job);
             ledger.dispatch_ready(now);
-            return Ok(());
+            return;
         }
         let job = ledger
             .jobs
@@ -168,7 +240,6 @@ impl Hub {
             let job_span = tracing::info_span!("job", job = at.job);
             tokio::task::spawn_blocking(move || job_span.in_scope(|| hub.finalize(at.job, frame)));
         }
-        Ok(())
     }
 
     /// Accepts the solved lighting of the job's lighting task `index` (already checked to be a
@@ -342,7 +413,7 @@ impl Hub {
             .and_then(|j| j.task_frame(at.task))
             .unwrap_or(0);
         let redo = match ledger.task_kind(at) {
-            TaskKind::Tile(_) => ledger
+            TaskKind::Tile(_) | TaskKind::TilePass { .. } => ledger
                 .jobs
                 .get(at.job)
                 .expect("a leased task's job is in the store")

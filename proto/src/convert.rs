@@ -1,7 +1,8 @@
 //! Conversions between the wire's tile types and `sylva_core`'s: [`Tile`] and [`TileImage`] to and
-//! from `v1::Tile` and `v1::TilePixels` (packed little-endian f32), with length checks on the way in.
+//! from `v1::Tile` and `v1::TilePixels` (packed little-endian f32), and a pass's [`TileSums`] to
+//! and from `v1::TileSums`, with length checks on the way in.
 
-use sylva_core::tile::{Tile, TileImage};
+use sylva_core::tile::{Tile, TileImage, TileSums};
 
 use crate::v1;
 
@@ -18,6 +19,14 @@ pub enum PixelsError {
         width: u32,
         /// Tile height.
         height: u32,
+    },
+    /// A pass's sample range is empty or reversed.
+    #[error("sample range {begin}..{end} is empty")]
+    BadSamples {
+        /// First sample.
+        begin: u32,
+        /// One past the last.
+        end: u32,
     },
     /// An AOV has the wrong number of bytes for the tile.
     #[error("AOV {aov} has {got} bytes, expected {expected} for a {width}x{height} tile")]
@@ -131,6 +140,51 @@ pub fn pixels_from_proto(p: &v1::TilePixels) -> Result<TileImage, PixelsError> {
     })
 }
 
+/// A pass's sums as the wire spells them.
+pub fn sums_to_proto(s: &TileSums) -> v1::TileSums {
+    v1::TileSums {
+        tile: Some(tile_to_proto(s.tile)),
+        sample_begin: s.samples.start,
+        sample_end: s.samples.end,
+        direct: pack3(&s.direct),
+        indirect: pack3(&s.indirect),
+        ambient: pack3(&s.ambient),
+        normal: pack3(&s.normal),
+        depth: pack1(&s.depth),
+        depth_hits: s.depth_hits.iter().flat_map(|h| h.to_le_bytes()).collect(),
+        rays_cast: s.rays_cast,
+    }
+}
+
+/// Wire sums as a pass's [`TileSums`], every layer checked against the tile's size and the range
+/// checked to be non-empty.
+pub fn sums_from_proto(p: &v1::TileSums) -> Result<TileSums, PixelsError> {
+    let tile = tile_from_proto(p.tile.as_ref())?;
+    if p.sample_begin >= p.sample_end {
+        return Err(PixelsError::BadSamples {
+            begin: p.sample_begin,
+            end: p.sample_end,
+        });
+    }
+    check("depth", &p.depth, tile, 4)?;
+    check("depth_hits", &p.depth_hits, tile, 4)?;
+    Ok(TileSums {
+        tile,
+        samples: p.sample_begin..p.sample_end,
+        direct: unpack3("direct", &p.direct, tile)?,
+        indirect: unpack3("indirect", &p.indirect, tile)?,
+        ambient: unpack3("ambient", &p.ambient, tile)?,
+        normal: unpack3("normal", &p.normal, tile)?,
+        depth: floats(&p.depth).collect(),
+        depth_hits: p
+            .depth_hits
+            .chunks_exact(4)
+            .map(|c| u32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+            .collect(),
+        rays_cast: p.rays_cast,
+    })
+}
+
 #[cfg(test)]
 #[allow(clippy::unwrap_used)]
 mod tests {
@@ -150,6 +204,39 @@ mod tests {
         image.ambient[2] = [0.25, 0.5, 2.0];
         image.rays_cast = 42;
         assert_eq!(pixels_from_proto(&pixels_to_proto(&image)), Ok(image));
+    }
+
+    #[test]
+    fn tile_sums_round_trip_bit_for_bit_and_an_empty_range_is_rejected() {
+        let tile = Tile {
+            x0: 1,
+            y0: 2,
+            width: 3,
+            height: 2,
+        };
+        let mut sums = TileSums::empty(tile, 2);
+        sums.samples = 2..4;
+        sums.direct[5] = [1.5, 0.0, f32::MIN_POSITIVE];
+        sums.normal[0] = [-0.5, 0.25, 1.0];
+        sums.depth[3] = 9.5;
+        sums.depth_hits[3] = 2;
+        sums.rays_cast = 77;
+        assert_eq!(sums_from_proto(&sums_to_proto(&sums)), Ok(sums.clone()));
+        let mut p = sums_to_proto(&sums);
+        p.sample_end = 2;
+        assert!(matches!(
+            sums_from_proto(&p),
+            Err(PixelsError::BadSamples { .. })
+        ));
+        let mut p = sums_to_proto(&sums);
+        p.depth_hits.pop();
+        assert!(matches!(
+            sums_from_proto(&p),
+            Err(PixelsError::BadLength {
+                aov: "depth_hits",
+                ..
+            })
+        ));
     }
 
     #[test]

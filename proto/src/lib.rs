@@ -26,8 +26,11 @@ pub const FILE_DESCRIPTOR_SET: &[u8] =
 /// the `ambient` AOV (a revision-2 worker's tiles would lack it). 4: `TaskFailed` carries a
 /// failure kind and assignments a deadline. 5: the coordinator acknowledges results once they
 /// are durable, and a hello carries the worker's key. 6: scenes may hold glTF species and frame
-/// sequences (a revision-5 worker would refuse such a scene as invalid and fail its job).
-pub const PROTOCOL_VERSION: u32 = 6;
+/// sequences (a revision-5 worker would refuse such a scene as invalid and fail its job). 7: tile
+/// tasks may carry a sample range answered with `TileSums` (progressive rendering; a revision-6
+/// worker would ignore the range and answer with the whole tile's pixels), and every renderer
+/// sums a pixel's samples in the canonical groups of `sylva_core::tile::sample_passes`.
+pub const PROTOCOL_VERSION: u32 = 7;
 
 /// The largest payload of any chunked message (blob chunks, result chunks, output chunks): 1 MiB,
 /// well under gRPC's 4 MiB default message limit.

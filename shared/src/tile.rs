@@ -320,7 +320,9 @@ mod tests {
             let p = sample_passes(n);
             assert_eq!(p[0].start, 0);
             assert_eq!(p.last().map(|r| r.end), Some(n));
-            assert!(p.windows(2).all(|w| w[0].end == w[1].start && !w[1].is_empty()));
+            assert!(p
+                .windows(2)
+                .all(|w| w[0].end == w[1].start && !w[1].is_empty()));
             assert_eq!(p.len(), 1 + (32 - (n - 1).leading_zeros()) as usize, "{n}");
         }
     }

@@ -10,7 +10,7 @@ use std::time::{Duration, Instant};
 use sylva_core::lb::settings::LightingSettings;
 use sylva_core::lb::species::{LbSpeciesLight, Progress, SceneLights};
 use sylva_core::species::SpeciesModel;
-use sylva_core::tile::{Tile, TileImage};
+use sylva_core::tile::{Tile, TileImage, TileSums};
 use sylva_worker::backend::cpu::CpuBackend;
 use sylva_worker::backend::{AdapterInfo, Backend, BackendError, WorkerScene};
 
@@ -181,6 +181,35 @@ fn device_loss() -> BackendError {
     BackendError::Device("simulated device loss".into())
 }
 
+impl TestBackend {
+    /// What every render call (of `tiles` tiles, or one progressive pass) goes through first:
+    /// counted, then failed, hung or delayed as configured.
+    fn before_render(&self, tiles: usize) -> Result<(), BackendError> {
+        let call = {
+            let mut calls = self
+                .stats
+                .render_calls
+                .lock()
+                .unwrap_or_else(PoisonError::into_inner);
+            calls.push(tiles);
+            calls.len()
+        };
+        if self.unsupported_tiles {
+            return Err(BackendError::Unsupported(
+                "this test backend renders no tiles".into(),
+            ));
+        }
+        if self.fail_tiles || (self.fail_batches && tiles > 1) || call <= self.fail_first_renders {
+            return Err(device_loss());
+        }
+        if let (1, Some(hang)) = (call, self.hang_first_render) {
+            std::thread::sleep(hang);
+        }
+        std::thread::sleep(self.tile_delay);
+        Ok(())
+    }
+}
+
 impl Backend for TestBackend {
     fn describe(&self) -> AdapterInfo {
         self.inner.describe()
@@ -195,30 +224,7 @@ impl Backend for TestBackend {
         scene: &WorkerScene,
         tiles: &[Tile],
     ) -> Result<Vec<TileImage>, BackendError> {
-        let call = {
-            let mut calls = self
-                .stats
-                .render_calls
-                .lock()
-                .unwrap_or_else(PoisonError::into_inner);
-            calls.push(tiles.len());
-            calls.len()
-        };
-        if self.unsupported_tiles {
-            return Err(BackendError::Unsupported(
-                "this test backend renders no tiles".into(),
-            ));
-        }
-        if self.fail_tiles
-            || (self.fail_batches && tiles.len() > 1)
-            || call <= self.fail_first_renders
-        {
-            return Err(device_loss());
-        }
-        if let (1, Some(hang)) = (call, self.hang_first_render) {
-            std::thread::sleep(hang);
-        }
-        std::thread::sleep(self.tile_delay);
+        self.before_render(tiles.len())?;
         let started = Instant::now();
         let mut images = self.inner.render_tiles(scene, tiles);
         if self.nan_tiles {
@@ -234,6 +240,28 @@ impl Backend for TestBackend {
             .unwrap_or_else(PoisonError::into_inner)
             .push(started.elapsed());
         images
+    }
+
+    fn render_tile_samples(
+        &self,
+        scene: &WorkerScene,
+        tile: Tile,
+        samples: std::ops::Range<u32>,
+    ) -> Result<TileSums, BackendError> {
+        self.before_render(1)?;
+        let started = Instant::now();
+        let mut sums = self.inner.render_tile_samples(scene, tile, samples);
+        if self.nan_tiles {
+            if let Ok(sums) = &mut sums {
+                sums.direct[0][0] = f32::NAN;
+            }
+        }
+        self.stats
+            .render_times
+            .lock()
+            .unwrap_or_else(PoisonError::into_inner)
+            .push(started.elapsed());
+        sums
     }
 
     fn solve_lb(

@@ -314,6 +314,7 @@ async fn bad_requests_get_clear_status_codes_and_the_coordinator_keeps_serving()
             scene: Some(d.to_proto()),
             assets: vec![],
             name: String::new(),
+            options: None,
         })
         .await
         .unwrap_err()
@@ -340,6 +341,7 @@ async fn bad_requests_get_clear_status_codes_and_the_coordinator_keeps_serving()
             scene: Some(absent.to_proto()),
             assets: vec![],
             name: String::new(),
+            options: None,
         })
         .await
         .unwrap_err();
@@ -358,6 +360,7 @@ async fn bad_requests_get_clear_status_codes_and_the_coordinator_keeps_serving()
             }),
             assets: vec![],
             name: String::new(),
+            options: None,
         })
         .await
         .unwrap_err();

@@ -8,8 +8,8 @@ use std::collections::{HashSet, VecDeque};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
-use sylva_core::tile::{Tile, TileImage};
-use sylva_proto::convert::{pixels_to_proto, tile_from_proto};
+use sylva_core::tile::{Tile, TileImage, TileSums};
+use sylva_proto::convert::{pixels_to_proto, sums_to_proto, tile_from_proto};
 use sylva_proto::digest::chunks;
 use sylva_proto::v1::{self, coordinator_message, worker_message};
 use sylva_proto::PROTOCOL_VERSION;
@@ -504,7 +504,8 @@ fn take_batch(queue: &Queue, max_tiles: usize) -> Vec<v1::Assignment> {
     let Some(first) = tasks.pop_front() else {
         return Vec::new();
     };
-    let is_tile = |a: &v1::Assignment| matches!(a.task, Some(v1::assignment::Task::Tile(_)));
+    // Whole-tile tasks batch; a progressive pass (a sample range) runs on its own.
+    let is_tile = |a: &v1::Assignment| matches!(&a.task, Some(v1::assignment::Task::Tile(t)) if t.sample_end == 0);
     let mut batch = vec![first];
     if is_tile(&batch[0]) {
         while batch.len() < max_tiles {
@@ -765,6 +766,47 @@ async fn render_on_backend(
     Ok(images)
 }
 
+/// Renders samples `samples` of `tile` on a blocking thread, after checking that they are whole
+/// canonical sample groups of the scene's count (a range that is not would fold into a tile that
+/// differs from the single-pass one).
+async fn render_samples_on_backend(
+    backend: &Arc<dyn Backend>,
+    scene: &WorkerScene,
+    tile: Tile,
+    samples: std::ops::Range<u32>,
+) -> Result<TileSums, TaskFailure> {
+    let spp = scene.prepared.scene.render.samples_per_pixel;
+    if !sylva_core::render::is_whole_groups(&samples, spp) {
+        return Err(TaskFailure::transient(format!(
+            "sample range {samples:?} is not whole sample groups of the scene's {spp} samples"
+        )));
+    }
+    let backend = Arc::clone(backend);
+    let scene = scene.clone();
+    let what = format!("rendering samples {samples:?} of tile {tile:?}");
+    let expected = samples.clone();
+    let sums = tokio::task::spawn_blocking(move || {
+        let started = std::time::Instant::now();
+        let sums = backend.render_tile_samples(&scene, tile, samples);
+        crate::metrics::global().device_ran(
+            &crate::metrics::device_of(backend.as_ref()),
+            "tile",
+            1,
+            started.elapsed().as_secs_f64(),
+        );
+        sums
+    })
+    .await
+    .map_err(|e| TaskFailure::transient(format!("render task panicked: {e}")))?
+    .map_err(|e| TaskFailure::from(e).context(what))?;
+    if sums.tile != tile || sums.samples != expected {
+        return Err(TaskFailure::transient(
+            "the backend returned sums of other pixels or samples than asked",
+        ));
+    }
+    Ok(sums)
+}
+
 async fn send_result(up: &mpsc::Sender<v1::WorkerMessage>, task_id: u64, bytes: &[u8]) -> bool {
     let total_size_bytes = bytes.len() as u64;
     let mut offset_bytes = 0u64;
@@ -788,7 +830,8 @@ async fn send_result(up: &mpsc::Sender<v1::WorkerMessage>, task_id: u64, bytes: 
 }
 
 /// Runs one assignment: a tile task renders its tile on the prepared scene (cached per scene and
-/// lighting) and returns the encoded `TilePixels`; an LB task solves one species' lighting and
+/// lighting) and returns the encoded `TilePixels`, or, for a sample range (a progressive pass),
+/// the encoded `TileSums` of those samples; an LB task solves one species' lighting and
 /// returns the sylva-lb blob.
 async fn run_task<L: BlobSource>(
     task: &v1::Assignment,
@@ -796,9 +839,12 @@ async fn run_task<L: BlobSource>(
     backend: &Arc<dyn Backend>,
     scenes: &SceneCache,
 ) -> Result<Vec<u8>, TaskFailure> {
-    let tile = match &task.task {
-        Some(v1::assignment::Task::Tile(t)) => tile_from_proto(t.tile.as_ref())
-            .map_err(|e| TaskFailure::transient(format!("assignment {}: {e}", task.task_id)))?,
+    let (tile, samples) = match &task.task {
+        Some(v1::assignment::Task::Tile(t)) => (
+            tile_from_proto(t.tile.as_ref())
+                .map_err(|e| TaskFailure::transient(format!("assignment {}: {e}", task.task_id)))?,
+            (t.sample_end > 0).then_some(t.sample_begin..t.sample_end),
+        ),
         Some(v1::assignment::Task::Lb(lb)) => {
             let species = usize::try_from(lb.species_index).map_err(|e| {
                 TaskFailure::transient(format!("assignment {}: species index: {e}", task.task_id))
@@ -824,6 +870,10 @@ async fn run_task<L: BlobSource>(
     let scene = scenes
         .get_or_prepare(link, task.scene.as_ref(), &task.assets, &task.lb_lighting)
         .await?;
+    if let Some(samples) = samples {
+        let sums = render_samples_on_backend(backend, &scene, tile, samples).await?;
+        return Ok(prost::Message::encode_to_vec(&sums_to_proto(&sums)));
+    }
     let images = render_on_backend(backend, &scene, vec![tile]).await?;
     let image = images
         .into_iter()

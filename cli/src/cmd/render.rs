@@ -195,6 +195,7 @@ async fn embedded(
         &farm.url(),
         blobs,
         "sylva render",
+        None,
         &args.outputs,
         &Credentials::none(),
     )

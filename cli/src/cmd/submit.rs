@@ -31,17 +31,24 @@ pub struct SubmitArgs {
     /// A label for `sylva status`.
     #[arg(long)]
     pub name: Option<String>,
+    /// Render progressively: the whole frame first at 1 sample per pixel, then refinement
+    /// passes that double the samples so far up to the scene's `samples_per_pixel`, each pass a
+    /// set of tile tasks (watchers see every tile refine). The image is byte-identical to a
+    /// render without it. Needs workers whose backend renders sample ranges (the CPU backend).
+    #[arg(long)]
+    pub progressive: bool,
     /// Token and TLS settings.
     #[command(flatten)]
     pub credentials: CredentialArgs,
 }
 
-/// Submits `blobs` to the coordinator at `url`, follows it with a progress bar, and writes each of
-/// `outputs`. Returns the final status.
+/// Submits `blobs` to the coordinator at `url` with render `options` (`None`: the defaults),
+/// follows it with a progress bar, and writes each of `outputs`. Returns the final status.
 pub async fn submit_and_fetch(
     url: &str,
     blobs: &SceneBlobs,
     name: &str,
+    options: Option<v1::RenderOptions>,
     outputs: &[PathBuf],
     credentials: &Credentials,
 ) -> anyhow::Result<v1::JobStatus> {
@@ -53,7 +60,7 @@ pub async fn submit_and_fetch(
     let sent = client::upload_missing(&mut c, blobs).await?;
     tracing::debug!("uploaded {sent} bytes of blobs");
     let job = c
-        .submit_job(client::submit_request(blobs, name))
+        .submit_job(client::submit_request_with(blobs, name, options))
         .await
         .map_err(|s| {
             anyhow::anyhow!(
@@ -69,6 +76,8 @@ pub async fn submit_and_fetch(
     let mut tiles: Option<crate::progress::Progress> = None;
     // 0 from a coordinator older than frame sequences: one frame.
     let frames = job.frames_total.max(1);
+    // 0 from a coordinator older than progressive rendering: one pass per tile.
+    let passes = job.passes_per_tile.max(1);
     let mut frames_reported = 0u32;
     let status = watch_riding_out_restarts(&mut c, url, credentials, &job.job_id, |e| {
         if let Some(v1::job_event::Event::Progress(s) | v1::job_event::Event::Finished(s)) =
@@ -84,14 +93,20 @@ pub async fn submit_and_fetch(
                     lighting = None;
                 }
                 let bar = tiles.get_or_insert_with(|| {
-                    let unit = if frames > 1 {
-                        "tiles of all frames"
-                    } else {
-                        "tiles"
+                    let unit = match (frames > 1, passes > 1) {
+                        (true, false) => "tiles of all frames",
+                        (false, false) => "tiles",
+                        (true, true) => "tile passes of all frames",
+                        (false, true) => "tile passes",
                     };
-                    crate::progress::Progress::new(u64::from(job.tiles_total), unit)
+                    let total = u64::from(job.tiles_total) * u64::from(passes);
+                    crate::progress::Progress::new(total, unit)
                 });
-                bar.set(u64::from(p.tiles_done));
+                bar.set(if passes > 1 {
+                    u64::from(p.passes_done)
+                } else {
+                    u64::from(p.tiles_done)
+                });
                 if frames > 1 && p.frames_done > frames_reported {
                     frames_reported = p.frames_done;
                     let per_frame = job.tiles_total / frames;
@@ -276,6 +291,8 @@ pub fn run(args: SubmitArgs) -> anyhow::Result<()> {
         &args.coordinator,
         &blobs,
         &name,
+        args.progressive
+            .then_some(v1::RenderOptions { progressive: true }),
         &args.outputs,
         &args.credentials.load()?,
     ))?;

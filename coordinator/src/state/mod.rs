@@ -58,6 +58,8 @@ pub(crate) struct NewJob<'a> {
     /// The job's folder under `frames/`.
     pub(crate) folder: &'a str,
     pub(crate) submitted_unix_ms: i64,
+    /// Rendered progressively (decides its tasks when it is resumed).
+    pub(crate) progressive: bool,
 }
 
 /// A tile that entered a job's frame.
@@ -108,6 +110,8 @@ pub(crate) struct StoredJob {
     pub(crate) scene: BlobDigest,
     pub(crate) assets: Vec<Asset>,
     pub(crate) folder: String,
+    /// Rendered progressively.
+    pub(crate) progressive: bool,
     pub(crate) state: StoredState,
     pub(crate) submitted_unix_ms: i64,
     pub(crate) ended_unix_ms: Option<i64>,
@@ -388,7 +392,8 @@ impl StateStore {
         self.write("recording a job in", true, |conn| {
             conn.execute(
                 "INSERT INTO jobs (id, name, owner, scene_toml, scene_sha256, scene_size, folder, \
-                 state, submitted_unix_ms) VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, 'running', ?8)",
+                 state, submitted_unix_ms, progressive) \
+                 VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, 'running', ?8, ?9)",
                 params![
                     id,
                     job.name,
@@ -397,7 +402,8 @@ impl StateStore {
                     job.scene.sha256.as_slice(),
                     to_i64(job.scene.size_bytes),
                     job.folder,
-                    job.submitted_unix_ms
+                    job.submitted_unix_ms,
+                    i64::from(job.progressive)
                 ],
             )?;
             let mut insert = conn.prepare_cached(
@@ -592,7 +598,7 @@ impl StateStore {
         let mut select = self.conn.prepare(
             "SELECT id, name, owner, scene_toml, scene_sha256, scene_size, folder, state, error, \
              submitted_unix_ms, ended_unix_ms, elapsed_s, exr_sha256, exr_size, png_sha256, \
-             png_size FROM jobs ORDER BY id",
+             png_size, progressive FROM jobs ORDER BY id",
         )?;
         let mut rows = select.query([])?;
         while let Some(r) = rows.next()? {
@@ -625,6 +631,7 @@ impl StateStore {
                 scene: blob_digest(&r.get::<_, Vec<u8>>(4)?, r.get(5)?)?,
                 assets: Vec::new(),
                 folder: r.get(6)?,
+                progressive: r.get::<_, i64>(16)? != 0,
                 state,
                 submitted_unix_ms: r.get(9)?,
                 ended_unix_ms: r.get(10)?,

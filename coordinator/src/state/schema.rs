@@ -81,4 +81,7 @@ pub(crate) const MIGRATIONS: &[&str] = &[
          png_size INTEGER NOT NULL,
          PRIMARY KEY (job, frame)
      ) STRICT;",
+    // 4: whether a job renders progressively (its tiles in passes of sample groups, which
+    // decides its task layout when it is resumed); 0 for jobs of older versions.
+    "ALTER TABLE jobs ADD COLUMN progressive INTEGER NOT NULL DEFAULT 0;",
 ];

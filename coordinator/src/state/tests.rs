@@ -16,6 +16,7 @@ fn new_job(id: JobId, assets: &[Asset]) -> NewJob<'_> {
         assets,
         folder: "frame-0",
         submitted_unix_ms: 1_000,
+        progressive: false,
     }
 }
 

@@ -5,7 +5,7 @@ use rayon::prelude::*;
 use sylva_core::lb::settings::LightingSettings;
 use sylva_core::lb::species::{LbSpeciesLight, Progress, SceneLights};
 use sylva_core::species::SpeciesModel;
-use sylva_core::tile::{Tile, TileImage};
+use sylva_core::tile::{Tile, TileImage, TileSums};
 
 use super::{AdapterInfo, AdapterType, Backend, BackendError, BackendKind, WorkerScene};
 
@@ -58,6 +58,18 @@ impl Backend for CpuBackend {
                 .map(|&t| sylva_core::render::render_tile(prepared, t))
                 .collect()
         }))
+    }
+
+    fn render_tile_samples(
+        &self,
+        scene: &WorkerScene,
+        tile: Tile,
+        samples: std::ops::Range<u32>,
+    ) -> Result<TileSums, BackendError> {
+        let prepared = &scene.prepared;
+        Ok(self
+            .pool
+            .install(|| sylva_core::render::render_tile_samples(prepared, tile, samples)))
     }
 
     fn solve_lb(

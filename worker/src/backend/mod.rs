@@ -18,7 +18,7 @@ use sylva_core::lb::settings::LightingSettings;
 use sylva_core::lb::species::{LbSpeciesLight, Progress, SceneLights};
 use sylva_core::render::PreparedScene;
 use sylva_core::species::SpeciesModel;
-use sylva_core::tile::{Tile, TileImage};
+use sylva_core::tile::{Tile, TileImage, TileSums};
 
 /// Which implementation a backend is; reported to the coordinator in the worker's hello.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -134,6 +134,24 @@ pub trait Backend: Send + Sync + 'static {
         scene: &WorkerScene,
         tiles: &[Tile],
     ) -> Result<Vec<TileImage>, BackendError>;
+
+    /// The per-pixel sums of samples `samples` of `tile` (whole canonical sample groups of the
+    /// scene's `samples_per_pixel`, checked by the caller): one pass of a progressive render,
+    /// summed in the canonical order of [`sylva_core::tile::sample_passes`] so that the
+    /// coordinator's fold of the passes is bit-identical to [`Backend::render_tiles`]' tile on
+    /// the CPU backend. The default declines: a backend that does not implement sample ranges
+    /// must say so ([`BackendError::Unsupported`]) rather than render something else.
+    fn render_tile_samples(
+        &self,
+        scene: &WorkerScene,
+        tile: Tile,
+        samples: std::ops::Range<u32>,
+    ) -> Result<TileSums, BackendError> {
+        let _ = (scene, tile);
+        Err(BackendError::Unsupported(format!(
+            "this backend cannot render a sample range ({samples:?}) of a progressive job"
+        )))
+    }
 
     /// How many tile tasks this backend wants in one [`Backend::render_tiles`] call to keep its
     /// device busy. The worker hands it up to this many queued tiles of one scene at a time and
