@@ -1482,3 +1482,90 @@ fn a_sequence_is_priced_on_disk_for_every_frames_outputs() {
     assert!(e.to_string().contains("max_frame_disk_bytes"), "{e}");
     submit_ambient(&hub);
 }
+
+/// The sums of progressive pass `a`: every sample of every pixel `value` (so every estimate is
+/// `value`), with `rays` rays.
+fn pass_sums(a: &Assignment, value: f32, rays: u64) -> TaskResult {
+    let TaskSpec::TilePass { tile, samples } = &a.task else {
+        panic!("expected a progressive pass, got {:?}", a.task);
+    };
+    let mut sums = sylva_core::tile::TileSums::empty(*tile, samples.start);
+    sums.samples = samples.clone();
+    let n = (samples.end - samples.start) as f32;
+    sums.direct.iter_mut().for_each(|c| *c = [value * n; 3]);
+    sums.rays_cast = rays;
+    TaskResult::Sums(sums)
+}
+
+#[tokio::test]
+async fn progressive_passes_go_out_pass_by_pass_and_one_before_its_turn_is_held_until_then() {
+    let hub = hub();
+    let toml = scene_toml("model = \"ambient\"")
+        .replace("tile_size = 4", "tile_size = 4\nsamples_per_pixel = 4");
+    let scene = hub.blobs().insert(toml.as_bytes()).unwrap();
+    let submitted = hub
+        .submit(JobSpec {
+            name: "progressive".into(),
+            owner: String::new(),
+            scene,
+            assets: Vec::new(),
+            progressive: true,
+        })
+        .unwrap();
+    assert_eq!((submitted.tiles_total, submitted.passes_per_tile), (2, 3));
+    let job = submitted.job;
+    let mut events = hub.watch(job).unwrap().events.unwrap();
+    let mut w = FakeWorker::connect(&hub, "a");
+    w.credit(&hub, 6);
+    let a = w.assignments();
+    // Pass 0 of both tiles, then pass 1 of both, then pass 2: samples 0..1, 1..2, 2..4.
+    let order: Vec<(u32, std::ops::Range<u32>)> = a
+        .iter()
+        .map(|x| match &x.task {
+            TaskSpec::TilePass { tile, samples } => (tile.x0, samples.clone()),
+            other => panic!("{other:?}"),
+        })
+        .collect();
+    assert_eq!(
+        order,
+        vec![(0, 0..1), (4, 0..1), (0, 1..2), (4, 1..2), (0, 2..4), (4, 2..4)]
+    );
+    let previews = |events: &mut tokio::sync::broadcast::Receiver<JobEvent>| {
+        std::iter::from_fn(|| events.try_recv().ok())
+            .filter_map(|e| match e {
+                JobEvent::Tile(p) => Some((p.tile.x0, p.passes_done, p.samples)),
+                _ => None,
+            })
+            .collect::<Vec<_>>()
+    };
+    // Tile 0's second pass first: held, nothing to show.
+    finish(&hub, &w, a[2].attempt, pass_sums(&a[2], 0.5, 3));
+    assert!(previews(&mut events).is_empty());
+    let p = hub.job_status(job).unwrap().progress;
+    assert_eq!((p.passes_done, p.passes_total, p.tiles_done), (1, 6, 0));
+    // Its first pass folds both.
+    finish(&hub, &w, a[0].attempt, pass_sums(&a[0], 0.5, 1));
+    assert_eq!(previews(&mut events), vec![(0, 2, 2)]);
+    finish(&hub, &w, a[1].attempt, pass_sums(&a[1], 0.5, 1));
+    assert_eq!(previews(&mut events), vec![(4, 1, 1)]);
+    // The last pass finishes tile 0 (the final preview: all 4 samples, 3 passes).
+    finish(&hub, &w, a[4].attempt, pass_sums(&a[4], 0.5, 5));
+    assert_eq!(previews(&mut events), vec![(0, 3, 4)]);
+    let p = hub.job_status(job).unwrap().progress;
+    assert_eq!((p.passes_done, p.tiles_done, p.rays_cast), (4, 1, 9));
+    finish(&hub, &w, a[3].attempt, pass_sums(&a[3], 0.5, 1));
+    finish(&hub, &w, a[5].attempt, pass_sums(&a[5], 0.5, 1));
+    let finished = loop {
+        match tokio::time::timeout(Duration::from_secs(30), events.recv())
+            .await
+            .expect("the job finishes")
+            .unwrap()
+        {
+            JobEvent::Finished(s) => break s,
+            _ => continue,
+        }
+    };
+    assert_eq!(finished.state, JobState::Succeeded, "{:?}", finished.state);
+    assert_eq!(finished.progress.tiles_done, 2);
+    assert_eq!(finished.progress.tasks_per_worker.get(&w.id), Some(&6));
+}

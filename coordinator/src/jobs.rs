@@ -291,7 +291,7 @@ fn passes_of(scene: &Scene, progressive: bool) -> Vec<Range<u32>> {
     if progressive && !groups.is_empty() {
         groups
     } else {
-        vec![0..n]
+        std::iter::once(0..n).collect()
     }
 }
 

@@ -72,7 +72,12 @@ fn jobs_tiles_failures_solutions_and_the_job_id_key_survive_a_reopen() {
         let key = store.job_id_key(|| [7; 32]).unwrap();
         assert_eq!(key, [7; 32]);
         store.insert_job(&new_job(3, &assets)).unwrap();
-        store.insert_job(&new_job(5, &[])).unwrap();
+        store
+            .insert_job(&NewJob {
+                progressive: true,
+                ..new_job(5, &[])
+            })
+            .unwrap();
         store.record_tile(3, &tile(1), "w-a").unwrap();
         store.record_tile(3, &tile(0), "w-b").unwrap();
         store
@@ -129,6 +134,7 @@ fn jobs_tiles_failures_solutions_and_the_job_id_key_survive_a_reopen() {
         ]
     );
     assert!(r.jobs[1].tiles.is_empty() && r.jobs[1].assets.is_empty());
+    assert!(!j.progressive && r.jobs[1].progressive, "the progressive flag is kept");
     assert_eq!(r.solutions, vec![([1; 32], BlobDigest::of(b"lb"))]);
 }
 
