@@ -1528,7 +1528,14 @@ async fn progressive_passes_go_out_pass_by_pass_and_one_before_its_turn_is_held_
         .collect();
     assert_eq!(
         order,
-        vec![(0, 0..1), (4, 0..1), (0, 1..2), (4, 1..2), (0, 2..4), (4, 2..4)]
+        vec![
+            (0, 0..1),
+            (4, 0..1),
+            (0, 1..2),
+            (4, 1..2),
+            (0, 2..4),
+            (4, 2..4)
+        ]
     );
     let previews = |events: &mut tokio::sync::broadcast::Receiver<JobEvent>| {
         std::iter::from_fn(|| events.try_recv().ok())

@@ -134,7 +134,10 @@ fn jobs_tiles_failures_solutions_and_the_job_id_key_survive_a_reopen() {
         ]
     );
     assert!(r.jobs[1].tiles.is_empty() && r.jobs[1].assets.is_empty());
-    assert!(!j.progressive && r.jobs[1].progressive, "the progressive flag is kept");
+    assert!(
+        !j.progressive && r.jobs[1].progressive,
+        "the progressive flag is kept"
+    );
     assert_eq!(r.solutions, vec![([1; 32], BlobDigest::of(b"lb"))]);
 }
 
