@@ -61,7 +61,12 @@ async fn login(addr: std::net::SocketAddr, token: &str) -> String {
 
 /// The scene text and its mesh as the submit form sends them.
 fn scene_request(dir: &std::path::Path, width: u32, name: &str) -> serde_json::Value {
-    let path = tiny_tree_scene(dir, width, 32, 8, 1).unwrap();
+    scene_request_spp(dir, width, 1, name)
+}
+
+/// [`scene_request`] at `spp` samples per pixel.
+fn scene_request_spp(dir: &std::path::Path, width: u32, spp: u32, name: &str) -> serde_json::Value {
+    let path = tiny_tree_scene(dir, width, 32, 8, spp).unwrap();
     let scene = std::fs::read_to_string(&path).unwrap();
     let mesh = std::fs::read(dir.join("tiny_tree.obj")).unwrap();
     json!({
@@ -569,5 +574,69 @@ async fn the_dashboard_speaks_https_with_the_coordinators_certificate_and_secure
     // Plain HTTP to the TLS port gets no dashboard.
     let plain = http::get(addr, "/api/session", None).await;
     assert!(plain.is_err() || plain.unwrap().status != 401);
+    farm.shutdown().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_progressive_submission_refines_every_tile_pass_by_pass_into_the_one_pass_image() {
+    let dir = tempfile::tempdir().unwrap();
+    let farm = farm(Duration::from_millis(5)).await;
+    let addr = farm.dashboard_addr().unwrap();
+    let alice = login(addr, ALICE).await;
+    let mut request = scene_request_spp(dir.path(), 32, 8, "progressive");
+    request["progressive"] = json!(true);
+    let r = http::json(addr, "POST", "/api/submit", Some(&alice), &request)
+        .await
+        .unwrap();
+    assert_eq!(r.status, 201, "{:?}", r.json());
+    let job = r.json().unwrap()["job"].as_str().unwrap().to_string();
+    let mut events = SseStream::open(addr, &format!("/api/jobs/{job}/events"), Some(&alice))
+        .await
+        .unwrap();
+    // 8 spp: passes of 1, 1, 2 and 4 samples, so estimates of 1, 2, 4 and 8 samples per tile.
+    let mut seen: std::collections::BTreeMap<(u64, u64), Vec<u64>> = Default::default();
+    let finished = within(async {
+        loop {
+            let e = events
+                .next()
+                .await
+                .unwrap()
+                .expect("the stream ends with `finished`");
+            match e.event.as_str() {
+                "tile" => {
+                    let t: serde_json::Value = serde_json::from_str(&e.data).unwrap();
+                    let key = (t["x"].as_u64().unwrap(), t["y"].as_u64().unwrap());
+                    seen.entry(key)
+                        .or_default()
+                        .push(t["samples"].as_u64().unwrap());
+                }
+                "finished" => break serde_json::from_str::<serde_json::Value>(&e.data).unwrap(),
+                _ => {}
+            }
+        }
+    })
+    .await;
+    assert_eq!(finished["state"], "done", "{finished}");
+    assert_eq!(finished["passes_per_tile"], 4);
+    assert_eq!(finished["passes_done"], finished["passes_total"]);
+    // Each tile refines (the stream opened after submission may have missed a tile's first
+    // pass), ending at the full count.
+    assert_eq!(seen.len(), 16, "{seen:?}");
+    for (tile, samples) in &seen {
+        assert!(
+            samples.windows(2).all(|w| w[0] < w[1]),
+            "{tile:?}: {samples:?}"
+        );
+        assert_eq!(samples.last(), Some(&8), "{tile:?}: {samples:?}");
+    }
+    assert!(seen.values().any(|s| s.len() >= 3), "{seen:?}");
+    let png = http::get(addr, &format!("/api/jobs/{job}/image.png"), Some(&alice))
+        .await
+        .unwrap();
+    let (_, reference_png) = sylva_tests::reference_render(&dir.path().join("scene.toml")).unwrap();
+    assert_eq!(
+        png.body, reference_png,
+        "the progressive image is the one-pass image"
+    );
     farm.shutdown().await.unwrap();
 }

@@ -59,6 +59,9 @@ pub(super) fn status_json(s: &JobStatus, caller: &Caller) -> Value {
         "eta_s": p.eta_s,
         "elapsed_s": p.elapsed_s,
         "failed_attempts": p.failed_attempts,
+        "passes_per_tile": p.passes_per_tile,
+        "passes_done": p.passes_done,
+        "passes_total": p.passes_total,
         "rays_cast": p.rays_cast,
         "width": s.width,
         "height": s.height,
@@ -264,7 +267,8 @@ pub(super) struct Submit {
     /// File name as the scene spells it → base64 contents.
     #[serde(default)]
     assets: std::collections::BTreeMap<String, String>,
-    /// A quick first pass, then refinement passes.
+    /// A quick first pass over the frame, then refinement passes doubling the samples (the
+    /// image is byte-identical to one pass).
     #[serde(default)]
     progressive: bool,
 }
@@ -284,12 +288,6 @@ pub(super) async fn submit(
         assets,
         progressive,
     } = json_body(&headers, body, MAX_SUBMIT_BYTES).await?;
-    if progressive {
-        return Err(ApiError::new(
-            StatusCode::NOT_IMPLEMENTED,
-            "progressive rendering is not available on this coordinator",
-        ));
-    }
     let hub = std::sync::Arc::clone(&app.hub);
     let owner = caller.name.clone();
     let outcome =
@@ -326,6 +324,7 @@ pub(super) async fn submit(
                 owner,
                 scene: scene_digest,
                 assets: spec_assets,
+                progressive,
             };
             match hub.submit(spec) {
                 Ok(job) => Ok(Ok(job_id_string(job.job))),

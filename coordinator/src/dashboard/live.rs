@@ -132,9 +132,10 @@ fn tile_rgba(image: &TileImage, layer: ViewLayer, exposure_ev: f32, mapper: Tone
 }
 
 /// `GET /api/jobs/{id}/events?layer=…&frame=…`: `progress` (the job's status, at most ten a
-/// second), `tile` (`{"frame","x","y","w","h","s","rgba"}`, `s` its seconds from dispatch to
-/// result, `rgba` base64 pixels of the layer) for tiles of the frame shown, `resync` after missed
-/// tiles, and `finished` last.
+/// second), `tile` (`{"frame","x","y","w","h","s","samples","passes","rgba"}`, `s` its seconds
+/// from dispatch to result, `samples` and `passes` how refined it is (a progressive job's tile
+/// comes once per pass, each replacing the last), `rgba` base64 pixels of the layer) for tiles of
+/// the frame shown, `resync` after missed tiles, and `finished` last.
 pub(super) async fn events(
     State(app): State<App>,
     headers: HeaderMap,
@@ -170,6 +171,8 @@ pub(super) async fn events(
                         "w": t.tile.width,
                         "h": t.tile.height,
                         "s": t.seconds,
+                        "samples": t.samples,
+                        "passes": t.passes_done,
                         "rgba": base64::engine::general_purpose::STANDARD.encode(rgba),
                     });
                     Some(Event::default().event("tile").data(data.to_string()))

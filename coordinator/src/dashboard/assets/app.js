@@ -263,7 +263,9 @@ function setFacts(j) {
   const state = $("#job-state");
   state.textContent = j.state;
   state.className = `state state-${j.state}`;
-  $("#job-tiles").textContent = `${j.tiles_done}/${j.tiles_total}`;
+  $("#job-tiles").textContent = j.passes_per_tile > 1
+    ? `${j.tiles_done}/${j.tiles_total} (passes ${j.passes_done}/${j.passes_total})`
+    : `${j.tiles_done}/${j.tiles_total}`;
   $("#job-lighting").textContent = j.lighting_total ? `${j.lighting_done}/${j.lighting_total}` : "—";
   $("#job-rate").textContent = j.tiles_per_s ? j.tiles_per_s.toFixed(1) : "—";
   $("#job-eta").textContent = j.state === "running" ? seconds(j.eta_s) : "—";
@@ -305,7 +307,7 @@ async function openJob(id) {
     $("#job-note").textContent = e.message;
     return;
   }
-  live = { id, job: j, layer: $("#layer").value, frame: 0, tiles: [], es: null, timer: null };
+  live = { id, job: j, layer: $("#layer").value, frame: 0, tiles: new Map(), es: null, timer: null };
   $("#job-note").textContent = "";
   $("#job-errors").replaceChildren();
   const frames = $("#frame");
@@ -315,7 +317,7 @@ async function openJob(id) {
   setFacts(j);
   showErrors(j);
   for (const t of j.tiles || []) {
-    live.tiles.push({ frame: t[0], x: t[1], y: t[2], w: t[3], h: t[4], s: t[5] });
+    live.tiles.set(`${t[0]}:${t[1]}:${t[2]}`, { frame: t[0], x: t[1], y: t[2], w: t[3], h: t[4], s: t[5] });
   }
   const canvas = $("#job-canvas");
   const heat = $("#heat-canvas");
@@ -368,7 +370,8 @@ function startStream() {
     for (let i = 0; i < raw.length; i++) px[i] = raw.charCodeAt(i);
     ctx.putImageData(new ImageData(px, t.w, t.h), t.x, t.y);
     if (live) {
-      live.tiles.push({ frame: t.frame, x: t.x, y: t.y, w: t.w, h: t.h, s: t.s });
+      // A progressive tile comes once per pass with its time so far: the last one counts.
+      live.tiles.set(`${t.frame}:${t.x}:${t.y}`, { frame: t.frame, x: t.x, y: t.y, w: t.w, h: t.h, s: t.s });
       if ($("#heatmap").checked) scheduleHeat();
     }
   });
@@ -437,7 +440,7 @@ function drawHeat() {
   if (!on) return;
   const ctx = heat.getContext("2d");
   ctx.clearRect(0, 0, heat.width, heat.height);
-  const tiles = live.tiles.filter((t) => t.frame === live.frame);
+  const tiles = [...live.tiles.values()].filter((t) => t.frame === live.frame);
   if (!tiles.length) { $("#heat-legend").textContent = "No tile has finished yet."; return; }
   let lo = Infinity, hi = 0;
   for (const t of tiles) { lo = Math.min(lo, t.s); hi = Math.max(hi, t.s); }
