@@ -292,9 +292,9 @@ impl Hub {
         (jobs, ledger.workers_now())
     }
 
-    /// Job `id` with its latest failures and its tiles' timings.
-    pub fn job_detail(&self, id: JobId) -> Result<JobDetail, CoordinatorError> {
-        Ok(self.lock().jobs.find(id)?.detail(id))
+    /// Job `id` with its latest failures and, `with_tiles`, its tiles' timings (else none).
+    pub fn job_detail(&self, id: JobId, with_tiles: bool) -> Result<JobDetail, CoordinatorError> {
+        Ok(self.lock().jobs.find(id)?.detail(id, with_tiles))
     }
 
     /// The name of job `id`'s indirect layer: `lb`, `path` or `ambient` (no indirect layer of

@@ -1547,12 +1547,16 @@ impl JobRecord {
         self.failures.push_back(note);
     }
 
-    /// The job's status with its latest failures and its tiles' timings.
-    pub(crate) fn detail(&self, id: JobId) -> JobDetail {
+    /// The job's status with its latest failures and, `with_tiles`, its tiles' timings.
+    pub(crate) fn detail(&self, id: JobId, with_tiles: bool) -> JobDetail {
         JobDetail {
             status: self.status(id),
             failures: self.failures.iter().cloned().collect(),
-            tiles: self.tile_timings.clone(),
+            tiles: if with_tiles {
+                self.tile_timings.clone()
+            } else {
+                Vec::new()
+            },
             live_view: matches!(self.frame, Some(FrameTarget::Memory(_))) || self.outputs.is_some(),
         }
     }

@@ -136,7 +136,7 @@ pub(super) async fn jobs(
     let mut out = Vec::new();
     for s in jobs.iter().filter(|s| caller.may_access(&s.owner)) {
         // A job forgotten between the two calls is left out.
-        if let Ok(d) = app.hub.job_detail(s.job) {
+        if let Ok(d) = app.hub.job_detail(s.job, false) {
             out.push(detail_json(&d, &caller, false));
         }
     }
@@ -151,7 +151,11 @@ pub(super) async fn job(
 ) -> Result<Json<Value>, ApiError> {
     let caller = caller(&app, &headers)?;
     let job = own_job(&app, &caller, &id)?;
-    Ok(Json(detail_json(&app.hub.job_detail(job)?, &caller, true)))
+    Ok(Json(detail_json(
+        &app.hub.job_detail(job, true)?,
+        &caller,
+        true,
+    )))
 }
 
 /// `POST /api/jobs/{id}/cancel`: cancels a running job (the owner's or an admin's).

@@ -286,7 +286,7 @@ pub(super) async fn layer_png(
         .map_err(|e| ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()))??;
         return Ok(png_response(png));
     }
-    let detail = app.hub.job_detail(job)?;
+    let detail = app.hub.job_detail(job, false)?;
     if !detail.status.state.ended() {
         let reason = if detail.live_view {
             "the frame is being encoded; try again in a moment"
