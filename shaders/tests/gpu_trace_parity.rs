@@ -3,15 +3,17 @@
 //! leaves. Tolerances from the GPU backend's contract: ≥ 99.9% identical primary hits, mean
 //! absolute difference ≤ 1/255 in the tone-mapped image. Set on lavapipe (Mesa llvmpipe);
 //! measured values are printed. The same tolerances hold with lattice-Boltzmann lighting (the
-//! `lb` indirect term, looked up on the device from the uploaded species fields).
+//! `lb` indirect term, looked up on the device from the uploaded species fields), and for a tile
+//! folded from its progressive passes (the sample-range sums of `GpuTracer::render_tile_sums`),
+//! which also equals the GPU's own single-pass tile bit for bit.
 
 mod common;
 
 use common::gpu_or_skip;
-use common::parity::{prepared_patch, prepared_patch_lb, tone_mapped_mean_abs};
-use sylva_core::render::{render_tile, PreparedScene};
+use common::parity::{prepared, prepared_patch, prepared_patch_lb, tone_mapped_mean_abs, PATCH};
+use sylva_core::render::{render_tile, render_tile_samples, PreparedScene};
 use sylva_core::scene::ToneMapper;
-use sylva_core::tile::{split_frame, Tile};
+use sylva_core::tile::{sample_passes, split_frame, Tile, TileImage, TileSums};
 use sylva_core::tonemap::to_display_srgb8;
 use sylva_core::trace::{closest_hit, ground_hit, stratified_offset, RAY_EPSILON_M};
 use sylva_shaders::trace::{GpuScene, GpuTracer, NO_HIT};
@@ -284,4 +286,156 @@ fn gpu_tiles_follow_a_per_species_leaf_transmission_as_the_cpu_does() {
         "the GPU does not follow the species' own T/R: it differs from the CPU by {gpu_vs_cpu}, \
          the override changes the CPU image by {override_effect}"
     );
+}
+
+/// [`PATCH`] at 8 samples per pixel: four progressive passes, [0,1), [1,2), [2,4), [4,8).
+fn prepared_patch_8spp() -> PreparedScene {
+    let text = PATCH.replace("samples_per_pixel = 2", "samples_per_pixel = 8");
+    assert!(text.contains("samples_per_pixel = 8"));
+    prepared(&text)
+}
+
+#[test]
+fn gpu_passes_fold_into_the_gpu_single_pass_tile_exactly_and_match_the_cpu() {
+    let test = "gpu_passes_fold_into_the_gpu_single_pass_tile_exactly_and_match_the_cpu";
+    let Some(ctx) = gpu_or_skip(test) else {
+        return;
+    };
+    let ps = prepared_patch_8spp();
+    let spp = ps.scene.render.samples_per_pixel;
+    let passes = sample_passes(spp);
+    assert_eq!(passes, vec![0..1, 1..2, 2..4, 4..8]);
+    let gpu_scene = GpuScene::upload(ctx, &ps).expect("upload");
+    let tracer = GpuTracer::new(ctx).expect("pipelines");
+    let tiles = split_frame(ps.camera.width, ps.camera.height, 32);
+    let mut folded: Vec<TileSums> = tiles.iter().map(|t| TileSums::empty(*t, 0)).collect();
+    for pass in &passes {
+        let sums = tracer
+            .render_tile_sums(ctx, &gpu_scene, &tiles, pass.clone())
+            .expect("render a pass");
+        assert_eq!(sums.len(), tiles.len());
+        for ((acc, s), tile) in folded.iter_mut().zip(&sums).zip(&tiles) {
+            assert_eq!((s.tile, s.samples.clone()), (*tile, pass.clone()));
+            s.check_plausible().expect("plausible sums");
+            // Each pass agrees with the CPU's sums of the same samples: the same hits.
+            let cpu = render_tile_samples(&ps, *tile, pass.clone());
+            let same_hits = s
+                .depth_hits
+                .iter()
+                .zip(&cpu.depth_hits)
+                .filter(|(a, b)| a == b)
+                .count();
+            assert!(
+                same_hits * 1000 >= 999 * tile.pixel_count(),
+                "pass {pass:?} tile {tile:?}: hit counts agree at {same_hits} of {} pixels",
+                tile.pixel_count()
+            );
+            acc.fold(s);
+        }
+    }
+    let single = tracer
+        .render_tiles(ctx, &gpu_scene, &tiles)
+        .expect("single-pass render");
+    let (mut gpu_combined, mut cpu_combined) = (Vec::new(), Vec::new());
+    let (mut gpu_rays, mut cpu_rays) = (0u64, 0u64);
+    for ((acc, one), tile) in folded.iter().zip(&single).zip(&tiles) {
+        assert_eq!(acc.samples, 0..spp);
+        let progressive: TileImage = acc.finish(spp);
+        // The kernel sums a range group by group in the CPU's order: the fold of the passes is
+        // the single-pass tile bit for bit (not only within float rounding).
+        assert!(
+            progressive == *one
+                && progressive
+                    .depth
+                    .iter()
+                    .zip(&one.depth)
+                    .all(|(a, b)| a.to_bits() == b.to_bits()),
+            "tile {tile:?}: the folded passes differ from the single-pass GPU tile"
+        );
+        let cpu = render_tile(&ps, *tile);
+        for i in 0..tile.pixel_count() {
+            assert_eq!(
+                cpu.depth[i].is_finite(),
+                progressive.depth[i].is_finite(),
+                "tile {tile:?} pixel {i}"
+            );
+        }
+        gpu_rays += progressive.rays_cast;
+        cpu_rays += cpu.rays_cast;
+        gpu_combined.extend_from_slice(&progressive.combined);
+        cpu_combined.extend_from_slice(&cpu.combined);
+    }
+    let mean = tone_mapped_mean_abs(&cpu_combined, &gpu_combined);
+    eprintln!(
+        "{test}: folded passes vs CPU render_tile: tone-mapped mean |Δ| = {mean:.4}/255; rays CPU \
+         {cpu_rays} GPU {gpu_rays}; on {}",
+        ctx.adapter.name
+    );
+    assert!(mean <= 1.0, "mean absolute difference {mean}/255");
+    let ray_diff = (gpu_rays as f64 - cpu_rays as f64).abs() / cpu_rays as f64;
+    assert!(
+        ray_diff < 0.01,
+        "ray counts differ by {:.3}%",
+        100.0 * ray_diff
+    );
+}
+
+#[test]
+fn gpu_primary_hits_of_a_sample_range_are_those_samples_of_the_whole_pixel() {
+    let test = "gpu_primary_hits_of_a_sample_range_are_those_samples_of_the_whole_pixel";
+    let Some(ctx) = gpu_or_skip(test) else {
+        return;
+    };
+    let ps = prepared_patch_8spp();
+    let gpu_scene = GpuScene::upload(ctx, &ps).expect("upload");
+    let tracer = GpuTracer::new(ctx).expect("pipelines");
+    let tile = Tile {
+        x0: 40,
+        y0: 16,
+        width: 24,
+        height: 16,
+    };
+    let all = tracer
+        .primary_hits(ctx, &gpu_scene, tile)
+        .expect("all samples");
+    let range = tracer
+        .primary_hits_samples(ctx, &gpu_scene, tile, 4..8)
+        .expect("samples 4..8");
+    // The output holds only the range's samples, each the same ray as in the whole pixel.
+    assert_eq!(range.len(), tile.pixel_count() * 4);
+    assert_eq!(all.len(), tile.pixel_count() * 8);
+    for p in 0..tile.pixel_count() {
+        assert_eq!(
+            range[p * 4..p * 4 + 4],
+            all[p * 8 + 4..p * 8 + 8],
+            "pixel {p}"
+        );
+    }
+}
+
+#[test]
+fn gpu_sample_ranges_that_are_not_whole_groups_or_exceed_the_count_are_refused() {
+    let test = "gpu_sample_ranges_that_are_not_whole_groups_or_exceed_the_count_are_refused";
+    let Some(ctx) = gpu_or_skip(test) else {
+        return;
+    };
+    let ps = prepared_patch_8spp();
+    let gpu_scene = GpuScene::upload(ctx, &ps).expect("upload");
+    let tracer = GpuTracer::new(ctx).expect("pipelines");
+    let tile = Tile {
+        x0: 0,
+        y0: 0,
+        width: 8,
+        height: 8,
+    };
+    for bad in [1..3, 3..8, 0..9, 4..4] {
+        let err = tracer
+            .render_tile_sums(ctx, &gpu_scene, &[tile], bad.clone())
+            .expect_err("not whole groups of 8");
+        assert!(err.to_string().contains("sample range"), "{bad:?}: {err}");
+    }
+    let err = tracer
+        .primary_hits_samples(ctx, &gpu_scene, tile, 6..9)
+        .expect_err("past the count");
+    assert!(err.to_string().contains("sample range"), "{err}");
 }

@@ -310,6 +310,8 @@ fn trace_and_shade_shaders_validate_and_mirror_the_accel_pod_types() {
             ("samples_per_pixel", offset_of!(P, samples_per_pixel)),
             ("ground_albedo", offset_of!(P, ground_albedo)),
             ("strata_x", offset_of!(P, strata_x)),
+            ("sample_begin", offset_of!(P, sample_begin)),
+            ("sample_end", offset_of!(P, sample_end)),
             ("strata_y", offset_of!(P, strata_y)),
             ("seed_lo", offset_of!(P, seed_lo)),
             ("seed_hi", offset_of!(P, seed_hi)),

@@ -1,7 +1,9 @@
 //! The ray-tracing passes: traversal (`trace.wgsl`, entry [`PRIMARY_HITS_ENTRY_POINT`]) and
 //! tile shading (`shade.wgsl`, appended to the traversal code, entry [`SHADE_ENTRY_POINT`]), with
 //! their parameter blocks; [`GpuScene`] uploads a prepared scene once and [`GpuTracer`] builds
-//! both pipelines, binds a scene and a batch of tiles, dispatches and reads the tiles back. The scene arrays they read are `sylva_core::accel`'s Pod types,
+//! both pipelines, binds a scene and a batch of tiles with a sample range
+//! (`TraceParams::sample_begin..sample_end`), dispatches and reads the tiles back (shading: the
+//! range's per-pixel sums). The scene arrays they read are `sylva_core::accel`'s Pod types,
 //! uploaded as they are (`BvhNode`, `TriangleGeom`, `TriangleShading`, `InstanceData`,
 //! `TextureInfo`), mirrored by WGSL structs of the same names. The lattice-Boltzmann indirect
 //! term reads [`LbInstance`] records (one per instance: lattice frame and the range of its
@@ -22,17 +24,18 @@ pub use tracer::{GpuHit, GpuTracer};
 pub const TRACE_SOURCE: &str = include_str!("trace.wgsl");
 /// Traversal plus shading: the tile-rendering module.
 pub const SHADE_SOURCE: &str = concat!(include_str!("trace.wgsl"), include_str!("shade.wgsl"));
-/// Entry point writing [`WORDS_PER_HIT`] words per primary sample.
+/// Entry point writing [`WORDS_PER_HIT`] words per primary sample of the parameters' range.
 pub const PRIMARY_HITS_ENTRY_POINT: &str = "primary_hits_main";
-/// Entry point writing [`WORDS_PER_PIXEL`] words per tile pixel.
+/// Entry point writing [`WORDS_PER_PIXEL`] words of sample sums per tile pixel.
 pub const SHADE_ENTRY_POINT: &str = "shade_tile_main";
 /// Tile pixels per workgroup along x and y.
 pub const WORKGROUP_SIDE_PX: u32 = 8;
 /// Output words per primary sample: t (f32 bits), instance, triangle (`NO_HIT` on a miss), 0.
 pub const WORDS_PER_HIT: u32 = 4;
-/// Output words per shaded pixel: combined, direct, indirect (3 each), depth, normal (3), rays,
-/// ambient (3).
-pub const WORDS_PER_PIXEL: u32 = 17;
+/// Output words per shaded pixel, the sums of the parameters' sample range (one pixel of
+/// `sylva_core::tile::TileSums`): direct, indirect, ambient, normal (3 f32 each), depth (f32),
+/// depth hits (u32), rays (u32).
+pub const WORDS_PER_PIXEL: u32 = 15;
 /// Triangle index of a miss.
 pub const NO_HIT: u32 = u32::MAX;
 /// Traversal stack depth per level (matches `sylva_core::trace::STACK_DEPTH`).
@@ -74,8 +77,13 @@ pub struct TraceParams {
     pub ground_albedo: [f32; 3],
     /// Sample strata along x, ⌈√spp⌉ (computed on the CPU so both sides agree).
     pub strata_x: u32,
+    /// First sample to trace or shade (of `samples_per_pixel`): a progressive pass renders only
+    /// its samples, each still stratified over the full count.
+    pub sample_begin: u32,
+    /// One past the last sample to trace or shade (`samples_per_pixel` for a whole tile).
+    pub sample_end: u32,
     /// Padding (the leaf T/R is per species, [`ShadeConstants::leaf_t_over_r`]).
-    pub _pad_leaf: [u32; 3],
+    pub _pad_leaf: u32,
     /// Sample strata along y, ⌈spp / strata_x⌉.
     pub strata_y: u32,
     /// Low 32 bits of the job seed.

@@ -310,6 +310,8 @@ impl GpuScene {
             sun_irradiance: scene.sun_irradiance(),
             sky_radiance: scene.sky_radiance(),
             samples_per_pixel: spp,
+            sample_begin: 0,
+            sample_end: spp,
             ground_albedo: scene.ground.albedo,
             strata_x,
             strata_y: spp.div_ceil(strata_x),

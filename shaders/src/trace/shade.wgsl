@@ -1,15 +1,19 @@
 // Shading of a tile (appended to trace.wgsl): per pixel and sample, a primary ray, the sun term
 // with a shadow ray (two-sided leaves transmit when back-lit), the indirect term (the ambient sky,
 // or at tree hits the lattice-Boltzmann fluence of the instance's species, lb-model §6), the
-// ground plane and the sky, box-filtered over the samples into the AOVs of
-// sylva_core::tile::TileImage. It mirrors sylva_core::render::shade::trace_primary and render_tile, and
+// ground plane and the sky, summed over the samples `sample_begin..sample_end` into the per-pixel
+// sums of sylva_core::tile::TileSums (the host averages a whole tile, TileSums::finish). The sums
+// follow the CPU's canonical order (sylva_core::tile::sample_passes): each group's samples in
+// order from zero, then the group sums in group order from zero, so a range's sums equal the fold
+// of its groups' sums and a tile rendered in passes equals one rendered at once, bit for bit.
+// It mirrors sylva_core::render::shade::trace_primary and render_samples, and
 // the LB lookup mirrors sylva_core::lb::species::InstanceLight::sample and
 // sylva_core::lb::field::LbField::sample_lattice; with the scene-level lighting (lb-model §12) a tree's
 // φ is scaled by the scene/alone ratio and the ground takes the scene lattice's upward irradiance,
 // mirroring sylva_core::lb::scene::SceneLight.
 
 const PI: f32 = 3.14159265358979;
-const WORDS_PER_PIXEL: u32 = 17u;
+const WORDS_PER_PIXEL: u32 = 15u;
 // sylva_core::lb::scene::{NODE_VALUES, MAX_RATIO} and the value offset of the upward face.
 const SCENE_NODE_VALUES: u32 = 21u;
 const SCENE_MAX_RATIO: f32 = 4.0;
@@ -305,8 +309,46 @@ fn store3(base: u32, v: vec3<f32>) {
     output[base + 2u] = bitcast<u32>(v.z);
 }
 
-// Per tile pixel, 17 words: combined, direct, indirect (3 each), depth, normal (3), rays,
-// ambient (3).
+// One pixel's running sums over samples (sylva_core::tile::TileSums, one pixel of it).
+struct PixelSums {
+    direct: vec3<f32>,
+    indirect: vec3<f32>,
+    ambient: vec3<f32>,
+    normal: vec3<f32>,
+    depth: f32,
+    depth_hits: u32,
+}
+
+fn pixel_sums_zero() -> PixelSums {
+    return PixelSums(vec3<f32>(0.0), vec3<f32>(0.0), vec3<f32>(0.0), vec3<f32>(0.0), 0.0, 0u);
+}
+
+fn pixel_sums_add(a: PixelSums, b: PixelSums) -> PixelSums {
+    return PixelSums(
+        a.direct + b.direct,
+        a.indirect + b.indirect,
+        a.ambient + b.ambient,
+        a.normal + b.normal,
+        a.depth + b.depth,
+        a.depth_hits + b.depth_hits,
+    );
+}
+
+// One past the last sample of the canonical group that starts at `begin`
+// (sylva_core::tile::sample_passes: [0, 1), then doubling, the last cut at samples_per_pixel).
+fn group_end(begin: u32) -> u32 {
+    let n = params.samples_per_pixel;
+    if begin == 0u {
+        return 1u;
+    }
+    if begin > n / 2u {
+        return n;
+    }
+    return min(2u * begin, n);
+}
+
+// Per tile pixel, 15 words: the sums of direct, indirect, ambient and normal (3 each), the depth
+// sum of the samples that hit, how many hit, and the rays traced.
 @compute @workgroup_size(8, 8, 1)
 fn shade_tile_main(@builtin(global_invocation_id) id: vec3<u32>) {
     if id.x >= params.tile_width_px || id.y >= params.tile_height_px {
@@ -315,38 +357,33 @@ fn shade_tile_main(@builtin(global_invocation_id) id: vec3<u32>) {
     let x = params.tile_x0 + id.x;
     let y = params.tile_y0 + id.y;
     let pixel = y * params.image_width_px + x;
-    let spp = params.samples_per_pixel;
-    var d_sum = vec3<f32>(0.0);
-    var i_sum = vec3<f32>(0.0);
-    var a_sum = vec3<f32>(0.0);
-    var n_sum = vec3<f32>(0.0);
-    var depth_sum = 0.0;
-    var depth_hits = 0u;
+    let end = params.sample_end;
+    var total = pixel_sums_zero();
     var rays = 0u;
-    for (var s = 0u; s < spp; s++) {
-        let off = stratified_offset(pixel, s);
-        let sample = shade_primary(camera_ray(f32(x) + off.x, f32(y) + off.y));
-        d_sum += sample.direct;
-        i_sum += sample.indirect;
-        a_sum += sample.ambient;
-        n_sum += sample.normal;
-        if sample.depth >= 0.0 {
-            depth_sum += sample.depth;
-            depth_hits += 1u;
+    var g = params.sample_begin;
+    while g < end {
+        let g_end = min(group_end(g), end);
+        var sums = pixel_sums_zero();
+        for (var s = g; s < g_end; s++) {
+            let off = stratified_offset(pixel, s);
+            let sample = shade_primary(camera_ray(f32(x) + off.x, f32(y) + off.y));
+            var one = PixelSums(sample.direct, sample.indirect, sample.ambient, sample.normal, 0.0, 0u);
+            if sample.depth >= 0.0 {
+                one.depth = sample.depth;
+                one.depth_hits = 1u;
+            }
+            sums = pixel_sums_add(sums, one);
+            rays += sample.rays;
         }
-        rays += sample.rays;
+        total = pixel_sums_add(total, sums);
+        g = g_end;
     }
-    let inv = 1.0 / f32(spp);
     let base = (id.y * params.tile_width_px + id.x) * WORDS_PER_PIXEL;
-    store3(base, (d_sum + i_sum) * inv);
-    store3(base + 3u, d_sum * inv);
-    store3(base + 6u, i_sum * inv);
-    var depth = INFINITY;
-    if depth_hits > 0u {
-        depth = depth_sum / f32(depth_hits);
-    }
-    output[base + 9u] = bitcast<u32>(depth);
-    store3(base + 10u, normalize_or_zero(n_sum));
-    output[base + 13u] = rays;
-    store3(base + 14u, a_sum * inv);
+    store3(base, total.direct);
+    store3(base + 3u, total.indirect);
+    store3(base + 6u, total.ambient);
+    store3(base + 9u, total.normal);
+    output[base + 12u] = bitcast<u32>(total.depth);
+    output[base + 13u] = total.depth_hits;
+    output[base + 14u] = rays;
 }

@@ -2,7 +2,9 @@
 // and the two-level walk (top level over instances, bottom level per species) over the flattened
 // BVH2 arrays of sylva_core::accel, uploaded as they are, with the leaf alpha test inside the
 // triangle loop. It mirrors sylva_core::trace operation for operation so that both backends find
-// the same hits. Entry point `primary_hits_main` traces one closest hit per primary sample.
+// the same hits. Entry point `primary_hits_main` traces one closest hit per primary sample of the
+// range `sample_begin..sample_end` (of `samples_per_pixel`: strata and hashes use the full count
+// and the absolute sample index, as on the CPU, so a sample's ray does not depend on the range).
 // shade.wgsl is appended to this file to form the tile-rendering module.
 
 struct TraceParams {
@@ -22,7 +24,9 @@ struct TraceParams {
     samples_per_pixel: u32,
     ground_albedo: vec3<f32>,
     strata_x: u32,
-    _pad_leaf: vec3<u32>,
+    sample_begin: u32,
+    sample_end: u32,
+    _pad_leaf: u32,
     strata_y: u32,
     seed_lo: u32,
     seed_hi: u32,
@@ -103,7 +107,8 @@ struct ShadeConstants {
 @group(0) @binding(6) var<storage, read> shading: array<TriangleShading>;
 @group(0) @binding(7) var<storage, read> textures: array<TextureInfo>;
 @group(0) @binding(8) var<storage, read> texels: array<u32>;
-// primary_hits_main: 4 words per sample (t bits, instance, triangle, 0); shade: 14 per pixel.
+// primary_hits_main: 4 words per sample of the range (t bits, instance, triangle, 0); shade: 15
+// per pixel.
 @group(0) @binding(9) var<storage, read_write> output: array<u32>;
 
 const STACK_DEPTH: u32 = 64u;
@@ -369,7 +374,8 @@ fn ground_hit(ray: Ray) -> f32 {
     return INFINITY;
 }
 
-// One closest hit per primary sample of the tile: 4 words per sample, sample-major per pixel.
+// One closest hit per primary sample of the range sample_begin..sample_end of the tile: 4 words
+// per sample, sample-major per pixel (the output holds only the range's samples).
 @compute @workgroup_size(8, 8, 1)
 fn primary_hits_main(@builtin(global_invocation_id) id: vec3<u32>) {
     if id.x >= params.tile_width_px || id.y >= params.tile_height_px {
@@ -378,12 +384,13 @@ fn primary_hits_main(@builtin(global_invocation_id) id: vec3<u32>) {
     let x = params.tile_x0 + id.x;
     let y = params.tile_y0 + id.y;
     let pixel = y * params.image_width_px + x;
-    let spp = params.samples_per_pixel;
-    for (var s = 0u; s < spp; s++) {
+    let begin = params.sample_begin;
+    let count = params.sample_end - begin;
+    for (var s = begin; s < params.sample_end; s++) {
         let off = stratified_offset(pixel, s);
         let ray = camera_ray(f32(x) + off.x, f32(y) + off.y);
         let h = trace_scene(ray, RAY_EPSILON_M, ground_hit(ray), false);
-        let base = ((id.y * params.tile_width_px + id.x) * spp + s) * 4u;
+        let base = ((id.y * params.tile_width_px + id.x) * count + (s - begin)) * 4u;
         output[base] = bitcast<u32>(h.t);
         output[base + 1u] = h.instance;
         output[base + 2u] = h.triangle;

@@ -1,12 +1,18 @@
 //! The traversal and shading passes' pipelines ([`GpuTracer`]): traces primary hits or renders
-//! whole tiles of a [`GpuScene`] in batches, mirroring `sylva_core::render::render_tile`.
+//! tiles of a [`GpuScene`] in batches, mirroring `sylva_core::render::render_tile_samples` and
+//! `render_tile`. The shading pass returns per-pixel sums of a sample range
+//! ([`GpuTracer::render_tile_sums`], one pass of a progressive render); a whole tile
+//! ([`GpuTracer::render_tiles`]) is the sums of all its samples averaged on the host, so it is the
+//! fold of its passes bit for bit, as on the CPU.
 //!
 //! The shading is the CPU's: sun with shadow rays, two-sided translucent leaves (T/R from the
 //! scene's leaf optics), the ground plane and the sky, and as the indirect term of tree hits
 //! either the ambient sky or, for scenes prepared with lattice-Boltzmann lighting, the trilinear
 //! φ of the instance's species (lb-model §6).
 
-use sylva_core::tile::{Tile, TileImage};
+use std::ops::Range;
+
+use sylva_core::tile::{Tile, TileImage, TileSums};
 
 use super::{self as kernel, GpuScene, TraceParams};
 use crate::buffers::{self, layout_entry, STORAGE_RO, STORAGE_RW, UNIFORM};
@@ -102,7 +108,19 @@ impl GpuTracer {
         Ok(())
     }
 
-    /// Runs `pipeline` once per tile and returns each tile's output words. Each tile writes its
+    /// Refuses a sample range that is empty or reaches past the scene's samples per pixel.
+    fn check_samples(scene: &GpuScene, samples: &Range<u32>) -> Result<()> {
+        let spp = scene.samples_per_pixel();
+        if samples.start >= samples.end || samples.end > spp {
+            return Err(GpuError::Input(format!(
+                "sample range {samples:?} is empty or outside the scene's {spp} samples per pixel"
+            )));
+        }
+        Ok(())
+    }
+
+    /// Runs `pipeline` once per tile over samples `samples` and returns each tile's output
+    /// words. Each tile writes its
     /// own output buffer, so the dispatches need no barrier between them and can overlap on the
     /// device; the batch is one submission, and the outputs come back through one staging buffer
     /// with one map. A batch whose outputs exceed the device's buffer limit (or
@@ -112,10 +130,12 @@ impl GpuTracer {
         ctx: &GpuContext,
         scene: &GpuScene,
         tiles: &[Tile],
+        samples: Range<u32>,
         pipeline: &wgpu::ComputePipeline,
         words_per_pixel: u64,
         what: &str,
     ) -> Result<Vec<Vec<u32>>> {
+        Self::check_samples(scene, &samples)?;
         for tile in tiles {
             Self::check_tile(scene, tile)?;
         }
@@ -156,6 +176,8 @@ impl GpuTracer {
                             tile_y0: tile.y0,
                             tile_width_px: tile.width,
                             tile_height_px: tile.height,
+                            sample_begin: samples.start,
+                            sample_end: samples.end,
                             ..scene.base_params
                         };
                         let uniform = buffers::uniform_init(ctx, "trace params", &params);
@@ -231,13 +253,27 @@ impl GpuTracer {
         scene: &GpuScene,
         tile: Tile,
     ) -> Result<Vec<GpuHit>> {
-        let spp = scene.samples_per_pixel() as u64;
+        self.primary_hits_samples(ctx, scene, tile, 0..scene.samples_per_pixel())
+    }
+
+    /// The closest hit of the primary samples `samples` of `tile` (pixel-major, then sample; the
+    /// output holds only the range's samples). A sample's ray is the one [`Self::primary_hits`]
+    /// traces for it: strata and hashes use the scene's full count and the absolute index.
+    pub fn primary_hits_samples(
+        &self,
+        ctx: &GpuContext,
+        scene: &GpuScene,
+        tile: Tile,
+        samples: Range<u32>,
+    ) -> Result<Vec<GpuHit>> {
+        let count = u64::from(samples.end.saturating_sub(samples.start));
         let words = self.dispatch_tiles(
             ctx,
             scene,
             &[tile],
+            samples,
             &self.primary_pipeline,
-            spp * kernel::WORDS_PER_HIT as u64,
+            count * kernel::WORDS_PER_HIT as u64,
             "tracing primary hits",
         )?;
         Ok(words[0]
@@ -250,17 +286,46 @@ impl GpuTracer {
             .collect())
     }
 
-    /// Renders `tiles` (one submission for the batch) into the AOVs of [`TileImage`].
+    /// Renders `tiles` (one submission for the batch) into the AOVs of [`TileImage`]: the sums of
+    /// all samples ([`Self::render_tile_sums`]) averaged by [`TileSums::finish`], so a tile equals
+    /// the fold of its progressive passes bit for bit.
     pub fn render_tiles(
         &self,
         ctx: &GpuContext,
         scene: &GpuScene,
         tiles: &[Tile],
     ) -> Result<Vec<TileImage>> {
+        let spp = scene.samples_per_pixel();
+        Ok(self
+            .render_tile_sums(ctx, scene, tiles, 0..spp)?
+            .iter()
+            .map(|sums| sums.finish(spp))
+            .collect())
+    }
+
+    /// The per-pixel sums of samples `samples` of each of `tiles` (one submission for the
+    /// batch): one pass of a progressive render per tile. `samples` must be whole canonical
+    /// sample groups of the scene's count (`sylva_core::tile::sample_passes`); the kernel sums
+    /// them in the CPU's order, group by group, so the passes' sums fold
+    /// ([`TileSums::fold`]) into the sums of the whole range exactly.
+    pub fn render_tile_sums(
+        &self,
+        ctx: &GpuContext,
+        scene: &GpuScene,
+        tiles: &[Tile],
+        samples: Range<u32>,
+    ) -> Result<Vec<TileSums>> {
+        let spp = scene.samples_per_pixel();
+        if !sylva_core::render::is_whole_groups(&samples, spp) {
+            return Err(GpuError::Input(format!(
+                "sample range {samples:?} is not whole sample groups of {spp} samples per pixel"
+            )));
+        }
         let words = self.dispatch_tiles(
             ctx,
             scene,
             tiles,
+            samples.clone(),
             &self.shade_pipeline,
             kernel::WORDS_PER_PIXEL as u64,
             "shading tiles",
@@ -269,26 +334,22 @@ impl GpuTracer {
             .iter()
             .zip(words)
             .map(|(tile, words)| {
-                let mut img = TileImage::zeroed(*tile);
+                let mut sums = TileSums::empty(*tile, samples.start);
+                sums.samples = samples.clone();
                 let f = |w: u32| f32::from_bits(w);
                 for (i, px) in words
                     .chunks_exact(kernel::WORDS_PER_PIXEL as usize)
                     .enumerate()
                 {
-                    img.combined[i] = [f(px[0]), f(px[1]), f(px[2])];
-                    img.direct[i] = [f(px[3]), f(px[4]), f(px[5])];
-                    img.indirect[i] = [f(px[6]), f(px[7]), f(px[8])];
-                    let depth = f(px[9]);
-                    img.depth[i] = if depth >= f32::MAX {
-                        f32::INFINITY
-                    } else {
-                        depth
-                    };
-                    img.normal[i] = [f(px[10]), f(px[11]), f(px[12])];
-                    img.rays_cast += u64::from(px[13]);
-                    img.ambient[i] = [f(px[14]), f(px[15]), f(px[16])];
+                    sums.direct[i] = [f(px[0]), f(px[1]), f(px[2])];
+                    sums.indirect[i] = [f(px[3]), f(px[4]), f(px[5])];
+                    sums.ambient[i] = [f(px[6]), f(px[7]), f(px[8])];
+                    sums.normal[i] = [f(px[9]), f(px[10]), f(px[11])];
+                    sums.depth[i] = f(px[12]);
+                    sums.depth_hits[i] = px[13];
+                    sums.rays_cast += u64::from(px[14]);
                 }
-                img
+                sums
             })
             .collect())
     }

@@ -5,7 +5,10 @@
 //!
 //! A scene is uploaded once per scene digest and kept while tiles of that digest arrive (the
 //! last [`SCENE_CACHE_ENTRIES`] digests stay resident); each `render_tiles` call renders its tiles
-//! in one submission, so the coordinator's batch keeps the device busy. Scenes with
+//! in one submission, so the coordinator's batch keeps the device busy. A progressive pass
+//! ([`Backend::render_tile_samples`]) shades only its samples and returns their per-pixel sums,
+//! summed in the CPU's canonical order, so the coordinator's fold of a tile's passes equals the
+//! backend's single-pass tile bit for bit (and the CPU's within the GPU tolerance). Scenes with
 //! lattice-Boltzmann lighting shade with the LB term on the device; path-traced scenes
 //! (`render.integrator = "path"`) are refused as unsupported. Species LB solves
 //! ([`Backend::solve_lb`]) run the LB kernels through `sylva_shaders::lb::GpuChannelSolver`, with
@@ -17,7 +20,7 @@ use std::sync::{Arc, Mutex};
 use sylva_core::lb::settings::LightingSettings;
 use sylva_core::lb::species::{LbError, LbSpeciesLight, Progress, SceneLights};
 use sylva_core::species::SpeciesModel;
-use sylva_core::tile::{Tile, TileImage};
+use sylva_core::tile::{Tile, TileImage, TileSums};
 use sylva_shaders::lb::{GpuChannelSolver, GpuLbSolver};
 use sylva_shaders::trace::{GpuScene, GpuTracer};
 use sylva_shaders::{enumerate_adapters, GpuContext, GpuError};
@@ -91,6 +94,18 @@ impl WgpuBackend {
         let solver = Arc::new(GpuLbSolver::new(&self.ctx, site_count, None).map_err(device_error)?);
         *slot = Some((site_count, solver.clone()));
         Ok(solver)
+    }
+
+    /// Refuses scenes whose integrator the kernels do not implement (only `shade` is).
+    fn check_integrator(scene: &WorkerScene) -> Result<(), BackendError> {
+        let integrator = scene.prepared.scene.render.integrator;
+        if integrator != sylva_core::scene::Integrator::Shade {
+            return Err(BackendError::Unsupported(format!(
+                "render.integrator = \"{integrator}\": the wgpu backend implements only the \
+                 \"shade\" integrator; render path-traced scenes on CPU workers"
+            )));
+        }
+        Ok(())
     }
 
     fn scene(&self, scene: &WorkerScene) -> Result<Arc<GpuScene>, BackendError> {
@@ -178,17 +193,27 @@ impl Backend for WgpuBackend {
         scene: &WorkerScene,
         tiles: &[Tile],
     ) -> Result<Vec<TileImage>, BackendError> {
-        let integrator = scene.prepared.scene.render.integrator;
-        if integrator != sylva_core::scene::Integrator::Shade {
-            return Err(BackendError::Unsupported(format!(
-                "render.integrator = \"{integrator}\": the wgpu backend implements only the \
-                 \"shade\" integrator; render path-traced scenes on CPU workers"
-            )));
-        }
+        Self::check_integrator(scene)?;
         let gpu = self.scene(scene)?;
         self.tracer
             .render_tiles(&self.ctx, &gpu, tiles)
             .map_err(device_error)
+    }
+
+    fn render_tile_samples(
+        &self,
+        scene: &WorkerScene,
+        tile: Tile,
+        samples: std::ops::Range<u32>,
+    ) -> Result<TileSums, BackendError> {
+        Self::check_integrator(scene)?;
+        let gpu = self.scene(scene)?;
+        let mut sums = self
+            .tracer
+            .render_tile_sums(&self.ctx, &gpu, &[tile], samples)
+            .map_err(device_error)?;
+        sums.pop()
+            .ok_or_else(|| BackendError::Device("the device returned no sums for the tile".into()))
     }
 
     fn solve_lb(
