@@ -4,15 +4,20 @@
 //! set on lavapipe), with the queued tiles of a scene reaching the device in batches. The ambient
 //! test covers the ambient term; the lattice-Boltzmann test has the species lighting solved on a
 //! worker's device (`Backend::solve_lb`) and shaded with the LB indirect term, and its image must
-//! differ from the ambient-lit render so that it fails if the LB term were dropped. With
-//! `CI=true` a missing adapter fails; elsewhere the tests say they skipped.
+//! differ from the ambient-lit render so that it fails if the LB term were dropped. A progressive
+//! job on a farm whose only worker is a wgpu one renders its passes on the device (sample-range
+//! sums folded by the coordinator) and gives the CPU image within the same tolerance, and the
+//! wgpu worker's own one-pass image byte for byte. With `CI=true` a missing adapter fails;
+//! elsewhere the tests say they skipped.
 
 use std::sync::Arc;
 use std::time::Duration;
 
+use sylva_coordinator::client::{self, RenderApi as _};
 use sylva_coordinator::CoordinatorConfig;
+use sylva_proto::v1;
 use sylva_tests::backend::{BackendStats, TestBackend};
-use sylva_tests::{reference_render, tiny_tree_scene, tiny_tree_scene_lb, Farm};
+use sylva_tests::{reference_render, tiny_tree_scene, tiny_tree_scene_lb, within, Farm};
 use sylva_worker::backend::wgpu::WgpuBackend;
 use sylva_worker::backend::{Backend, BackendKind};
 
@@ -162,4 +167,72 @@ async fn farm_with_two_wgpu_workers_renders_the_lb_lit_cpu_image() {
         "the GPU image follows the LB render at only {lb_like} of {} values",
         changed.len()
     );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_progressive_job_on_a_farm_of_one_wgpu_worker_renders_its_passes_on_the_device() {
+    let test = "a_progressive_job_on_a_farm_of_one_wgpu_worker_renders_its_passes_on_the_device";
+    let Some(gpu) = wgpu_backend_or_skip(test) else {
+        return;
+    };
+    eprintln!("{test}: running on {}", gpu.context().adapter);
+    let dir = tempfile::tempdir().expect("scratch dir");
+    // 48×32 pixels in 16-pixel tiles (6 tiles), 8 samples per pixel: passes [0,1), [1,2),
+    // [2,4), [4,8).
+    let scene = tiny_tree_scene(dir.path(), 48, 32, 16, 8).expect("scene");
+    let (_, ref_png) = reference_render(&scene).expect("reference render");
+    let mut farm = Farm::start(CoordinatorConfig::default())
+        .await
+        .expect("coordinator");
+    let (backend, stats) = TestBackend::over(Arc::new(gpu)).build();
+    farm.add_worker_with(backend).await.expect("wgpu worker");
+    let mut c = farm.client().await.expect("client");
+    let blobs = client::read_scene_blobs(&scene).expect("scene blobs");
+    client::upload_missing(&mut c, &blobs)
+        .await
+        .expect("upload");
+    let submitted = c
+        .submit_job(client::submit_request_with(
+            &blobs,
+            "progressive on wgpu",
+            Some(v1::RenderOptions { progressive: true }),
+        ))
+        .await
+        .expect("submit");
+    assert_eq!(submitted.passes_per_tile, 4);
+    let status = within(client::watch_until_done(
+        &mut c,
+        &submitted.job_id,
+        false,
+        |_| {},
+    ))
+    .await
+    .expect("watch");
+    assert_eq!(
+        status.state,
+        v1::JobState::Succeeded as i32,
+        "{}",
+        status.error
+    );
+    let p = status.progress.as_ref().expect("progress");
+    assert_eq!((p.tiles_done, p.passes_done, p.passes_total), (6, 24, 24));
+    // Every pass ran on the wgpu worker, one render per pass task.
+    assert_eq!(stats.renders_started(), 24, "one device render per pass");
+    let exr = client::fetch_output(&mut c, &submitted.job_id, "exr")
+        .await
+        .expect("exr");
+    let png = client::fetch_output(&mut c, &submitted.job_id, "png")
+        .await
+        .expect("png");
+    let mean = mean_abs(&decode_png(&png), &decode_png(&ref_png));
+    eprintln!("{test}: mean |Δ| of the PNG vs the CPU render = {mean:.4}/255");
+    assert!(mean <= 1.0, "mean absolute difference {mean}/255");
+    // The device sums a tile's samples in the canonical order whether in passes or at once, so
+    // the same job in one pass on the same worker is byte-identical.
+    let (_, one_pass_exr, one_pass_png) = within(farm.render(&scene)).await.expect("one pass");
+    assert!(
+        one_pass_exr == exr && one_pass_png == png,
+        "the progressive wgpu image differs from the one-pass wgpu image"
+    );
+    farm.shutdown().await.expect("shutdown");
 }

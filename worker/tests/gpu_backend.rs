@@ -1,7 +1,8 @@
 //! The wgpu backend (`sylva_worker::backend::wgpu`) against the CPU backend and the CPU
 //! reference: tiles of a procedural forest patch, ambient and lattice-Boltzmann lit (mean
-//! absolute difference ≤ 1/255 after tone mapping), adapter selection, and a species LB solve on
-//! the device. Set on lavapipe (Mesa llvmpipe); measured values are printed. The device set-up
+//! absolute difference ≤ 1/255 after tone mapping), progressive passes (sample-range sums that
+//! fold into the backend's own tile exactly), adapter selection, and a species LB solve on the
+//! device. Set on lavapipe (Mesa llvmpipe); measured values are printed. The device set-up
 //! and the shared scenes are the GPU pass tests' own (`shaders/tests/common`).
 
 #[path = "../../shaders/tests/common/mod.rs"]
@@ -12,7 +13,7 @@ use std::sync::Arc;
 use common::gpu_or_skip;
 use common::parity::{prepared_patch, prepared_patch_lb, relative_l2, tone_mapped_mean_abs};
 use sylva_core::scene::ToneMapper;
-use sylva_core::tile::{split_frame, Tile};
+use sylva_core::tile::{sample_passes, split_frame, Tile, TileSums};
 use sylva_core::tonemap::to_display_srgb8;
 use sylva_worker::backend::cpu::CpuBackend;
 use sylva_worker::backend::wgpu::{open_backends, WgpuBackend};
@@ -242,6 +243,16 @@ fn wgpu_backend_refuses_path_traced_tiles_as_unsupported_naming_the_integrator()
         width: 8,
         height: 8,
     };
+    // A progressive pass of the scene is refused the same way.
+    match gpu.render_tile_samples(&scene, tile, 0..1) {
+        Err(e @ sylva_worker::backend::BackendError::Unsupported(_)) => {
+            assert!(e.to_string().contains("path"), "{e}");
+        }
+        other => panic!(
+            "expected an unsupported error, got {:?}",
+            other.map(|s| s.samples)
+        ),
+    }
     match gpu.render_tiles(&scene, &[tile]) {
         Err(e @ sylva_worker::backend::BackendError::Unsupported(_)) => {
             assert!(e.to_string().contains("path"), "{e}");
@@ -258,4 +269,51 @@ fn wgpu_backend_refuses_path_traced_tiles_as_unsupported_naming_the_integrator()
             other.map(|v| v.len())
         ),
     }
+}
+
+#[test]
+fn wgpu_backend_renders_progressive_passes_that_fold_into_its_own_tile_and_the_cpus() {
+    let test = "wgpu_backend_renders_progressive_passes_that_fold_into_its_own_tile_and_the_cpus";
+    let Some(ctx) = gpu_or_skip(test) else {
+        return;
+    };
+    let gpu = WgpuBackend::open(Some(ctx.adapter.index)).expect("wgpu backend");
+    let cpu = CpuBackend::new(Some(2)).expect("cpu backend");
+    // The LB-lit patch at 8 samples per pixel (four passes); the preparation (geometry and
+    // species lighting) does not depend on the sample count.
+    let mut prepared = prepared_patch_lb();
+    prepared.scene.render.samples_per_pixel = 8;
+    let scene = WorkerScene {
+        digest_hex: "ef".repeat(32),
+        prepared: Arc::new(prepared),
+    };
+    let spp = 8;
+    let tile = Tile {
+        x0: 32,
+        y0: 16,
+        width: 32,
+        height: 32,
+    };
+    let mut folded = TileSums::empty(tile, 0);
+    for pass in sample_passes(spp) {
+        let sums = gpu
+            .render_tile_samples(&scene, tile, pass.clone())
+            .expect("a pass on the device");
+        assert_eq!((sums.tile, sums.samples.clone()), (tile, pass));
+        sums.check_plausible().expect("plausible sums");
+        folded.fold(&sums);
+    }
+    let progressive = folded.finish(spp);
+    let one_pass = gpu.render_tiles(&scene, &[tile]).expect("gpu tile");
+    assert!(
+        progressive == one_pass[0],
+        "the folded passes differ from the backend's single-pass tile"
+    );
+    let reference = cpu.render_tiles(&scene, &[tile]).expect("cpu tile");
+    let mean = tone_mapped_mean_abs(&reference[0].combined, &progressive.combined);
+    eprintln!(
+        "{test}: folded GPU passes vs the CPU tile: tone-mapped mean |Δ| = {mean:.4}/255 on {}",
+        ctx.adapter.name
+    );
+    assert!(mean <= 1.0, "mean absolute difference {mean}/255");
 }
