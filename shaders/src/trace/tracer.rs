@@ -29,6 +29,15 @@ pub struct GpuHit {
     pub triangle: u32,
 }
 
+/// Which of the two passes a dispatch runs.
+#[derive(Clone, Copy, Debug)]
+enum Kernel {
+    /// `primary_hits_main`: [`kernel::WORDS_PER_HIT`] words per sample of the range.
+    PrimaryHits,
+    /// `shade_tile_main`: [`kernel::WORDS_PER_PIXEL`] words of sums per pixel.
+    Shade,
+}
+
 /// The compiled traversal and shading pipelines.
 pub struct GpuTracer {
     layout: wgpu::BindGroupLayout,
@@ -119,9 +128,8 @@ impl GpuTracer {
         Ok(())
     }
 
-    /// Runs `pipeline` once per tile over samples `samples` and returns each tile's output
-    /// words. Each tile writes its
-    /// own output buffer, so the dispatches need no barrier between them and can overlap on the
+    /// Runs `which` kernel once per tile over samples `samples` and returns each tile's output words.
+    /// Each tile writes its own output buffer, so the dispatches need no barrier between them and can overlap on the
     /// device; the batch is one submission, and the outputs come back through one staging buffer
     /// with one map. A batch whose outputs exceed the device's buffer limit (or
     /// [`Self::with_batch_bytes`]) is split into as few submissions as fit.
@@ -131,11 +139,21 @@ impl GpuTracer {
         scene: &GpuScene,
         tiles: &[Tile],
         samples: Range<u32>,
-        pipeline: &wgpu::ComputePipeline,
-        words_per_pixel: u64,
-        what: &str,
+        which: Kernel,
     ) -> Result<Vec<Vec<u32>>> {
         Self::check_samples(scene, &samples)?;
+        let (pipeline, words_per_pixel, what) = match which {
+            Kernel::PrimaryHits => (
+                &self.primary_pipeline,
+                u64::from(samples.end - samples.start) * u64::from(kernel::WORDS_PER_HIT),
+                "tracing primary hits",
+            ),
+            Kernel::Shade => (
+                &self.shade_pipeline,
+                u64::from(kernel::WORDS_PER_PIXEL),
+                "shading tiles",
+            ),
+        };
         for tile in tiles {
             Self::check_tile(scene, tile)?;
         }
@@ -266,16 +284,7 @@ impl GpuTracer {
         tile: Tile,
         samples: Range<u32>,
     ) -> Result<Vec<GpuHit>> {
-        let count = u64::from(samples.end.saturating_sub(samples.start));
-        let words = self.dispatch_tiles(
-            ctx,
-            scene,
-            &[tile],
-            samples,
-            &self.primary_pipeline,
-            count * kernel::WORDS_PER_HIT as u64,
-            "tracing primary hits",
-        )?;
+        let words = self.dispatch_tiles(ctx, scene, &[tile], samples, Kernel::PrimaryHits)?;
         Ok(words[0]
             .chunks_exact(kernel::WORDS_PER_HIT as usize)
             .map(|w| GpuHit {
@@ -321,15 +330,7 @@ impl GpuTracer {
                 "sample range {samples:?} is not whole sample groups of {spp} samples per pixel"
             )));
         }
-        let words = self.dispatch_tiles(
-            ctx,
-            scene,
-            tiles,
-            samples.clone(),
-            &self.shade_pipeline,
-            kernel::WORDS_PER_PIXEL as u64,
-            "shading tiles",
-        )?;
+        let words = self.dispatch_tiles(ctx, scene, tiles, samples.clone(), Kernel::Shade)?;
         Ok(tiles
             .iter()
             .zip(words)
