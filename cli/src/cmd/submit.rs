@@ -34,7 +34,8 @@ pub struct SubmitArgs {
     /// Render progressively: the whole frame first at 1 sample per pixel, then refinement
     /// passes that double the samples so far up to the scene's `samples_per_pixel`, each pass a
     /// set of tile tasks (watchers see every tile refine). The image is byte-identical to a
-    /// render without it. Needs workers whose backend renders sample ranges (the CPU backend).
+    /// render without it. Needs workers whose backend renders sample ranges (the CPU backend;
+    /// the wgpu backend for `shade`-integrator scenes).
     #[arg(long)]
     pub progressive: bool,
     /// Token and TLS settings.

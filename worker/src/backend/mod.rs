@@ -139,8 +139,9 @@ pub trait Backend: Send + Sync + 'static {
     /// scene's `samples_per_pixel`, checked by the caller): one pass of a progressive render,
     /// summed in the canonical order of [`sylva_core::tile::sample_passes`] so that the
     /// coordinator's fold of the passes is bit-identical to [`Backend::render_tiles`]' tile on
-    /// the CPU backend. The default declines: a backend that does not implement sample ranges
-    /// must say so ([`BackendError::Unsupported`]) rather than render something else.
+    /// the same backend and device (the CPU backend and the wgpu backend both do this). The
+    /// default declines: a backend that does not implement sample ranges must say so
+    /// ([`BackendError::Unsupported`]) rather than render something else.
     fn render_tile_samples(
         &self,
         scene: &WorkerScene,
