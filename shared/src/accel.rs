@@ -150,6 +150,10 @@ pub struct SceneAccel {
     pub textures: Vec<TextureInfo>,
     /// All texels, RGBA8 packed little-endian (r in the low byte).
     pub texels: Vec<u32>,
+    /// One bit per texel of `texels`, set where the texel stops a ray (alpha at or above
+    /// [`crate::texture::ALPHA_CUTOFF`]): bit `i % 64` of word `i / 64` for texel `i`. The
+    /// traversal's alpha test reads this (1/32 of the texels' memory) instead of the texel.
+    pub solid_bits: Vec<u64>,
     /// Wall time spent building bottom-level BVHs.
     pub blas_build_time: Duration,
     /// Wall time spent building the top level.
@@ -384,8 +388,16 @@ impl SceneAccel {
             height: tex.height,
             _pad: 0,
         });
+        let first = self.texels.len();
         self.texels
             .extend(tex.texels.iter().copied().map(pack_rgba));
+        self.solid_bits.resize(self.texels.len().div_ceil(64), 0);
+        for (k, t) in tex.texels.iter().enumerate() {
+            if t[3] >= crate::texture::ALPHA_CUTOFF {
+                let i = first + k;
+                self.solid_bits[i / 64] |= 1 << (i % 64);
+            }
+        }
     }
 
     fn push_triangle(&mut self, mesh: &Mesh, t: usize, species: u32) {
@@ -422,12 +434,27 @@ impl SceneAccel {
     /// The RGBA8 texel of texture `texture` under `uv` (nearest, repeating), as the GPU reads it.
     #[inline]
     pub fn texel(&self, texture: u32, uv: [f32; 2]) -> [u8; 4] {
+        self.texels[self.texel_index(texture, uv)].to_le_bytes()
+    }
+
+    /// Whether the texel of texture `texture` under `uv` stops a ray (alpha at or above
+    /// [`crate::texture::ALPHA_CUTOFF`]): the same texel as [`Self::texel`], read from
+    /// [`Self::solid_bits`].
+    #[inline]
+    pub fn texel_is_solid(&self, texture: u32, uv: [f32; 2]) -> bool {
+        let i = self.texel_index(texture, uv);
+        self.solid_bits[i / 64] & (1 << (i % 64)) != 0
+    }
+
+    /// Where the texel of `texture` under `uv` (nearest, repeating) is in [`Self::texels`].
+    #[inline]
+    fn texel_index(&self, texture: u32, uv: [f32; 2]) -> usize {
         let info = &self.textures[texture as usize];
         let fx = uv[0] - uv[0].floor();
         let fy = uv[1] - uv[1].floor();
         let x = ((fx * info.width as f32) as u32).min(info.width - 1);
         let y = ((fy * info.height as f32) as u32).min(info.height - 1);
-        self.texels[(info.offset + y * info.width + x) as usize].to_le_bytes()
+        (info.offset + y * info.width + x) as usize
     }
 }
 

@@ -8,7 +8,6 @@ use glam::{BVec4A, Mat4, Vec2, Vec3, Vec4};
 
 use crate::accel::{BvhNode, SceneAccel};
 use crate::scene::Camera;
-use crate::texture::ALPHA_CUTOFF;
 
 /// Depth of the fixed traversal stack, per level. obvhs BVHs over the presets stay far below it;
 /// a deeper tree makes traversal skip nodes rather than overflow (checked in debug builds).
@@ -232,7 +231,8 @@ pub fn ray_triangle(
 }
 
 /// Whether the surface of triangle `tri` at barycentrics (u, v) stops a ray: bark always, leaves
-/// where the leaf texture's alpha reaches [`ALPHA_CUTOFF`].
+/// where the leaf texture's alpha reaches [`crate::texture::ALPHA_CUTOFF`] (read from
+/// [`SceneAccel::solid_bits`]).
 #[inline]
 pub fn surface_is_solid(accel: &SceneAccel, tri: u32, u: f32, v: f32) -> bool {
     let g = &accel.triangles[tri as usize];
@@ -240,7 +240,7 @@ pub fn surface_is_solid(accel: &SceneAccel, tri: u32, u: f32, v: f32) -> bool {
         return true;
     }
     let uv = interpolate_uv(accel, tri, u, v);
-    accel.texel(g.texture, uv.into())[3] >= ALPHA_CUTOFF
+    accel.texel_is_solid(g.texture, uv.into())
 }
 
 /// Texture coordinates of triangle `tri` at barycentrics (u, v).

@@ -153,6 +153,69 @@ fn transparent_texels_let_primary_and_shadow_rays_through() {
     );
 }
 
+#[test]
+fn the_solid_bit_of_every_texel_is_the_alpha_cut_out_rule_of_its_texel() {
+    // Two species with noisy alpha of odd sizes (texels spanning 64-bit words unevenly), so the
+    // bit offsets of the second texture and the last partial word are exercised.
+    let mut rng = Rng(99);
+    let mut noisy = |w: u32, h: u32| Texture {
+        width: w,
+        height: h,
+        texels: (0..w * h)
+            .map(|_| [10, 200, 30, (rng.next() * 256.0).min(255.0) as u8])
+            .collect(),
+    };
+    let species: Vec<SpeciesModel> = [(37, 11), (13, 29)]
+        .iter()
+        .map(|&(w, h)| SpeciesModel {
+            bark_texture: noisy(3, 5),
+            leaf_texture: noisy(w, h),
+            ..model("noisy", leaf_quad(1.0))
+        })
+        .collect();
+    let accel = SceneAccel::build(&species, &[place(0, Vec3::ZERO, 0.0, 1.0, 0)]);
+    assert_eq!(accel.solid_bits.len(), accel.texels.len().div_ceil(64));
+    let solid_texels = accel
+        .texels
+        .iter()
+        .filter(|t| t.to_le_bytes()[3] >= 128)
+        .count();
+    let bits: u32 = accel.solid_bits.iter().map(|w| w.count_ones()).sum();
+    assert_eq!(
+        bits as usize, solid_texels,
+        "one bit per solid texel, none elsewhere"
+    );
+    let mut uv_rng = Rng(5);
+    for texture in 0..accel.textures.len() as u32 {
+        let info = accel.textures[texture as usize];
+        // Texel centres and edges, the repeat seams, and random coordinates far outside [0, 1).
+        let mut uvs = vec![
+            [0.0, 0.0],
+            [1.0, 1.0],
+            [-1.0, 0.5],
+            [0.999_999, 0.0],
+            [2.5, -3.25],
+        ];
+        for x in 0..info.width {
+            for y in 0..info.height {
+                uvs.push([
+                    (x as f32 + 0.5) / info.width as f32,
+                    (y as f32 + 0.5) / info.height as f32,
+                ]);
+                uvs.push([x as f32 / info.width as f32, y as f32 / info.height as f32]);
+            }
+        }
+        uvs.extend((0..2000).map(|_| [uv_rng.range(-4.0, 4.0), uv_rng.range(-4.0, 4.0)]));
+        for uv in uvs {
+            assert_eq!(
+                accel.texel_is_solid(texture, uv),
+                accel.texel(texture, uv)[3] >= 128,
+                "texture {texture} at {uv:?}"
+            );
+        }
+    }
+}
+
 /// Brute force over every instance and triangle, with the same alpha rule.
 fn brute_force(accel: &SceneAccel, ray: Ray) -> Option<f32> {
     let mut best: Option<f32> = None;
