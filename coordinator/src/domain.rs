@@ -437,9 +437,6 @@ pub struct JobDetail {
     pub failures: Vec<FailureNote>,
     /// Every finished tile with its time, in the order they finished.
     pub tiles: Vec<TileTiming>,
-    /// Whether the live view can show its layers (its frame is assembled in memory, or its
-    /// outputs are done); false for frames assembled on disk.
-    pub live_view: bool,
 }
 
 /// The most failed attempts a job keeps for listings (every failure is also in the state

@@ -306,6 +306,16 @@ impl Hub {
         ))
     }
 
+    /// Where frame `frame` of job `id` is assembled on disk (scratch file, width, first row),
+    /// while it is.
+    pub fn disk_frame(
+        &self,
+        id: JobId,
+        frame: u32,
+    ) -> Result<Option<(std::path::PathBuf, u32, u32)>, CoordinatorError> {
+        Ok(self.lock().jobs.find(id)?.disk_frame(frame))
+    }
+
     /// Job `id`'s display transform: its exposure (stops) and tone mapper.
     pub fn job_display(
         &self,

@@ -1557,12 +1557,24 @@ impl JobRecord {
             } else {
                 Vec::new()
             },
-            live_view: matches!(self.frame, Some(FrameTarget::Memory(_))) || self.outputs.is_some(),
         }
     }
 
+    /// Where frame `frame` is being assembled on disk: the scratch file, its width, and the
+    /// frame's first row in it (a sequence's frames are stacked); `None` for a frame in memory,
+    /// or once the frame was handed to encoding.
+    pub(crate) fn disk_frame(&self, frame: u32) -> Option<(std::path::PathBuf, u32, u32)> {
+        let Some(FrameTarget::Disk(fb)) = &self.frame else {
+            return None;
+        };
+        (frame < self.frames).then(|| {
+            let h = self.scene.camera.height;
+            (fb.path().to_path_buf(), self.scene.camera.width, frame * h)
+        })
+    }
+
     /// Layer `layer` of frame `frame` as assembled so far, while the frame is in memory; `None`
-    /// for a frame on disk, or once the frame was handed to encoding.
+    /// for a frame on disk ([`Self::disk_frame`]), or once the frame was handed to encoding.
     pub(crate) fn layer_pixels(&self, frame: u32, layer: ViewLayer) -> Option<LayerPixels> {
         let Some(FrameTarget::Memory(fb)) = &self.frame else {
             return None;

@@ -262,6 +262,50 @@ impl DiskFramebuffer {
     fn pixel_offset(&self, x: u32, y: u32) -> u64 {
         (u64::from(y) * u64::from(self.width) + u64::from(x)) * DISK_BYTES_PER_PIXEL
     }
+
+    /// Reads rows `y0 .. y0 + rows` of the `width`-pixel scratch file at `path` through a handle
+    /// of its own (read-only, so the framebuffer that owns the file goes on writing tiles), 64
+    /// rows at a time, calling `pixel` with each pixel's 16 values in file order (`combined`,
+    /// `direct`, `indirect`, `ambient`, `normal`, `depth`). A pixel no tile has written yet reads
+    /// as all zeros (depth 0, which no written pixel has: hits lie beyond the ray's start and the
+    /// sky is infinite). For previews of a frame being assembled: a tile written meanwhile may be
+    /// read half old, half new.
+    pub fn read_pixels(
+        path: &Path,
+        width: u32,
+        y0: u32,
+        rows: u32,
+        mut pixel: impl FnMut(&[f32; 16]),
+    ) -> Result<(), OutputError> {
+        let file = File::open(path).map_err(|e| {
+            OutputError(format!(
+                "cannot open the scratch frame {}: {e}",
+                path.display()
+            ))
+        })?;
+        let row_bytes = u64::from(width) * DISK_BYTES_PER_PIXEL;
+        let mut buf = Vec::new();
+        let mut values = [0f32; 16];
+        let mut y = y0;
+        while y < y0 + rows {
+            let n = (y0 + rows - y).min(64);
+            buf.resize((row_bytes * u64::from(n)) as usize, 0);
+            read_exact_at(&file, &mut buf, u64::from(y) * row_bytes).map_err(|e| {
+                OutputError(format!(
+                    "cannot read the scratch frame {}: {e}",
+                    path.display()
+                ))
+            })?;
+            for px in buf.chunks_exact(DISK_BYTES_PER_PIXEL as usize) {
+                for (k, v) in values.iter_mut().enumerate() {
+                    *v = f32::from_le_bytes(px[4 * k..4 * k + 4].try_into().expect("four bytes"));
+                }
+                pixel(&values);
+            }
+            y += n;
+        }
+        Ok(())
+    }
 }
 
 impl FrameRows for DiskFramebuffer {
@@ -538,6 +582,37 @@ mod tests {
         assert_eq!(rows.normal, &memory.normal[range.clone()]);
         assert_eq!(rows.depth, &memory.depth[range]);
         assert!(disk.rows(4, 3).is_err(), "rows beyond the frame");
+        std::fs::remove_dir_all(&dir).ok();
+    }
+
+    #[test]
+    fn a_second_reader_sees_the_written_tiles_and_zeros_where_none_was_written() {
+        let dir = tempfile_dir("reader");
+        let path = dir.join("f.scratch");
+        let (w, h) = (10, 6);
+        let mut disk = DiskFramebuffer::create(&path, w, h).expect("scratch");
+        let mut memory = Framebuffer::new(w, h);
+        // Only the top-left tile is written.
+        let t = split_frame(w, h, 4)[0];
+        disk.insert(&varied_tile(t)).expect("fits");
+        memory.insert(&varied_tile(t)).expect("fits");
+        let mut pixels = Vec::new();
+        DiskFramebuffer::read_pixels(&path, w, 1, 3, |p| pixels.push(*p)).expect("reads");
+        assert_eq!(pixels.len(), 30);
+        for (i, p) in pixels.iter().enumerate() {
+            let (x, y) = (i as u32 % w, 1 + i as u32 / w);
+            let at = (y * w + x) as usize;
+            if x < 4 && y < 4 {
+                assert_eq!(p[0..3], memory.combined[at], "pixel {x},{y}");
+                assert_eq!(p[12..15], memory.normal[at]);
+                assert_eq!(p[15], memory.depth[at]);
+                assert_ne!(p[15], 0.0, "a written pixel has a depth");
+            } else {
+                assert_eq!(*p, [0.0; 16], "pixel {x},{y} was not written");
+            }
+        }
+        assert!(DiskFramebuffer::read_pixels(&dir.join("gone"), w, 0, 1, |_| {}).is_err());
+        drop(disk);
         std::fs::remove_dir_all(&dir).ok();
     }
 

@@ -42,7 +42,12 @@ fn config() -> CoordinatorConfig {
 
 /// A farm with the dashboard and one CPU worker whose tiles each take at least `delay`.
 async fn farm(delay: Duration) -> Farm {
-    let mut farm = Farm::start_with_dashboard(config(), token(ADMIN))
+    farm_with(config(), delay).await
+}
+
+/// [`farm`] with `config`.
+async fn farm_with(config: CoordinatorConfig, delay: Duration) -> Farm {
+    let mut farm = Farm::start_with_dashboard(config, token(ADMIN))
         .await
         .unwrap();
     let (backend, _) = TestBackend::cpu().unwrap().tile_delay(delay).build();
@@ -246,6 +251,17 @@ async fn a_scene_submitted_from_the_dashboard_streams_its_tiles_into_the_farms_p
         .await
         .unwrap();
     assert_eq!(events.status, 200);
+    // The frame so far, from memory (this coordinator is ephemeral): the frame's size.
+    let r = http::get(
+        addr,
+        &format!("/api/jobs/{job}/layer.png?layer=depth"),
+        Some(&alice),
+    )
+    .await
+    .unwrap();
+    assert_eq!(r.status, 200, "{:?}", String::from_utf8_lossy(&r.body));
+    let snapshot = image::load_from_memory(&r.body).unwrap();
+    assert_eq!((snapshot.width(), snapshot.height()), (48, 32));
     let (w, h) = (48usize, 32usize);
     let mut canvas = vec![0u8; w * h * 4];
     let mut tiles = 0;
@@ -410,8 +426,15 @@ async fn a_scene_submitted_from_the_dashboard_streams_its_tiles_into_the_farms_p
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn a_running_job_shows_its_frame_so_far_and_is_cancelled_by_its_owner_only() {
     let dir = tempfile::tempdir().unwrap();
-    // 96 tiles at 100 ms each: the job runs for seconds.
-    let farm = farm(Duration::from_millis(100)).await;
+    // A durable coordinator, as `sylva coordinator` runs by default: every frame is assembled
+    // in a scratch file on disk, and the snapshot reads it there. 96 tiles at 100 ms each: the
+    // job runs for seconds.
+    let data = tempfile::tempdir().unwrap();
+    let durable = CoordinatorConfig {
+        data_dir: Some(data.path().to_path_buf()),
+        ..config()
+    };
+    let farm = farm_with(durable, Duration::from_millis(100)).await;
     let addr = farm.dashboard_addr().unwrap();
     let alice = login(addr, ALICE).await;
     let request = scene_request(dir.path(), 192, "to cancel");

@@ -3,7 +3,7 @@
 //! submitting one from the browser. The role and ownership rules are the gRPC API's.
 
 use axum::extract::{Path, State};
-use axum::http::{HeaderMap, StatusCode};
+use axum::http::{HeaderMap, StatusCode, Uri};
 use axum::Json;
 use base64::Engine as _;
 use serde::Deserialize;
@@ -86,7 +86,6 @@ fn failures_json(failures: &[FailureNote]) -> Value {
 fn detail_json(d: &JobDetail, caller: &Caller, with_tiles: bool) -> Value {
     let mut v = status_json(&d.status, caller);
     v["errors"] = failures_json(&d.failures);
-    v["live_view"] = json!(d.live_view);
     if with_tiles {
         v["tiles"] = d
             .tiles
@@ -129,9 +128,10 @@ pub(super) fn own_job(app: &App, caller: &Caller, id: &str) -> Result<JobId, Api
 /// latest failures.
 pub(super) async fn jobs(
     State(app): State<App>,
+    uri: Uri,
     headers: HeaderMap,
 ) -> Result<Json<Value>, ApiError> {
-    let caller = caller(&app, &headers)?;
+    let caller = caller(&app, &uri, &headers)?;
     let (jobs, _) = app.hub.overview();
     let mut out = Vec::new();
     for s in jobs.iter().filter(|s| caller.may_access(&s.owner)) {
@@ -146,10 +146,11 @@ pub(super) async fn jobs(
 /// `GET /api/jobs/{id}`: one job with its failures and every finished tile's time.
 pub(super) async fn job(
     State(app): State<App>,
+    uri: Uri,
     headers: HeaderMap,
     Path(id): Path<String>,
 ) -> Result<Json<Value>, ApiError> {
-    let caller = caller(&app, &headers)?;
+    let caller = caller(&app, &uri, &headers)?;
     let job = own_job(&app, &caller, &id)?;
     Ok(Json(detail_json(
         &app.hub.job_detail(job, true)?,
@@ -161,10 +162,11 @@ pub(super) async fn job(
 /// `POST /api/jobs/{id}/cancel`: cancels a running job (the owner's or an admin's).
 pub(super) async fn cancel(
     State(app): State<App>,
+    uri: Uri,
     headers: HeaderMap,
     Path(id): Path<String>,
 ) -> Result<Json<Value>, ApiError> {
-    let caller = acting_caller(&app, &headers)?;
+    let caller = acting_caller(&app, &uri, &headers)?;
     let job = own_job(&app, &caller, &id)?;
     let status = app.hub.cancel(job)?;
     tracing::info!(job, by = %caller.name, "cancelled from the dashboard");
@@ -206,9 +208,10 @@ fn worker_json(w: &WorkerStatus, caller: &Caller) -> Value {
 /// runs only for its own jobs.
 pub(super) async fn workers(
     State(app): State<App>,
+    uri: Uri,
     headers: HeaderMap,
 ) -> Result<Json<Value>, ApiError> {
-    let caller = caller(&app, &headers)?;
+    let caller = caller(&app, &uri, &headers)?;
     let (_, workers) = app.hub.overview();
     Ok(Json(
         workers.iter().map(|w| worker_json(w, &caller)).collect(),
@@ -232,10 +235,11 @@ fn scene_errors(e: &sylva_core::scene::SceneError) -> Value {
 /// `POST /api/check`: the scene's errors as `sylva scene check` finds them, with lines.
 pub(super) async fn check(
     State(app): State<App>,
+    uri: Uri,
     headers: HeaderMap,
     body: axum::body::Body,
 ) -> Result<Json<Value>, ApiError> {
-    acting_caller(&app, &headers)?;
+    acting_caller(&app, &uri, &headers)?;
     let Check { scene } = json_body(&headers, body, MAX_CHECK_BYTES).await?;
     let checked = tokio::task::spawn_blocking(move || Scene::from_toml_str(&scene))
         .await
@@ -281,10 +285,11 @@ pub(super) struct Submit {
 /// files as blobs and submits the job as `SubmitJob` would; answers the new job's id.
 pub(super) async fn submit(
     State(app): State<App>,
+    uri: Uri,
     headers: HeaderMap,
     body: axum::body::Body,
 ) -> Result<(StatusCode, Json<Value>), ApiError> {
-    let caller = acting_caller(&app, &headers)?;
+    let caller = acting_caller(&app, &uri, &headers)?;
     caller.require(&[Role::Submit], "submit jobs")?;
     let Submit {
         name,

@@ -18,7 +18,7 @@ use std::time::Duration;
 
 use axum::body::{Body, Bytes};
 use axum::extract::{Path, Query, State};
-use axum::http::{header, HeaderMap, StatusCode};
+use axum::http::{header, HeaderMap, StatusCode, Uri};
 use axum::response::sse::{Event, KeepAlive, Sse};
 use axum::response::{IntoResponse, Response};
 use base64::Engine as _;
@@ -40,6 +40,33 @@ use crate::hub::JobWatch;
 /// The most pixels of a finished job's EXR decoded for a layer other than `combined` (every
 /// channel is decoded, 64 bytes a pixel); larger frames show only `combined`.
 pub const MAX_EXR_VIEW_PIXELS: u64 = 1 << 22;
+
+/// The most pixels of a running job's frame a live view shows (4096 × 4096, as the page draws).
+pub const MAX_LIVE_VIEW_PIXELS: u64 = 1 << 24;
+
+/// Snapshots of running frames made at once.
+static SNAPSHOTS: tokio::sync::Semaphore = tokio::sync::Semaphore::const_new(2);
+
+/// A scratch-file pixel (its 16 values, [`sylva_core::disk_frame`]) of `layer` as RGBA;
+/// transparent where no tile was written yet (depth 0).
+fn disk_pixel_rgba(
+    p: &[f32; 16],
+    layer: ViewLayer,
+    exposure_ev: f32,
+    mapper: ToneMapper,
+) -> [u8; 4] {
+    if p[15] == 0.0 {
+        return [0; 4];
+    }
+    let value = match layer {
+        ViewLayer::Combined => [p[0], p[1], p[2]],
+        ViewLayer::Direct => [p[3], p[4], p[5]],
+        ViewLayer::Indirect => [p[6] - p[9], p[7] - p[10], p[8] - p[11]],
+        ViewLayer::Normal => [p[12], p[13], p[14]],
+        ViewLayer::Depth => [p[15], 0.0, 0.0],
+    };
+    pixel_rgba(value, layer, exposure_ev, mapper)
+}
 
 /// The far end of the depth layer's log scale, metres.
 const DEPTH_VIEW_FAR_M: f32 = 1000.0;
@@ -138,11 +165,12 @@ fn tile_rgba(image: &TileImage, layer: ViewLayer, exposure_ev: f32, mapper: Tone
 /// the frame shown, `resync` after missed tiles, and `finished` last.
 pub(super) async fn events(
     State(app): State<App>,
+    uri: Uri,
     headers: HeaderMap,
     Path(id): Path<String>,
     Query(view): Query<View>,
 ) -> Result<Response, ApiError> {
-    let caller = caller(&app, &headers)?;
+    let caller = caller(&app, &uri, &headers)?;
     let job = own_job(&app, &caller, &id)?;
     let layer = view.layer_of(&app, job)?;
     let frame = view.frame.unwrap_or(0);
@@ -270,31 +298,76 @@ fn live_rgba(p: &LayerPixels, layer: ViewLayer) -> Vec<u8> {
 /// layer the job does not have.
 pub(super) async fn layer_png(
     State(app): State<App>,
+    uri: Uri,
     headers: HeaderMap,
     Path(id): Path<String>,
     Query(view): Query<View>,
 ) -> Result<Response, ApiError> {
-    let caller = caller(&app, &headers)?;
+    let caller = caller(&app, &uri, &headers)?;
     let job = own_job(&app, &caller, &id)?;
     let layer = view.layer_of(&app, job)?;
     let frame = view.frame.unwrap_or(0);
+    let detail = app.hub.job_detail(job, false)?;
+    let (w, h) = (detail.status.width, detail.status.height);
+    if frame >= detail.status.progress.frames_total.max(1) {
+        return Err(ApiError::new(
+            StatusCode::BAD_REQUEST,
+            format!(
+                "the job has {} frame(s); there is no frame {frame}",
+                detail.status.progress.frames_total.max(1)
+            ),
+        ));
+    }
+    if u64::from(w) * u64::from(h) > MAX_LIVE_VIEW_PIXELS {
+        return Err(ApiError::new(
+            StatusCode::CONFLICT,
+            format!(
+                "a {w}×{h} frame is too large for the live view (at most {MAX_LIVE_VIEW_PIXELS} \
+                 pixels); download its outputs once it is done"
+            ),
+        ));
+    }
+    // One snapshot at a time: each copies the layer (in memory, under the hub's lock, or read
+    // from the scratch file) and encodes a PNG of the frame.
+    let permit = SNAPSHOTS
+        .acquire()
+        .await
+        .map_err(|e| ApiError::new(StatusCode::SERVICE_UNAVAILABLE, e.to_string()))?;
     if let Some(pixels) = app.hub.layer_pixels(job, frame, layer)? {
         let png = tokio::task::spawn_blocking(move || {
+            let _permit = permit;
             encode_rgba_png(pixels.width, pixels.height, &live_rgba(&pixels, layer))
         })
         .await
         .map_err(|e| ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()))??;
         return Ok(png_response(png));
     }
-    let detail = app.hub.job_detail(job, false)?;
+    if let Some((path, width, y0)) = app.hub.disk_frame(job, frame)? {
+        let (exposure_ev, tone_mapper) = app.hub.job_display(job)?;
+        let png = tokio::task::spawn_blocking(move || {
+            let _permit = permit;
+            let mut rgba = Vec::with_capacity(w as usize * h as usize * 4);
+            sylva_core::disk_frame::DiskFramebuffer::read_pixels(&path, width, y0, h, |p| {
+                rgba.extend_from_slice(&disk_pixel_rgba(p, layer, exposure_ev, tone_mapper));
+            })
+            .map_err(|e| {
+                ApiError::new(
+                    StatusCode::CONFLICT,
+                    format!("the job's frame cannot be read now (it may have just ended): {e}"),
+                )
+            })?;
+            encode_rgba_png(w, h, &rgba)
+        })
+        .await
+        .map_err(|e| ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()))??;
+        return Ok(png_response(png));
+    }
+    drop(permit);
     if !detail.status.state.ended() {
-        let reason = if detail.live_view {
-            "the frame is being encoded; try again in a moment"
-        } else {
-            "this job's frame is assembled on disk (too large for a live view); its tiles \
-             still stream, and its outputs can be downloaded once it is done"
-        };
-        return Err(ApiError::new(StatusCode::CONFLICT, reason));
+        return Err(ApiError::new(
+            StatusCode::CONFLICT,
+            "the frame is being encoded; try again in a moment",
+        ));
     }
     let outputs = app.hub.outputs(job)?;
     let Some((exr, png)) = outputs.frame(frame as usize) else {
@@ -316,7 +389,6 @@ pub(super) async fn layer_png(
         })?;
         return Ok(png_response(bytes));
     }
-    let (w, h) = (detail.status.width, detail.status.height);
     if u64::from(w) * u64::from(h) > MAX_EXR_VIEW_PIXELS {
         return Err(ApiError::new(
             StatusCode::CONFLICT,
@@ -457,12 +529,13 @@ fn download(file: &OutputFile, kind: &'static str) -> Result<Response, ApiError>
 /// The output of frame `view.frame` of a finished job, `png` or else EXR.
 async fn output(
     app: &App,
+    uri: &Uri,
     headers: &HeaderMap,
     id: &str,
     view: &View,
     png: bool,
 ) -> Result<Response, ApiError> {
-    let caller = caller(app, headers)?;
+    let caller = caller(app, uri, headers)?;
     let job = own_job(app, &caller, id)?;
     let outputs = app.hub.outputs(job)?;
     let frame = view.frame.unwrap_or(0);
@@ -485,19 +558,21 @@ async fn output(
 /// `GET /api/jobs/{id}/image.png?frame=…`: the finished job's PNG.
 pub(super) async fn image_png(
     State(app): State<App>,
+    uri: Uri,
     headers: HeaderMap,
     Path(id): Path<String>,
     Query(view): Query<View>,
 ) -> Result<Response, ApiError> {
-    output(&app, &headers, &id, &view, true).await
+    output(&app, &uri, &headers, &id, &view, true).await
 }
 
 /// `GET /api/jobs/{id}/image.exr?frame=…`: the finished job's EXR.
 pub(super) async fn image_exr(
     State(app): State<App>,
+    uri: Uri,
     headers: HeaderMap,
     Path(id): Path<String>,
     Query(view): Query<View>,
 ) -> Result<Response, ApiError> {
-    output(&app, &headers, &id, &view, false).await
+    output(&app, &uri, &headers, &id, &view, false).await
 }

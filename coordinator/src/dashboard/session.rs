@@ -14,7 +14,7 @@ use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
 use axum::extract::State;
-use axum::http::{header, HeaderMap, StatusCode};
+use axum::http::{header, HeaderMap, StatusCode, Uri};
 use axum::response::{IntoResponse, Response};
 use axum::Json;
 use serde::de::DeserializeOwned;
@@ -31,6 +31,9 @@ pub const SESSION_LIFETIME: Duration = Duration::from_secs(12 * 3600);
 
 /// The most sessions kept at once; logging in beyond it drops the oldest.
 const MAX_SESSIONS: usize = 10_000;
+
+/// The most sessions of one token at once; logging in beyond it drops that token's oldest.
+const MAX_SESSIONS_PER_TOKEN: usize = 64;
 
 /// The largest login body, bytes.
 const MAX_LOGIN_BYTES: usize = 4096;
@@ -55,14 +58,23 @@ impl Sessions {
         let now = Instant::now();
         let mut map = self.by_id.lock().unwrap_or_else(|p| p.into_inner());
         map.retain(|_, s| now.duration_since(s.started) < SESSION_LIFETIME);
-        if map.len() >= MAX_SESSIONS {
-            if let Some(oldest) = map
-                .iter()
+        // Past its own share, a token's oldest session goes (one token logging in again and
+        // again evicts only its own); past the total, the oldest of all.
+        let own = map
+            .values()
+            .filter(|s| s.caller.name == caller.name)
+            .count();
+        let evict = if own >= MAX_SESSIONS_PER_TOKEN {
+            map.iter()
+                .filter(|(_, s)| s.caller.name == caller.name)
                 .min_by_key(|(_, s)| s.started)
-                .map(|(k, _)| k.clone())
-            {
-                map.remove(&oldest);
-            }
+        } else if map.len() >= MAX_SESSIONS {
+            map.iter().min_by_key(|(_, s)| s.started)
+        } else {
+            None
+        };
+        if let Some(oldest) = evict.map(|(k, _)| k.clone()) {
+            map.remove(&oldest);
         }
         map.insert(
             id.clone(),
@@ -102,10 +114,39 @@ fn session_id(headers: &HeaderMap) -> Option<&str> {
         .map(|(_, value)| value)
 }
 
-/// The caller of a dashboard request: anonymous in open mode, else its session's; 401 without
-/// a live session.
-pub(super) fn caller(app: &App, headers: &HeaderMap) -> Result<Caller, ApiError> {
+/// The host a request was sent to: HTTP/2's `:authority` (in the URI), else HTTP/1's `Host`.
+fn request_host<'a>(uri: &'a Uri, headers: &'a HeaderMap) -> &'a str {
+    uri.authority()
+        .map(|a| a.as_str())
+        .or_else(|| headers.get(header::HOST).and_then(|v| v.to_str().ok()))
+        .unwrap_or("")
+}
+
+/// Whether `host` (`name[:port]`) names this machine by a loopback name or an IP address, not a
+/// DNS name another site could point here (DNS rebinding).
+fn is_literal_or_loopback(host: &str) -> bool {
+    let name = match host.strip_prefix('[') {
+        Some(rest) => rest.split(']').next().unwrap_or(""),
+        None => host.rsplit_once(':').map_or(host, |(n, _)| n),
+    };
+    name == "localhost" || name.parse::<std::net::IpAddr>().is_ok()
+}
+
+/// The caller of a dashboard request: anonymous in open mode (asked for by an IP address or
+/// `localhost` only, so that no other site can reach it by pointing a name of its own here),
+/// else its session's; 401 without a live session.
+pub(super) fn caller(app: &App, uri: &Uri, headers: &HeaderMap) -> Result<Caller, ApiError> {
     if app.hub.config().tokens.is_open() {
+        let host = request_host(uri, headers);
+        if !is_literal_or_loopback(host) {
+            return Err(ApiError::new(
+                StatusCode::FORBIDDEN,
+                format!(
+                    "this coordinator has no tokens: its dashboard answers only requests \
+                     addressed to an IP address or localhost, not {host:?}"
+                ),
+            ));
+        }
         return Ok(Caller::anonymous());
     }
     session_id(headers)
@@ -119,21 +160,35 @@ pub(super) fn caller(app: &App, headers: &HeaderMap) -> Result<Caller, ApiError>
 }
 
 /// The caller of a request that changes something, after the checks against cross-site
-/// requests ([`same_origin`]).
-pub(super) fn acting_caller(app: &App, headers: &HeaderMap) -> Result<Caller, ApiError> {
-    same_origin(headers)?;
-    caller(app, headers)
+/// requests: a JSON body ([`require_json`]) from the dashboard's own origin ([`same_origin`]).
+pub(super) fn acting_caller(app: &App, uri: &Uri, headers: &HeaderMap) -> Result<Caller, ApiError> {
+    require_json(headers)?;
+    same_origin(uri, headers)?;
+    caller(app, uri, headers)
+}
+
+/// Refuses a body that is not JSON (which a cross-site form cannot send).
+fn require_json(headers: &HeaderMap) -> Result<(), ApiError> {
+    let json = headers
+        .get(header::CONTENT_TYPE)
+        .and_then(|v| v.to_str().ok())
+        .is_some_and(|v| v.starts_with("application/json"));
+    if json {
+        Ok(())
+    } else {
+        Err(ApiError::new(
+            StatusCode::UNSUPPORTED_MEDIA_TYPE,
+            "send the body as JSON (Content-Type: application/json)",
+        ))
+    }
 }
 
 /// Refuses a request whose `Origin` is not the host it was sent to.
-fn same_origin(headers: &HeaderMap) -> Result<(), ApiError> {
+fn same_origin(uri: &Uri, headers: &HeaderMap) -> Result<(), ApiError> {
     let Some(origin) = headers.get(header::ORIGIN).and_then(|v| v.to_str().ok()) else {
         return Ok(());
     };
-    let host = headers
-        .get(header::HOST)
-        .and_then(|v| v.to_str().ok())
-        .unwrap_or("");
+    let host = request_host(uri, headers);
     let origin_host = origin.split_once("://").map_or(origin, |(_, rest)| rest);
     if origin_host == host {
         Ok(())
@@ -151,16 +206,7 @@ pub(super) async fn json_body<T: DeserializeOwned>(
     body: axum::body::Body,
     limit: usize,
 ) -> Result<T, ApiError> {
-    let json = headers
-        .get(header::CONTENT_TYPE)
-        .and_then(|v| v.to_str().ok())
-        .is_some_and(|v| v.starts_with("application/json"));
-    if !json {
-        return Err(ApiError::new(
-            StatusCode::UNSUPPORTED_MEDIA_TYPE,
-            "send the body as JSON (Content-Type: application/json)",
-        ));
-    }
+    require_json(headers)?;
     let bytes = axum::body::to_bytes(body, limit).await.map_err(|_| {
         ApiError::new(
             StatusCode::PAYLOAD_TOO_LARGE,
@@ -182,10 +228,11 @@ pub(super) struct Login {
 /// `POST /api/login`: checks the token and opens a session.
 pub(super) async fn login(
     State(app): State<App>,
+    uri: Uri,
     headers: HeaderMap,
     body: axum::body::Body,
 ) -> Result<Response, ApiError> {
-    same_origin(&headers)?;
+    same_origin(&uri, &headers)?;
     let Login { token } = json_body(&headers, body, MAX_LOGIN_BYTES).await?;
     let caller = app.hub.config().tokens.authenticate_token(token.trim())?;
     if caller.role == Role::Worker {
@@ -220,9 +267,10 @@ pub(super) async fn logout(State(app): State<App>, headers: HeaderMap) -> Respon
 /// `GET /api/session`: who is logged in.
 pub(super) async fn current(
     State(app): State<App>,
+    uri: Uri,
     headers: HeaderMap,
 ) -> Result<Json<serde_json::Value>, ApiError> {
-    let caller = caller(&app, &headers)?;
+    let caller = caller(&app, &uri, &headers)?;
     Ok(Json(who(&caller, app.hub.config().tokens.is_open())))
 }
 
