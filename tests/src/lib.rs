@@ -4,9 +4,11 @@
 //! can kill a worker by aborting its task. [`reference_render`] renders a scene directly, without the farm, for
 //! comparisons; [`tiny_tree_scene`] is a small scene that keeps the suite fast on two cores;
 //! [`backend::TestBackend`] wraps a real backend with delays, batches, failures and counters;
-//! [`certs::TestCa`] makes the TLS tests' certificates.
+//! [`certs::TestCa`] makes the TLS tests' certificates; [`browser::Browser`] drives headless
+//! Chromium for the dashboard's browser tests.
 
 pub mod backend;
+pub mod browser;
 pub mod certs;
 
 use std::net::SocketAddr;
