@@ -175,11 +175,7 @@ impl Browser {
             next_id: 1,
             process,
         };
-        let target = browser.send(
-            None,
-            "Target.createTarget",
-            json!({ "url": "about:blank" }),
-        )?;
+        let target = browser.send(None, "Target.createTarget", json!({ "url": "about:blank" }))?;
         let target_id = str_at(&target, "/targetId", "Target.createTarget")?;
         let attached = browser.send(
             None,
@@ -205,7 +201,12 @@ impl Browser {
 
     /// Sends `method` to the browser (`session` `None`) or to a page session and waits for its
     /// answer, skipping events.
-    fn send(&mut self, session: Option<&str>, method: &str, params: Value) -> anyhow::Result<Value> {
+    fn send(
+        &mut self,
+        session: Option<&str>,
+        method: &str,
+        params: Value,
+    ) -> anyhow::Result<Value> {
         let id = self.next_id;
         self.next_id += 1;
         let mut command = json!({ "id": id, "method": method, "params": params });
@@ -536,7 +537,8 @@ fn connect(url: &str) -> anyhow::Result<WebSocket<TcpStream>> {
         .strip_prefix("ws://")
         .and_then(|rest| rest.split('/').next())
         .ok_or_else(|| anyhow!("not a ws:// address"))?;
-    let stream = TcpStream::connect(authority).with_context(|| format!("connecting to {authority}"))?;
+    let stream =
+        TcpStream::connect(authority).with_context(|| format!("connecting to {authority}"))?;
     stream.set_read_timeout(Some(COMMAND_TIMEOUT))?;
     stream.set_nodelay(true)?;
     let (socket, _response) =
@@ -574,7 +576,9 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("TypeError: no such thing"), "{e}");
-        let e = b.evaluate("Promise.reject(new Error('refused'))").unwrap_err();
+        let e = b
+            .evaluate("Promise.reject(new Error('refused'))")
+            .unwrap_err();
         assert!(e.to_string().contains("refused"), "{e}");
     }
 

@@ -14,7 +14,6 @@
 #![allow(clippy::unwrap_used)]
 
 use std::io::Write as _;
-use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Duration;
@@ -23,21 +22,19 @@ use base64::Engine as _;
 use serde_json::{json, Value};
 use sylva_coordinator::auth::TokenTable;
 use sylva_coordinator::client::{self, GrpcClient, RenderApi};
-use sylva_coordinator::{Coordinator, CoordinatorConfig};
+use sylva_coordinator::CoordinatorConfig;
 use sylva_proto::auth::{BearerToken, Credentials};
 use sylva_proto::v1;
 use sylva_tests::backend::TestBackend;
 use sylva_tests::browser::{js_string, Browser};
-use sylva_tests::{reference_render, tiny_tree_scene};
-use sylva_worker::local_farm::{link_with, scene_cache_in, LocalWorker};
-use sylva_worker::runner::WorkerConfig;
+use sylva_tests::{reference_render, tiny_tree_scene, within, Farm};
 
 const ALICE: &str = "alice-submit-token-0001";
 const WORKER: &str = "farm-worker-token-00003";
 const ADMIN: &str = "root-admin-token-000004";
 
-/// The worker's name, as the worker list must show it.
-const WORKER_NAME: &str = "browser-test-worker";
+/// The worker's name (the farm's first), as the worker list must show it.
+const WORKER_NAME: &str = "test-worker-0";
 
 /// The first job: 320 × 192 pixels in tiles of 32 (60 tiles), each tile held back this long by
 /// the worker, so that the canvas is seen half-filled.
@@ -82,95 +79,32 @@ fn artifacts_dir() -> PathBuf {
     dir
 }
 
-/// A coordinator serving gRPC and the dashboard on two loopback ports, and one worker.
-struct Served {
-    grpc_url: String,
-    dashboard: SocketAddr,
-    stop: tokio::sync::watch::Sender<bool>,
-    _worker: LocalWorker,
-    _scratch: tempfile::TempDir,
-}
-
-impl Served {
-    async fn start() -> Served {
-        let (stop, stopped) = tokio::sync::watch::channel(false);
-        let until_stopped = move || {
-            let mut stopped = stopped.clone();
-            async move {
-                let _ = stopped.wait_for(|s| *s).await;
-            }
-        };
-        let coordinator = Coordinator::new(config()).unwrap();
-        let hub = Arc::clone(coordinator.hub());
-        let grpc = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
-        let grpc_url = format!("http://{}", grpc.local_addr().unwrap());
-        tokio::spawn(coordinator.serve(grpc, until_stopped()));
-        let http = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
-        let dashboard = http.local_addr().unwrap();
-        tokio::spawn(sylva_coordinator::dashboard::serve(
-            hub,
-            http,
-            None,
-            until_stopped(),
-        ));
-
-        let scratch = tempfile::tempdir().unwrap();
-        let (backend, _stats) = TestBackend::cpu()
-            .unwrap()
-            .tile_delay(TILE_DELAY)
-            .tile_batch(1)
-            .build();
-        let worker = LocalWorker::spawn(
-            link_with(&grpc_url, &token(WORKER)).unwrap(),
-            WorkerConfig {
-                name: WORKER_NAME.into(),
-                ..WorkerConfig::default()
-            },
-            backend,
-            scene_cache_in(&scratch.path().join("worker"), 1 << 30, 4).unwrap(),
-        );
-        let served = Served {
-            grpc_url,
-            dashboard,
-            stop,
-            _worker: worker,
-            _scratch: scratch,
-        };
-        let mut admin = served.client(ADMIN).await;
-        tokio::time::timeout(STEP, async {
-            while admin.list_jobs().await.unwrap().workers.is_empty() {
-                tokio::time::sleep(Duration::from_millis(50)).await;
-            }
-        })
+/// A farm with the dashboard and one CPU worker that holds back each tile for [`TILE_DELAY`].
+async fn farm() -> Farm {
+    let mut farm = Farm::start_with_dashboard(config(), token(ADMIN))
         .await
-        .expect("the worker connects");
-        served
-    }
-
-    async fn client(&self, t: &str) -> GrpcClient {
-        GrpcClient::connect_with(&self.grpc_url, &token(t))
-            .await
-            .unwrap()
-    }
-}
-
-impl Drop for Served {
-    fn drop(&mut self) {
-        let _ = self.stop.send(true);
-    }
+        .unwrap();
+    let (backend, _) = TestBackend::cpu()
+        .unwrap()
+        .tile_delay(TILE_DELAY)
+        .tile_batch(1)
+        .build();
+    farm.spawn_worker_with(backend, &token(WORKER)).unwrap();
+    within(farm.wait_for_connected(1)).await.unwrap();
+    farm
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn the_dashboard_logs_in_renders_lists_workers_cancels_and_refuses_strangers() {
-    let served = Served::start().await;
+    let farm = farm().await;
     let scenes = tempfile::tempdir().unwrap();
     let first = tiny_tree_scene(&scenes.path().join("first"), WIDTH, HEIGHT, TILE, 1).unwrap();
     // The second job, to cancel: 960 tiles, minutes at the worker's pace.
     let second = tiny_tree_scene(&scenes.path().join("second"), WIDTH, HEIGHT, 8, 1).unwrap();
-    let url = format!("http://{}/", served.dashboard);
+    let url = format!("http://{}/", farm.dashboard_addr().unwrap());
     let shots = artifacts_dir();
     let runtime = tokio::runtime::Handle::current();
-    let grpc_url = served.grpc_url.clone();
+    let grpc_url = farm.url.clone();
 
     // The browser is synchronous: it runs on a blocking thread (and is killed there if a step
     // panics), calling back into the runtime for the gRPC checks.
@@ -185,8 +119,8 @@ async fn the_dashboard_logs_in_renders_lists_workers_cancels_and_refuses_strange
         let first_job = log_in_and_submit(&mut b, &url, &shots, &first);
         watch_the_canvas_fill(&mut b, &shots, &first, &first_job, &runtime, grpc(ALICE));
         list_the_workers(&mut b, &shots);
+        let mut alice = grpc(ALICE);
         let second_job = runtime.block_on(async {
-            let mut alice = grpc(ALICE);
             let blobs = client::read_scene_blobs(&second).unwrap();
             client::upload_missing(&mut alice, &blobs).await.unwrap();
             alice
@@ -196,16 +130,19 @@ async fn the_dashboard_logs_in_renders_lists_workers_cancels_and_refuses_strange
                 .job_id
         });
         cancel_through_the_dialog(&mut b, &shots, &first_job, &second_job);
-        let cancelled = runtime
-            .block_on(grpc(ALICE).get_job(&second_job))
-            .unwrap();
-        assert_eq!(cancelled.state, v1::JobState::Cancelled as i32, "{cancelled:?}");
+        let cancelled = runtime.block_on(alice.get_job(&second_job)).unwrap();
+        assert_eq!(
+            cancelled.state,
+            v1::JobState::Cancelled as i32,
+            "{cancelled:?}"
+        );
         phone_sized(&mut b, &shots);
         log_out(&mut b, &url, &shots);
         refused_without_a_session(&mut b, &url, Some(&first_job));
     })
     .await
     .unwrap();
+    farm.shutdown().await.unwrap();
 }
 
 /// Every API call but logging in answers 401 with a JSON error without a session cookie (the
@@ -235,22 +172,25 @@ fn refused_without_a_session(b: &mut Browser, url: &str, job: Option<&str>) {
         assert!(body["error"].is_string(), "GET {path}: {body}");
     }
     for (path, body) in [
-        ("/api/submit", json!({"name": "x", "scene": "", "assets": {}, "progressive": false})),
+        (
+            "/api/submit",
+            json!({"name": "x", "scene": "", "assets": {}, "progressive": false}),
+        ),
         ("/api/check", json!({"scene": ""})),
         ("/api/jobs/0/cancel", json!({})),
     ] {
-        let answer = post(b, path, &body, false);
+        let answer = post_without_session(b, path, &body);
         assert_eq!(answer["status"], json!(401), "POST {path}: {answer}");
     }
 }
 
-/// POSTs `body` as JSON from the page (with its cookies when `with_session`); `{status, body}`.
-fn post(b: &mut Browser, path: &str, body: &Value, with_session: bool) -> Value {
+/// POSTs `body` as JSON from the page without its cookies; `{status, body}`.
+fn post_without_session(b: &mut Browser, path: &str, body: &Value) -> Value {
     b.evaluate(&format!(
-        "fetch({path}, {{method: 'POST', credentials: {cred}, headers: {{'Content-Type': 'application/json'}},
-                body: JSON.stringify({body})}}).then(async r => ({{status: r.status, body: await r.text()}}))",
+        "fetch({path}, {{method: 'POST', credentials: 'omit',
+                headers: {{'Content-Type': 'application/json'}}, body: JSON.stringify({body})}})
+            .then(async r => ({{status: r.status, body: await r.text()}}))",
         path = js_string(path),
-        cred = js_string(if with_session { "same-origin" } else { "omit" }),
     ))
     .unwrap()
 }
@@ -275,7 +215,16 @@ fn log_in_and_submit(b: &mut Browser, url: &str, shots: &Path, scene: &Path) -> 
     let title = b.evaluate("document.title").unwrap();
     assert!(title.as_str().unwrap().contains("sylva"), "title {title}");
     b.wait_visible("#login", STEP).unwrap();
-    assert!(!b.is_visible("#app").unwrap(), "the app is hidden before login");
+    assert!(
+        !b.is_visible("#app").unwrap(),
+        "the app is hidden before login"
+    );
+    for hidden in ["#nav-jobs", "#nav-workers", "#nav-submit"] {
+        assert!(
+            !b.is_visible(hidden).unwrap(),
+            "{hidden} is shown before login (is the `hidden` attribute overridden by a CSS display?)"
+        );
+    }
     b.save_screenshot(&shots.join("login.png")).unwrap();
 
     b.fill("#token", "not-a-token-of-this-farm").unwrap();
@@ -287,7 +236,10 @@ fn log_in_and_submit(b: &mut Browser, url: &str, shots: &Path, scene: &Path) -> 
     )
     .unwrap();
     b.wait_visible("#login-error", STEP).unwrap();
-    assert!(!b.is_visible("#app").unwrap(), "a wrong token does not log in");
+    assert!(
+        !b.is_visible("#app").unwrap(),
+        "a wrong token does not log in"
+    );
     let error = b
         .evaluate("document.getElementById('login-error').textContent")
         .unwrap();
@@ -297,7 +249,10 @@ fn log_in_and_submit(b: &mut Browser, url: &str, shots: &Path, scene: &Path) -> 
     b.fill("#token", ALICE).unwrap();
     b.click("#login-button").unwrap();
     b.wait_visible("#app", STEP).unwrap();
-    assert!(!b.is_visible("#login").unwrap(), "the login hides once logged in");
+    assert!(
+        !b.is_visible("#login").unwrap(),
+        "the login hides once logged in"
+    );
     let session = get_json(b, "/api/session");
     assert_eq!(session["name"], json!("alice"), "{session}");
     assert_eq!(session["role"], json!("submit"), "{session}");
@@ -308,18 +263,25 @@ fn log_in_and_submit(b: &mut Browser, url: &str, shots: &Path, scene: &Path) -> 
         .unwrap_or_else(|| panic!("no sylva_session cookie in {cookies:?}"));
     assert_eq!(cookie["httpOnly"], json!(true), "{cookie}");
     assert_eq!(cookie["sameSite"], json!("Strict"), "{cookie}");
-    assert!(!cookie["value"].as_str().unwrap().contains(ALICE), "{cookie}");
+    assert!(
+        !cookie["value"].as_str().unwrap().contains(ALICE),
+        "{cookie}"
+    );
     let script_cookies = b.evaluate("document.cookie").unwrap();
     assert!(!script_cookies.as_str().unwrap().contains("sylva_session"));
     let urls = b
         .evaluate("[location.href, ...performance.getEntriesByType('resource').map(e => e.name)]")
         .unwrap();
-    assert!(!urls.to_string().contains(ALICE), "the token is in a URL: {urls}");
+    assert!(
+        !urls.to_string().contains(ALICE),
+        "the token is in a URL: {urls}"
+    );
 
     // The scene typed into the form, its mesh chosen as an asset file.
     b.click("#nav-submit").unwrap();
     b.wait_visible("#scene-text", STEP).unwrap();
     let text = std::fs::read_to_string(scene).unwrap();
+    b.fill("#submit-name", "browser test").unwrap();
     b.fill("#scene-text", &text).unwrap();
     b.set_files("#asset-files", &[&scene.with_file_name("tiny_tree.obj")])
         .unwrap();
@@ -331,6 +293,7 @@ fn log_in_and_submit(b: &mut Browser, url: &str, shots: &Path, scene: &Path) -> 
     let jobs = jobs.as_array().unwrap();
     assert_eq!(jobs.len(), 1, "{jobs:?}");
     assert_eq!(jobs[0]["owner"], json!("alice"), "{jobs:?}");
+    assert_eq!(jobs[0]["name"], json!("browser test"), "{jobs:?}");
     assert_eq!(jobs[0]["tiles_total"], json!(60), "{jobs:?}");
     jobs[0]["id"].as_str().unwrap().to_string()
 }
@@ -344,13 +307,22 @@ fn canvas_pixels(b: &mut Browser) -> image::RgbaImage {
         .as_str()
         .and_then(|u| u.strip_prefix("data:image/png;base64,"))
         .unwrap_or_else(|| panic!("the canvas gave no PNG data URL: {url}"));
-    let png = base64::engine::general_purpose::STANDARD.decode(data).unwrap();
+    let png = base64::engine::general_purpose::STANDARD
+        .decode(data)
+        .unwrap();
     image::load_from_memory(&png).unwrap().to_rgba8()
 }
 
 /// The largest difference of one channel between `a` and `b` over the rectangle at (`x`, `y`)
 /// of `w × h` pixels (the alpha channel included).
-fn max_difference(a: &image::RgbaImage, b: &image::RgbaImage, x: u32, y: u32, w: u32, h: u32) -> u8 {
+fn max_difference(
+    a: &image::RgbaImage,
+    b: &image::RgbaImage,
+    x: u32,
+    y: u32,
+    w: u32,
+    h: u32,
+) -> u8 {
     let mut max = 0;
     for py in y..y + h {
         for px in x..x + w {
@@ -392,8 +364,12 @@ fn canvas_in_screenshot(b: &mut Browser, png: &[u8]) -> image::RgbaImage {
         .map(|v| v.as_u64().unwrap() as u32)
         .collect();
     let shot = image::load_from_memory(png).unwrap().to_rgba8();
-    assert!(r[2] > 0 && r[3] > 0 && r[0] + r[2] <= shot.width() && r[1] + r[3] <= shot.height(),
-        "the canvas at {r:?} is not inside the {}×{} screenshot", shot.width(), shot.height());
+    assert!(
+        r[2] > 0 && r[3] > 0 && r[0] + r[2] <= shot.width() && r[1] + r[3] <= shot.height(),
+        "the canvas at {r:?} is not inside the {}×{} screenshot",
+        shot.width(),
+        shot.height()
+    );
     image::imageops::crop_imm(&shot, r[0], r[1], r[2], r[3]).to_image()
 }
 
@@ -409,11 +385,15 @@ fn watch_the_canvas_fill(
     runtime: &tokio::runtime::Handle,
     mut grpc: GrpcClient,
 ) {
-    let (width, height) = (
-        b.evaluate("document.getElementById('job-canvas').width").unwrap(),
-        b.evaluate("document.getElementById('job-canvas').height").unwrap(),
-    );
-    assert_eq!((width, height), (json!(WIDTH), json!(HEIGHT)), "canvas size = image size");
+    // The canvas takes the image's size once the job view has its facts.
+    b.wait_until(
+        "the canvas to take the image's size",
+        &format!(
+            "(c => c.width === {WIDTH} && c.height === {HEIGHT})(document.getElementById('job-canvas'))"
+        ),
+        STEP,
+    )
+    .unwrap();
     b.evaluate("window.sylvaFirstCanvas = document.getElementById('job-canvas').toDataURL()")
         .unwrap();
     b.wait_until(
@@ -430,6 +410,22 @@ fn watch_the_canvas_fill(
         "the job had finished when its canvas was first seen changing: {status}"
     );
     let filling_in_shot = canvas_in_screenshot(b, &filling_shot);
+    for hidden in ["#download-png", "#download-exr"] {
+        assert!(
+            !b.is_visible(hidden).unwrap(),
+            "{hidden} is shown while the job renders"
+        );
+    }
+    // Half-way, for the record.
+    b.wait_until(
+        "half of the tiles",
+        &format!(
+            "fetch('/api/jobs/{job}').then(r => r.json()).then(j => j.tiles_done >= 30 || j.state !== 'running')"
+        ),
+        JOB,
+    )
+    .unwrap();
+    b.save_screenshot(&shots.join("half.png")).unwrap();
 
     b.wait_until(
         "the job to be shown done",
@@ -437,14 +433,26 @@ fn watch_the_canvas_fill(
         JOB,
     )
     .unwrap();
+    // The PNG as its download link fetches it.
+    b.wait_visible("#download-png", STEP).unwrap();
+    b.wait_visible("#download-exr", STEP).unwrap();
+    let href = b
+        .evaluate("document.getElementById('download-png').getAttribute('href')")
+        .unwrap();
+    let href = href.as_str().unwrap();
+    assert!(
+        href.starts_with(&format!("/api/jobs/{job}/image.png")),
+        "the PNG link: {href}"
+    );
     let png = b
         .evaluate(&format!(
-            "fetch('/api/jobs/{job}/image.png').then(async r => {{
+            "fetch({}).then(async r => {{
                 const bytes = new Uint8Array(await r.arrayBuffer());
                 let s = '';
                 for (const x of bytes) s += String.fromCharCode(x);
                 return {{status: r.status, type: r.headers.get('content-type'), data: btoa(s)}};
-            }})"
+            }})",
+            js_string(href)
         ))
         .unwrap();
     assert_eq!(png["status"], json!(200), "{png}");
@@ -456,7 +464,10 @@ fn watch_the_canvas_fill(
         .block_on(client::fetch_output(&mut grpc, job, "png"))
         .unwrap();
     assert!(png == over_grpc, "the dashboard's PNG is the job's output");
-    assert!(png == reference_render(scene).unwrap().1, "and the scene's image");
+    assert!(
+        png == reference_render(scene).unwrap().1,
+        "and the scene's image"
+    );
     let image = image::load_from_memory(&png).unwrap().to_rgba8();
 
     // The finished canvas: within 1/255 of the PNG (it may take a moment after the state).
@@ -536,19 +547,35 @@ fn cancel_through_the_dialog(b: &mut Browser, shots: &Path, done: &str, job: &st
     assert_eq!(done_cancel, json!(false), "a finished job offers no cancel");
 
     b.click(&cancel).unwrap();
-    b.wait_until("the confirmation dialog", "document.getElementById('confirm').open", STEP)
+    b.wait_until(
+        "the confirmation dialog",
+        "document.getElementById('confirm').open",
+        STEP,
+    )
+    .unwrap();
+    b.save_screenshot(&shots.join("cancel-confirm.png"))
         .unwrap();
-    b.save_screenshot(&shots.join("cancel-confirm.png")).unwrap();
     b.click("#confirm-no").unwrap();
-    b.wait_until("the dialog to close", "!document.getElementById('confirm').open", STEP)
-        .unwrap();
+    b.wait_until(
+        "the dialog to close",
+        "!document.getElementById('confirm').open",
+        STEP,
+    )
+    .unwrap();
     std::thread::sleep(Duration::from_millis(500));
     let state = get_json(b, &format!("/api/jobs/{job}"))["state"].clone();
-    assert!(state == json!("running") || state == json!("queued"), "after 'no': {state}");
+    assert!(
+        state == json!("running") || state == json!("queued"),
+        "after 'no': {state}"
+    );
 
     b.click(&cancel).unwrap();
-    b.wait_until("the confirmation dialog", "document.getElementById('confirm').open", STEP)
-        .unwrap();
+    b.wait_until(
+        "the confirmation dialog",
+        "document.getElementById('confirm').open",
+        STEP,
+    )
+    .unwrap();
     b.click("#confirm-yes").unwrap();
     b.wait_until(
         "the second job's row to say cancelled",
@@ -557,14 +584,21 @@ fn cancel_through_the_dialog(b: &mut Browser, shots: &Path, done: &str, job: &st
     )
     .unwrap();
     b.save_screenshot(&shots.join("cancelled.png")).unwrap();
-    assert_eq!(get_json(b, &format!("/api/jobs/{job}"))["state"], json!("cancelled"));
+    assert_eq!(
+        get_json(b, &format!("/api/jobs/{job}"))["state"],
+        json!("cancelled")
+    );
 }
 
 /// The jobs view on a phone-size viewport fits the screen's width.
 fn phone_sized(b: &mut Browser, shots: &Path) {
     b.set_viewport(390, 844, 2.0, true).unwrap();
-    b.wait_until("the page to lay out for the phone", "innerWidth === 390", STEP)
-        .unwrap();
+    b.wait_until(
+        "the page to lay out for the phone",
+        "innerWidth === 390",
+        STEP,
+    )
+    .unwrap();
     std::thread::sleep(Duration::from_millis(200));
     let widths = b
         .evaluate("[document.documentElement.scrollWidth, innerWidth]")
@@ -578,16 +612,18 @@ fn phone_sized(b: &mut Browser, shots: &Path) {
     b.set_viewport(w, h, 1.0, false).unwrap();
 }
 
-/// Logging out ends the session: the page shows the login again.
+/// Logging out (the page's button) ends the session: the page shows the login again, also
+/// after a reload.
 fn log_out(b: &mut Browser, url: &str, shots: &Path) {
-    let answer = post(b, "/api/logout", &json!({}), true);
-    assert_eq!(answer["status"].as_u64().map(|s| s / 100), Some(2), "{answer}");
-    b.navigate(url).unwrap();
+    b.click("#logout").unwrap();
     b.wait_visible("#login", STEP).unwrap();
     assert!(!b.is_visible("#app").unwrap());
     let session = b
         .evaluate("fetch('/api/session').then(r => r.status)")
         .unwrap();
     assert_eq!(session, json!(401));
+    b.navigate(url).unwrap();
+    b.wait_visible("#login", STEP).unwrap();
+    assert!(!b.is_visible("#app").unwrap());
     b.save_screenshot(&shots.join("logged-out.png")).unwrap();
 }
