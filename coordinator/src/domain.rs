@@ -11,7 +11,7 @@ use std::sync::Arc;
 
 use sha2::Digest as _;
 use sylva_core::scene::ToneMapper;
-use sylva_core::tile::{Tile, TileImage};
+use sylva_core::tile::{Tile, TileImage, TileSums};
 use sylva_proto::digest::BlobDigest;
 
 use crate::error::CoordinatorError;
@@ -104,6 +104,10 @@ pub struct JobSpec {
     pub scene: BlobDigest,
     /// The files the scene refers to.
     pub assets: Vec<Asset>,
+    /// Render progressively: every tile in passes of the canonical sample groups
+    /// ([`sylva_core::tile::sample_passes`]), pass 0 of the whole frame first, each pass a tile
+    /// task; the final image is bit-identical to the job without it.
+    pub progressive: bool,
 }
 
 /// An accepted job.
@@ -117,6 +121,8 @@ pub struct SubmittedJob {
     pub lighting_tasks: u32,
     /// Frames in the job (1 unless its scene has a `[sequence]`).
     pub frames_total: u32,
+    /// Passes per tile: 1, or for a progressive job its sample groups.
+    pub passes_per_tile: u32,
 }
 
 /// What one scheduler task of a job is.
@@ -126,6 +132,14 @@ pub enum TaskKind {
     Lighting(usize),
     /// Render this tile.
     Tile(Tile),
+    /// Render samples `samples` of this tile and return their sums: one pass of a progressive
+    /// job.
+    TilePass {
+        /// The pixels.
+        tile: Tile,
+        /// The pass's samples (one canonical sample group).
+        samples: std::ops::Range<u32>,
+    },
 }
 
 /// The work of one assignment.
@@ -133,6 +147,13 @@ pub enum TaskKind {
 pub enum TaskSpec {
     /// Render the pixels of one tile.
     Tile(Tile),
+    /// Render samples `samples` of one tile and return their sums (a progressive pass).
+    TilePass {
+        /// The pixels.
+        tile: Tile,
+        /// The pass's samples (one canonical sample group).
+        samples: std::ops::Range<u32>,
+    },
     /// Solve one species' lattice-Boltzmann lighting.
     Lighting {
         /// Index of the species in the scene's `[[species]]` list.
@@ -181,6 +202,8 @@ pub enum WorkerCommand {
 pub enum TaskResult {
     /// A tile's pixels.
     Tile(TileImage),
+    /// A progressive pass's per-pixel sums.
+    Sums(TileSums),
     /// A species lighting blob in the sylva-lb format (checked by the coordinator before use).
     Lighting(Vec<u8>),
 }
@@ -315,6 +338,12 @@ pub struct Progress {
     /// Tiles in the framebuffer per frame (frame order; `tiles_total / frames_total` each at
     /// most).
     pub frame_tiles_done: Vec<u32>,
+    /// Passes per tile: 1, or for a progressive job its sample groups.
+    pub passes_per_tile: u32,
+    /// Pass tasks folded into their tiles (equal to `tiles_done` at one pass per tile).
+    pub passes_done: u32,
+    /// Pass tasks in the job: `tiles_total × passes_per_tile`.
+    pub passes_total: u32,
 }
 
 /// A job's state and progress.
@@ -336,9 +365,10 @@ pub struct JobStatus {
     pub height: u32,
 }
 
-/// A finished tile for watchers: its linear pixels (shared, not copied per watcher) and the
-/// job's display transform, so that each watcher tone-maps only the layer it shows, outside the
-/// hub's lock ([`TilePreview::rgb8`] for the gRPC preview, the dashboard for its layers).
+/// A finished tile for watchers, or a progressive job's tile after a pass (its estimate from
+/// the samples so far): its linear pixels (shared, not copied per watcher) and the job's display
+/// transform, so that each watcher tone-maps only the layer it shows, outside the hub's lock
+/// ([`TilePreview::rgb8`] for the gRPC preview, the dashboard for its layers).
 #[derive(Clone, Debug, PartialEq)]
 pub struct TilePreview {
     /// Where it belongs.
@@ -351,8 +381,13 @@ pub struct TilePreview {
     pub exposure_ev: f32,
     /// The job's tone mapper.
     pub tone_mapper: ToneMapper,
-    /// Dispatch-to-result time of the attempt that rendered it, seconds (0 when unknown).
+    /// Dispatch-to-result time of the attempts that rendered it (every pass so far), seconds
+    /// (0 when unknown).
     pub seconds: f32,
+    /// Samples per pixel in this estimate (the scene's count once the tile is finished).
+    pub samples: u32,
+    /// Passes folded into it, 1-based (the job's passes per tile once finished).
+    pub passes_done: u32,
 }
 
 impl TilePreview {
@@ -450,7 +485,7 @@ pub struct LayerPixels {
 pub enum JobEvent {
     /// Counters after a change (throttled to 10 per second).
     Progress(JobStatus),
-    /// A tile entered the framebuffer.
+    /// A tile entered the framebuffer, or a pass of a progressive job's tile was folded in.
     Tile(TilePreview),
     /// The job ended; nothing follows.
     Finished(JobStatus),
@@ -473,10 +508,33 @@ pub struct WorkerStatus {
     pub tasks_failed: u64,
     /// True after its drain message.
     pub draining: bool,
-    /// What it runs now: the labels of its leased tasks, each with its job's id.
-    pub current_tasks: Vec<String>,
+    /// What it runs now: its leased tasks.
+    pub current_tasks: Vec<CurrentTask>,
     /// Milliseconds since it was last heard from (heartbeat or any message).
     pub last_seen_ms: u64,
+}
+
+/// A task a worker runs now.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct CurrentTask {
+    /// Its job.
+    pub job: JobId,
+    /// The job's owner (who may see which job it is).
+    pub owner: String,
+    /// The task (its tile and frame, or species solve).
+    pub label: String,
+}
+
+impl CurrentTask {
+    /// How a listing for `caller` names it: its job and task for the job's owner and admins,
+    /// nothing that identifies another user's job (job ids are secrets) for anyone else.
+    pub fn describe_for(&self, caller: &crate::auth::Caller) -> String {
+        if caller.may_access(&self.owner) {
+            format!("job {}: {}", job_id_string(self.job), self.label)
+        } else {
+            "another user's task".to_string()
+        }
+    }
 }
 
 /// The encoded outputs of a finished job: files in the coordinator's data folder, kept until the

@@ -63,11 +63,11 @@ impl Ledger {
     /// Every connected worker, with the labels of the tasks it runs.
     pub(crate) fn workers_now(&self) -> Vec<WorkerStatus> {
         self.workers.statuses(&self.sched, |job, task| {
-            let id = crate::domain::job_id_string(job);
-            match self.jobs.get(job) {
-                Some(j) => format!("job {id}: {}", j.task_label(task)),
-                None => format!("job {id}"),
-            }
+            self.jobs.get(job).map(|j| crate::domain::CurrentTask {
+                job,
+                owner: j.owner.clone(),
+                label: j.task_label(task),
+            })
         })
     }
 }
@@ -212,6 +212,7 @@ impl Hub {
         let folder = files.name();
         let (scene_toml, scene_digest, assets) = valid.recorded_parts();
         let (scene_toml, assets) = (scene_toml.to_string(), assets.to_vec());
+        let progressive = valid.progressive();
         let storage = JobStorage {
             pins,
             files,
@@ -231,6 +232,7 @@ impl Hub {
             assets: &assets,
             folder: &folder,
             submitted_unix_ms: unix_ms_now(),
+            progressive,
         });
         if let Err(e) = recorded {
             // Not durable, so not accepted: the client may submit again.
@@ -244,6 +246,7 @@ impl Hub {
             tiles_total: record.tiles_total(),
             lighting_tasks: record.lighting_total(),
             frames_total: record.frames_total(),
+            passes_per_tile: record.passes_per_tile(),
         };
         ledger.jobs.insert(id, record);
         self.forget_old_jobs(&mut ledger, now);
@@ -289,9 +292,9 @@ impl Hub {
         (jobs, ledger.workers_now())
     }
 
-    /// Job `id` with its latest failures and its tiles' timings.
-    pub fn job_detail(&self, id: JobId) -> Result<JobDetail, CoordinatorError> {
-        Ok(self.lock().jobs.find(id)?.detail(id))
+    /// Job `id` with its latest failures and, `with_tiles`, its tiles' timings (else none).
+    pub fn job_detail(&self, id: JobId, with_tiles: bool) -> Result<JobDetail, CoordinatorError> {
+        Ok(self.lock().jobs.find(id)?.detail(id, with_tiles))
     }
 
     /// The name of job `id`'s indirect layer: `lb`, `path` or `ambient` (no indirect layer of
@@ -344,7 +347,7 @@ impl Hub {
         }
         Snapshot {
             tasks: ledger.sched.task_counts(),
-            workers: ledger.workers.statuses(&ledger.sched, |_, _| String::new()),
+            workers: ledger.workers.statuses(&ledger.sched, |_, _| None),
             jobs,
             blob_store_bytes: self.blobs.stored_bytes(),
             blob_store_capacity_bytes: self.config.max_blob_store_bytes,

@@ -61,7 +61,12 @@ async fn login(addr: std::net::SocketAddr, token: &str) -> String {
 
 /// The scene text and its mesh as the submit form sends them.
 fn scene_request(dir: &std::path::Path, width: u32, name: &str) -> serde_json::Value {
-    let path = tiny_tree_scene(dir, width, 32, 8, 1).unwrap();
+    scene_request_spp(dir, width, 1, name)
+}
+
+/// [`scene_request`] at `spp` samples per pixel.
+fn scene_request_spp(dir: &std::path::Path, width: u32, spp: u32, name: &str) -> serde_json::Value {
+    let path = tiny_tree_scene(dir, width, 32, 8, spp).unwrap();
     let scene = std::fs::read_to_string(&path).unwrap();
     let mesh = std::fs::read(dir.join("tiny_tree.obj")).unwrap();
     json!({
@@ -450,8 +455,26 @@ async fn a_running_job_shows_its_frame_so_far_and_is_cancelled_by_its_owner_only
     assert_eq!(listed[0]["state"], "running");
     assert_eq!(listed[0]["may_cancel"], true);
 
-    // Bob may not cancel it; Alice may.
+    // Bob sees that the worker is busy, not with which job: job ids are secrets, on the
+    // dashboard and in gRPC's ListJobs alike.
     let bob = login(addr, BOB).await;
+    let seen = http::get(addr, "/api/workers", Some(&bob)).await.unwrap();
+    let seen = String::from_utf8_lossy(&seen.body).into_owned();
+    assert!(
+        !seen.contains(&job) && seen.contains("another user's task"),
+        "{seen}"
+    );
+    let mut bob_grpc = farm.client_with(&token(BOB)).await.unwrap();
+    let listed = sylva_coordinator::client::RenderApi::list_jobs(&mut bob_grpc)
+        .await
+        .unwrap();
+    let tasks = &listed.workers[0].current_tasks;
+    assert!(
+        !tasks.is_empty() && tasks.iter().all(|t| !t.contains(&job)),
+        "{tasks:?}"
+    );
+
+    // Bob may not cancel it; Alice may.
     let path = format!("/api/jobs/{job}/cancel");
     let r = http::json(addr, "POST", &path, Some(&bob), &json!({}))
         .await
@@ -470,5 +493,150 @@ async fn a_running_job_shows_its_frame_so_far_and_is_cancelled_by_its_owner_only
         .await
         .unwrap();
     assert_eq!(r.status, 409, "{:?}", r.json());
+    farm.shutdown().await.unwrap();
+}
+
+/// A request over TLS trusting `ca_pem`: the whole answer as text (HTTP/1.0, no ALPN).
+async fn https(addr: std::net::SocketAddr, ca_pem: &[u8], request: String) -> String {
+    use tokio::io::{AsyncReadExt as _, AsyncWriteExt as _};
+    use tokio_rustls::rustls;
+    let text = String::from_utf8(ca_pem.to_vec()).unwrap();
+    let body: String = text.lines().filter(|l| !l.starts_with("-----")).collect();
+    let der = base64::engine::general_purpose::STANDARD
+        .decode(body)
+        .unwrap();
+    let mut roots = rustls::RootCertStore::empty();
+    roots.add(der.into()).unwrap();
+    // ring is rustls' only provider in this build (tonic's `tls-ring`), so it is the default;
+    // rustls 0.23.49 deprecates the shortcut in favour of naming a provider, which for ring is
+    // deprecated too (no post-quantum key exchange), irrelevant to a loopback test.
+    #[allow(deprecated)]
+    let config = rustls::ClientConfig::builder()
+        .with_root_certificates(roots)
+        .with_no_client_auth();
+    let connector = tokio_rustls::TlsConnector::from(Arc::new(config));
+    let tcp = tokio::net::TcpStream::connect(addr).await.unwrap();
+    let name = rustls::pki_types::ServerName::try_from("localhost").unwrap();
+    let mut tls = connector.connect(name, tcp).await.unwrap();
+    tls.write_all(request.as_bytes()).await.unwrap();
+    let mut out = Vec::new();
+    // The server may close without a TLS close_notify; what arrived is the answer.
+    let _ = tls.read_to_end(&mut out).await;
+    String::from_utf8_lossy(&out).into_owned()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn the_dashboard_speaks_https_with_the_coordinators_certificate_and_secure_cookies() {
+    use sylva_coordinator::ServerTls;
+    let ca = sylva_tests::certs::TestCa::new().unwrap();
+    let (cert_pem, key_pem) = ca.issue(&["localhost", "127.0.0.1"]).unwrap();
+    let config = CoordinatorConfig {
+        tls: Some(ServerTls {
+            cert_pem,
+            key_pem,
+            client_ca_pem: None,
+        }),
+        ..config()
+    };
+    let credentials = Credentials {
+        token: BearerToken::new(ADMIN, "test").unwrap(),
+        tls: sylva_proto::tls::ClientTls::from_pem(Some(ca.pem()), None),
+    };
+    let farm = Farm::start_with_dashboard(config, credentials)
+        .await
+        .unwrap();
+    let addr = farm.dashboard_addr().unwrap();
+
+    let answer = https(
+        addr,
+        &ca.pem(),
+        format!("GET /api/jobs HTTP/1.0\r\nHost: {addr}\r\n\r\n"),
+    )
+    .await;
+    assert!(answer.starts_with("HTTP/1.0 401"), "{answer}");
+    let body = format!(r#"{{"token": "{ALICE}"}}"#);
+    let answer = https(
+        addr,
+        &ca.pem(),
+        format!(
+            "POST /api/login HTTP/1.0\r\nHost: {addr}\r\nContent-Type: application/json\r\nContent-Length: {}\r\n\r\n{body}",
+            body.len()
+        ),
+    )
+    .await;
+    assert!(answer.starts_with("HTTP/1.0 200"), "{answer}");
+    let cookie_line = answer
+        .lines()
+        .find(|l| l.to_ascii_lowercase().starts_with("set-cookie:"))
+        .unwrap();
+    assert!(cookie_line.contains("; Secure"), "{cookie_line}");
+
+    // Plain HTTP to the TLS port gets no dashboard.
+    let plain = http::get(addr, "/api/session", None).await;
+    assert!(plain.is_err() || plain.unwrap().status != 401);
+    farm.shutdown().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_progressive_submission_refines_every_tile_pass_by_pass_into_the_one_pass_image() {
+    let dir = tempfile::tempdir().unwrap();
+    let farm = farm(Duration::from_millis(5)).await;
+    let addr = farm.dashboard_addr().unwrap();
+    let alice = login(addr, ALICE).await;
+    let mut request = scene_request_spp(dir.path(), 32, 8, "progressive");
+    request["progressive"] = json!(true);
+    let r = http::json(addr, "POST", "/api/submit", Some(&alice), &request)
+        .await
+        .unwrap();
+    assert_eq!(r.status, 201, "{:?}", r.json());
+    let job = r.json().unwrap()["job"].as_str().unwrap().to_string();
+    let mut events = SseStream::open(addr, &format!("/api/jobs/{job}/events"), Some(&alice))
+        .await
+        .unwrap();
+    // 8 spp: passes of 1, 1, 2 and 4 samples, so estimates of 1, 2, 4 and 8 samples per tile.
+    let mut seen: std::collections::BTreeMap<(u64, u64), Vec<u64>> = Default::default();
+    let finished = within(async {
+        loop {
+            let e = events
+                .next()
+                .await
+                .unwrap()
+                .expect("the stream ends with `finished`");
+            match e.event.as_str() {
+                "tile" => {
+                    let t: serde_json::Value = serde_json::from_str(&e.data).unwrap();
+                    let key = (t["x"].as_u64().unwrap(), t["y"].as_u64().unwrap());
+                    seen.entry(key)
+                        .or_default()
+                        .push(t["samples"].as_u64().unwrap());
+                }
+                "finished" => break serde_json::from_str::<serde_json::Value>(&e.data).unwrap(),
+                _ => {}
+            }
+        }
+    })
+    .await;
+    assert_eq!(finished["state"], "done", "{finished}");
+    assert_eq!(finished["passes_per_tile"], 4);
+    assert_eq!(finished["passes_done"], finished["passes_total"]);
+    // Each tile refines (the stream opened after submission may have missed a tile's first
+    // pass), ending at the full count.
+    assert_eq!(seen.len(), 16, "{seen:?}");
+    for (tile, samples) in &seen {
+        assert!(
+            samples.windows(2).all(|w| w[0] < w[1]),
+            "{tile:?}: {samples:?}"
+        );
+        assert_eq!(samples.last(), Some(&8), "{tile:?}: {samples:?}");
+    }
+    assert!(seen.values().any(|s| s.len() >= 3), "{seen:?}");
+    let png = http::get(addr, &format!("/api/jobs/{job}/image.png"), Some(&alice))
+        .await
+        .unwrap();
+    let (_, reference_png) = sylva_tests::reference_render(&dir.path().join("scene.toml")).unwrap();
+    assert_eq!(
+        png.body, reference_png,
+        "the progressive image is the one-pass image"
+    );
     farm.shutdown().await.unwrap();
 }

@@ -59,6 +59,9 @@ pub(super) fn status_json(s: &JobStatus, caller: &Caller) -> Value {
         "eta_s": p.eta_s,
         "elapsed_s": p.elapsed_s,
         "failed_attempts": p.failed_attempts,
+        "passes_per_tile": p.passes_per_tile,
+        "passes_done": p.passes_done,
+        "passes_total": p.passes_total,
         "rays_cast": p.rays_cast,
         "width": s.width,
         "height": s.height,
@@ -133,7 +136,7 @@ pub(super) async fn jobs(
     let mut out = Vec::new();
     for s in jobs.iter().filter(|s| caller.may_access(&s.owner)) {
         // A job forgotten between the two calls is left out.
-        if let Ok(d) = app.hub.job_detail(s.job) {
+        if let Ok(d) = app.hub.job_detail(s.job, false) {
             out.push(detail_json(&d, &caller, false));
         }
     }
@@ -148,7 +151,11 @@ pub(super) async fn job(
 ) -> Result<Json<Value>, ApiError> {
     let caller = caller(&app, &headers)?;
     let job = own_job(&app, &caller, &id)?;
-    Ok(Json(detail_json(&app.hub.job_detail(job)?, &caller, true)))
+    Ok(Json(detail_json(
+        &app.hub.job_detail(job, true)?,
+        &caller,
+        true,
+    )))
 }
 
 /// `POST /api/jobs/{id}/cancel`: cancels a running job (the owner's or an admin's).
@@ -164,7 +171,7 @@ pub(super) async fn cancel(
     Ok(Json(status_json(&status, &caller)))
 }
 
-fn worker_json(w: &WorkerStatus) -> Value {
+fn worker_json(w: &WorkerStatus, caller: &Caller) -> Value {
     let c = &w.capabilities;
     let state = if w.draining {
         "draining"
@@ -183,7 +190,11 @@ fn worker_json(w: &WorkerStatus) -> Value {
         "memory_bytes": c.memory_bytes,
         "version": c.version,
         "state": state,
-        "current_tasks": w.current_tasks,
+        "current_tasks": w
+            .current_tasks
+            .iter()
+            .map(|t| t.describe_for(caller))
+            .collect::<Vec<_>>(),
         "tasks_in_flight": w.tasks_in_flight,
         "tasks_done": w.tasks_done,
         "tasks_failed": w.tasks_failed,
@@ -191,38 +202,17 @@ fn worker_json(w: &WorkerStatus) -> Value {
     })
 }
 
-/// `GET /api/workers`: every connected worker. A submitter sees the labels only of its own
-/// jobs' tasks.
+/// `GET /api/workers`: every connected worker. A submitter sees which job and task a worker
+/// runs only for its own jobs.
 pub(super) async fn workers(
     State(app): State<App>,
     headers: HeaderMap,
 ) -> Result<Json<Value>, ApiError> {
     let caller = caller(&app, &headers)?;
-    let (jobs, workers) = app.hub.overview();
-    let visible: Vec<String> = jobs
-        .iter()
-        .filter(|j| caller.may_access(&j.owner))
-        .map(|j| format!("job {}:", job_id_string(j.job)))
-        .collect();
-    let out: Vec<Value> = workers
-        .iter()
-        .map(|w| {
-            let mut v = worker_json(w);
-            v["current_tasks"] = w
-                .current_tasks
-                .iter()
-                .map(|t| {
-                    if visible.iter().any(|p| t.starts_with(p.as_str())) {
-                        json!(t)
-                    } else {
-                        json!("another user's task")
-                    }
-                })
-                .collect();
-            v
-        })
-        .collect();
-    Ok(Json(Value::Array(out)))
+    let (_, workers) = app.hub.overview();
+    Ok(Json(
+        workers.iter().map(|w| worker_json(w, &caller)).collect(),
+    ))
 }
 
 #[derive(Deserialize)]
@@ -281,7 +271,8 @@ pub(super) struct Submit {
     /// File name as the scene spells it → base64 contents.
     #[serde(default)]
     assets: std::collections::BTreeMap<String, String>,
-    /// A quick first pass, then refinement passes.
+    /// A quick first pass over the frame, then refinement passes doubling the samples (the
+    /// image is byte-identical to one pass).
     #[serde(default)]
     progressive: bool,
 }
@@ -301,12 +292,6 @@ pub(super) async fn submit(
         assets,
         progressive,
     } = json_body(&headers, body, MAX_SUBMIT_BYTES).await?;
-    if progressive {
-        return Err(ApiError::new(
-            StatusCode::NOT_IMPLEMENTED,
-            "progressive rendering is not available on this coordinator",
-        ));
-    }
     let hub = std::sync::Arc::clone(&app.hub);
     let owner = caller.name.clone();
     let outcome =
@@ -343,6 +328,7 @@ pub(super) async fn submit(
                 owner,
                 scene: scene_digest,
                 assets: spec_assets,
+                progressive,
             };
             match hub.submit(spec) {
                 Ok(job) => Ok(Ok(job_id_string(job.job))),
