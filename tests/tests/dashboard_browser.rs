@@ -108,6 +108,9 @@ async fn the_dashboard_logs_in_renders_lists_workers_cancels_and_refuses_strange
 
     // The browser is synchronous: it runs on a blocking thread (and is killed there if a step
     // panics), calling back into the runtime for the gRPC checks.
+    // What the first job's image must be, rendered before it is submitted.
+    let expected_png = reference_render(&first).unwrap().1;
+    let expected = image::load_from_memory(&expected_png).unwrap().to_rgba8();
     tokio::task::spawn_blocking(move || {
         let mut b = Browser::launch().unwrap_or_else(|e| panic!("{e:#}"));
         let grpc = |t: &str| {
@@ -117,7 +120,15 @@ async fn the_dashboard_logs_in_renders_lists_workers_cancels_and_refuses_strange
         };
         refused_without_a_session(&mut b, &url, None);
         let first_job = log_in_and_submit(&mut b, &url, &shots, &first);
-        watch_the_canvas_fill(&mut b, &shots, &first, &first_job, &runtime, grpc(ALICE));
+        watch_the_canvas_fill(
+            &mut b,
+            &shots,
+            &expected,
+            &expected_png,
+            &first_job,
+            &runtime,
+            grpc(ALICE),
+        );
         list_the_workers(&mut b, &shots);
         let mut alice = grpc(ALICE);
         let second_job = runtime.block_on(async {
@@ -380,7 +391,8 @@ fn canvas_in_screenshot(b: &mut Browser, png: &[u8]) -> image::RgbaImage {
 fn watch_the_canvas_fill(
     b: &mut Browser,
     shots: &Path,
-    scene: &Path,
+    expected: &image::RgbaImage,
+    expected_png: &[u8],
     job: &str,
     runtime: &tokio::runtime::Handle,
     mut grpc: GrpcClient,
@@ -394,20 +406,22 @@ fn watch_the_canvas_fill(
         STEP,
     )
     .unwrap();
-    b.evaluate("window.sylvaFirstCanvas = document.getElementById('job-canvas').toDataURL()")
-        .unwrap();
-    b.wait_until(
-        "a tile to be drawn on the canvas",
-        "document.getElementById('job-canvas').toDataURL() !== window.sylvaFirstCanvas",
-        JOB,
-    )
-    .unwrap();
+    // The first tile of the final image (the scene rendered directly, which the job's PNG must
+    // equal) appears on the canvas while the job runs.
+    let deadline = std::time::Instant::now() + JOB;
+    while tiles_matching(&canvas_pixels(b), expected) == 0 {
+        assert!(
+            std::time::Instant::now() < deadline,
+            "no tile of the image appeared on the canvas within {JOB:?}"
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
     let filling_shot = b.save_screenshot(&shots.join("filling.png")).unwrap();
     let filling = canvas_pixels(b);
     let status = get_json(b, &format!("/api/jobs/{job}"));
     assert!(
         status["tiles_done"].as_u64().unwrap() < 60,
-        "the job had finished when its canvas was first seen changing: {status}"
+        "the job had finished when its first tile was seen on the canvas: {status}"
     );
     let filling_in_shot = canvas_in_screenshot(b, &filling_shot);
     for hidden in ["#download-png", "#download-exr"] {
@@ -464,10 +478,7 @@ fn watch_the_canvas_fill(
         .block_on(client::fetch_output(&mut grpc, job, "png"))
         .unwrap();
     assert!(png == over_grpc, "the dashboard's PNG is the job's output");
-    assert!(
-        png == reference_render(scene).unwrap().1,
-        "and the scene's image"
-    );
+    assert!(png == expected_png, "and the scene's image");
     let image = image::load_from_memory(&png).unwrap().to_rgba8();
 
     // The finished canvas: within 1/255 of the PNG (it may take a moment after the state).
