@@ -5,9 +5,10 @@
 //! comparisons; [`tiny_tree_scene`] is a small scene that keeps the suite fast on two cores;
 //! [`backend::TestBackend`] wraps a real backend with delays, batches, failures and counters;
 //! [`certs::TestCa`] makes the TLS tests' certificates; [`http`] is the dashboard tests' HTTP
-//! client.
+//! client and [`browser::Browser`] drives headless Chromium for its browser test.
 
 pub mod backend;
+pub mod browser;
 pub mod certs;
 pub mod http;
 
