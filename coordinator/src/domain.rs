@@ -443,6 +443,9 @@ pub struct JobDetail {
 /// store and the log).
 pub const MAX_FAILURE_NOTES: usize = 20;
 
+/// The most characters of a failure's message a listing keeps.
+pub const MAX_FAILURE_NOTE_CHARS: usize = 2000;
+
 /// A layer of a job's frame a live view can show.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum ViewLayer {

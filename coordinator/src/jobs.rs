@@ -32,7 +32,7 @@ use crate::config::AdmissionLimits;
 use crate::domain::{
     job_id_string, Asset, Assignment, FailureNote, JobDetail, JobEvent, JobId, JobSpec, JobState,
     JobStatus, LayerPixels, Outputs, Progress, TaskKind, TaskSpec, TilePreview, TileTiming,
-    ViewLayer, WorkerId, MAX_FAILURE_NOTES,
+    ViewLayer, WorkerId, MAX_FAILURE_NOTES, MAX_FAILURE_NOTE_CHARS,
 };
 use crate::error::CoordinatorError;
 use crate::frame_store::{disk_bytes_for, FrameTarget, JobFiles, Placement};
@@ -1539,8 +1539,13 @@ impl JobRecord {
         }
     }
 
-    /// Keeps a failed attempt for listings (the latest [`MAX_FAILURE_NOTES`]).
-    pub(crate) fn note_failure(&mut self, note: FailureNote) {
+    /// Keeps a failed attempt for listings (the latest [`MAX_FAILURE_NOTES`], each message cut
+    /// to [`MAX_FAILURE_NOTE_CHARS`]).
+    pub(crate) fn note_failure(&mut self, mut note: FailureNote) {
+        if let Some((cut, _)) = note.message.char_indices().nth(MAX_FAILURE_NOTE_CHARS) {
+            note.message.truncate(cut);
+            note.message.push('…');
+        }
         if self.failures.len() == MAX_FAILURE_NOTES {
             self.failures.pop_front();
         }

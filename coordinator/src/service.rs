@@ -186,8 +186,15 @@ impl Coordinator {
             .serve_with_incoming_shutdown(TcpListenerStream::new(listener), closing)
             .await;
         ticker.abort();
-        if let Some(dashboard) = dashboard {
-            let _ = dashboard.await;
+        if let Some(mut dashboard) = dashboard {
+            // Its graceful end waits for downloads in flight; a slow one is cut off.
+            if tokio::time::timeout(DASHBOARD_DRAIN, &mut dashboard)
+                .await
+                .is_err()
+            {
+                tracing::warn!("the dashboard's connections outlived the shutdown; closing them");
+                dashboard.abort();
+            }
         }
         Ok(result?)
     }
@@ -282,6 +289,9 @@ pub fn start_with_dashboard(
         server,
     })
 }
+
+/// How long a stopping coordinator lets the dashboard's open connections (downloads) finish.
+const DASHBOARD_DRAIN: Duration = Duration::from_secs(10);
 
 /// How long a stopped coordinator waits for the tasks still holding its hub (worker uplinks
 /// and watchers ending, an encoding in flight) before it returns anyway.

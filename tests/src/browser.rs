@@ -106,6 +106,20 @@ pub fn chromium_program() -> anyhow::Result<PathBuf> {
 }
 
 impl Browser {
+    /// [`Self::launch`] for test `test`, as the GPU tests treat a missing adapter: without
+    /// Chromium it panics when `CI=true` (CI installs it) and otherwise says the test is skipped
+    /// and how to run it, returning `None`. Any other launch failure panics.
+    pub fn launch_for(test: &str) -> Option<Browser> {
+        if let Err(why) = chromium_program() {
+            if std::env::var("CI").as_deref() == Ok("true") {
+                panic!("{test}: CI=true and no Chromium: {why:#}");
+            }
+            eprintln!("SKIPPED {test}: {why:#}");
+            return None;
+        }
+        Some(Self::launch().unwrap_or_else(|e| panic!("{test}: {e:#}")))
+    }
+
     /// Starts headless Chromium with a fresh profile and opens a page on `about:blank` with the
     /// [`DESKTOP_VIEWPORT`].
     pub fn launch() -> anyhow::Result<Browser> {
@@ -559,7 +573,12 @@ mod tests {
 
     #[test]
     fn evaluate_returns_values_awaits_promises_and_names_exceptions() {
-        let mut b = Browser::launch().unwrap();
+        let mut b = match Browser::launch_for(
+            "evaluate_returns_values_awaits_promises_and_names_exceptions",
+        ) {
+            Some(b) => b,
+            None => return,
+        };
         assert_eq!(b.evaluate("1 + 1").unwrap(), json!(2));
         assert_eq!(
             b.evaluate("({a: [1, 'x'], b: null})").unwrap(),
@@ -584,7 +603,10 @@ mod tests {
 
     #[test]
     fn a_page_is_typed_into_clicked_and_waited_for() {
-        let mut b = Browser::launch().unwrap();
+        let mut b = match Browser::launch_for("a_page_is_typed_into_clicked_and_waited_for") {
+            Some(b) => b,
+            None => return,
+        };
         b.navigate(&page(
             "<!doctype html><title>t</title>
              <input id=name><textarea id=text></textarea>
@@ -642,7 +664,11 @@ mod tests {
 
     #[test]
     fn screenshots_are_pngs_of_the_viewport_desktop_or_phone() {
-        let mut b = Browser::launch().unwrap();
+        let mut b =
+            match Browser::launch_for("screenshots_are_pngs_of_the_viewport_desktop_or_phone") {
+                Some(b) => b,
+                None => return,
+            };
         b.navigate(&page(
             "<!doctype html><meta name=viewport content='width=device-width'>
              <body style='margin:0;background:rgb(200,30,40)'>",
@@ -661,7 +687,10 @@ mod tests {
 
     #[test]
     fn dropping_the_browser_ends_its_processes() {
-        let b = Browser::launch().unwrap();
+        let b = match Browser::launch_for("dropping_the_browser_ends_its_processes") {
+            Some(b) => b,
+            None => return,
+        };
         let pid = b.pid();
         let profile = b.process._profile.path().display().to_string();
         assert!(Path::new(&format!("/proc/{pid}")).exists());

@@ -372,7 +372,7 @@ async fn a_scene_submitted_from_the_dashboard_streams_its_tiles_into_the_farms_p
     assert_eq!(r.status, 400);
 
     // The job's record: done, every tile timed, no failures.
-    let detail = http::get(addr, &format!("/api/jobs/{job}"), Some(&alice))
+    let detail = http::get(addr, &format!("/api/jobs/{job}?tiles=true"), Some(&alice))
         .await
         .unwrap();
     let detail = detail.json().unwrap();

@@ -112,7 +112,11 @@ async fn the_dashboard_logs_in_renders_lists_workers_cancels_and_refuses_strange
     let expected_png = reference_render(&first).unwrap().1;
     let expected = image::load_from_memory(&expected_png).unwrap().to_rgba8();
     tokio::task::spawn_blocking(move || {
-        let mut b = Browser::launch().unwrap_or_else(|e| panic!("{e:#}"));
+        let Some(mut b) = Browser::launch_for(
+            "the_dashboard_logs_in_renders_lists_workers_cancels_and_refuses_strangers",
+        ) else {
+            return;
+        };
         let grpc = |t: &str| {
             runtime
                 .block_on(GrpcClient::connect_with(&grpc_url, &token(t)))

@@ -25,6 +25,10 @@ const MAX_CHECK_BYTES: usize = 16 << 20;
 /// through `sylva submit`, which streams its files.
 pub const MAX_SUBMIT_BYTES: usize = 256 << 20;
 
+/// Submissions from browsers read, decoded and stored at once (each may hold a few times
+/// [`MAX_SUBMIT_BYTES`] while it is decoded); more are refused with 429 until one is done.
+static SUBMISSIONS: tokio::sync::Semaphore = tokio::sync::Semaphore::const_new(2);
+
 /// A job state as the page names it.
 pub(super) fn state_name(state: &JobState) -> &'static str {
     match state {
@@ -143,20 +147,31 @@ pub(super) async fn jobs(
     Ok(Json(Value::Array(out)))
 }
 
-/// `GET /api/jobs/{id}`: one job with its failures and every finished tile's time.
+#[derive(Deserialize)]
+pub(super) struct JobQuery {
+    /// Also list the finished tiles' times.
+    #[serde(default)]
+    tiles: bool,
+    /// Only those of this frame.
+    frame: Option<u32>,
+}
+
+/// `GET /api/jobs/{id}[?tiles=true[&frame=F]]`: one job with its failures and, asked, every
+/// finished tile's time (of frame `F`).
 pub(super) async fn job(
     State(app): State<App>,
     uri: Uri,
     headers: HeaderMap,
     Path(id): Path<String>,
+    axum::extract::Query(query): axum::extract::Query<JobQuery>,
 ) -> Result<Json<Value>, ApiError> {
     let caller = caller(&app, &uri, &headers)?;
     let job = own_job(&app, &caller, &id)?;
-    Ok(Json(detail_json(
-        &app.hub.job_detail(job, true)?,
-        &caller,
-        true,
-    )))
+    let mut detail = app.hub.job_detail(job, query.tiles)?;
+    if let Some(frame) = query.frame {
+        detail.tiles.retain(|t| t.frame == frame);
+    }
+    Ok(Json(detail_json(&detail, &caller, query.tiles)))
 }
 
 /// `POST /api/jobs/{id}/cancel`: cancels a running job (the owner's or an admin's).
@@ -291,6 +306,13 @@ pub(super) async fn submit(
 ) -> Result<(StatusCode, Json<Value>), ApiError> {
     let caller = acting_caller(&app, &uri, &headers)?;
     caller.require(&[Role::Submit], "submit jobs")?;
+    let _permit = SUBMISSIONS.try_acquire().map_err(|_| {
+        ApiError::new(
+            StatusCode::TOO_MANY_REQUESTS,
+            "two submissions from browsers are being stored now; try again in a moment (large \
+             scenes: sylva submit)",
+        )
+    })?;
     let Submit {
         name,
         scene,

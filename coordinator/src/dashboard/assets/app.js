@@ -205,11 +205,18 @@ async function cancelJob(job) {
   else loadJobs();
 }
 
+const openErrorLists = new Set(); // jobs whose failed-attempt list is unfolded
+
 function errorsCell(job) {
   const td = el("td", { class: "wrap" });
   if (job.error) td.append(el("div", { class: "error", text: job.error }));
   if (job.errors && job.errors.length) {
     const d = el("details");
+    d.open = openErrorLists.has(job.id);
+    d.addEventListener("toggle", () => {
+      if (d.open) openErrorLists.add(job.id);
+      else openErrorLists.delete(job.id);
+    });
     d.append(el("summary", { text: `${job.failed_attempts} failed attempt(s)` }));
     const ul = el("ul");
     for (const f of job.errors) {
@@ -252,6 +259,7 @@ async function loadJobs() {
 // ---- one job: the live view ----------------------------------------------------------------
 
 function closeLive() {
+  opening++;
   if (live && live.es) live.es.close();
   if (live && live.timer) clearInterval(live.timer);
   live = null;
@@ -299,14 +307,19 @@ function showErrors(j) {
 // The largest frame drawn on a canvas; larger jobs show their progress and downloads only.
 const MAX_CANVAS_PIXELS = 4096 * 4096;
 
+let opening = 0; // which openJob call is current: a later one (or leaving the view) wins
+
 async function openJob(id) {
   closeLive();
+  const mine = ++opening;
   let j;
-  try { j = await apiJson(`/api/jobs/${encodeURIComponent(id)}`); } catch (e) {
+  try { j = await apiJson(`/api/jobs/${encodeURIComponent(id)}?tiles=true&frame=0`); } catch (e) {
+    if (mine !== opening) return;
     $("#job-title").textContent = "Job";
     $("#job-note").textContent = e.message;
     return;
   }
+  if (mine !== opening || !location.hash.startsWith("#/job/")) return;
   live = { id, job: j, layer: $("#layer").value, frame: 0, tiles: new Map(), es: null, timer: null };
   $("#job-note").textContent = "";
   $("#job-errors").replaceChildren();
@@ -326,8 +339,8 @@ async function openJob(id) {
   if (!drawable) {
     $("#job-note").textContent = `A ${j.width}×${j.height} frame is too large to draw here; download it when done.`;
   }
-  canvas.width = heat.width = j.width;
-  canvas.height = heat.height = j.height;
+  canvas.width = heat.width = drawable ? j.width : 1;
+  canvas.height = heat.height = drawable ? j.height : 1;
   live.timer = setInterval(refreshJob, 3000);
   if (drawable) startStream();
 }
@@ -364,6 +377,7 @@ function startStream() {
   live.es = es;
   const ctx = $("#job-canvas").getContext("2d");
   es.addEventListener("tile", (ev) => {
+    if (!live || live.es !== es) return;
     const t = JSON.parse(ev.data);
     const raw = atob(t.rgba);
     const px = new Uint8ClampedArray(raw.length);
@@ -381,7 +395,11 @@ function startStream() {
     Object.assign(live.job, j);
     setFacts(live.job);
   });
-  es.addEventListener("resync", () => drawSnapshot());
+  es.addEventListener("resync", async () => {
+    await drawSnapshot();
+    await loadTileTimes();
+    if ($("#heatmap").checked) drawHeat();
+  });
   es.addEventListener("finished", async (ev) => {
     es.close();
     if (!live) return;
@@ -390,7 +408,15 @@ function startStream() {
     await refreshJob();
     if (live.job.state === "done") await drawSnapshot();
   });
-  es.onerror = () => { /* EventSource reconnects by itself; refreshJob keeps the facts current */ };
+  es.onerror = async () => {
+    // A refused stream (no session, no such layer) closes for good: say why. A dropped one
+    // reconnects by itself, and refreshJob keeps the facts current meanwhile.
+    if (es.readyState !== EventSource.CLOSED || !live || live.es !== es) return;
+    try {
+      const res = await api(`/api/jobs/${encodeURIComponent(id)}/events?layer=${layer}&frame=${frame}`);
+      if (!res.ok) $("#job-note").textContent = (await res.json()).error;
+    } catch (_) { /* shown by api() */ }
+  };
   // After (re)subscribing, so that no tile falls between the snapshot and the stream.
   es.addEventListener("open", () => drawSnapshot());
 }
@@ -399,6 +425,7 @@ async function refreshJob() {
   if (!live) return;
   let j;
   try { j = await apiJson(`/api/jobs/${encodeURIComponent(live.id)}`); } catch (_) { return; }
+  j.tiles = undefined;
   if (!live) return;
   const wasRunning = live.job.state === "running" || live.job.state === "finishing";
   live.job = j;
@@ -416,13 +443,26 @@ $("#layer").addEventListener("change", () => {
   live.layer = $("#layer").value;
   startStream();
 });
-$("#frame").addEventListener("change", () => {
+$("#frame").addEventListener("change", async () => {
   if (!live) return;
   live.frame = Number($("#frame").value);
   setFacts(live.job);
   startStream();
+  await loadTileTimes();
   drawHeat();
 });
+
+// The finished tiles' times of the frame shown (once per frame, and after missed events).
+async function loadTileTimes() {
+  if (!live) return;
+  const { id, frame } = live;
+  let j;
+  try { j = await apiJson(`/api/jobs/${encodeURIComponent(id)}?tiles=true&frame=${frame}`); } catch (_) { return; }
+  if (!live || live.id !== id || live.frame !== frame) return;
+  for (const t of j.tiles || []) {
+    live.tiles.set(`${t[0]}:${t[1]}:${t[2]}`, { frame: t[0], x: t[1], y: t[2], w: t[3], h: t[4], s: t[5] });
+  }
+}
 
 let heatPending = false;
 function scheduleHeat() {
