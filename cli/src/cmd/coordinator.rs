@@ -258,6 +258,18 @@ pub fn run(args: CoordinatorArgs) -> anyhow::Result<()> {
                 .collect();
             check_exposure(&http_addrs, &tokens, tls, insecure)?;
         }
+        if let Some(http_listen) = &http_listen {
+            let exposed = tokio::net::lookup_host(http_listen)
+                .await
+                .map(|mut a| a.any(|a| !a.ip().is_loopback()))
+                .unwrap_or(false);
+            if !tokens.is_open() && !tls && exposed {
+                tracing::warn!(
+                    "the dashboard without TLS: tokens typed into its login travel in clear \
+                     text; give --tls-cert and --tls-key"
+                );
+            }
+        }
         if !tokens.is_open() && !tls && addrs.iter().any(|a| !a.ip().is_loopback()) {
             tracing::warn!(
                 "tokens without TLS: they travel in clear text; give --tls-cert and --tls-key"

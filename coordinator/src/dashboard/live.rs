@@ -44,6 +44,39 @@ pub const MAX_EXR_VIEW_PIXELS: u64 = 1 << 22;
 /// The most pixels of a running job's frame a live view shows (4096 × 4096, as the page draws).
 pub const MAX_LIVE_VIEW_PIXELS: u64 = 1 << 24;
 
+/// Live event streams open at once, all jobs and viewers together; more are refused with 429.
+pub const MAX_LIVE_STREAMS: usize = 256;
+
+/// Live event streams open now.
+static LIVE_STREAMS: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
+
+/// A slot among [`MAX_LIVE_STREAMS`], given back when dropped (when its stream's task ends).
+struct StreamSlot;
+
+impl StreamSlot {
+    fn take() -> Result<StreamSlot, ApiError> {
+        use std::sync::atomic::Ordering;
+        let taken = LIVE_STREAMS.fetch_update(Ordering::AcqRel, Ordering::Acquire, |n| {
+            (n < MAX_LIVE_STREAMS).then_some(n + 1)
+        });
+        taken.map(|_| StreamSlot).map_err(|_| {
+            ApiError::new(
+                StatusCode::TOO_MANY_REQUESTS,
+                format!(
+                    "{MAX_LIVE_STREAMS} live views are open on this coordinator; close one and \
+                     try again"
+                ),
+            )
+        })
+    }
+}
+
+impl Drop for StreamSlot {
+    fn drop(&mut self) {
+        LIVE_STREAMS.fetch_sub(1, std::sync::atomic::Ordering::AcqRel);
+    }
+}
+
 /// Snapshots of running frames made at once.
 static SNAPSHOTS: tokio::sync::Semaphore = tokio::sync::Semaphore::const_new(2);
 
@@ -174,10 +207,12 @@ pub(super) async fn events(
     let job = own_job(&app, &caller, &id)?;
     let layer = view.layer_of(&app, job)?;
     let frame = view.frame.unwrap_or(0);
+    let slot = StreamSlot::take()?;
     let JobWatch { first, events } = app.hub.watch(job)?;
     let (tx, rx) = mpsc::channel::<Event>(64);
     let mut stop = app.stop.clone();
     tokio::spawn(async move {
+        let _slot = slot;
         let send = |e: &JobEvent| -> Option<Event> {
             match e {
                 JobEvent::Progress(s) => Some(
