@@ -11,6 +11,7 @@ pub mod backend;
 pub mod browser;
 pub mod certs;
 pub mod http;
+pub mod tokens;
 
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};

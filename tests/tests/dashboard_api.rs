@@ -11,34 +11,13 @@ use std::time::Duration;
 
 use base64::Engine as _;
 use serde_json::json;
-use sylva_coordinator::auth::TokenTable;
 use sylva_coordinator::client;
 use sylva_coordinator::CoordinatorConfig;
 use sylva_proto::auth::{BearerToken, Credentials};
 use sylva_tests::backend::TestBackend;
 use sylva_tests::http::{self, SseStream};
+use sylva_tests::tokens::{config, token, ADMIN, ALICE, BOB, WORKER};
 use sylva_tests::{tiny_tree_scene, within, Farm};
-
-const ALICE: &str = "alice-submit-token-0001";
-const BOB: &str = "bob-submit-token-000002";
-const WORKER: &str = "farm-worker-token-00003";
-const ADMIN: &str = "root-admin-token-000004";
-
-fn token(t: &str) -> Credentials {
-    Credentials {
-        token: BearerToken::new(t, "test").unwrap(),
-        tls: Default::default(),
-    }
-}
-
-fn config() -> CoordinatorConfig {
-    let list =
-        format!("submit:alice:{ALICE} submit:bob:{BOB} worker:farm:{WORKER} admin:root:{ADMIN}");
-    CoordinatorConfig {
-        tokens: Arc::new(TokenTable::from_list(&list, "test").unwrap()),
-        ..CoordinatorConfig::default()
-    }
-}
 
 /// A farm with the dashboard and one CPU worker whose tiles each take at least `delay`.
 async fn farm(delay: Duration) -> Farm {
@@ -79,6 +58,30 @@ fn scene_request_spp(dir: &std::path::Path, width: u32, spp: u32, name: &str) ->
         "scene": scene,
         "assets": { "tiny_tree.obj": base64::engine::general_purpose::STANDARD.encode(mesh) },
     })
+}
+
+/// Reads a job's event stream until `finished`, handing each `tile` event's data to `tile`;
+/// returns the final status. Any event but `tile`, `progress` and `finished` fails the test.
+async fn tiles_until_finished(
+    events: &mut SseStream,
+    mut tile: impl FnMut(serde_json::Value),
+) -> serde_json::Value {
+    within(async {
+        loop {
+            let e = events
+                .next()
+                .await
+                .unwrap()
+                .expect("the stream ends with `finished`");
+            match e.event.as_str() {
+                "tile" => tile(serde_json::from_str(&e.data).unwrap()),
+                "progress" => {}
+                "finished" => break serde_json::from_str(&e.data).unwrap(),
+                other => panic!("unexpected event {other}: {}", e.data),
+            }
+        }
+    })
+    .await
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
@@ -265,36 +268,21 @@ async fn a_scene_submitted_from_the_dashboard_streams_its_tiles_into_the_farms_p
     let (w, h) = (48usize, 32usize);
     let mut canvas = vec![0u8; w * h * 4];
     let mut tiles = 0;
-    let finished = within(async {
-        loop {
-            let e = events
-                .next()
-                .await
-                .unwrap()
-                .expect("the stream ends with `finished`");
-            match e.event.as_str() {
-                "tile" => {
-                    let t: serde_json::Value = serde_json::from_str(&e.data).unwrap();
-                    let rgba = base64::engine::general_purpose::STANDARD
-                        .decode(t["rgba"].as_str().unwrap())
-                        .unwrap();
-                    let (x, y) = (
-                        t["x"].as_u64().unwrap() as usize,
-                        t["y"].as_u64().unwrap() as usize,
-                    );
-                    let tw = t["w"].as_u64().unwrap() as usize;
-                    assert!(t["s"].as_f64().unwrap() >= 0.03 * 0.5, "{t}");
-                    for (row, chunk) in rgba.chunks(tw * 4).enumerate() {
-                        let at = ((y + row) * w + x) * 4;
-                        canvas[at..at + chunk.len()].copy_from_slice(chunk);
-                    }
-                    tiles += 1;
-                }
-                "progress" => {}
-                "finished" => break serde_json::from_str::<serde_json::Value>(&e.data).unwrap(),
-                other => panic!("unexpected event {other}: {}", e.data),
-            }
+    let finished = tiles_until_finished(&mut events, |t| {
+        let rgba = base64::engine::general_purpose::STANDARD
+            .decode(t["rgba"].as_str().unwrap())
+            .unwrap();
+        let (x, y) = (
+            t["x"].as_u64().unwrap() as usize,
+            t["y"].as_u64().unwrap() as usize,
+        );
+        let tw = t["w"].as_u64().unwrap() as usize;
+        assert!(t["s"].as_f64().unwrap() >= 0.03 * 0.5, "{t}");
+        for (row, chunk) in rgba.chunks(tw * 4).enumerate() {
+            let at = ((y + row) * w + x) * 4;
+            canvas[at..at + chunk.len()].copy_from_slice(chunk);
         }
+        tiles += 1;
     })
     .await;
     assert_eq!(finished["state"], "done", "{finished}");
@@ -618,25 +606,11 @@ async fn a_progressive_submission_refines_every_tile_pass_by_pass_into_the_one_p
         .unwrap();
     // 8 spp: passes of 1, 1, 2 and 4 samples, so estimates of 1, 2, 4 and 8 samples per tile.
     let mut seen: std::collections::BTreeMap<(u64, u64), Vec<u64>> = Default::default();
-    let finished = within(async {
-        loop {
-            let e = events
-                .next()
-                .await
-                .unwrap()
-                .expect("the stream ends with `finished`");
-            match e.event.as_str() {
-                "tile" => {
-                    let t: serde_json::Value = serde_json::from_str(&e.data).unwrap();
-                    let key = (t["x"].as_u64().unwrap(), t["y"].as_u64().unwrap());
-                    seen.entry(key)
-                        .or_default()
-                        .push(t["samples"].as_u64().unwrap());
-                }
-                "finished" => break serde_json::from_str::<serde_json::Value>(&e.data).unwrap(),
-                _ => {}
-            }
-        }
+    let finished = tiles_until_finished(&mut events, |t| {
+        let key = (t["x"].as_u64().unwrap(), t["y"].as_u64().unwrap());
+        seen.entry(key)
+            .or_default()
+            .push(t["samples"].as_u64().unwrap());
     })
     .await;
     assert_eq!(finished["state"], "done", "{finished}");

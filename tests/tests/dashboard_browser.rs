@@ -15,23 +15,16 @@
 
 use std::io::Write as _;
 use std::path::{Path, PathBuf};
-use std::sync::Arc;
 use std::time::Duration;
 
 use base64::Engine as _;
 use serde_json::{json, Value};
-use sylva_coordinator::auth::TokenTable;
 use sylva_coordinator::client::{self, GrpcClient, RenderApi};
-use sylva_coordinator::CoordinatorConfig;
-use sylva_proto::auth::{BearerToken, Credentials};
 use sylva_proto::v1;
 use sylva_tests::backend::TestBackend;
 use sylva_tests::browser::{js_string, Browser};
+use sylva_tests::tokens::{config, token, ADMIN, ALICE, WORKER};
 use sylva_tests::{reference_render, tiny_tree_scene, within, Farm};
-
-const ALICE: &str = "alice-submit-token-0001";
-const WORKER: &str = "farm-worker-token-00003";
-const ADMIN: &str = "root-admin-token-000004";
 
 /// The worker's name (the farm's first), as the worker list must show it.
 const WORKER_NAME: &str = "test-worker-0";
@@ -47,21 +40,6 @@ const TILE: u32 = 32;
 const STEP: Duration = Duration::from_secs(30);
 /// How long the first job may take to render.
 const JOB: Duration = Duration::from_secs(120);
-
-fn token(t: &str) -> Credentials {
-    Credentials {
-        token: BearerToken::new(t, "test").unwrap(),
-        tls: Default::default(),
-    }
-}
-
-fn config() -> CoordinatorConfig {
-    let list = format!("submit:alice:{ALICE} worker:farm:{WORKER} admin:root:{ADMIN}");
-    CoordinatorConfig {
-        tokens: Arc::new(TokenTable::from_list(&list, "test").unwrap()),
-        ..CoordinatorConfig::default()
-    }
-}
 
 /// Where the screenshots go; made and printed (past the test harness's capture, so that a
 /// passing run shows it too).

@@ -7,35 +7,13 @@
 
 use std::sync::Arc;
 
-use sylva_coordinator::auth::TokenTable;
 use sylva_coordinator::client::{self, GrpcClient, RenderApi};
-use sylva_coordinator::CoordinatorConfig;
-use sylva_proto::auth::{BearerToken, Credentials};
+use sylva_proto::auth::Credentials;
 use sylva_proto::v1::{self, blob_service_client::BlobServiceClient};
+use sylva_tests::tokens::{config, token, ADMIN, ALICE, BOB, WORKER};
 use sylva_tests::{reference_render, tiny_tree_scene, within, Farm};
 use sylva_worker::backend::cpu::CpuBackend;
 use sylva_worker::backend::Backend;
-
-const ALICE: &str = "alice-submit-token-0001";
-const BOB: &str = "bob-submit-token-000002";
-const WORKER: &str = "farm-worker-token-00003";
-const ADMIN: &str = "root-admin-token-000004";
-
-fn token(t: &str) -> Credentials {
-    Credentials {
-        token: BearerToken::new(t, "test").unwrap(),
-        tls: Default::default(),
-    }
-}
-
-fn config() -> CoordinatorConfig {
-    let list =
-        format!("submit:alice:{ALICE} submit:bob:{BOB} worker:farm:{WORKER} admin:root:{ADMIN}");
-    CoordinatorConfig {
-        tokens: Arc::new(TokenTable::from_list(&list, "test").unwrap()),
-        ..CoordinatorConfig::default()
-    }
-}
 
 fn cpu() -> Arc<dyn Backend> {
     Arc::new(CpuBackend::new(Some(1)).unwrap())

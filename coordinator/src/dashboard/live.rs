@@ -191,6 +191,21 @@ fn tile_rgba(image: &TileImage, layer: ViewLayer, exposure_ev: f32, mapper: Tone
     out
 }
 
+/// What a live-view request is about: its caller, the job (if the caller may see it), the layer
+/// (if the job has it) and the frame.
+fn viewed(
+    app: &App,
+    uri: &Uri,
+    headers: &HeaderMap,
+    id: &str,
+    view: &View,
+) -> Result<(crate::auth::Caller, crate::domain::JobId, ViewLayer, u32), ApiError> {
+    let caller = caller(app, uri, headers)?;
+    let job = own_job(app, &caller, id)?;
+    let layer = view.layer_of(app, job)?;
+    Ok((caller, job, layer, view.frame.unwrap_or(0)))
+}
+
 /// `GET /api/jobs/{id}/events?layer=…&frame=…`: `progress` (the job's status, at most ten a
 /// second), `tile` (`{"frame","x","y","w","h","s","samples","passes","rgba"}`, `s` its seconds
 /// from dispatch to result, `samples` and `passes` how refined it is (a progressive job's tile
@@ -203,10 +218,7 @@ pub(super) async fn events(
     Path(id): Path<String>,
     Query(view): Query<View>,
 ) -> Result<Response, ApiError> {
-    let caller = caller(&app, &uri, &headers)?;
-    let job = own_job(&app, &caller, &id)?;
-    let layer = view.layer_of(&app, job)?;
-    let frame = view.frame.unwrap_or(0);
+    let (caller, job, layer, frame) = viewed(&app, &uri, &headers, &id, &view)?;
     let slot = StreamSlot::take()?;
     let JobWatch { first, events } = app.hub.watch(job)?;
     let (tx, rx) = mpsc::channel::<Event>(64);
@@ -328,9 +340,9 @@ fn live_rgba(p: &LayerPixels, layer: ViewLayer) -> Vec<u8> {
 }
 
 /// `GET /api/jobs/{id}/layer.png?layer=…&frame=…`: the layer as it stands: the tiles in so far
-/// (the rest transparent) while the frame is assembled in memory, the outputs once done. 409
-/// for a frame assembled on disk (too large for a live view), a failed or cancelled job, or a
-/// layer the job does not have.
+/// (the rest transparent) while the frame is assembled, in memory or in its scratch file on
+/// disk; the outputs once done. 409 for a frame too large for a live view, a failed or
+/// cancelled job, or a layer the job does not have.
 pub(super) async fn layer_png(
     State(app): State<App>,
     uri: Uri,
@@ -338,10 +350,7 @@ pub(super) async fn layer_png(
     Path(id): Path<String>,
     Query(view): Query<View>,
 ) -> Result<Response, ApiError> {
-    let caller = caller(&app, &uri, &headers)?;
-    let job = own_job(&app, &caller, &id)?;
-    let layer = view.layer_of(&app, job)?;
-    let frame = view.frame.unwrap_or(0);
+    let (_, job, layer, frame) = viewed(&app, &uri, &headers, &id, &view)?;
     let detail = app.hub.job_detail(job, false)?;
     let (w, h) = (detail.status.width, detail.status.height);
     if frame >= detail.status.progress.frames_total.max(1) {
