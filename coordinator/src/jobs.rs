@@ -1167,13 +1167,14 @@ impl JobRecord {
     /// preview. An error (a scratch frame that cannot be written) means the frame cannot be
     /// assembled.
     /// Returns the checksum of the tile as written, for a frame on disk.
-    /// `image` is the tile of scheduler task `task` in its frame's coordinates.
+    /// `image` is the tile of scheduler task `task` in its frame's coordinates; it goes to the
+    /// watchers' preview (moved, not copied) or is dropped.
     pub(crate) fn record_tile(
         &mut self,
         id: JobId,
         task: usize,
         worker: WorkerId,
-        image: &mut TileImage,
+        mut image: TileImage,
         seconds: f32,
     ) -> Result<Option<TileChecksum>, String> {
         let mut checksum = None;
@@ -1184,7 +1185,7 @@ impl JobRecord {
             .saturating_mul(self.scene.camera.height);
         if let Some(frame) = self.frame.as_mut() {
             image.tile.y0 += offset;
-            let inserted = frame.insert(image);
+            let inserted = frame.insert(&image);
             image.tile.y0 -= offset;
             match inserted {
                 Ok(sum) => checksum = sum,
@@ -1269,7 +1270,7 @@ impl JobRecord {
             let estimate = acc.sums.finish(samples_so_far);
             let frame = u32::try_from(self.frame_of_tile(tile)).unwrap_or(0);
             let passes = u32::try_from(passes_so_far).unwrap_or(u32::MAX);
-            let preview = self.preview(&estimate, frame, acc.seconds, samples_so_far, passes);
+            let preview = self.preview(estimate, frame, acc.seconds, samples_so_far, passes);
             let _ = self.events.send(JobEvent::Tile(preview));
         }
         None
@@ -1520,7 +1521,7 @@ impl JobRecord {
     /// `passes_done` passes), with the job's exposure and tone mapper (the watchers tone-map it).
     fn preview(
         &self,
-        image: &TileImage,
+        image: TileImage,
         frame: u32,
         seconds: f32,
         samples: u32,
@@ -1530,7 +1531,7 @@ impl JobRecord {
         TilePreview {
             tile: image.tile,
             frame,
-            image: Arc::new(image.clone()),
+            image: Arc::new(image),
             exposure_ev: r.exposure_ev,
             tone_mapper: r.tone_mapper,
             seconds,

@@ -189,7 +189,7 @@ impl Hub {
         at: AttemptRef,
         worker: WorkerId,
         attempt: AttemptId,
-        (mut image, seconds): (TileImage, f32),
+        (image, seconds): (TileImage, f32),
         now: Instant,
     ) {
         let all_done = ledger.sched.job_phase(at.job) == Some(&JobPhase::AllTasksDone);
@@ -200,12 +200,13 @@ impl Hub {
         let span = job.task_span(at.job, at.task, attempt);
         let _entered = span.enter();
         let tile = job.tile_index(at.task).expect("a tile task");
+        let rays = image.rays_cast;
         let recorded = job
-            .record_tile(at.job, at.task, worker, &mut image, seconds)
+            .record_tile(at.job, at.task, worker, image, seconds)
             .and_then(|checksum| {
                 let row = StoredTile {
                     tile,
-                    rays: image.rays_cast,
+                    rays,
                     checksum,
                     worker_key: ledger.workers.key(worker).map(str::to_string),
                 };
@@ -228,7 +229,7 @@ impl Hub {
             .jobs
             .get_mut(at.job)
             .expect("a leased task's job is in the store");
-        tracing::debug!(worker, rays = image.rays_cast, "tile done");
+        tracing::debug!(worker, rays, "tile done");
         let framebuffer = if all_done {
             job.start_finalizing(now)
         } else {
