@@ -91,13 +91,8 @@ fn disk_pixel_rgba(
     if p[15] == 0.0 {
         return [0; 4];
     }
-    let value = match layer {
-        ViewLayer::Combined => [p[0], p[1], p[2]],
-        ViewLayer::Direct => [p[3], p[4], p[5]],
-        ViewLayer::Indirect => [p[6] - p[9], p[7] - p[10], p[8] - p[11]],
-        ViewLayer::Normal => [p[12], p[13], p[14]],
-        ViewLayer::Depth => [p[15], 0.0, 0.0],
-    };
+    let rgb = |k: usize| [p[k], p[k + 1], p[k + 2]];
+    let value = layer_value(layer, rgb(0), rgb(3), rgb(6), rgb(9), p[15], rgb(12));
     pixel_rgba(value, layer, exposure_ev, mapper)
 }
 
@@ -176,19 +171,42 @@ fn tile_rgba(image: &TileImage, layer: ViewLayer, exposure_ev: f32, mapper: Tone
     let n = image.combined.len();
     let mut out = Vec::with_capacity(n * 4);
     for i in 0..n {
-        let value = match layer {
-            ViewLayer::Combined => image.combined[i],
-            ViewLayer::Direct => image.direct[i],
-            ViewLayer::Indirect => {
-                let (a, b) = (image.indirect[i], image.ambient[i]);
-                [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
-            }
-            ViewLayer::Depth => [image.depth[i], 0.0, 0.0],
-            ViewLayer::Normal => image.normal[i],
-        };
+        let value = layer_value(
+            layer,
+            image.combined[i],
+            image.direct[i],
+            image.indirect[i],
+            image.ambient[i],
+            image.depth[i],
+            image.normal[i],
+        );
         out.extend_from_slice(&pixel_rgba(value, layer, exposure_ev, mapper));
     }
     out
+}
+
+/// `layer`'s value of one pixel from its AOVs: `lb` is indirect minus ambient, depth goes in
+/// the first channel. Shared by finished tiles and scratch-file pixels.
+fn layer_value(
+    layer: ViewLayer,
+    combined: [f32; 3],
+    direct: [f32; 3],
+    indirect: [f32; 3],
+    ambient: [f32; 3],
+    depth: f32,
+    normal: [f32; 3],
+) -> [f32; 3] {
+    match layer {
+        ViewLayer::Combined => combined,
+        ViewLayer::Direct => direct,
+        ViewLayer::Indirect => [
+            indirect[0] - ambient[0],
+            indirect[1] - ambient[1],
+            indirect[2] - ambient[2],
+        ],
+        ViewLayer::Depth => [depth, 0.0, 0.0],
+        ViewLayer::Normal => normal,
+    }
 }
 
 /// What a live-view request is about: its caller, the job (if the caller may see it), the layer
